@@ -1,0 +1,7 @@
+"""`python -m asvnav` is the same as the `asvnav` command."""
+
+import sys
+
+from asvnav.cli import main
+
+sys.exit(main())

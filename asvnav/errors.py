@@ -1,0 +1,5 @@
+"""Exceptions shared across asvnav."""
+
+
+class UserError(Exception):
+    """An error caused by the user's input; the CLI prints it as one line, no traceback."""

@@ -1,0 +1,1 @@
+"""Export (torch): torch -> ONNX, model metadata, import of reference checkpoints."""

@@ -1,0 +1,84 @@
+"""The Policy interface and the policy registry.
+
+A policy maps a batch of observations to a batch of action indices:
+
+    actions = policy.act(obs)        # obs: float [B, 39] -> actions: int64 [B], values 0..8
+
+`act_with_info(obs)` returns `(actions, info)`, where `info` is a dict of arrays with a
+leading B dimension that tells what the policy saw in its decision (APF forces, the RVO
+velocity, IQN quantiles, DQN values, ...).
+
+Policies are created by name through `make_policy(name, **params)`. Entries of the
+registry are "module:attribute" strings, resolved on first use, so that asking for `apf`
+never imports onnxruntime and the registry itself imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from asvnav.sim.layout import OBS_DIM
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Decides actions for a batch of observations."""
+
+    #: Registry name of the policy ("apf", "iqn", ...).
+    name: str
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """obs: float [B, 39] -> int64 [B] action indices in 0..8."""
+        ...
+
+    def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Like `act`, plus a dict of per-observation arrays (leading dim B)."""
+        ...
+
+
+def check_obs(obs: np.ndarray) -> np.ndarray:
+    """Validate and return obs as a float64 [B, 39] array (a single [39] vector becomes B=1)."""
+    arr = np.asarray(obs, dtype=np.float64)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != OBS_DIM:
+        raise ValueError(f"observations must have shape [B, {OBS_DIM}], got {arr.shape}")
+    return arr
+
+
+# name -> "module:attribute" (a callable taking **params and returning a Policy)
+_REGISTRY: dict[str, str | Callable[..., Policy]] = {
+    "apf": "asvnav.policies.apf:APFPolicy",
+    "rvo": "asvnav.policies.rvo:RVOPolicy",
+    "iqn": "asvnav.policies.learned:make_iqn",
+    "adaptive-iqn": "asvnav.policies.learned:make_adaptive_iqn",
+    "dqn": "asvnav.policies.learned:make_dqn",
+}
+
+
+def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
+    """Register a policy factory (a callable or a lazy "module:attribute" string)."""
+    _REGISTRY[name] = factory
+
+
+def policy_names() -> list[str]:
+    """Names accepted by `make_policy`."""
+    return sorted(_REGISTRY)
+
+
+def make_policy(name: str, **params: Any) -> Policy:
+    """Create the policy registered as `name` with the given parameters."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown policy {name!r}; choose one of {', '.join(policy_names())}"
+        ) from None
+    if isinstance(factory, str):
+        module_name, _, attr = factory.partition(":")
+        factory = getattr(importlib.import_module(module_name), attr)
+    return factory(**params)

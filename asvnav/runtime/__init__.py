@@ -1,0 +1,1 @@
+"""Per-vessel runtime: one process per vessel, zenoh + onnxruntime. Never imports torch."""

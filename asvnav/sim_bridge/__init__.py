@@ -1,0 +1,1 @@
+"""Simulator bridge: the simulator as a Zenoh node, MCAP recording and replay."""
