@@ -1,0 +1,492 @@
+"""Scenarios: one environment's vortices, obstacles and vessels, and their dict formats.
+
+Two dict formats are understood (file reading and writing is in `asvnav.sim.files`):
+
+- the reference format of the paper's implementation: `{"env": {...}, "robots": {...}}`
+  with parallel per-vessel lists (see `from_reference_dict`);
+- asvnav's own format, one record per object (see `to_asvnav_dict`):
+  `{"format": "asvnav-scenario", "version": 1, "vortices": [...], "obstacles": [...],
+  "vessels": [...], "world": {...}, "level": ..., "name": ...}`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+ASVNAV_FORMAT = "asvnav-scenario"
+ASVNAV_FORMAT_VERSION = 1
+
+
+class ScenarioError(ValueError):
+    """A scenario (or scenario file) is malformed. The message names the source and field."""
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """World constants of a scenario (the reference `env` entries other than objects)."""
+
+    width: float = 50.0
+    """Map width (m)."""
+    height: float = 50.0
+    """Map height (m)."""
+    r0: float = 0.5
+    """Vortex core radius (m)."""
+    v_rel_max: float = 1.0
+    """Maximum relative current speed used when spacing same-sense vortices (m/s)."""
+    p: float = 0.8
+    """Opposite-sense vortex spacing factor."""
+    v_range: tuple[float, float] = (5.0, 10.0)
+    """Range of the vortex edge speed v_edge (m/s); Gamma = 2 pi r0 v_edge."""
+    obs_r_range: tuple[float, float] = (1.0, 1.0)
+    """Range of static obstacle radii (m)."""
+    clear_r: float = 5.0
+    """Clearance kept around starts and goals when generating (m)."""
+    timestep_penalty: float = -1.0
+    """Reward per step."""
+    collision_penalty: float = -50.0
+    """Reward on collision."""
+    goal_reward: float = 100.0
+    """Reward on reaching the goal."""
+    seed: int | None = None
+    """Seed the scenario was generated with, if known."""
+
+
+@dataclass(frozen=True)
+class VesselParams:
+    """Per-vessel constants (identical for every vessel in the paper)."""
+
+    dt: float = 0.05
+    """Sub-step length (s)."""
+    n_sub: int = 10
+    """Sub-steps per action (one action lasts n_sub * dt = 0.5 s)."""
+    length: float = 1.0
+    """Hull length (m)."""
+    width: float = 0.5
+    """Hull width (m)."""
+    r: float = 0.8
+    """Collision radius (m)."""
+    detect_r: float = 0.5 * math.sqrt(1.0**2 + 0.5**2)
+    """Radius under which other vessels detect this one (m)."""
+    goal_dis: float = 2.0
+    """Goal tolerance (m)."""
+    obs_dis: float = 5.0
+    """Obstacle distance parameter of the reference (unused by the physics)."""
+    max_speed: float = 2.0
+    """Maximum steering speed v_max (m/s)."""
+    a: tuple[float, float, float] = (-0.4, 0.0, 0.4)
+    """Accelerations of the action table (m/s^2)."""
+    w: tuple[float, float, float] = (-math.pi / 6, 0.0, math.pi / 6)
+    """Angular velocities of the action table (rad/s)."""
+    perception_range: float = 15.0
+    """Perception range (m)."""
+    perception_angle: float = 2 * math.pi
+    """Perception field of view (rad); only 2 pi (all around) is supported."""
+
+
+@dataclass
+class Scenario:
+    """One environment. Arrays: V vortices, O obstacles, R vessels."""
+
+    core_pos: np.ndarray
+    """[V, 2] vortex centres (m)."""
+    core_clockwise: np.ndarray
+    """[V] bool, True if the vortex turns clockwise."""
+    core_gamma: np.ndarray
+    """[V] circulation Gamma (m^2/s)."""
+    obstacle_pos: np.ndarray
+    """[O, 2] static obstacle centres (m)."""
+    obstacle_r: np.ndarray
+    """[O] static obstacle radii (m)."""
+    start: np.ndarray
+    """[R, 2] vessel start positions (m)."""
+    goal: np.ndarray
+    """[R, 2] vessel goals (m)."""
+    init_theta: np.ndarray
+    """[R] initial headings (rad, [0, 2 pi))."""
+    init_speed: np.ndarray
+    """[R] initial steering speeds (m/s)."""
+    world: WorldParams = field(default_factory=WorldParams)
+    vessels: list[VesselParams] | None = None
+    """Per-vessel constants, or None for the defaults."""
+    level: int | None = None
+    """Evaluation level (0..4), if the scenario comes from an evaluation set."""
+    name: str | None = None
+    """Optional identifier, e.g. "eval_obstacles_seed3:17"."""
+
+    def __post_init__(self) -> None:
+        self.core_pos = np.asarray(self.core_pos, dtype=np.float64).reshape(-1, 2)
+        self.core_clockwise = np.asarray(self.core_clockwise, dtype=bool).reshape(-1)
+        self.core_gamma = np.asarray(self.core_gamma, dtype=np.float64).reshape(-1)
+        self.obstacle_pos = np.asarray(self.obstacle_pos, dtype=np.float64).reshape(-1, 2)
+        self.obstacle_r = np.asarray(self.obstacle_r, dtype=np.float64).reshape(-1)
+        self.start = np.asarray(self.start, dtype=np.float64).reshape(-1, 2)
+        self.goal = np.asarray(self.goal, dtype=np.float64).reshape(-1, 2)
+        self.init_theta = np.asarray(self.init_theta, dtype=np.float64).reshape(-1)
+        self.init_speed = np.asarray(self.init_speed, dtype=np.float64).reshape(-1)
+        self.validate()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_vessels(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def n_cores(self) -> int:
+        return self.core_pos.shape[0]
+
+    @property
+    def n_obstacles(self) -> int:
+        return self.obstacle_pos.shape[0]
+
+    def vessel_params(self, i: int) -> VesselParams:
+        """Constants of vessel i."""
+        return self.vessels[i] if self.vessels is not None else VesselParams()
+
+    def validate(self, source: str = "scenario") -> None:
+        """Check shapes and values; raise ScenarioError naming the field."""
+        v, o, r = self.n_cores, self.n_obstacles, self.n_vessels
+
+        def need(ok: bool, fieldname: str, why: str) -> None:
+            if not ok:
+                raise ScenarioError(f"{source}: field {fieldname!r}: {why}")
+
+        need(self.core_clockwise.shape == (v,), "cores.clockwise", f"expected {v} entries")
+        need(self.core_gamma.shape == (v,), "cores.Gamma", f"expected {v} entries")
+        need(self.obstacle_r.shape == (o,), "obstacles.r", f"expected {o} entries")
+        need(r >= 1, "robots.start", "a scenario needs at least one vessel")
+        need(self.goal.shape == (r, 2), "robots.goal", f"expected {r} [x, y] pairs")
+        need(self.init_theta.shape == (r,), "robots.init_theta", f"expected {r} entries")
+        need(self.init_speed.shape == (r,), "robots.init_speed", f"expected {r} entries")
+        for name in ("core_pos", "core_gamma", "obstacle_pos", "obstacle_r", "start", "goal",
+                     "init_theta", "init_speed"):
+            need(bool(np.all(np.isfinite(getattr(self, name)))), name, "non-finite value")
+        need(bool(np.all(self.obstacle_r > 0)), "obstacles.r", "radii must be positive")
+        need(bool(np.all(self.init_speed >= 0)), "robots.init_speed", "must be >= 0")
+        if self.vessels is not None:
+            need(len(self.vessels) == r, "robots", f"expected parameters for {r} vessels")
+            for i, vp in enumerate(self.vessels):
+                need(abs(vp.perception_angle - 2 * math.pi) < 1e-9,
+                     f"robots.perception.angle[{i}]", "only 2 pi (360 degree) is supported")
+                need(vp.n_sub >= 1 and vp.dt > 0, f"robots.dt/N[{i}]", "must be positive")
+                need(vp.max_speed > 0, f"robots.max_speed[{i}]", "must be positive")
+                need(len(vp.a) == 3 and len(vp.w) == 3, f"robots.a/w[{i}]",
+                     "the action table needs 3 accelerations and 3 angular velocities")
+        need(self.world.r0 > 0, "env.r", "core radius must be positive")
+
+    # ------------------------------------------------------------------ conversions
+    def to_reference_dict(self) -> dict[str, Any]:
+        """The scenario in the reference implementation's dict format."""
+        w = self.world
+        vps = [self.vessel_params(i) for i in range(self.n_vessels)]
+        env: dict[str, Any] = {
+            "seed": w.seed, "width": w.width, "height": w.height, "r": w.r0,
+            "v_rel_max": w.v_rel_max, "p": w.p, "v_range": list(w.v_range),
+            "obs_r_range": list(w.obs_r_range), "clear_r": w.clear_r,
+            "timestep_penalty": w.timestep_penalty, "collision_penalty": w.collision_penalty,
+            "goal_reward": w.goal_reward,
+            "cores": {
+                "positions": self.core_pos.tolist(),
+                "clockwise": [int(c) for c in self.core_clockwise],
+                "Gamma": self.core_gamma.tolist(),
+            },
+            "obstacles": {"positions": self.obstacle_pos.tolist(), "r": self.obstacle_r.tolist()},
+        }
+        robots: dict[str, Any] = {
+            "cooperative": [True] * self.n_vessels,
+            "dt": [vp.dt for vp in vps],
+            "N": [vp.n_sub for vp in vps],
+            "length": [vp.length for vp in vps],
+            "width": [vp.width for vp in vps],
+            "r": [vp.r for vp in vps],
+            "detect_r": [vp.detect_r for vp in vps],
+            "goal_dis": [vp.goal_dis for vp in vps],
+            "obs_dis": [vp.obs_dis for vp in vps],
+            "max_speed": [vp.max_speed for vp in vps],
+            "a": [list(vp.a) for vp in vps],
+            "w": [list(vp.w) for vp in vps],
+            "start": self.start.tolist(),
+            "goal": self.goal.tolist(),
+            "init_theta": self.init_theta.tolist(),
+            "init_speed": self.init_speed.tolist(),
+            "perception": {
+                "range": [vp.perception_range for vp in vps],
+                "angle": [vp.perception_angle for vp in vps],
+            },
+        }
+        out: dict[str, Any] = {"env": env, "robots": robots}
+        if self.level is not None:
+            out["level"] = self.level
+        return out
+
+    def to_asvnav_dict(self) -> dict[str, Any]:
+        """The scenario in asvnav's own format: one record per object."""
+        w = self.world
+        out: dict[str, Any] = {
+            "format": ASVNAV_FORMAT,
+            "version": ASVNAV_FORMAT_VERSION,
+            "name": self.name,
+            "level": self.level,
+            "world": {
+                "width": w.width, "height": w.height, "r0": w.r0, "v_rel_max": w.v_rel_max,
+                "p": w.p, "v_range": list(w.v_range), "obs_r_range": list(w.obs_r_range),
+                "clear_r": w.clear_r, "timestep_penalty": w.timestep_penalty,
+                "collision_penalty": w.collision_penalty, "goal_reward": w.goal_reward,
+                "seed": w.seed,
+            },
+            "vortices": [
+                {"x": float(p[0]), "y": float(p[1]), "gamma": float(g), "clockwise": bool(c)}
+                for p, g, c in zip(self.core_pos, self.core_gamma, self.core_clockwise,
+                                   strict=True)
+            ],
+            "obstacles": [
+                {"x": float(p[0]), "y": float(p[1]), "r": float(r)}
+                for p, r in zip(self.obstacle_pos, self.obstacle_r, strict=True)
+            ],
+            "vessels": [],
+        }
+        for i in range(self.n_vessels):
+            rec: dict[str, Any] = {
+                "start": self.start[i].tolist(),
+                "goal": self.goal[i].tolist(),
+                "heading": float(self.init_theta[i]),
+                "speed": float(self.init_speed[i]),
+            }
+            if self.vessels is not None and self.vessels[i] != VesselParams():
+                rec["params"] = _vessel_params_dict(self.vessels[i])
+            out["vessels"].append(rec)
+        return out
+
+
+def _vessel_params_dict(vp: VesselParams) -> dict[str, Any]:
+    return {
+        "dt": vp.dt, "n_sub": vp.n_sub, "length": vp.length, "width": vp.width, "r": vp.r,
+        "detect_r": vp.detect_r, "goal_dis": vp.goal_dis, "obs_dis": vp.obs_dis,
+        "max_speed": vp.max_speed, "a": list(vp.a), "w": list(vp.w),
+        "perception_range": vp.perception_range, "perception_angle": vp.perception_angle,
+    }
+
+
+class _Reader:
+    """Fetches fields from a nested dict, with errors that name the source and the field."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def get(self, d: Any, key: str, path: str, default: Any = ...) -> Any:
+        if not isinstance(d, dict):
+            raise ScenarioError(f"{self.source}: field {path!r}: expected an object")
+        if key not in d:
+            if default is not ...:
+                return default
+            raise ScenarioError(f"{self.source}: missing field {f'{path}.{key}'.lstrip('.')!r}")
+        return d[key]
+
+    def array(self, value: Any, path: str, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ScenarioError(f"{self.source}: field {path!r}: not numeric") from None
+        if arr.size == 0:
+            arr = arr.reshape((0, *shape_tail))
+        if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
+            want = "a list of " + (f"{shape_tail[0]}-vectors" if shape_tail else "numbers")
+            raise ScenarioError(f"{self.source}: field {path!r}: expected {want}, got "
+                                f"shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"{self.source}: field {path!r}: non-finite value")
+        return arr
+
+    def number(self, value: Any, path: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{self.source}: field {path!r}: expected a number")
+        if not math.isfinite(value):
+            raise ScenarioError(f"{self.source}: field {path!r}: non-finite value")
+        return float(value)
+
+
+def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
+    """Parse a scenario in the reference format. Raises ScenarioError naming the field."""
+    rd = _Reader(source)
+    env = rd.get(d, "env", "")
+    robots = rd.get(d, "robots", "")
+    cores = rd.get(env, "cores", "env")
+    obst = rd.get(env, "obstacles", "env")
+    wd = WorldParams()
+    world = WorldParams(
+        width=rd.number(rd.get(env, "width", "env", wd.width), "env.width"),
+        height=rd.number(rd.get(env, "height", "env", wd.height), "env.height"),
+        r0=rd.number(rd.get(env, "r", "env", wd.r0), "env.r"),
+        v_rel_max=rd.number(rd.get(env, "v_rel_max", "env", wd.v_rel_max), "env.v_rel_max"),
+        p=rd.number(rd.get(env, "p", "env", wd.p), "env.p"),
+        v_range=tuple(rd.array(rd.get(env, "v_range", "env", list(wd.v_range)), "env.v_range")),
+        obs_r_range=tuple(rd.array(rd.get(env, "obs_r_range", "env", list(wd.obs_r_range)),
+                                   "env.obs_r_range")),
+        clear_r=rd.number(rd.get(env, "clear_r", "env", wd.clear_r), "env.clear_r"),
+        timestep_penalty=rd.number(rd.get(env, "timestep_penalty", "env", wd.timestep_penalty),
+                                   "env.timestep_penalty"),
+        collision_penalty=rd.number(rd.get(env, "collision_penalty", "env",
+                                           wd.collision_penalty), "env.collision_penalty"),
+        goal_reward=rd.number(rd.get(env, "goal_reward", "env", wd.goal_reward),
+                              "env.goal_reward"),
+        seed=rd.get(env, "seed", "env", None),
+    )
+    core_pos = rd.array(rd.get(cores, "positions", "env.cores"), "env.cores.positions", (2,))
+    clockwise = rd.array(rd.get(cores, "clockwise", "env.cores"), "env.cores.clockwise")
+    gamma = rd.array(rd.get(cores, "Gamma", "env.cores"), "env.cores.Gamma")
+    opos = rd.array(rd.get(obst, "positions", "env.obstacles"), "env.obstacles.positions", (2,))
+    orad = rd.array(rd.get(obst, "r", "env.obstacles"), "env.obstacles.r")
+    start = rd.array(rd.get(robots, "start", "robots"), "robots.start", (2,))
+    n = start.shape[0]
+    goal = rd.array(rd.get(robots, "goal", "robots"), "robots.goal", (2,))
+    theta = rd.array(rd.get(robots, "init_theta", "robots"), "robots.init_theta")
+    speed = rd.array(rd.get(robots, "init_speed", "robots"), "robots.init_speed")
+
+    def per_vessel(key: str, default: Any, tail: tuple[int, ...] = ()) -> np.ndarray:
+        value = rd.get(robots, key, "robots", None)
+        if value is None:
+            return np.broadcast_to(np.asarray(default, dtype=np.float64), (n, *tail))
+        arr = rd.array(value, f"robots.{key}", tail)
+        if arr.shape[0] != n:
+            raise ScenarioError(f"{source}: field 'robots.{key}': expected {n} entries "
+                                f"(one per vessel), got {arr.shape[0]}")
+        return arr
+
+    dv = VesselParams()
+    perception = rd.get(robots, "perception", "robots", {})
+    prange_ = perception.get("range") if isinstance(perception, dict) else None
+    pangle = perception.get("angle") if isinstance(perception, dict) else None
+    cols = {
+        "dt": per_vessel("dt", dv.dt), "N": per_vessel("N", dv.n_sub),
+        "length": per_vessel("length", dv.length), "width": per_vessel("width", dv.width),
+        "r": per_vessel("r", dv.r), "detect_r": per_vessel("detect_r", dv.detect_r),
+        "goal_dis": per_vessel("goal_dis", dv.goal_dis),
+        "obs_dis": per_vessel("obs_dis", dv.obs_dis),
+        "max_speed": per_vessel("max_speed", dv.max_speed),
+        "a": per_vessel("a", dv.a, (3,)), "w": per_vessel("w", dv.w, (3,)),
+    }
+    prange_arr = (np.full(n, dv.perception_range) if prange_ is None
+                  else rd.array(prange_, "robots.perception.range"))
+    pangle_arr = (np.full(n, dv.perception_angle) if pangle is None
+                  else rd.array(pangle, "robots.perception.angle"))
+    for key, arr in (("perception.range", prange_arr), ("perception.angle", pangle_arr)):
+        if arr.shape[0] != n:
+            raise ScenarioError(f"{source}: field 'robots.{key}': expected {n} entries")
+    for key, val in cols.items():
+        if key == "N" and not np.all(val == np.round(val)):
+            raise ScenarioError(f"{source}: field 'robots.N': must be integers")
+    vessels = [
+        VesselParams(
+            dt=float(cols["dt"][i]), n_sub=int(cols["N"][i]), length=float(cols["length"][i]),
+            width=float(cols["width"][i]), r=float(cols["r"][i]),
+            detect_r=float(cols["detect_r"][i]), goal_dis=float(cols["goal_dis"][i]),
+            obs_dis=float(cols["obs_dis"][i]), max_speed=float(cols["max_speed"][i]),
+            a=tuple(float(x) for x in cols["a"][i]), w=tuple(float(x) for x in cols["w"][i]),
+            perception_range=float(prange_arr[i]), perception_angle=float(pangle_arr[i]),
+        )
+        for i in range(n)
+    ]
+    level = d.get("level") if isinstance(d, dict) else None
+    if level is not None and (isinstance(level, bool) or not isinstance(level, int)):
+        raise ScenarioError(f"{source}: field 'level': expected an integer")
+    sc = Scenario.__new__(Scenario)
+    sc.core_pos, sc.core_clockwise, sc.core_gamma = core_pos, clockwise.astype(bool), gamma
+    sc.obstacle_pos, sc.obstacle_r = opos, orad
+    sc.start, sc.goal, sc.init_theta, sc.init_speed = start, goal, theta, speed
+    sc.world = world
+    sc.vessels = None if all(v == dv for v in vessels) else vessels
+    sc.level = level
+    sc.name = None
+    try:
+        sc.validate(source)
+    except ScenarioError:
+        raise
+    return sc
+
+
+def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
+    """Parse a scenario in asvnav's own format. Raises ScenarioError naming the field."""
+    rd = _Reader(source)
+    if rd.get(d, "format", "") != ASVNAV_FORMAT:
+        raise ScenarioError(f"{source}: field 'format': expected {ASVNAV_FORMAT!r}")
+    version = rd.get(d, "version", "")
+    if version != ASVNAV_FORMAT_VERSION:
+        raise ScenarioError(f"{source}: field 'version': unsupported version {version!r} "
+                            f"(this asvnav reads version {ASVNAV_FORMAT_VERSION})")
+    wdict = rd.get(d, "world", "", {})
+    wd = WorldParams()
+    kw: dict[str, Any] = {}
+    for key in ("width", "height", "r0", "v_rel_max", "p", "clear_r", "timestep_penalty",
+                "collision_penalty", "goal_reward"):
+        if key in wdict:
+            kw[key] = rd.number(wdict[key], f"world.{key}")
+    for key in ("v_range", "obs_r_range"):
+        if key in wdict:
+            kw[key] = tuple(rd.array(wdict[key], f"world.{key}"))
+    kw["seed"] = wdict.get("seed", wd.seed)
+    world = WorldParams(**kw)
+
+    def records(key: str, fields: tuple[str, ...]) -> list[dict[str, Any]]:
+        recs = rd.get(d, key, "", [])
+        if not isinstance(recs, list):
+            raise ScenarioError(f"{source}: field {key!r}: expected a list")
+        for i, rec in enumerate(recs):
+            for f in fields:
+                rd.get(rec, f, f"{key}[{i}]")
+        return recs
+
+    vort = records("vortices", ("x", "y", "gamma", "clockwise"))
+    obs = records("obstacles", ("x", "y", "r"))
+    ves = records("vessels", ("start", "goal", "heading", "speed"))
+    vessels: list[VesselParams] = []
+    for i, rec in enumerate(ves):
+        p = rec.get("params")
+        if p is None:
+            vessels.append(VesselParams())
+            continue
+        try:
+            p = dict(p)
+            if "a" in p:
+                p["a"] = tuple(p["a"])
+            if "w" in p:
+                p["w"] = tuple(p["w"])
+            vessels.append(VesselParams(**p))
+        except TypeError as exc:
+            raise ScenarioError(f"{source}: field 'vessels[{i}].params': {exc}") from None
+    try:
+        sc = Scenario(
+            core_pos=[[rd.number(v["x"], f"vortices[{i}].x"), rd.number(v["y"], f"vortices[{i}].y")]
+                      for i, v in enumerate(vort)],
+            core_clockwise=[bool(v["clockwise"]) for v in vort],
+            core_gamma=[rd.number(v["gamma"], f"vortices[{i}].gamma") for i, v in enumerate(vort)],
+            obstacle_pos=[[rd.number(o["x"], f"obstacles[{i}].x"),
+                           rd.number(o["y"], f"obstacles[{i}].y")] for i, o in enumerate(obs)],
+            obstacle_r=[rd.number(o["r"], f"obstacles[{i}].r") for i, o in enumerate(obs)],
+            start=[rd.array(v["start"], f"vessels[{i}].start") for i, v in enumerate(ves)],
+            goal=[rd.array(v["goal"], f"vessels[{i}].goal") for i, v in enumerate(ves)],
+            init_theta=[rd.number(v["heading"], f"vessels[{i}].heading")
+                        for i, v in enumerate(ves)],
+            init_speed=[rd.number(v["speed"], f"vessels[{i}].speed") for i, v in enumerate(ves)],
+            world=world,
+            vessels=None if all(v == VesselParams() for v in vessels) else vessels,
+            level=d.get("level"),
+            name=d.get("name"),
+        )
+    except ScenarioError as exc:
+        raise ScenarioError(str(exc).replace("scenario:", f"{source}:", 1)) from None
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    return sc
+
+
+def scenario_from_dict(d: Any, source: str = "scenario") -> Scenario:
+    """Parse either format, detected from the keys."""
+    if isinstance(d, dict) and d.get("format") == ASVNAV_FORMAT:
+        return from_asvnav_dict(d, source)
+    if isinstance(d, dict) and "env" in d and "robots" in d:
+        return from_reference_dict(d, source)
+    raise ScenarioError(f"{source}: not a scenario (expected the reference format with 'env' "
+                        f"and 'robots', or an asvnav scenario with 'format': {ASVNAV_FORMAT!r})")
