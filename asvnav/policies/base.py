@@ -54,6 +54,7 @@ def check_obs(obs: np.ndarray) -> np.ndarray:
 _REGISTRY: dict[str, str | Callable[..., Policy]] = {
     "apf": "asvnav.policies.apf:APFPolicy",
     "rvo": "asvnav.policies.rvo:RVOPolicy",
+    "steer": "asvnav.policies.steer:SteerToGoalPolicy",
     "iqn": "asvnav.policies.learned:make_iqn",
     "adaptive-iqn": "asvnav.policies.learned:make_adaptive_iqn",
     "dqn": "asvnav.policies.learned:make_dqn",

@@ -1,0 +1,561 @@
+"""The asvnav wire protocol: Zenoh key expressions and message encodings.
+
+This module is the one place that knows how keys are spelled and how messages are laid out;
+the vessel runtime and the simulator bridge both use it. It imports only the standard library
+and numpy. The byte-level specification lives in ``docs/protocol.md``.
+
+Key space (``<run>`` is a run id, ``<id>`` a decimal vessel id)::
+
+    asvnav/<run>/vessel/<id>/obs          observation, simulator -> vessel (binary, ObsMessage)
+    asvnav/<run>/vessel/<id>/action       action, vessel -> simulator (binary, ActionMessage)
+    asvnav/<run>/vessel/<id>/status       queryable served by the vessel (JSON)
+    asvnav/<run>/vessel/<id>/control/<c>  queryables served by the vessel, e.g. control/reload
+    asvnav/<run>/vessel/<id>/alive        liveliness token held by the vessel while it runs
+    asvnav/<run>/episode                  end-of-episode message, simulator -> all (JSON)
+
+Observation and action messages use a compact fixed-size little-endian binary layout
+(``struct``); status, control and episode messages are UTF-8 JSON objects with a ``"v"``
+version field. Every decoder raises `ProtocolError` (a `ValueError`) on bad input and nothing
+else.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+
+from asvnav.sim.layout import N_ACTIONS, OBS_DIM
+
+#: Version of the binary and JSON message formats described here.
+PROTOCOL_VERSION: Final = 1
+#: First chunk of every asvnav key expression.
+ROOT: Final = "asvnav"
+
+#: Run ids: 1..32 characters from [A-Za-z0-9_.-], starting with a letter or a digit.
+RUN_ID_MAX_LEN: Final = 32
+RUN_ID_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,31}")
+#: Vessel ids are integers 0..2**32-1, spelled in decimal without leading zeros in keys.
+VESSEL_ID_MAX: Final = 2**32 - 1
+_VESSEL_CHUNK_RE: Final = re.compile(r"0|[1-9][0-9]{0,9}")
+#: Control command names (the chunk after ``control/``).
+COMMAND_RE: Final = re.compile(r"[a-z][a-z0-9_\-]{0,31}")
+#: Model ids are carried in a 64-byte UTF-8 field.
+MODEL_ID_MAX_BYTES: Final = 64
+
+#: Key kinds a vessel key can have (the last chunk(s) after ``vessel/<id>/``).
+VESSEL_KINDS: Final = ("obs", "action", "status", "control", "alive")
+
+# ---------------------------------------------------------------------------------------
+# Errors and validation
+# ---------------------------------------------------------------------------------------
+
+
+class ProtocolError(ValueError):
+    """A key or a message that does not follow the asvnav protocol."""
+
+
+def validate_run_id(run: str) -> str:
+    """Return `run` if it is a valid run id, else raise ProtocolError."""
+    if not isinstance(run, str) or RUN_ID_RE.fullmatch(run) is None:
+        raise ProtocolError(
+            f"invalid run id {run!r}: use 1..{RUN_ID_MAX_LEN} characters from "
+            "[A-Za-z0-9_.-], starting with a letter or digit"
+        )
+    return run
+
+
+def validate_vessel_id(vessel: int | str) -> int:
+    """Return `vessel` as an int if it is a valid vessel id (0..2**32-1), else raise.
+
+    Accepts an int or its decimal spelling without sign or leading zeros ("0", "17").
+    """
+    if isinstance(vessel, bool):
+        raise ProtocolError(f"invalid vessel id {vessel!r}")
+    if isinstance(vessel, str):
+        if _VESSEL_CHUNK_RE.fullmatch(vessel) is None:
+            raise ProtocolError(f"invalid vessel id {vessel!r}: expected a decimal integer")
+        vessel = int(vessel)
+    if not isinstance(vessel, int) or not 0 <= vessel <= VESSEL_ID_MAX:
+        raise ProtocolError(f"invalid vessel id {vessel!r}: expected an integer 0..{VESSEL_ID_MAX}")
+    return vessel
+
+
+def validate_command(command: str) -> str:
+    """Return `command` if it is a valid control command name, else raise ProtocolError."""
+    if not isinstance(command, str) or COMMAND_RE.fullmatch(command) is None:
+        raise ProtocolError(f"invalid control command {command!r}")
+    return command
+
+
+# ---------------------------------------------------------------------------------------
+# Key expressions
+# ---------------------------------------------------------------------------------------
+
+
+def run_prefix(run: str) -> str:
+    """``asvnav/<run>``."""
+    return f"{ROOT}/{validate_run_id(run)}"
+
+
+def vessel_prefix(run: str, vessel: int | str) -> str:
+    """``asvnav/<run>/vessel/<id>``."""
+    return f"{run_prefix(run)}/vessel/{validate_vessel_id(vessel)}"
+
+
+def obs_key(run: str, vessel: int | str) -> str:
+    """Key of the observations sent to one vessel."""
+    return f"{vessel_prefix(run, vessel)}/obs"
+
+
+def action_key(run: str, vessel: int | str) -> str:
+    """Key of the actions published by one vessel."""
+    return f"{vessel_prefix(run, vessel)}/action"
+
+
+def status_key(run: str, vessel: int | str) -> str:
+    """Key of the status queryable of one vessel."""
+    return f"{vessel_prefix(run, vessel)}/status"
+
+
+def control_key(run: str, vessel: int | str, command: str) -> str:
+    """Key of one control queryable of a vessel (``command`` such as "reload")."""
+    return f"{vessel_prefix(run, vessel)}/control/{validate_command(command)}"
+
+
+def control_key_all(run: str, vessel: int | str) -> str:
+    """``asvnav/<run>/vessel/<id>/control/**``: every control queryable of a vessel."""
+    return f"{vessel_prefix(run, vessel)}/control/**"
+
+
+def alive_key(run: str, vessel: int | str) -> str:
+    """Key of the liveliness token a vessel holds while it runs."""
+    return f"{vessel_prefix(run, vessel)}/alive"
+
+
+def episode_key(run: str) -> str:
+    """Run-level key of the end-of-episode messages."""
+    return f"{run_prefix(run)}/episode"
+
+
+def any_vessel_key(run: str, kind: str) -> str:
+    """Wildcard over every vessel of a run for one kind, e.g. ``asvnav/r1/vessel/*/action``.
+
+    `kind` is one of "obs", "action", "status", "alive" ("control" gives ``control/**``).
+    """
+    if kind not in VESSEL_KINDS:
+        raise ProtocolError(f"unknown key kind {kind!r}; choose one of {', '.join(VESSEL_KINDS)}")
+    suffix = "control/**" if kind == "control" else kind
+    return f"{run_prefix(run)}/vessel/*/{suffix}"
+
+
+@dataclass(frozen=True, slots=True)
+class KeyInfo:
+    """A parsed asvnav key: which run, which vessel (None for run-level keys) and what kind."""
+
+    run: str
+    kind: str  # "obs" | "action" | "status" | "control" | "alive" | "episode"
+    vessel: int | None = None
+    command: str | None = None  # only for kind == "control"
+
+
+def parse_key(key: str) -> KeyInfo:
+    """Parse a concrete asvnav key back into its parts; raise ProtocolError if it is not one."""
+    if not isinstance(key, str):
+        raise ProtocolError(f"key must be a str, got {type(key).__name__}")
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise ProtocolError(f"not an asvnav key: {key!r}")
+    run = validate_run_id(parts[1])
+    if len(parts) == 3 and parts[2] == "episode":
+        return KeyInfo(run=run, kind="episode")
+    if len(parts) < 5 or parts[2] != "vessel":
+        raise ProtocolError(f"not an asvnav key: {key!r}")
+    vessel = validate_vessel_id(parts[3])
+    kind = parts[4]
+    if kind == "control":
+        if len(parts) != 6:
+            raise ProtocolError(f"control key needs exactly one command chunk: {key!r}")
+        return KeyInfo(run=run, kind=kind, vessel=vessel, command=validate_command(parts[5]))
+    if len(parts) != 5 or kind not in VESSEL_KINDS:
+        raise ProtocolError(f"unknown asvnav vessel key: {key!r}")
+    return KeyInfo(run=run, kind=kind, vessel=vessel)
+
+
+# ---------------------------------------------------------------------------------------
+# Binary messages
+# ---------------------------------------------------------------------------------------
+
+OBS_MAGIC: Final = b"ASVO"
+ACTION_MAGIC: Final = b"ASVA"
+
+#: Observation header: magic, version, flags, reserved, vessel, episode, step, t_sent_ns, run.
+_OBS_HEADER: Final = struct.Struct("<4sBBHIIQq32s")
+#: The full observation message: header + 39 float64.
+OBS_STRUCT: Final = struct.Struct(_OBS_HEADER.format + f"{OBS_DIM}d")
+OBS_SIZE: Final = OBS_STRUCT.size  # 376
+OBS_HEADER_SIZE: Final = _OBS_HEADER.size  # 64
+
+#: Action: magic, version, action, flags, vessel, episode, step, t_obs_sent_ns,
+#: t_obs_recv_ns, t_sent_ns, decision_latency_s, run, model_id.
+ACTION_STRUCT: Final = struct.Struct("<4sBBHIIQqqqd32s64s")
+ACTION_SIZE: Final = ACTION_STRUCT.size  # 152
+
+#: Action flag: the observation was not finite, so the vessel sent the safe HOLD action.
+ACTION_FLAG_NONFINITE_OBS: Final = 0x0001
+#: Action flag: the policy failed on this observation, so the vessel sent the HOLD action.
+ACTION_FLAG_POLICY_ERROR: Final = 0x0002
+_ACTION_FLAGS_KNOWN: Final = ACTION_FLAG_NONFINITE_OBS | ACTION_FLAG_POLICY_ERROR
+#: Observation flags: none defined in version 1 (the byte must be 0).
+_OBS_FLAGS_KNOWN: Final = 0
+
+_U32_MAX: Final = 2**32 - 1
+_U64_MAX: Final = 2**64 - 1
+_I64_MIN: Final = -(2**63)
+_I64_MAX: Final = 2**63 - 1
+
+
+@dataclass(slots=True)
+class ObsMessage:
+    """A decoded observation message.
+
+    obs: float64 [39], a read-only view on the message bytes (see asvnav.sim.layout).
+    finite: False when obs holds a NaN or an infinity (only possible with strict=False).
+    """
+
+    run: str
+    vessel: int
+    episode: int
+    step: int
+    t_sent_ns: int
+    obs: np.ndarray
+    finite: bool = True
+
+
+@dataclass(slots=True)
+class ActionMessage:
+    """A decoded action message (one decision of one vessel for one observation)."""
+
+    run: str
+    vessel: int
+    episode: int
+    step: int
+    action: int
+    model_id: str
+    t_obs_sent_ns: int
+    t_obs_recv_ns: int
+    t_sent_ns: int
+    decision_latency_s: float
+    flags: int = 0
+
+    @property
+    def nonfinite_obs(self) -> bool:
+        """True if the vessel held because the observation was not finite."""
+        return bool(self.flags & ACTION_FLAG_NONFINITE_OBS)
+
+
+def _pack_text(text: str, size: int, what: str) -> bytes:
+    raw = text.encode("utf-8")
+    if len(raw) > size:
+        raise ProtocolError(f"{what} {text!r} is longer than {size} bytes")
+    if b"\x00" in raw:
+        raise ProtocolError(f"{what} {text!r} contains a NUL character")
+    return raw
+
+
+def _unpack_text(raw: bytes, what: str) -> str:
+    text = raw.rstrip(b"\x00")
+    if b"\x00" in text:
+        raise ProtocolError(f"{what} field has bytes after its NUL padding")
+    try:
+        return text.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ProtocolError(f"{what} field is not valid UTF-8") from None
+
+
+def _check_int(value: int, lo: int, hi: int, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ProtocolError(f"{what} must be an integer, got {value!r}")
+    value = int(value)
+    if not lo <= value <= hi:
+        raise ProtocolError(f"{what} {value} out of range {lo}..{hi}")
+    return value
+
+
+def _to_bytes(buf: bytes | bytearray | memoryview) -> bytes:
+    if isinstance(buf, bytes):
+        return buf
+    if isinstance(buf, bytearray | memoryview):
+        return bytes(buf)
+    raise ProtocolError(f"message must be bytes, got {type(buf).__name__}")
+
+
+def encode_obs(
+    run: str,
+    vessel: int,
+    episode: int,
+    step: int,
+    obs: np.ndarray,
+    t_sent_ns: int | None = None,
+) -> bytes:
+    """Encode one observation message (376 bytes).
+
+    obs: float [39] (a [1, 39] batch of one is accepted). Non-finite values are encoded as
+    they are: the vessel answers them with the documented safe action. `t_sent_ns` defaults
+    to now (``time.time_ns()``, Unix epoch nanoseconds).
+    """
+    arr = np.asarray(obs, dtype="<f8").reshape(-1)
+    if arr.shape != (OBS_DIM,):
+        raise ProtocolError(f"observation must have {OBS_DIM} values, got {arr.size}")
+    header = _OBS_HEADER.pack(
+        OBS_MAGIC,
+        PROTOCOL_VERSION,
+        0,
+        0,
+        _check_int(validate_vessel_id(vessel), 0, _U32_MAX, "vessel"),
+        _check_int(episode, 0, _U32_MAX, "episode"),
+        _check_int(step, 0, _U64_MAX, "step"),
+        _check_int(time.time_ns() if t_sent_ns is None else t_sent_ns, _I64_MIN, _I64_MAX, "t"),
+        _pack_text(validate_run_id(run), RUN_ID_MAX_LEN, "run id"),
+    )
+    return header + arr.tobytes()
+
+
+def decode_obs(buf: bytes | bytearray | memoryview, *, strict: bool = True) -> ObsMessage:
+    """Decode an observation message.
+
+    With strict=True a non-finite observation raises ProtocolError. With strict=False it is
+    returned with ``finite=False`` so that the receiver can answer it with the safe action and
+    report it (this is what the vessel runtime does). Everything else that is wrong (size,
+    magic, version, flags, ids, padding) always raises ProtocolError.
+    """
+    data = _to_bytes(buf)
+    if len(data) != OBS_SIZE:
+        raise ProtocolError(f"observation message must be {OBS_SIZE} bytes, got {len(data)}")
+    magic, version, flags, reserved, vessel, episode, step, t_sent, run_raw = (
+        _OBS_HEADER.unpack_from(data)
+    )
+    if magic != OBS_MAGIC:
+        raise ProtocolError(f"bad observation magic {magic!r}, expected {OBS_MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {version} (this is {PROTOCOL_VERSION})")
+    if flags & ~_OBS_FLAGS_KNOWN or reserved != 0:
+        raise ProtocolError(f"unknown observation flags 0x{flags:02x} / reserved 0x{reserved:04x}")
+    run = validate_run_id(_unpack_text(run_raw, "run id"))
+    obs = np.frombuffer(data, dtype="<f8", count=OBS_DIM, offset=OBS_HEADER_SIZE)
+    finite = bool(np.isfinite(obs).all())
+    if strict and not finite:
+        raise ProtocolError("observation holds non-finite values")
+    return ObsMessage(run, vessel, episode, step, t_sent, obs, finite)
+
+
+def encode_action(
+    run: str,
+    vessel: int,
+    episode: int,
+    step: int,
+    action: int,
+    model_id: str,
+    *,
+    t_obs_sent_ns: int,
+    t_obs_recv_ns: int,
+    decision_latency_s: float,
+    t_sent_ns: int | None = None,
+    flags: int = 0,
+) -> bytes:
+    """Encode one action message (152 bytes).
+
+    `action` is an index 0..8 (asvnav.sim.layout); `t_obs_sent_ns` echoes the observation's
+    send time, `t_obs_recv_ns` is when the vessel received it and `t_sent_ns` (default now)
+    when the action left, all Unix epoch nanoseconds. `decision_latency_s` is the time the
+    vessel spent from receipt to decision (finite, >= 0).
+    """
+    latency = float(decision_latency_s)
+    if not math.isfinite(latency) or latency < 0:
+        raise ProtocolError(f"decision latency must be finite and >= 0, got {latency!r}")
+    flags = _check_int(flags, 0, 0xFFFF, "flags")
+    if flags & ~_ACTION_FLAGS_KNOWN:
+        raise ProtocolError(f"unknown action flags 0x{flags:04x}")
+    return ACTION_STRUCT.pack(
+        ACTION_MAGIC,
+        PROTOCOL_VERSION,
+        _check_int(action, 0, N_ACTIONS - 1, "action"),
+        flags,
+        _check_int(validate_vessel_id(vessel), 0, _U32_MAX, "vessel"),
+        _check_int(episode, 0, _U32_MAX, "episode"),
+        _check_int(step, 0, _U64_MAX, "step"),
+        _check_int(t_obs_sent_ns, _I64_MIN, _I64_MAX, "t_obs_sent_ns"),
+        _check_int(t_obs_recv_ns, _I64_MIN, _I64_MAX, "t_obs_recv_ns"),
+        _check_int(time.time_ns() if t_sent_ns is None else t_sent_ns, _I64_MIN, _I64_MAX, "t"),
+        latency,
+        _pack_text(validate_run_id(run), RUN_ID_MAX_LEN, "run id"),
+        _pack_text(model_id, MODEL_ID_MAX_BYTES, "model id"),
+    )
+
+
+def decode_action(buf: bytes | bytearray | memoryview) -> ActionMessage:
+    """Decode an action message; raise ProtocolError if it is malformed."""
+    data = _to_bytes(buf)
+    if len(data) != ACTION_SIZE:
+        raise ProtocolError(f"action message must be {ACTION_SIZE} bytes, got {len(data)}")
+    (
+        magic,
+        version,
+        action,
+        flags,
+        vessel,
+        episode,
+        step,
+        t_obs_sent,
+        t_obs_recv,
+        t_sent,
+        latency,
+        run_raw,
+        model_raw,
+    ) = ACTION_STRUCT.unpack(data)
+    if magic != ACTION_MAGIC:
+        raise ProtocolError(f"bad action magic {magic!r}, expected {ACTION_MAGIC!r}")
+    if version != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported protocol version {version} (this is {PROTOCOL_VERSION})")
+    if action >= N_ACTIONS:
+        raise ProtocolError(f"action index {action} out of range 0..{N_ACTIONS - 1}")
+    if flags & ~_ACTION_FLAGS_KNOWN:
+        raise ProtocolError(f"unknown action flags 0x{flags:04x}")
+    if not math.isfinite(latency) or latency < 0:
+        raise ProtocolError(f"decision latency must be finite and >= 0, got {latency!r}")
+    run = validate_run_id(_unpack_text(run_raw, "run id"))
+    model_id = _unpack_text(model_raw, "model id")
+    return ActionMessage(
+        run, vessel, episode, step, action, model_id, t_obs_sent, t_obs_recv, t_sent, latency,
+        flags,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# JSON messages (status, control, episode)
+# ---------------------------------------------------------------------------------------
+
+
+def _finite_json(value: Any) -> Any:
+    """Replace non-finite floats by None so that the output is strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_json(v) for v in value]
+    if isinstance(value, np.generic):
+        return _finite_json(value.item())
+    return value
+
+
+def encode_json(message: dict[str, Any]) -> bytes:
+    """Encode a JSON message (adds ``"v": PROTOCOL_VERSION``); NaN/inf become null."""
+    body = {"v": PROTOCOL_VERSION, **_finite_json(message)}
+    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+def _reject_constant(name: str) -> Any:
+    raise ProtocolError(f"non-finite number {name} in JSON message")
+
+
+def decode_json(buf: bytes | bytearray | memoryview | str) -> dict[str, Any]:
+    """Decode a JSON message: an object with ``"v" == PROTOCOL_VERSION``; else ProtocolError."""
+    if isinstance(buf, str):
+        text = buf
+    else:
+        try:
+            text = _to_bytes(buf).decode("utf-8")
+        except UnicodeDecodeError:
+            raise ProtocolError("JSON message is not valid UTF-8") from None
+    try:
+        body = json.loads(text, parse_constant=_reject_constant)
+    except ProtocolError:
+        raise
+    except (ValueError, RecursionError) as exc:
+        raise ProtocolError(f"malformed JSON message: {exc}") from None
+    if not isinstance(body, dict):
+        raise ProtocolError("JSON message must be an object")
+    if body.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError(f"unsupported JSON message version {body.get('v')!r}")
+    return body
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeMessage:
+    """End of an episode of a run: which episode, why it ended, optional per-run details."""
+
+    run: str
+    episode: int
+    t_sent_ns: int
+    reason: str = ""
+    info: dict[str, Any] | None = None
+
+
+def encode_episode(
+    run: str,
+    episode: int,
+    reason: str = "",
+    info: dict[str, Any] | None = None,
+    t_sent_ns: int | None = None,
+) -> bytes:
+    """Encode an end-of-episode message (JSON) for ``asvnav/<run>/episode``."""
+    body: dict[str, Any] = {
+        "type": "episode_end",
+        "run": validate_run_id(run),
+        "episode": _check_int(episode, 0, _U32_MAX, "episode"),
+        "t_sent_ns": time.time_ns() if t_sent_ns is None else int(t_sent_ns),
+        "reason": str(reason),
+    }
+    if info is not None:
+        body["info"] = info
+    return encode_json(body)
+
+
+def decode_episode(buf: bytes | bytearray | memoryview | str) -> EpisodeMessage:
+    """Decode an end-of-episode message; raise ProtocolError if it is malformed."""
+    body = decode_json(buf)
+    if body.get("type") != "episode_end":
+        raise ProtocolError(f"not an episode message (type {body.get('type')!r})")
+    run = body.get("run")
+    if not isinstance(run, str):
+        raise ProtocolError("episode message without a run id")
+    validate_run_id(run)
+    episode = body.get("episode")
+    t_sent = body.get("t_sent_ns")
+    reason = body.get("reason", "")
+    info = body.get("info")
+    if isinstance(episode, bool) or not isinstance(episode, int) or not 0 <= episode <= _U32_MAX:
+        raise ProtocolError(f"bad episode number {episode!r}")
+    if isinstance(t_sent, bool) or not isinstance(t_sent, int):
+        raise ProtocolError(f"bad t_sent_ns {t_sent!r}")
+    if not isinstance(reason, str):
+        raise ProtocolError(f"bad reason {reason!r}")
+    if info is not None and not isinstance(info, dict):
+        raise ProtocolError("episode info must be an object")
+    return EpisodeMessage(run, episode, t_sent, reason, info)
+
+
+def encode_reload_request(path: str | None = None) -> bytes:
+    """Payload of a ``control/reload`` query: reload `path`, or the current file if None."""
+    return encode_json({} if path is None else {"path": str(path)})
+
+
+def decode_reload_request(buf: bytes | bytearray | memoryview | str | None) -> str | None:
+    """Model path asked for by a ``control/reload`` query (None: reload the current file).
+
+    An empty payload means "reload the current file".
+    """
+    if buf is None or (not isinstance(buf, str) and len(buf) == 0):
+        return None
+    body = decode_json(buf)
+    path = body.get("path")
+    if path is not None and (not isinstance(path, str) or not path):
+        raise ProtocolError("reload 'path' must be a non-empty string")
+    return path
