@@ -71,8 +71,8 @@ def policy_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_policy(name: str, **params: Any) -> Policy:
-    """Create the policy registered as `name` with the given parameters."""
+def resolve_factory(name: str) -> Callable[..., Policy]:
+    """The factory registered as `name` (importing its module on first use)."""
     try:
         factory = _REGISTRY[name]
     except KeyError:
@@ -82,4 +82,10 @@ def make_policy(name: str, **params: Any) -> Policy:
     if isinstance(factory, str):
         module_name, _, attr = factory.partition(":")
         factory = getattr(importlib.import_module(module_name), attr)
-    return factory(**params)
+        _REGISTRY[name] = factory
+    return factory
+
+
+def make_policy(name: str, **params: Any) -> Policy:
+    """Create the policy registered as `name` with the given parameters."""
+    return resolve_factory(name)(**params)

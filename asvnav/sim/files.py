@@ -16,10 +16,24 @@ from typing import Any
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 
 _GZIP_MAGIC = b"\x1f\x8b"
+_DATA = Path(__file__).resolve().parent.parent / "data"
+
+#: Built-in scenario sets, usable wherever a scenario file is expected.
+BUILTIN_SETS: dict[str, Path] = {
+    "paper:obstacles": _DATA / "eval_obstacles_seed3.json.gz",
+    "paper:no-obstacles": _DATA / "eval_no_obstacles_seed3.json.gz",
+}
+
+
+def resolve_path(path: str | os.PathLike[str]) -> Path:
+    """A file path, or the vendored file of a built-in set name such as 'paper:obstacles'."""
+    return BUILTIN_SETS.get(str(path), Path(path))
 
 
 def split_index(spec: str) -> tuple[str, int | None]:
     """'file.json:3' -> ('file.json', 3); 'file.json' -> ('file.json', None)."""
+    if spec in BUILTIN_SETS:
+        return spec, None
     head, sep, tail = spec.rpartition(":")
     if sep and tail.isdigit() and head:
         return head, int(tail)
@@ -48,7 +62,7 @@ def read_json(path: str | os.PathLike[str]) -> Any:
 
 def load_scenarios(path: str | os.PathLike[str]) -> list[Scenario]:
     """All scenarios of a file (one scenario or a list). Names are 'file:index'."""
-    p = Path(path)
+    p = resolve_path(path)
     data = read_json(p)
     items = data if isinstance(data, list) else [data]
     if not items:

@@ -1,0 +1,151 @@
+"""`asvnav sim ...`: verify-trace, render, convert, generate (and `sim run` from the bridge)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+
+from asvnav.cli import add_group
+from asvnav.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `sim` command group."""
+    g = add_group(sub, "sim", "the simulator: verify fidelity, draw, convert, generate, run")
+
+    p = g.add_parser("verify-trace", help="replay reference traces and report the errors",
+                     description="Replay reference traces (format of ../shared/reference/"
+                     "README.md) from their scenario and actions, and print per trace the "
+                     "largest absolute error in states, observations, rewards and current "
+                     "samples, and any flag mismatch. Exits 1 if anything exceeds --tol.")
+    p.add_argument("files", nargs="+", metavar="FILE", help="trace files (.json or .json.gz)")
+    p.add_argument("--tol", type=float, default=1e-9, help="tolerance (default 1e-9)")
+    p.set_defaults(func=cmd_verify_trace)
+
+    p = g.add_parser("render", help="draw a scenario's current field and objects to a PNG",
+                     description="Draw the current field (streamlines coloured by speed), "
+                     "vortices with their sense of rotation, obstacles, starts and goals.")
+    p.add_argument("scenario", metavar="SCENARIO_FILE",
+                   help="scenario file (or paper:obstacles / paper:no-obstacles), "
+                   "optionally FILE:INDEX")
+    p.add_argument("--index", type=int, default=None, help="scenario index in the file")
+    p.add_argument("--out", required=True, help="output PNG")
+    p.set_defaults(func=cmd_render)
+
+    p = g.add_parser("convert", help="convert scenario files between formats",
+                     description="Read scenarios in either format and write them in asvnav's "
+                     "format (default) or the reference format. A .gz output is gzipped.")
+    p.add_argument("input", help="scenario file")
+    p.add_argument("--out", required=True, help="output file (.json or .json.gz)")
+    p.add_argument("--format", choices=["asvnav", "reference"], default="asvnav")
+    p.set_defaults(func=cmd_convert)
+
+    p = g.add_parser("generate", help="generate scenarios with the reference rules",
+                     description="Draw scenarios by seeded rejection sampling with the "
+                     "reference rules, for a paper evaluation level or explicit counts.")
+    p.add_argument("--count", type=int, default=1, help="number of scenarios")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--level", type=int, choices=range(5), default=None,
+                   help="paper evaluation level 0..4 (3+L vessels, 4+L vortices)")
+    p.add_argument("--obstacles", action="store_true", help="with --level: add 4+L obstacles")
+    p.add_argument("--vessels", type=int, default=3)
+    p.add_argument("--vortices", type=int, default=4)
+    p.add_argument("--n-obstacles", type=int, default=0)
+    p.add_argument("--min-start-goal", type=float, default=40.0)
+    p.add_argument("--format", choices=["asvnav", "reference"], default="asvnav")
+    p.add_argument("--out", required=True, help="output file (.json or .json.gz)")
+    p.set_defaults(func=cmd_generate)
+
+    if importlib.util.find_spec("asvnav.sim_bridge.run") is not None:
+        from asvnav.sim_bridge.run import register_sim_run
+
+        register_sim_run(g)
+
+
+def cmd_verify_trace(args: argparse.Namespace) -> int:
+    from asvnav.sim.files import read_json
+    from asvnav.sim.scenario import ScenarioError
+    from asvnav.sim.trace import verify_trace
+
+    failed = 0
+    for path in args.files:
+        try:
+            data = read_json(path)
+        except ScenarioError as exc:
+            raise UserError(str(exc)) from None
+        traces = data if isinstance(data, list) else [data]
+        for k, tr in enumerate(traces):
+            name = f"{path}[{k}]"
+            try:
+                rep = verify_trace(tr, name, tol=args.tol)
+            except (KeyError, TypeError, ScenarioError) as exc:
+                raise UserError(f"{name}: not a valid trace: {exc}") from None
+            ok = rep.ok(args.tol)
+            failed += not ok
+            print(f"{'ok  ' if ok else 'FAIL'} {name}: {rep.n_vessels} vessels, "
+                  f"{rep.n_steps} steps | state {rep.state_err:.2e}  obs {rep.obs_err:.2e}  "
+                  f"reward {rep.reward_err:.2e}  current {rep.current_err:.2e}  "
+                  f"flags {len(rep.flag_mismatches)} mismatched")
+            for m in rep.flag_mismatches[:5]:
+                print(f"     flag: {m}")
+            if not ok and rep.first_bad:
+                print(f"     first: {rep.first_bad}")
+    print(f"{'all traces within' if not failed else f'{failed} trace(s) beyond'} "
+          f"tolerance {args.tol:g}")
+    return 1 if failed else 0
+
+
+def _load_one(spec: str, index: int | None):
+    from asvnav.sim.files import load_scenario
+    from asvnav.sim.scenario import ScenarioError
+
+    try:
+        return load_scenario(spec, index)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from asvnav.plotting import render_scenario_png
+
+    sc = _load_one(args.scenario, args.index)
+    out = render_scenario_png(sc, args.out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from asvnav.sim.files import load_scenarios, save_scenarios
+    from asvnav.sim.scenario import ScenarioError
+
+    try:
+        scs = load_scenarios(args.input)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
+    print(f"wrote {len(scs)} scenario(s) to {args.out} ({args.format} format)")
+    return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from asvnav.sim.files import save_scenarios
+    from asvnav.sim.generate import GenerationError, eval_level_stage, generate_scenario
+
+    if args.count < 1:
+        raise UserError("--count must be at least 1")
+    if args.level is not None:
+        st = eval_level_stage(args.level, args.obstacles)
+        counts = (st.n_vessels, st.n_cores, st.n_obstacles, st.min_start_goal)
+    else:
+        counts = (args.vessels, args.vortices, args.n_obstacles, args.min_start_goal)
+    rng = np.random.default_rng(args.seed)
+    try:
+        scs = [generate_scenario(rng, *counts, level=args.level) for _ in range(args.count)]
+    except (GenerationError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
+    print(f"wrote {len(scs)} scenario(s) to {args.out}", file=sys.stderr)
+    return 0
