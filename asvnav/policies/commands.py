@@ -1,0 +1,119 @@
+"""`asvnav evaluate`: run a policy on a scenario set, as the paper measures it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from asvnav.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `evaluate` command."""
+    p = sub.add_parser(
+        "evaluate", help="evaluate a policy on a scenario set (success, time, energy)",
+        description="Run a policy on every scenario of a scenario file in the in-process "
+        "simulator, batched across scenarios and spread over processes, and write "
+        "results.json with a per-level summary and every episode (outcomes, time, energy, "
+        "trajectories). An episode succeeds only if every vessel reaches its goal in time.")
+    p.add_argument("--scenarios", required=True,
+                   help="scenario file, or paper:obstacles / paper:no-obstacles")
+    p.add_argument("--levels", type=int, nargs="+", default=None, metavar="L",
+                   help="only these levels (default: all)")
+    p.add_argument("--limit", type=int, default=None,
+                   help="only the first N scenarios (after --levels)")
+    p.add_argument("--policy", required=True, help="apf, rvo, steer, iqn, adaptive-iqn, dqn")
+    p.add_argument("--model", default=None, help="ONNX model file for learned policies")
+    p.add_argument("--risk", default=None,
+                   help="learned IQN: greedy, adaptive, or a CVaR level phi in (0, 1]")
+    p.add_argument("--taus", choices=["random", "grid"], default=None,
+                   help="IQN quantile samples (default random, seeded)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policies' randomness")
+    p.add_argument("--time-limit", type=int, default=360, help="steps of 0.5 s (default 360)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--no-trajectories", action="store_true",
+                   help="leave trajectories out of results.json (much smaller)")
+    p.add_argument("--out", default="results.json", help="output JSON (default results.json)")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def policy_params(args: argparse.Namespace) -> dict:
+    """Policy constructor parameters from --model/--risk/--taus (only those given)."""
+    params: dict = {}
+    if args.model is not None:
+        if not Path(args.model).is_file():
+            raise UserError(f"{args.model}: no such model file")
+        params["model"] = args.model
+    if args.risk is not None:
+        risk: str | float = args.risk
+        if risk not in ("greedy", "adaptive"):
+            try:
+                risk = float(risk)
+            except ValueError:
+                raise UserError(f"--risk must be greedy, adaptive or a number in (0, 1], "
+                                f"got {args.risk!r}") from None
+            if not 0.0 < risk <= 1.0:
+                raise UserError(f"--risk {risk} is outside (0, 1]")
+        params["risk"] = risk
+    if getattr(args, "taus", None) is not None:
+        params["taus"] = args.taus
+    return params
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from asvnav import __version__
+    from asvnav.policies.base import policy_names
+    from asvnav.policies.evaluate import PolicySpec, evaluate, format_table, summarize
+    from asvnav.sim.files import load_scenarios
+    from asvnav.sim.scenario import ScenarioError
+
+    if args.policy not in policy_names():
+        raise UserError(f"unknown policy {args.policy!r}; choose one of "
+                        f"{', '.join(policy_names())}")
+    if args.time_limit < 1:
+        raise UserError("--time-limit must be at least 1")
+    try:
+        scenarios = load_scenarios(args.scenarios)
+    except ScenarioError as exc:
+        raise UserError(str(exc)) from None
+    if args.levels is not None:
+        scenarios = [s for s in scenarios if s.level in set(args.levels)]
+        if not scenarios:
+            raise UserError(f"no scenario of level {args.levels} in {args.scenarios}")
+    if args.limit is not None:
+        scenarios = scenarios[: args.limit]
+    spec = PolicySpec(args.policy, policy_params(args))
+    try:  # fail fast, in this process, on a bad model or parameter
+        spec.build(seed=args.seed)
+    except (ValueError, TypeError, OSError) as exc:
+        raise UserError(f"cannot create policy {args.policy!r}: {exc}") from None
+    t0 = time.perf_counter()
+    with tqdm(total=len(scenarios), unit="ep", desc=f"evaluate {args.policy}") as bar:
+        records = evaluate(scenarios, spec, seed=args.seed, time_limit=args.time_limit,
+                           workers=args.workers, keep_trajectories=not args.no_trajectories,
+                           progress=bar.update)
+    wall = time.perf_counter() - t0
+    summary = summarize(records)
+    out = {
+        "asvnav_version": __version__,
+        "scenarios": str(args.scenarios),
+        "policy": args.policy,
+        "policy_params": spec.params,
+        "seed": args.seed,
+        "time_limit": args.time_limit,
+        "summary": summary,
+        "episodes": records,
+    }
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(out))
+    tmp.replace(path)
+    print(format_table(summary, title=f"{args.policy} on {args.scenarios} "
+                                      f"({len(records)} episodes, {wall:.1f} s)"))
+    print(f"wrote {path}")
+    return 0
