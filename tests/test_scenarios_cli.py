@@ -1,0 +1,155 @@
+"""Scenario files, the PettingZoo adapter, import hygiene and the CLI surface."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import DATA
+
+from asvnav.cli import build_parser, main
+from asvnav.sim import ScenarioError
+from asvnav.sim.files import load_scenario, load_scenarios, save_scenarios
+
+
+def test_builtin_sets_load():
+    obs = load_scenarios("paper:obstacles")
+    free = load_scenarios("paper:no-obstacles")
+    assert len(obs) == len(free) == 500
+    for k in range(5):
+        lv = [s for s in obs if s.level == k]
+        assert len(lv) == 100
+        assert {(s.n_vessels, s.n_cores, s.n_obstacles) for s in lv} == {(3 + k, 4 + k, 4 + k)}
+    assert {s.n_obstacles for s in free} == {0}
+    assert load_scenario("paper:obstacles:17").name.endswith(":17")
+
+
+@pytest.mark.parametrize("fmt", ["asvnav", "reference"])
+@pytest.mark.parametrize("suffix", [".json", ".json.gz"])
+def test_round_trip(tmp_path, fmt, suffix):
+    scs = load_scenarios("paper:obstacles")[:5]
+    path = tmp_path / f"s{suffix}"
+    save_scenarios(path, scs, fmt=fmt)
+    back = load_scenarios(path)
+    for a, b in zip(scs, back, strict=True):
+        assert a.to_reference_dict() == b.to_reference_dict()
+    one = tmp_path / f"one{suffix}"
+    save_scenarios(one, scs[2], fmt=fmt)
+    assert load_scenario(one).to_reference_dict() == scs[2].to_reference_dict()
+
+
+def test_bad_files_name_file_and_field(tmp_path):
+    sc = load_scenarios("paper:obstacles")[0].to_reference_dict()
+    bad = json.loads(json.dumps(sc))
+    del bad["env"]["cores"]["Gamma"]
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps([sc, bad]))
+    with pytest.raises(ScenarioError, match=r"bad\.json\[1\].*env\.cores\.Gamma"):
+        load_scenarios(p)
+    bad = json.loads(json.dumps(sc))
+    bad["robots"]["init_speed"] = ["fast", 1, 2]
+    p.write_text(json.dumps(bad))
+    with pytest.raises(ScenarioError, match=r"robots\.init_speed"):
+        load_scenarios(p)
+    bad = json.loads(json.dumps(sc))
+    bad["robots"]["goal"] = bad["robots"]["goal"][:2]
+    p.write_text(json.dumps(bad))
+    with pytest.raises(ScenarioError, match=r"robots\.goal"):
+        load_scenarios(p)
+    p.write_text("{not json")
+    with pytest.raises(ScenarioError, match="not valid JSON"):
+        load_scenarios(p)
+    p.write_bytes(b"\x1f\x8bgarbage")
+    with pytest.raises(ScenarioError, match="gzip"):
+        load_scenarios(p)
+    with pytest.raises(ScenarioError, match="no such file"):
+        load_scenarios(tmp_path / "missing.json")
+    with pytest.raises(ScenarioError, match="index 600 out of range"):
+        load_scenario("paper:obstacles:600")
+    p.write_text(json.dumps({"hello": 1}))
+    with pytest.raises(ScenarioError, match="not a scenario"):
+        load_scenarios(p)
+
+
+def test_pettingzoo_parallel_api():
+    pytest.importorskip("pettingzoo")
+    from pettingzoo.test import parallel_api_test
+
+    from asvnav.sim.pettingzoo_env import MarineParallelEnv
+
+    env = MarineParallelEnv(scenario=load_scenario("paper:obstacles:450"), time_limit=60)
+    parallel_api_test(env, num_cycles=200)
+    env = MarineParallelEnv(time_limit=30)
+    obs, _ = env.reset(seed=3)
+    assert set(obs) == {"vessel_0", "vessel_1", "vessel_2"}
+    steps = 0
+    ended = set()
+    while env.agents:
+        _, _, term, trunc, _ = env.step({a: 4 for a in env.agents})
+        steps += 1
+        ended |= {a for a in term if term[a] or trunc[a]}
+        assert all(not trunc[a] for a in trunc) or steps == 30  # truncation only at the limit
+    assert steps <= 30 and ended == {"vessel_0", "vessel_1", "vessel_2"}
+
+
+def test_imports_stay_light():
+    code = ("import sys, asvnav, asvnav.sim, asvnav.runtime, asvnav.policies.base, "
+            "asvnav.sim.files, asvnav.cli\n"
+            "bad = [m for m in ('torch', 'matplotlib') if m in sys.modules]\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == ""
+
+
+def _walk(parser, prefix=()):
+    import argparse
+
+    yield prefix
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _walk(sub, (*prefix, name))
+
+
+def test_every_command_has_help(capsys):
+    commands = list(_walk(build_parser()))
+    assert ("sim", "verify-trace") in commands and ("evaluate",) in commands
+    for cmd in commands:
+        with pytest.raises(SystemExit) as exc:
+            main([*cmd, "--help"])
+        assert exc.value.code == 0
+        assert "usage:" in capsys.readouterr().out
+
+
+def test_verify_trace_cli(tmp_path, capsys):
+    assert main(["sim", "verify-trace", str(DATA / "traces_seed101.json.gz")]) == 0
+    assert "all traces within tolerance" in capsys.readouterr().out
+    traces = json.loads(gzip.decompress((DATA / "traces_seed101.json.gz").read_bytes()))
+    tr = traces[3]
+    tr["steps"][10]["states"][1][0] += 1e-6
+    p = tmp_path / "t.json"
+    p.write_text(json.dumps(tr))
+    assert main(["sim", "verify-trace", str(p)]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL" in out and "step 11, vessel 1" in out
+    assert main(["sim", "verify-trace", str(tmp_path / "nope.json")]) == 2
+
+
+def test_render_and_generate_cli(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "f.png"
+    assert main(["sim", "render", "paper:obstacles", "--index", "450", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+    gen = tmp_path / "g.json.gz"
+    assert main(["sim", "generate", "--level", "2", "--obstacles", "--count", "3",
+                 "--seed", "9", "--out", str(gen)]) == 0
+    scs = load_scenarios(gen)
+    assert [(s.n_vessels, s.n_cores, s.n_obstacles) for s in scs] == [(5, 6, 6)] * 3
+    conv = tmp_path / "c.json"
+    assert main(["sim", "convert", str(gen), "--format", "reference", "--out", str(conv)]) == 0
+    assert np.allclose(load_scenarios(conv)[1].start, scs[1].start)
