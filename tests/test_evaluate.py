@@ -1,0 +1,97 @@
+"""The evaluation harness: hand-checked metrics, summaries, reproducibility, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from asvnav.cli import main
+from asvnav.policies.base import register_policy
+from asvnav.policies.evaluate import PolicySpec, evaluate, rollout, summarize
+from asvnav.sim import Scenario
+from asvnav.sim.files import load_scenarios, save_scenarios
+
+
+class ConstantPolicy:
+    """Always the same action."""
+
+    name = "constant"
+
+    def __init__(self, action: int = 7) -> None:
+        self.action = action
+
+    def act(self, obs):
+        return np.full(len(obs), self.action, dtype=np.int64)
+
+    def act_with_info(self, obs):
+        return self.act(obs), {}
+
+
+register_policy("constant", ConstantPolicy)
+
+
+def straight_line(goal_x: float = 40.5) -> Scenario:
+    """One vessel at full speed (2 m/s), heading +x, no current, no obstacles."""
+    return Scenario(core_pos=np.zeros((0, 2)), core_clockwise=[], core_gamma=[],
+                    obstacle_pos=np.zeros((0, 2)), obstacle_r=[], start=[[10.0, 25.0]],
+                    goal=[[goal_x, 25.0]], init_theta=[0.0], init_speed=[2.0], level=0)
+
+
+def test_hand_checked_straight_run():
+    # a = +0.4 at v = v_max: dv = (0.4 - 0.2 * 2) dt = 0, so the vessel makes exactly 1 m per
+    # 0.5 s action. The goal (2 m tolerance) at x = 40.5 is reached after 29 actions, at x = 39.
+    rec = rollout([straight_line()], ConstantPolicy(7))[0]
+    v = rec["vessels"][0]
+    assert v["outcome"] == "goal" and rec["success"]
+    assert v["steps"] == 29
+    assert v["time"] == pytest.approx(14.5)
+    assert v["energy"] == pytest.approx(29.0)  # |a|/0.4 + |w|/(pi/6) = 1 per action
+    assert v["trajectory"][0] == [10.0, 25.0] and v["trajectory"][-1][0] == pytest.approx(39.0)
+    # turning at full speed: action 8 costs 2 per action
+    rec = rollout([straight_line()], ConstantPolicy(8), time_limit=10)[0]
+    assert rec["vessels"][0]["outcome"] == "timeout"
+    assert rec["vessels"][0]["energy"] == pytest.approx(20.0)
+    assert not rec["success"] and rec["timeouts"] == 1
+
+
+def test_summary_counts_only_successful_vessels():
+    recs = rollout([straight_line(), straight_line(45.5)], ConstantPolicy(7))
+    recs += rollout([straight_line()], ConstantPolicy(8), time_limit=5)
+    s = summarize(recs)
+    assert s["all"]["episodes"] == 3 and s["all"]["success_rate"] == pytest.approx(2 / 3)
+    assert s["all"]["time"]["n"] == 2
+    assert s["all"]["time"]["median"] == pytest.approx((14.5 + 17.0) / 2)
+    assert s["0"]["timeouts"] == 1
+
+
+def test_results_do_not_depend_on_worker_count():
+    scs = load_scenarios("paper:obstacles")[::25][:20] + load_scenarios("paper:obstacles")[1:25]
+    a = evaluate(scs, PolicySpec("steer"), workers=1)
+    b = evaluate(scs, PolicySpec("steer"), workers=2)
+    assert json.dumps(a) == json.dumps(b)
+
+
+def test_evaluate_cli(tmp_path, capsys):
+    scs = load_scenarios("paper:obstacles")
+    path = tmp_path / "few.json"
+    save_scenarios(path, scs[95:105])
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--scenarios", str(path), "--policy", "steer", "--workers", "1",
+                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["summary"]) == {"0", "1", "all"}
+    assert res["summary"]["all"]["episodes"] == 10
+    for key in ("success_rate", "collisions", "timeouts", "time", "energy"):
+        assert key in res["summary"]["0"]
+    ep = res["episodes"][0]
+    assert {"scenario", "level", "vessels", "success"} <= set(ep)
+    assert {"outcome", "time", "energy", "trajectory"} <= set(ep["vessels"][0])
+    assert "level" in capsys.readouterr().out
+    assert main(["evaluate", "--scenarios", str(path), "--policy", "nope", "--out",
+                 str(out)]) == 2
+    assert main(["evaluate", "--scenarios", str(tmp_path / "missing.json"), "--policy",
+                 "steer", "--out", str(out)]) == 2
+    assert main(["evaluate", "--scenarios", str(path), "--policy", "steer", "--levels", "4",
+                 "--out", str(out)]) == 2
