@@ -74,13 +74,16 @@ def validate_run_id(run: str) -> str:
 def validate_vessel_id(vessel: int | str) -> int:
     """Return `vessel` as an int if it is a valid vessel id (0..2**32-1), else raise.
 
-    Accepts an int or its decimal spelling without sign or leading zeros ("0", "17").
+    Accepts an int (numpy integers too) or its decimal spelling without sign or leading
+    zeros ("0", "17").
     """
     if isinstance(vessel, bool):
         raise ProtocolError(f"invalid vessel id {vessel!r}")
     if isinstance(vessel, str):
         if _VESSEL_CHUNK_RE.fullmatch(vessel) is None:
             raise ProtocolError(f"invalid vessel id {vessel!r}: expected a decimal integer")
+        vessel = int(vessel)
+    elif isinstance(vessel, np.integer):
         vessel = int(vessel)
     if not isinstance(vessel, int) or not 0 <= vessel <= VESSEL_ID_MAX:
         raise ProtocolError(f"invalid vessel id {vessel!r}: expected an integer 0..{VESSEL_ID_MAX}")

@@ -1,0 +1,605 @@
+"""The per-vessel runtime: observations in, actions out, over Zenoh.
+
+One process per vessel. It subscribes to ``asvnav/<run>/vessel/<id>/obs``, decides with its
+policy and publishes the action on ``.../action`` with the same episode and step number.
+It serves ``.../status`` (JSON) and ``.../control/reload`` / ``.../control/reset``, and holds
+the liveliness token ``.../alive`` while it runs. See docs/runtime.md and docs/protocol.md.
+
+Threads:
+
+- decisions run in the observation subscriber's callback, which zenoh runs on one
+  dedicated thread; every decision holds `VesselRuntime.lock`;
+- the main thread polls the model file (every `watch_interval` seconds) and serves reload
+  requests: it loads and validates a new model *outside* the lock, then swaps it in under
+  the lock, i.e. between two decisions. No decision is lost or repeated, and the first
+  decision after the swap carries the new model id.
+
+This module imports only the standard library, numpy, zenoh and asvnav's protocol, policy
+and layout modules; onnxruntime comes in with a learned policy. Never torch or matplotlib.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from asvnav import protocol as P
+from asvnav.errors import UserError
+from asvnav.policies.base import Policy, make_policy
+from asvnav.sim.layout import HOLD_ACTION, N_ACTIONS, OBS_DIM
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger(__name__)
+
+#: Policies whose decisions come from an ONNX model file.
+MODEL_POLICIES = ("iqn", "adaptive-iqn", "dqn")
+#: Decision latencies kept for the status percentiles (a ring buffer).
+LATENCY_WINDOW = 4096
+#: Recent warnings kept for the status reply.
+WARNINGS_KEPT = 20
+#: Default period (s) of the model file check.
+WATCH_INTERVAL = 0.5
+
+
+class RateLimitedLog:
+    """Log a repeated hot-path problem at most once per `period` seconds per key."""
+
+    def __init__(self, logger: logging.Logger, period: float = 1.0) -> None:
+        self._log = logger
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, key: str, msg: str, *args: Any) -> None:
+        """Log `msg % args` at WARNING unless `key` was logged less than `period` s ago."""
+        now = time.monotonic()
+        if now - self._last.get(key, -1e18) < self._period:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        self._last[key] = now
+        n = self._suppressed.pop(key, 0)
+        if n:
+            msg += f" ({n} similar suppressed)"
+        self._log.warning(msg, *args)
+
+
+class LatencyRing:
+    """Bounded ring buffer of the last `size` latencies (seconds), for percentiles."""
+
+    def __init__(self, size: int = LATENCY_WINDOW) -> None:
+        self._buf = np.zeros(size, dtype=np.float64)
+        self._n = 0
+
+    def add(self, value: float) -> None:
+        """Record one latency (s)."""
+        self._buf[self._n % self._buf.size] = value
+        self._n += 1
+
+    def snapshot(self) -> np.ndarray:
+        """Copy of the recorded latencies: float64 [min(n, size)] (order not meaningful)."""
+        return self._buf[: min(self._n, self._buf.size)].copy()
+
+    @staticmethod
+    def summary_ms(values: np.ndarray) -> dict[str, float | int | None]:
+        """{"n", "p50", "p99", "max"} in milliseconds of a latency array [N] in seconds."""
+        if values.size == 0:
+            return {"n": 0, "p50": None, "p99": None, "max": None}
+        p50, p99 = np.percentile(values, [50.0, 99.0]) * 1e3
+        return {"n": int(values.size), "p50": float(p50), "p99": float(p99),
+                "max": float(values.max() * 1e3)}
+
+
+def file_signature(path: Path) -> tuple[int, int, int, int] | None:
+    """(device, inode, size, mtime_ns) of `path` (following symlinks), or None if missing."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def policy_params(
+    policy_name: str, model: str | os.PathLike[str] | None, risk: str | None
+) -> dict[str, Any]:
+    """The make_policy parameters for `policy_name` with the CLI's --model and --risk.
+
+    Raises UserError for combinations that make no sense (a model for apf, --risk for dqn).
+    """
+    params: dict[str, Any] = {}
+    if policy_name in MODEL_POLICIES:
+        if model is not None:
+            params["model"] = os.fspath(model)
+    elif model is not None:
+        raise UserError(f"--policy {policy_name} takes no model (drop --model)")
+    if risk is not None:
+        if policy_name == "iqn":
+            params["risk"] = risk
+        elif policy_name == "adaptive-iqn":
+            if risk != "adaptive":
+                raise UserError("--policy adaptive-iqn always uses --risk adaptive")
+        else:
+            raise UserError(f"--risk applies to iqn policies, not to --policy {policy_name}")
+    return params
+
+
+def _check_probe(policy: Policy) -> None:
+    """Run `policy` on a few observations; raise ValueError unless it gives valid actions."""
+    obs = np.zeros((3, OBS_DIM), dtype=np.float64)
+    obs[1, 0:2] = (20.0, 5.0)  # a goal ahead
+    obs[2, 0:4] = (-10.0, 30.0, 1.0, 0.0)  # a goal behind, moving
+    obs[2, 19:23] = (6.0, -1.0, -1.0, 0.0)  # and a vessel close ahead
+    actions = np.asarray(policy.act(obs))
+    if actions.shape != (3,) or not np.issubdtype(actions.dtype, np.integer):
+        raise ValueError(f"test decision gave {actions.dtype} {actions.shape}, expected int [3]")
+    if actions.min() < 0 or actions.max() >= N_ACTIONS:
+        raise ValueError(f"test decision gave actions outside 0..{N_ACTIONS - 1}: {actions}")
+
+
+@dataclass
+class _Reload:
+    """A reload request for the main thread: a path (None: the current one) and its query."""
+
+    path: str | None
+    query: Any  # zenoh.Query, replied to by the main thread
+
+
+class VesselRuntime:
+    """One vessel on an open zenoh session: decide, publish, serve status and control.
+
+    Create it, call `start()`, then call `run(stop)` on the main thread (or `poll()`
+    periodically yourself), and `close()` at the end. The session stays the caller's.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        vessel_id: int,
+        policy_name: str,
+        policy: Policy,
+        params: Mapping[str, Any] | None = None,
+        watch_interval: float = WATCH_INTERVAL,
+    ) -> None:
+        self.run_id = P.validate_run_id(run)
+        self.vessel_id = P.validate_vessel_id(vessel_id)
+        self.session = session
+        self.policy_name = policy_name
+        self.policy = policy
+        self.params = {k: v for k, v in (params or {}).items() if k != "model"}
+        self.watch_interval = float(watch_interval)
+        #: Held by every decision and by the model swap.
+        self.lock = threading.Lock()
+        self._rlog = RateLimitedLog(log)
+        self._t_start = time.monotonic()
+        self._requests: queue.Queue[_Reload | None] = queue.Queue()
+        # decision state (under lock)
+        self._last_seq: tuple[int, int] | None = None
+        self._latency = LatencyRing()
+        self.decisions = 0
+        self.stale = 0
+        self.duplicates = 0
+        self.rejected = 0
+        self.nonfinite = 0
+        self.policy_errors = 0
+        self.warning_count = 0
+        self._warnings: deque[str] = deque(maxlen=WARNINGS_KEPT)
+        self.last_error: str | None = None
+        self.last_rejection: str | None = None
+        self.episodes_ended = 0
+        self.last_episode: int | None = None
+        self.swaps = 0
+        # model state
+        model = getattr(policy, "model", None)
+        self.model_path: Path | None = Path(model.path).resolve() if model is not None else None
+        self._model_sig = file_signature(self.model_path) if self.model_path else None
+        self._failed_sig: tuple[int, int, int, int] | None = None
+        self._missing_reported = False
+        self.model_id = self._current_model_id()
+        self._obs_key = P.obs_key(self.run_id, self.vessel_id)
+        self._declared: list[Any] = []
+        self._token: Any = None
+        self._pub: Any = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ setup / teardown
+
+    def _current_model_id(self) -> str:
+        model_id = getattr(self.policy, "model_id", None)
+        return str(model_id) if model_id else self.policy_name
+
+    def start(self) -> None:
+        """Declare the publisher, subscribers, queryables and (last) the liveliness token."""
+        import zenoh
+
+        run, vid = self.run_id, self.vessel_id
+        self._pub = self.session.declare_publisher(
+            P.action_key(run, vid), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH
+        )
+        self._declared.append(self._pub)
+        self._declared.append(self.session.declare_subscriber(self._obs_key, self._on_obs))
+        self._declared.append(
+            self.session.declare_queryable(P.status_key(run, vid), self._on_status)
+        )
+        self._declared.append(
+            self.session.declare_queryable(P.control_key_all(run, vid), self._on_control)
+        )
+        self._declared.append(self.session.declare_subscriber(P.episode_key(run), self._on_episode))
+        self._token = self.session.liveliness().declare_token(P.alive_key(run, vid))
+        log.info(
+            "vessel %d of run %s up: policy %s, model %s", vid, run, self.policy_name, self.model_id
+        )
+
+    def close(self) -> None:
+        """Undeclare everything (the token first). Idempotent; leaves the session open."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._token is not None:
+            self._token.undeclare()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # a closed session makes undeclare fail; nothing to do
+                log.debug("undeclare failed: %s", exc)
+        with self.lock:  # wait for a decision in flight
+            pass
+        while True:  # answer reload requests that will never be served
+            try:
+                req = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            if req is not None:
+                self._reply_json(req.query, {"ok": False, "error": "vessel shutting down"})
+        log.info("vessel %d of run %s down", self.vessel_id, self.run_id)
+
+    # ------------------------------------------------------------------ hot path
+
+    def _reject(self, reason: str) -> None:
+        with self.lock:
+            self.rejected += 1
+            self.last_rejection = reason
+        self._rlog.warning("reject", "vessel %d rejected a message: %s", self.vessel_id, reason)
+
+    def _warn(self, text: str) -> None:
+        """Record a warning for the status reply (call with the lock held)."""
+        self.warning_count += 1
+        self._warnings.append(text)
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        """Decide for one observation sample and publish the action (same episode and step)."""
+        t_recv_ns = time.time_ns()
+        t0 = time.perf_counter()
+        try:
+            msg = P.decode_obs(sample.payload.to_bytes(), strict=False)
+        except P.ProtocolError as exc:
+            self._reject(str(exc))
+            return
+        if msg.run != self.run_id or msg.vessel != self.vessel_id:
+            self._reject(
+                f"observation for run {msg.run!r} vessel {msg.vessel} arrived on {self._obs_key}"
+            )
+            return
+        seq = (msg.episode, msg.step)
+        with self.lock:
+            last = self._last_seq
+            if last is not None and seq <= last:
+                if seq == last:
+                    self.duplicates += 1
+                else:
+                    self.stale += 1
+                return
+            self._last_seq = seq
+            flags = 0
+            if not msg.finite:
+                action = HOLD_ACTION
+                flags = P.ACTION_FLAG_NONFINITE_OBS
+                self.nonfinite += 1
+                bad = np.flatnonzero(~np.isfinite(msg.obs)).tolist()
+                self._warn(
+                    f"episode {msg.episode} step {msg.step}: non-finite observation "
+                    f"(slots {bad}); sent HOLD action {HOLD_ACTION}"
+                )
+                self._rlog.warning(
+                    "nonfinite", "vessel %d: non-finite observation at step %d, holding",
+                    self.vessel_id, msg.step,
+                )
+            else:
+                try:
+                    action = int(self.policy.act(msg.obs[None, :])[0])
+                    if not 0 <= action < N_ACTIONS:
+                        raise ValueError(f"policy returned action {action}")
+                except Exception as exc:  # the loop must go on: hold and report
+                    action = HOLD_ACTION
+                    flags = P.ACTION_FLAG_POLICY_ERROR
+                    self.policy_errors += 1
+                    self.last_error = f"policy failed at step {msg.step}: {exc!r}"
+                    self._warn(self.last_error)
+                    self._rlog.warning("policy", "vessel %d: %s", self.vessel_id, self.last_error)
+            latency = time.perf_counter() - t0
+            payload = P.encode_action(
+                self.run_id,
+                self.vessel_id,
+                msg.episode,
+                msg.step,
+                action,
+                self.model_id,
+                t_obs_sent_ns=msg.t_sent_ns,
+                t_obs_recv_ns=t_recv_ns,
+                decision_latency_s=latency,
+                flags=flags,
+            )
+            self._pub.put(payload)
+            self._latency.add(latency)
+            self.decisions += 1
+
+    # ------------------------------------------------------------------ status / control
+
+    def status(self) -> dict[str, Any]:
+        """The status reply as a dict (see docs/runtime.md for the fields)."""
+        with self.lock:
+            lat = self._latency.snapshot()
+            body: dict[str, Any] = {
+                "type": "status",
+                "run": self.run_id,
+                "vessel": self.vessel_id,
+                "policy": self.policy_name,
+                "model_id": self.model_id,
+                "model_path": str(self.model_path) if self.model_path else None,
+                "model_metadata": dict(getattr(getattr(self.policy, "model", None),
+                                               "metadata", None) or {}),
+                "decisions": self.decisions,
+                "last_step": list(self._last_seq) if self._last_seq else None,
+                "stale": self.stale,
+                "duplicates": self.duplicates,
+                "rejected": self.rejected,
+                "last_rejection": self.last_rejection,
+                "nonfinite_obs": self.nonfinite,
+                "policy_errors": self.policy_errors,
+                "warning_count": self.warning_count,
+                "warnings": list(self._warnings),
+                "last_error": self.last_error,
+                "swaps": self.swaps,
+                "episodes_ended": self.episodes_ended,
+                "last_episode_ended": self.last_episode,
+                "uptime_s": time.monotonic() - self._t_start,
+                "pid": os.getpid(),
+            }
+        body["decision_latency_ms"] = LatencyRing.summary_ms(lat)
+        return body
+
+    @staticmethod
+    def _reply_json(query: Any, body: dict[str, Any], key: str | None = None) -> None:
+        """Reply `body` as JSON on `key` (a concrete key; None: the query's own key), or
+        with an error reply if `key` is None and the query key is not concrete."""
+        import zenoh
+
+        try:
+            if key is None:
+                key = str(query.key_expr)
+                if "*" in key or "$" in key:
+                    query.reply_err(P.encode_json(body), encoding=zenoh.Encoding.APPLICATION_JSON)
+                    return
+            query.reply(key, P.encode_json(body), encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:  # the querier may be gone; never kill the runtime for it
+            log.warning("could not reply to %s: %s", query.key_expr, exc)
+        finally:
+            try:
+                query.drop()
+            except Exception as exc:
+                log.debug("query.drop failed: %s", exc)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        self._reply_json(query, self.status(), P.status_key(self.run_id, self.vessel_id))
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        try:
+            info = P.parse_key(key)
+            if info.command == "reload":
+                payload = query.payload
+                path = P.decode_reload_request(None if payload is None else payload.to_bytes())
+                self._requests.put(_Reload(path, query))  # served by the main thread
+                return
+            if info.command == "reset":
+                with self.lock:
+                    self._last_seq = None
+                log.info("vessel %d: step tracking reset", self.vessel_id)
+                self._reply_json(query, {"ok": True})
+                return
+            self._reply_json(query, {"ok": False, "error": f"unknown control command in {key}"})
+        except P.ProtocolError as exc:
+            self._reject(f"control query {key}: {exc}")
+            self._reply_json(query, {"ok": False, "error": str(exc)})
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = P.decode_episode(sample.payload.to_bytes())
+        except P.ProtocolError as exc:
+            self._reject(f"episode message: {exc}")
+            return
+        if msg.run != self.run_id:
+            self._reject(f"episode message for run {msg.run!r} on run {self.run_id!r}")
+            return
+        with self.lock:
+            self.episodes_ended += 1
+            self.last_episode = msg.episode
+        log.info("run %s: episode %d ended (%s)", msg.run, msg.episode, msg.reason or "-")
+
+    # ------------------------------------------------------------------ model swap
+
+    def reload(self, path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+        """Load, validate and swap in the model at `path` (None: the watched file).
+
+        Returns {"ok": True, "model_id", "path", "swapped"} or {"ok": False, "error"}; on any
+        error the running model stays. A successful reload with a new path makes that path
+        the watched one. Runs on the caller's thread; only the swap itself takes the lock.
+        """
+        if self.model_path is None:
+            return {"ok": False, "error": f"policy {self.policy_name} has no model to reload"}
+        target = Path(path).resolve() if path is not None else self.model_path
+        sig = file_signature(target)
+        try:
+            new, probe = self._load_candidate(target)
+        except Exception as exc:  # ModelError, ValueError, OSError, onnxruntime's own types
+            error = str(exc) or type(exc).__name__
+            with self.lock:
+                self.last_error = f"model not swapped, kept {self.model_id}: {error}"
+                self._warn(self.last_error)
+            if target == self.model_path:
+                self._failed_sig = sig
+            log.error("vessel %d: %s", self.vessel_id, self.last_error)
+            return {"ok": False, "error": error, "model_id": self.model_id}
+        del probe
+        swapped = new.model_id != self.model_id
+        with self.lock:  # between two decisions
+            if swapped:
+                self.policy.swap_model(new)  # type: ignore[attr-defined]
+                self.model_id = self._current_model_id()
+                self.swaps += 1
+            self.model_path = target
+            self._model_sig = sig
+            self._failed_sig = None
+            self._missing_reported = False
+        if swapped:
+            log.info("vessel %d: now deciding with model %s (%s)", self.vessel_id,
+                     self.model_id, target)
+        return {"ok": True, "model_id": self.model_id, "path": str(target), "swapped": swapped}
+
+    def _load_candidate(self, path: Path) -> tuple[Any, Policy]:
+        """Load `path` and check it can replace the running model; returns (model, probe).
+
+        Checks: the file loads and validates (`OnnxModel.load`, which also runs a test
+        inference), its algorithm matches the running one, and a fresh policy of the same
+        kind built on it decides valid actions on test observations.
+        """
+        from asvnav.policies.learned import ModelError, OnnxModel
+
+        new = OnnxModel.load(path)
+        current = getattr(self.policy, "model", None)
+        if current is not None and new.algo != current.algo:
+            raise ModelError(
+                f"{path}: a {new.algo} model cannot replace the running {current.algo} model"
+            )
+        probe = make_policy(self.policy_name, model=new, **self.params)
+        _check_probe(probe)
+        return new, probe
+
+    def check_model_file(self) -> None:
+        """Poll the watched model file; reload it if its signature changed since last load."""
+        if self.model_path is None:
+            return
+        sig = file_signature(self.model_path)
+        if sig is None:
+            if not self._missing_reported:
+                self._missing_reported = True
+                with self.lock:
+                    self._warn(f"model file {self.model_path} is missing; keeping {self.model_id}")
+                log.warning("vessel %d: model file %s is missing", self.vessel_id, self.model_path)
+            return
+        self._missing_reported = False
+        if sig == self._model_sig or sig == self._failed_sig:
+            return
+        time.sleep(0.05)  # let an in-place writer finish; a rename is atomic anyway
+        if file_signature(self.model_path) != sig:
+            return  # still changing: next poll
+        log.info("vessel %d: model file %s changed, reloading", self.vessel_id, self.model_path)
+        self.reload(None)
+
+    # ------------------------------------------------------------------ main loop
+
+    def poll(self, timeout: float) -> None:
+        """Serve reload requests for up to `timeout` s, then check the model file."""
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                req = self._requests.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if req is None:  # wake-up (shutdown)
+                return
+            self._reply_json(req.query, self.reload(req.path))
+        self.check_model_file()
+
+    def wake(self) -> None:
+        """Wake a `poll` in progress (used on shutdown)."""
+        self._requests.put(None)
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until `stop` is set: reload requests and the model file watch."""
+        while not stop.is_set():
+            self.poll(self.watch_interval)
+
+
+def main(
+    config: zenoh.Config,
+    vessel_id: int,
+    run: str,
+    policy_name: str,
+    model: str | os.PathLike[str] | None = None,
+    risk: str | None = None,
+    *,
+    extra_params: Mapping[str, Any] | None = None,
+    watch_interval: float = WATCH_INTERVAL,
+    stop: threading.Event | None = None,
+    on_ready: Callable[[VesselRuntime], None] | None = None,
+) -> int:
+    """Run one vessel until SIGINT/SIGTERM (or `stop` is set); returns the exit code 0.
+
+    config: the zenoh.Config to open the session with (see asvnav.runtime.zenoh_config).
+    extra_params: more make_policy parameters (e.g. {"taus": "grid", "K": 32, "seed": 1}).
+    Raises UserError for bad ids, an unknown policy or an unusable model at startup.
+    """
+    import zenoh
+
+    try:
+        run = P.validate_run_id(run)
+        vessel_id = P.validate_vessel_id(vessel_id)
+    except P.ProtocolError as exc:
+        raise UserError(str(exc)) from None
+    params = policy_params(policy_name, model, risk)
+    params.update(extra_params or {})
+    try:
+        policy = make_policy(policy_name, **params)
+    except (ValueError, OSError) as exc:  # ModelError is a ValueError
+        raise UserError(f"cannot create policy {policy_name}: {exc}") from None
+    stop = stop or threading.Event()
+    session = zenoh.open(config)
+    runtime = VesselRuntime(session, run, vessel_id, policy_name, policy, params, watch_interval)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("vessel %d: signal %d, shutting down", vessel_id, signum)
+        stop.set()
+        runtime.wake()
+
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    try:
+        runtime.start()
+        if on_ready is not None:
+            on_ready(runtime)
+        runtime.run(stop)
+    finally:
+        runtime.close()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -1,0 +1,407 @@
+"""asvnav.protocol: keys, binary obs/action messages, JSON messages, and every rejection path."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from asvnav import protocol as P
+from asvnav.sim.layout import HOLD_ACTION, OBS_DIM
+
+RUN = "trial-1.a_b"
+
+
+def _obs(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=OBS_DIM) * 10
+
+
+def _action_bytes(**kw) -> bytes:
+    args = dict(
+        run=RUN, vessel=3, episode=2, step=17, action=7, model_id="1889834ca97ac818",
+        t_obs_sent_ns=1_000, t_obs_recv_ns=2_000, decision_latency_s=1.5e-4, t_sent_ns=3_000,
+    )
+    args.update(kw)
+    return P.encode_action(
+        args.pop("run"), args.pop("vessel"), args.pop("episode"), args.pop("step"),
+        args.pop("action"), args.pop("model_id"), **args,
+    )
+
+
+# ----------------------------------------------------------------------------- keys
+
+
+def test_key_builders_spell_the_documented_key_space():
+    assert P.obs_key(RUN, 3) == f"asvnav/{RUN}/vessel/3/obs"
+    assert P.action_key(RUN, "3") == f"asvnav/{RUN}/vessel/3/action"
+    assert P.status_key(RUN, 0) == f"asvnav/{RUN}/vessel/0/status"
+    assert P.control_key(RUN, 12, "reload") == f"asvnav/{RUN}/vessel/12/control/reload"
+    assert P.control_key_all(RUN, 12) == f"asvnav/{RUN}/vessel/12/control/**"
+    assert P.alive_key(RUN, 1) == f"asvnav/{RUN}/vessel/1/alive"
+    assert P.episode_key(RUN) == f"asvnav/{RUN}/episode"
+    assert P.any_vessel_key(RUN, "action") == f"asvnav/{RUN}/vessel/*/action"
+    assert P.any_vessel_key(RUN, "control") == f"asvnav/{RUN}/vessel/*/control/**"
+    with pytest.raises(P.ProtocolError):
+        P.any_vessel_key(RUN, "bogus")
+
+
+@pytest.mark.parametrize(
+    "key, expected",
+    [
+        ("asvnav/r/vessel/4/obs", P.KeyInfo("r", "obs", 4)),
+        ("asvnav/r/vessel/4/action", P.KeyInfo("r", "action", 4)),
+        ("asvnav/r/vessel/0/status", P.KeyInfo("r", "status", 0)),
+        ("asvnav/r/vessel/9/alive", P.KeyInfo("r", "alive", 9)),
+        ("asvnav/r/vessel/9/control/reload", P.KeyInfo("r", "control", 9, "reload")),
+        ("asvnav/r/episode", P.KeyInfo("r", "episode")),
+    ],
+)
+def test_parse_key_inverts_the_builders(key, expected):
+    assert P.parse_key(key) == expected
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "",
+        "asvnav",
+        "other/r/vessel/1/obs",
+        "asvnav/r/vessel/1",
+        "asvnav/r/vessel/01/obs",  # leading zero
+        "asvnav/r/vessel/-1/obs",
+        "asvnav/r/vessel/4294967296/obs",  # > u32
+        "asvnav/r/vessel/x/obs",
+        "asvnav/r/vessel/1/odometry",
+        "asvnav/r/vessel/1/obs/extra",
+        "asvnav/r/vessel/1/control",
+        "asvnav/r/vessel/1/control/**",
+        "asvnav/r/vessel/1/control/Reload",
+        "asvnav/r/ship/1/obs",
+        "asvnav/r/episode/3",
+        "asvnav/*/vessel/1/obs",
+        "asvnav/bad$run/vessel/1/obs",
+        "asvnav//vessel/1/obs",
+    ],
+)
+def test_parse_key_rejects_non_asvnav_keys(key):
+    with pytest.raises(P.ProtocolError):
+        P.parse_key(key)
+
+
+@pytest.mark.parametrize(
+    "run",
+    ["", "a/b", "a*", "**", "$x", "a?b", "a#b", "-lead", ".hidden", "x" * 33, "sp ace", "é", 5],
+)
+def test_invalid_run_ids_are_rejected(run):
+    with pytest.raises(P.ProtocolError):
+        P.validate_run_id(run)
+    with pytest.raises(P.ProtocolError):
+        P.obs_key(run, 0)
+
+
+@pytest.mark.parametrize("vessel", [-1, 2**32, "1.0", "+1", "007", "", True, 1.0, None])
+def test_invalid_vessel_ids_are_rejected(vessel):
+    with pytest.raises(P.ProtocolError):
+        P.validate_vessel_id(vessel)
+
+
+def test_valid_ids_pass():
+    assert P.validate_run_id("A" * 32) == "A" * 32
+    assert P.validate_vessel_id("4294967295") == 2**32 - 1
+    assert P.validate_vessel_id(np.int64(5)) == 5
+    assert P.obs_key("r", np.uint32(7)) == "asvnav/r/vessel/7/obs"
+
+
+# ------------------------------------------------------------------------ obs messages
+
+
+def test_obs_round_trip_is_exact_and_fixed_size():
+    obs = _obs()
+    buf = P.encode_obs(RUN, 7, 3, 2**40, obs, t_sent_ns=123456789)
+    assert len(buf) == P.OBS_SIZE == 376
+    msg = P.decode_obs(buf)
+    assert (msg.run, msg.vessel, msg.episode, msg.step, msg.t_sent_ns) == (
+        RUN, 7, 3, 2**40, 123456789,
+    )
+    assert msg.finite
+    assert msg.obs.dtype == np.float64 and msg.obs.shape == (OBS_DIM,)
+    np.testing.assert_array_equal(msg.obs, obs)  # bit-exact float64
+
+
+def test_obs_layout_matches_the_documented_byte_table():
+    obs = np.arange(OBS_DIM, dtype=np.float64)
+    buf = P.encode_obs("r", 258, 5, 6, obs, t_sent_ns=-7)
+    assert buf[0:4] == b"ASVO"
+    assert buf[4] == 1 and buf[5] == 0 and buf[6:8] == b"\0\0"
+    assert struct.unpack_from("<IIQq", buf, 8) == (258, 5, 6, -7)
+    assert buf[32:64] == b"r" + b"\0" * 31
+    assert struct.unpack_from("<39d", buf, 64) == tuple(float(i) for i in range(OBS_DIM))
+
+
+def test_obs_defaults_time_to_now_and_accepts_a_batch_of_one():
+    import time
+
+    before = time.time_ns()
+    msg = P.decode_obs(P.encode_obs(RUN, 0, 0, 0, _obs()[None, :]))
+    assert before <= msg.t_sent_ns <= time.time_ns()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_obs_strict_rejects_lenient_flags(bad):
+    obs = _obs()
+    obs[20] = bad
+    buf = P.encode_obs(RUN, 1, 0, 5, obs)
+    with pytest.raises(P.ProtocolError, match="non-finite"):
+        P.decode_obs(buf)
+    msg = P.decode_obs(buf, strict=False)
+    assert not msg.finite and msg.step == 5
+    assert np.isfinite(msg.obs).sum() == OBS_DIM - 1
+
+
+def _patched(buf: bytes, offset: int, raw: bytes) -> bytes:
+    return buf[:offset] + raw + buf[offset + len(raw):]
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda b: b[:-1], "376 bytes"),
+        (lambda b: b + b"\0", "376 bytes"),
+        (lambda b: b"", "376 bytes"),
+        (lambda b: _patched(b, 0, b"ASVA"), "magic"),
+        (lambda b: _patched(b, 4, b"\x02"), "version"),
+        (lambda b: _patched(b, 4, b"\x00"), "version"),
+        (lambda b: _patched(b, 5, b"\x01"), "flags"),
+        (lambda b: _patched(b, 6, b"\x00\x01"), "reserved"),
+        (lambda b: _patched(b, 32, b"\0" * 32), "run id"),
+        (lambda b: _patched(b, 32, b"a/b"), "run id"),
+        (lambda b: _patched(b, 32, b"ab\0c"), "NUL"),
+        (lambda b: _patched(b, 32, b"\xff\xfe"), "UTF-8"),
+    ],
+)
+def test_malformed_obs_raise_protocol_error(mutate, match):
+    buf = P.encode_obs("run", 1, 0, 5, _obs())
+    with pytest.raises(P.ProtocolError, match=match):
+        P.decode_obs(mutate(buf), strict=False)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(obs=np.zeros(38)),
+        dict(obs=np.zeros((2, OBS_DIM))),
+        dict(episode=-1),
+        dict(episode=2**32),
+        dict(step=-1),
+        dict(step=2**64),
+        dict(step=1.5),
+        dict(vessel=-1),
+        dict(run="x/y"),
+        dict(t_sent_ns=2**63),
+    ],
+)
+def test_encode_obs_rejects_bad_values(kwargs):
+    args = dict(run=RUN, vessel=0, episode=0, step=0, obs=np.zeros(OBS_DIM))
+    args.update(kwargs)
+    with pytest.raises(P.ProtocolError):
+        P.encode_obs(**args)
+
+
+def test_decoders_accept_bytearray_and_memoryview_but_not_str():
+    buf = P.encode_obs(RUN, 0, 0, 1, _obs())
+    assert P.decode_obs(bytearray(buf)).step == 1
+    assert P.decode_obs(memoryview(buf)).step == 1
+    with pytest.raises(P.ProtocolError):
+        P.decode_obs("x" * P.OBS_SIZE)  # type: ignore[arg-type]
+    with pytest.raises(P.ProtocolError):
+        P.decode_action(None)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------- action messages
+
+
+def test_action_round_trip():
+    buf = _action_bytes(flags=P.ACTION_FLAG_NONFINITE_OBS, action=HOLD_ACTION, step=2**63)
+    assert len(buf) == P.ACTION_SIZE == 152
+    msg = P.decode_action(buf)
+    assert msg == P.ActionMessage(
+        RUN, 3, 2, 2**63, HOLD_ACTION, "1889834ca97ac818", 1_000, 2_000, 3_000, 1.5e-4,
+        P.ACTION_FLAG_NONFINITE_OBS,
+    )
+    assert msg.nonfinite_obs
+    assert not P.decode_action(_action_bytes()).nonfinite_obs
+
+
+def test_action_layout_matches_the_documented_byte_table():
+    buf = _action_bytes(model_id="m" * 64)
+    assert buf[0:4] == b"ASVA" and buf[4] == 1 and buf[5] == 7
+    assert struct.unpack_from("<HIIQqqqd", buf, 6) == (0, 3, 2, 17, 1000, 2000, 3000, 1.5e-4)
+    assert buf[56:88].rstrip(b"\0") == RUN.encode()
+    assert buf[88:152] == b"m" * 64
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda b: b[:-1], "152 bytes"),
+        (lambda b: b + b"x", "152 bytes"),
+        (lambda b: _patched(b, 0, b"ASVO"), "magic"),
+        (lambda b: _patched(b, 4, b"\x09"), "version"),
+        (lambda b: _patched(b, 5, b"\x09"), "action index"),
+        (lambda b: _patched(b, 6, b"\x04\x00"), "flags"),
+        (lambda b: _patched(b, 48, struct.pack("<d", math.nan)), "latency"),
+        (lambda b: _patched(b, 48, struct.pack("<d", math.inf)), "latency"),
+        (lambda b: _patched(b, 48, struct.pack("<d", -1.0)), "latency"),
+        (lambda b: _patched(b, 56, b"*"), "run id"),
+        (lambda b: _patched(b, 88, b"\xc3("), "UTF-8"),
+        (lambda b: _patched(b, 88, b"a\0b"), "NUL"),
+    ],
+)
+def test_malformed_actions_raise_protocol_error(mutate, match):
+    with pytest.raises(P.ProtocolError, match=match):
+        P.decode_action(mutate(_action_bytes()))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(action=9),
+        dict(action=-1),
+        dict(model_id="x" * 65),
+        dict(model_id="a\0b"),
+        dict(decision_latency_s=math.nan),
+        dict(decision_latency_s=-1e-3),
+        dict(flags=0x100),
+        dict(run="bad run"),
+        dict(vessel=2**32),
+    ],
+)
+def test_encode_action_rejects_bad_values(kwargs):
+    with pytest.raises(P.ProtocolError):
+        _action_bytes(**kwargs)
+
+
+# ----------------------------------------------------------------------- JSON messages
+
+
+def test_episode_round_trip():
+    buf = P.encode_episode(RUN, 4, reason="all_done", info={"success": [1, 0]}, t_sent_ns=9)
+    assert json.loads(buf)["v"] == P.PROTOCOL_VERSION
+    assert P.decode_episode(buf) == P.EpisodeMessage(RUN, 4, 9, "all_done", {"success": [1, 0]})
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\xff",
+        b"[1]",
+        b'{"v": 2, "type": "episode_end"}',
+        b'{"type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1}',
+        b'{"v": 1, "type": "status"}',
+        b'{"v": 1, "type": "episode_end", "run": "a/b", "episode": 1, "t_sent_ns": 1}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": -1, "t_sent_ns": 1}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": true, "t_sent_ns": 1}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1.5}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1, "info": 3}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": NaN}',
+        b'{"v": 1, "type": "episode_end", "run": 5, "episode": 1, "t_sent_ns": 1}',
+        b"[" * 100_000,
+    ],
+)
+def test_bad_episode_messages_raise_protocol_error(payload):
+    with pytest.raises(P.ProtocolError):
+        P.decode_episode(payload)
+
+
+def test_encode_json_turns_non_finite_floats_into_null():
+    body = json.loads(P.encode_json({"a": math.nan, "b": [math.inf, 1.0], "c": np.float32(2)}))
+    assert body == {"v": 1, "a": None, "b": [None, 1.0], "c": 2.0}
+
+
+def test_reload_request_round_trip():
+    assert P.decode_reload_request(P.encode_reload_request("/m/iqn.onnx")) == "/m/iqn.onnx"
+    assert P.decode_reload_request(P.encode_reload_request()) is None
+    assert P.decode_reload_request(b"") is None
+    assert P.decode_reload_request(None) is None
+    for bad in (b'{"v": 1, "path": 3}', b'{"v": 1, "path": ""}', b"nope"):
+        with pytest.raises(P.ProtocolError):
+            P.decode_reload_request(bad)
+
+
+# ---------------------------------------------------------------------------- fuzzing
+
+_valid_obs = P.encode_obs("fz", 1, 2, 3, np.linspace(-5, 5, OBS_DIM))
+_valid_action = _action_bytes()
+
+
+def _mutations(valid: bytes) -> st.SearchStrategy[bytes]:
+    """Random bytes, random lengths, and the valid message with a few bytes flipped."""
+    flips = st.lists(
+        st.tuples(st.integers(0, len(valid) - 1), st.integers(0, 255)), min_size=1, max_size=8
+    )
+
+    def flip(changes: list[tuple[int, int]]) -> bytes:
+        b = bytearray(valid)
+        for i, v in changes:
+            b[i] = v
+        return bytes(b)
+
+    return st.one_of(
+        st.binary(max_size=2 * len(valid)),
+        st.binary(min_size=len(valid), max_size=len(valid)),
+        flips.map(flip),
+    )
+
+
+@settings(max_examples=400, deadline=None)
+@given(_mutations(_valid_obs), st.booleans())
+def test_fuzz_decode_obs_raises_only_protocol_error(buf, strict):
+    try:
+        msg = P.decode_obs(buf, strict=strict)
+    except P.ProtocolError:
+        return
+    assert len(buf) == P.OBS_SIZE and msg.obs.shape == (OBS_DIM,)
+    assert msg.finite == bool(np.isfinite(msg.obs).all())
+    assert P.encode_obs(msg.run, msg.vessel, msg.episode, msg.step, msg.obs, msg.t_sent_ns) == buf
+
+
+@settings(max_examples=400, deadline=None)
+@given(_mutations(_valid_action))
+def test_fuzz_decode_action_raises_only_protocol_error(buf):
+    try:
+        msg = P.decode_action(buf)
+    except P.ProtocolError:
+        return
+    assert 0 <= msg.action < 9 and math.isfinite(msg.decision_latency_s)
+    again = P.encode_action(
+        msg.run, msg.vessel, msg.episode, msg.step, msg.action, msg.model_id,
+        t_obs_sent_ns=msg.t_obs_sent_ns, t_obs_recv_ns=msg.t_obs_recv_ns,
+        decision_latency_s=msg.decision_latency_s, t_sent_ns=msg.t_sent_ns, flags=msg.flags,
+    )
+    assert again == buf
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(max_size=300), st.text(max_size=300).map(str.encode)))
+def test_fuzz_json_decoders_raise_only_protocol_error(buf):
+    for decode in (P.decode_episode, P.decode_reload_request, P.decode_json):
+        try:
+            decode(buf)
+        except P.ProtocolError:
+            pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=80))
+def test_fuzz_parse_key_raises_only_protocol_error(key):
+    try:
+        info = P.parse_key(key)
+    except P.ProtocolError:
+        return
+    assert key.startswith("asvnav/") and info.run in key
