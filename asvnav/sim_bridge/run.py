@@ -1,0 +1,338 @@
+"""`asvnav sim run`: the simulator as a Zenoh node (or with in-process policies), logged to MCAP.
+
+    asvnav sim run --scenario paper:obstacles:450 --run trial1 --listen tcp/0.0.0.0:7447
+    asvnav vessel --run trial1 --id 0 --policy apf --connect tcp/<bridge-host>:7447  # x n
+
+The bridge waits for vessels 0..n-1 (liveliness), runs the episode in lockstep or realtime
+mode, publishes the end-of-episode message and writes runs/<RUN>.mcap. With --policy the same
+loop runs with in-process policies and no Zenoh at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from asvnav.errors import UserError
+
+log = logging.getLogger(__name__)
+
+ZENOH_MODES = ("peer", "client", "router")
+
+
+def add_bridge_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    """Zenoh options of the bridge: those of `asvnav vessel`, with --zenoh-mode for --mode.
+
+    (`--mode` of `sim run` is the stepping mode, lockstep or realtime.)
+    """
+    g = parser.add_argument_group(
+        "zenoh", "How to reach the Zenoh network (the file first, then these overrides).")
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh configuration file (JSON5, Zenoh's own format)")
+    g.add_argument("--zenoh-mode", choices=ZENOH_MODES,
+                   help="Zenoh session mode (default: the file's, else peer); router makes "
+                   "this process the rendezvous point of the other hosts")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--no-multicast-scouting", action="store_true",
+                   help="disable UDP multicast discovery (use with --connect/--listen)")
+
+
+def zenoh_config(args: argparse.Namespace) -> Any:
+    """The zenoh.Config described by `add_bridge_zenoh_args`' options."""
+    from asvnav.runtime.zenoh_config import build_config
+
+    return build_config(config_file=args.zenoh_config, mode=args.zenoh_mode,
+                        connect=args.connect or (), listen=args.listen or (),
+                        multicast_scouting=False if args.no_multicast_scouting else None)
+
+
+def register_sim_run(sub: argparse._SubParsersAction) -> None:
+    """Add `asvnav sim run` to the `sim` group's subparsers."""
+    p = sub.add_parser(
+        "run", help="run an episode: the simulator as a Zenoh node, logged to MCAP",
+        description="Run one episode of a scenario. Vessels 0..n-1 (scenario order, = "
+        "`asvnav vessel --id`) are found through their liveliness tokens under asvnav/<RUN>/; "
+        "the run starts when all are present. Each step the bridge publishes every active "
+        "vessel's observation and applies the actions that come back; a missing action gets "
+        "the safe HOLD action (4) and an event. lockstep: wait for every vessel up to "
+        "--action-timeout (as fast as the slowest vessel). realtime: fixed --period, the "
+        "action received within the period is used. Everything is written to an MCAP file "
+        "(`asvnav replay` reads it). With --policy, in-process policies decide instead "
+        "(no Zenoh).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+        "  asvnav sim run --scenario paper:obstacles:450 --run t1 --listen tcp/0.0.0.0:7447\n"
+        "  asvnav sim run --level 2 --seed 7 --obstacles --policy apf --out runs/apf.mcap\n")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scenario", metavar="FILE[:INDEX]",
+                     help="scenario file (or paper:obstacles / paper:no-obstacles), "
+                     "optionally with :INDEX")
+    src.add_argument("--level", type=int, choices=range(5),
+                     help="generate a scenario of paper evaluation level L (with --seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the generated scenario")
+    p.add_argument("--obstacles", action="store_true", help="with --level: add obstacles")
+    p.add_argument("--run", default=None, metavar="RUN",
+                   help="run id (key space asvnav/<RUN>/; default run-<time>-<pid>)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="stepping mode (default lockstep)")
+    p.add_argument("--period", type=float, default=0.5,
+                   help="realtime step period in seconds (default 0.5)")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--vessels-external", action="store_true",
+                     help="vessels are `asvnav vessel` processes over Zenoh (the default)")
+    who.add_argument("--policy", default=None,
+                     help="decide in process with this policy instead (apf, rvo, iqn, ...)")
+    p.add_argument("--model", default=None, help="ONNX model for a learned --policy")
+    p.add_argument("--risk", default=None, help="IQN --policy: greedy, adaptive or phi")
+    p.add_argument("--taus", choices=("random", "grid"), default=None,
+                   help="IQN --policy quantile fractions")
+    p.add_argument("--action-timeout", type=float, default=2.0, metavar="S",
+                   help="lockstep: seconds to wait for a step's actions (default 2)")
+    p.add_argument("--start-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to wait for every vessel to appear (default 30)")
+    p.add_argument("--time-limit", type=int, default=360, help="steps of 0.5 s (default 360)")
+    p.add_argument("--out", default=None, help="MCAP file (default runs/<RUN>.mcap)")
+    p.add_argument("--flush-every", type=int, default=10,
+                   help="steps per MCAP chunk written to disk (default 10)")
+    p.add_argument("--json", action="store_true",
+                   help="print the episode record as one JSON line on stdout")
+    add_bridge_zenoh_args(p)
+    p.set_defaults(func=cmd_sim_run)
+
+
+def default_run_id() -> str:
+    """run-<yymmdd-hhmmss>-<pid>: unique enough on one host, valid as a run id."""
+    return f"run-{time.strftime('%y%m%d-%H%M%S')}-{os.getpid() % 100000}"
+
+
+def load_run_scenario(args: argparse.Namespace) -> tuple[Any, int, str]:
+    """(scenario, index, spec) from --scenario or --level/--seed/--obstacles."""
+    from asvnav.sim.files import load_scenario, split_index
+    from asvnav.sim.scenario import ScenarioError
+
+    if args.scenario is not None:
+        try:
+            sc = load_scenario(args.scenario)
+        except ScenarioError as exc:
+            raise UserError(str(exc)) from None
+        _, idx = split_index(args.scenario)
+        return sc, int(idx or 0), args.scenario
+    import numpy as np
+
+    from asvnav.sim.generate import GenerationError, eval_level_stage, generate_scenario
+
+    st = eval_level_stage(args.level, args.obstacles)
+    try:
+        sc = generate_scenario(np.random.default_rng(args.seed), st.n_vessels, st.n_cores,
+                               st.n_obstacles, st.min_start_goal, level=args.level)
+    except (GenerationError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    spec = f"level {args.level}{' obstacles' if args.obstacles else ''} seed {args.seed}"
+    sc.name = sc.name or f"level{args.level}{'-obstacles' if args.obstacles else ''}-" \
+                         f"seed{args.seed}"
+    return sc, 0, spec
+
+
+@dataclass
+class BridgeOptions:
+    """Everything a bridge run needs besides the scenario (CLI-independent)."""
+
+    run: str
+    out: Path | None
+    mode: str = "lockstep"
+    time_limit: int = 360
+    action_timeout: float = 2.0
+    start_timeout: float = 30.0
+    period: float = 0.5
+    flush_every: int = 10
+    policy: str | None = None
+    policy_params: dict[str, Any] = field(default_factory=dict)
+    index: int = 0
+    scenario_spec: str = ""
+    zenoh: dict[str, Any] = field(default_factory=dict)
+    """Resolved Zenoh options, for the record only."""
+
+    def config(self) -> dict[str, Any]:
+        """The resolved configuration written to the MCAP file."""
+        return {"run": self.run, "mode": self.mode, "time_limit": self.time_limit,
+                "action_timeout": self.action_timeout, "start_timeout": self.start_timeout,
+                "period": self.period, "flush_every": self.flush_every,
+                "vessels": "in-process" if self.policy else "external",
+                "policy": self.policy, "policy_params": self.policy_params,
+                "scenario": self.scenario_spec, "index": self.index, "zenoh": self.zenoh,
+                "bridge_host": socket.gethostname(), "argv": sys.argv}
+
+
+def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None) -> Any:
+    """Run one episode; returns the engine's EpisodeResult.
+
+    session: an open zenoh.Session for external vessels (None with opts.policy). Raises
+    StartTimeout if vessels are missing. The MCAP file is finished even on an exception
+    (then without the episode record).
+    """
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+    from asvnav.sim_bridge.recorder import RunRecorder
+
+    source: Any
+    vessels = None
+    vessel_meta: dict[int, dict[str, Any]] = {}
+    if opts.policy is not None:
+        from asvnav.policies.base import make_policy
+
+        try:
+            policy = make_policy(opts.policy, **opts.policy_params)
+        except (ValueError, OSError, ImportError) as exc:
+            raise UserError(f"cannot create policy {opts.policy!r}: {exc}") from None
+        source = PolicySource(policy, episode_index=opts.index)
+        for i in range(scenario.n_vessels):
+            vessel_meta[i] = {"model_id": source.model_id, "policy": opts.policy,
+                              "host": socket.gethostname(), "in_process": True}
+    else:
+        from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
+
+        if session is None:
+            raise ValueError("external vessels need a zenoh session")
+        vessels = ZenohVessels(session, opts.run, scenario.n_vessels)
+        source = vessels
+        log.info("run %s: waiting for vessels 0..%d", opts.run, scenario.n_vessels - 1)
+        try:
+            vessels.wait_ready(opts.start_timeout)
+        except BaseException:
+            vessels.close()
+            raise
+        status = vessels.query_status()
+        for i in range(scenario.n_vessels):
+            st = status.get(i, {})
+            vessel_meta[i] = {"model_id": st.get("model_id", ""), "policy": st.get("policy"),
+                              "host": st.get("host"), "pid": st.get("pid"),
+                              "model_path": st.get("model_path"),
+                              "model_metadata": st.get("model_metadata", {}),
+                              "status": st}
+    recorder = None
+    if opts.out is not None:
+        recorder = RunRecorder(opts.out, scenario, opts.config(), flush_every=opts.flush_every,
+                               step_seconds=scenario.vessel_params(0).dt
+                               * scenario.vessel_params(0).n_sub)
+        recorder.start(vessel_meta)
+    try:
+        result = run_episode(scenario, source, recorder, mode=opts.mode,
+                             time_limit=opts.time_limit, action_timeout=opts.action_timeout,
+                             period=opts.period, index=opts.index)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        if vessels is not None:
+            try:
+                vessels.end("aborted", {})
+            except Exception as exc:  # the session may be gone already
+                log.debug("could not publish the episode end: %s", exc)
+        raise
+    finally:
+        if vessels is not None:
+            vessels.close()
+    return result
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into KeyboardInterrupt while inside (main thread only)."""
+    def handler(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def format_result(result: Any, scenario: Any) -> str:
+    """A few lines: per-vessel outcome, time, energy; the episode outcome."""
+    rec = result.record
+    lines = [f"{scenario.name}: {scenario.n_vessels} vessels, {result.steps} steps, "
+             f"{result.fallbacks} fallback action(s)"]
+    for i, v in enumerate(rec["vessels"]):
+        lines.append(f"  vessel {i}: {v['outcome']:<9} time {v['time']:6.1f} s  "
+                     f"energy {v['energy']:6.1f}")
+    lines.append(f"episode {'succeeded' if rec['success'] else 'failed'}")
+    return "\n".join(lines)
+
+
+def cmd_sim_run(args: argparse.Namespace) -> int:
+    """Entry point of `asvnav sim run`."""
+    from asvnav import protocol as P
+
+    scenario, index, spec = load_run_scenario(args)
+    run = args.run or default_run_id()
+    try:
+        P.validate_run_id(run)
+    except P.ProtocolError as exc:
+        raise UserError(str(exc)) from None
+    if args.time_limit < 1:
+        raise UserError("--time-limit must be at least 1")
+    if args.action_timeout <= 0 or args.start_timeout <= 0 or args.period <= 0:
+        raise UserError("--action-timeout, --start-timeout and --period must be positive")
+    if args.policy is None and (args.model or args.risk or args.taus):
+        raise UserError("--model/--risk/--taus go with --policy")
+    params: dict[str, Any] = {}
+    if args.model is not None:
+        if not Path(args.model).is_file():
+            raise UserError(f"{args.model}: no such model file")
+        params["model"] = args.model
+    if args.risk is not None:
+        params["risk"] = args.risk if args.risk in ("greedy", "adaptive") else float(args.risk)
+    if args.taus is not None:
+        params["taus"] = args.taus
+    out = Path(args.out) if args.out else Path("runs") / f"{run}.mcap"
+    opts = BridgeOptions(
+        run=run, out=out, mode=args.mode, time_limit=args.time_limit,
+        action_timeout=args.action_timeout, start_timeout=args.start_timeout,
+        period=args.period, flush_every=args.flush_every, policy=args.policy,
+        policy_params=params, index=index, scenario_spec=spec,
+        zenoh={"config": args.zenoh_config, "mode": args.zenoh_mode,
+               "connect": args.connect, "listen": args.listen,
+               "multicast_scouting": not args.no_multicast_scouting})
+    session = None
+    try:
+        with sigterm_as_interrupt():
+            if args.policy is None:
+                import zenoh
+
+                session = zenoh.open(zenoh_config(args))
+                print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
+                      f"(asvnav vessel --run {run} --id 0..{scenario.n_vessels - 1})",
+                      file=sys.stderr, flush=True)
+            from asvnav.sim_bridge.zenoh_vessels import StartTimeout
+
+            try:
+                result = run_bridge(scenario, opts, session)
+            except StartTimeout as exc:
+                raise UserError(str(exc)) from None
+    finally:
+        if session is not None:
+            session.close()
+    print(format_result(result, scenario), file=sys.stderr)
+    print(f"wrote {out}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(result.record))
+    return 0

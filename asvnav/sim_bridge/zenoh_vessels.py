@@ -1,0 +1,242 @@
+"""Vessels over Zenoh: discovery by liveliness, observations out, actions in, deadlines.
+
+The bridge side of the asvnav protocol (`asvnav.protocol`, keys under ``asvnav/<run>/``):
+
+- discovery: each vessel holds a liveliness token ``vessel/<id>/alive``; the bridge subscribes
+  to them (with history) and starts when every expected id is present and its observation
+  publisher has a matching subscriber, or fails after the start timeout naming the missing
+  ids (`StartTimeout`);
+- per step it publishes one observation per active vessel on ``vessel/<id>/obs`` and collects
+  the actions from ``vessel/*/action`` that carry this run, episode and step;
+- a vessel whose token disappears mid-run is "lost": it gets the fallback action from then
+  on (without waiting for it) and a ``vessel_lost`` event; a token that comes back gives
+  ``vessel_joined``; a change of model id in a vessel's actions gives ``model_swapped``;
+- at the end it publishes the end-of-episode message on ``episode``.
+
+Threading: Zenoh calls `_on_action` / `_on_alive` from its own threads; everything they share
+with the main loop is guarded by one condition variable.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from asvnav import protocol as P
+from asvnav.sim_bridge.engine import FALLBACK_ACTION, Decision, SourceEvent
+
+log = logging.getLogger(__name__)
+
+
+class StartTimeout(RuntimeError):
+    """Not every expected vessel showed up in time; `missing` lists their ids."""
+
+    def __init__(self, missing: Sequence[int], timeout: float, run: str) -> None:
+        self.missing = sorted(missing)
+        super().__init__(
+            f"run {run}: vessel(s) {', '.join(map(str, self.missing))} did not show up within "
+            f"{timeout:g} s (start them with `asvnav vessel --run {run} --id <id>`)")
+
+
+class ZenohVessels:
+    """The `ActionSource` of vessels reached over a Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, run: str, n_vessels: int,
+                 episode: int = 0) -> None:
+        """Declare the subscribers and publishers of `run` for vessels 0..n_vessels-1."""
+        self.session = session
+        self.run = P.validate_run_id(run)
+        self.n = int(n_vessels)
+        self.episode = int(episode)
+        self._cond = threading.Condition()
+        self._present: set[int] = set()
+        self._lost: set[int] = set()
+        self._started = False
+        self._events: list[SourceEvent] = []
+        self._step = -1
+        self._waiting: set[int] = set()
+        self._expected: set[int] = set()
+        self._got: dict[int, tuple[P.ActionMessage, int]] = {}
+        self._model: dict[int, str] = {}
+        self.bad_messages = 0
+        self._pubs = {
+            i: session.declare_publisher(P.obs_key(run, i),
+                                         congestion_control=zenoh.CongestionControl.BLOCK,
+                                         express=True)
+            for i in range(self.n)}
+        self._episode_pub = session.declare_publisher(
+            P.episode_key(run), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._action_sub = session.declare_subscriber(
+            P.any_vessel_key(run, "action"),
+            zenoh.handlers.Callback(self._on_action, indirect=False))
+        self._alive_sub = session.liveliness().declare_subscriber(
+            P.any_vessel_key(run, "alive"), self._on_alive, history=True)
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            info = P.parse_key(str(sample.key_expr))
+        except P.ProtocolError:
+            return
+        vid = info.vessel
+        if vid is None or info.kind != "alive":
+            return
+        if not 0 <= vid < self.n:
+            log.warning("run %s: vessel %d is not in the scenario (0..%d); ignored",
+                        self.run, vid, self.n - 1)
+            return
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._present.add(vid)
+                if vid in self._lost:
+                    self._lost.discard(vid)
+                    self._events.append(SourceEvent("vessel_joined", vid,
+                                                    "liveliness token is back"))
+                log.info("run %s: vessel %d present", self.run, vid)
+            else:
+                self._present.discard(vid)
+                if self._started:
+                    self._lost.add(vid)
+                    self._waiting.discard(vid)
+                    self._events.append(SourceEvent("vessel_lost", vid,
+                                                    "liveliness token gone; fallback from now"))
+                log.warning("run %s: vessel %d gone", self.run, vid)
+            self._cond.notify_all()
+
+    def _on_action(self, sample: zenoh.Sample) -> None:
+        t_recv = time.time_ns()
+        try:
+            msg = P.decode_action(sample.payload.to_bytes())
+        except P.ProtocolError as exc:
+            self.bad_messages += 1
+            log.warning("run %s: bad action message on %s: %s", self.run, sample.key_expr, exc)
+            return
+        if msg.run != self.run or msg.episode != self.episode:
+            return
+        with self._cond:
+            if (msg.step != self._step or msg.vessel not in self._expected
+                    or msg.vessel in self._lost):
+                return
+            self._got[msg.vessel] = (msg, t_recv)
+            self._waiting.discard(msg.vessel)
+            if not self._waiting:
+                self._cond.notify_all()
+
+    # ------------------------------------------------------------------ discovery
+    def wait_ready(self, timeout: float) -> None:
+        """Block until every vessel 0..n-1 is present and subscribed, or raise StartTimeout."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                missing = [i for i in range(self.n) if i not in self._present
+                           or not self._pubs[i].matching_status.matching]
+                if not missing:
+                    self._started = True
+                    return
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise StartTimeout(missing, timeout, self.run)
+                self._cond.wait(min(left, 0.05))
+
+    def present(self) -> set[int]:
+        """Ids whose liveliness token is there now."""
+        with self._cond:
+            return set(self._present)
+
+    def query_status(self, timeout: float = 2.0) -> dict[int, dict[str, Any]]:
+        """Ask every vessel's status queryable; {vessel id: decoded JSON} of those that answer."""
+        out: dict[int, dict[str, Any]] = {}
+        try:
+            replies = self.session.get(P.any_vessel_key(self.run, "status"), timeout=timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    info = P.parse_key(str(reply.ok.key_expr))
+                    body = P.decode_json(reply.ok.payload.to_bytes())
+                except P.ProtocolError as exc:
+                    log.warning("run %s: bad status reply: %s", self.run, exc)
+                    continue
+                if info.vessel is not None:
+                    out[info.vessel] = body
+        except zenoh.ZError as exc:
+            log.warning("run %s: status query failed: %s", self.run, exc)
+        return out
+
+    # ------------------------------------------------------------------ ActionSource
+    def decide(self, step: int, ids: Sequence[int], obs: np.ndarray, deadline: float,
+               wait_all: bool, while_waiting: Callable[[], None] | None = None
+               ) -> list[Decision]:
+        """Publish the observations, wait for the actions, fill in fallbacks (see module doc)."""
+        ids = list(ids)
+        with self._cond:
+            self._step = step
+            self._expected = set(ids)
+            self._got = {}
+            self._waiting = {i for i in ids if i not in self._lost}
+        t_sent = time.time_ns()
+        for k, i in enumerate(ids):
+            if i in self._lost:
+                continue
+            self._pubs[i].put(P.encode_obs(self.run, i, self.episode, step, obs[k], t_sent))
+        if while_waiting is not None:
+            while_waiting()
+        with self._cond:
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or (wait_all and not self._waiting):
+                    break
+                self._cond.wait(left)
+            got = dict(self._got)
+            lost = set(self._lost)
+            self._step = -1
+            self._waiting = set()
+        out = []
+        for i in ids:
+            if i in got:
+                msg, t_recv = got[i]
+                prev = self._model.get(i)
+                if prev is not None and prev != msg.model_id:
+                    with self._cond:
+                        self._events.append(SourceEvent(
+                            "model_swapped", i, f"{prev} -> {msg.model_id}"))
+                self._model[i] = msg.model_id
+                out.append(Decision(msg.action, "vessel", msg.model_id, msg.decision_latency_s,
+                                    (t_recv - t_sent) / 1e9))
+            elif i in lost:
+                out.append(Decision(FALLBACK_ACTION, "fallback", self._model.get(i, ""),
+                                    reason=""))
+            else:
+                why = ("no action within the step period" if not wait_all
+                       else "no action before the deadline")
+                out.append(Decision(FALLBACK_ACTION, "fallback", self._model.get(i, ""),
+                                    reason=why))
+        return out
+
+    def events(self) -> list[SourceEvent]:
+        """Lost / joined / model-swapped events since the last call."""
+        with self._cond:
+            ev, self._events = self._events, []
+        return ev
+
+    def end(self, reason: str, info: dict[str, Any]) -> None:
+        """Publish the end-of-episode message."""
+        self._episode_pub.put(P.encode_episode(self.run, self.episode, reason, info))
+
+    def model_ids(self) -> dict[int, str]:
+        """Model id last seen in each vessel's actions."""
+        return dict(self._model)
+
+    def close(self) -> None:
+        """Undeclare everything (the session stays open)."""
+        for ent in (self._action_sub, self._alive_sub, self._episode_pub, *self._pubs.values()):
+            try:
+                ent.undeclare()
+            except zenoh.ZError:
+                pass
