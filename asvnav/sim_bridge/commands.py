@@ -1,59 +1,177 @@
-"""`asvnav demo` (and, with the bridge, `asvnav replay`)."""
+"""`asvnav demo` and `asvnav replay` (`asvnav sim run` lives in asvnav.sim_bridge.run)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from asvnav.errors import UserError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the `demo` command."""
+    """Add the `demo` and `replay` commands."""
     p = sub.add_parser(
-        "demo", help="run a multi-vessel episode on a paper scenario and draw it",
-        description="Roll out a policy for every vessel of a paper evaluation scenario "
-        "(default: level 4 of the obstacle set, 7 vessels, 8 vortices, 8 obstacles), print "
-        "the outcome and write a PNG of the current field and the trajectories.")
+        "demo", help="a bridge and one vessel process per vessel on loopback: run, log, draw",
+        description="Start the simulator bridge and one `asvnav vessel` process per vessel on "
+        "loopback Zenoh, run one episode of a paper evaluation scenario (default: level 4 of "
+        "the obstacle set, 7 vessels), write the MCAP log and a PNG of the trajectories and "
+        "print the summary. The vessels use the shipped model models/iqn.onnx with "
+        "adaptive-iqn if it exists, APF otherwise. Every process started is stopped at the "
+        "end, also on Ctrl-C.")
     p.add_argument("--scenario", default="paper:obstacles:450",
                    help="scenario FILE[:INDEX] (default paper:obstacles:450)")
-    p.add_argument("--policy", default="apf", help="policy for every vessel (default apf)")
-    p.add_argument("--model", default=None, help="ONNX model for learned policies")
+    p.add_argument("--policy", default=None,
+                   help="vessel policy (default adaptive-iqn with models/iqn.onnx, else apf)")
+    p.add_argument("--model", default=None, help="ONNX model for a learned policy")
     p.add_argument("--time-limit", type=int, default=360)
-    p.add_argument("--out", default="out/demo.png", help="PNG to write (default out/demo.png)")
+    p.add_argument("--out", default="out/demo.png",
+                   help="PNG to write (default out/demo.png); the MCAP file goes next to it")
+    p.add_argument("--start-timeout", type=float, default=60.0,
+                   help="seconds to wait for the vessel processes (default 60)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser(
+        "replay", help="read a run's MCAP log: summary, JSON record, verification, drawing",
+        description="Read an MCAP file written by `asvnav sim run` (a truncated file is read "
+        "up to its last complete chunk, and said so). --summary prints the outcome, time and "
+        "energy per vessel, the events and latency statistics; --json prints the episode as "
+        "one JSON record shaped like an entry of `asvnav evaluate`'s episodes; --verify "
+        "re-simulates the logged scenario with the logged actions and checks every logged "
+        "state bit for bit (exit 1 at the first difference, naming step and vessel); "
+        "--render draws the trajectories over the current field (.png) or animates the "
+        "episode (.gif). Without options: --summary.")
+    p.add_argument("file", metavar="RUN.mcap")
+    p.add_argument("--verify", action="store_true", help="re-simulate and compare states")
+    p.add_argument("--render", metavar="OUT.png|OUT.gif", default=None)
+    p.add_argument("--summary", action="store_true", help="print the summary")
+    p.add_argument("--json", action="store_true", help="print the episode record as JSON")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Entry point of `asvnav replay`."""
+    from asvnav.sim.scenario import ScenarioError
+    from asvnav.sim_bridge.replay import (
+        RunLogError,
+        episode_from_log,
+        read_run,
+        render_gif,
+        render_png,
+        summary_text,
+        verify,
+    )
+
+    try:
+        run = read_run(args.file)
+        record = episode_from_log(run)
+    except (RunLogError, ScenarioError) as exc:
+        raise UserError(str(exc)) from None
+    if run.truncated:
+        print(f"warning: {args.file} is truncated ({run.error}); read {run.messages} messages "
+              f"up to step {run.last_step}", file=sys.stderr)
+    rc = 0
+    if args.summary or not (args.verify or args.render or args.json):
+        print(summary_text(run, record), file=sys.stderr if args.json else sys.stdout)
+    if args.verify:
+        rep = verify(run)
+        print(("verify: ok, " if rep.ok else "verify: MISMATCH at ") + rep.message,
+              file=sys.stderr if args.json else sys.stdout)
+        rc = 0 if rep.ok else 1
+    if args.render:
+        out = Path(args.render)
+        if out.suffix.lower() == ".gif":
+            path = render_gif(run, out)
+        elif out.suffix.lower() == ".png":
+            path = render_png(run, out)
+        else:
+            raise UserError(f"--render needs a .png or .gif file, got {out}")
+        print(f"wrote {path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(record))
+    return rc
+
+
+def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
+    from asvnav.policies.learned import DEFAULT_MODELS
+
+    if args.policy is not None:
+        return args.policy, args.model
+    model = Path(args.model) if args.model else DEFAULT_MODELS["iqn"]
+    if model.is_file():
+        return "adaptive-iqn", str(model)
+    return "apf", None
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from asvnav.plotting import render_scenario_png
-    from asvnav.policies.base import make_policy
-    from asvnav.policies.evaluate import rollout
-    from asvnav.sim.files import load_scenario
+    """Entry point of `asvnav demo`: bridge in this process, vessels as child processes."""
+    import os
+
+    import zenoh
+
+    from asvnav.runtime.zenoh_config import build_config
+    from asvnav.sim.files import load_scenario, split_index
     from asvnav.sim.scenario import ScenarioError
+    from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
+    from asvnav.sim_bridge.replay import read_run, render_png, summary_text
+    from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
+    from asvnav.sim_bridge.zenoh_vessels import StartTimeout
 
     try:
         sc = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
-    params = {"model": args.model} if args.model else {}
-    try:
-        policy = make_policy(args.policy, **params)
-    except (ValueError, ImportError) as exc:
-        raise UserError(f"cannot create policy {args.policy!r}: {exc}") from None
-    t0 = time.perf_counter()
-    rec = rollout([sc], policy, time_limit=args.time_limit)[0]
-    wall = time.perf_counter() - t0
+    policy, model = _demo_policy(args)
+    png = Path(args.out)
+    mcap = png.with_suffix(".mcap")
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run = f"demo-{os.getpid()}"
     print(f"{sc.name}: {sc.n_vessels} vessels, {sc.n_cores} vortices, {sc.n_obstacles} "
-          f"obstacles, policy {args.policy} ({wall * 1e3:.0f} ms)")
-    for i, v in enumerate(rec["vessels"]):
-        print(f"  vessel {i}: {v['outcome']:<9} time {v['time']:6.1f} s  energy "
-              f"{v['energy']:6.1f}")
-    print(f"episode {'succeeded' if rec['success'] else 'failed'}")
-    out = render_scenario_png(
-        sc, Path(args.out), [v["trajectory"] for v in rec["vessels"]],
-        [v["outcome"] for v in rec["vessels"]],
-        title=f"{sc.name} — {args.policy}: {sum(v['outcome'] == 'goal' for v in rec['vessels'])}"
-              f"/{sc.n_vessels} reached the goal")
-    print(f"wrote {out}")
+          f"obstacles; policy {policy}{f' ({model})' if model else ''}; run {run} on {endpoint}",
+          flush=True)
+    opts = BridgeOptions(run=run, out=mcap, time_limit=args.time_limit,
+                         start_timeout=args.start_timeout, action_timeout=5.0,
+                         index=int(split_index(args.scenario)[1] or 0),
+                         scenario_spec=args.scenario,
+                         zenoh={"mode": "peer", "listen": [endpoint], "multicast": False})
+    t0 = time.perf_counter()
+    fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
+    session: Any = None
+    with sigterm_as_interrupt():
+        try:
+            session = zenoh.open(build_config(mode="peer", listen=[endpoint],
+                                              multicast_scouting=False))
+            for i in range(sc.n_vessels):
+                fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model))
+
+            def abort() -> str | None:
+                dead = fleet.dead()
+                if not dead:
+                    return None
+                name, rc = sorted(dead.items())[0]
+                return f"{name} exited with code {rc} before the run started:\n" + \
+                    fleet.log_tail(name)
+
+            try:
+                result = run_bridge(sc, opts, session, abort=abort)
+            except StartTimeout as exc:
+                raise UserError(str(exc)) from None
+            except RuntimeError as exc:
+                raise UserError(str(exc)) from None
+        finally:
+            fleet.stop()
+            if session is not None:
+                session.close()
+    wall = time.perf_counter() - t0
+    log_ = read_run(mcap)
+    print(summary_text(log_, result.record))
+    reached = sum(v["outcome"] == "goal" for v in result.record["vessels"])
+    out = render_png(log_, png)
+    print(f"{result.steps} steps in {wall:.1f} s (processes included); {reached}/{sc.n_vessels} "
+          f"vessels reached their goal")
+    print(f"wrote {mcap} and {out}")
     return 0

@@ -18,7 +18,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -178,10 +178,12 @@ class BridgeOptions:
                 "bridge_host": socket.gethostname(), "argv": sys.argv}
 
 
-def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None) -> Any:
+def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
+               abort: Callable[[], str | None] | None = None) -> Any:
     """Run one episode; returns the engine's EpisodeResult.
 
-    session: an open zenoh.Session for external vessels (None with opts.policy). Raises
+    session: an open zenoh.Session for external vessels (None with opts.policy); abort:
+    polled while waiting for the vessels (see ZenohVessels.wait_ready). Raises
     StartTimeout if vessels are missing. The MCAP file is finished even on an exception
     (then without the episode record).
     """
@@ -211,7 +213,7 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None) -> Any:
         source = vessels
         log.info("run %s: waiting for vessels 0..%d", opts.run, scenario.n_vessels - 1)
         try:
-            vessels.wait_ready(opts.start_timeout)
+            vessels.wait_ready(opts.start_timeout, abort)
         except BaseException:
             vessels.close()
             raise

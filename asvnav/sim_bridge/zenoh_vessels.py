@@ -129,11 +129,18 @@ class ZenohVessels:
                 self._cond.notify_all()
 
     # ------------------------------------------------------------------ discovery
-    def wait_ready(self, timeout: float) -> None:
-        """Block until every vessel 0..n-1 is present and subscribed, or raise StartTimeout."""
+    def wait_ready(self, timeout: float, abort: Callable[[], str | None] | None = None) -> None:
+        """Block until every vessel 0..n-1 is present and subscribed, or raise StartTimeout.
+
+        abort: polled while waiting; a non-empty string it returns stops the wait with a
+        RuntimeError carrying it (e.g. "vessel 3 exited").
+        """
         end = time.monotonic() + timeout
         with self._cond:
             while True:
+                why = abort() if abort is not None else None
+                if why:
+                    raise RuntimeError(why)
                 missing = [i for i in range(self.n) if i not in self._present
                            or not self._pubs[i].matching_status.matching]
                 if not missing:
