@@ -78,7 +78,9 @@ class _Encoders(nn.Module):
         self.feature_dimension = (
             self_feature_dimension + static_feature_dimension + dynamic_feature_dimension
         )
-        self.self_encoder = nn.Sequential(nn.Linear(self_dimension, self_feature_dimension), nn.ReLU())
+        self.self_encoder = nn.Sequential(
+            nn.Linear(self_dimension, self_feature_dimension), nn.ReLU()
+        )
         self.static_encoder = nn.Sequential(
             nn.Linear(static_dimension, static_feature_dimension), nn.ReLU()
         )
@@ -99,6 +101,21 @@ class _Encoders(nn.Module):
             ),
             dim=-1,
         )
+
+    def fused_encoder(self) -> nn.Linear:
+        """The three encoders as one block-diagonal Linear 39 -> 312 (a copy of the current
+        weights; ReLU not included). Same function, fewer graph nodes for export."""
+        encoders = (self.self_encoder[0], self.static_encoder[0], self.dynamic_encoder[0])
+        fused = nn.Linear(sum(e.in_features for e in encoders), self.feature_dimension)
+        with torch.no_grad():
+            fused.weight.zero_()
+            row = col = 0
+            for enc in encoders:
+                fused.weight[row : row + enc.out_features, col : col + enc.in_features] = enc.weight
+                fused.bias[row : row + enc.out_features] = enc.bias
+                row += enc.out_features
+                col += enc.in_features
+        return fused.to(self.output_layer.weight.device)
 
     def head(self, x: torch.Tensor) -> torch.Tensor:
         """features [..., 312] -> action values [..., 9]."""
@@ -145,30 +162,36 @@ class IQNExportWrapper(nn.Module):
     """Graph for export: (obs [B,39], taus [B,K], cvar [B]) -> (quantiles [B,K,9], q [B,9]).
 
     tau' = cvar * tau is formed inside the graph; q is the mean of the quantiles over K.
+    The encoders are fused into one block-diagonal Linear (`fused_encoder`), a snapshot of
+    the weights at construction: build the wrapper right before exporting.
     """
 
     def __init__(self, net: IQN) -> None:
         super().__init__()
         self.net = net
+        self.encoder = net.fused_encoder()
 
     def forward(
         self, obs: torch.Tensor, taus: torch.Tensor, cvar: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """See the class docstring."""
-        quantiles = self.net(obs, taus * cvar.unsqueeze(-1))
+        features = torch.relu(self.encoder(obs)).unsqueeze(1)  # [B, 1, 312]
+        embedding = self.net.quantile_embedding(taus * cvar.unsqueeze(-1))  # [B, K, 312]
+        quantiles = self.net.head(features * embedding)
         return quantiles, quantiles.mean(dim=1)
 
 
 class DQNExportWrapper(nn.Module):
-    """Graph for export: obs [B, 39] -> q [B, 9]."""
+    """Graph for export: obs [B, 39] -> q [B, 9] (encoders fused as in IQNExportWrapper)."""
 
     def __init__(self, net: DQN) -> None:
         super().__init__()
         self.net = net
+        self.encoder = net.fused_encoder()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """obs float32 [B, 39] -> Q values [B, 9]."""
-        return self.net(obs)
+        return self.net.head(torch.relu(self.encoder(obs)))
 
 
 def build_network(algo: str, net_params: dict[str, Any] | None = None) -> IQN | DQN:

@@ -1,0 +1,130 @@
+"""CLI: `asvnav export`, `asvnav import-reference`, `asvnav model info`.
+
+Only argparse at import time; torch, onnx and onnxruntime are imported inside handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from asvnav.cli import add_group
+from asvnav.errors import UserError
+
+
+def _report_json(report) -> str:  # noqa: ANN001 - ExportReport, imported lazily
+    """One JSON object describing an export."""
+    return json.dumps(
+        {
+            "path": str(report.path),
+            "algo": report.algo,
+            "model_id": report.model_id,
+            "precision": report.precision,
+            "opset": report.opset,
+            "parity_max_abs_diff": report.parity,
+            "parity_tolerance": report.tolerance,
+            "int8_agreement": report.int8_agreement,
+            "int8_mean_regret": report.int8_mean_regret,
+            "fp32_resample_agreement": report.fp32_resample_agreement,
+            "fp32_p50_us": report.fp32_p50_us,
+            "int8_p50_us": report.int8_p50_us,
+            "checks": report.checks,
+        },
+        default=str,
+    )
+
+
+def _print_report(report, as_json: bool) -> None:  # noqa: ANN001
+    print(_report_json(report) if as_json else report.summary())
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from asvnav.export.onnx_export import export_checkpoint
+
+    if args.k < 1:
+        raise UserError(f"--k must be positive, got {args.k}")
+    report = export_checkpoint(args.checkpoint, args.out, int8=args.int8, default_k=args.k)
+    _print_report(report, args.json)
+    return 0
+
+
+def _cmd_import_reference(args: argparse.Namespace) -> int:
+    from asvnav.export.reference import import_reference
+
+    report = import_reference(args.directory, args.out, forward=args.check_forward, int8=args.int8)
+    _print_report(report, args.json)
+    return 0
+
+
+def _cmd_model_info(args: argparse.Namespace) -> int:
+    from asvnav.export.metadata import parse_metadata_value
+    from asvnav.policies.learned import ModelError, OnnxModel
+
+    path = Path(args.model)
+    try:
+        model = OnnxModel.load(path)
+    except ModelError as exc:
+        raise UserError(str(exc)) from None
+    if args.json:
+        meta = {k: parse_metadata_value(k, v) for k, v in sorted(model.metadata.items())}
+        print(json.dumps({"path": str(path), "valid": True, "metadata": meta}, indent=2))
+        return 0
+    print(f"{path}: valid asvnav {model.algo} model, id {model.model_id}")
+    width = max(len(k) for k in model.metadata)
+    for key in sorted(model.metadata):
+        print(f"  {key:<{width}}  {model.metadata[key]}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the export, import-reference and model commands."""
+    p = sub.add_parser(
+        "export",
+        help="export a training checkpoint to a verified ONNX model",
+        description=(
+            "Export an asvnav training checkpoint to an ONNX model with metadata. The model "
+            "is checked (onnx.checker, onnxruntime vs torch on 1,000 observations) before it "
+            "is written; a failed check writes no file."
+        ),
+    )
+    p.add_argument("checkpoint", help="checkpoint file written by `asvnav train`")
+    p.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="dynamic int8 quantization; reports greedy-action agreement and speed-up vs fp32",
+    )
+    p.add_argument("--k", type=int, default=32, help="default number of quantile samples K")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "import-reference",
+        help="import a checkpoint of the paper's reference implementation",
+        description=(
+            "Convert a reference checkpoint directory (a state_dict .pth and its constructor "
+            "params .json; IQN or DQN is detected) into a verified asvnav ONNX model."
+        ),
+    )
+    p.add_argument("directory", type=Path, help="reference checkpoint directory")
+    p.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    p.add_argument(
+        "--check-forward",
+        type=Path,
+        metavar="FILE",
+        help="also check against a reference forward file (like forward_seed5.json.gz)",
+    )
+    p.add_argument("--int8", action="store_true", help="dynamic int8 quantization")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.set_defaults(func=_cmd_import_reference)
+
+    models = add_group(sub, "model", "inspect asvnav ONNX models")
+    p = models.add_parser(
+        "info",
+        help="validate a model and print its metadata",
+        description="Validate an asvnav ONNX model (as a vessel would) and print its metadata.",
+    )
+    p.add_argument("model", type=Path, help="model .onnx file")
+    p.add_argument("--json", action="store_true", help="print the metadata as JSON")
+    p.set_defaults(func=_cmd_model_info)

@@ -1,0 +1,509 @@
+"""torch -> ONNX export of IQN/DQN networks, with verification on every export.
+
+Graphs (B and K dynamic, one self-contained file, opset `DEFAULT_OPSET`):
+
+- IQN: obs f32 [B, 39], taus f32 [B, K], cvar f32 [B] -> quantiles f32 [B, K, 9], q f32 [B, 9]
+- DQN: obs f32 [B, 39] -> q f32 [B, 9]
+
+Verification, before anything is written under the final name: `onnx.checker`, loading
+through `asvnav.policies.learned.OnnxModel` (the same checks a vessel runs), then
+onnxruntime against torch on 1,000 observations. The parity rule is
+max |ort - torch| <= 1e-5 * max(1, max |torch|): float32 results of two BLAS libraries
+differ by a few ulps of the largest intermediate values, so a bare absolute 1e-5 cannot
+hold for trained networks whose values reach ~100.
+
+With `int8`, the K-dependent matmuls are quantized with onnxruntime's `quantize_dynamic`
+and the report gives the greedy-action agreement with the fp32 model over 10,000 single
+decisions (B=1, as on a vessel: dynamic quantization scales activations per call, so the
+batch size changes results) and the latency ratio. The target is >= 99% agreement; below
+it the export still succeeds with a warning, because the paper's IQN has many near-ties
+(fp32 itself changes its greedy action on ~7% of observations when the taus are redrawn,
+reported as `fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is
+considered broken and nothing is written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from asvnav.errors import UserError
+from asvnav.export.metadata import DEFAULT_K, build_metadata, stamp
+from asvnav.policies.learned import (
+    GRAPH_INPUTS,
+    GRAPH_OUTPUTS,
+    ModelError,
+    OnnxModel,
+    adaptive_cvar,
+)
+from asvnav.sim.layout import OBS_DIM
+from asvnav.training.networks import DQN, IQN, export_wrapper
+
+log = logging.getLogger(__name__)
+
+DEFAULT_OPSET = 17
+#: Parity tolerance, relative to max(1, largest |value|) of the torch output.
+PARITY_TOL = 1e-5
+N_VERIFY = 1000
+N_INT8_AGREEMENT = 10_000
+#: Target greedy-action agreement of int8 with fp32 (warning below).
+MIN_INT8_AGREEMENT = 0.99
+#: Below this agreement an int8 export is refused.
+INT8_AGREEMENT_FLOOR = 0.85
+#: Layers quantized by --int8: the big matmuls (for IQN the K-dependent ones, where the time
+#: goes). The encoders run once per observation and the output layer is small; both stay
+#: float32. Per-tensor weight scales: per-channel ones are more accurate but slower in
+#: onnxruntime's DynamicQuantizeMatMul, which defeats the purpose.
+INT8_LAYERS: dict[str, tuple[str, ...]] = {
+    "iqn": ("cos_embedding", "hidden_layer", "hidden_layer_2"),
+    "dqn": ("hidden_layer", "hidden_layer_2"),
+}
+
+class ExportError(UserError):
+    """An export or import that failed; no output file was written."""
+
+
+@dataclass
+class ExportReport:
+    """What an export wrote and how it was verified."""
+
+    path: Path
+    algo: str
+    model_id: str
+    precision: str
+    opset: int
+    metadata: dict[str, str]
+    n_verify: int
+    #: max |ort - torch| per output name, and the tolerance that applied
+    parity: dict[str, float] = field(default_factory=dict)
+    tolerance: dict[str, float] = field(default_factory=dict)
+    int8_agreement: float | None = None
+    #: mean over decisions of max_a Q_fp32 - Q_fp32(int8's action)
+    int8_mean_regret: float | None = None
+    #: IQN: fp32 greedy-action agreement between two independent draws of the taus
+    fp32_resample_agreement: float | None = None
+    fp32_p50_us: float | None = None
+    int8_p50_us: float | None = None
+    #: extra checks (for example against reference forward data)
+    checks: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        """Human-readable lines for the CLI."""
+        lines = [
+            f"wrote {self.path} ({self.algo}, {self.precision}, opset {self.opset})",
+            f"model id: {self.model_id}",
+        ]
+        for name, diff in self.parity.items():
+            lines.append(
+                f"parity onnxruntime vs torch on {self.n_verify} observations: {name} max abs "
+                f"diff {diff:.3g} (tolerance {self.tolerance[name]:.3g})"
+            )
+        if self.int8_agreement is not None:
+            met = "met" if self.int8_agreement >= MIN_INT8_AGREEMENT else "NOT met"
+            lines.append(
+                f"int8 greedy-action agreement with fp32: {100 * self.int8_agreement:.2f}% of "
+                f"{N_INT8_AGREEMENT} single decisions (target >= {100 * MIN_INT8_AGREEMENT:.0f}%: "
+                f"{met}); mean Q regret {self.int8_mean_regret:.4g}"
+            )
+        if self.fp32_resample_agreement is not None:
+            lines.append(
+                "for scale: fp32 greedy-action agreement between two tau draws: "
+                f"{100 * self.fp32_resample_agreement:.2f}%"
+            )
+        if self.fp32_p50_us and self.int8_p50_us:
+            ratio = self.fp32_p50_us / self.int8_p50_us
+            lines.append(
+                f"single-decision latency p50: fp32 {self.fp32_p50_us:.1f} us, int8 "
+                f"{self.int8_p50_us:.1f} us (fp32/int8 = {ratio:.2f}x)"
+            )
+        for name, value in self.checks.items():
+            lines.append(f"{name}: {value}")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ observations
+
+
+def verification_observations(n: int, seed: int = 0) -> np.ndarray:
+    """n realistic observations float64 [n, 39] (simulator rollouts) to verify exports on."""
+    from asvnav.sim import sample_observations
+
+    return np.asarray(sample_observations(n, seed), dtype=np.float64).reshape(n, OBS_DIM)
+
+
+def verification_inputs(n: int, k: int, seed: int) -> dict[str, np.ndarray]:
+    """float32 graph inputs: observations, U(0,1) taus [n, k], cvar U(0.05, 1] [n]."""
+    rng = np.random.default_rng([seed, 1])
+    return {
+        "obs": verification_observations(n, seed).astype(np.float32),
+        "taus": rng.random((n, k), dtype=np.float32),
+        "cvar": (1.0 - 0.95 * rng.random(n)).astype(np.float32),
+    }
+
+
+# ----------------------------------------------------------------------- export
+
+
+@contextlib.contextmanager
+def _quiet_export() -> Iterator[None]:
+    """Silence the legacy exporter's deprecation warnings and the quantizer's root-logger
+    advice (asvnav uses the TorchScript exporter: no onnxscript dependency)."""
+
+    def drop(record: logging.LogRecord) -> bool:
+        return record.levelno > logging.WARNING
+
+    root = logging.getLogger()
+    root.addFilter(drop)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        root.removeFilter(drop)
+
+
+def to_onnx(net: IQN | DQN, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:
+    """Trace `net` (eval mode, CPU, float32) into an ONNX model with dynamic B and K."""
+    net = net.to("cpu", torch.float32).eval()
+    wrapper = export_wrapper(net).eval()
+    algo = net.algo
+    obs = torch.zeros(2, OBS_DIM)
+    if algo == "iqn":
+        args: tuple[torch.Tensor, ...] = (obs, torch.rand(2, 3), torch.ones(2))
+        axes = {
+            "obs": {0: "B"},
+            "taus": {0: "B", 1: "K"},
+            "cvar": {0: "B"},
+            "quantiles": {0: "B", 1: "K"},
+            "q": {0: "B"},
+        }
+    else:
+        args = (obs,)
+        axes = {"obs": {0: "B"}, "q": {0: "B"}}
+    buf = io.BytesIO()
+    with _quiet_export(), torch.no_grad():
+        torch.onnx.export(
+            wrapper,
+            args,
+            buf,
+            dynamo=False,
+            input_names=list(GRAPH_INPUTS[algo]),
+            output_names=list(GRAPH_OUTPUTS[algo]),
+            dynamic_axes=axes,
+            opset_version=opset,
+            do_constant_folding=True,
+        )
+    model = onnx.load_model_from_string(buf.getvalue())
+    model.producer_name = "asvnav"
+    model.doc_string = f"asvnav {algo.upper()} policy network"
+    return model
+
+
+def quantize_int8(model: onnx.ModelProto, algo: str) -> onnx.ModelProto:
+    """Dynamic int8 quantization (onnxruntime.quantization.quantize_dynamic, QInt8 weights)
+    of the `INT8_LAYERS[algo]` matmuls."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    layers = INT8_LAYERS[algo]
+    nodes = [
+        n.name
+        for n in model.graph.node
+        if n.op_type in ("MatMul", "Gemm") and any(f"/{layer}/" in n.name for layer in layers)
+    ]
+    if len(nodes) != len(layers):
+        raise ExportError(f"int8: expected matmuls of {layers} in the graph, found {nodes}")
+    with tempfile.TemporaryDirectory(prefix="asvnav-int8-") as tmp, _quiet_export():
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        onnx.save_model(model, src)
+        # the quantizer first splits a Gemm into "<name>_MatMul" + "<name>_Add"
+        targets = nodes + [f"{name}_MatMul" for name in nodes]
+        quantize_dynamic(src, dst, weight_type=QuantType.QInt8, nodes_to_quantize=targets)
+        quantized = onnx.load_model(dst)
+    n_int = sum(n.op_type == "MatMulInteger" for n in quantized.graph.node)
+    if n_int != len(layers):
+        raise ExportError(f"int8: {n_int} matmuls were quantized, expected {len(layers)}")
+    return quantized
+
+
+def single_decision_q(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """q [n, 9] computed one decision (B=1) at a time."""
+    feeds = _feeds(model, inputs)
+    n = len(inputs["obs"])
+    out = np.empty((n, 9), np.float32)
+    run = model.session.run
+    for i in range(n):
+        out[i] = run(["q"], {k: v[i : i + 1] for k, v in feeds.items()})[0][0]
+    return out
+
+
+def _torch_outputs(net: IQN | DQN, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """Reference outputs of the *unfused* torch network, float32."""
+    obs = torch.from_numpy(inputs["obs"])
+    with torch.no_grad():
+        if isinstance(net, IQN):
+            quantiles = net(obs, torch.from_numpy(inputs["taus"] * inputs["cvar"][:, None]))
+            return [quantiles.numpy(), quantiles.mean(dim=1).numpy()]
+        return [net(obs).numpy()]
+
+
+def parity(ours: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    """(max |ours - ref|, tolerance PARITY_TOL * max(1, max |ref|))."""
+    return float(np.max(np.abs(ours - ref))), PARITY_TOL * max(1.0, float(np.max(np.abs(ref))))
+
+
+def _feeds(model: OnnxModel, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {name: inputs[name] for name in GRAPH_INPUTS[model.algo]}
+
+
+def _greedy(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    return model.session.run(["q"], _feeds(model, inputs))[0].argmax(axis=1)
+
+
+def single_decision_p50_us(model: OnnxModel, n: int = 2000, warmup: int = 200) -> float:
+    """p50 of one B=1 session run (IO binding, preallocated buffers), microseconds."""
+    rng = np.random.default_rng(0)
+    arrays = {"obs": rng.normal(size=(1, OBS_DIM)).astype(np.float32)}
+    if model.algo == "iqn":
+        arrays["taus"] = rng.random((1, model.default_k), dtype=np.float32)
+        arrays["cvar"] = np.ones(1, np.float32)
+    binding = model.session.io_binding()
+    keep = [ort.OrtValue.ortvalue_from_numpy(a) for a in arrays.values()]
+    for name, value in zip(arrays, keep, strict=True):
+        binding.bind_ortvalue_input(name, value)
+    for name in GRAPH_OUTPUTS[model.algo]:
+        binding.bind_output(name)
+    run = model.session.run_with_iobinding
+    for _ in range(warmup):
+        run(binding)
+    times = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        run(binding)
+        times[i] = time.perf_counter_ns() - t0
+    return float(np.percentile(times, 50) / 1e3)
+
+
+def _chmod_default(path: Path) -> None:
+    """Give a mkstemp file (mode 0600) the mode a plain open() would: 0666 minus umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def _write_verified(data: bytes, out: Path, verify: Any) -> tuple[OnnxModel, Any]:
+    """Write `data` to a temp file next to `out`, run verify(OnnxModel), then os.replace.
+    On any failure the temp file is removed and ExportError says why."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        _chmod_default(tmp)
+        try:
+            model = OnnxModel.load(tmp)
+        except ModelError as exc:
+            raise ExportError(
+                f"{out}: exported model does not load: {exc}; no file written"
+            ) from None
+        result = verify(model)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    model.path = out
+    return model, result
+
+
+def export_model(
+    net: IQN | DQN,
+    algo: str,
+    out_path: str | Path,
+    *,
+    source: str = "asvnav-train",
+    run_id: str | None = None,
+    config_hash: str | None = None,
+    step: int | None = None,
+    eval_success_rate: float | None = None,
+    default_k: int = DEFAULT_K,
+    int8: bool = False,
+    opset: int = DEFAULT_OPSET,
+    seed: int = 0,
+    extra_metadata: dict[str, str] | None = None,
+    extra_check: Callable[[OnnxModel], dict[str, Any]] | None = None,
+) -> ExportReport:
+    """Export `net` to `out_path` as a verified asvnav ONNX model (see module docstring).
+
+    `extra_check(model)` runs on the final model before it is moved into place; it returns
+    figures for the report or raises ExportError. Raises ExportError (a UserError) and
+    writes nothing if any check fails."""
+    out = Path(out_path)
+    if algo != net.algo:
+        raise ExportError(f"{out}: algo {algo!r} does not match the network ({net.algo})")
+    fp32_model = to_onnx(net, opset)
+    try:
+        onnx.checker.check_model(fp32_model, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(
+            f"{out}: onnx.checker rejected the graph: {exc}; no file written"
+        ) from None
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in fp32_model.graph.initializer):
+        raise ExportError(f"{out}: exported graph uses external data; no file written")
+
+    def meta(precision: str) -> dict[str, str]:
+        return build_metadata(
+            algo,
+            source=source,
+            opset=opset,
+            precision=precision,
+            default_k=default_k,
+            run_id=run_id,
+            config_hash=config_hash,
+            step=step,
+            eval_success_rate=eval_success_rate,
+            extra=extra_metadata,
+        )
+
+    fp32_bytes, _ = stamp(fp32_model, meta("fp32"))
+    inputs = verification_inputs(N_VERIFY, default_k, seed)
+    reference = _torch_outputs(net, inputs)
+
+    def check_fp32(model: OnnxModel) -> tuple[dict[str, float], dict[str, float]]:
+        diffs: dict[str, float] = {}
+        tols: dict[str, float] = {}
+        outs = model.session.run(list(GRAPH_OUTPUTS[algo]), _feeds(model, inputs))
+        for name, ours, ref in zip(GRAPH_OUTPUTS[algo], outs, reference, strict=True):
+            diffs[name], tols[name] = parity(ours, ref)
+            if not diffs[name] <= tols[name]:  # also catches NaN
+                raise ExportError(
+                    f"{out}: onnxruntime and torch disagree on {name}: max abs diff "
+                    f"{diffs[name]:.3g} > {tols[name]:.3g}; no file written"
+                )
+        # dynamic shapes: another B and K must run and agree too
+        small = {k: v[:3, :5] if v.ndim == 2 and k == "taus" else v[:3] for k, v in inputs.items()}
+        got = model.session.run(list(GRAPH_OUTPUTS[algo]), _feeds(model, small))
+        for name, ours, ref in zip(
+            GRAPH_OUTPUTS[algo], got, _torch_outputs(net, small), strict=True
+        ):
+            d, t = parity(ours, ref)
+            if ours.shape != ref.shape or not d <= t:
+                raise ExportError(f"{out}: dynamic-shape check failed on {name}; no file written")
+        return diffs, tols
+
+    def run_extra(model: OnnxModel) -> dict[str, Any]:
+        return extra_check(model) if extra_check is not None else {}
+
+    if not int8:
+        model, ((diffs, tols), checks) = _write_verified(
+            fp32_bytes, out, lambda m: (check_fp32(m), run_extra(m))
+        )
+        return ExportReport(
+            out,
+            algo,
+            model.model_id,
+            "fp32",
+            opset,
+            model.metadata,
+            N_VERIFY,
+            diffs,
+            tols,
+            checks=checks,
+        )
+
+    # int8: the fp32 model is verified in a temp dir first, then the quantized one.
+    with tempfile.TemporaryDirectory(prefix="asvnav-export-") as tmp:
+        fp32, (diffs, tols) = _write_verified(fp32_bytes, Path(tmp) / "fp32.onnx", check_fp32)
+        int8_bytes, _ = stamp(quantize_int8(fp32_model, algo), meta("int8"))
+        agree_inputs = verification_inputs(N_INT8_AGREEMENT, default_k, seed + 7)
+        agree_inputs["cvar"] = adaptive_cvar(agree_inputs["obs"].astype(np.float64)).astype(
+            np.float32
+        )
+        q_fp32 = single_decision_q(fp32, agree_inputs)
+        resample = None
+        if algo == "iqn":
+            redrawn = dict(agree_inputs)
+            redrawn["taus"] = np.random.default_rng([seed, 8]).random(
+                agree_inputs["taus"].shape, dtype=np.float32
+            )
+            q_redrawn = fp32.session.run(["q"], redrawn)[0]
+            resample = float(np.mean(q_redrawn.argmax(axis=1) == q_fp32.argmax(axis=1)))
+
+        def check_int8(model: OnnxModel) -> tuple[float, float, float, float, dict[str, Any]]:
+            chosen = single_decision_q(model, agree_inputs).argmax(axis=1)
+            agreement = float(np.mean(chosen == q_fp32.argmax(axis=1)))
+            regret = float(np.mean(q_fp32.max(axis=1) - q_fp32[np.arange(len(chosen)), chosen]))
+            if agreement < INT8_AGREEMENT_FLOOR:
+                raise ExportError(
+                    f"{out}: int8 model agrees with fp32 on only {100 * agreement:.2f}% of "
+                    f"greedy actions (< {100 * INT8_AGREEMENT_FLOOR:.0f}%): quantization "
+                    "broke the model; no file written"
+                )
+            if agreement < MIN_INT8_AGREEMENT:
+                log.warning(
+                    "%s: int8 greedy-action agreement with fp32 is %.2f%%, below the %.0f%% "
+                    "target (mean Q regret %.4g)",
+                    out,
+                    100 * agreement,
+                    100 * MIN_INT8_AGREEMENT,
+                    regret,
+                )
+            checks = run_extra(model)
+            p50_fp32, p50_int8 = single_decision_p50_us(fp32), single_decision_p50_us(model)
+            return agreement, regret, p50_fp32, p50_int8, checks
+
+        model, (agreement, regret, p50_fp32, p50_int8, checks) = _write_verified(
+            int8_bytes, out, check_int8
+        )
+    return ExportReport(
+        out,
+        algo,
+        model.model_id,
+        "int8",
+        opset,
+        model.metadata,
+        N_VERIFY,
+        diffs,
+        tols,
+        int8_agreement=agreement,
+        int8_mean_regret=regret,
+        fp32_resample_agreement=resample,
+        fp32_p50_us=p50_fp32,
+        int8_p50_us=p50_int8,
+        checks=checks,
+    )
+
+
+def export_checkpoint(
+    checkpoint: str | Path, out_path: str | Path, *, int8: bool = False, default_k: int = DEFAULT_K
+) -> ExportReport:
+    """`asvnav export`: load an asvnav training checkpoint and export its model."""
+    from asvnav.training.checkpoint import load_checkpoint, network_from_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    net = network_from_checkpoint(ckpt, checkpoint)
+    return export_model(
+        net,
+        ckpt["algo"],
+        out_path,
+        source="asvnav-train",
+        run_id=str(ckpt["run_id"]),
+        config_hash=str(ckpt["config_hash"]),
+        step=int(ckpt["step"]),
+        eval_success_rate=ckpt["eval_success_rate"],
+        default_k=default_k,
+        int8=int8,
+    )

@@ -1,0 +1,182 @@
+"""Import a checkpoint of the paper's reference implementation as an asvnav ONNX model.
+
+A reference checkpoint directory holds a PyTorch `state_dict` (`*.pth`) and the network's
+constructor parameters (`*.json`); the file names differ between IQN and DQN directories
+(`network_params.pth` / `dqn_network_params.pth`, ...), so they are detected. IQN vs DQN
+is told from the keys (an IQN has `cos_embedding.*`). The parameter names equal asvnav's,
+so the state_dict loads into `asvnav.training.networks` unchanged.
+
+Optionally the imported model is checked against a reference forward file (the format of
+`forward_seed5.json.gz`): quantiles and Q within the export parity rule, and identical
+greedy actions. The check runs before the file is moved into place.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
+from asvnav.policies.learned import OnnxModel
+from asvnav.training.checkpoint import compute_config_hash
+from asvnav.training.networks import DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
+
+_WEIGHT_SUFFIXES = (".pth", ".pt")
+
+
+def _pick(candidates: list[Path], hint: str, what: str, directory: Path) -> Path:
+    if len(candidates) == 1:
+        return candidates[0]
+    hinted = [p for p in candidates if hint in p.name]
+    if len(hinted) == 1:
+        return hinted[0]
+    if not candidates:
+        raise ExportError(f"{directory}: no {what} file found")
+    names = ", ".join(p.name for p in candidates)
+    raise ExportError(f"{directory}: several {what} files ({names}); keep only one")
+
+
+def find_reference_files(directory: str | Path) -> tuple[Path, Path]:
+    """(state_dict file, constructor-params json) of a reference checkpoint directory."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise ExportError(f"{d}: not a directory (expected a reference checkpoint directory)")
+    files = sorted(p for p in d.iterdir() if p.is_file())
+    weights = _pick(
+        [p for p in files if p.suffix in _WEIGHT_SUFFIXES], "network_params", "state_dict (.pth)", d
+    )
+    params = _pick(
+        [p for p in files if p.suffix == ".json"],
+        "constructor_params",
+        "constructor params (.json)",
+        d,
+    )
+    return weights, params
+
+
+def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Path, Path]:
+    """Load a reference checkpoint directory -> (network in eval mode, constructor params,
+    weights path, params path)."""
+    weights, params_path = find_reference_files(directory)
+    try:
+        params = json.loads(params_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"{params_path}: unreadable constructor params: {exc}") from None
+    if not isinstance(params, dict):
+        raise ExportError(f"{params_path}: constructor params must be a JSON object")
+    layout_keys = ("self_dimension", "static_dimension", "dynamic_dimension", "action_size")
+    mismatched = {
+        k: params[k] for k in layout_keys if k in params and params[k] != DEFAULT_NET_PARAMS[k]
+    }
+    if mismatched:
+        raise ExportError(
+            f"{params_path}: network does not fit asvnav's observation layout and action "
+            f"table: {mismatched}"
+        )
+    try:
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ExportError(f"{weights}: not a readable PyTorch state_dict: {first}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ExportError(f"{weights}: expected a state_dict (a dict of tensors)")
+    algo = detect_algo(state)
+    net = build_network(algo, params)
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ExportError(f"{weights}: weights do not fit the {algo} network: {exc}") from None
+    return net.eval(), params, weights, params_path
+
+
+def load_forward(path: str | Path) -> dict[str, np.ndarray]:
+    """A reference forward file (gzip JSON, like forward_seed5.json.gz) as arrays."""
+    path = Path(path)
+    try:
+        with gzip.open(path, "rt") as fh:
+            raw = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"{path}: unreadable forward file: {exc}") from None
+    return {k: np.asarray(v) for k, v in raw.items() if k != "note"}
+
+
+def check_forward(model: OnnxModel, forward: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Compare a model with reference forward data. fp32 models must match values (export
+    parity rule) and greedy actions exactly; int8 models only report agreement.
+    Returns the figures; raises ExportError on a mismatch."""
+    obs = forward["observations"].astype(np.float32)
+    strict = model.precision == "fp32"
+    figures: dict[str, Any] = {}
+    if model.algo == "iqn":
+        quantiles, q = model.session.run(
+            None,
+            {
+                "obs": obs,
+                "taus": forward["taus"].astype(np.float32),
+                "cvar": forward["cvar"].astype(np.float32),
+            },
+        )
+        ref_quantiles = forward["iqn_quantiles"]
+        compare = {"quantiles": (quantiles, ref_quantiles), "q": (q, ref_quantiles.mean(axis=1))}
+        greedy, ref_greedy = q.argmax(axis=1), forward["iqn_greedy_action"]
+    else:
+        (q,) = model.session.run(None, {"obs": obs})
+        compare = {"q": (q, forward["dqn_q"])}
+        greedy, ref_greedy = q.argmax(axis=1), forward["dqn_greedy_action"]
+    for name, (ours, ref) in compare.items():
+        diff, tol = parity(ours.astype(np.float64), ref.astype(np.float64))
+        figures[f"{name}_max_abs_diff"] = diff
+        figures[f"{name}_tolerance"] = tol
+        if strict and not diff <= tol:
+            raise ExportError(
+                f"{model.path}: {name} differs from the reference forward data by {diff:.3g} "
+                f"(> {tol:.3g})"
+            )
+    figures["greedy_agreement"] = float(np.mean(greedy == ref_greedy))
+    if strict and figures["greedy_agreement"] != 1.0:
+        n_diff = int(np.sum(greedy != ref_greedy))
+        raise ExportError(
+            f"{model.path}: greedy action differs from the reference on {n_diff} observations"
+        )
+    figures["n"] = int(len(obs))
+    return figures
+
+
+def import_reference(
+    directory: str | Path,
+    out_path: str | Path,
+    *,
+    forward: str | Path | None = None,
+    int8: bool = False,
+) -> ExportReport:
+    """Convert a reference checkpoint directory into a verified asvnav ONNX model."""
+    directory = Path(directory)
+    net, params, weights, params_path = load_reference(directory)
+    forward_data = load_forward(forward) if forward is not None else None
+
+    def extra_check(model: OnnxModel) -> dict[str, Any]:
+        return {} if forward_data is None else check_forward(model, forward_data)
+
+    report = export_model(
+        net,
+        net.algo,
+        out_path,
+        source=f"reference-import:{directory.resolve()}",
+        run_id=f"reference:{directory.resolve().name}",
+        config_hash=compute_config_hash(params),
+        extra_metadata={
+            "asvnav.reference_files": f"{weights.name},{params_path.name}",
+            "asvnav.reference_weights_sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        },
+        int8=int8,
+        extra_check=extra_check,
+    )
+    if forward is not None:
+        report.checks = {f"forward check ({Path(forward).name})": report.checks}
+    return report

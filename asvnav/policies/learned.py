@@ -1,0 +1,603 @@
+"""ONNX-backed learned policies: IQN (greedy, fixed-CVaR, adaptive-CVaR) and DQN.
+
+No torch here: models are asvnav ONNX files (written by `asvnav export` or
+`asvnav import-reference`) run with onnxruntime on one thread.
+
+Model contract (the metadata keys are in `META`):
+
+- IQN graph: obs float32 [B, 39], taus float32 [B, K], cvar float32 [B] ->
+  quantiles float32 [B, K, 9] (for tau' = cvar * tau) and q float32 [B, 9] (mean over K).
+- DQN graph: obs float32 [B, 39] -> q float32 [B, 9].
+- metadata_props carry the format version, the algorithm, the observation layout and
+  action table (which must equal `asvnav.sim.layout`'s), the default K, provenance, and
+  the model id: the first 16 hex digits of the sha256 of the serialized ModelProto with
+  its metadata_props entries left out (`model_content_hash`). The id is checked on load.
+
+Adaptive CVaR (paper, and the reference forward data): phi = min(1, d_min / 10), where
+d_min is the smallest clearance over the observed objects: |p| - r - 0.8 for a static
+obstacle, |p| - 1.6 for another vessel; zero-padded slots are skipped, and with nothing
+observed phi = 1. The reference data never has d_min < 1 m, so it says nothing about a
+lower clip; asvnav clips phi at 0 (reached only when overlapping, i.e. in collision),
+because cos(pi i tau') is even and a negative phi would act like |phi|.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from asvnav.policies.base import check_obs
+from asvnav.sim.layout import (
+    N_ACTIONS,
+    N_DYNAMIC,
+    N_STATIC,
+    OBS_DIM,
+    PAD_EPS,
+    action_table,
+    obs_slot_names,
+)
+
+log = logging.getLogger(__name__)
+
+#: Version of the asvnav model metadata format that this module writes and reads.
+MODEL_FORMAT_VERSION = 1
+SUPPORTED_FORMAT_VERSIONS = (1,)
+ALGOS = ("iqn", "dqn")
+
+#: metadata_props keys of an asvnav model.
+META: dict[str, str] = {
+    "format_version": "asvnav.format_version",
+    "asvnav_version": "asvnav.version",
+    "algo": "asvnav.algo",
+    "obs_layout": "asvnav.obs_layout",
+    "action_table": "asvnav.action_table",
+    "default_k": "asvnav.default_k",
+    "run_id": "asvnav.run_id",
+    "config_hash": "asvnav.config_hash",
+    "step": "asvnav.step",
+    "eval_success_rate": "asvnav.eval_success_rate",
+    "created": "asvnav.created",
+    "source": "asvnav.source",
+    "opset": "asvnav.opset",
+    "precision": "asvnav.precision",
+    "model_id": "asvnav.model_id",
+}
+
+#: Graph input and output names per algorithm.
+GRAPH_INPUTS: dict[str, tuple[str, ...]] = {"iqn": ("obs", "taus", "cvar"), "dqn": ("obs",)}
+GRAPH_OUTPUTS: dict[str, tuple[str, ...]] = {"iqn": ("quantiles", "q"), "dqn": ("q",)}
+
+#: Collision radius of a vessel (m); the clearance to another vessel is |p| - 2 * radius.
+VESSEL_RADIUS = 0.8
+#: Clearance (m) at and above which the adaptive rule gives phi = 1.
+CVAR_DISTANCE = 10.0
+
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_MODELS: dict[str, Path] = {
+    "iqn": _REPO_ROOT / "models" / "iqn.onnx",
+    "dqn": _REPO_ROOT / "models" / "dqn.onnx",
+}
+
+
+class ModelError(ValueError):
+    """A model file that cannot be used: missing, corrupt, or incompatible."""
+
+
+# --------------------------------------------------------------------------- model id
+
+
+def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """Decode a protobuf varint at buf[pos:]; returns (value, next position)."""
+    result = 0
+    shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise ValueError("truncated or malformed varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+
+
+#: Field number of ModelProto.metadata_props in onnx.proto.
+_METADATA_PROPS_FIELD = 14
+
+
+def model_content_hash(model_bytes: bytes) -> str:
+    """The model id of a serialized ONNX ModelProto: the first 16 hex digits of the sha256
+    over its top-level fields (graph, weights, opsets, ...) in file order, with the
+    metadata_props fields left out. Raises ValueError if the bytes are not a protobuf
+    message (for example a truncated file)."""
+    digest = hashlib.sha256()
+    pos = 0
+    n = len(model_bytes)
+    fields = 0
+    while pos < n:
+        start = pos
+        tag, pos = _read_varint(model_bytes, pos)
+        field, wire = tag >> 3, tag & 7
+        if field == 0:
+            raise ValueError("field number 0")
+        if wire == 0:
+            _, pos = _read_varint(model_bytes, pos)
+        elif wire == 1:
+            pos += 8
+        elif wire == 2:
+            length, pos = _read_varint(model_bytes, pos)
+            pos += length
+        elif wire == 5:
+            pos += 4
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+        if pos > n:
+            raise ValueError("truncated message")
+        if field != _METADATA_PROPS_FIELD:
+            digest.update(model_bytes[start:pos])
+        fields += 1
+    if fields == 0:
+        raise ValueError("empty message")
+    return digest.hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ layout contract
+
+
+def layout_json() -> str:
+    """The observation layout as stored in model metadata (JSON list of slot names)."""
+    return json.dumps(obs_slot_names())
+
+
+def action_table_json() -> str:
+    """The action table as stored in model metadata: JSON {"a": [9], "w": [9]} per index."""
+    table = action_table()
+    return json.dumps({"a": table[:, 0].tolist(), "w": table[:, 1].tolist()})
+
+
+def _check_layout(meta: Mapping[str, str]) -> str | None:
+    """None if the metadata's layout and action table equal asvnav.sim.layout's, else why."""
+    try:
+        names = json.loads(meta[META["obs_layout"]])
+    except (KeyError, ValueError):
+        return "missing or unreadable observation layout"
+    if names != obs_slot_names():
+        return (
+            f"observation layout differs from asvnav.sim.layout "
+            f"({len(names) if isinstance(names, list) else '?'} slots: {str(names)[:120]})"
+        )
+    try:
+        table = json.loads(meta[META["action_table"]])
+        a = np.asarray(table["a"], dtype=np.float64)
+        w = np.asarray(table["w"], dtype=np.float64)
+    except (KeyError, ValueError, TypeError):
+        return "missing or unreadable action table"
+    ref = action_table()
+    if a.shape != (N_ACTIONS,) or w.shape != (N_ACTIONS,):
+        return f"action table has {a.size} entries, expected {N_ACTIONS}"
+    if not (np.allclose(a, ref[:, 0], rtol=0, atol=1e-9) and np.allclose(w, ref[:, 1], atol=1e-9)):
+        return f"action table differs from asvnav.sim.layout (a={a.tolist()}, w={w.tolist()})"
+    return None
+
+
+# ------------------------------------------------------------------------ OnnxModel
+
+
+def session_options() -> ort.SessionOptions:
+    """Options of every policy session: 1 intra-op and 1 inter-op thread, no spinning,
+    all graph optimizations."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+class OnnxModel:
+    """A validated asvnav ONNX model and its onnxruntime session. Create with `load`."""
+
+    path: Path
+    model_id: str
+    metadata: dict[str, str]
+    algo: str
+    default_k: int
+    session: ort.InferenceSession
+
+    def __init__(
+        self,
+        path: Path,
+        model_id: str,
+        metadata: dict[str, str],
+        algo: str,
+        default_k: int,
+        session: ort.InferenceSession,
+    ) -> None:
+        self.path = path
+        self.model_id = model_id
+        self.metadata = metadata
+        self.algo = algo
+        self.default_k = default_k
+        self.session = session
+
+    def __repr__(self) -> str:
+        return f"OnnxModel({str(self.path)!r}, algo={self.algo!r}, model_id={self.model_id!r})"
+
+    @property
+    def precision(self) -> str:
+        """'fp32' or 'int8'."""
+        return self.metadata.get(META["precision"], "fp32")
+
+    @classmethod
+    def load(cls, path: str | Path) -> OnnxModel:
+        """Load and validate an asvnav model; raises ModelError naming the file and problem."""
+        path = Path(path)
+
+        def fail(what: str) -> ModelError:
+            return ModelError(f"{path}: {what}")
+
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise fail("model file not found") from None
+        except OSError as exc:
+            raise fail(f"cannot read model file ({exc.strerror or exc})") from exc
+        if not data:
+            raise fail("empty file, not an ONNX model")
+        try:
+            content_id = model_content_hash(data)
+        except ValueError as exc:
+            raise fail(f"not an ONNX model (corrupt or truncated file: {exc})") from None
+        try:
+            session = ort.InferenceSession(
+                data, sess_options=session_options(), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises several private exception types
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise fail(
+                f"onnxruntime cannot load it (corrupt or not an ONNX model): {msg}"
+            ) from None
+        meta = dict(session.get_modelmeta().custom_metadata_map)
+        version = meta.get(META["format_version"])
+        if version is None:
+            raise fail("not an asvnav model (no asvnav metadata; export it with `asvnav export`)")
+        try:
+            version_int = int(version)
+        except ValueError:
+            raise fail(f"unreadable model format version {version!r}") from None
+        if version_int not in SUPPORTED_FORMAT_VERSIONS:
+            raise fail(
+                f"model format version {version_int} is not supported by this asvnav "
+                f"(supported: {', '.join(map(str, SUPPORTED_FORMAT_VERSIONS))})"
+            )
+        stored_id = meta.get(META["model_id"], "")
+        if stored_id != content_id:
+            raise fail(
+                f"content hash {content_id} does not match the recorded model id "
+                f"{stored_id or '(none)'}: the file was modified or is corrupt"
+            )
+        algo = meta.get(META["algo"], "")
+        if algo not in ALGOS:
+            raise fail(f"unknown algorithm {algo!r} (expected one of {', '.join(ALGOS)})")
+        problem = _check_layout(meta)
+        if problem:
+            raise fail(f"incompatible with this asvnav: {problem}")
+        try:
+            default_k = int(meta.get(META["default_k"], "32"))
+        except ValueError:
+            raise fail(f"unreadable default K {meta.get(META['default_k'])!r}") from None
+        if default_k < 1:
+            raise fail(f"default K must be positive, got {default_k}")
+        inputs = tuple(i.name for i in session.get_inputs())
+        outputs = tuple(o.name for o in session.get_outputs())
+        if inputs != GRAPH_INPUTS[algo] or outputs != GRAPH_OUTPUTS[algo]:
+            raise fail(
+                f"{algo} graph must have inputs {GRAPH_INPUTS[algo]} and outputs "
+                f"{GRAPH_OUTPUTS[algo]}, got {inputs} -> {outputs}"
+            )
+        model = cls(path, content_id, meta, algo, default_k, session)
+        model._test_inference(fail)
+        return model
+
+    def _test_inference(self, fail: Any) -> None:
+        """Run the graph on a zero observation batch (B=2) and check shapes and finiteness."""
+        b, k = 2, min(self.default_k, 8)
+        feed: dict[str, np.ndarray] = {"obs": np.zeros((b, OBS_DIM), np.float32)}
+        expected: list[tuple[int, ...]] = [(b, N_ACTIONS)]
+        if self.algo == "iqn":
+            feed["taus"] = np.full((b, k), 0.5, np.float32)
+            feed["cvar"] = np.ones(b, np.float32)
+            expected = [(b, k, N_ACTIONS), (b, N_ACTIONS)]
+        try:
+            outs = self.session.run(None, feed)
+        except Exception as exc:
+            raise fail(f"test inference failed: {str(exc).strip()[:300]}") from None
+        for out, shape in zip(outs, expected, strict=True):
+            if out.shape != shape or out.dtype != np.float32:
+                raise fail(f"test inference gave {out.dtype} {out.shape}, expected float32 {shape}")
+            if not np.all(np.isfinite(out)):
+                raise fail("test inference gave non-finite values")
+
+
+def _as_model(model: str | Path | OnnxModel) -> OnnxModel:
+    return model if isinstance(model, OnnxModel) else OnnxModel.load(model)
+
+
+# -------------------------------------------------------------------- adaptive CVaR
+
+
+def adaptive_cvar(obs: np.ndarray) -> np.ndarray:
+    """The adaptive CVaR threshold phi = clip(d_min / 10, 0, 1). obs [B, 39] -> float64 [B].
+
+    d_min: smallest clearance, |p| - r - 0.8 for static obstacles and |p| - 1.6 for other
+    vessels, over non-padded slots; phi = 1 when nothing is observed."""
+    obs = check_obs(obs)
+    b = obs.shape[0]
+    st = obs[:, 4 : 4 + 3 * N_STATIC].reshape(b, N_STATIC, 3)
+    dy = obs[:, 4 + 3 * N_STATIC : 4 + 3 * N_STATIC + 4 * N_DYNAMIC].reshape(b, N_DYNAMIC, 4)
+    d_static = np.hypot(st[..., 0], st[..., 1]) - st[..., 2] - VESSEL_RADIUS
+    d_vessel = np.hypot(dy[..., 0], dy[..., 1]) - 2.0 * VESSEL_RADIUS
+    pad_static = (np.abs(st[..., 0]) < PAD_EPS) & (np.abs(st[..., 1]) < PAD_EPS)
+    pad_vessel = (np.abs(dy[..., 0]) < PAD_EPS) & (np.abs(dy[..., 1]) < PAD_EPS)
+    d = np.concatenate(
+        (np.where(pad_static, np.inf, d_static), np.where(pad_vessel, np.inf, d_vessel)), axis=1
+    )
+    return np.clip(d.min(axis=1) / CVAR_DISTANCE, 0.0, 1.0)
+
+
+# ------------------------------------------------------------------------- runners
+
+
+class _Buffers:
+    """Preallocated float32 inputs/outputs for one batch size, bound to the session."""
+
+    __slots__ = ("obs", "taus", "cvar", "quantiles", "q", "binding", "_keep")
+
+    def __init__(
+        self, session: ort.InferenceSession, algo: str, b: int, k: int, grid: bool
+    ) -> None:
+        self.obs = np.zeros((b, OBS_DIM), np.float32)
+        self.q = np.zeros((b, N_ACTIONS), np.float32)
+        arrays = {"obs": self.obs, "q": self.q}
+        if algo == "iqn":
+            self.taus = np.zeros((b, k), np.float32)
+            if grid:  # midpoints (k + 0.5) / K, the same for every decision
+                self.taus[:] = (np.arange(k, dtype=np.float32) + 0.5) / k
+            self.cvar = np.ones(b, np.float32)
+            self.quantiles = np.zeros((b, k, N_ACTIONS), np.float32)
+            arrays.update(taus=self.taus, cvar=self.cvar, quantiles=self.quantiles)
+        self.binding = session.io_binding()
+        values = {name: ort.OrtValue.ortvalue_from_numpy(arr) for name, arr in arrays.items()}
+        for name in GRAPH_INPUTS[algo]:
+            self.binding.bind_ortvalue_input(name, values[name])
+        for name in GRAPH_OUTPUTS[algo]:
+            self.binding.bind_ortvalue_output(name, values[name])
+        self._keep = values  # the OrtValues must outlive the binding
+
+
+class _Runner:
+    """A model plus its per-batch-size buffers. Swapped as one object by swap_model."""
+
+    _MAX_CACHED = 8
+
+    def __init__(self, model: OnnxModel, k: int, grid: bool = False) -> None:
+        self.model = model
+        self.k = k
+        self.grid = grid
+        self.run = model.session.run_with_iobinding
+        self._buffers: dict[int, _Buffers] = {}
+
+    def buffers(self, b: int) -> _Buffers:
+        buf = self._buffers.get(b)
+        if buf is None:
+            if len(self._buffers) >= self._MAX_CACHED:
+                self._buffers.pop(next(iter(self._buffers)))
+            buf = self._buffers[b] = _Buffers(
+                self.model.session, self.model.algo, b, self.k, self.grid
+            )
+        return buf
+
+
+def _parse_risk(risk: str | float) -> float | None:
+    """None for adaptive, else the fixed phi in (0, 1]."""
+    if isinstance(risk, str):
+        if risk == "adaptive":
+            return None
+        if risk == "greedy":
+            return 1.0
+        try:
+            risk = float(risk)
+        except ValueError:
+            raise ValueError(
+                f"risk must be 'greedy', 'adaptive' or a CVaR threshold in (0, 1], got {risk!r}"
+            ) from None
+    phi = float(risk)
+    if not (0.0 < phi <= 1.0) or math.isnan(phi):
+        raise ValueError(f"CVaR threshold must be in (0, 1], got {phi}")
+    return phi
+
+
+class IQNPolicy:
+    """IQN policy on an ONNX model: greedy (phi = 1), fixed CVaR phi, or adaptive CVaR.
+
+    Not thread-safe: one policy per decision loop. `act` reuses preallocated buffers.
+    """
+
+    def __init__(
+        self,
+        model: str | Path | OnnxModel,
+        risk: str | float = "greedy",
+        taus: str = "random",
+        K: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self._phi = _parse_risk(risk)
+        self.risk: str | float = risk if isinstance(risk, str) else float(risk)
+        self.name = "adaptive-iqn" if self._phi is None else "iqn"
+        if taus not in ("random", "grid"):
+            raise ValueError(f"taus must be 'random' or 'grid', got {taus!r}")
+        self.taus_mode = taus
+        if K is not None and (int(K) != K or K < 1):
+            raise ValueError(f"K must be a positive integer, got {K!r}")
+        self._k_arg = None if K is None else int(K)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        m = _as_model(model)
+        self._check_algo(m)
+        self._runner = self._make_runner(m)
+
+    @staticmethod
+    def _check_algo(model: OnnxModel) -> None:
+        if model.algo != "iqn":
+            raise ModelError(f"{model.path}: an IQN policy needs an iqn model, got {model.algo}")
+
+    def _make_runner(self, model: OnnxModel) -> _Runner:
+        return _Runner(model, self._k_arg or model.default_k, grid=self.taus_mode == "grid")
+
+    @property
+    def model(self) -> OnnxModel:
+        """The model deciding now."""
+        return self._runner.model
+
+    @property
+    def model_id(self) -> str:
+        """Id (content hash) of the model deciding now."""
+        return self._runner.model.model_id
+
+    @property
+    def K(self) -> int:
+        """Number of quantile samples per decision."""
+        return self._runner.k
+
+    def swap_model(self, new: OnnxModel) -> None:
+        """Replace the model between decisions (same algorithm required)."""
+        self._check_algo(new)
+        self._runner = self._make_runner(new)  # one assignment: atomic for the next act()
+        log.info("swapped IQN model to %s (%s)", new.model_id, new.path)
+
+    def _run(self, obs: np.ndarray) -> _Buffers:
+        runner = self._runner
+        if obs.ndim == 1 or obs.dtype != np.float64:
+            obs = check_obs(obs)
+        elif obs.shape[1] != OBS_DIM:
+            raise ValueError(f"observations must have shape [B, {OBS_DIM}], got {obs.shape}")
+        buf = runner.buffers(obs.shape[0])
+        np.copyto(buf.obs, obs, casting="same_kind")
+        if not runner.grid:
+            self._rng.random(out=buf.taus, dtype=np.float32)
+        if self._phi is None:
+            buf.cvar[:] = adaptive_cvar(obs)
+        else:
+            buf.cvar.fill(self._phi)
+        runner.run(buf.binding)
+        return buf
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """obs float [B, 39] -> int64 [B] actions (argmax of the mean over quantiles)."""
+        return self._run(obs).q.argmax(axis=1)
+
+    def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Like `act`, plus quantiles [B,K,9], q [B,9], cvar [B], taus [B,K] (float32)."""
+        buf = self._run(obs)
+        info = {
+            "quantiles": buf.quantiles.copy(),
+            "q": buf.q.copy(),
+            "cvar": buf.cvar.copy(),
+            "taus": buf.taus.copy(),
+        }
+        return info["q"].argmax(axis=1), info
+
+
+class DQNPolicy:
+    """DQN policy on an ONNX model: argmax of Q. Not thread-safe."""
+
+    name = "dqn"
+
+    def __init__(self, model: str | Path | OnnxModel) -> None:
+        m = _as_model(model)
+        self._check_algo(m)
+        self._runner = _Runner(m, 1)
+
+    @staticmethod
+    def _check_algo(model: OnnxModel) -> None:
+        if model.algo != "dqn":
+            raise ModelError(f"{model.path}: a DQN policy needs a dqn model, got {model.algo}")
+
+    @property
+    def model(self) -> OnnxModel:
+        """The model deciding now."""
+        return self._runner.model
+
+    @property
+    def model_id(self) -> str:
+        """Id (content hash) of the model deciding now."""
+        return self._runner.model.model_id
+
+    def swap_model(self, new: OnnxModel) -> None:
+        """Replace the model between decisions (same algorithm required)."""
+        self._check_algo(new)
+        self._runner = _Runner(new, 1)
+        log.info("swapped DQN model to %s (%s)", new.model_id, new.path)
+
+    def _run(self, obs: np.ndarray) -> _Buffers:
+        runner = self._runner
+        if obs.ndim == 1 or obs.dtype != np.float64:
+            obs = check_obs(obs)
+        elif obs.shape[1] != OBS_DIM:
+            raise ValueError(f"observations must have shape [B, {OBS_DIM}], got {obs.shape}")
+        buf = runner.buffers(obs.shape[0])
+        np.copyto(buf.obs, obs, casting="same_kind")
+        runner.run(buf.binding)
+        return buf
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """obs float [B, 39] -> int64 [B] actions (argmax of Q)."""
+        return self._run(obs).q.argmax(axis=1)
+
+    def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Like `act`, plus q [B, 9] (float32)."""
+        q = self._run(obs).q.copy()
+        return q.argmax(axis=1), {"q": q}
+
+
+# ------------------------------------------------------------------------ factories
+
+
+def _default_model(algo: str) -> Path:
+    path = DEFAULT_MODELS[algo]
+    if not path.is_file():
+        ref = "IQN" if algo == "iqn" else "DQN"
+        raise ModelError(
+            f"no {algo} model given and the default model {path} is missing; get one with "
+            f"`asvnav import-reference <reference>/pretrained/{ref} --out {path}`, or "
+            f"`asvnav train` followed by `asvnav export <checkpoint> --out {path}`"
+        )
+    return path
+
+
+def make_iqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> IQNPolicy:
+    """IQN policy (risk="greedy" unless given); model defaults to models/iqn.onnx."""
+    return IQNPolicy(model if model is not None else _default_model("iqn"), **kw)
+
+
+def make_adaptive_iqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> IQNPolicy:
+    """Adaptive-CVaR IQN policy; model defaults to models/iqn.onnx."""
+    if kw.setdefault("risk", "adaptive") != "adaptive":
+        raise ValueError(f"adaptive-iqn always uses risk='adaptive', got risk={kw['risk']!r}")
+    return IQNPolicy(model if model is not None else _default_model("iqn"), **kw)
+
+
+def make_dqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> DQNPolicy:
+    """DQN policy; model defaults to models/dqn.onnx."""
+    return DQNPolicy(model if model is not None else _default_model("dqn"), **kw)
