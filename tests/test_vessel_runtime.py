@@ -1,0 +1,643 @@
+"""The vessel runtime end to end: real zenoh sessions on loopback, each vessel its own process.
+
+The test process plays the simulator: one zenoh peer listening on tcp/127.0.0.1:<free port>
+(multicast scouting off); every vessel is an `asvnav vessel` subprocess connecting to it.
+Models are tiny ONNX graphs built here with the asvnav model contract (metadata, model id),
+so that two different models, a DQN, and an incompatible layout are all at hand.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import uuid
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+onnx = pytest.importorskip("onnx")
+
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+from asvnav import protocol as P  # noqa: E402
+from asvnav.policies.base import make_policy  # noqa: E402
+from asvnav.policies.learned import (  # noqa: E402
+    META,
+    action_table_json,
+    layout_json,
+    model_content_hash,
+)
+from asvnav.runtime.zenoh_config import build_config  # noqa: E402
+from asvnav.sim.layout import HOLD_ACTION, OBS_DIM  # noqa: E402
+
+START_TIMEOUT = 30.0
+REPLY_TIMEOUT = 5.0
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def build_model(algo: str, seed: int, k: int = 4, layout: str | None = None) -> bytes:
+    """A tiny asvnav ONNX model (serialized).
+
+    IQN: quantiles[b, k, :] = obs[b] @ W + cvar[b] * taus[b, k] * c, q = mean over k, so the
+    decision depends on the observation, the CVaR threshold and the sampled taus.
+    DQN: q = obs @ W. `layout` overrides the observation layout metadata (to make an
+    incompatible model).
+    """
+    rng = np.random.default_rng(seed)
+    w = numpy_helper.from_array((rng.normal(size=(OBS_DIM, 9)) * 0.01).astype(np.float32), "W")
+    obs = helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["B", OBS_DIM])
+    q_out = helper.make_tensor_value_info("q", TensorProto.FLOAT, ["B", 9])
+    if algo == "dqn":
+        nodes = [helper.make_node("MatMul", ["obs", "W"], ["q"])]
+        inputs, outputs, inits = [obs], [q_out], [w]
+    else:
+        c = numpy_helper.from_array((rng.normal(size=(1, 1, 9)) * 10).astype(np.float32), "c")
+        a1 = numpy_helper.from_array(np.array([1], np.int64), "a1")
+        a2 = numpy_helper.from_array(np.array([2], np.int64), "a2")
+        nodes = [
+            helper.make_node("MatMul", ["obs", "W"], ["base"]),
+            helper.make_node("Unsqueeze", ["cvar", "a1"], ["cvar1"]),
+            helper.make_node("Mul", ["taus", "cvar1"], ["tp"]),
+            helper.make_node("Unsqueeze", ["tp", "a2"], ["tp2"]),
+            helper.make_node("Mul", ["tp2", "c"], ["spread"]),
+            helper.make_node("Unsqueeze", ["base", "a1"], ["base1"]),
+            helper.make_node("Add", ["base1", "spread"], ["quantiles"]),
+            helper.make_node("ReduceMean", ["quantiles"], ["q"], axes=[1], keepdims=0),
+        ]
+        inputs = [
+            obs,
+            helper.make_tensor_value_info("taus", TensorProto.FLOAT, ["B", "K"]),
+            helper.make_tensor_value_info("cvar", TensorProto.FLOAT, ["B"]),
+        ]
+        outputs = [
+            helper.make_tensor_value_info("quantiles", TensorProto.FLOAT, ["B", "K", 9]),
+            q_out,
+        ]
+        inits = [w, c, a1, a2]
+    graph = helper.make_graph(nodes, f"tiny_{algo}_{seed}", inputs, outputs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = {
+        META["format_version"]: "1",
+        META["algo"]: algo,
+        META["obs_layout"]: layout or layout_json(),
+        META["action_table"]: action_table_json(),
+        META["default_k"]: str(k),
+        META["precision"]: "fp32",
+        META["source"]: "tests/test_vessel_runtime.py",
+    }
+    helper.set_model_props(model, meta)
+    model_id = model_content_hash(model.SerializeToString())
+    helper.set_model_props(model, {**meta, META["model_id"]: model_id})
+    return model.SerializeToString()
+
+
+def model_id_of(data: bytes) -> str:
+    return model_content_hash(data)
+
+
+def deploy(path: Path, data: bytes) -> None:
+    """The documented way: write a temporary file next to the target, then rename it."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def make_observations(n: int, seed: int) -> np.ndarray:
+    """float64 [n, 39] plausible observations: a goal, a velocity, some obstacles/vessels."""
+    rng = np.random.default_rng(seed)
+    obs = np.zeros((n, OBS_DIM))
+    obs[:, 0:2] = rng.uniform(-40, 40, size=(n, 2))
+    obs[:, 2:4] = rng.normal(size=(n, 2))
+    for i in range(n):
+        for k in range(rng.integers(0, 4)):
+            obs[i, 4 + 3 * k : 7 + 3 * k] = (*rng.uniform(-25, 25, 2), rng.uniform(0.5, 2))
+        for k in range(rng.integers(0, 4)):
+            obs[i, 19 + 4 * k : 23 + 4 * k] = (*rng.uniform(-25, 25, 2), *rng.normal(size=2))
+    return obs
+
+
+def new_run() -> str:
+    return "t" + uuid.uuid4().hex[:12]
+
+
+class Sim:
+    """The simulator side of the tests: a listening zenoh peer that sends observations,
+    collects actions, follows liveliness tokens, and queries status/control."""
+
+    def __init__(self) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        config = build_config(mode="peer", listen=[self.endpoint], multicast_scouting=False)
+        self.session = zenoh.open(config)
+        self._cv = threading.Condition()
+        self.actions: dict[str, list[P.ActionMessage]] = defaultdict(list)
+        self.recv_ns: dict[str, list[int]] = defaultdict(list)
+        self.alive: set[str] = set()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._sub = self.session.declare_subscriber("asvnav/*/vessel/*/action", self._on_action)
+        self._live = self.session.liveliness().declare_subscriber(
+            "asvnav/*/vessel/*/alive", self._on_alive, history=True
+        )
+
+    def close(self) -> None:
+        self.session.close()
+
+    def _on_action(self, sample: zenoh.Sample) -> None:
+        t = time.perf_counter_ns()
+        msg = P.decode_action(sample.payload.to_bytes())
+        with self._cv:
+            self.actions[str(sample.key_expr)].append(msg)
+            self.recv_ns[str(sample.key_expr)].append(t)
+            self._cv.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(str(sample.key_expr))
+            else:
+                self.alive.discard(str(sample.key_expr))
+            self._cv.notify_all()
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        with self._cv:
+            return self._cv.wait_for(predicate, timeout)
+
+    def publish(self, run: str, vessel: int, payload: bytes) -> None:
+        key = P.obs_key(run, vessel)
+        if key not in self._pubs:
+            self._pubs[key] = self.session.declare_publisher(key, express=True)
+        self._pubs[key].put(payload)
+
+    def send(self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray) -> None:
+        self.publish(run, vessel, P.encode_obs(run, vessel, episode, step, obs))
+
+    def count(self, run: str, vessel: int) -> int:
+        with self._cv:
+            return len(self.actions[P.action_key(run, vessel)])
+
+    def request(
+        self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray,
+        timeout: float = REPLY_TIMEOUT,
+    ) -> P.ActionMessage:
+        """Send one observation and wait for the action with the same episode and step."""
+        key = P.action_key(run, vessel)
+        with self._cv:
+            start = len(self.actions[key])
+        self.send(run, vessel, episode, step, obs)
+
+        def answered() -> bool:
+            return any(
+                (m.episode, m.step) == (episode, step) for m in self.actions[key][start:]
+            )
+
+        assert self.wait_for(answered, timeout), f"no action for {key} step {step}"
+        with self._cv:
+            return next(
+                m for m in self.actions[key][start:] if (m.episode, m.step) == (episode, step)
+            )
+
+    def query(self, key: str, payload: bytes | None = None) -> dict:
+        replies = list(self.session.get(key, payload=payload, timeout=REPLY_TIMEOUT))
+        assert len(replies) == 1, f"{len(replies)} replies to {key}"
+        reply = replies[0]
+        assert reply.ok is not None, f"error reply to {key}: {reply.err}"
+        return P.decode_json(reply.ok.payload.to_bytes())
+
+    def status(self, run: str, vessel: int) -> dict:
+        return self.query(P.status_key(run, vessel))
+
+    def wait_status(self, run: str, vessel: int, predicate, timeout: float = 10.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            status = self.status(run, vessel)
+            if predicate(status) or time.monotonic() > deadline:
+                return status
+            time.sleep(0.1)
+
+
+class Vessel:
+    """An `asvnav vessel` subprocess connected to the Sim."""
+
+    def __init__(
+        self, sim: Sim, tmp: Path, run: str, vessel: int, policy: str, *args: str,
+        mode: str = "peer", argv_prefix: list[str] | None = None,
+    ) -> None:
+        self.sim, self.run, self.vessel = sim, run, vessel
+        self.alive_key = P.alive_key(run, vessel)
+        self.log_path = tmp / f"vessel-{run}-{vessel}.log"
+        zargs = ["--mode", mode, "--no-multicast-scouting", "--connect", sim.endpoint]
+        if mode == "peer":
+            zargs += ["--listen", f"tcp/127.0.0.1:{free_port()}"]
+        cmd = (argv_prefix or [sys.executable, "-m", "asvnav"]) + [
+            "-v", "vessel", "--id", str(vessel), "--run", run, "--policy", policy,
+            "--watch-interval", "0.1", *zargs, *args,
+        ]
+        self._log = open(self.log_path, "wb")  # noqa: SIM115
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT)
+
+    def wait_ready(self) -> Vessel:
+        ok = self.sim.wait_for(
+            lambda: self.alive_key in self.sim.alive or self.proc.poll() is not None,
+            START_TIMEOUT,
+        )
+        assert ok and self.proc.poll() is None, f"vessel did not start:\n{self.log()}"
+        return self
+
+    def log(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(10)
+        finally:
+            self._log.close()
+
+
+@pytest.fixture(scope="module")
+def sim():
+    s = Sim()
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def vessels(sim, tmp_path):
+    """Factory of vessel subprocesses; all are stopped (and checked) at teardown."""
+    started: list[Vessel] = []
+
+    def start(run: str, vessel: int, policy: str, *args: str, **kw) -> Vessel:
+        v = Vessel(sim, tmp_path, run, vessel, policy, *args, **kw)
+        started.append(v)
+        return v
+
+    yield start
+    for v in started:
+        if v.proc.poll() is None:
+            rc = v.stop()
+            assert rc == 0, f"vessel exited with {rc}:\n{v.log()}"
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, bytes]:
+    wrong_layout = json.dumps(json.loads(layout_json())[:-1] + ["vessel4_speed"])
+    return {
+        "iqn_a": build_model("iqn", 1),
+        "iqn_b": build_model("iqn", 2),
+        "dqn": build_model("dqn", 3),
+        "iqn_wrong_layout": build_model("iqn", 4, layout=wrong_layout),
+    }
+
+
+# -------------------------------------------------------------------------------- tests
+
+
+def test_actions_equal_the_in_process_policy(sim, vessels, tmp_path, models):
+    run = new_run()
+    iqn_path, dqn_path = tmp_path / "iqn.onnx", tmp_path / "dqn.onnx"
+    iqn_path.write_bytes(models["iqn_a"])
+    dqn_path.write_bytes(models["dqn"])
+    procs = {
+        0: (vessels(run, 0, "adaptive-iqn", "--model", str(iqn_path), "--seed", "5"),
+            make_policy("adaptive-iqn", model=iqn_path, seed=5), model_id_of(models["iqn_a"])),
+        1: (vessels(run, 1, "iqn", "--model", str(iqn_path), "--risk", "0.5", "--seed", "5"),
+            make_policy("iqn", model=iqn_path, risk=0.5, seed=5), model_id_of(models["iqn_a"])),
+        2: (vessels(run, 2, "dqn", "--model", str(dqn_path)),
+            make_policy("dqn", model=dqn_path), model_id_of(models["dqn"])),
+        3: (vessels(run, 3, "apf"), make_policy("apf"), "apf"),
+    }
+    for v, _, _ in procs.values():
+        v.wait_ready()
+    obs = make_observations(150, seed=11)
+    for vid, (_, policy, model_id) in procs.items():
+        got, expected = [], []
+        for step, o in enumerate(obs):
+            t_before = time.time_ns()
+            msg = sim.request(run, vid, 0, step, o)
+            assert (msg.run, msg.vessel, msg.episode, msg.step) == (run, vid, 0, step)
+            assert msg.model_id == model_id and msg.flags == 0
+            assert t_before <= msg.t_obs_sent_ns <= msg.t_sent_ns
+            assert msg.decision_latency_s > 0
+            got.append(msg.action)
+            expected.append(int(policy.act(o[None, :])[0]))
+        assert got == expected, f"vessel {vid} decided differently from the in-process policy"
+    # the random taus matter (so the comparison above checks the seed and the order of the
+    # decisions): another seed decides differently somewhere
+    seed5 = make_policy("iqn", model=iqn_path, risk=0.5, seed=5)
+    seed6 = make_policy("iqn", model=iqn_path, risk=0.5, seed=6)
+    assert [int(seed5.act(o[None, :])[0]) for o in obs] != [
+        int(seed6.act(o[None, :])[0]) for o in obs
+    ]
+    status = sim.status(run, 0)
+    assert status["model_id"] == model_id_of(models["iqn_a"])
+    assert status["policy"] == "adaptive-iqn" and status["vessel"] == 0 and status["run"] == run
+    assert status["model_metadata"][META["algo"]] == "iqn"
+    assert status["decisions"] == 150 and status["rejected"] == 0 and status["stale"] == 0
+    lat = status["decision_latency_ms"]
+    assert lat["n"] == 150 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert status["uptime_s"] > 0 and status["last_error"] is None
+    assert sim.status(run, 3)["model_id"] == "apf"
+
+
+def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, models):
+    run = new_run()
+    path = tmp_path / "model.onnx"
+    path.write_bytes(models["iqn_a"])
+    id_a, id_b = model_id_of(models["iqn_a"]), model_id_of(models["iqn_b"])
+    vessel = vessels(run, 0, "iqn", "--model", str(path), "--seed", "2").wait_ready()
+    obs = make_observations(2000, seed=12)
+    received: list[P.ActionMessage] = []
+    rtts: list[float] = []
+    step = 0
+    deployed_at = None
+    while step < len(obs):
+        t0 = time.perf_counter()
+        received.append(sim.request(run, 0, 0, step, obs[step]))
+        rtts.append(time.perf_counter() - t0)
+        step += 1
+        if step == 100:
+            deploy(path, models["iqn_b"])
+            deployed_at = step
+        if received[-1].model_id == id_b and sum(m.model_id == id_b for m in received) >= 100:
+            break
+    assert deployed_at is not None
+    ids = [m.model_id for m in received]
+    assert id_b in ids, "the new model was never used"
+    switch = ids.index(id_b)
+    assert switch >= deployed_at and ids[:switch] == [id_a] * switch
+    assert ids[switch:] == [id_b] * (len(ids) - switch), "model id went back and forth"
+    # exactly one action per step, none extra
+    assert sim.count(run, 0) == len(received) == step
+    assert [m.step for m in received] == list(range(step))
+    # the same decisions as one in-process policy swapped at the same step (the random
+    # taus continue across the swap, so a lost or repeated decision would show here)
+    from asvnav.policies.learned import OnnxModel
+
+    a_path = tmp_path / "a.onnx"
+    a_path.write_bytes(models["iqn_a"])
+    policy = make_policy("iqn", model=a_path, seed=2)
+    expected = []
+    for i in range(step):
+        if i == switch:
+            policy.swap_model(OnnxModel.load(path))
+        expected.append(int(policy.act(obs[i][None, :])[0]))
+    assert [m.action for m in received] == expected
+    assert max(rtts) < 1.0, f"a gap of {max(rtts):.3f} s in the stream"
+    status = sim.status(run, 0)
+    assert status["model_id"] == id_b and status["swaps"] == 1 and status["last_error"] is None
+    assert status["decisions"] == step
+    assert "now deciding with model " + id_b in vessel.log()
+
+
+def test_bad_model_files_keep_the_old_model(sim, vessels, tmp_path, models):
+    run = new_run()
+    path = tmp_path / "model.onnx"
+    path.write_bytes(models["iqn_a"])
+    id_a = model_id_of(models["iqn_a"])
+    vessels(run, 0, "iqn", "--model", str(path)).wait_ready()
+    step = 0
+
+    def decide() -> P.ActionMessage:
+        nonlocal step
+        step += 1
+        return sim.request(run, 0, 0, step, make_observations(1, step)[0])
+
+    assert decide().model_id == id_a
+    bad_files = {
+        "corrupt": (os.urandom(3000), "not an ONNX model"),
+        "half-written": (models["iqn_b"][: len(models["iqn_b"]) // 2], ""),
+        "dqn for an iqn vessel": (models["dqn"], "cannot replace the running iqn"),
+        "wrong layout": (models["iqn_wrong_layout"], "observation layout"),
+        "empty": (b"", "empty"),
+    }
+    for what, (data, why) in bad_files.items():
+        before = sim.status(run, 0)["warning_count"]
+        if what == "half-written":  # in place, not by rename
+            path.write_bytes(data)
+        else:
+            deploy(path, data)
+        status = sim.wait_status(run, 0, lambda s, b=before: s["warning_count"] > b)
+        assert status["warning_count"] == before + 1, f"{what}: no warning"
+        assert status["model_id"] == id_a, f"{what}: swapped to a bad model"
+        assert "model not swapped" in status["last_error"] and why in status["last_error"]
+        assert decide().model_id == id_a, f"{what}: old model not deciding"
+    # a missing file: warned once, old model keeps deciding
+    path.unlink()
+    status = sim.wait_status(run, 0, lambda s: "missing" in " ".join(s["warnings"]))
+    assert "missing" in status["warnings"][-1] and decide().model_id == id_a
+    # reload through the control queryable
+    reload_key = P.control_key(run, 0, "reload")
+    reply = sim.query(reload_key, P.encode_reload_request(str(tmp_path / "nope.onnx")))
+    assert reply["ok"] is False and "not found" in reply["error"]
+    other = tmp_path / "other.onnx"
+    other.write_bytes(models["iqn_wrong_layout"])
+    reply = sim.query(reload_key, P.encode_reload_request(str(other)))
+    assert reply["ok"] is False and reply["model_id"] == id_a
+    deploy(other, models["iqn_b"])
+    reply = sim.query(reload_key, P.encode_reload_request(str(other)))
+    assert reply == {"v": 1, "ok": True, "model_id": model_id_of(models["iqn_b"]),
+                     "path": str(other.resolve()), "swapped": True}
+    assert decide().model_id == model_id_of(models["iqn_b"])
+    status = sim.status(run, 0)
+    assert status["model_path"] == str(other.resolve()) and status["swaps"] == 1
+    # reload of the current file without a path: nothing to swap
+    reply = sim.query(reload_key, b"")
+    assert reply["ok"] is True and reply["swapped"] is False
+    reply = sim.query(P.control_key(run, 0, "selfdestruct"))
+    assert reply["ok"] is False and "unknown control command" in reply["error"]
+    assert sim.status(run, 0)["decisions"] == step
+
+
+def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
+    run = new_run()
+    vessels(run, 0, "apf").wait_ready()
+    good = make_observations(1, 3)[0]
+    valid = P.encode_obs(run, 0, 0, 10, good)
+    for payload in (
+        b"junk",
+        valid[:-8],
+        b"XXXX" + valid[4:],
+        valid[:4] + b"\x07" + valid[5:],
+        P.encode_obs(run, 5, 0, 11, good),  # another vessel's observation on our key
+        P.encode_obs("elsewhere", 0, 0, 12, good),  # another run's
+    ):
+        sim.publish(run, 0, payload)
+    assert sim.request(run, 0, 0, 10, good).action in range(9)
+    sim.send(run, 0, 0, 10, good)  # duplicate
+    sim.send(run, 0, 0, 9, good)  # stale
+    bad = good.copy()
+    bad[[1, 30]] = [np.nan, np.inf]
+    held = sim.request(run, 0, 0, 11, bad)
+    assert held.action == HOLD_ACTION and held.nonfinite_obs
+    assert not sim.request(run, 0, 0, 12, good).nonfinite_obs
+    assert sim.request(run, 0, 1, 0, good).episode == 1  # a new episode restarts the steps
+    sim.send(run, 0, 0, 500, good)  # an older episode: stale
+    sim.session.put(P.episode_key(run), P.encode_episode(run, 0, reason="done"))
+    sim.session.put(P.episode_key(run), b"{broken")
+    # observations and queries are served on different threads: let the stale one land
+    # before the reset, or it would count as the first step after it
+    assert sim.wait_status(run, 0, lambda s: s["stale"] == 2)["stale"] == 2
+    assert sim.query(P.control_key(run, 0, "reset"))["ok"] is True
+    assert sim.request(run, 0, 0, 0, good).step == 0  # accepted again after a reset
+    status = sim.wait_status(run, 0, lambda s: s["rejected"] >= 7 and s["episodes_ended"] >= 1)
+    assert status["rejected"] == 7, status
+    assert status["duplicates"] == 1 and status["stale"] == 2
+    assert status["nonfinite_obs"] == 1 and status["decisions"] == 5
+    assert status["episodes_ended"] == 1 and status["last_episode_ended"] == 0
+    assert any("non-finite" in w and "step 11" in w for w in status["warnings"])
+    assert sim.count(run, 0) == 5
+
+
+def test_liveliness_token_goes_away_with_the_process(sim, vessels):
+    run = new_run()
+    killed = vessels(run, 0, "apf")
+    stopped = vessels(run, 1, "rvo")
+    killed.wait_ready()
+    stopped.wait_ready()
+    killed.stop(signal.SIGKILL)
+    assert sim.wait_for(lambda: killed.alive_key not in sim.alive, 10.0), "token of a killed vessel"
+    assert stopped.alive_key in sim.alive
+    assert stopped.stop(signal.SIGINT) == 0
+    assert sim.wait_for(lambda: stopped.alive_key not in sim.alive, 10.0)
+    assert "down" in stopped.log()
+
+
+def test_two_runs_on_one_network_do_not_cross_talk(sim, vessels):
+    run_a, run_b = new_run(), new_run()
+    va = vessels(run_a, 0, "apf", mode="client")
+    vb = vessels(run_b, 0, "apf")
+    va.wait_ready()
+    vb.wait_ready()
+    obs = make_observations(20, 4)
+    for step, o in enumerate(obs):
+        assert sim.request(run_a, 0, 0, step, o).run == run_a
+    time.sleep(0.2)
+    assert sim.count(run_b, 0) == 0 and sim.status(run_b, 0)["decisions"] == 0
+    for step, o in enumerate(obs[:5]):
+        assert sim.request(run_b, 0, 0, step, o).run == run_b
+    time.sleep(0.2)
+    assert sim.count(run_a, 0) == 20 and sim.count(run_b, 0) == 5
+    assert sim.status(run_a, 0)["decisions"] == 20
+
+
+_IMPORT_PROBE = textwrap.dedent(
+    """
+    import atexit, json, sys
+    def dump():
+        with open(sys.argv[1], "w") as f:
+            json.dump(sorted(sys.modules), f)
+    atexit.register(dump)
+    from asvnav.cli import main
+    sys.exit(main(sys.argv[2:]))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def vessel_modules(sim, tmp_path_factory, models) -> list[str]:
+    """sys.modules of a real `asvnav vessel --policy adaptive-iqn` process after decisions."""
+    tmp = tmp_path_factory.mktemp("imports")
+    path = tmp / "iqn.onnx"
+    path.write_bytes(models["iqn_a"])
+    dump = tmp / "modules.json"
+    run = new_run()
+    v = Vessel(sim, tmp, run, 0, "adaptive-iqn", "--model", str(path),
+               argv_prefix=[sys.executable, "-c", _IMPORT_PROBE, str(dump)])
+    v.wait_ready()
+    sim.request(run, 0, 0, 0, make_observations(1, 0)[0])
+    sim.status(run, 0)
+    assert v.stop() == 0, v.log()
+    return json.loads(dump.read_text())
+
+
+def test_vessel_process_never_imports_torch_or_matplotlib(vessel_modules):
+    top = {m.split(".")[0] for m in vessel_modules}
+    assert {"asvnav", "numpy", "onnxruntime", "zenoh"} <= top
+    for forbidden in ("torch", "matplotlib", "onnx", "mcap", "pettingzoo", "tqdm"):
+        assert forbidden not in top, f"the vessel process imported {forbidden}"
+    heavy = ("asvnav.training.", "asvnav.export.", "asvnav.plotting", "asvnav.experiments.")
+    loaded = [m for m in vessel_modules if m.startswith(heavy) and not m.endswith(".commands")]
+    assert loaded == [], "the vessel process loaded training/export/plotting modules"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="asvnav/sim/__init__.py imports the whole simulator (and numba) eagerly, so "
+    "importing asvnav.sim.layout loads it; needs a lazy asvnav.sim package",
+)
+def test_vessel_process_imports_only_the_runtime_closure(vessel_modules):
+    third_party = {m.split(".")[0] for m in vessel_modules} - set(sys.stdlib_module_names)
+    third_party = {m for m in third_party if not m.startswith("_")} - {"asvnav"}
+    assert third_party <= {"numpy", "onnxruntime", "zenoh"}, sorted(third_party)
+    allowed_prefixes = ("asvnav.runtime", "asvnav.policies", "asvnav.protocol")
+    allowed = {"asvnav", "asvnav.cli", "asvnav.errors", "asvnav.sim", "asvnav.sim.layout"}
+    extra = [
+        m for m in vessel_modules
+        if m.startswith("asvnav.") and m not in allowed and not m.startswith(allowed_prefixes)
+        and not (m.endswith(".commands") or m.count(".") == 1)  # CLI registration modules
+    ]
+    assert extra == []
+
+
+def test_cli_rejects_bad_arguments(capsys):
+    from asvnav.cli import main
+
+    cases = [
+        (["--policy", "apf", "--model", "x.onnx"], "takes no model"),
+        (["--policy", "dqn", "--risk", "0.5", "--model", "x.onnx"], "--risk applies"),
+        (["--policy", "adaptive-iqn", "--risk", "greedy"], "adaptive"),
+        (["--policy", "iqn", "--model", "/nonexistent/m.onnx"], "not found"),
+        (["--policy", "iqn", "--risk", "1.5", "--model", "/nonexistent/m.onnx"], ""),
+        (["--policy", "apf", "--k", "3"], "--k applies"),
+    ]
+    for args, message in cases:
+        assert main(["vessel", "--id", "0", "--run", "r", *args]) == 2, args
+        assert message in capsys.readouterr().err
+    assert main(["vessel", "--id", "0", "--run", "a/b", "--policy", "apf"]) == 2
+    assert "invalid run id" in capsys.readouterr().err
+    assert main(["vessel", "--id", "x", "--run", "r", "--policy", "apf"]) == 2
+    assert main(["vessel", "--id", "0", "--run", "r", "--policy", "apf",
+                 "--connect", "nonsense"]) == 2
+    assert "invalid Zenoh endpoint" in capsys.readouterr().err
+
+
+def test_zenoh_config_file_then_overrides(tmp_path):
+    from asvnav.errors import UserError
+
+    cfg = tmp_path / "z.json5"
+    cfg.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
+    config = build_config(cfg)
+    assert json.loads(config.get_json("mode")) == "client"
+    config = build_config(cfg, mode="peer", connect=["tcp/127.0.0.1:2"], multicast_scouting=False)
+    assert json.loads(config.get_json("mode")) == "peer"
+    assert json.loads(config.get_json("connect/endpoints")) == ["tcp/127.0.0.1:2"]
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    with pytest.raises(UserError, match="not found"):
+        build_config(tmp_path / "missing.json5")
+    (tmp_path / "bad.json5").write_text("{ mode: ")
+    with pytest.raises(UserError, match="invalid Zenoh config"):
+        build_config(tmp_path / "bad.json5")
+    with pytest.raises(UserError, match="mode"):
+        build_config(mode="satellite")
