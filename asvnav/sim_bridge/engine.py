@@ -233,6 +233,10 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
         decisions = source.decide(step, ids, obs, deadline, wait_all=not realtime,
                                   while_waiting=flush_pending)
         flush_pending()
+        if realtime:  # a source that answered early still keeps the period
+            left = deadline - time.monotonic()
+            if left > 0:
+                time.sleep(left)
         for ev in source.events():
             if recorder is not None:
                 recorder.event(step, ev.type, ev.vessel, ev.detail)

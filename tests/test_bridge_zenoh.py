@@ -1,0 +1,264 @@
+"""The bridge over real Zenoh sessions on loopback, with every vessel in its own process.
+
+Each test opens its own endpoints (tcp/127.0.0.1:<free port>, multicast scouting off) and run
+ids, starts `asvnav sim run` and `asvnav vessel` as child processes (each in its own process
+group, all stopped at the end) and checks what the bridge logged.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from asvnav.policies.base import make_policy
+from asvnav.policies.evaluate import rollout
+from asvnav.sim.files import load_scenario
+from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
+from asvnav.sim_bridge.replay import read_run
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+
+def bridge_command(run: str, scenario: str, out: Path, listen: str | None = None,
+                   connect: str | None = None, *extra: str) -> list[str]:
+    cmd = [PY, "-m", "asvnav", "sim", "run", "--scenario", scenario, "--run", run,
+           "--out", str(out), "--no-multicast-scouting", "--json"]
+    if listen:
+        cmd += ["--listen", listen]
+    if connect:
+        cmd += ["--connect", connect]
+    return cmd + list(extra)
+
+
+def wait_port(port: int, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listens on port {port} after {timeout} s")
+
+
+def wait_exit(fleet: VesselFleet, name: str, timeout: float) -> int:
+    proc = fleet.procs[name]
+    try:
+        return proc.wait(timeout)
+    except Exception:
+        raise AssertionError(f"{name} still running after {timeout} s:\n"
+                             f"{fleet.log_tail(name, 30)}") from None
+
+
+def json_line(fleet: VesselFleet, name: str) -> dict:
+    """The episode record the bridge printed (its --json line)."""
+    text = (fleet.log_dir / f"{name}.log").read_text()
+    lines = [ln for ln in text.splitlines() if ln.startswith("{")]
+    assert lines, f"{name} printed no JSON record:\n{text[-2000:]}"
+    return json.loads(lines[-1])
+
+
+def expected_record(spec: str, policy: str, **params) -> dict:
+    sc = load_scenario(spec)
+    rec = rollout([sc], make_policy(policy, **params))[0]
+    rec["index"] = int(spec.rsplit(":", 1)[1])
+    return rec
+
+
+def start_external_run(fleet: VesselFleet, tmp: Path, run: str, spec: str, policy: str,
+                       vessel_extra: tuple[str, ...] = (), model: str | None = None,
+                       bridge_extra: tuple[str, ...] = ()) -> tuple[Path, int]:
+    port = free_tcp_port()
+    out = tmp / f"{run}.mcap"
+    fleet.start("bridge", bridge_command(run, spec, out, f"tcp/127.0.0.1:{port}", None,
+                                         *bridge_extra))
+    wait_port(port)
+    n = load_scenario(spec).n_vessels
+    for i in range(n):
+        fleet.start(f"vessel{i}", vessel_command(i, run, policy, [f"tcp/127.0.0.1:{port}"],
+                                                 model, vessel_extra))
+    return out, port
+
+
+def test_lockstep_external_apf_matches_in_process_rollout(tmp_path):
+    """7 APF vessel processes in lockstep give exactly the in-process rollout's episode."""
+    spec = "paper:obstacles:450"
+    with VesselFleet(tmp_path / "logs") as fleet:
+        out, _ = start_external_run(fleet, tmp_path, "det-apf", spec, "apf")
+        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        got = json_line(fleet, "bridge")
+    assert got == expected_record(spec, "apf")
+    log = read_run(out)
+    assert not log.truncated
+    sources = {s for a in log.actions.values() for s in a["source"]}
+    assert sources == {"vessel"}, "every action must come from a vessel process"
+    rts = [r for a in log.actions.values() for r in a["round_trip_s"]]
+    assert all(r is not None and r > 0 for r in rts)
+
+
+@pytest.fixture(scope="module")
+def iqn_model(tmp_path_factory) -> Path:
+    """The reference IQN checkpoint imported to ONNX (skips if that does not work here)."""
+    src = REPO / "tests" / "data" / "reference_pretrained" / "IQN"
+    if not src.is_dir():
+        pytest.skip(f"no reference checkpoint at {src}")
+    out = tmp_path_factory.mktemp("model") / "iqn.onnx"
+    import subprocess
+
+    res = subprocess.run([PY, "-m", "asvnav", "import-reference", str(src), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    if res.returncode != 0 or not out.is_file():
+        pytest.skip(f"asvnav import-reference failed: {res.stderr[-500:]}")
+    return out
+
+
+def test_lockstep_external_iqn_matches_in_process_rollout(tmp_path, iqn_model):
+    """IQN vessel processes (taus grid: deterministic) reproduce the in-process rollout."""
+    spec = "paper:obstacles:2"
+    with VesselFleet(tmp_path / "logs") as fleet:
+        start_external_run(fleet, tmp_path, "det-iqn", spec, "iqn",
+                           ("--taus", "grid"), str(iqn_model))
+        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        got = json_line(fleet, "bridge")
+    want = expected_record(spec, "iqn", model=str(iqn_model), taus="grid")
+    assert got == want
+
+
+def test_two_concurrent_runs_are_isolated(tmp_path):
+    """Two runs with the same vessel ids share one Zenoh network and do not mix."""
+    runs = {"iso-a": "paper:obstacles:2", "iso-b": "paper:obstacles:5"}
+    port = free_tcp_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    with VesselFleet(tmp_path / "logs") as fleet:
+        fleet.start("bridge-iso-a", bridge_command("iso-a", runs["iso-a"],
+                                                   tmp_path / "a.mcap", hub))
+        wait_port(port)
+        # the second bridge joins the first one's network; every vessel connects to the hub
+        fleet.start("bridge-iso-b", bridge_command("iso-b", runs["iso-b"],
+                                                   tmp_path / "b.mcap", None, hub))
+        for run, spec in runs.items():
+            for i in range(load_scenario(spec).n_vessels):
+                fleet.start(f"{run}-v{i}", vessel_command(i, run, "apf", [hub]))
+        for run in runs:
+            assert wait_exit(fleet, f"bridge-{run}", 60) == 0, fleet.log_tail(f"bridge-{run}")
+        got = {run: json_line(fleet, f"bridge-{run}") for run in runs}
+    for run, spec in runs.items():
+        assert got[run] == expected_record(spec, "apf"), run
+    for name in ("a", "b"):
+        log = read_run(tmp_path / f"{name}.mcap")
+        assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
+    assert got["iso-a"]["vessels"] != got["iso-b"]["vessels"]
+
+
+def test_start_timeout_names_the_missing_vessels(tmp_path):
+    spec = "paper:obstacles:2"  # 3 vessels; only 0 and 2 come
+    with VesselFleet(tmp_path / "logs") as fleet:
+        port = free_tcp_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        fleet.start("bridge", bridge_command("tmo", spec, tmp_path / "t.mcap", ep, None,
+                                             "--start-timeout", "3"))
+        wait_port(port)
+        for i in (0, 2):
+            fleet.start(f"vessel{i}", vessel_command(i, "tmo", "apf", [ep]))
+        t0 = time.monotonic()
+        rc = wait_exit(fleet, "bridge", 30)
+        text = (fleet.log_dir / "bridge.log").read_text()
+    assert rc == 2, text
+    assert "vessel(s) 1 did not show up within 3 s" in text
+    assert time.monotonic() - t0 < 20
+
+
+def test_vessel_killed_mid_run_gets_fallback_and_event(tmp_path):
+    """realtime mode: SIGKILL vessel 1; it is lost, gets HOLD from then on, the run goes on."""
+    spec = "paper:obstacles:1"  # vessel 1 needs ~300 steps: still under way when killed
+    with VesselFleet(tmp_path / "logs") as fleet:
+        out, _ = start_external_run(
+            fleet, tmp_path, "kill", spec, "apf",
+            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", "50"))
+        end = time.monotonic() + 30
+        while time.monotonic() < end:  # wait for ~10 steps on disk
+            if out.exists() and out.stat().st_size > 0:
+                try:
+                    if read_run(out).last_step >= 10:
+                        break
+                except Exception:
+                    pass
+            time.sleep(0.1)
+        else:
+            raise AssertionError(fleet.log_tail("bridge", 30))
+        fleet.kill("vessel1", signal.SIGKILL)
+        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+    log = read_run(out)
+    assert not log.truncated
+    lost = [e for e in log.events if e["type"] == "vessel_lost"]
+    assert [e["vessel"] for e in lost] == [1], log.events
+    k = lost[0]["step"]
+    assert 8 <= k < 50
+    v1 = [(s, a["source"][a["ids"].index(1)], a["action"][a["ids"].index(1)])
+          for s, a in sorted(log.actions.items()) if 1 in a["ids"]]
+    before = [src for s, src, _ in v1 if s < k - 1]
+    after = [(src, act) for s, src, act in v1 if s > k]  # lost during step k
+    assert before and set(before) == {"vessel"}
+    assert after and set(after) == {("fallback", 4)}
+    # the other vessels kept deciding
+    others = {a["source"][j] for s, a in log.actions.items() if s >= k
+              for j, i in enumerate(a["ids"]) if i != 1}
+    assert others == {"vessel"}
+    assert log.episode is not None and log.episode["vessels"][1]["outcome"] == "timeout"
+    assert max(log.states) == 50
+
+
+def _processes_with(text: str) -> list[int]:
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                cmd = Path(f"/proc/{d}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmd and "pytest" not in cmd:
+                pids.append(int(d))
+    return pids
+
+
+def test_demo_runs_and_leaves_no_process(tmp_path):
+    import subprocess
+
+    png = tmp_path / "demo.png"
+    proc = subprocess.Popen([PY, "-m", "asvnav", "demo", "--out", str(png)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert png.is_file() and png.with_suffix(".mcap").is_file()
+    assert "7 vessels" in out and "decision latency" in out and "round trip" in out
+    assert not _processes_with(f"--run demo-{proc.pid} ")
+    log = read_run(png.with_suffix(".mcap"))
+    assert not log.truncated and log.episode is not None
+    assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
+
+
+def test_demo_ctrl_c_stops_every_process(tmp_path):
+    import subprocess
+
+    proc = subprocess.Popen([PY, "-m", "asvnav", "demo", "--out", str(tmp_path / "d.png"),
+                             "--start-timeout", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    tag = f"--run demo-{proc.pid} "
+    end = time.monotonic() + 30
+    while time.monotonic() < end and len(_processes_with(tag)) < 7:
+        time.sleep(0.05)
+    assert len(_processes_with(tag)) == 7
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode != 0
+    time.sleep(0.2)
+    assert not _processes_with(tag), out
+    assert np.isfinite(proc.returncode)
