@@ -73,6 +73,7 @@ INT8_LAYERS: dict[str, tuple[str, ...]] = {
     "dqn": ("hidden_layer", "hidden_layer_2"),
 }
 
+
 class ExportError(UserError):
     """An export or import that failed; no output file was written."""
 
@@ -96,6 +97,7 @@ class ExportReport:
     int8_mean_regret: float | None = None
     #: IQN: fp32 greedy-action agreement between two independent draws of the taus
     fp32_resample_agreement: float | None = None
+    n_int8_agreement: int = 0
     fp32_p50_us: float | None = None
     int8_p50_us: float | None = None
     #: extra checks (for example against reference forward data)
@@ -116,8 +118,9 @@ class ExportReport:
             met = "met" if self.int8_agreement >= MIN_INT8_AGREEMENT else "NOT met"
             lines.append(
                 f"int8 greedy-action agreement with fp32: {100 * self.int8_agreement:.2f}% of "
-                f"{N_INT8_AGREEMENT} single decisions (target >= {100 * MIN_INT8_AGREEMENT:.0f}%: "
-                f"{met}); mean Q regret {self.int8_mean_regret:.4g}"
+                f"{self.n_int8_agreement} single decisions (target >= "
+                f"{100 * MIN_INT8_AGREEMENT:.0f}%: {met}); mean Q regret "
+                f"{self.int8_mean_regret:.4g}"
             )
         if self.fp32_resample_agreement is not None:
             lines.append(
@@ -345,6 +348,7 @@ def export_model(
     seed: int = 0,
     extra_metadata: dict[str, str] | None = None,
     extra_check: Callable[[OnnxModel], dict[str, Any]] | None = None,
+    n_int8_agreement: int = N_INT8_AGREEMENT,
 ) -> ExportReport:
     """Export `net` to `out_path` as a verified asvnav ONNX model (see module docstring).
 
@@ -428,7 +432,7 @@ def export_model(
     with tempfile.TemporaryDirectory(prefix="asvnav-export-") as tmp:
         fp32, (diffs, tols) = _write_verified(fp32_bytes, Path(tmp) / "fp32.onnx", check_fp32)
         int8_bytes, _ = stamp(quantize_int8(fp32_model, algo), meta("int8"))
-        agree_inputs = verification_inputs(N_INT8_AGREEMENT, default_k, seed + 7)
+        agree_inputs = verification_inputs(n_int8_agreement, default_k, seed + 7)
         agree_inputs["cvar"] = adaptive_cvar(agree_inputs["obs"].astype(np.float64)).astype(
             np.float32
         )
@@ -481,6 +485,7 @@ def export_model(
         int8_agreement=agreement,
         int8_mean_regret=regret,
         fp32_resample_agreement=resample,
+        n_int8_agreement=n_int8_agreement,
         fp32_p50_us=p50_fp32,
         int8_p50_us=p50_int8,
         checks=checks,

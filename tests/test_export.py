@@ -1,0 +1,334 @@
+"""Export, metadata, checkpoints, reference import and the CLI commands of asvnav.export."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from asvnav.cli import main
+from asvnav.errors import UserError
+from asvnav.export import onnx_export
+from asvnav.export.metadata import stamp
+from asvnav.export.onnx_export import ExportError, export_checkpoint, export_model
+from asvnav.export.reference import find_reference_files, import_reference, load_forward
+from asvnav.policies.learned import META, ModelError, OnnxModel, model_content_hash
+from asvnav.sim.layout import action_table, obs_slot_names
+from asvnav.training.checkpoint import (
+    compute_config_hash,
+    load_checkpoint,
+    network_from_checkpoint,
+    save_checkpoint,
+)
+from asvnav.training.networks import build_network
+
+DATA = Path(__file__).parent / "data"
+REF = DATA / "reference_pretrained"
+FORWARD = DATA / "forward_seed5.json.gz"
+
+
+def _ckpt(path: Path, algo: str, seed: int = 0, **kw: object) -> Path:
+    torch.manual_seed(seed)
+    net = build_network(algo)
+    args: dict = dict(algo=algo, model=net, run_id=f"run-{algo}", config={"lr": 1e-4}, step=1234)
+    args.update(kw)
+    return save_checkpoint(path, **args)
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("imported")
+    return {
+        "iqn": import_reference(REF / "IQN", d / "iqn.onnx", forward=FORWARD).path,
+        "dqn": import_reference(REF / "DQN", d / "dqn.onnx", forward=FORWARD).path,
+    }
+
+
+# ------------------------------------------------------------------ checkpoints
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    path = _ckpt(
+        tmp_path / "c.pt", "iqn", eval_success_rate=0.75, optimizer={"lr": 0.1}, episodes=3
+    )
+    ckpt = load_checkpoint(path)
+    assert ckpt["format"] == "asvnav-checkpoint" and ckpt["version"] == 1
+    assert (ckpt["algo"], ckpt["run_id"], ckpt["step"]) == ("iqn", "run-iqn", 1234)
+    assert ckpt["config_hash"] == compute_config_hash({"lr": 1e-4})
+    assert ckpt["eval_success_rate"] == 0.75 and ckpt["episodes"] == 3
+    net = network_from_checkpoint(ckpt)
+    torch.manual_seed(0)
+    ref = build_network("iqn")
+    for k, v in ref.state_dict().items():
+        assert torch.equal(net.state_dict()[k], v)
+
+
+def test_config_hash_is_order_independent() -> None:
+    assert compute_config_hash({"a": 1, "b": 2}) == compute_config_hash({"b": 2, "a": 1})
+    assert compute_config_hash({"a": 1}) != compute_config_hash({"a": 2})
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"", "not a torch checkpoint"),
+        (b"\x00garbage" * 100, "not a torch checkpoint"),
+        ("truncate", "corrupt|not a readable"),
+    ],
+)
+def test_corrupt_checkpoints_are_refused(tmp_path: Path, content: object, match: str) -> None:
+    path = tmp_path / "bad.pt"
+    if content == "truncate":
+        good = _ckpt(tmp_path / "good.pt", "dqn").read_bytes()
+        path.write_bytes(good[: len(good) // 2])
+    else:
+        path.write_bytes(content)  # type: ignore[arg-type]
+    with pytest.raises(UserError, match=match) as info:
+        load_checkpoint(path)
+    assert str(path) in str(info.value)
+
+
+def test_wrong_checkpoints_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"a": torch.zeros(2)}, tmp_path / "sd.pt")
+    with pytest.raises(UserError, match="not an asvnav checkpoint"):
+        load_checkpoint(tmp_path / "sd.pt")
+    good = torch.load(_ckpt(tmp_path / "g.pt", "iqn"), weights_only=True)
+    for change, match in [
+        ({"version": 99}, "version 99"),
+        ({"algo": "dqn"}, "looks like a iqn"),
+        ({"step": "ten"}, "'step' has type str"),
+    ]:
+        torch.save({**good, **change}, tmp_path / "x.pt")
+        with pytest.raises(UserError, match=match):
+            load_checkpoint(tmp_path / "x.pt")
+    del good["run_id"]
+    torch.save(good, tmp_path / "y.pt")
+    with pytest.raises(UserError, match="lacks the keys run_id"):
+        load_checkpoint(tmp_path / "y.pt")
+
+
+# ----------------------------------------------------------------------- export
+
+
+@pytest.mark.parametrize("algo", ["iqn", "dqn"])
+def test_export_parity_and_metadata_round_trip(tmp_path: Path, algo: str) -> None:
+    ckpt = _ckpt(tmp_path / "c.pt", algo, eval_success_rate=0.5)
+    report = export_checkpoint(ckpt, tmp_path / "m.onnx")
+    for name, diff in report.parity.items():
+        assert diff <= report.tolerance[name]
+    model = OnnxModel.load(tmp_path / "m.onnx")
+    meta = model.metadata
+    assert model.algo == algo and model.default_k == 32
+    assert meta[META["run_id"]] == f"run-{algo}"
+    assert meta[META["config_hash"]] == compute_config_hash({"lr": 1e-4})
+    assert json.loads(meta[META["step"]]) == 1234
+    assert json.loads(meta[META["eval_success_rate"]]) == 0.5
+    assert meta[META["source"]] == "asvnav-train"
+    assert meta[META["precision"]] == "fp32"
+    assert meta[META["format_version"]] == "1"
+    assert int(meta[META["opset"]]) == report.opset
+    assert json.loads(meta[META["obs_layout"]]) == obs_slot_names()
+    table = json.loads(meta[META["action_table"]])
+    np.testing.assert_array_equal(np.c_[table["a"], table["w"]], action_table())
+    assert meta[META["created"]].endswith("Z")
+    data = (tmp_path / "m.onnx").read_bytes()
+    assert model.model_id == meta[META["model_id"]] == model_content_hash(data)
+    proto = onnx.load_model_from_string(data)
+    assert proto.opset_import[0].version == report.opset
+    assert [i.name for i in proto.graph.input][:1] == ["obs"]
+    # dynamic B (and K): the graph's batch dimension is symbolic
+    assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param
+
+
+def test_model_id_ignores_metadata_but_not_weights(tmp_path: Path) -> None:
+    export_checkpoint(_ckpt(tmp_path / "c.pt", "dqn"), tmp_path / "m.onnx")
+    proto = onnx.load(tmp_path / "m.onnx")
+    model_id = model_content_hash(proto.SerializeToString())
+    for prop in proto.metadata_props:
+        if prop.key == META["run_id"]:
+            prop.value = "another run"
+    assert model_content_hash(proto.SerializeToString()) == model_id
+    init = proto.graph.initializer[0]
+    arr = onnx.numpy_helper.to_array(init).copy()
+    arr.flat[0] += 1.0
+    init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+    assert model_content_hash(proto.SerializeToString()) != model_id
+    onnx.save(proto, tmp_path / "tampered.onnx")
+    with pytest.raises(ModelError, match="does not match the recorded model id"):
+        OnnxModel.load(tmp_path / "tampered.onnx")
+
+
+def test_failed_verification_writes_no_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt = _ckpt(tmp_path / "c.pt", "iqn")
+    out = tmp_path / "out" / "m.onnx"
+    out.parent.mkdir()
+    out.write_bytes(b"previous model")
+    real = onnx_export._torch_outputs
+    monkeypatch.setattr(
+        onnx_export, "_torch_outputs", lambda net, inputs: [a + 1e-3 for a in real(net, inputs)]
+    )
+    with pytest.raises(ExportError, match="disagree on quantiles.*no file written"):
+        export_checkpoint(ckpt, out)
+    assert out.read_bytes() == b"previous model"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["m.onnx"]  # no temp files left
+
+
+def test_export_rejects_mismatched_algo(tmp_path: Path) -> None:
+    with pytest.raises(ExportError, match="does not match"):
+        export_model(build_network("dqn"), "iqn", tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_int8_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    net = build_network("iqn")
+    report = export_model(net, "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=500)
+    model = OnnxModel.load(tmp_path / "q.onnx")
+    assert model.precision == "int8" and report.precision == "int8"
+    ops = {n.op_type for n in onnx.load(tmp_path / "q.onnx").graph.node}
+    assert "MatMulInteger" in ops
+    assert report.n_int8_agreement == 500
+    assert 0.85 <= report.int8_agreement <= 1.0
+    assert report.int8_mean_regret >= 0.0
+    assert report.fp32_p50_us > 0 and report.int8_p50_us > 0
+    assert "agreement" in report.summary()
+    # an int8 model below the floor is refused and not written
+    monkeypatch.setattr(onnx_export, "INT8_AGREEMENT_FLOOR", 1.01)
+    with pytest.raises(ExportError, match="quantization broke the model"):
+        export_model(net, "iqn", tmp_path / "q2.onnx", int8=True, n_int8_agreement=200)
+    assert not (tmp_path / "q2.onnx").exists()
+
+
+# -------------------------------------------------------------- reference import
+
+
+@pytest.mark.parametrize("algo", ["iqn", "dqn"])
+def test_import_parity_against_forward_data(imported: dict[str, Path], algo: str) -> None:
+    fwd = load_forward(FORWARD)
+    model = OnnxModel.load(imported[algo])
+    assert model.metadata[META["source"]].startswith("reference-import:")
+    assert model.metadata[META["source"]].endswith(algo.upper())
+    obs = fwd["observations"].astype(np.float32)
+    if algo == "iqn":
+        quantiles, q = model.session.run(
+            None,
+            {
+                "obs": obs,
+                "taus": fwd["taus"].astype(np.float32),
+                "cvar": fwd["cvar"].astype(np.float32),
+            },
+        )
+        ref = fwd["iqn_quantiles"]
+        scale = max(1.0, np.abs(ref).max())
+        assert np.abs(quantiles - ref).max() <= 1e-5 * scale
+        assert np.abs(q - ref.mean(axis=1)).max() <= 1e-5 * scale
+        np.testing.assert_array_equal(q.argmax(axis=1), fwd["iqn_greedy_action"])
+    else:
+        (q,) = model.session.run(None, {"obs": obs})
+        assert np.abs(q - fwd["dqn_q"]).max() <= 1e-5 * max(1.0, np.abs(fwd["dqn_q"]).max())
+        np.testing.assert_array_equal(q.argmax(axis=1), fwd["dqn_greedy_action"])
+
+
+def test_reference_files_are_detected(tmp_path: Path) -> None:
+    assert [p.name for p in find_reference_files(REF / "IQN")] == [
+        "network_params.pth",
+        "constructor_params.json",
+    ]
+    assert [p.name for p in find_reference_files(REF / "DQN")] == [
+        "dqn_network_params.pth",
+        "dqn_constructor_params.json",
+    ]
+    d = tmp_path / "ref"
+    shutil.copytree(REF / "DQN", d)
+    (d / "dqn_constructor_params.json").unlink()
+    with pytest.raises(ExportError, match="no constructor params"):
+        find_reference_files(d)
+    shutil.copy(REF / "IQN" / "constructor_params.json", d / "a.json")
+    shutil.copy(d / "dqn_network_params.pth", d / "other.pth")
+    # two weight files: the one named like the reference's wins
+    assert find_reference_files(d)[0].name == "dqn_network_params.pth"
+    (d / "dqn_network_params.pth").rename(d / "weights.pth")
+    with pytest.raises(ExportError, match="several state_dict"):
+        find_reference_files(d)
+    with pytest.raises(ExportError, match="not a directory"):
+        find_reference_files(d / "a.json")
+
+
+def test_import_refuses_wrong_weights(tmp_path: Path) -> None:
+    d = tmp_path / "ref"
+    shutil.copytree(REF / "IQN", d)
+    (d / "network_params.pth").write_bytes(b"not a pickle")
+    with pytest.raises(ExportError, match="not a readable PyTorch state_dict"):
+        import_reference(d, tmp_path / "m.onnx")
+    params = json.loads((REF / "IQN" / "constructor_params.json").read_text())
+    (d / "constructor_params.json").write_text(json.dumps({**params, "action_size": 5}))
+    with pytest.raises(ExportError, match="action_size"):
+        import_reference(d, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+# -------------------------------------------------------------------------- CLI
+
+
+def test_cli_commands(
+    tmp_path: Path, imported: dict[str, Path], capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["model", "info", str(imported["iqn"]), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["metadata"][META["algo"]] == "iqn"
+    assert info["metadata"][META["obs_layout"]] == obs_slot_names()
+    assert main(["model", "info", str(imported["dqn"])]) == 0
+    text = capsys.readouterr().out
+    assert "valid asvnav dqn model" in text and META["model_id"] in text
+
+    (tmp_path / "junk.onnx").write_bytes(np.random.default_rng(0).bytes(4096))
+    assert main(["model", "info", str(tmp_path / "junk.onnx")]) == 2
+    assert "junk.onnx" in capsys.readouterr().err
+
+    ckpt = _ckpt(tmp_path / "c.pt", "dqn")
+    assert main(["export", str(ckpt), "--out", str(tmp_path / "d.onnx"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["algo"] == "dqn"
+    assert main(["import-reference", str(REF / "DQN"), "--out", str(tmp_path / "r.onnx")]) == 0
+    assert "wrote" in capsys.readouterr().out
+    assert main(["export", str(tmp_path / "r.onnx"), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert "not a torch checkpoint" in capsys.readouterr().err
+
+    for cmd in (["export"], ["import-reference"], ["model"], ["model", "info"]):
+        with pytest.raises(SystemExit) as exc:
+            main([*cmd, "--help"])
+        assert exc.value.code == 0
+        assert "usage: asvnav" in capsys.readouterr().out
+
+
+def test_commands_module_does_not_import_torch() -> None:
+    code = (
+        "import sys, asvnav.export.commands, asvnav.cli\n"
+        "asvnav.cli.build_parser()\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n"
+        "assert 'onnx' not in sys.modules, 'onnx imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_stamp_replaces_metadata() -> None:
+    from asvnav.export.metadata import build_metadata
+
+    proto = onnx.helper.make_model(onnx.helper.make_graph([], "g", [], []))
+    onnx.helper.set_model_props(proto, {"old": "x"})
+    meta = build_metadata("dqn", source="test", opset=17, step=5, created="2024-01-01T00:00:00Z")
+    data, model_id = stamp(proto, meta)
+    props = {p.key: p.value for p in onnx.load_model_from_string(data).metadata_props}
+    assert "old" not in props and props[META["model_id"]] == model_id
+    assert props[META["step"]] == "5" and props[META["eval_success_rate"]] == "null"
+    with pytest.raises(ValueError, match="clashes"):
+        build_metadata("dqn", source="t", opset=17, extra={META["algo"]: "x"})
