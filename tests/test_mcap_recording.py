@@ -1,0 +1,214 @@
+"""MCAP run logs: channels, schema names, metadata, attachments, Foxglove messages, crash safety."""
+
+from __future__ import annotations
+
+import base64
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from asvnav import __version__
+from asvnav.sim.files import load_scenario
+from asvnav.sim_bridge import recorder as R
+from asvnav.sim_bridge.replay import episode_from_log, read_run, verify
+from asvnav.sim_bridge.run import BridgeOptions, run_bridge
+
+PY = sys.executable
+SPEC = "paper:obstacles:450"  # 7 vessels, 8 vortices, 8 obstacles
+
+
+@pytest.fixture(scope="module")
+def apf_run(tmp_path_factory):
+    """One in-process APF run of the 7-vessel scenario, logged; (path, result, scenario)."""
+    out = tmp_path_factory.mktemp("mcap") / "apf.mcap"
+    sc = load_scenario(SPEC)
+    opts = BridgeOptions(run="mcap-test", out=out, policy="apf", index=450,
+                         scenario_spec=SPEC, flush_every=7)
+    result = run_bridge(sc, opts)
+    return out, result, sc
+
+
+def read_all(path: Path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        msgs = [(s, c, m) for s, c, m in reader.iter_messages()]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        att = {a.name: a for a in reader.iter_attachments()}
+    return summary, msgs, meta, att
+
+
+def test_channels_and_schemas(apf_run):
+    path, result, _ = apf_run
+    summary, msgs, _, _ = read_all(path)
+    topics = {c.topic: (summary.schemas[c.schema_id].name, summary.schemas[c.schema_id].encoding,
+                        c.message_encoding) for c in summary.channels.values()}
+    assert topics[R.TOPIC_SCENE] == ("foxglove.SceneUpdate", "jsonschema", "json")
+    assert topics[R.TOPIC_SCENE_STATIC][0] == topics[R.TOPIC_SCENE_TRAILS][0] == \
+        "foxglove.SceneUpdate"
+    assert topics[R.TOPIC_TF] == ("foxglove.FrameTransforms", "jsonschema", "json")
+    for topic, name in [(R.TOPIC_STATE, "asvnav.State"), (R.TOPIC_OBS, "asvnav.Observations"),
+                        (R.TOPIC_ACTION, "asvnav.Actions"), (R.TOPIC_REWARD, "asvnav.Rewards"),
+                        (R.TOPIC_EVENT, "asvnav.Event"), (R.TOPIC_EPISODE, "asvnav.Episode")]:
+        assert topics[topic] == (name, "jsonschema", "json"), topic
+    for sch in summary.schemas.values():
+        assert json.loads(sch.data)["title"] == sch.name
+    counts = {summary.channels[k].topic: v
+              for k, v in summary.statistics.channel_message_counts.items()}
+    n = result.steps
+    assert counts[R.TOPIC_STATE] == counts[R.TOPIC_SCENE] == counts[R.TOPIC_TF] == n + 1
+    assert counts[R.TOPIC_OBS] == counts[R.TOPIC_ACTION] == counts[R.TOPIC_REWARD] == n
+    assert counts[R.TOPIC_EPISODE] == 1
+    # small chunks: one per flush_every (7) steps at least
+    assert summary.statistics.chunk_count >= n // 7
+    for _, _, m in msgs:
+        json.loads(m.data)  # every message is valid JSON
+    # log times are simulation times: 0.5 s per step
+    st = [(json.loads(m.data)["step"], m.log_time) for _, c, m in msgs if c.topic == R.TOPIC_STATE]
+    (s0, t0), (s1, t1) = st[0], st[-1]
+    assert t1 - t0 == (s1 - s0) * 500_000_000
+
+
+def test_metadata_and_attachments(apf_run):
+    path, result, sc = apf_run
+    _, _, meta, att = read_all(path)
+    assert meta["asvnav"]["version"] == __version__
+    assert meta["asvnav"]["host"]
+    assert meta["scenario"]["n_vessels"] == "7" and meta["scenario"]["level"] == "4"
+    cfg = json.loads(att["config.json"].data)
+    assert cfg["policy"] == "apf" and cfg["time_limit"] == 360 and cfg["index"] == 450
+    assert meta["config"]["mode"] == "lockstep" and meta["config"]["bridge_host"]
+    for i in range(7):
+        assert meta[f"vessel.{i}"]["model_id"] == "apf"
+    assert json.loads(att["scenario.json"].data) == sc.to_asvnav_dict()
+    assert json.loads(att["episode.json"].data) == result.record
+    assert meta["episode"]["success"] == str(result.record["success"])
+
+
+def test_step_messages_hold_exact_values(apf_run):
+    path, result, sc = apf_run
+    _, msgs, _, _ = read_all(path)
+    by = {}
+    for _, c, m in msgs:
+        by.setdefault(c.topic, []).append(json.loads(m.data))
+    s0 = by[R.TOPIC_STATE][0]
+    exact = np.frombuffer(base64.b64decode(s0["exact"]), "<f8").reshape(7, 6)
+    assert np.array_equal(exact[:, :2], sc.start) and np.array_equal(exact[:, 2], sc.init_theta)
+    assert s0["x"] == pytest.approx(sc.start[:, 0].tolist(), abs=5e-4)
+    obs0 = by[R.TOPIC_OBS][0]
+    obs = np.frombuffer(base64.b64decode(obs0["obs"]), "<f8").reshape(len(obs0["ids"]), 39)
+    from asvnav.sim.batch import BatchSim
+
+    sim = BatchSim(1, max_vessels=7, max_cores=8, max_obstacles=8)
+    assert np.array_equal(obs, sim.reset_at(0, sc)[:7])
+    a0 = by[R.TOPIC_ACTION][0]
+    assert set(a0) >= {"step", "ids", "action", "source", "model_id", "decision_latency_s",
+                       "round_trip_s"}
+    assert a0["source"] == ["policy"] * 7
+    kinds = {e["type"] for e in by[R.TOPIC_EVENT]}
+    assert {"run_started", "collision", "goal", "episode_end"} <= kinds
+    goals = [e["vessel"] for e in by[R.TOPIC_EVENT] if e["type"] == "goal"]
+    assert sorted(goals) == [i for i, v in enumerate(result.record["vessels"])
+                             if v["outcome"] == "goal"]
+
+
+def test_foxglove_scene(apf_run):
+    path, _, sc = apf_run
+    _, msgs, _, _ = read_all(path)
+    static = next(json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_STATIC)
+    ids = {e["id"]: e for e in static["entities"]}
+    assert {f"vortex{k}" for k in range(8)} | {f"obstacle{k}" for k in range(8)} | \
+        {f"goal{i}" for i in range(7)} <= set(ids)
+    for k in range(8):
+        sense = {kv["key"]: kv["value"] for kv in ids[f"vortex{k}"]["metadata"]}["sense"]
+        assert sense == ("clockwise" if sc.core_clockwise[k] else "counterclockwise")
+        assert ids[f"vortex{k}"]["texts"][0]["text"] == ("CW" if sc.core_clockwise[k] else "CCW")
+        assert ids[f"vortex{k}"]["arrows"], "the sense of rotation is drawn as an arrow"
+    ob = ids["obstacle0"]["cylinders"][0]
+    assert ob["size"]["x"] == pytest.approx(2 * sc.obstacle_r[0])
+    scene = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE]
+    ents = {e["id"]: e for e in scene[0]["entities"]}
+    v0 = ents["vessel0"]
+    q = v0["cubes"][0]["pose"]["orientation"]
+    assert 2 * np.arctan2(q["z"], q["w"]) % (2 * np.pi) == pytest.approx(sc.init_theta[0],
+                                                                          abs=1e-5)
+    for e in scene[0]["entities"]:
+        assert e["frame_id"] == "world" and set(e["timestamp"]) == {"sec", "nsec"}
+    trails = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_TRAILS]
+    last = {e["id"]: e for e in trails[-1]["entities"]}
+    assert len(last["trail0"]["lines"][0]["points"]) > 10
+    tf = next(json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_TF)
+    assert [t["child_frame_id"] for t in tf["transforms"]] == [f"vessel{i}" for i in range(7)]
+    assert tf["transforms"][0]["translation"]["x"] == pytest.approx(sc.start[0, 0], abs=1e-4)
+
+
+def test_logging_overhead_is_small(apf_run):
+    """The recorder's own time per step, measured in process (the benchmark has the real one)."""
+    sc = load_scenario(SPEC)
+    from asvnav.policies.base import make_policy
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+    from asvnav.sim_bridge.recorder import RunRecorder
+
+    path = apf_run[0].with_name("overhead.mcap")
+    rec = RunRecorder(path, sc, {})
+    rec.start({})
+    res = run_episode(sc, PolicySource(make_policy("apf")), rec)
+    per_step = rec.write_seconds / res.steps
+    assert per_step < 2e-3, f"{per_step * 1e3:.2f} ms per step"
+
+
+def test_killed_bridge_leaves_a_readable_file(tmp_path):
+    """SIGKILL the bridge mid-run: the file reads up to its last chunk and verifies."""
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy", "apf", "--mode",
+         "realtime", "--period", "0.02", "--flush-every", "5", "--run", "killed",
+         "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        start_new_session=True)
+    try:
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            if out.exists() and out.stat().st_size > 0:
+                try:
+                    if read_run(out).last_step >= 30:
+                        break
+                except Exception:
+                    pass
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = read_run(out)
+    assert log.truncated and log.episode is None
+    assert log.last_step >= 30
+    assert log.last_step % 5 == 0, "a chunk holds whole steps"
+    assert verify(log).ok
+    rec = episode_from_log(log)
+    assert rec["n_vessels"] == 7 and len(rec["vessels"][0]["trajectory"]) >= 2
+    res = subprocess.run([PY, "-m", "asvnav", "replay", str(out), "--summary", "--verify"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "TRUNCATED" in res.stdout and "verify: ok" in res.stdout
+    assert "truncated" in res.stderr
+
+
+def test_cut_file_reads_up_to_the_cut(apf_run, tmp_path):
+    path, result, _ = apf_run
+    data = path.read_bytes()
+    for frac in (0.3, 0.77):
+        cut = tmp_path / f"cut{frac}.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        log = read_run(cut)
+        assert log.truncated and log.error
+        assert 0 < log.last_step < result.steps
+        assert verify(log).ok
