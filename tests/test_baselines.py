@@ -190,7 +190,11 @@ def test_rvo_fallback_trades_time_to_collision_against_speed(turn, goal, vel, di
     to_circle = along - np.sqrt(np.maximum(radius**2 - across**2, 0.0))
     tc = np.where(hit, to_circle / (speed[:, None] + 0.001), np.inf).min(axis=1) + 0.001
     cost = 0.2 / tc + np.hypot(*(cand - info["v_pref"][0]).T)
-    np.testing.assert_allclose(info["velocity"][0], cand[np.argmin(cost)], atol=1e-12)
+    # the chosen velocity is a candidate, and its cost is the minimum (symmetric layouts
+    # can tie to the last bit, so compare costs rather than the arg-min itself)
+    chosen = np.argmin(np.hypot(*(cand - info["velocity"][0]).T))
+    np.testing.assert_allclose(info["velocity"][0], cand[chosen], atol=1e-12)
+    assert cost[chosen] <= cost.min() + 1e-9
 
 
 def test_in_between_wrap() -> None:
