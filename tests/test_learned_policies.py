@@ -102,6 +102,15 @@ def test_adaptive_cvar_rule_details() -> None:
     assert adaptive_cvar(obs[1]).shape == (1,)
 
 
+def test_adaptive_cvar_scalar_and_vector_paths_agree() -> None:
+    from asvnav.sim import sample_observations
+
+    obs = sample_observations(400, seed=5)
+    batch = adaptive_cvar(obs)
+    assert 0.0 <= batch.min() and batch.max() == 1.0 and np.mean(batch < 1) > 0.2
+    np.testing.assert_array_equal(batch, [adaptive_cvar(row)[0] for row in obs])
+
+
 # --------------------------------------------------------------- model validation
 
 

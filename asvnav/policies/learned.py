@@ -337,22 +337,49 @@ def _as_model(model: str | Path | OnnxModel) -> OnnxModel:
 # -------------------------------------------------------------------- adaptive CVaR
 
 
+_SX = tuple(4 + 3 * k for k in range(N_STATIC))
+_VX = tuple(4 + 3 * N_STATIC + 4 * k for k in range(N_DYNAMIC))
+_XS = np.array(_SX + _VX)
+_RS = np.array(_SX) + 2
+_VESSEL_CLEARANCE = 2.0 * VESSEL_RADIUS
+#: Up to this batch size the per-row scalar code is faster than numpy.
+_SCALAR_ROWS = 2
+
+
+def _adaptive_cvar_row(row: list[float]) -> float:
+    """phi of one observation row (plain floats); same operations as the vectorized path."""
+    d = math.inf
+    for i in _SX:
+        x, y = row[i], row[i + 1]
+        if abs(x) < PAD_EPS and abs(y) < PAD_EPS:
+            continue
+        c = math.sqrt(x * x + y * y) - row[i + 2] - VESSEL_RADIUS
+        if c < d:
+            d = c
+    for i in _VX:
+        x, y = row[i], row[i + 1]
+        if abs(x) < PAD_EPS and abs(y) < PAD_EPS:
+            continue
+        c = math.sqrt(x * x + y * y) - _VESSEL_CLEARANCE
+        if c < d:
+            d = c
+    return min(1.0, max(0.0, d / CVAR_DISTANCE))
+
+
 def adaptive_cvar(obs: np.ndarray) -> np.ndarray:
     """The adaptive CVaR threshold phi = clip(d_min / 10, 0, 1). obs [B, 39] -> float64 [B].
 
     d_min: smallest clearance, |p| - r - 0.8 for static obstacles and |p| - 1.6 for other
     vessels, over non-padded slots; phi = 1 when nothing is observed."""
     obs = check_obs(obs)
-    b = obs.shape[0]
-    st = obs[:, 4 : 4 + 3 * N_STATIC].reshape(b, N_STATIC, 3)
-    dy = obs[:, 4 + 3 * N_STATIC : 4 + 3 * N_STATIC + 4 * N_DYNAMIC].reshape(b, N_DYNAMIC, 4)
-    d_static = np.hypot(st[..., 0], st[..., 1]) - st[..., 2] - VESSEL_RADIUS
-    d_vessel = np.hypot(dy[..., 0], dy[..., 1]) - 2.0 * VESSEL_RADIUS
-    pad_static = (np.abs(st[..., 0]) < PAD_EPS) & (np.abs(st[..., 1]) < PAD_EPS)
-    pad_vessel = (np.abs(dy[..., 0]) < PAD_EPS) & (np.abs(dy[..., 1]) < PAD_EPS)
-    d = np.concatenate(
-        (np.where(pad_static, np.inf, d_static), np.where(pad_vessel, np.inf, d_vessel)), axis=1
-    )
+    if obs.shape[0] <= _SCALAR_ROWS:
+        return np.array([_adaptive_cvar_row(row) for row in obs.tolist()])
+    xs, ys = obs[:, _XS], obs[:, _XS + 1]
+    d = np.sqrt(xs * xs + ys * ys)
+    d[:, :N_STATIC] -= obs[:, _RS]
+    d[:, :N_STATIC] -= VESSEL_RADIUS
+    d[:, N_STATIC:] -= _VESSEL_CLEARANCE
+    d[(np.abs(xs) < PAD_EPS) & (np.abs(ys) < PAD_EPS)] = np.inf
     return np.clip(d.min(axis=1) / CVAR_DISTANCE, 0.0, 1.0)
 
 
@@ -497,7 +524,10 @@ class IQNPolicy:
         if not runner.grid:
             self._rng.random(out=buf.taus, dtype=np.float32)
         if self._phi is None:
-            buf.cvar[:] = adaptive_cvar(obs)
+            if len(obs) == 1:
+                buf.cvar[0] = _adaptive_cvar_row(obs[0].tolist())
+            else:
+                buf.cvar[:] = adaptive_cvar(obs)
         else:
             buf.cvar.fill(self._phi)
         runner.run(buf.binding)

@@ -1,0 +1,127 @@
+"""Single-decision latency (B=1, one thread) of the ONNX policies: IQN K=32 fp32 and int8, DQN.
+
+Models are imported from tests/data/reference_pretrained into a temp dir. Measured: the full
+`policy.act` path, and the raw onnxruntime call (`session.run` with a feed dict, and
+`run_with_iobinding` on preallocated buffers). Ends with one JSON line.
+
+Targets: IQN K=32 p50 <= 150 us; DQN p50 <= 30 us; int8 >= 1.5x faster than fp32.
+
+    python benchmarks/policy_latency.py [--n 5000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from asvnav.export.reference import import_reference
+from asvnav.policies.learned import DQNPolicy, IQNPolicy, OnnxModel
+from asvnav.sim import sample_observations
+
+REF = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference_pretrained"
+
+
+def percentiles(fn: Callable[[int], object], n: int, warmup: int = 500) -> tuple[float, float]:
+    """(p50, p99) in microseconds of fn(i), i = 0..n-1, after `warmup` calls."""
+    for i in range(warmup):
+        fn(i)
+    times = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        fn(i)
+        times[i] = clock() - t0
+    p50, p99 = np.percentile(times, [50, 99]) / 1e3
+    return float(p50), float(p99)
+
+
+def raw_calls(model: OnnxModel, obs: np.ndarray, k: int) -> dict[str, Callable[[int], object]]:
+    """session.run with a feed dict, and run_with_iobinding on bound buffers (B=1)."""
+    feed = {"obs": obs[:1].astype(np.float32)}
+    if model.algo == "iqn":
+        feed["taus"] = np.random.default_rng(0).random((1, k), dtype=np.float32)
+        feed["cvar"] = np.ones(1, np.float32)
+    names = [o.name for o in model.session.get_outputs()]
+    binding = model.session.io_binding()
+    values = {name: ort.OrtValue.ortvalue_from_numpy(a) for name, a in feed.items()}
+    for name, value in values.items():
+        binding.bind_ortvalue_input(name, value)
+    outs = {"q": np.zeros((1, 9), np.float32), "quantiles": np.zeros((1, k, 9), np.float32)}
+    out_values = {name: ort.OrtValue.ortvalue_from_numpy(outs[name]) for name in names}
+    for name, value in out_values.items():
+        binding.bind_ortvalue_output(name, value)
+    run, run_bound = model.session.run, model.session.run_with_iobinding
+    return {
+        "session.run": lambda i: run(names, feed),
+        "run_with_iobinding": lambda i: (run_bound(binding), values, out_values),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=5000, help="timed decisions per measurement")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    obs = sample_observations(1000, seed=11)
+    rows = [obs[i : i + 1] for i in range(len(obs))]
+    m = len(rows)
+    results: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="asvnav-bench-") as tmp:
+        t = Path(tmp)
+        fp32 = OnnxModel.load(import_reference(REF / "IQN", t / "iqn.onnx").path)
+        report8 = import_reference(REF / "IQN", t / "iqn8.onnx", int8=True)
+        int8 = OnnxModel.load(report8.path)
+        dqn = OnnxModel.load(import_reference(REF / "DQN", t / "dqn.onnx").path)
+        print(
+            f"int8 greedy-action agreement with fp32: {100 * report8.int8_agreement:.2f}% "
+            f"(target >= 99%), fp32 vs itself with redrawn taus: "
+            f"{100 * report8.fp32_resample_agreement:.2f}%"
+        )
+        cases = {
+            "iqn": IQNPolicy(fp32, risk="greedy", K=32),
+            "adaptive_iqn": IQNPolicy(fp32, risk="adaptive", K=32),
+            "iqn_int8": IQNPolicy(int8, risk="greedy", K=32),
+            "adaptive_iqn_int8": IQNPolicy(int8, risk="adaptive", K=32),
+            "dqn": DQNPolicy(dqn),
+        }
+        models = {"iqn": fp32, "iqn_int8": int8, "dqn": dqn}
+        print(f"{'case':<34}{'p50 us':>10}{'p99 us':>10}")
+        for name, policy in cases.items():
+            act = policy.act
+            p50, p99 = percentiles(lambda i, act=act: act(rows[i % m]), args.n)
+            results[f"{name}_p50_us"], results[f"{name}_p99_us"] = p50, p99
+            print(f"{name + ' policy.act':<34}{p50:>10.1f}{p99:>10.1f}")
+        for name, model in models.items():
+            for how, fn in raw_calls(model, obs, 32).items():
+                p50, p99 = percentiles(fn, args.n)
+                results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
+                print(f"{name + ' ' + how:<34}{p50:>10.1f}{p99:>10.1f}")
+    ratio = results["iqn_p50_us"] / results["iqn_int8_p50_us"]
+    print(
+        f"targets: iqn p50 {results['iqn_p50_us']:.1f} <= 150 us "
+        f"[{'ok' if results['iqn_p50_us'] <= 150 else 'MISSED'}]; dqn p50 "
+        f"{results['dqn_p50_us']:.1f} <= 30 us "
+        f"[{'ok' if results['dqn_p50_us'] <= 30 else 'MISSED'}]; "
+        f"int8 speed-up {ratio:.2f}x >= 1.5x [{'ok' if ratio >= 1.5 else 'MISSED'}]"
+    )
+    keys = ["iqn_p50_us", "iqn_p99_us", "dqn_p50_us", "iqn_int8_p50_us"]
+    summary = {k: round(results[k], 1) for k in keys}
+    summary.update(
+        adaptive_iqn_p50_us=round(results["adaptive_iqn_p50_us"], 1),
+        dqn_p99_us=round(results["dqn_p99_us"], 1),
+        iqn_int8_speedup=round(ratio, 2),
+        iqn_int8_agreement=round(report8.int8_agreement, 4),
+    )
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
