@@ -236,8 +236,11 @@ def test_batch_sizes(iqn: OnnxModel, forward: dict[str, np.ndarray]) -> None:
     assert policy.act(obs[:1].astype(np.float32)).shape == (1,)
     # per-row decisions do not depend on the batch (fp32 rounding aside: same argmax here)
     assert batch.tolist() == singles
+    assert policy.act(obs[0].tolist()).tolist() == singles[:1]  # plain lists work too
     with pytest.raises(ValueError, match="shape"):
         policy.act(np.zeros((2, 38)))
+    with pytest.raises(ValueError, match="at least one row"):
+        policy.act(np.zeros((0, 39)))
 
 
 def test_swap_model(iqn: OnnxModel, models: dict[str, Path], tmp_path: Path) -> None:

@@ -436,6 +436,20 @@ class _Runner:
         return buf
 
 
+def _fast_check_obs(obs: Any) -> np.ndarray:
+    """`check_obs` with a shortcut for the common case, a float64 [B, 39] array, B >= 1."""
+    if not (
+        isinstance(obs, np.ndarray)
+        and obs.dtype == np.float64
+        and obs.ndim == 2
+        and obs.shape[1] == OBS_DIM
+    ):
+        obs = check_obs(obs)
+    if obs.shape[0] == 0:
+        raise ValueError("observations must have at least one row (B >= 1)")
+    return obs
+
+
 def _parse_risk(risk: str | float) -> float | None:
     """None for adaptive, else the fixed phi in (0, 1]."""
     if isinstance(risk, str):
@@ -515,10 +529,7 @@ class IQNPolicy:
 
     def _run(self, obs: np.ndarray) -> _Buffers:
         runner = self._runner
-        if obs.ndim == 1 or obs.dtype != np.float64:
-            obs = check_obs(obs)
-        elif obs.shape[1] != OBS_DIM:
-            raise ValueError(f"observations must have shape [B, {OBS_DIM}], got {obs.shape}")
+        obs = _fast_check_obs(obs)
         buf = runner.buffers(obs.shape[0])
         np.copyto(buf.obs, obs, casting="same_kind")
         if not runner.grid:
@@ -582,10 +593,7 @@ class DQNPolicy:
 
     def _run(self, obs: np.ndarray) -> _Buffers:
         runner = self._runner
-        if obs.ndim == 1 or obs.dtype != np.float64:
-            obs = check_obs(obs)
-        elif obs.shape[1] != OBS_DIM:
-            raise ValueError(f"observations must have shape [B, {OBS_DIM}], got {obs.shape}")
+        obs = _fast_check_obs(obs)
         buf = runner.buffers(obs.shape[0])
         np.copyto(buf.obs, obs, casting="same_kind")
         runner.run(buf.binding)
