@@ -18,6 +18,7 @@ The episode record has the shape of one entry of `asvnav evaluate`'s episodes li
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +36,8 @@ log = logging.getLogger(__name__)
 
 MODES = ("lockstep", "realtime")
 FALLBACK_ACTION = HOLD_ACTION
+#: GIL switch interval (s) while an episode runs (Python's default is 0.005).
+SWITCH_INTERVAL = 1e-4
 
 
 @dataclass(slots=True)
@@ -129,6 +132,8 @@ class EpisodeResult:
     steps: int
     step_times: list[float] = field(default_factory=list)
     """Wall time of every step (s): decide + simulate + record."""
+    step_vessels: list[int] = field(default_factory=list)
+    """Active vessels at every step."""
     fallbacks: int = 0
     reason: str = ""
 
@@ -197,6 +202,20 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    # The recorder works while the vessels think; Zenoh's callback threads must get the GIL
+    # at once when an action arrives, not after the default 5 ms switch interval.
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    try:
+        return _run_episode(scenario, source, recorder, mode, time_limit, action_timeout,
+                            period, index)
+    finally:
+        sys.setswitchinterval(old_switch)
+
+
+def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder | None,
+                 mode: str, time_limit: int, action_timeout: float, period: float,
+                 index: int) -> EpisodeResult:
     n = scenario.n_vessels
     sim = BatchSim(1, max_vessels=n, max_cores=max(1, scenario.n_cores),
                    max_obstacles=max(1, scenario.n_obstacles), time_limit=time_limit)
@@ -272,6 +291,7 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
                 res.truncated[0, :n].copy(), sim.states(0), sim.active[0, :n].copy(),
                 [(i, outcome[i], int(steps[i])) for i in ended]))
         result.step_times.append(time.perf_counter() - t_step)
+        result.step_vessels.append(len(ids))
     flush_pending()
     result.steps = step
     result.reason = "time_limit" if step >= time_limit else "all_done"

@@ -184,7 +184,7 @@ class RunRecorder:
     """
 
     def __init__(self, path: str | os.PathLike[str], scenario: Scenario,
-                 config: dict[str, Any], *, flush_every: int = 10, trail_every: int = 5,
+                 config: dict[str, Any], *, flush_every: int = 10, trail_every: int = 10,
                  static_every: int = 20, step_seconds: float = 0.5,
                  compression: str = "zstd") -> None:
         """Open `path` for writing (parent folders are created).
