@@ -8,12 +8,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from asvnav.cli import add_group
 from asvnav.errors import UserError
 
+if TYPE_CHECKING:
+    from asvnav.export.onnx_export import ExportReport
 
-def _report_json(report) -> str:  # noqa: ANN001 - ExportReport, imported lazily
+
+def _report_json(report: ExportReport) -> str:
     """One JSON object describing an export."""
     return json.dumps(
         {
@@ -35,7 +39,7 @@ def _report_json(report) -> str:  # noqa: ANN001 - ExportReport, imported lazily
     )
 
 
-def _print_report(report, as_json: bool) -> None:  # noqa: ANN001
+def _print_report(report: ExportReport, as_json: bool) -> None:
     print(_report_json(report) if as_json else report.summary())
 
 
