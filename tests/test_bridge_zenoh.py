@@ -17,9 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
+from asvnav import protocol as P
 from asvnav.policies.base import make_policy
 from asvnav.policies.evaluate import rollout
+from asvnav.runtime.zenoh_config import build_config
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
 from asvnav.sim_bridge.replay import read_run
@@ -137,19 +140,35 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
     runs = {"iso-a": "paper:obstacles:2", "iso-b": "paper:obstacles:5"}
     port = free_tcp_port()
     hub = f"tcp/127.0.0.1:{port}"
+    ends: list = []
     with VesselFleet(tmp_path / "logs") as fleet:
         fleet.start("bridge-iso-a", bridge_command("iso-a", runs["iso-a"],
                                                    tmp_path / "a.mcap", hub))
         wait_port(port)
+        # a listener of our own on the same network: the end-of-episode messages
+        session = zenoh.open(build_config(connect=[hub], multicast_scouting=False))
+        sub = session.declare_subscriber("asvnav/*/episode",
+                                         lambda s: ends.append(P.decode_episode(
+                                             s.payload.to_bytes())))
         # the second bridge joins the first one's network; every vessel connects to the hub
         fleet.start("bridge-iso-b", bridge_command("iso-b", runs["iso-b"],
                                                    tmp_path / "b.mcap", None, hub))
         for run, spec in runs.items():
             for i in range(load_scenario(spec).n_vessels):
                 fleet.start(f"{run}-v{i}", vessel_command(i, run, "apf", [hub]))
-        for run in runs:
-            assert wait_exit(fleet, f"bridge-{run}", 60) == 0, fleet.log_tail(f"bridge-{run}")
+        try:
+            for run in runs:
+                assert wait_exit(fleet, f"bridge-{run}", 60) == 0, \
+                    fleet.log_tail(f"bridge-{run}")
+            time.sleep(0.2)
+        finally:
+            sub.undeclare()
+            session.close()
         got = {run: json_line(fleet, f"bridge-{run}") for run in runs}
+    assert sorted((e.run, e.episode) for e in ends) == [("iso-a", 0), ("iso-b", 0)]
+    for e in ends:
+        assert e.reason == "all_done"
+        assert e.info["outcomes"] == [v["outcome"] for v in got[e.run]["vessels"]]
     for run, spec in runs.items():
         assert got[run] == expected_record(spec, "apf"), run
     for name in ("a", "b"):
@@ -214,6 +233,41 @@ def test_vessel_killed_mid_run_gets_fallback_and_event(tmp_path):
     assert others == {"vessel"}
     assert log.episode is not None and log.episode["vessels"][1]["outcome"] == "timeout"
     assert max(log.states) == 50
+
+
+def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
+    """lockstep: a vessel that stops answering (SIGSTOP) gets HOLD at each deadline, with a
+    fallback event, and decides again once it resumes (SIGCONT); its token never went away."""
+    spec = "paper:obstacles:1"
+    with VesselFleet(tmp_path / "logs") as fleet:
+        out, _ = start_external_run(fleet, tmp_path, "stuck", spec, "apf",
+                                    bridge_extra=("--action-timeout", "0.2",
+                                                  "--time-limit", "120"))
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not (out.exists() and out.stat().st_size):
+            time.sleep(0.02)
+        fleet.kill("vessel2", signal.SIGSTOP)
+        time.sleep(1.5)
+        fleet.kill("vessel2", signal.SIGCONT)
+        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+    log = read_run(out)
+    fb = [e for e in log.events if e["type"] == "fallback"]
+    assert fb and {e["vessel"] for e in fb} == {2}
+    assert all("deadline" in e["detail"] for e in fb)
+    assert not [e for e in log.events if e["type"] == "vessel_lost"]
+    src2 = [a["source"][a["ids"].index(2)] for s, a in sorted(log.actions.items())
+            if 2 in a["ids"]]
+    first, last = src2.index("fallback"), len(src2) - 1 - src2[::-1].index("fallback")
+    assert 3 <= last - first + 1 <= 10  # ~1.5 s at 0.2 s per step
+    assert set(src2[last + 1:]) == {"vessel"} and len(src2[last + 1:]) > 10
+    assert set(src2[first:last + 1]) == {"fallback"}
+    fallback_steps = {e["step"] for e in fb}
+    for s_, a in log.actions.items():
+        if 2 in a["ids"]:
+            k = a["ids"].index(2)
+            assert (a["source"][k] == "fallback") == (s_ in fallback_steps)
+            if s_ in fallback_steps:
+                assert a["action"][k] == 4 and a["round_trip_s"][k] is None
 
 
 def _processes_with(text: str) -> list[int]:
