@@ -16,19 +16,26 @@ import sys
 from asvnav import __version__
 from asvnav.errors import UserError
 
-#: Modules that contribute subcommands, in the order they appear in `asvnav --help`.
-COMMAND_MODULES: list[str] = [
-    "asvnav.sim.commands",
-    "asvnav.policies.commands",
-    "asvnav.training.commands",
-    "asvnav.export.commands",
-    "asvnav.runtime.commands",
-    "asvnav.sim_bridge.commands",
-]
+#: Top-level command -> the module that registers it, in the order of `asvnav --help`.
+#: A module may register several commands; running one command imports only its module,
+#: so that `asvnav vessel` never loads training or plotting code.
+COMMANDS: dict[str, str] = {
+    "demo": "asvnav.sim_bridge.commands",
+    "sim": "asvnav.sim.commands",
+    "evaluate": "asvnav.policies.commands",
+    "vessel": "asvnav.runtime.commands",
+    "replay": "asvnav.sim_bridge.commands",
+    "train": "asvnav.training.commands",
+    "export": "asvnav.export.commands",
+    "import-reference": "asvnav.export.commands",
+    "model": "asvnav.export.commands",
+    "experiment": "asvnav.experiments.commands",
+}
+COMMAND_MODULES: list[str] = list(dict.fromkeys(COMMANDS.values()))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the full argument parser with every registered subcommand."""
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser. Given argv naming a command, only that command's module loads."""
     parser = argparse.ArgumentParser(
         prog="asvnav",
         description="Decentralized multi-vessel navigation with risk-aware distributional RL.",
@@ -36,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"asvnav {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    first = next((a for a in (argv or []) if not a.startswith("-")), None)
+    modules = [COMMANDS[first]] if first in COMMANDS else COMMAND_MODULES
+    for name in modules:
         if importlib.util.find_spec(name) is None:  # not written yet
             continue
         importlib.import_module(name).register(sub)
@@ -45,7 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `asvnav` console script. Returns the process exit code."""
-    parser = build_parser()
+    if argv is None:
+        argv = sys.argv[1:]
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),
