@@ -1,0 +1,114 @@
+"""`asvnav experiment`: the paper's experiments, figures and docs/results.md."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from asvnav.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `experiment` command."""
+    p = sub.add_parser(
+        "experiment", help="run the paper's experiments (section V): tables and figures",
+        description="Evaluate every method on the first N scenarios of each level of the "
+        "paper's two 500-scenario sets, write results.json and the paper's figures "
+        "(Fig. 3 learning curves, Fig. 4 success/time/energy, Fig. 5 return distributions, "
+        "Fig. 6 trajectories) to the output directory, and optionally docs/results.md. "
+        "A method whose model is missing is skipped with its reason.")
+    p.add_argument("--set", choices=["obstacles", "no-obstacles", "both"], default="both",
+                   help="scenario set(s) (default both)")
+    p.add_argument("--episodes-per-level", type=int, default=100, metavar="N",
+                   help="the first N scenarios of each level (default 100: all)")
+    p.add_argument("--methods", default="adaptive-iqn,iqn,dqn,apf,rvo",
+                   help="comma-separated methods (default adaptive-iqn,iqn,dqn,apf,rvo)")
+    p.add_argument("--models", default="models", metavar="DIR",
+                   help="directory with asvnav's iqn.onnx and dqn.onnx (default models/)")
+    p.add_argument("--compare-reference", default=None, metavar="DIR",
+                   help="directory with reference checkpoints IQN/ and DQN/: adds the methods "
+                   "ref-adaptive-iqn, ref-iqn, ref-dqn")
+    p.add_argument("--runs", nargs="+", default=[], metavar="RUN_DIR",
+                   help="training run directories for the Fig. 3 learning curves")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policies' randomness")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--out", default="results", help="output directory (default results/)")
+    p.add_argument("--docs", default=None, metavar="MD",
+                   help="also write this Markdown report (e.g. docs/results.md) and copy the "
+                   "figures next to it, into figures/")
+    p.add_argument("--report-only", action="store_true",
+                   help="do not evaluate: redraw the figures and rewrite --docs from "
+                   "<out>/results.json")
+    p.set_defaults(func=cmd_experiment)
+
+
+def _print_rates(results: dict[str, Any]) -> None:
+    from asvnav.experiments.figures import level_keys, ordered_methods
+
+    for set_name, set_result in results["sets"].items():
+        methods = ordered_methods(results, set_name)
+        levels = level_keys(set_result["methods"][methods[0]]["summary"])
+        print(f"\nsuccess rate, {set_result['scenarios']} "
+              f"({set_result['episodes']} episodes per method)")
+        print(f"{'method':>18} " + " ".join(f"{'L' + lv:>6}" for lv in levels) + f" {'all':>6}")
+        for m in methods:
+            s = set_result["methods"][m]["summary"]
+            print(f"{m:>18} " + " ".join(f"{100 * s[lv]['success_rate']:>5.1f}%"
+                                          for lv in [*levels, "all"]))
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from asvnav.experiments.figures import draw_figures
+    from asvnav.experiments.protocol import SETS, ExperimentConfig, run_experiment
+    from asvnav.experiments.report import write_report
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    results_path = out / "results.json"
+    if args.report_only:
+        try:
+            results = json.loads(results_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{results_path}: cannot read results ({exc})") from None
+    else:
+        if args.workers is not None and args.workers < 1:
+            raise UserError("--workers must be at least 1")
+        config = ExperimentConfig(
+            sets=tuple(SETS) if args.set == "both" else (args.set,),
+            episodes_per_level=args.episodes_per_level,
+            methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+            models_dir=Path(args.models),
+            reference_dir=Path(args.compare_reference) if args.compare_reference else None,
+            runs=tuple(Path(r) for r in args.runs),
+            seed=args.seed, workers=args.workers, out=out)
+        if config.reference_dir is not None and not config.reference_dir.is_dir():
+            raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
+        results = run_experiment(config)
+        results["command"] = config.command(docs=args.docs)
+    figures, _ = draw_figures(results, out / "figures")
+    results["figures"] = figures
+    if not args.report_only:
+        results["wall_time_s"] = time.perf_counter() - t0
+        _write_json(results_path, results)
+    _print_rates(results)
+    if args.docs:
+        md = write_report(results, figures, out / "figures", Path(args.docs),
+                          results["command"])
+        print(f"wrote {md} and its figures")
+    if args.report_only:
+        print(f"redrew {out / 'figures'}/ from {results_path} (experiment wall time "
+              f"{results['wall_time_s']:.1f} s)")
+    else:
+        print(f"wrote {results_path} and {out / 'figures'}/")
+        print(f"wall time: {results['wall_time_s']:.1f} s")
+    return 0
