@@ -300,3 +300,23 @@ def test_factories(
         assert str(tmp_path / f"{name}.onnx") in str(info.value)
     (tmp_path / "dqn.onnx").write_bytes(models["dqn"].read_bytes())
     assert make_dqn().model.path == tmp_path / "dqn.onnx"
+
+
+def test_keyed_taus_do_not_depend_on_the_batch(iqn: OnnxModel) -> None:
+    """act_keyed draws samples from (seed, vessel, step): batched == one at a time."""
+    from asvnav.policies.learned import keyed_uniform
+    from asvnav.sim import sample_observations
+
+    obs = sample_observations(12, seed=4)
+    keys = np.stack([np.arange(12) % 5, np.arange(12) // 5], axis=1)
+    pol = IQNPolicy(iqn, risk="adaptive", seed=11)
+    batched = pol.act_keyed(obs, keys)
+    single = [int(IQNPolicy(iqn, risk="adaptive", seed=11).act_keyed(obs[i:i + 1],
+                                                                     keys[i:i + 1])[0])
+              for i in range(12)]
+    assert batched.tolist() == single
+    _, info = pol.act_with_info(obs[3:5], keys[3:5])
+    np.testing.assert_array_equal(info["taus"], keyed_uniform(11, keys[3:5], pol.K))
+    assert not np.array_equal(keyed_uniform(11, keys, 32), keyed_uniform(12, keys, 32))
+    u = keyed_uniform(0, np.stack([np.arange(5000), np.zeros(5000, int)], 1), 32)
+    assert 0.0 < u.min() and u.max() < 1.0 and abs(u.mean() - 0.5) < 0.01

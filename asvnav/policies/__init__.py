@@ -1,1 +1,1 @@
-"""Policies (no torch): the Policy interface, a registry, APF/RVO baselines, ONNX-backed policies."""
+"""Policies (no torch): the Policy interface, a registry, APF/RVO baselines, ONNX policies."""

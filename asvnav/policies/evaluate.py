@@ -78,8 +78,9 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
         idx = np.argwhere(live)
         obs = sim.obs[live]
         if keyed:
-            keys = np.column_stack([idx[:, 0] + first_index, idx[:, 1],
-                                    np.full(len(idx), t)]).astype(np.int64)
+            # (vessel id, step): the same keys a vessel process uses, so that a distributed
+            # run reproduces this one exactly
+            keys = np.column_stack([idx[:, 1], np.full(len(idx), t)]).astype(np.int64)
             acts = policy.act_keyed(obs, keys)
         else:
             acts = policy.act(obs)

@@ -469,8 +469,45 @@ def _parse_risk(risk: str | float) -> float | None:
     return phi
 
 
+_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """The splitmix64 finalizer, elementwise on uint64 (wrapping arithmetic)."""
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def keyed_uniform(seed: int, keys: np.ndarray, k: int) -> np.ndarray:
+    """Counter-based U(0, 1) samples: float32 [B, k], a pure function of (seed, key row, j).
+
+    keys: int [B, m], e.g. (vessel id, step). The same seed and keys give the same samples
+    whatever the batch they are drawn in, in this process or in a vessel process, which is
+    what makes a distributed run reproduce an in-process one exactly.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    if keys.ndim != 2:
+        raise ValueError(f"keys must have shape [B, m], got {keys.shape}")
+    with np.errstate(over="ignore"):
+        h = np.full(keys.shape[0], np.uint64(seed & 0xFFFFFFFFFFFFFFFF), dtype=np.uint64)
+        h = _splitmix64(h)
+        for c in range(keys.shape[1]):
+            h = _splitmix64(h ^ keys[:, c].astype(np.uint64))
+        j = np.arange(k, dtype=np.uint64)
+        z = _splitmix64(h[:, None] ^ (j[None, :] * np.uint64(0xD1B54A32D192ED03) & _MASK64))
+    # 24 random bits -> a float32 in (0, 1), exactly representable, never 0 or 1
+    return (((z >> np.uint64(40)).astype(np.float32) + np.float32(0.5))
+            * np.float32(1.0 / (1 << 24)))
+
+
 class IQNPolicy:
     """IQN policy on an ONNX model: greedy (phi = 1), fixed CVaR phi, or adaptive CVaR.
+
+    Quantile samples: `taus="grid"` uses the midpoints (k + 0.5)/K; `taus="random"` draws
+    U(0, 1) from a generator seeded with `seed` in `act`, or, in `act_keyed`, from a
+    counter-based generator keyed by (seed, vessel id, step) (see `keyed_uniform`).
 
     Not thread-safe: one policy per decision loop. `act` reuses preallocated buffers.
     """
@@ -527,13 +564,19 @@ class IQNPolicy:
         self._runner = self._make_runner(new)  # one assignment: atomic for the next act()
         log.info("swapped IQN model to %s (%s)", new.model_id, new.path)
 
-    def _run(self, obs: np.ndarray) -> _Buffers:
+    def _run(self, obs: np.ndarray, keys: np.ndarray | None = None) -> _Buffers:
         runner = self._runner
         obs = _fast_check_obs(obs)
         buf = runner.buffers(obs.shape[0])
         np.copyto(buf.obs, obs, casting="same_kind")
         if not runner.grid:
-            self._rng.random(out=buf.taus, dtype=np.float32)
+            if keys is None:
+                self._rng.random(out=buf.taus, dtype=np.float32)
+            else:
+                if len(keys) != len(obs):
+                    raise ValueError(f"need one key row per observation: {len(keys)} keys "
+                                     f"for {len(obs)} observations")
+                buf.taus[:] = keyed_uniform(self.seed, keys, runner.k)
         if self._phi is None:
             if len(obs) == 1:
                 buf.cvar[0] = _adaptive_cvar_row(obs[0].tolist())
@@ -548,9 +591,15 @@ class IQNPolicy:
         """obs float [B, 39] -> int64 [B] actions (argmax of the mean over quantiles)."""
         return self._run(obs).q.argmax(axis=1)
 
-    def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Like `act`, plus quantiles [B,K,9], q [B,9], cvar [B], taus [B,K] (float32)."""
-        buf = self._run(obs)
+    def act_keyed(self, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """Like `act`, with quantile samples keyed by `keys` int [B, m] (vessel id, step)."""
+        return self._run(obs, keys).q.argmax(axis=1)
+
+    def act_with_info(self, obs: np.ndarray, keys: np.ndarray | None = None,
+                      ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Like `act` (or `act_keyed` with keys), plus quantiles [B,K,9], q [B,9], cvar [B],
+        taus [B,K] (float32)."""
+        buf = self._run(obs, keys)
         info = {
             "quantiles": buf.quantiles.copy(),
             "q": buf.q.copy(),
@@ -565,7 +614,8 @@ class DQNPolicy:
 
     name = "dqn"
 
-    def __init__(self, model: str | Path | OnnxModel) -> None:
+    def __init__(self, model: str | Path | OnnxModel, seed: int | None = None) -> None:
+        """`seed` is accepted for a uniform policy interface; a DQN decision is deterministic."""
         m = _as_model(model)
         self._check_algo(m)
         self._runner = _Runner(m, 1)
