@@ -120,10 +120,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 512])
     parser.add_argument("--seconds", type=float, default=1.5, help="per policy and batch size")
+    parser.add_argument("--no-learned", action="store_true",
+                        help="skip the single-decision latency of the ONNX IQN/DQN policies")
     args = parser.parse_args(argv)
     obs = load_observations()
     print(f"{len(obs)} observations ({'reference file' if DATA.exists() else 'random'})")
-    results = run(args.policies, args.batch_sizes, args.seconds, obs)
+    results: dict = run(args.policies, args.batch_sizes, args.seconds, obs)
+    if not args.no_learned:
+        from policy_latency import measure  # the learned policies' B = 1 latency
+
+        print("single-decision latency of the ONNX policies (reference weights, one thread):")
+        results.update(measure())
     print(json.dumps(results))
     return 0
 

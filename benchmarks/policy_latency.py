@@ -65,10 +65,8 @@ def raw_calls(model: OnnxModel, obs: np.ndarray, k: int) -> dict[str, Callable[[
     }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=5000, help="timed decisions per measurement")
-    args = ap.parse_args()
+def measure(n: int = 5000) -> dict[str, float]:
+    """Measure every case, print a table, and return the summary figures."""
     logging.basicConfig(level=logging.ERROR)
     obs = sample_observations(1000, seed=11)
     rows = [obs[i : i + 1] for i in range(len(obs))]
@@ -96,12 +94,12 @@ def main() -> None:
         print(f"{'case':<34}{'p50 us':>10}{'p99 us':>10}")
         for name, policy in cases.items():
             act = policy.act
-            p50, p99 = percentiles(lambda i, act=act: act(rows[i % m]), args.n)
+            p50, p99 = percentiles(lambda i, act=act: act(rows[i % m]), n)
             results[f"{name}_p50_us"], results[f"{name}_p99_us"] = p50, p99
             print(f"{name + ' policy.act':<34}{p50:>10.1f}{p99:>10.1f}")
         for name, model in models.items():
             for how, fn in raw_calls(model, obs, 32).items():
-                p50, p99 = percentiles(fn, args.n)
+                p50, p99 = percentiles(fn, n)
                 results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
                 print(f"{name + ' ' + how:<34}{p50:>10.1f}{p99:>10.1f}")
     ratio = results["iqn_p50_us"] / results["iqn_int8_p50_us"]
@@ -120,7 +118,14 @@ def main() -> None:
         iqn_int8_speedup=round(ratio, 2),
         iqn_int8_agreement=round(report8.int8_agreement, 4),
     )
-    print(json.dumps(summary))
+    return summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=5000, help="timed decisions per measurement")
+    args = ap.parse_args()
+    print(json.dumps(measure(args.n)))
 
 
 if __name__ == "__main__":
