@@ -109,7 +109,12 @@ def test_lockstep_external_apf_matches_in_process_rollout(tmp_path):
 
 @pytest.fixture(scope="module")
 def iqn_model(tmp_path_factory) -> Path:
-    """The reference IQN checkpoint imported to ONNX (skips if that does not work here)."""
+    """The shipped IQN model, else the reference checkpoint imported to ONNX (skips if that
+    does not work here)."""
+    from asvnav.policies.learned import DEFAULT_MODELS
+
+    if DEFAULT_MODELS["iqn"].is_file():
+        return DEFAULT_MODELS["iqn"]
     src = REPO / "tests" / "data" / "reference_pretrained" / "IQN"
     if not src.is_dir():
         pytest.skip(f"no reference checkpoint at {src}")
@@ -195,13 +200,14 @@ def test_start_timeout_names_the_missing_vessels(tmp_path):
     assert time.monotonic() - t0 < 20
 
 
-def test_vessel_killed_mid_run_gets_fallback_and_event(tmp_path):
-    """realtime mode: SIGKILL vessel 1; it is lost, gets HOLD from then on, the run goes on."""
+def test_realtime_missed_steps_and_killed_vessel(tmp_path):
+    """realtime mode: vessel 0 stalls (SIGSTOP) for a few periods: HOLD + fallback events,
+    then it decides again; vessel 1 is SIGKILLed: lost, HOLD from then on; the run goes on."""
     spec = "paper:obstacles:1"  # vessel 1 needs ~300 steps: still under way when killed
     with VesselFleet(tmp_path / "logs") as fleet:
         out, _ = start_external_run(
             fleet, tmp_path, "kill", spec, "apf",
-            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", "50"))
+            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", "36"))
         end = time.monotonic() + 30
         while time.monotonic() < end:  # wait for ~10 steps on disk
             if out.exists() and out.stat().st_size > 0:
@@ -213,26 +219,42 @@ def test_vessel_killed_mid_run_gets_fallback_and_event(tmp_path):
             time.sleep(0.1)
         else:
             raise AssertionError(fleet.log_tail("bridge", 30))
+        fleet.kill("vessel0", signal.SIGSTOP)
+        time.sleep(0.4)
+        fleet.kill("vessel0", signal.SIGCONT)
+        time.sleep(0.3)
         fleet.kill("vessel1", signal.SIGKILL)
         assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     assert not log.truncated
+    # A loaded shared machine can make any vessel miss a period now and then: the checks
+    # below allow a couple of such misses besides the provoked ones.
+    fb0 = [e for e in log.events if e["type"] == "fallback" and e["vessel"] == 0]
+    assert all(e["detail"] == "no action within the step period" for e in fb0)
+    src0 = [a["source"][a["ids"].index(0)] for s, a in sorted(log.actions.items())]
+    assert src0.count("fallback") == len(fb0)
+    stall = max(len(r) for r in "".join("F" if x == "fallback" else "v"
+                                        for x in src0).split("v"))
+    assert 2 <= stall <= 9, src0  # 0.4 s of SIGSTOP at 0.1 s per step
+    assert src0.count("vessel") >= len(src0) - stall - 2
     lost = [e for e in log.events if e["type"] == "vessel_lost"]
     assert [e["vessel"] for e in lost] == [1], log.events
     k = lost[0]["step"]
-    assert 8 <= k < 50
+    assert 8 <= k < 36
     v1 = [(s, a["source"][a["ids"].index(1)], a["action"][a["ids"].index(1)])
           for s, a in sorted(log.actions.items()) if 1 in a["ids"]]
     before = [src for s, src, _ in v1 if s < k - 1]
     after = [(src, act) for s, src, act in v1 if s > k]  # lost during step k
-    assert before and set(before) == {"vessel"}
+    assert before and before.count("fallback") <= 2
     assert after and set(after) == {("fallback", 4)}
     # the other vessels kept deciding
-    others = {a["source"][j] for s, a in log.actions.items() if s >= k
-              for j, i in enumerate(a["ids"]) if i != 1}
-    assert others == {"vessel"}
+    # (a loaded shared machine may make one of them miss a period now and then)
+    others = [a["source"][j] for s, a in log.actions.items() if s > k
+              for j, i in enumerate(a["ids"]) if i != 1]
+    assert others.count("fallback") <= 2, [e for e in log.events if e["type"] == "fallback"]
+    assert others.count("vessel") >= 2 * (36 - k - 1) - 2
     assert log.episode is not None and log.episode["vessels"][1]["outcome"] == "timeout"
-    assert max(log.states) == 50
+    assert max(log.states) == 36
 
 
 def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):

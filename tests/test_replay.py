@@ -112,23 +112,21 @@ def test_verify_catches_a_changed_action(good, tmp_path):
     assert not rep.ok and rep.step == 31 and rep.vessel == vessel, rep.message
 
 
-def test_json_record_has_the_evaluate_shape(good, tmp_path):
+def test_json_record_has_the_evaluate_shape(good):
     res = asvnav("replay", str(good), "--json")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.strip().splitlines()
     assert len(lines) == 1
     rec = json.loads(lines[0])
-    # the same record as `asvnav evaluate` gives for this scenario
-    ev = tmp_path / "ev.json"
-    res = asvnav("evaluate", "--scenarios", "paper:obstacles", "--levels", "2", "--limit", "51",
-                 "--policy", "apf", "--workers", "1", "--out", str(ev))
-    assert res.returncode == 0, res.stderr
-    episodes = json.loads(ev.read_text())["episodes"]
-    want = next(e for e in episodes if e["scenario"] == rec["scenario"])
+    # the record `asvnav evaluate` gives for this scenario (its episodes entries)
+    from asvnav.policies.evaluate import PolicySpec, evaluate
+
+    want = evaluate([load_scenario(SPEC)], PolicySpec("apf"), workers=1)[0]
     assert rec.keys() == want.keys()
     assert rec["vessels"][0].keys() == want["vessels"][0].keys()
     assert {k: v for k, v in rec.items() if k != "index"} == \
         {k: v for k, v in want.items() if k != "index"}
+    assert rec["index"] == 250
     assert rec == read_run(good).episode
 
 
@@ -157,20 +155,27 @@ def test_summary(good):
 
 
 def test_render_png_and_gif(tmp_path):
+    from asvnav.sim_bridge.replay import render_gif, render_png
+    from asvnav.sim_bridge.run import BridgeOptions, run_bridge
+
     short = tmp_path / "short.mcap"
-    res = asvnav("sim", "run", "--scenario", "paper:obstacles:0", "--policy", "apf",
-                 "--time-limit", "12", "--run", "short", "--out", str(short))
-    assert res.returncode == 0, res.stderr
-    png, gif = tmp_path / "t.png", tmp_path / "t.gif"
-    assert asvnav("replay", str(short), "--render", str(png)).returncode == 0
+    run_bridge(load_scenario("paper:obstacles:0"),
+               BridgeOptions(run="short", out=short, policy="apf", time_limit=12))
+    log = read_run(short)
+    png = render_png(log, tmp_path / "t.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    res = asvnav("replay", str(short), "--render", str(gif))
-    assert res.returncode == 0, res.stderr
+    gif = render_gif(log, tmp_path / "t.gif")
     from PIL import Image
 
     with Image.open(gif) as im:
         assert im.format == "GIF" and im.n_frames == 13  # initial state + 12 steps
-    assert asvnav("replay", str(short), "--render", str(tmp_path / "t.bmp")).returncode == 2
+        im.seek(12)
+        frame = np.asarray(im.convert("RGB"))
+        im.seek(0)
+        first = np.asarray(im.convert("RGB"))
+    assert (frame != first).any(), "the vessels move between the first and the last frame"
+    res = asvnav("replay", str(short), "--render", str(tmp_path / "t.bmp"))
+    assert res.returncode == 2 and ".png or .gif" in res.stderr
 
 
 def test_not_a_run_log(tmp_path):

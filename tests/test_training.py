@@ -1,0 +1,482 @@
+"""Training: losses and TD targets by hand, replay, config/CLI, end-to-end runs, resume,
+learning on an easy setting, bad input."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from asvnav.cli import main as cli_main  # noqa: E402
+from asvnav.errors import UserError  # noqa: E402
+from asvnav.sim.generate import generate_scenario  # noqa: E402
+from asvnav.training import config as C  # noqa: E402
+from asvnav.training.checkpoint import load_checkpoint, network_from_checkpoint  # noqa: E402
+from asvnav.training.evaluation import evaluate_network, greedy_actions  # noqa: E402
+from asvnav.training.networks import build_network  # noqa: E402
+from asvnav.training.replay import ReplayBuffer  # noqa: E402
+from asvnav.training.trainer import (  # noqa: E402
+    dqn_loss,
+    dqn_target,
+    iqn_loss,
+    iqn_target,
+    linear_schedule,
+    quantile_huber_loss,
+    run_name,
+    train,
+    updates_owed,
+)
+
+# ------------------------------------------------------------------ losses and targets
+
+
+def test_quantile_huber_loss_by_hand() -> None:
+    # pred Z_tau_i = (0, 1) at tau = (0.25, 0.75); targets (0.5, 3):
+    # delta = [[0.5, 3], [-0.5, 2]]; Huber(k=1) = [[.125, 2.5], [.125, 1.5]];
+    # |tau - 1{delta<0}| = [[.25, .25], [.25, .75]] -> sum = 1.8125, / N' = 0.90625
+    pred = torch.tensor([[0.0, 1.0]], requires_grad=True)
+    target = torch.tensor([[0.5, 3.0]])
+    taus = torch.tensor([[0.25, 0.75]])
+    loss = quantile_huber_loss(pred, target, taus, kappa=1.0)
+    assert loss.item() == pytest.approx(0.90625)
+    # dL/dpred_i = -(1/N') sum_j w_ij clamp(delta_ij, -1, 1)
+    loss.backward()
+    assert pred.grad[0].tolist() == pytest.approx([-(0.25 * 0.5 + 0.25 * 1.0) / 2,
+                                                   -(0.25 * -0.5 + 0.75 * 1.0) / 2])
+    # kappa = 2: Huber/kappa = [[.0625, 2], [.0625, 1]] -> (.015625 + .5 + .015625 + .75) / 2
+    assert quantile_huber_loss(pred, target, taus, kappa=2.0).item() == pytest.approx(0.640625)
+    # batch mean: a second, identical row leaves the loss unchanged
+    two = quantile_huber_loss(pred.detach().repeat(2, 1), target.repeat(2, 1), taus.repeat(2, 1))
+    assert two.item() == pytest.approx(0.90625)
+
+
+class _TableNet(torch.nn.Module):
+    """A stub network returning a fixed table (IQN: [B, N', A]; DQN: [B, A])."""
+
+    def __init__(self, table: list, algo: str) -> None:
+        super().__init__()
+        self.table = torch.nn.Parameter(torch.tensor(table))
+        self.algo = algo
+
+    def forward(self, obs: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
+        return self.table
+
+
+Z_NEXT = [[[1.0, 5.0, 2.0], [3.0, 0.0, 4.0]],  # b=0: mean over j (2, 2.5, 3) -> a' = 2
+          [[0.0, 1.0, 0.0], [0.0, 1.0, 10.0]]]  # b=1: terminal
+REWARD = torch.tensor([1.0, -1.0])
+TERMINAL = torch.tensor([0.0, 1.0])
+
+
+def test_iqn_targets_by_hand() -> None:
+    net = _TableNet(Z_NEXT, "iqn")
+    obs, taus = torch.zeros(2, 39), torch.zeros(2, 2)
+    mean = iqn_target(net, obs, REWARD, TERMINAL, 0.5, taus, "mean")
+    # b=0: r + gamma Z_j(s', a'=2) = 1 + 0.5 * (2, 4); b=1 terminal: r
+    assert mean.tolist() == [[2.0, 3.0], [-1.0, -1.0]]
+    pqm = iqn_target(net, obs, REWARD, TERMINAL, 0.5, taus, "per-quantile-max")
+    # b=0: max over actions per sample: (5, 4) -> 1 + 0.5 * (5, 4)
+    assert pqm.tolist() == [[3.5, 3.0], [-1.0, -1.0]]
+    with pytest.raises(ValueError):
+        iqn_target(net, obs, REWARD, TERMINAL, 0.5, taus, "bogus")
+
+
+def test_dqn_target_and_loss_by_hand() -> None:
+    target_net = _TableNet([[1.0, 5.0, 2.0], [7.0, 0.0, 0.0]], "dqn")
+    y = dqn_target(target_net, torch.zeros(2, 39), REWARD, TERMINAL, 0.5)
+    assert y.tolist() == [3.5, -1.0]  # 1 + 0.5 * 5; terminal -> r
+    q_net = _TableNet([[0.0, 3.0, 0.0], [0.0, 0.0, -2.5]], "dqn")
+    batch = (torch.zeros(2, 39), torch.tensor([1, 2]), REWARD, torch.zeros(2, 39), TERMINAL)
+    cfg = C.TrainConfig(algo="dqn", gamma=0.5)
+    loss, q = dqn_loss(q_net, target_net, batch, cfg, torch.Generator())
+    # Q(s,a) = (3, -2.5), targets (3.5, -1): |d| = (0.5, 1.5) -> Huber (0.125, 1.0), mean
+    assert loss.item() == pytest.approx((0.125 + 1.0) / 2)
+    assert q.item() == pytest.approx(0.25)
+
+
+@pytest.mark.parametrize("target", ["mean", "per-quantile-max"])
+def test_fused_iqn_backward_equals_autograd(target: str) -> None:
+    torch.manual_seed(0)
+    net = build_network("iqn")
+    target_net = copy.deepcopy(net)
+    with torch.no_grad():
+        for p in target_net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    B = 32
+    batch = (torch.randn(B, 39), torch.randint(0, 9, (B,)), torch.randn(B) * 3,
+             torch.randn(B, 39), (torch.rand(B) < 0.3).float())
+    out = {}
+    for fused in (False, True):
+        cfg = C.TrainConfig(fused_backward=fused, kappa=0.7, target=target)
+        net.zero_grad()
+        loss, q = iqn_loss(net, target_net, batch, cfg, torch.Generator().manual_seed(3))
+        loss.backward()
+        out[fused] = (loss.item(), q.item(), [p.grad.clone() for p in net.parameters()])
+    assert out[True][0] == pytest.approx(out[False][0], rel=1e-5)
+    assert out[True][1] == pytest.approx(out[False][1], rel=1e-4, abs=1e-6)
+    for a, b in zip(out[False][2], out[True][2], strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
+    assert any(g.abs().max() > 0 for g in out[True][2])
+
+
+def test_schedules_and_update_ratio() -> None:
+    assert linear_schedule(0.6, 0.05, 100, 0) == 0.6
+    assert linear_schedule(0.6, 0.05, 100, 50) == pytest.approx(0.325)
+    assert linear_schedule(0.6, 0.05, 100, 500) == pytest.approx(0.05)
+    cfg = C.TrainConfig()
+    assert updates_owed(2000, cfg) == 0
+    assert updates_owed(2004, cfg) == 1
+    assert updates_owed(6_000_000, cfg) == (6_000_000 - 2000) // 4
+
+
+def test_greedy_actions_mean_over_quantiles() -> None:
+    torch.manual_seed(1)
+    net = build_network("iqn")
+    obs = torch.randn(70, 39)  # more than one chunk
+    gen = torch.Generator().manual_seed(4)
+    acts = greedy_actions(net, obs, 32, 1.0, gen)
+    taus = torch.rand(1, 32, generator=torch.Generator().manual_seed(4)).expand(70, 32)
+    with torch.no_grad():
+        expected = net(obs, taus).mean(1).argmax(-1)
+    assert torch.equal(acts, expected)
+    dqn = build_network("dqn")
+    with torch.no_grad():
+        assert torch.equal(greedy_actions(dqn, obs), dqn(obs).argmax(-1))
+
+
+# ------------------------------------------------------------------ replay, config
+
+
+def test_replay_ring_sample_and_roundtrip(tmp_path: Path) -> None:
+    rb = ReplayBuffer(5)
+    for k in range(3):  # 9 rows through a 5-row ring: rows 4..8 survive
+        rows = np.arange(3 * k, 3 * k + 3)
+        rb.add(np.repeat(rows[:, None], 39, 1).astype(np.float32), rows % 9,
+               rows.astype(np.float32), -np.repeat(rows[:, None], 39, 1).astype(np.float32),
+               rows % 2 == 0)
+    assert len(rb) == 5 and rb.pos == 4
+    assert sorted(rb.reward.tolist()) == [4, 5, 6, 7, 8]
+    obs, act, rew, nobs, term = rb.sample(np.random.default_rng(0), 64)
+    assert obs.shape == (64, 39) and act.dtype == np.int64 and term.dtype == np.float32
+    assert np.array_equal(obs[:, 0], rew) and np.array_equal(nobs[:, 0], -rew)
+    assert np.array_equal(term, (rew % 2 == 0).astype(np.float32))
+    rb.save(tmp_path / "r.npz", step=77)
+    rb2 = ReplayBuffer(5)
+    assert rb2.load(tmp_path / "r.npz") == 77
+    assert np.array_equal(rb2.obs, rb.obs) and (rb2.pos, rb2.size) == (rb.pos, rb.size)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(6).load(tmp_path / "r.npz")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="unreadable"):
+        rb2.load(tmp_path / "bad.npz")
+
+
+def test_config_docs_cli_and_validation(capsys: pytest.CaptureFixture) -> None:
+    docs = C.field_docs()
+    names = [f.name for f in dataclasses.fields(C.TrainConfig)]
+    assert set(docs) == set(names) and all(docs.values())
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    for name in names:
+        assert "--" + name.replace("_", "-") in help_text
+        assert " ".join(docs[name].split())[:40] in help_text
+    cfg = C.TrainConfig()
+    assert (cfg.batch_size, cfg.buffer_size, cfg.learning_rate, cfg.gamma) == (32, 10**6, 1e-4,
+                                                                               0.99)
+    assert (cfg.train_freq, cfg.learning_starts, cfg.target_update_freq) == (4, 2000, 10_000)
+    assert (cfg.eps_start, cfg.eps_end, cfg.eps_fraction, cfg.max_grad_norm) == (0.6, 0.05,
+                                                                                 0.25, 0.5)
+    assert (cfg.n_quantiles, cfg.n_target_quantiles, cfg.n_action_quantiles) == (8, 8, 32)
+    assert (cfg.total_steps, cfg.eval_every, cfg.kappa, cfg.cvar) == (6_000_000, 60_000, 1, 1)
+    assert C.from_dict(C.to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match="unknown config keys"):
+        C.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="should be int"):
+        C.from_dict({"n_envs": "4"})
+    with pytest.raises(ValueError, match="schedule"):
+        C.validate(C.TrainConfig(schedule="7y8"))
+    st = C.resolve_schedule("1x0x0,7x8x8@35", 100)
+    assert [(s.n_vessels, s.n_cores, s.n_obstacles, s.min_start_goal, s.steps) for s in st] == \
+        [(1, 0, 0, 40.0, 50), (7, 8, 8, 35.0, 50)]
+    assert C.resolve_schedule("paper", 1)[5].n_obstacles == 8
+    assert run_name(C.TrainConfig(seed=3), 0).startswith("paper__iqn__3__")
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+class _SteerNet(torch.nn.Module):
+    """A DQN-like stub: Q is highest for 'accelerate, turn toward the goal'."""
+
+    algo = "dqn"
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        bearing = torch.atan2(obs[:, 1], obs[:, 0])
+        w = torch.where(bearing > 0.05, 2, torch.where(bearing < -0.05, 0, 1))
+        speed = torch.hypot(obs[:, 2], obs[:, 3])
+        dist = torch.hypot(obs[:, 0], obs[:, 1])
+        a = torch.where(speed < torch.clamp(dist / 4, 0.3, 1.5), 2, 0)
+        return torch.nn.functional.one_hot(a * 3 + w, 9).float()
+
+
+def test_evaluate_network_success_and_failure() -> None:
+    rng = np.random.default_rng(0)
+    scs = [generate_scenario(rng, 1, 0, 0, 20.0) for _ in range(4)]
+    res = evaluate_network(_SteerNet(), scs, [0, 0, 1, 1], time_limit=300)
+    assert res["success_rate"] == 1.0 and res["stage2/success_rate"] == 1.0
+    assert res["time"] > 5 and res["energy"] > 0 and res["mean_return"] > 50
+
+    class Spin(torch.nn.Module):
+        algo = "dqn"
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.nn.functional.one_hot(torch.zeros(len(obs), dtype=torch.long), 9)
+
+    res = evaluate_network(Spin(), scs, [0] * 4, time_limit=30)
+    assert res["success_rate"] == 0.0 and res["timeout_rate"] == 1.0 and res["time"] is None
+
+
+# ------------------------------------------------------------------ end to end
+
+
+def tiny(**kw: object) -> C.TrainConfig:
+    """A few-thousand-step config on a light schedule with a tiny evaluation."""
+    base = dict(schedule="3x2x1", total_steps=2400, n_envs=8, learning_starts=400,
+                eval_every=1200, eval_per_stage=2, eval_time_limit=100, buffer_size=20_000,
+                target_update_freq=400, log_every=400, time_limit=200, save_replay=True)
+    base.update(kw)
+    return C.TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def _params(path: Path) -> dict:
+    ck = load_checkpoint(path / "checkpoints/latest.pt")
+    return {"model": ck["model"], "target": ck["target_model"], "opt": ck["optimizer"],
+            "counters": ck["counters"]}
+
+
+def _same(a: dict, b: dict) -> bool:
+    return (all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+            and all(torch.equal(a["target"][k], b["target"][k]) for k in a["target"])
+            and all(torch.equal(x["exp_avg"], y["exp_avg"]) for x, y in
+                    zip(a["opt"]["state"].values(), b["opt"]["state"].values(), strict=True))
+            and a["counters"]["n_updates"] == b["counters"]["n_updates"])
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "straight"
+    summary = train(tiny(), run, progress=False)
+    assert summary["finished"] and summary["step"] == 2400
+    return run
+
+
+def test_end_to_end_writes_metrics_and_checkpoints(straight_run: Path) -> None:
+    run = straight_run
+    assert C.from_dict(json.loads((run / "config.json").read_text())) == tiny()
+    for f in ("checkpoints/latest.pt", "checkpoints/best.pt", "checkpoints/replay.npz"):
+        assert (run / f).is_file(), f
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").open()]
+    evals = [r for r in rows if "eval/success_rate" in r]
+    assert [r["step"] for r in evals] == [1200, 2400]
+    for key in ("eval/mean_return", "eval/time", "eval/energy", "eval/stage1/success_rate"):
+        assert key in evals[-1]
+    charts = [r for r in rows if "charts/epsilon" in r]
+    assert all(r["step"] % 400 == 0 for r in charts) and charts[-1]["step"] == 2400
+    assert "losses/td_loss" in charts[-1] and "charts/steps_per_s" in charts[-1]
+    assert charts[0]["charts/epsilon"] > charts[-1]["charts/epsilon"]
+    ck = load_checkpoint(run / "checkpoints/latest.pt")
+    cfg = tiny()
+    # the paper's ratio: (S - learning_starts) / train_freq gradient steps, the updates of
+    # the last batched step being still owed to the next iteration (pipeline)
+    assert ck["counters"]["n_updates"] == updates_owed(2400 - cfg.n_envs, cfg)
+    assert ck["step"] == 2400 and ck["config"] == C.to_dict(cfg)
+    best = load_checkpoint(run / "checkpoints/best.pt")
+    assert best["eval_success_rate"] == max(r["eval/success_rate"] for r in evals)
+    network_from_checkpoint(ck)
+
+
+def test_resume_is_bit_exact(straight_run: Path, tmp_path: Path) -> None:
+    run = tmp_path / "split"
+    first = train(tiny(), run, progress=False, until=1200)
+    assert not first["finished"] and first["step"] == 1200
+    train(tiny(), run, resume=True, progress=False)
+    assert _same(_params(straight_run), _params(run))
+    strip = lambda rows: [{k: v for k, v in r.items()  # noqa: E731
+                           if k not in ("time", "charts/steps_per_s", "eval/seconds")}
+                          for r in rows if "event" not in r]
+    a = [json.loads(x) for x in (straight_run / "metrics.jsonl").open()]
+    b = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+    assert strip(a) == strip(b)
+    assert any(r.get("event") == "resume" for r in b)
+
+
+def test_resume_without_replay_refills(tmp_path: Path) -> None:
+    run = tmp_path / "norp"
+    train(tiny(total_steps=1600), run, progress=False, until=800)
+    (run / "checkpoints/replay.npz").unlink()
+    train(tiny(total_steps=1600), run, resume=True, progress=False)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+    refill = [r for r in rows if r.get("event") == "replay_refill"]
+    assert len(refill) == 1 and refill[0]["step"] == 800 and refill[0]["env_steps"] >= 400
+    assert rows[-1].get("event") == "done"
+
+
+def test_pipeline_off_matches_update_count(tmp_path: Path) -> None:
+    cfg = tiny(pipeline=False, total_steps=1200, eval_every=1200, algo="dqn")
+    train(cfg, tmp_path / "sync", progress=False)
+    ck = load_checkpoint(tmp_path / "sync/checkpoints/latest.pt")
+    assert ck["counters"]["n_updates"] == updates_owed(1200 - cfg.n_envs, cfg)
+    assert ck["algo"] == "dqn"
+
+
+# ------------------------------------------------------------------ learning
+
+
+def _easy(algo: str, steps: int) -> C.TrainConfig:
+    return C.TrainConfig(algo=algo, schedule="1x0x0@20", total_steps=steps, n_envs=16,
+                         time_limit=200, learning_starts=1000, learning_rate=1e-3,
+                         target_update_freq=1000, eval_every=steps, eval_per_stage=10,
+                         eval_min_start_goal=20, eval_time_limit=200, buffer_size=100_000,
+                         log_every=2000)
+
+
+def test_learning_moves_q_values_sensibly(tmp_path: Path) -> None:
+    """Fast check: on the easy setting the TD loss starts small, Q(s,a) follows the
+    returns (which are positive once the goal is found), and greedy actions change."""
+    train(_easy("iqn", 8000), tmp_path / "q", progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "q/metrics.jsonl").open()]
+    charts = [r for r in rows if "losses/td_loss" in r]
+    assert len(charts) >= 3
+    assert all(math.isfinite(r["losses/td_loss"]) for r in charts)
+    ck = load_checkpoint(tmp_path / "q/checkpoints/latest.pt")
+    net, init = network_from_checkpoint(ck), build_network("iqn")
+    obs = torch.from_numpy(np.random.default_rng(0).normal(0, 5, (200, 39)).astype(np.float32))
+    obs[:, 4:] = 0.0  # nothing around, as in the easy setting
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    changed = (greedy_actions(net, obs, 32, 1.0, gen()) !=
+               greedy_actions(init, obs, 32, 1.0, gen())).float().mean()
+    assert changed > 0.3
+    # a goal straight ahead at 3 m is worth more than one 40 m behind
+    near = torch.zeros(1, 39)
+    near[0, 0], near[0, 2] = 3.0, 1.5
+    far = torch.zeros(1, 39)
+    far[0, 0], far[0, 2] = -40.0, 1.5
+    taus = torch.full((1, 32), 0.5)
+    with torch.no_grad():
+        assert net(near, taus).mean(1).max() > net(far, taus).mean(1).max()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["iqn", "dqn"])
+def test_learns_easy_setting(algo: str, tmp_path: Path) -> None:
+    """A short run's greedy policy reaches the goal in >= 90% of 20 fresh episodes."""
+    train(_easy(algo, 50_000), tmp_path / algo, progress=False)
+    net = network_from_checkpoint(load_checkpoint(tmp_path / algo / "checkpoints/latest.pt"))
+    rng = np.random.default_rng(12345)
+    fresh = [generate_scenario(rng, 1, 0, 0, 20.0) for _ in range(20)]
+    res = evaluate_network(net, fresh, [0] * 20, time_limit=200, seed=1)
+    assert res["success_rate"] >= 0.9, res
+
+
+# ------------------------------------------------------------------ CLI, bad input
+
+
+def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
+    rc = cli_main(["train", *argv])
+    cap = capsys.readouterr()
+    return rc, cap.out + cap.err
+
+
+def _snapshot(run: Path) -> dict[str, bytes]:
+    return {str(p): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+def test_cli_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture,
+                       straight_run: Path) -> None:
+    rc, out = _cli(capsys, "--resume", str(tmp_path / "nope"))
+    assert rc == 2 and "no such run directory" in out
+    (tmp_path / "empty").mkdir()
+    rc, out = _cli(capsys, "--resume", str(tmp_path / "empty"))
+    assert rc == 2 and "no config.json" in out
+    rc, out = _cli(capsys, "--schedule", "7y8", "--out", str(tmp_path))
+    assert rc == 2 and "schedule" in out
+    rc, out = _cli(capsys, "--seed", "1", "--seeds", "2", "3", "--out", str(tmp_path))
+    assert rc == 2 and "either --seed or --seeds" in out
+
+    # a copy of a finished run: mismatching overrides and a corrupt checkpoint
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(straight_run, run)
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--schedule", "reference")
+    assert rc == 2 and "--schedule reference (run has 3x2x1)" in out
+    rc, out = _cli(capsys, "--resume", str(run), "--seeds", "1")
+    assert rc == 2 and "--seeds cannot be used with --resume" in out
+    (run / "checkpoints/latest.pt").write_bytes(b"garbage")
+    before[str(run / "checkpoints/latest.pt")] = b"garbage"
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "latest.pt" in out and ("corrupt" in out or "not a readable" in out)
+    assert _snapshot(run) == before  # nothing was overwritten
+    (run / "checkpoints/latest.pt").unlink()
+    rc, out = _cli(capsys, "--resume", str(run))
+    assert rc == 2 and "no checkpoint to resume from" in out
+    with pytest.raises(UserError, match="already holds a run"):
+        train(tiny(), straight_run, progress=False)
+
+
+def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    args = ["--schedule", "2x1x0", "--total-steps", "480", "--n-envs", "8",
+            "--learning-starts", "200", "--eval-every", "480", "--eval-per-stage", "1",
+            "--buffer-size", "5000", "--log-every", "240", "--algo", "dqn", "--no-progress",
+            "--out", str(tmp_path)]
+    rc, out = _cli(capsys, *args, "--until", "240")
+    assert rc == 0, out
+    (run,) = list(tmp_path.iterdir())
+    assert run.name.startswith("custom__dqn__0__")
+    assert "stopped" in out
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress", "--threads", "1")
+    assert rc == 0 and "finished" in out, out
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 0 and "step 480" in out  # already finished: nothing to do
+
+
+def _fake_run(path: Path, algo: str, seed: int, curve: list[float]) -> Path:
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"algo": algo, "seed": seed}))
+    rows = [{"step": 60_000 * (i + 1), "eval/success_rate": v, "eval/mean_return": 100 * v}
+            for i, v in enumerate(curve)]
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows)
+                                        + '{"step": 1, "trunc')
+    return path
+
+
+def test_plot_learning_curves(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    pytest.importorskip("matplotlib")
+    from asvnav.training.plot import aggregate, load_run
+
+    runs = [_fake_run(tmp_path / f"i{s}", "iqn", s, [0.1 * s, 0.5, 0.9]) for s in (1, 2, 3)]
+    runs.append(_fake_run(tmp_path / "d1", "dqn", 1, [0.0, 0.2]))
+    steps, mean, se, n = aggregate([load_run(r) for r in runs[:3]], "eval/success_rate")
+    assert steps.tolist() == [60_000, 120_000, 180_000]
+    assert mean.tolist() == pytest.approx([0.2, 0.5, 0.9])
+    assert se[0] == pytest.approx(np.std([0.1, 0.2, 0.3], ddof=1) / np.sqrt(3))
+    assert se[1] == 0 and n.tolist() == [3, 3, 3]
+    out = tmp_path / "curves.png"
+    rc, text = _cli(capsys, "plot", *map(str, runs), "--out", str(out))
+    assert rc == 0 and out.read_bytes()[:4] == b"\x89PNG"
+    rc, text = _cli(capsys, "plot", str(tmp_path / "missing"), "--out", str(out))
+    assert rc == 2 and "no such run directory" in text
+    (tmp_path / "noeval").mkdir()
+    (tmp_path / "noeval/config.json").write_text('{"algo": "iqn"}')
+    (tmp_path / "noeval/metrics.jsonl").write_text("")
+    rc, text = _cli(capsys, "plot", str(tmp_path / "noeval"), "--out", str(out))
+    assert rc == 2 and "no evaluation lines" in text
