@@ -1,0 +1,189 @@
+"""`asvnav train ...` (IQN / DQN training) and `asvnav train plot` (learning curves).
+
+torch is imported only inside the handlers, so `asvnav --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+from asvnav.errors import UserError
+from asvnav.training import config as C
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """\
+Train the shared IQN (or the DQN baseline) on the curriculum, as in the paper: one network
+for every vessel, 6M environment steps (one step of one environment, all its vessels), one
+gradient step every 4 environment steps, evaluation every 60,000 steps. Each seed gets a run
+directory OUT/{schedule}__{algo}__{seed}__{time} with config.json, metrics.jsonl and
+checkpoints/{latest,best}.pt (+ replay.npz with --save-replay). --resume RUN_DIR continues a
+run exactly where its latest checkpoint left it."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `train` and `train plot`."""
+    p = sub.add_parser("train", help="train IQN or DQN (and plot learning curves)",
+                       description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="train one run per seed (instead of --seed)")
+    p.add_argument("--procs", type=int, default=1,
+                   help="seeds trained in parallel processes (default 1)")
+    p.add_argument("--out", default="runs", help="parent directory of new runs (default runs/)")
+    p.add_argument("--resume", metavar="RUN_DIR", default=None,
+                   help="continue this run from its latest checkpoint (its config is kept; "
+                   "only runtime options --threads, --device, --save-replay, --log-every "
+                   "may change)")
+    p.add_argument("--until", type=int, default=None, metavar="STEPS",
+                   help="stop with a checkpoint after this many environment steps "
+                   "(continue later with --resume)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    C.add_arguments(p)
+    p.set_defaults(func=cmd_train)
+    tsub = p.add_subparsers(dest="train_command", metavar="SUBCOMMAND")
+    pp = tsub.add_parser("plot", help="learning curves of runs: IQN vs DQN, mean +- SE",
+                         description="Draw evaluation success rate and return against "
+                         "environment steps, mean and standard-error band over seeds, "
+                         "grouping runs by the algo of their config.json.")
+    pp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories")
+    pp.add_argument("--out", required=True, help="output PNG")
+    pp.add_argument("--title", default=None, help="figure title")
+    pp.set_defaults(func=cmd_plot)
+
+
+# --------------------------------------------------------------------------- train
+
+
+def read_run_config(run_dir: Path) -> C.TrainConfig:
+    """The config.json of a run directory, validated. Raises UserError."""
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: no such run directory")
+    path = run_dir / "config.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{run_dir}: not a training run (no config.json)") from None
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: unreadable ({exc})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object")
+    try:
+        return C.from_dict(data, source=str(path))
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def resume_config(run_dir: Path, overrides: dict[str, Any]) -> C.TrainConfig:
+    """The run's config with the runtime overrides applied; any other override that
+    differs from the run's config is an error (a resumed run keeps its config)."""
+    cfg = read_run_config(run_dir)
+    current = C.to_dict(cfg)
+    bad = {k: v for k, v in overrides.items() if k not in C.RUNTIME_FIELDS and current[k] != v}
+    if bad:
+        what = ", ".join(f"--{k.replace('_', '-')} {v} (run has {current[k]})"
+                         for k, v in bad.items())
+        raise UserError(f"{run_dir}: {what}: a resumed run keeps its config; only "
+                        f"{', '.join(sorted(C.RUNTIME_FIELDS))} may change")
+    if not (run_dir / "checkpoints" / "latest.pt").is_file():
+        raise UserError(f"{run_dir}: no checkpoint to resume from "
+                        "(checkpoints/latest.pt is missing)")
+    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items()
+                                       if k in C.RUNTIME_FIELDS})
+
+
+def _check_device(cfg: C.TrainConfig) -> None:
+    import torch
+
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available to torch here")
+
+
+def _train_one(job: tuple[dict[str, Any], str, bool, int | None, bool, int | None]
+               ) -> dict[str, Any]:
+    """Worker entry point (also used in-process): train one run."""
+    cfg_dict, run_dir, resume, until, progress, position = job
+    from asvnav.training.trainer import train
+
+    logging.basicConfig(level=logging.WARNING)
+    return train(C.from_dict(cfg_dict), run_dir, resume=resume, until=until,
+                 progress=progress, progress_position=position)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    overrides = C.overrides_from_args(args)
+    progress = not args.no_progress
+    if args.procs < 1:
+        raise UserError(f"--procs must be >= 1, got {args.procs}")
+    if args.until is not None and args.until < 1:
+        raise UserError(f"--until must be >= 1, got {args.until}")
+    if args.resume:
+        if args.seeds:
+            raise UserError("--seeds cannot be used with --resume (a run has one seed)")
+        run_dir = Path(args.resume)
+        cfg = resume_config(run_dir, overrides)
+        _check_device(cfg)
+        res = _train_one((C.to_dict(cfg), str(run_dir), True, args.until, progress, None))
+        _report([res])
+        return 0
+
+    if args.seeds and "seed" in overrides:
+        raise UserError("give either --seed or --seeds, not both")
+    try:
+        base = C.validate(C.TrainConfig(**overrides))
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"bad config: {exc}") from None
+    _check_device(base)
+    seeds = args.seeds or [base.seed]
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds has duplicates: {seeds}")
+    from asvnav.training.trainer import new_run_dir
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
+    jobs = []
+    for i, seed in enumerate(seeds):
+        cfg = dataclasses.replace(base, seed=seed)
+        run_dir = new_run_dir(out, cfg)
+        print(f"run {run_dir}")
+        position = i if args.procs > 1 and len(seeds) > 1 else None
+        jobs.append((C.to_dict(cfg), str(run_dir), False, args.until, progress, position))
+    if args.procs > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(args.procs, len(jobs), os.cpu_count() or 1)) as pool:
+            results = pool.map(_train_one, jobs, chunksize=1)
+    else:
+        results = [_train_one(job) for job in jobs]
+    _report(results)
+    return 0
+
+
+def _report(results: list[dict[str, Any]]) -> None:
+    for r in results:
+        sr = r.get("eval_success_rate")
+        best = r.get("best_success_rate")
+        state = "finished" if r.get("finished") else "stopped (resume with --resume)"
+        last = "-" if sr is None else f"{sr:.3f}"
+        top = "-" if best is None else f"{best:.3f}"
+        print(f"{r['run_dir']}: step {r['step']:,}, {state}; last eval success {last}, "
+              f"best {top}")
+
+
+# --------------------------------------------------------------------------- plot
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from asvnav.training.plot import plot_learning_curves
+
+    out = plot_learning_curves(args.runs, args.out, title=args.title)
+    print(f"wrote {out}")
+    return 0

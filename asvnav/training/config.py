@@ -1,0 +1,250 @@
+"""The training configuration: one dataclass, one docstring per field, CLI options from it.
+
+Every field of `TrainConfig` becomes an option of `asvnav train` (`--field-name`), its
+help the docstring under the field. The resolved config is saved as the run's
+`config.json`; `config_hash` covers every field that changes what is learned (not the
+`RUNTIME_FIELDS`).
+
+Counting: an *environment step* is one step of one environment, all its active vessels
+acting at once (Algorithm 1 of the paper: one time step, one transition per active vessel).
+`total_steps`, `learning_starts`, `train_freq`, `target_update_freq`, `eval_every` and the
+curriculum's stage lengths all count environment steps, as in the paper; `n_envs`
+environments stepped together advance the count by `n_envs`.
+
+Schedules: "paper" (Table I), "reference" (the reference code's obstacle counts), or a
+custom list of stages "VxCxO[@D]" separated by commas (V vessels, C vortices, O obstacles,
+minimum start-goal distance D, default 40 m), which share `total_steps` equally; e.g.
+"1x0x0" for one vessel in still water, "7x8x8" for the hardest stage alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import re
+import textwrap
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from asvnav.sim.generate import SCHEDULES, Stage
+
+ALGOS = ("iqn", "dqn")
+TARGETS = ("mean", "per-quantile-max")
+DEVICES = ("cpu", "cuda")
+
+
+@dataclass
+class TrainConfig:
+    """Hyperparameters and settings of one training run (defaults: the paper's)."""
+
+    algo: str = field(default="iqn", metadata={"choices": ALGOS})
+    """Learning rule: iqn (distributional, quantile Huber loss) or dqn (baseline)."""
+    seed: int = 0
+    """Seed of the run: network init, scenarios, exploration, replay sampling, taus."""
+    schedule: str = "paper"
+    """Curriculum: paper (Table I), reference, or custom stages like 1x0x0,7x8x8@40."""
+    total_steps: int = 6_000_000
+    """Environment steps to train for (one step of one environment, all its vessels)."""
+    n_envs: int = 16
+    """Environments stepped together; each batched step counts n_envs environment steps."""
+    time_limit: int = 1000
+    """Steps after which a training episode is truncated (bootstrapped through)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in vessel transitions (every active vessel adds one per step)."""
+    batch_size: int = 32
+    """Transitions per gradient step."""
+    learning_rate: float = 1e-4
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount factor."""
+    train_freq: int = 4
+    """Environment steps per gradient step."""
+    learning_starts: int = 2000
+    """Environment steps collected before the first gradient step."""
+    target_update_freq: int = 10_000
+    """Environment steps between hard copies of the online network into the target."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip."""
+    eps_start: float = 0.6
+    """Initial epsilon of epsilon-greedy exploration."""
+    eps_end: float = 0.05
+    """Final epsilon, kept after the decay."""
+    eps_fraction: float = 0.25
+    """Fraction of total_steps over which epsilon decays linearly."""
+    n_quantiles: int = 8
+    """IQN: quantile samples N of the online network in the loss."""
+    n_target_quantiles: int = 8
+    """IQN: quantile samples N' of the target network in the loss."""
+    n_action_quantiles: int = 32
+    """IQN: quantile samples K for choosing actions (training and evaluation)."""
+    kappa: float = 1.0
+    """IQN: Huber threshold kappa of the quantile Huber loss."""
+    cvar: float = 1.0
+    """IQN: CVaR threshold phi while training (acting taus are phi * U(0, 1))."""
+    target: str = field(default="mean", metadata={"choices": TARGETS})
+    """IQN target: mean (greedy a' on the target mean) or per-quantile-max (ablation)."""
+    eval_every: int = 60_000
+    """Environment steps between evaluations (each one also writes the checkpoints)."""
+    eval_per_stage: int = 10
+    """Evaluation episodes per curriculum stage's settings (a fixed set)."""
+    eval_min_start_goal: float = 40.0
+    """Minimum start-goal distance of the evaluation scenarios (m)."""
+    eval_time_limit: int = 1000
+    """Steps after which an evaluation episode fails."""
+    eval_seed: int = 2024
+    """Seed of the fixed evaluation set and of the evaluation's quantile samples."""
+    log_every: int = 4000
+    """Environment steps between metrics lines (losses/, charts/)."""
+    fused_backward: bool = True
+    """IQN: hand-derived forward/backward of the online network (same gradients, faster)."""
+    pipeline: bool = True
+    """Overlap gradient steps with acting; the actor's weights lag one batched step."""
+    threads: int = 0
+    """torch threads per process; 0: 1 with the pipeline (2 busy threads), else all cores."""
+    device: str = field(default="cpu", metadata={"choices": DEVICES})
+    """torch device of the networks."""
+    save_replay: bool = False
+    """Save the replay buffer with the latest checkpoint (float32 npz) for exact resumes."""
+
+
+#: Fields that do not change what is learned: not hashed, may change on resume.
+RUNTIME_FIELDS = frozenset({"threads", "device", "save_replay", "log_every"})
+# fused_backward changes float rounding only, but a resume should stay bit-exact: hashed.
+
+_STAGE_RE = re.compile(r"^(\d+)x(\d+)x(\d+)(?:@(\d+(?:\.\d*)?))?$")
+
+
+def field_docs(cls: type = TrainConfig) -> dict[str, str]:
+    """The docstring under each field of a dataclass, from its source."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
+    """The stages of a schedule spec (see the module docstring). Raises ValueError."""
+    if spec in SCHEDULES:
+        return SCHEDULES[spec]
+    parts = [p.strip() for p in spec.split(",")]
+    matches = [_STAGE_RE.match(p) for p in parts]
+    if not parts or not all(matches):
+        raise ValueError(f"unknown schedule {spec!r}: use paper, reference or stages like "
+                         f"'3x4x0,7x8x8@40' (vessels x vortices x obstacles [@ min start-goal])")
+    n = len(parts)
+    stages = []
+    for m in matches:
+        assert m is not None
+        v, c, o = int(m[1]), int(m[2]), int(m[3])
+        if v < 1:
+            raise ValueError(f"schedule {spec!r}: a stage needs at least one vessel")
+        stages.append(Stage(max(1, total_steps // n), v, c, o, float(m[4] or 40.0)))
+    return tuple(stages)
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Check ranges and choices; raise ValueError naming the field. Returns cfg."""
+    for f in dataclasses.fields(cfg):
+        choices = f.metadata.get("choices")
+        if choices and getattr(cfg, f.name) not in choices:
+            raise ValueError(f"{f.name}: {getattr(cfg, f.name)!r} is not one of "
+                             f"{', '.join(choices)}")
+    positive = ("total_steps", "n_envs", "time_limit", "buffer_size", "batch_size",
+                "train_freq", "target_update_freq", "n_quantiles", "n_target_quantiles",
+                "n_action_quantiles", "eval_every", "eval_time_limit", "log_every")
+    for name in positive:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    for name in ("learning_starts", "eval_per_stage", "threads"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    if not 0.0 < cfg.gamma <= 1.0:
+        raise ValueError(f"gamma must be in (0, 1], got {cfg.gamma}")
+    if cfg.learning_rate <= 0 or cfg.max_grad_norm <= 0 or cfg.kappa <= 0:
+        raise ValueError("learning_rate, max_grad_norm and kappa must be > 0")
+    for name in ("eps_start", "eps_end", "eps_fraction"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {getattr(cfg, name)}")
+    if not 0.0 < cfg.cvar <= 1.0:
+        raise ValueError(f"cvar must be in (0, 1], got {cfg.cvar}")
+    resolve_schedule(cfg.schedule, cfg.total_steps)
+    return cfg
+
+
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The config as a JSON-ready dict (field order)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
+    """A validated config from a dict; unknown keys or wrong types raise ValueError."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{source}: unknown config keys {', '.join(unknown)}")
+    hints = typing.get_type_hints(TrainConfig)
+    values = {}
+    for name, value in d.items():
+        t = hints[name]
+        if t is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, t) or (t is int and isinstance(value, bool)):
+            raise ValueError(f"{source}: {name} should be {t.__name__}, got {value!r}")
+        values[name] = value
+    return validate(TrainConfig(**values))
+
+
+def learning_dict(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
+    """The fields that change what is learned (everything but `RUNTIME_FIELDS`)."""
+    d = to_dict(cfg) if isinstance(cfg, TrainConfig) else dict(cfg)
+    return {k: v for k, v in d.items() if k not in RUNTIME_FIELDS}
+
+
+def save_json(cfg: TrainConfig, path: Any) -> None:
+    """Write the config as indented JSON."""
+    with open(path, "w") as fh:
+        json.dump(to_dict(cfg), fh, indent=2)
+        fh.write("\n")
+
+
+def add_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
+    """Add one `--field-name` option per config field (default: not given, so overrides
+    can be told from defaults); help text is the field's docstring plus its default."""
+    docs = field_docs()
+    hints = typing.get_type_hints(TrainConfig)
+    group = parser.add_argument_group("config (defaults: the paper's)")
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in skip:
+            continue
+        t = hints[f.name]
+        flag = "--" + f.name.replace("_", "-")
+        helptext = f"{docs.get(f.name, '')} (default: {f.default})".replace("%", "%%")
+        kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS,
+                                  "help": helptext}
+        if t is bool:
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, **kwargs)
+            continue
+        if f.metadata.get("choices"):
+            kwargs["choices"] = f.metadata["choices"]
+        group.add_argument(flag, type=t, metavar=t.__name__.upper() if "choices" not in
+                           kwargs else None, **kwargs)
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields given on the command line."""
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    return {k: v for k, v in vars(args).items() if k in names}
+
+
+__all__ = ["TrainConfig", "RUNTIME_FIELDS", "field_docs", "resolve_schedule", "validate",
+           "to_dict", "from_dict", "learning_dict", "save_json", "add_arguments",
+           "overrides_from_args"]

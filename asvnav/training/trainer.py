@@ -1,0 +1,707 @@
+"""IQN and DQN training with parameter sharing (paper Algorithm 1), top to bottom.
+
+One network acts for every vessel; every active vessel's transition goes into one replay
+buffer; a vessel that collides or reaches its goal leaves its episode (a terminal
+transition); an episode ends when every vessel has left or after `time_limit` steps (a
+truncation: the last transitions bootstrap). IQN and DQN share everything except the
+network head and the loss:
+
+- IQN (paper eqs 14-16): delta_ij = r + gamma * Z_tau'_j(s', pi(s')) - Z_tau_i(s, a), the
+  quantile Huber loss rho^kappa_tau(delta) = |tau - 1{delta < 0}| * L_kappa(delta) / kappa,
+  summed over the N online samples i and averaged over the N' target samples j; pi(s') is
+  greedy on the target network's mean over the same N' samples (`target="mean"`) or, for
+  the ablation, each target sample takes its own max over actions
+  (`target="per-quantile-max"`, Z_j = max_a Z_tau'_j(s', a)).
+- DQN: Huber (smooth L1) loss on r + gamma * max_a Q_target(s', a) - Q(s, a).
+
+Counting (see `asvnav.training.config`): `global_step` counts environment steps (one step
+of one environment, all its vessels). `n_envs` environments are stepped together, so one
+loop iteration adds `n_envs`. Gradient steps keep the paper's ratio exactly: after S
+environment steps, (S - learning_starts) // train_freq updates have been done or are being
+done. The target copy happens after the update that brings S to a multiple of
+`target_update_freq`.
+
+Pipeline (`pipeline=True`): the gradient steps owed for the steps so far run in a worker
+thread while the main thread chooses actions and steps the simulator; the actor's copy of
+the weights is refreshed after each iteration, so it lags the learner by one iteration's
+updates (n_envs / train_freq gradient steps), and updates never see the transitions of the
+iteration that is being collected. Both modes are deterministic given the seed.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import random
+import signal
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from asvnav.errors import UserError
+from asvnav.sim.batch import BatchSim
+from asvnav.sim.generate import Stage, generate_for_stage, stage_at
+from asvnav.sim.layout import N_ACTIONS
+from asvnav.sim.scenario import from_asvnav_dict
+from asvnav.training.checkpoint import compute_config_hash, load_checkpoint, save_checkpoint
+from asvnav.training.config import (
+    TrainConfig,
+    learning_dict,
+    resolve_schedule,
+    save_json,
+    to_dict,
+)
+from asvnav.training.evaluation import eval_scenarios, evaluate_network, greedy_actions
+from asvnav.training.networks import build_network
+from asvnav.training.replay import ReplayBuffer
+
+log = logging.getLogger(__name__)
+
+Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+"""(obs [B,39], action int64 [B], reward [B], next_obs [B,39], terminal float [B])."""
+
+
+# =====================================================================================
+# Losses and TD targets: the only part (with the network head) where IQN and DQN differ
+# =====================================================================================
+
+
+def quantile_huber_loss(pred: torch.Tensor, target: torch.Tensor, taus: torch.Tensor,
+                        kappa: float = 1.0) -> torch.Tensor:
+    """Paper eq 16: mean over the batch of (1/N') sum_i sum_j rho^kappa_tau_i(delta_ij).
+
+    pred: Z_tau_i(s, a) [B, N]; target: r + gamma Z_tau'_j [B, N'] (no gradient);
+    taus: tau_i [B, N]; delta_ij = target_j - pred_i."""
+    delta = target.unsqueeze(1) - pred.unsqueeze(2)  # [B, N, N']
+    abs_delta = delta.abs()
+    huber = torch.where(abs_delta <= kappa, 0.5 * delta.pow(2), kappa * (abs_delta - 0.5 * kappa))
+    weight = (taus.unsqueeze(2) - (delta.detach() < 0).to(delta.dtype)).abs()
+    return (weight * huber / kappa).sum(dim=1).mean(dim=1).mean()
+
+
+def iqn_target(target_net: nn.Module, next_obs: torch.Tensor, reward: torch.Tensor,
+               terminal: torch.Tensor, gamma: float, target_taus: torch.Tensor,
+               mode: str = "mean") -> torch.Tensor:
+    """TD targets [B, N'] = r + gamma (1 - terminal) Z_tau'_j(s', a') at taus [B, N'].
+
+    mode "mean": a' = argmax_a mean_j Z_tau'_j(s', a) (the paper's pi(s')); mode
+    "per-quantile-max": each sample j takes max_a Z_tau'_j(s', a)."""
+    z_next = target_net(next_obs, target_taus)  # [B, N', 9]
+    if mode == "mean":
+        a_next = z_next.mean(dim=1).argmax(dim=-1)  # [B]
+        z = z_next.gather(2, a_next[:, None, None].expand(-1, z_next.shape[1], 1)).squeeze(2)
+    elif mode == "per-quantile-max":
+        z = z_next.max(dim=2).values
+    else:
+        raise ValueError(f"unknown IQN target {mode!r}")
+    return reward.unsqueeze(1) + gamma * (1.0 - terminal).unsqueeze(1) * z
+
+
+def dqn_target(target_net: nn.Module, next_obs: torch.Tensor, reward: torch.Tensor,
+               terminal: torch.Tensor, gamma: float) -> torch.Tensor:
+    """TD targets [B] = r + gamma (1 - terminal) max_a Q_target(s', a)."""
+    return reward + gamma * (1.0 - terminal) * target_net(next_obs).max(dim=-1).values
+
+
+def iqn_loss(q_net: nn.Module, target_net: nn.Module, batch: Batch, cfg: TrainConfig,
+             generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(quantile Huber loss, mean Z(s, a)) of a batch; taus tau, tau' ~ U(0, 1) (phi = 1).
+
+    With cfg.fused_backward the online network's forward and backward pass are the
+    hand-derived `FusedIQNLoss` (same loss and gradients to float rounding, fewer ops)."""
+    obs, action, reward, next_obs, terminal = batch
+    B = obs.shape[0]
+    taus = torch.rand(B, cfg.n_quantiles, generator=generator).to(obs.device)
+    target_taus = torch.rand(B, cfg.n_target_quantiles, generator=generator).to(obs.device)
+    with torch.no_grad():
+        target = iqn_target(target_net, next_obs, reward, terminal, cfg.gamma, target_taus,
+                            cfg.target)
+    if cfg.fused_backward:
+        return FusedIQNLoss.apply(obs, taus, action, target, cfg.kappa, q_net.cos_basis,
+                                  *fused_parameters(q_net))
+    z = q_net(obs, taus)  # [B, N, 9]
+    z_a = z.gather(2, action[:, None, None].expand(-1, cfg.n_quantiles, 1)).squeeze(2)
+    return quantile_huber_loss(z_a, target, taus, cfg.kappa), z_a.detach().mean()
+
+
+def dqn_loss(q_net: nn.Module, target_net: nn.Module, batch: Batch, cfg: TrainConfig,
+             generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Huber TD loss, mean Q(s, a)) of a batch."""
+    obs, action, reward, next_obs, terminal = batch
+    with torch.no_grad():
+        target = dqn_target(target_net, next_obs, reward, terminal, cfg.gamma)
+    q_a = q_net(obs).gather(1, action[:, None]).squeeze(1)
+    return F.smooth_l1_loss(q_a, target), q_a.detach().mean()
+
+
+LOSSES: dict[str, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {
+    "iqn": iqn_loss, "dqn": dqn_loss}
+
+
+# -------------------------------------------------------------------------------------
+# Fast path: the IQN online pass with a hand-derived backward (one autograd node)
+# -------------------------------------------------------------------------------------
+
+
+def fused_parameters(net: nn.Module) -> list[torch.Tensor]:
+    """The IQN parameters in `FusedIQNLoss` order: self/static/dynamic encoder, cos
+    embedding, hidden, hidden_2, output (weight, bias each)."""
+    layers = (net.self_encoder[0], net.static_encoder[0], net.dynamic_encoder[0],
+              net.cos_embedding, net.hidden_layer, net.hidden_layer_2, net.output_layer)
+    return [t for layer in layers for t in (layer.weight, layer.bias)]
+
+
+class FusedIQNLoss(torch.autograd.Function):
+    """`quantile_huber_loss` of the online IQN's Z_tau(s, a), forward and backward by hand.
+
+    forward(obs [B,39], taus [B,N], action [B], target [B,N'], kappa, cos_basis [64],
+    *fused_parameters) -> (loss, mean Z(s, a)). The backward pass reuses the forward's
+    activations and computes only the taken action's output row; the gradients equal
+    autograd's to float rounding (tests/test_training.py checks it)."""
+
+    @staticmethod
+    def forward(ctx: Any, obs: torch.Tensor, taus: torch.Tensor, action: torch.Tensor,
+                target: torch.Tensor, kappa: float, basis: torch.Tensor,
+                *params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        Ws, bs, Wt, bt, Wd, bd, We, be, W1, b1, W2, b2, W3, b3 = params
+        B, N = taus.shape
+        M, s0, s1 = B * N, Ws.shape[1], Ws.shape[1] + Wt.shape[1]
+        parts = (obs[:, :s0], obs[:, s0:s1], obs[:, s1:])
+        f = torch.cat([torch.addmm(b, x, W.t()) for x, W, b in
+                       zip(parts, (Ws, Wt, Wd), (bs, bt, bd), strict=True)], 1).relu_()
+        cos = torch.cos(taus.reshape(M, 1) * basis)  # [M, 64]
+        e = torch.addmm(be, cos, We.t()).relu_()  # [M, F]
+        x = (f.unsqueeze(1) * e.view(B, N, -1)).view(M, -1)  # [M, F]
+        h1 = torch.addmm(b1, x, W1.t()).relu_()
+        h2 = torch.addmm(b2, h1, W2.t()).relu_()
+        rows = action.repeat_interleave(N)  # [M]
+        w3a = W3[rows]  # [M, H]
+        z_a = (h2 * w3a).sum(1).add_(b3[rows]).view(B, N)
+        delta = target.unsqueeze(1) - z_a.unsqueeze(2)  # [B, N, N']
+        weight = (taus.unsqueeze(2) - (delta < 0).to(delta.dtype)).abs()
+        abs_delta = delta.abs()
+        huber = torch.where(abs_delta <= kappa, 0.5 * delta * delta,
+                            kappa * (abs_delta - 0.5 * kappa))
+        scale = 1.0 / (B * target.shape[1] * kappa)
+        loss = (weight * huber).sum() * scale
+        # dL/dZ_i = -scale * sum_j |tau_i - 1{delta_ij < 0}| clamp(delta_ij, -kappa, kappa)
+        g = (weight * delta.clamp(-kappa, kappa)).sum(2).mul_(-scale).view(M, 1)
+        ctx.save_for_backward(obs, cos, f, e, x, h1, h2, w3a, rows, g, *params)
+        ctx.shape = (B, N, s0, s1)
+        mean_z = z_a.mean()
+        ctx.mark_non_differentiable(mean_z)
+        return loss, mean_z
+
+    @staticmethod
+    def backward(ctx: Any, grad_loss: torch.Tensor, _grad_mean: Any) -> tuple[Any, ...]:
+        obs, cos, f, e, x, h1, h2, w3a, rows, g, *params = ctx.saved_tensors
+        Ws, bs, Wt, bt, Wd, bd, We, be, W1, b1, W2, b2, W3, b3 = params
+        B, N, s0, s1 = ctx.shape
+        relu_back = torch.ops.aten.threshold_backward
+        g = g * grad_loss
+        dW3 = torch.zeros_like(W3).index_add_(0, rows, g * h2)
+        db3 = torch.zeros_like(b3).index_add_(0, rows, g.view(-1))
+        dh2 = relu_back(g * w3a, h2, 0)
+        dW2, db2 = dh2.t().mm(h1), dh2.sum(0)
+        dh1 = relu_back(dh2.mm(W2), h1, 0)
+        dW1, db1 = dh1.t().mm(x), dh1.sum(0)
+        dx = dh1.mm(W1).view(B, N, -1)
+        df = relu_back((dx * e.view(B, N, -1)).sum(1), f, 0)  # [B, F]
+        de = relu_back((dx * f.unsqueeze(1)).view(B * N, -1), e, 0)  # [M, F]
+        dWe, dbe = de.t().mm(cos), de.sum(0)
+        grads = []
+        col = 0
+        for x_part, W in zip((obs[:, :s0], obs[:, s0:s1], obs[:, s1:]), (Ws, Wt, Wd),
+                             strict=True):
+            d = df[:, col:col + W.shape[0]]
+            grads += [d.t().mm(x_part), d.sum(0)]
+            col += W.shape[0]
+        grads += [dWe, dbe, dW1, db1, dW2, db2, dW3, db3]
+        return (None, None, None, None, None, None, *grads)
+
+
+def linear_schedule(start: float, end: float, duration: float, t: int) -> float:
+    """start -> end linearly over `duration` steps, then end."""
+    if duration <= 0:
+        return end
+    return start + min(1.0, t / duration) * (end - start)
+
+
+def updates_owed(step: int, cfg: TrainConfig) -> int:
+    """Gradient steps due after `step` environment steps: one per train_freq after
+    learning_starts."""
+    return max(0, step - cfg.learning_starts) // cfg.train_freq
+
+
+# =====================================================================================
+# Run directory, checkpoint state
+# =====================================================================================
+
+LATEST = "checkpoints/latest.pt"
+BEST = "checkpoints/best.pt"
+REPLAY = "checkpoints/replay.npz"
+METRICS = "metrics.jsonl"
+CONFIG = "config.json"
+SIM_ARRAYS = ("pos", "theta", "speed", "vel", "goal", "active", "n_vessels", "vessel_params",
+              "env_params", "core_pos", "core_cw", "core_gamma", "n_cores", "obstacle_pos",
+              "obstacle_r", "n_obstacles", "steps", "running", "obs")
+
+
+def run_name(cfg: TrainConfig, when: float | None = None) -> str:
+    """{schedule}__{algo}__{seed}__{YYYYmmdd-HHMMSS}; custom schedules become 'custom'."""
+    sched = cfg.schedule if cfg.schedule in ("paper", "reference") else "custom"
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(when))
+    return f"{sched}__{cfg.algo}__{cfg.seed}__{stamp}"
+
+
+def new_run_dir(out: str | Path, cfg: TrainConfig, when: float | None = None) -> Path:
+    """Create a fresh run directory under `out` (never reuses an existing one)."""
+    base = Path(out) / run_name(cfg, when)
+    path, k = base, 1
+    while True:
+        try:
+            path.mkdir(parents=True, exist_ok=False)
+            return path
+        except FileExistsError:
+            k += 1
+            path = base.with_name(f"{base.name}-{k}")
+
+
+def _sim_state(sim: BatchSim) -> dict[str, Any]:
+    state: dict[str, Any] = {k: torch.from_numpy(getattr(sim, k).copy()) for k in SIM_ARRAYS}
+    state["capacity"] = [sim.n_envs, sim.R, sim.V, sim.O, sim.time_limit]
+    # through JSON: plain Python values only (checkpoints load with weights_only=True)
+    state["scenarios"] = [None if s is None else json.loads(json.dumps(s.to_asvnav_dict()))
+                          for s in sim.scenarios]
+    return state
+
+
+def _restore_sim(state: dict[str, Any]) -> BatchSim:
+    E, R, V, O, limit = state["capacity"]
+    sim = BatchSim(E, max_vessels=R, max_cores=V, max_obstacles=O, time_limit=limit)
+    for k in SIM_ARRAYS:
+        getattr(sim, k)[...] = state[k].numpy()
+    sim.scenarios = [None if d is None else from_asvnav_dict(d) for d in state["scenarios"]]
+    return sim
+
+
+def _np_state(rng: np.random.Generator) -> dict[str, Any]:
+    st = rng.bit_generator.state
+    return {"bit_generator": st["bit_generator"], "state": str(st["state"]["state"]),
+            "inc": str(st["state"]["inc"]), "has_uint32": st["has_uint32"],
+            "uinteger": st["uinteger"]}
+
+
+def _np_restore(d: dict[str, Any]) -> np.random.Generator:
+    rng = np.random.default_rng()
+    rng.bit_generator.state = {
+        "bit_generator": d["bit_generator"],
+        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
+        "has_uint32": d["has_uint32"], "uinteger": d["uinteger"]}
+    return rng
+
+
+class _Inline:
+    """An executor that runs jobs at submission (pipeline off)."""
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
+        fut: Future = Future()
+        fut.set_result(fn(*args))
+        return fut
+
+    def shutdown(self, wait: bool = True) -> None:
+        """Nothing to stop."""
+
+
+@dataclass
+class Counters:
+    """Progress counters saved in checkpoints."""
+
+    global_step: int = 0
+    """Environment steps collected."""
+    n_updates: int = 0
+    """Gradient steps done."""
+    episodes: int = 0
+    """Training episodes finished."""
+    last_eval_step: int = -1
+    """global_step of the last evaluation."""
+    last_log_step: int = 0
+    """global_step of the last metrics line."""
+    eval_success_rate: float | None = None
+    """Success rate of the last evaluation."""
+    best_success_rate: float | None = None
+    """Highest evaluation success rate so far (best.pt)."""
+    acc: dict[str, float] = field(default_factory=lambda: {
+        "loss": 0.0, "q": 0.0, "updates": 0.0, "ep_return": 0.0, "ep_success": 0.0,
+        "ep_length": 0.0, "episodes": 0.0})
+    """Sums since the last metrics line."""
+
+
+# =====================================================================================
+# The trainer
+# =====================================================================================
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
+          until: int | None = None, progress: bool = True,
+          progress_position: int | None = None) -> dict[str, Any]:
+    """Train (or, with resume=True, continue) the run in `run_dir`; returns a summary.
+
+    until: stop after this many environment steps (a checkpoint is written), e.g. to
+    split a run in chunks; the run continues later with resume=True. The run directory
+    is locked while training (a second process on it gets a UserError)."""
+    run_dir = Path(run_dir)
+    if not resume and (run_dir / CONFIG).exists():
+        raise UserError(f"{run_dir}: already holds a run (config.json); resume it instead")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run(run_dir)
+    try:
+        return _train(cfg, run_dir, resume, until, progress, progress_position)
+    finally:
+        lock.close()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, progress: bool,
+           progress_position: int | None) -> dict[str, Any]:
+    """The body of `train`."""
+    stages: tuple[Stage, ...] = resolve_schedule(cfg.schedule, cfg.total_steps)
+    config_hash = compute_config_hash(learning_dict(cfg))
+    device = torch.device(cfg.device)
+    threads = cfg.threads or (1 if cfg.pipeline else max(1, torch.get_num_threads()))
+    torch.set_num_threads(threads)
+    E = cfg.n_envs
+    loss_fn = LOSSES[cfg.algo]
+
+    # ---- seeding: independent streams for scenarios, exploration, replay sampling, taus
+    random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)  # network initialisation
+    scen_rng, act_rng, sample_rng = (np.random.default_rng(s) for s in
+                                     np.random.SeedSequence(cfg.seed).spawn(3))
+    act_gen = torch.Generator().manual_seed(cfg.seed * 2 + 1)  # acting taus
+    learn_gen = torch.Generator().manual_seed(cfg.seed * 2 + 2)  # loss taus
+
+    # ---- networks, optimizer, replay buffer, environments, evaluation set
+    q_net = build_network(cfg.algo).to(device)
+    target_net = build_network(cfg.algo).to(device)
+    target_net.load_state_dict(q_net.state_dict())
+    optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.learning_rate, fused=True)
+    rb = ReplayBuffer(cfg.buffer_size)
+    sim = BatchSim(E, max_vessels=max(s.n_vessels for s in stages),
+                   max_cores=max(1, max(s.n_cores for s in stages)),
+                   max_obstacles=max(1, max(s.n_obstacles for s in stages)),
+                   time_limit=cfg.time_limit)
+    for e in range(E):
+        sim.reset_at(e, generate_for_stage(scen_rng, stages[0]))
+    eval_set, eval_stage_of = eval_scenarios(stages, cfg.eval_per_stage,
+                                             cfg.eval_min_start_goal, cfg.eval_seed)
+    c = Counters()
+    ep_return = np.zeros((E, sim.R))  # per-vessel return of the running episodes
+    ep_reached = np.zeros((E, sim.R), dtype=bool)
+    refill = False
+
+    # ---- resume: everything that determines the future of the run
+    if resume:
+        ckpt = load_checkpoint(run_dir / LATEST)
+        if ckpt["config_hash"] != config_hash:
+            raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
+                            f"{ckpt['config_hash']} does not match the run's config.json "
+                            f"({config_hash})")
+        try:
+            q_net.load_state_dict(ckpt["model"])
+            target_net.load_state_dict(ckpt["target_model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            for k, v in ckpt["counters"].items():
+                setattr(c, k, v)
+            rng = ckpt["rng"]
+            random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
+            torch.set_rng_state(rng["torch"])
+            scen_rng, act_rng, sample_rng = (_np_restore(rng[k]) for k in
+                                             ("scenarios", "act", "sample"))
+            act_gen.set_state(rng["act_taus"])
+            learn_gen.set_state(rng["learn_taus"])
+            sim = _restore_sim(ckpt["sim"])
+            ep_return = ckpt["ep_return"].numpy().copy()
+            ep_reached = ckpt["ep_reached"].numpy().copy()
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise UserError(f"{run_dir / LATEST}: incomplete or corrupt training state "
+                            f"({type(exc).__name__}: {exc})") from None
+        replay_path = run_dir / REPLAY
+        loaded = None
+        if replay_path.exists():
+            try:
+                loaded = rb.load(replay_path)
+            except ValueError as exc:
+                log.warning("%s; refilling the replay buffer", exc)
+        if loaded is not None and loaded != c.global_step:
+            log.warning("%s is from step %d, the checkpoint from step %d; refilling",
+                        replay_path, loaded, c.global_step)
+            rb = ReplayBuffer(cfg.buffer_size)
+            loaded = None
+        refill = loaded is None
+        if c.global_step >= cfg.total_steps:
+            log.warning("%s: already finished (%d steps)", run_dir, c.global_step)
+            return {"run_dir": str(run_dir), "step": c.global_step, "updates": c.n_updates,
+                    "eval_success_rate": c.eval_success_rate,
+                    "best_success_rate": c.best_success_rate, "finished": True,
+                    "interrupted": False}
+        _truncate_metrics(run_dir / METRICS, c.global_step)
+    else:
+        save_json(cfg, run_dir / CONFIG)
+    actor_net = copy.deepcopy(q_net) if cfg.pipeline else q_net
+    metrics_file = open(run_dir / METRICS, "a")  # noqa: SIM115 (closed in finally)
+    run_id = run_dir.name
+
+    def write_metrics(row: dict[str, Any]) -> None:
+        metrics_file.write(json.dumps({"step": c.global_step, "time": time.time(), **row})
+                           + "\n")
+        metrics_file.flush()
+
+    write_metrics({"event": "resume" if resume else "start", "config_hash": config_hash})
+
+    # ---- one gradient step (runs in the learner thread when pipelined)
+    def gradient_steps(n: int) -> None:
+        for _ in range(n):
+            batch = tuple(torch.from_numpy(a).to(device) for a in rb.sample(sample_rng,
+                                                                            cfg.batch_size))
+            loss, q = loss_fn(q_net, target_net, batch, cfg, learn_gen)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(q_net.parameters(), cfg.max_grad_norm, foreach=True)
+            optimizer.step()
+            c.n_updates += 1
+            c.acc["loss"] += float(loss.detach())
+            c.acc["q"] += float(q)
+            c.acc["updates"] += 1
+            # hard target copy after the update that completes a target period
+            step_of_update = cfg.learning_starts + c.n_updates * cfg.train_freq
+            if step_of_update % cfg.target_update_freq < cfg.train_freq:
+                target_net.load_state_dict(q_net.state_dict())
+
+    # ---- one batched environment step: act for every active vessel, step, reset
+    actions = np.zeros((E, sim.R), dtype=np.int64)
+
+    def env_step(eps: float) -> tuple[np.ndarray, ...]:
+        live = sim.active & sim.running[:, None]  # every env runs (finished ones reset)
+        obs = sim.obs[live].astype(np.float32)  # [n, 39]
+        n = len(obs)
+        explore = act_rng.random(n) < eps
+        acts = act_rng.integers(0, N_ACTIONS, size=n)
+        if not explore.all():  # the network only for vessels that act greedily
+            greedy = ~explore
+            acts[greedy] = greedy_actions(actor_net, torch.from_numpy(obs[greedy]).to(device),
+                                          cfg.n_action_quantiles, cfg.cvar, act_gen).cpu().numpy()
+        actions[:] = 0
+        actions[live] = acts
+        res = sim.step(actions)
+        trans = (obs, acts, res.reward[live].astype(np.float32),
+                 res.obs[live].astype(np.float32), res.terminated[live])
+        ep_return[...] += res.reward
+        ep_reached[...] |= res.reached & ~res.collision
+        for e in np.flatnonzero(res.done):  # episode over: log it, start the next one
+            n_v = int(sim.n_vessels[e])
+            c.episodes += 1
+            c.acc["episodes"] += 1
+            c.acc["ep_return"] += float(ep_return[e, :n_v].mean())
+            c.acc["ep_length"] += float(sim.steps[e])
+            c.acc["ep_success"] += float(ep_reached[e, :n_v].all())
+            ep_return[e] = 0.0
+            ep_reached[e] = False
+            sim.reset_at(int(e), generate_for_stage(scen_rng, stage_at(stages,
+                                                                        c.global_step)[1]))
+        return trans
+
+    # ---- checkpointing and evaluation
+    def checkpoint(path: str) -> None:
+        counters = {k: getattr(c, k) for k in Counters.__dataclass_fields__}
+        save_checkpoint(
+            run_dir / path, algo=cfg.algo, model=q_net, run_id=run_id, config=to_dict(cfg),
+            config_hash=config_hash, step=c.global_step,
+            eval_success_rate=c.eval_success_rate,
+            target_model={k: v.detach().cpu() for k, v in target_net.state_dict().items()},
+            optimizer=optimizer.state_dict(), counters=counters,
+            rng={"python": list(random.getstate()), "torch": torch.get_rng_state(),
+                 "scenarios": _np_state(scen_rng), "act": _np_state(act_rng),
+                 "sample": _np_state(sample_rng), "act_taus": act_gen.get_state(),
+                 "learn_taus": learn_gen.get_state()},
+            sim=_sim_state(sim), ep_return=torch.from_numpy(ep_return.copy()),
+            ep_reached=torch.from_numpy(ep_reached.copy()),
+            replay_saved=cfg.save_replay)
+
+    def save_latest() -> None:
+        checkpoint(LATEST)
+        if cfg.save_replay:
+            rb.save(run_dir / REPLAY, c.global_step)
+
+    def evaluate_and_checkpoint() -> None:
+        res = evaluate_network(q_net, eval_set, eval_stage_of,
+                               n_quantiles=cfg.n_action_quantiles, cvar=1.0,
+                               time_limit=cfg.eval_time_limit, seed=cfg.eval_seed,
+                               device=device)
+        c.last_eval_step = c.global_step
+        c.eval_success_rate = res["success_rate"]
+        write_metrics({f"eval/{k}": v for k, v in res.items()})
+        log.info("step %d: eval success %.3f, return %.1f", c.global_step,
+                 res["success_rate"], res["mean_return"])
+        save_latest()
+        if c.best_success_rate is None or res["success_rate"] > c.best_success_rate:
+            c.best_success_rate = res["success_rate"]
+            checkpoint(BEST)
+
+    # ---- stop cleanly (with a checkpoint) on SIGINT / SIGTERM
+    stop_requested = threading.Event()
+    old_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, lambda *_: stop_requested.set())
+
+    stop_at = cfg.total_steps if until is None else min(cfg.total_steps, until)
+    executor: Any = ThreadPoolExecutor(1, thread_name_prefix="learner") if cfg.pipeline \
+        else _Inline()
+    bar = _progress_bar(progress, cfg.total_steps, c.global_step, progress_position, run_id)
+    t_log, s_log = time.perf_counter(), c.global_step
+    try:
+        # ---- a resume without the replay buffer: refill it first, without learning
+        if refill:
+            eps = linear_schedule(cfg.eps_start, cfg.eps_end,
+                                  cfg.eps_fraction * cfg.total_steps, c.global_step)
+            collected = 0
+            for _ in range(math.ceil(cfg.learning_starts / E)):
+                rb.add(*env_step(eps))
+                collected += E
+            write_metrics({"event": "replay_refill", "env_steps": collected,
+                           "transitions": len(rb)})
+            log.warning("replay buffer not found: refilled with %d env steps (%d transitions)"
+                        " of the current policy before learning on", collected, len(rb))
+
+        # ---- the main loop
+        while c.global_step < stop_at and not stop_requested.is_set():
+            eps = linear_schedule(cfg.eps_start, cfg.eps_end,
+                                  cfg.eps_fraction * cfg.total_steps, c.global_step)
+            owed = updates_owed(c.global_step, cfg) - c.n_updates
+            if len(rb) == 0:
+                owed = 0
+            job = executor.submit(gradient_steps, owed)  # learner (in parallel if pipelined)
+            trans = env_step(eps)  # actor + simulator
+            job.result()
+            rb.add(*trans)
+            c.global_step += E
+            if cfg.pipeline:
+                with torch.no_grad():
+                    for p_a, p in zip(actor_net.parameters(), q_net.parameters(), strict=True):
+                        p_a.copy_(p)
+            bar.update(E)
+
+            if c.global_step // cfg.log_every > c.last_log_step // cfg.log_every \
+                    or c.global_step >= stop_at:
+                now = time.perf_counter()
+                row = _log_row(c, stages, eps, (c.global_step - s_log) / max(now - t_log, 1e-9),
+                               len(rb))
+                write_metrics(row)
+                t_log, s_log = now, c.global_step
+                c.last_log_step = c.global_step
+                bar.set_postfix(_postfix(row, c), refresh=False)
+            if c.global_step // cfg.eval_every > max(c.last_eval_step, 0) // cfg.eval_every \
+                    or (c.global_step >= cfg.total_steps and c.last_eval_step < c.global_step):
+                evaluate_and_checkpoint()
+                bar.set_postfix(_postfix({}, c), refresh=False)
+        if c.last_eval_step != c.global_step:
+            save_latest()
+        if c.global_step >= cfg.total_steps:
+            write_metrics({"event": "done"})
+    finally:
+        executor.shutdown(wait=True)
+        bar.close()
+        metrics_file.close()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+    return {"run_dir": str(run_dir), "step": c.global_step, "updates": c.n_updates,
+            "eval_success_rate": c.eval_success_rate,
+            "best_success_rate": c.best_success_rate,
+            "finished": c.global_step >= cfg.total_steps,
+            "interrupted": stop_requested.is_set()}
+
+
+# =====================================================================================
+# Helpers
+# =====================================================================================
+
+
+def _log_row(c: Counters, stages: tuple[Stage, ...], eps: float, sps: float,
+             replay_size: int) -> dict[str, Any]:
+    a = c.acc
+    row: dict[str, Any] = {
+        "charts/epsilon": eps,
+        "charts/stage": stage_at(stages, c.global_step)[0] + 1,
+        "charts/steps_per_s": sps,
+        "charts/updates": c.n_updates,
+        "charts/replay_size": replay_size,
+        "charts/episodes": c.episodes,
+    }
+    if a["updates"]:
+        row["losses/td_loss"] = a["loss"] / a["updates"]
+        row["losses/q_values"] = a["q"] / a["updates"]
+    if a["episodes"]:
+        row["charts/episodic_return"] = a["ep_return"] / a["episodes"]
+        row["charts/episodic_length"] = a["ep_length"] / a["episodes"]
+        row["charts/episode_success"] = a["ep_success"] / a["episodes"]
+    for k in a:
+        a[k] = 0.0
+    return row
+
+
+def _postfix(row: dict[str, Any], c: Counters) -> dict[str, str]:
+    out = {}
+    if "charts/epsilon" in row:
+        out["eps"] = f"{row['charts/epsilon']:.3f}"
+        out["stage"] = str(row["charts/stage"])
+    if c.eval_success_rate is not None:
+        out["eval"] = f"{c.eval_success_rate:.2f}"
+    return out
+
+
+def _progress_bar(enabled: bool, total: int, initial: int, position: int | None,
+                  desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", unit_scale=True, disable=not enabled,
+                dynamic_ncols=True, position=position, desc=desc if position is not None
+                else None, smoothing=0.05)
+
+
+def _lock_run(run_dir: Path) -> Any:
+    """Hold an exclusive lock on the run directory (released when the file is closed)."""
+    import fcntl
+
+    fh = open(run_dir / ".lock", "w")  # noqa: SIM115 (the caller closes it)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise UserError(f"{run_dir}: in use by another training process") from None
+    return fh
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop metrics lines written after `step` (they will be written again)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue
+    path.write_text("".join(k + "\n" for k in keep))
+
