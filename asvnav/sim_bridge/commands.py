@@ -115,10 +115,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.runtime.zenoh_config import build_config
     from asvnav.sim.files import load_scenario, split_index
     from asvnav.sim.scenario import ScenarioError
+    from asvnav.sim_bridge.engine import StartTimeout
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.replay import read_run, render_png, summary_text
     from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
-    from asvnav.sim_bridge.zenoh_vessels import StartTimeout
 
     try:
         sc = load_scenario(args.scenario)

@@ -40,6 +40,16 @@ FALLBACK_ACTION = HOLD_ACTION
 SWITCH_INTERVAL = 1e-4
 
 
+class StartTimeout(RuntimeError):
+    """Not every expected vessel showed up in time; `missing` lists their ids."""
+
+    def __init__(self, missing: Sequence[int], timeout: float, run: str) -> None:
+        self.missing = sorted(missing)
+        super().__init__(
+            f"run {run}: vessel(s) {', '.join(map(str, self.missing))} did not show up within "
+            f"{timeout:g} s (start them with `asvnav vessel --run {run} --id <id>`)")
+
+
 @dataclass(slots=True)
 class Decision:
     """What a vessel decided for one step (or the fallback the bridge applied instead)."""

@@ -324,7 +324,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
                 print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
                       f"(asvnav vessel --run {run} --id 0..{scenario.n_vessels - 1})",
                       file=sys.stderr, flush=True)
-            from asvnav.sim_bridge.zenoh_vessels import StartTimeout
+            from asvnav.sim_bridge.engine import StartTimeout
 
             try:
                 result = run_bridge(scenario, opts, session)

@@ -29,19 +29,11 @@ import numpy as np
 import zenoh
 
 from asvnav import protocol as P
-from asvnav.sim_bridge.engine import FALLBACK_ACTION, Decision, SourceEvent
+from asvnav.sim_bridge.engine import FALLBACK_ACTION, Decision, SourceEvent, StartTimeout
 
 log = logging.getLogger(__name__)
 
-
-class StartTimeout(RuntimeError):
-    """Not every expected vessel showed up in time; `missing` lists their ids."""
-
-    def __init__(self, missing: Sequence[int], timeout: float, run: str) -> None:
-        self.missing = sorted(missing)
-        super().__init__(
-            f"run {run}: vessel(s) {', '.join(map(str, self.missing))} did not show up within "
-            f"{timeout:g} s (start them with `asvnav vessel --run {run} --id <id>`)")
+__all__ = ["StartTimeout", "ZenohVessels"]
 
 
 class ZenohVessels:
