@@ -136,6 +136,13 @@ def make_observations(n: int, seed: int) -> np.ndarray:
     return obs
 
 
+def decide_like_vessel(policy, obs: np.ndarray, episode: int, vessel: int, step: int) -> int:
+    """The in-process decision for one observation [39], keyed as the vessel keys it."""
+    if hasattr(policy, "act_keyed"):
+        return int(policy.act_keyed(obs[None, :], np.array([[episode, vessel, step]]))[0])
+    return int(policy.act(obs[None, :])[0])
+
+
 def new_run() -> str:
     return "t" + uuid.uuid4().hex[:12]
 
@@ -341,15 +348,15 @@ def test_actions_equal_the_in_process_policy(sim, vessels, tmp_path, models):
             assert t_before <= msg.t_obs_sent_ns <= msg.t_sent_ns
             assert msg.decision_latency_s > 0
             got.append(msg.action)
-            expected.append(int(policy.act(o[None, :])[0]))
+            expected.append(decide_like_vessel(policy, o, 0, vid, step))
         assert got == expected, f"vessel {vid} decided differently from the in-process policy"
-    # the random taus matter (so the comparison above checks the seed and the order of the
-    # decisions): another seed decides differently somewhere
+    # the random taus matter (so the comparison above checks the seed and the keys):
+    # another seed, or another vessel id as key, decides differently somewhere
     seed5 = make_policy("iqn", model=iqn_path, risk=0.5, seed=5)
     seed6 = make_policy("iqn", model=iqn_path, risk=0.5, seed=6)
-    assert [int(seed5.act(o[None, :])[0]) for o in obs] != [
-        int(seed6.act(o[None, :])[0]) for o in obs
-    ]
+    reference = [decide_like_vessel(seed5, o, 0, 1, i) for i, o in enumerate(obs)]
+    assert reference != [decide_like_vessel(seed6, o, 0, 1, i) for i, o in enumerate(obs)]
+    assert reference != [decide_like_vessel(seed5, o, 0, 2, i) for i, o in enumerate(obs)]
     status = sim.status(run, 0)
     assert status["model_id"] == model_id_of(models["iqn_a"])
     assert status["policy"] == "adaptive-iqn" and status["vessel"] == 0 and status["run"] == run
@@ -391,8 +398,7 @@ def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, m
     # exactly one action per step, none extra
     assert sim.count(run, 0) == len(received) == step
     assert [m.step for m in received] == list(range(step))
-    # the same decisions as one in-process policy swapped at the same step (the random
-    # taus continue across the swap, so a lost or repeated decision would show here)
+    # the same decisions as one in-process policy swapped at the same step
     from asvnav.policies.learned import OnnxModel
 
     a_path = tmp_path / "a.onnx"
@@ -402,7 +408,7 @@ def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, m
     for i in range(step):
         if i == switch:
             policy.swap_model(OnnxModel.load(path))
-        expected.append(int(policy.act(obs[i][None, :])[0]))
+        expected.append(decide_like_vessel(policy, obs[i], 0, 0, i))
     assert [m.action for m in received] == expected
     assert max(rtts) < 1.0, f"a gap of {max(rtts):.3f} s in the stream"
     status = sim.status(run, 0)

@@ -210,6 +210,12 @@ class VesselRuntime:
         self._missing_reported = False
         self.model_id = self._current_model_id()
         self._obs_key = P.obs_key(self.run_id, self.vessel_id)
+        #: Keyed policies (IQN) draw their samples from (episode, vessel, step): the same
+        #: keys as the simulator bridge's in-process source, so both decide identically.
+        self._act_keyed: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = getattr(
+            policy, "act_keyed", None
+        )
+        self._keys = np.array([[0, self.vessel_id, 0]], dtype=np.int64)  # [1, 3]
         self._declared: list[Any] = []
         self._token: Any = None
         self._pub: Any = None
@@ -223,12 +229,10 @@ class VesselRuntime:
 
     def start(self) -> None:
         """Declare the publisher, subscribers, queryables and (last) the liveliness token."""
-        import zenoh
-
         run, vid = self.run_id, self.vessel_id
-        self._pub = self.session.declare_publisher(
-            P.action_key(run, vid), express=True, priority=zenoh.Priority.INTERACTIVE_HIGH
-        )
+        # express: no batching delay. The default priority measured faster than
+        # INTERACTIVE_HIGH on loopback (the simulator publishes at the default too).
+        self._pub = self.session.declare_publisher(P.action_key(run, vid), express=True)
         self._declared.append(self._pub)
         self._declared.append(self.session.declare_subscriber(self._obs_key, self._on_obs))
         self._declared.append(
@@ -319,7 +323,12 @@ class VesselRuntime:
                 )
             else:
                 try:
-                    action = int(self.policy.act(msg.obs[None, :])[0])
+                    if self._act_keyed is not None:
+                        keys = self._keys
+                        keys[0, 0], keys[0, 2] = msg.episode, msg.step
+                        action = int(self._act_keyed(msg.obs[None, :], keys)[0])
+                    else:
+                        action = int(self.policy.act(msg.obs[None, :])[0])
                     if not 0 <= action < N_ACTIONS:
                         raise ValueError(f"policy returned action {action}")
                 except Exception as exc:  # the loop must go on: hold and report
