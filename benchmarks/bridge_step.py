@@ -8,9 +8,11 @@ bridge's wall time per step: publish the observations, wait for every action, si
 record. Only steps with all 7 vessels active
 count. Targets: p50 <= 3 ms, p99 <= 15 ms; logging must add at most 10 % to the step time.
 
-"mcap_overhead" is the median step time with logging / without - 1 (the recorder works
-while the vessels think, so little of its own time shows); the same ratio of the means is
-printed too (it follows the p99 spikes of a shared machine). "mcap_write_fraction" is the
+"mcap_overhead" compares the median step time of each logged episode with that of the
+unlogged episode just before it (median over those pairs of the ratio, minus 1): pairs close
+in time see the same load on a shared machine. The recorder works while the vessels think,
+so little of its own time shows. The ratio of the means is printed too (it follows the p99
+spikes). "mcap_write_fraction" is the
 recorder's own time per step over the median step time without logging (what logging would
 cost if it could not overlap).
 
@@ -47,7 +49,10 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     ep = f"tcp/127.0.0.1:{port}"
     run = f"bench-{policy}"
     times: dict[bool, list[float]] = {True: [], False: []}
+    ratios: list[float] = []
+    last_off: float | None = None
     write_s: list[float] = []
+    write_cpu: list[float] = []
     n_steps_logged = 0
     session = zenoh.open(build_config(mode="peer", listen=[ep], multicast_scouting=False))
     try:
@@ -55,7 +60,7 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [ep], model, extra))
             for k in range(episodes + 1):  # episode 0 warms up
-                log_it = k % 2 == 1
+                log_it = k % 2 == 0
                 vessels = ZenohVessels(session, run, sc.n_vessels, episode=k)
                 vessels.wait_ready(60.0)
                 rec = None
@@ -72,8 +77,13 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
                 full = [t for t, n in zip(res.step_times, res.step_vessels, strict=True)
                         if n == sc.n_vessels]
                 times[log_it] += full
+                if not log_it:
+                    last_off = float(np.median(full))
+                elif last_off is not None:
+                    ratios.append(float(np.median(full)) / last_off)
                 if rec is not None:
                     write_s.append(rec.write_seconds)
+                    write_cpu.append(rec.write_cpu_seconds)
                     n_steps_logged += res.steps
     finally:
         session.close()
@@ -85,18 +95,20 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
         out[f"{tag}_p99_ms"] = float(np.percentile(a, 99))
         out[f"{tag}_mean_ms"] = float(a.mean())
         out[f"{tag}_steps"] = int(a.size)
-    out["mcap_overhead"] = out["mcap_p50_ms"] / out["nolog_p50_ms"] - 1.0
+    out["mcap_overhead"] = float(np.median(ratios)) - 1.0
+    out["mcap_overhead_pooled_p50"] = out["mcap_p50_ms"] / out["nolog_p50_ms"] - 1.0
     out["mcap_overhead_mean"] = out["mcap_mean_ms"] / out["nolog_mean_ms"] - 1.0
     out["mcap_write_ms_per_step"] = 1e3 * sum(write_s) / max(1, n_steps_logged)
     out["mcap_write_fraction"] = out["mcap_write_ms_per_step"] / out["nolog_p50_ms"]
+    out["mcap_write_cpu_ms_per_step"] = 1e3 * sum(write_cpu) / max(1, n_steps_logged)
     return out
 
 
 def main() -> None:
     """Run the benchmark and print the figures, then one JSON line."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=8,
-                    help="measured episodes per policy, half of them logged (default 8)")
+    ap.add_argument("--episodes", type=int, default=16,
+                    help="measured episodes per policy, half of them logged (default 16)")
     ap.add_argument("--scenario", default="paper:obstacles:478",
                     help="a 7-vessel scenario (default paper:obstacles:478)")
     ap.add_argument("--iqn-model", default=None,
@@ -124,7 +136,8 @@ def main() -> None:
                   f"{r['mcap_p50_ms']:.2f} ms, p99 {r['mcap_p99_ms']:.2f} ms; overhead "
                   f"{r['mcap_overhead'] * 100:+.1f} % of the median step time "
                   f"({r['mcap_overhead_mean'] * 100:+.1f} % of the mean); recorder "
-                  f"{r['mcap_write_ms_per_step']:.3f} ms/step "
+                  f"{r['mcap_write_ms_per_step']:.3f} ms/step, "
+                  f"{r['mcap_write_cpu_ms_per_step']:.3f} ms CPU "
                   f"({r['mcap_write_fraction'] * 100:.1f} % of a step) "
                   f"[{time.perf_counter() - t0:.0f} s]")
             figures[f"{name}_step_p50_ms"] = r["nolog_p50_ms"]

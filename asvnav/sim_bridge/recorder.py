@@ -218,6 +218,8 @@ class RunRecorder:
         self.vessel_meta: dict[int, dict[str, Any]] = {}
         self.write_seconds = 0.0
         """Wall time spent in record_step/event (s), for the overhead figure."""
+        self.write_cpu_seconds = 0.0
+        """CPU time of this thread spent in record_step (s)."""
 
     # ------------------------------------------------------------------ helpers
     def log_time(self, step: int) -> int:
@@ -301,6 +303,7 @@ class RunRecorder:
         active: [n] after the step.
         """
         t = time.perf_counter()
+        c = time.thread_time()
         ids = list(ids)
         ids_json = "[" + ",".join(map(str, ids)) + "]"
         raw = np.ascontiguousarray(obs, dtype="<f8").tobytes()
@@ -333,6 +336,7 @@ class RunRecorder:
         if self._steps_since_flush >= self.flush_every:
             self._writer.flush()
             self._steps_since_flush = 0
+        self.write_cpu_seconds += time.thread_time() - c
         self.write_seconds += time.perf_counter() - t
 
     def event(self, step: int, type: str, vessel: int | None = None, detail: str = "") -> None:
