@@ -464,13 +464,24 @@ def test_bad_model_files_keep_the_old_model(sim, vessels, tmp_path, models):
     deploy(other, models["iqn_b"])
     reply = sim.query(reload_key, P.encode_reload_request(str(other)))
     assert reply == {"v": 1, "ok": True, "model_id": model_id_of(models["iqn_b"]),
-                     "path": str(other.resolve()), "swapped": True}
+                     "path": str(other), "swapped": True}
     assert decide().model_id == model_id_of(models["iqn_b"])
     status = sim.status(run, 0)
-    assert status["model_path"] == str(other.resolve()) and status["swaps"] == 1
+    assert status["model_path"] == str(other) and status["swaps"] == 1
     # reload of the current file without a path: nothing to swap
     reply = sim.query(reload_key, b"")
     assert reply["ok"] is True and reply["swapped"] is False
+    # deploy by switching a symlink (the link is watched, not its target)
+    link = tmp_path / "current.onnx"
+    link.symlink_to(other)
+    assert sim.query(reload_key, P.encode_reload_request(str(link)))["swapped"] is False
+    a_copy = tmp_path / "a-copy.onnx"
+    a_copy.write_bytes(models["iqn_a"])
+    (tmp_path / "current.tmp").symlink_to(a_copy)
+    os.replace(tmp_path / "current.tmp", link)
+    status = sim.wait_status(run, 0, lambda s: s["model_id"] == id_a)
+    assert status["model_id"] == id_a and status["model_path"] == str(link)
+    assert status["swaps"] == 2 and decide().model_id == id_a
     reply = sim.query(P.control_key(run, 0, "selfdestruct"))
     assert reply["ok"] is False and "unknown control command" in reply["error"]
     assert sim.status(run, 0)["decisions"] == step
@@ -514,6 +525,54 @@ def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
     assert status["episodes_ended"] == 1 and status["last_episode_ended"] == 0
     assert any("non-finite" in w and "step 11" in w for w in status["warnings"])
     assert sim.count(run, 0) == 5
+
+
+_FLAKY_VESSEL = textwrap.dedent(
+    """
+    import logging, sys
+    import numpy as np
+    from asvnav.policies.base import register_policy
+    from asvnav.runtime import vessel
+    from asvnav.runtime.zenoh_config import build_config
+
+    class Flaky:
+        # action 1, except: raises for goal_x > 1000, returns 12 for goal_x < -1000
+        name = "flaky"
+
+        def act(self, obs):
+            if obs[0, 0] > 1000:
+                raise RuntimeError("boom")
+            return np.array([12 if obs[0, 0] < -1000 else 1])
+
+        def act_with_info(self, obs):
+            return self.act(obs), {}
+
+    logging.basicConfig(level=logging.INFO)
+    register_policy("flaky", lambda **kw: Flaky())
+    endpoint, run = sys.argv[1], sys.argv[2]
+    config = build_config(mode="client", connect=[endpoint], multicast_scouting=False)
+    sys.exit(vessel.main(config, 0, run, "flaky", watch_interval=0.1))
+    """
+)
+
+
+def test_a_failing_policy_gets_hold_and_the_loop_goes_on(sim, vessels):
+    """vessel.main called directly (not through the CLI) with a stand-in policy."""
+    run = new_run()
+    prefix = [sys.executable, "-c", _FLAKY_VESSEL, sim.endpoint, run, "--"]
+    vessels(run, 0, "flaky", argv_prefix=prefix).wait_ready()
+    obs = make_observations(4, 5)
+    obs[1, 0], obs[2, 0] = 5000.0, -5000.0
+    got = [sim.request(run, 0, 0, step, o) for step, o in enumerate(obs)]
+    assert [m.action for m in got] == [1, HOLD_ACTION, HOLD_ACTION, 1]
+    assert [m.flags for m in got] == [0, P.ACTION_FLAG_POLICY_ERROR, P.ACTION_FLAG_POLICY_ERROR, 0]
+    status = sim.status(run, 0)
+    assert status["policy_errors"] == 2 and status["decisions"] == 4
+    assert "returned action 12" in status["last_error"]
+    assert any("boom" in w for w in status["warnings"])
+    assert status["model_id"] == "flaky" and status["model_path"] is None
+    reply = sim.query(P.control_key(run, 0, "reload"))
+    assert reply["ok"] is False and "no model" in reply["error"]
 
 
 def test_liveliness_token_goes_away_with_the_process(sim, vessels):

@@ -204,11 +204,17 @@ class VesselRuntime:
         self.swaps = 0
         # model state
         model = getattr(policy, "model", None)
-        self.model_path: Path | None = Path(model.path).resolve() if model is not None else None
+        # absolute, but symlinks kept: switching a symlink is a way to deploy
+        self.model_path: Path | None = (
+            Path(os.path.abspath(model.path)) if model is not None else None
+        )
         self._model_sig = file_signature(self.model_path) if self.model_path else None
         self._failed_sig: tuple[int, int, int, int] | None = None
         self._missing_reported = False
         self.model_id = self._current_model_id()
+        if len(self.model_id.encode("utf-8")) > P.MODEL_ID_MAX_BYTES:
+            raise UserError(f"model id {self.model_id!r} is longer than "
+                            f"{P.MODEL_ID_MAX_BYTES} bytes and cannot be sent")
         self._obs_key = P.obs_key(self.run_id, self.vessel_id)
         #: Keyed policies (IQN) draw their samples from (episode, vessel, step): the same
         #: keys as the simulator bridge's in-process source, so both decide identically.
@@ -249,9 +255,10 @@ class VesselRuntime:
 
     def close(self) -> None:
         """Undeclare everything (the token first). Idempotent; leaves the session open."""
-        if self._closed:
-            return
-        self._closed = True
+        with self.lock:
+            if self._closed:
+                return
+            self._closed = True
         if self._token is not None:
             self._token.undeclare()
         for entity in reversed(self._declared):
@@ -299,6 +306,8 @@ class VesselRuntime:
             return
         seq = (msg.episode, msg.step)
         with self.lock:
+            if self._closed:
+                return
             last = self._last_seq
             if last is not None and seq <= last:
                 if seq == last:
@@ -339,19 +348,25 @@ class VesselRuntime:
                     self._warn(self.last_error)
                     self._rlog.warning("policy", "vessel %d: %s", self.vessel_id, self.last_error)
             latency = time.perf_counter() - t0
-            payload = P.encode_action(
-                self.run_id,
-                self.vessel_id,
-                msg.episode,
-                msg.step,
-                action,
-                self.model_id,
-                t_obs_sent_ns=msg.t_sent_ns,
-                t_obs_recv_ns=t_recv_ns,
-                decision_latency_s=latency,
-                flags=flags,
-            )
-            self._pub.put(payload)
+            try:
+                payload = P.encode_action(
+                    self.run_id,
+                    self.vessel_id,
+                    msg.episode,
+                    msg.step,
+                    action,
+                    self.model_id,
+                    t_obs_sent_ns=msg.t_sent_ns,
+                    t_obs_recv_ns=t_recv_ns,
+                    decision_latency_s=latency,
+                    flags=flags,
+                )
+                self._pub.put(payload)
+            except Exception as exc:  # e.g. the session closing under us: report, go on
+                self.last_error = f"could not publish the action of step {msg.step}: {exc!r}"
+                self._warn(self.last_error)
+                self._rlog.warning("publish", "vessel %d: %s", self.vessel_id, self.last_error)
+                return
             self._latency.add(latency)
             self.decisions += 1
 
@@ -459,7 +474,7 @@ class VesselRuntime:
         """
         if self.model_path is None:
             return {"ok": False, "error": f"policy {self.policy_name} has no model to reload"}
-        target = Path(path).resolve() if path is not None else self.model_path
+        target = Path(os.path.abspath(path)) if path is not None else self.model_path
         sig = file_signature(target)
         try:
             new, probe = self._load_candidate(target)
@@ -498,6 +513,8 @@ class VesselRuntime:
         from asvnav.policies.learned import ModelError, OnnxModel
 
         new = OnnxModel.load(path)
+        if len(new.model_id.encode("utf-8")) > P.MODEL_ID_MAX_BYTES:
+            raise ModelError(f"{path}: model id {new.model_id!r} is too long to be sent")
         current = getattr(self.policy, "model", None)
         if current is not None and new.algo != current.algo:
             raise ModelError(
@@ -590,7 +607,13 @@ def main(
         raise UserError(f"cannot create policy {policy_name}: {exc}") from None
     stop = stop or threading.Event()
     session = zenoh.open(config)
-    runtime = VesselRuntime(session, run, vessel_id, policy_name, policy, params, watch_interval)
+    try:
+        runtime = VesselRuntime(
+            session, run, vessel_id, policy_name, policy, params, watch_interval
+        )
+    except BaseException:
+        session.close()
+        raise
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         log.info("vessel %d: signal %d, shutting down", vessel_id, signum)
