@@ -338,3 +338,57 @@ def test_demo_ctrl_c_stops_every_process(tmp_path):
     time.sleep(0.2)
     assert not _processes_with(tag), out
     assert np.isfinite(proc.returncode)
+
+
+def perturbed_copy(model: Path, out: Path) -> str:
+    """A copy of an asvnav ONNX model with one weight changed: a new valid model id."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import numpy_helper
+
+    from asvnav.policies.learned import META, model_content_hash
+
+    m = onnx.load(str(model))
+    init = max(m.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+    w = numpy_helper.to_array(init).copy()
+    w.flat[0] += 0.01
+    init.CopyFrom(numpy_helper.from_array(w, init.name))
+    new_id = model_content_hash(m.SerializeToString())
+    for p in m.metadata_props:
+        if p.key == META["model_id"]:
+            p.value = new_id
+    out.write_bytes(m.SerializeToString())
+    return new_id
+
+
+def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
+    """The model file is replaced (atomic rename) while the run goes on: the vessels swap it
+    in, their actions carry the new id and the bridge logs one model_swapped per vessel."""
+    spec = "paper:obstacles:1"
+    live = tmp_path / "live.onnx"
+    live.write_bytes(Path(iqn_model).read_bytes())
+    new_id = perturbed_copy(live, tmp_path / "next.onnx")
+    from asvnav.policies.learned import OnnxModel
+
+    old_id = OnnxModel.load(live).model_id
+    assert new_id != old_id
+    with VesselFleet(tmp_path / "logs") as fleet:
+        out, _ = start_external_run(
+            fleet, tmp_path, "swap", spec, "iqn", ("--taus", "grid", "--watch-interval", "0.1"),
+            str(live), bridge_extra=("--mode", "realtime", "--period", "0.05",
+                                     "--time-limit", "80"))
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not (out.exists() and out.stat().st_size):
+            time.sleep(0.02)
+        time.sleep(0.5)
+        os.replace(tmp_path / "next.onnx", live)
+        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+    log = read_run(out)
+    swaps = [e for e in log.events if e["type"] == "model_swapped"]
+    assert sorted(e["vessel"] for e in swaps) == [0, 1, 2], log.events
+    assert all(e["detail"] == f"{old_id} -> {new_id}" for e in swaps)
+    for i in range(3):
+        ids = [a["model_id"][a["ids"].index(i)] for s, a in sorted(log.actions.items())
+               if i in a["ids"] and a["source"][a["ids"].index(i)] == "vessel"]
+        k = ids.index(new_id)
+        assert k > 0 and set(ids[:k]) == {old_id} and set(ids[k:]) == {new_id}
+    assert log.metadata["vessel.0"]["model_id"] == old_id
