@@ -368,6 +368,41 @@ def test_actions_equal_the_in_process_policy(sim, vessels, tmp_path, models):
     assert sim.status(run, 3)["model_id"] == "apf"
 
 
+REFERENCE = Path(__file__).parent / "data" / "reference_pretrained"
+
+
+@pytest.fixture(scope="module")
+def reference_models(tmp_path_factory) -> dict[str, Path]:
+    """The paper's pretrained IQN and DQN, imported as `asvnav import-reference` does (in
+    one subprocess, so that torch is imported once and never in this process)."""
+    pytest.importorskip("torch")
+    out = tmp_path_factory.mktemp("reference")
+    paths = {algo: out / f"{algo}.onnx" for algo in ("iqn", "dqn")}
+    script = "; ".join(
+        ["import sys", "from asvnav.export.reference import import_reference"]
+        + [f"import_reference(sys.argv[{2 * i + 1}], sys.argv[{2 * i + 2}])" for i in range(2)]
+    )
+    args = [str(a) for algo in paths for a in (REFERENCE / algo.upper(), paths[algo])]
+    subprocess.run([sys.executable, "-c", script, *args], check=True, capture_output=True)
+    return paths
+
+
+def test_reference_models_decide_like_in_process(sim, vessels, reference_models):
+    run = new_run()
+    iqn = vessels(run, 0, "adaptive-iqn", "--model", str(reference_models["iqn"]))
+    dqn = vessels(run, 1, "dqn", "--model", str(reference_models["dqn"]))
+    iqn.wait_ready()
+    dqn.wait_ready()
+    obs = make_observations(100, seed=21)
+    for vid, name in ((0, "adaptive-iqn"), (1, "dqn")):
+        policy = make_policy(name, model=reference_models[name.removeprefix("adaptive-")])
+        got = [sim.request(run, vid, 2, step, o) for step, o in enumerate(obs)]
+        assert {m.model_id for m in got} == {policy.model_id}
+        assert [m.action for m in got] == [
+            decide_like_vessel(policy, o, 2, vid, step) for step, o in enumerate(obs)
+        ]
+
+
 def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, models):
     run = new_run()
     path = tmp_path / "model.onnx"
