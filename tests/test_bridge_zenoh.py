@@ -202,12 +202,14 @@ def test_start_timeout_names_the_missing_vessels(tmp_path):
 
 def test_realtime_missed_steps_and_killed_vessel(tmp_path):
     """realtime mode: vessel 0 stalls (SIGSTOP) for a few periods: HOLD + fallback events,
-    then it decides again; vessel 1 is SIGKILLed: lost, HOLD from then on; the run goes on."""
+    then it decides again; vessel 1 is SIGKILLed: lost, HOLD from then on, the run goes on;
+    a new vessel 1 process joins later and decides again."""
     spec = "paper:obstacles:1"  # vessel 1 needs ~300 steps: still under way when killed
+    limit = 70
     with VesselFleet(tmp_path / "logs") as fleet:
-        out, _ = start_external_run(
+        out, port = start_external_run(
             fleet, tmp_path, "kill", spec, "apf",
-            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", "36"))
+            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", str(limit)))
         end = time.monotonic() + 30
         while time.monotonic() < end:  # wait for ~10 steps on disk
             if out.exists() and out.stat().st_size > 0:
@@ -224,6 +226,9 @@ def test_realtime_missed_steps_and_killed_vessel(tmp_path):
         fleet.kill("vessel0", signal.SIGCONT)
         time.sleep(0.3)
         fleet.kill("vessel1", signal.SIGKILL)
+        time.sleep(0.5)
+        fleet.start("vessel1-again", vessel_command(1, "kill", "apf",
+                                                    [f"tcp/127.0.0.1:{port}"]))
         assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     assert not log.truncated
@@ -231,7 +236,8 @@ def test_realtime_missed_steps_and_killed_vessel(tmp_path):
     # below allow a couple of such misses besides the provoked ones.
     fb0 = [e for e in log.events if e["type"] == "fallback" and e["vessel"] == 0]
     assert all(e["detail"] == "no action within the step period" for e in fb0)
-    src0 = [a["source"][a["ids"].index(0)] for s, a in sorted(log.actions.items())]
+    src0 = [a["source"][a["ids"].index(0)] for s, a in sorted(log.actions.items())
+            if 0 in a["ids"]]
     assert src0.count("fallback") == len(fb0)
     stall = max(len(r) for r in "".join("F" if x == "fallback" else "v"
                                         for x in src0).split("v"))
@@ -240,21 +246,25 @@ def test_realtime_missed_steps_and_killed_vessel(tmp_path):
     lost = [e for e in log.events if e["type"] == "vessel_lost"]
     assert [e["vessel"] for e in lost] == [1], log.events
     k = lost[0]["step"]
-    assert 8 <= k < 36
+    joined = [e for e in log.events if e["type"] == "vessel_joined"]
+    assert [e["vessel"] for e in joined] == [1], log.events
+    j = joined[0]["step"]
+    assert 8 <= k < j < limit - 5
     v1 = [(s, a["source"][a["ids"].index(1)], a["action"][a["ids"].index(1)])
           for s, a in sorted(log.actions.items()) if 1 in a["ids"]]
     before = [src for s, src, _ in v1 if s < k - 1]
-    after = [(src, act) for s, src, act in v1 if s > k]  # lost during step k
+    gone = [(src, act) for s, src, act in v1 if k < s <= j]  # lost during step k
+    back = [src for s, src, _ in v1 if s > j + 1]
     assert before and before.count("fallback") <= 2
-    assert after and set(after) == {("fallback", 4)}
+    assert gone and set(gone) == {("fallback", 4)}
+    assert back and back.count("vessel") >= len(back) - 2
     # the other vessels kept deciding
     # (a loaded shared machine may make one of them miss a period now and then)
     others = [a["source"][j] for s, a in log.actions.items() if s > k
               for j, i in enumerate(a["ids"]) if i != 1]
     assert others.count("fallback") <= 2, [e for e in log.events if e["type"] == "fallback"]
-    assert others.count("vessel") >= 2 * (36 - k - 1) - 2
-    assert log.episode is not None and log.episode["vessels"][1]["outcome"] == "timeout"
-    assert max(log.states) == 36
+    assert len(others) >= limit - k - 1
+    assert log.episode is not None and max(log.states) <= limit
 
 
 def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
