@@ -78,9 +78,10 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
         idx = np.argwhere(live)
         obs = sim.obs[live]
         if keyed:
-            # (vessel id, step): the same keys a vessel process uses, so that a distributed
-            # run reproduces this one exactly
-            keys = np.column_stack([idx[:, 1], np.full(len(idx), t)]).astype(np.int64)
+            # (episode index, vessel id, step): the keys the bridge and the vessel processes
+            # use too, so that a distributed run reproduces this one exactly
+            keys = np.column_stack([idx[:, 0] + first_index, idx[:, 1],
+                                    np.full(len(idx), t)]).astype(np.int64)
             acts = policy.act_keyed(obs, keys)
         else:
             acts = policy.act(obs)

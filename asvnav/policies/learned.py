@@ -483,7 +483,7 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
 def keyed_uniform(seed: int, keys: np.ndarray, k: int) -> np.ndarray:
     """Counter-based U(0, 1) samples: float32 [B, k], a pure function of (seed, key row, j).
 
-    keys: int [B, m], e.g. (vessel id, step). The same seed and keys give the same samples
+    keys: int [B, m], e.g. (episode index, vessel id, step). The same seed and keys give the same samples
     whatever the batch they are drawn in, in this process or in a vessel process, which is
     what makes a distributed run reproduce an in-process one exactly.
     """
@@ -507,7 +507,7 @@ class IQNPolicy:
 
     Quantile samples: `taus="grid"` uses the midpoints (k + 0.5)/K; `taus="random"` draws
     U(0, 1) from a generator seeded with `seed` in `act`, or, in `act_keyed`, from a
-    counter-based generator keyed by (seed, vessel id, step) (see `keyed_uniform`).
+    counter-based generator keyed by (seed, episode, vessel id, step) (see `keyed_uniform`).
 
     Not thread-safe: one policy per decision loop. `act` reuses preallocated buffers.
     """
@@ -592,7 +592,7 @@ class IQNPolicy:
         return self._run(obs).q.argmax(axis=1)
 
     def act_keyed(self, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
-        """Like `act`, with quantile samples keyed by `keys` int [B, m] (vessel id, step)."""
+        """Like `act`, with samples keyed by `keys` int [B, 3] (episode, vessel id, step)."""
         return self._run(obs, keys).q.argmax(axis=1)
 
     def act_with_info(self, obs: np.ndarray, keys: np.ndarray | None = None,
