@@ -188,7 +188,7 @@ def test_start_timeout_names_the_missing_vessels(tmp_path):
         port = free_tcp_port()
         ep = f"tcp/127.0.0.1:{port}"
         fleet.start("bridge", bridge_command("tmo", spec, tmp_path / "t.mcap", ep, None,
-                                             "--start-timeout", "3"))
+                                             "--start-timeout", "2"))
         wait_port(port)
         for i in (0, 2):
             fleet.start(f"vessel{i}", vessel_command(i, "tmo", "apf", [ep]))
@@ -196,7 +196,7 @@ def test_start_timeout_names_the_missing_vessels(tmp_path):
         rc = wait_exit(fleet, "bridge", 30)
         text = (fleet.log_dir / "bridge.log").read_text()
     assert rc == 2, text
-    assert "vessel(s) 1 did not show up within 3 s" in text
+    assert "vessel(s) 1 did not show up within 2 s" in text
     assert time.monotonic() - t0 < 20
 
 
@@ -385,7 +385,7 @@ def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
         out, _ = start_external_run(
             fleet, tmp_path, "swap", spec, "iqn", ("--taus", "grid", "--watch-interval", "0.1"),
             str(live), bridge_extra=("--mode", "realtime", "--period", "0.05",
-                                     "--time-limit", "80"))
+                                     "--time-limit", "50"))
         end = time.monotonic() + 30
         while time.monotonic() < end and not (out.exists() and out.stat().st_size):
             time.sleep(0.02)
