@@ -252,7 +252,8 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
 
 @contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into KeyboardInterrupt while inside (main thread only)."""
+    """Turn SIGTERM and SIGHUP into KeyboardInterrupt while inside (main thread only), so
+    that `finally` clauses (closing the log, stopping child processes) run for them too."""
     def handler(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
 
@@ -261,11 +262,12 @@ def sigterm_as_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.signal(signal.SIGTERM, handler)
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def format_result(result: Any, scenario: Any) -> str:
