@@ -184,9 +184,9 @@ class RunRecorder:
     """
 
     def __init__(self, path: str | os.PathLike[str], scenario: Scenario,
-                 config: dict[str, Any], *, flush_every: int = 10, trail_every: int = 10,
+                 config: dict[str, Any], *, flush_every: int = 10, trail_every: int = 20,
                  static_every: int = 20, step_seconds: float = 0.5,
-                 compression: str = "zstd") -> None:
+                 compression: str = "lz4") -> None:
         """Open `path` for writing (parent folders are created).
 
         flush_every: steps per chunk (crash safety); trail_every/static_every: steps between
