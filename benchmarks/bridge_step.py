@@ -8,11 +8,11 @@ bridge's wall time per step: publish the observations, wait for every action, si
 record. Only steps with all 7 vessels active
 count. Targets: p50 <= 3 ms, p99 <= 15 ms; logging must add at most 10 % to the step time.
 
-"mcap_overhead" compares the median step time of each logged episode with that of the
-unlogged episode just before it (median over those pairs of the ratio, minus 1): pairs close
-in time see the same load on a shared machine. The recorder works while the vessels think,
-so little of its own time shows. The ratio of the means is printed too (it follows the p99
-spikes). "mcap_write_fraction" is the
+"mcap_overhead" is measured in episodes where only every other step is recorded: the median
+time of the steps that carry a recording over that of their neighbours that do not, minus 1
+(neighbouring steps see the same load, which matters on a shared machine); the ratio of the
+means is printed too. The recorder works while the vessels think, so only part of its own
+time shows. "mcap_write_fraction" is the
 recorder's own time per step over the median step time without logging (what logging would
 cost if it could not overlap).
 
@@ -34,7 +34,13 @@ import numpy as np
 
 def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, ...],
                workdir: Path, scenario: str) -> dict[str, float]:
-    """Figures for one vessel policy: step p50/p99 (ms) with and without logging."""
+    """Figures for one vessel policy: step p50/p99 (ms) with and without logging, overhead.
+
+    Episodes cycle through three kinds: no logging, full MCAP logging, and logging of every
+    other step only. The overhead comes from the third kind: within one episode, steps that
+    carry a recording are compared with their neighbours that do not, so both see the same
+    load (the machine may be shared).
+    """
     import zenoh
 
     from asvnav.runtime.zenoh_config import build_config
@@ -44,13 +50,18 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     from asvnav.sim_bridge.recorder import RunRecorder
     from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
 
+    class EveryOtherStep(RunRecorder):
+        """Records the even decision steps only (the overhead measurement)."""
+
+        def record_step(self, step: int, *args: object, **kw: object) -> None:
+            if step % 2 == 0:
+                super().record_step(step, *args, **kw)  # type: ignore[arg-type]
+
     sc = load_scenario(scenario)
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     run = f"bench-{policy}"
-    times: dict[bool, list[float]] = {True: [], False: []}
-    ratios: list[float] = []
-    last_off: float | None = None
+    times: dict[str, list[float]] = {"off": [], "on": [], "with": [], "without": []}
     write_s: list[float] = []
     write_cpu: list[float] = []
     n_steps_logged = 0
@@ -60,12 +71,13 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [ep], model, extra))
             for k in range(episodes + 1):  # episode 0 warms up
-                log_it = k % 2 == 0
+                kind = ("off", "on", "alternate")[k % 3]
                 vessels = ZenohVessels(session, run, sc.n_vessels, episode=k)
                 vessels.wait_ready(60.0)
                 rec = None
-                if log_it:
-                    rec = RunRecorder(workdir / f"{policy}-{k}.mcap", sc, {"bench": True})
+                if kind != "off":
+                    cls = RunRecorder if kind == "on" else EveryOtherStep
+                    rec = cls(workdir / f"{policy}-{k}.mcap", sc, {"bench": True})
                     rec.start({})
                 res = run_episode(sc, vessels, rec, action_timeout=5.0)
                 vessels.close()
@@ -74,30 +86,32 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
                           file=sys.stderr)
                 if k == 0:
                     continue
-                full = [t for t, n in zip(res.step_times, res.step_vessels, strict=True)
-                        if n == sc.n_vessels]
-                times[log_it] += full
-                if not log_it:
-                    last_off = float(np.median(full))
-                elif last_off is not None:
-                    ratios.append(float(np.median(full)) / last_off)
-                if rec is not None:
+                full = [(s, t) for s, (t, n) in enumerate(zip(res.step_times, res.step_vessels,
+                                                               strict=True))
+                        if n == sc.n_vessels and s > 0]
+                if kind == "alternate":
+                    # step s's time includes the recording of step s - 1 (see run_episode)
+                    times["with"] += [t for s, t in full if (s - 1) % 2 == 0]
+                    times["without"] += [t for s, t in full if (s - 1) % 2 == 1]
+                else:
+                    times[kind] += [t for _, t in full]
+                if kind == "on" and rec is not None:
                     write_s.append(rec.write_seconds)
                     write_cpu.append(rec.write_cpu_seconds)
                     n_steps_logged += res.steps
     finally:
         session.close()
-    out = {}
-    for log_it in (False, True):
-        a = np.asarray(times[log_it]) * 1e3
-        tag = "mcap" if log_it else "nolog"
+    out: dict[str, float] = {}
+    for kind, tag in (("off", "nolog"), ("on", "mcap")):
+        a = np.asarray(times[kind]) * 1e3
         out[f"{tag}_p50_ms"] = float(np.percentile(a, 50))
         out[f"{tag}_p99_ms"] = float(np.percentile(a, 99))
         out[f"{tag}_mean_ms"] = float(a.mean())
         out[f"{tag}_steps"] = int(a.size)
-    out["mcap_overhead"] = float(np.median(ratios)) - 1.0
-    out["mcap_overhead_pooled_p50"] = out["mcap_p50_ms"] / out["nolog_p50_ms"] - 1.0
-    out["mcap_overhead_mean"] = out["mcap_mean_ms"] / out["nolog_mean_ms"] - 1.0
+    w, wo = np.asarray(times["with"]), np.asarray(times["without"])
+    out["mcap_overhead"] = float(np.median(w) / np.median(wo)) - 1.0
+    out["mcap_overhead_mean"] = float(w.mean() / wo.mean()) - 1.0
+    out["mcap_overhead_steps"] = int(w.size + wo.size)
     out["mcap_write_ms_per_step"] = 1e3 * sum(write_s) / max(1, n_steps_logged)
     out["mcap_write_fraction"] = out["mcap_write_ms_per_step"] / out["nolog_p50_ms"]
     out["mcap_write_cpu_ms_per_step"] = 1e3 * sum(write_cpu) / max(1, n_steps_logged)
@@ -107,8 +121,9 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
 def main() -> None:
     """Run the benchmark and print the figures, then one JSON line."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=16,
-                    help="measured episodes per policy, half of them logged (default 16)")
+    ap.add_argument("--episodes", type=int, default=18,
+                    help="measured episodes per policy: a third without logging, a third "
+                    "logged, a third with every other step logged (default 18)")
     ap.add_argument("--scenario", default="paper:obstacles:478",
                     help="a 7-vessel scenario (default paper:obstacles:478)")
     ap.add_argument("--iqn-model", default=None,
@@ -135,7 +150,8 @@ def main() -> None:
                   f"without logging ({r['nolog_steps']} steps); with MCAP p50 "
                   f"{r['mcap_p50_ms']:.2f} ms, p99 {r['mcap_p99_ms']:.2f} ms; overhead "
                   f"{r['mcap_overhead'] * 100:+.1f} % of the median step time "
-                  f"({r['mcap_overhead_mean'] * 100:+.1f} % of the mean); recorder "
+                  f"({r['mcap_overhead_mean'] * 100:+.1f} % of the mean, "
+                  f"{r['mcap_overhead_steps']} steps); recorder "
                   f"{r['mcap_write_ms_per_step']:.3f} ms/step, "
                   f"{r['mcap_write_cpu_ms_per_step']:.3f} ms CPU "
                   f"({r['mcap_write_fraction'] * 100:.1f} % of a step) "

@@ -63,7 +63,9 @@ def test_channels_and_schemas(apf_run):
     counts = {summary.channels[k].topic: v
               for k, v in summary.statistics.channel_message_counts.items()}
     n = result.steps
-    assert counts[R.TOPIC_STATE] == counts[R.TOPIC_SCENE] == counts[R.TOPIC_TF] == n + 1
+    assert counts[R.TOPIC_STATE] == counts[R.TOPIC_TF] == n + 1
+    # vessels: at the start, when one finishes (7 vessels, some finish together), every 20
+    assert 2 <= counts[R.TOPIC_SCENE] <= 1 + 7 + n // 20 + 1
     assert counts[R.TOPIC_OBS] == counts[R.TOPIC_ACTION] == counts[R.TOPIC_REWARD] == n
     assert counts[R.TOPIC_EPISODE] == 1
     # small chunks: one per flush_every (7) steps at least
@@ -133,20 +135,36 @@ def test_foxglove_scene(apf_run):
         assert ids[f"vortex{k}"]["arrows"], "the sense of rotation is drawn as an arrow"
     ob = ids["obstacle0"]["cylinders"][0]
     assert ob["size"]["x"] == pytest.approx(2 * sc.obstacle_r[0])
+    for e in static["entities"]:
+        assert e["frame_id"] == "world" and set(e["timestamp"]) == {"sec", "nsec"}
+    # vessels: frame-locked entities in their own frames, moved by /tf
     scene = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE]
     ents = {e["id"]: e for e in scene[0]["entities"]}
+    assert set(ents) == {f"vessel{i}" for i in range(7)}
     v0 = ents["vessel0"]
-    q = v0["cubes"][0]["pose"]["orientation"]
-    assert 2 * np.arctan2(q["z"], q["w"]) % (2 * np.pi) == pytest.approx(sc.init_theta[0],
-                                                                          abs=1e-5)
-    for e in scene[0]["entities"]:
-        assert e["frame_id"] == "world" and set(e["timestamp"]) == {"sec", "nsec"}
+    assert v0["frame_id"] == "vessel0" and v0["frame_locked"] is True
+    assert v0["cubes"][0]["size"]["x"] == 1.0 and v0["arrows"] and v0["texts"][0]["text"] == "0"
+    assert v0["cubes"][0]["color"]["a"] == 1.0
+    # once a vessel is out it is drawn translucent
+    out = [i for i, v in enumerate(_result_vessels(apf_run)) if v["outcome"] != "timeout"]
+    last = {e["id"]: e for e in scene[-1]["entities"]}
+    assert all(last[f"vessel{i}"]["cubes"][0]["color"]["a"] < 1.0 for i in out)
     trails = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_TRAILS]
     last = {e["id"]: e for e in trails[-1]["entities"]}
     assert len(last["trail0"]["lines"][0]["points"]) > 10
     tf = next(json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_TF)
     assert [t["child_frame_id"] for t in tf["transforms"]] == [f"vessel{i}" for i in range(7)]
-    assert tf["transforms"][0]["translation"]["x"] == pytest.approx(sc.start[0, 0], abs=1e-4)
+    assert {t["parent_frame_id"] for t in tf["transforms"]} == {"world"}
+    for i, t in enumerate(tf["transforms"]):
+        assert t["translation"]["x"] == pytest.approx(sc.start[i, 0], abs=1e-4)
+        assert t["translation"]["y"] == pytest.approx(sc.start[i, 1], abs=1e-4)
+        q = t["rotation"]
+        assert 2 * np.arctan2(q["z"], q["w"]) % (2 * np.pi) == pytest.approx(
+            sc.init_theta[i], abs=1e-5)
+
+
+def _result_vessels(apf_run) -> list:
+    return apf_run[1].record["vessels"]
 
 
 def test_logging_overhead_is_small(apf_run):

@@ -162,7 +162,8 @@ class SceneBuilder:
     """Builds the JSON SceneUpdate / FrameTransforms messages of one scenario.
 
     Static objects (vortices with their sense of rotation, obstacles, goals) come from
-    `static_update`; vessels (oriented hulls with a heading arrow) from `vessel_update`;
+    `static_update`; vessels (oriented hulls with a heading arrow, frame-locked to their
+    frames, which `frame_transforms` moves) from `vessel_update`;
     trails from `trail_update`. Every method returns the encoded JSON bytes.
     """
 
@@ -243,24 +244,17 @@ class SceneBuilder:
         return self._static_cache.replace(b'"sec":1234567,"nsec":7654321',
                                           b'"sec":%d,"nsec":%d' % (sec, nsec))
 
-    def vessel_update(self, stamp_ns: int, states: np.ndarray, active: np.ndarray) -> bytes:
-        """SceneUpdate of the vessels. states: [n, 6] (x, y, theta, speed, vx, vy); active: [n].
+    def vessel_update(self, stamp_ns: int, active: np.ndarray) -> bytes:
+        """SceneUpdate of the vessels. active: bool [n].
 
-        Oriented hulls with a heading arrow (length grows with speed) and the vessel id.
-        Inactive vessels are drawn translucent where they stopped. Built from precompiled
-        templates: this runs every step and must stay cheap.
+        Each vessel is an entity in its own frame ``vessel<i>``, frame-locked: a hull (cube),
+        a heading arrow and its id, which move with the frame's transform (`/tf`), so that
+        this message is needed only when a vessel's active flag changes (and now and then
+        for seeking). Inactive vessels are drawn translucent.
         """
-        half = 0.5 * states[:, 2]
-        qz = np.sin(half).tolist()
-        qw = np.cos(half).tolist()
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        rows = states[:, :4].tolist()
-        parts = []
-        for i in range(states.shape[0]):
-            x, y, _, speed = rows[i]
-            tpl = self._vessel_tpl[i][0 if active[i] else 1]
-            parts.append(tpl % (sec, nsec, x, y, qz[i], qw[i], x, y, qz[i], qw[i],
-                                0.4 + speed, x, y + 1.0))
+        parts = [self._vessel_tpl[i][0 if active[i] else 1] % (sec, nsec)
+                 for i in range(len(self._vessel_tpl))]
         return ('{"deletions":[],"entities":[' + ",".join(parts) + "]}").encode()
 
     def trail_update(self, stamp_ns: int, trails: list[str]) -> bytes:
@@ -295,27 +289,27 @@ def _json_color(c: dict[str, float]) -> str:
     return json.dumps(c, separators=(",", ":"))
 
 
-_POSE_TPL = ('{"position":{"x":%%.3f,"y":%%.3f,"z":%s},'
-             '"orientation":{"x":0,"y":0,"z":%%.6f,"w":%%.6f}}')
 _TF_TPL = ('{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world",'
            '"child_frame_id":"vessel%d","translation":{"x":%.4f,"y":%.4f,"z":0},'
            '"rotation":{"x":0,"y":0,"z":%.6f,"w":%.6f}}')
 
 
 def _vessel_template(i: int, length: float, width: float, alpha: float) -> str:
-    """%-template of vessel i's entity; fields: sec, nsec, (x, y, qz, qw) x 2, shaft, x, y."""
+    """%-template (sec, nsec) of vessel i's frame-locked entity in frame ``vessel<i>``."""
     c = _json_color(_vessel_rgba(i, alpha))
+    ident = '{"x":0,"y":0,"z":0,"w":1}'
     return (
-        '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world",'
-        f'"id":"vessel{i}","lifetime":{{"sec":0,"nsec":0}},"frame_locked":false,'
-        '"metadata":[],'
-        f'"cubes":[{{"pose":{_POSE_TPL % "0.25"},"size":{{"x":{length},"y":{width},"z":0.5}},'
+        '{"timestamp":{"sec":%d,"nsec":%d},'
+        f'"frame_id":"vessel{i}","id":"vessel{i}","lifetime":{{"sec":0,"nsec":0}},'
+        '"frame_locked":true,"metadata":[],'
+        f'"cubes":[{{"pose":{{"position":{{"x":0,"y":0,"z":0.25}},"orientation":{ident}}},'
+        f'"size":{{"x":{length},"y":{width},"z":0.5}},"color":{c}}}],'
+        f'"arrows":[{{"pose":{{"position":{{"x":0,"y":0,"z":0.55}},"orientation":{ident}}},'
+        f'"shaft_length":1.0,"shaft_diameter":0.1,"head_length":0.35,"head_diameter":0.3,'
         f'"color":{c}}}],'
-        f'"arrows":[{{"pose":{_POSE_TPL % "0.55"},"shaft_length":%.3f,"shaft_diameter":0.1,'
-        f'"head_length":0.35,"head_diameter":0.3,"color":{c}}}],'
-        '"texts":[{"pose":{"position":{"x":%.3f,"y":%.3f,"z":0.6},'
-        '"orientation":{"x":0,"y":0,"z":0,"w":1}},"billboard":true,"font_size":12.0,'
-        f'"scale_invariant":true,"color":{c},"text":"{i}"}}]}}'
+        f'"texts":[{{"pose":{{"position":{{"x":0,"y":0,"z":1.2}},"orientation":{ident}}},'
+        f'"billboard":true,"font_size":12.0,"scale_invariant":true,"color":{c},'
+        f'"text":"{i}"}}]}}'
     )
 
 

@@ -11,7 +11,7 @@ One run = one MCAP file, readable by Foxglove and by `asvnav replay`. Layout:
 | `/asvnav/reward`      | `asvnav.Rewards`           | decision step          |
 | `/asvnav/event`       | `asvnav.Event`             | event                  |
 | `/asvnav/episode`     | `asvnav.Episode`           | run (at the end)       |
-| `/scene`              | `foxglove.SceneUpdate`     | step (vessels)         |
+| `/scene`              | `foxglove.SceneUpdate`     | vessel change (vessels)|
 | `/scene/static`       | `foxglove.SceneUpdate`     | `static_every` steps   |
 | `/scene/trails`       | `foxglove.SceneUpdate`     | `trail_every` steps    |
 | `/tf`                 | `foxglove.FrameTransforms` | step                   |
@@ -214,6 +214,7 @@ class RunRecorder:
             trail_point(float(scenario.start[i, 0]), float(scenario.start[i, 1]))
             for i in range(n)]
         self._steps_since_flush = 0
+        self._active: np.ndarray | None = None
         self._open = True
         self.vessel_meta: dict[int, dict[str, Any]] = {}
         self.write_seconds = 0.0
@@ -288,8 +289,11 @@ class RunRecorder:
                    base64.b64encode(exact.tobytes()).decode("ascii")))
         self._put(TOPIC_STATE, step, msg.encode())
         lt = self.log_time(step)
-        self._put(TOPIC_SCENE, step, self._scene.vessel_update(lt, states, active))
         self._put(TOPIC_TF, step, self._scene.frame_transforms(lt, states))
+        if (self._active is None or step % self.static_every == 0
+                or not np.array_equal(active, self._active)):
+            self._put(TOPIC_SCENE, step, self._scene.vessel_update(lt, active))
+            self._active = active.copy()
 
     def record_step(self, step: int, ids: Sequence[int], obs: np.ndarray,
                     decisions: dict[str, list[Any]], reward: np.ndarray,
