@@ -182,8 +182,10 @@ def test_three_hosts(hosts, tmp_path, topology):
         got = record_of(fleet, "bridge")
     want = rollout([load_scenario(SPEC)], make_policy("apf"))[0]
     want["index"] = 2
-    assert got == want
     from asvnav.sim_bridge.replay import read_run
 
     log = read_run(out)
+    fallbacks = [e for e in log.events if e["type"] == "fallback"]
+    assert not fallbacks, fallbacks
     assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
+    assert got == want

@@ -57,11 +57,12 @@ class ZenohVessels:
         self._got: dict[int, tuple[P.ActionMessage, int]] = {}
         self._model: dict[int, str] = {}
         self.bad_messages = 0
-        # express: no batching delay. Default congestion control (drop when the queue is
-        # full): a lockstep step sends n small messages, far from filling it, and BLOCK makes
-        # every put several times dearer; a lost observation would get the fallback anyway.
+        # express: no batching delay. BLOCK: an observation must never be dropped (with the
+        # default DROP, observations crossing a router got lost now and then under load, and
+        # in lockstep a lost one costs the whole action deadline).
         self._pubs = {
             i: session.declare_publisher(P.obs_key(run, i), express=True,
+                                         congestion_control=zenoh.CongestionControl.BLOCK,
                                          priority=zenoh.Priority.INTERACTIVE_HIGH)
             for i in range(self.n)}
         self._episode_pub = session.declare_publisher(
