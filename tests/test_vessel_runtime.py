@@ -682,14 +682,10 @@ def test_vessel_process_never_imports_torch_or_matplotlib(vessel_modules):
     assert loaded == [], "the vessel process loaded training/export/plotting modules"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="asvnav/sim/__init__.py imports the whole simulator (and numba) eagerly, so "
-    "importing asvnav.sim.layout loads it; needs a lazy asvnav.sim package",
-)
 def test_vessel_process_imports_only_the_runtime_closure(vessel_modules):
     third_party = {m.split(".")[0] for m in vessel_modules} - set(sys.stdlib_module_names)
-    third_party = {m for m in third_party if not m.startswith("_")} - {"asvnav"}
+    # cython_runtime is the interpreter-level module every Cython extension registers
+    third_party = {m for m in third_party if not m.startswith("_")} - {"asvnav", "cython_runtime"}
     assert third_party <= {"numpy", "onnxruntime", "zenoh"}, sorted(third_party)
     allowed_prefixes = ("asvnav.runtime", "asvnav.policies", "asvnav.protocol")
     allowed = {"asvnav", "asvnav.cli", "asvnav.errors", "asvnav.sim", "asvnav.sim.layout"}

@@ -469,37 +469,58 @@ def _parse_risk(risk: str | float) -> float | None:
     return phi
 
 
-_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+_M64 = 0xFFFFFFFFFFFFFFFF
+_J_MULT = 0xD1B54A32D192ED03
+_J_CACHE: dict[int, np.ndarray] = {}
+
+
+def _splitmix64_int(x: int) -> int:
+    """The splitmix64 finalizer on one Python int (mod 2^64)."""
+    x = (x + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return x ^ (x >> 31)
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
-    """The splitmix64 finalizer, elementwise on uint64 (wrapping arithmetic)."""
-    x = x + np.uint64(0x9E3779B97F4A7C15)
-    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return x ^ (x >> np.uint64(31))
+    """The splitmix64 finalizer, elementwise on uint64 (wrapping arithmetic), in place."""
+    x += np.uint64(0x9E3779B97F4A7C15)
+    x ^= x >> np.uint64(30)
+    x *= np.uint64(0xBF58476D1CE4E5B9)
+    x ^= x >> np.uint64(27)
+    x *= np.uint64(0x94D049BB133111EB)
+    x ^= x >> np.uint64(31)
+    return x
 
 
 def keyed_uniform(seed: int, keys: np.ndarray, k: int) -> np.ndarray:
     """Counter-based U(0, 1) samples: float32 [B, k], a pure function of (seed, key row, j).
 
-    keys: int [B, m], e.g. (episode index, vessel id, step). The same seed and keys give the same samples
-    whatever the batch they are drawn in, in this process or in a vessel process, which is
-    what makes a distributed run reproduce an in-process one exactly.
+    keys: int [B, m], e.g. (episode index, vessel id, step). The same seed and keys give the
+    same samples whatever the batch they are drawn in, in this process or in a vessel
+    process, which is what makes a distributed run reproduce an in-process one exactly.
     """
     keys = np.asarray(keys, dtype=np.int64)
     if keys.ndim != 2:
         raise ValueError(f"keys must have shape [B, m], got {keys.shape}")
+    h0 = _splitmix64_int(seed & _M64)
+    rows = [h0] * keys.shape[0]
+    for b, key in enumerate(keys.tolist()):  # per-row hashing on Python ints: cheap at small B
+        h = h0
+        for v in key:
+            h = _splitmix64_int(h ^ (v & _M64))
+        rows[b] = h
+    jm = _J_CACHE.get(k)
+    if jm is None:
+        jm = _J_CACHE[k] = np.array([(j * _J_MULT) & _M64 for j in range(k)], dtype=np.uint64)
+    z = np.array(rows, dtype=np.uint64)[:, None] ^ jm[None, :]
     with np.errstate(over="ignore"):
-        h = np.full(keys.shape[0], np.uint64(seed & 0xFFFFFFFFFFFFFFFF), dtype=np.uint64)
-        h = _splitmix64(h)
-        for c in range(keys.shape[1]):
-            h = _splitmix64(h ^ keys[:, c].astype(np.uint64))
-        j = np.arange(k, dtype=np.uint64)
-        z = _splitmix64(h[:, None] ^ (j[None, :] * np.uint64(0xD1B54A32D192ED03) & _MASK64))
+        _splitmix64(z)
     # 24 random bits -> a float32 in (0, 1), exactly representable, never 0 or 1
-    return (((z >> np.uint64(40)).astype(np.float32) + np.float32(0.5))
-            * np.float32(1.0 / (1 << 24)))
+    out = (z >> np.uint64(40)).astype(np.float32)
+    out += np.float32(0.5)
+    out *= np.float32(1.0 / (1 << 24))
+    return out
 
 
 class IQNPolicy:
