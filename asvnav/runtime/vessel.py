@@ -24,6 +24,7 @@ import logging
 import os
 import queue
 import signal
+import socket
 import threading
 import time
 from collections import deque
@@ -238,7 +239,13 @@ class VesselRuntime:
         run, vid = self.run_id, self.vessel_id
         # express: no batching delay. The default priority measured faster than
         # INTERACTIVE_HIGH on loopback (the simulator publishes at the default too).
-        self._pub = self.session.declare_publisher(P.action_key(run, vid), express=True)
+        # BLOCK: an action is never dropped under congestion (a lost action costs the bridge
+        # its whole lockstep deadline; through a router, DROP lost messages regularly).
+        import zenoh
+
+        self._pub = self.session.declare_publisher(
+            P.action_key(run, vid), express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK)
         self._declared.append(self._pub)
         self._declared.append(self.session.declare_subscriber(self._obs_key, self._on_obs))
         self._declared.append(
@@ -401,6 +408,7 @@ class VesselRuntime:
                 "last_episode_ended": self.last_episode,
                 "uptime_s": time.monotonic() - self._t_start,
                 "pid": os.getpid(),
+                "host": socket.gethostname(),
             }
         body["decision_latency_ms"] = LatencyRing.summary_ms(lat)
         return body
