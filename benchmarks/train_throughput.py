@@ -26,8 +26,9 @@ from asvnav.training.config import TrainConfig
 from asvnav.training.trainer import train
 
 
-def measure(cfg: TrainConfig, steps: int, warmup: int) -> float:
-    """Env steps per second of `train` between `warmup` and `warmup + steps`."""
+def measure(cfg: TrainConfig, steps: int, warmup: int) -> tuple[float, float]:
+    """(env steps per second, process CPU ms per env step) of `train` between `warmup`
+    and `warmup + steps`."""
     with tempfile.TemporaryDirectory(prefix="asvnav-bench-") as tmp:
         until = warmup + steps
         cfg = replace(cfg, total_steps=max(cfg.total_steps, until + 1),
@@ -37,7 +38,25 @@ def measure(cfg: TrainConfig, steps: int, warmup: int) -> float:
         rows = [r for r in rows if "charts/steps_per_s" in r]
         first = min((r for r in rows if r["step"] >= warmup), key=lambda r: r["step"])
         last = max(rows, key=lambda r: r["step"])
-        return (last["step"] - first["step"]) / (last["time"] - first["time"])
+        timed = [r for r in rows if r["step"] > first["step"]]
+        cpu = sum(r["charts/cpu_ms_per_step"] * (r["step"] - p["step"])
+                  for p, r in zip([first, *timed], timed, strict=False)) / (last["step"]
+                                                                           - first["step"])
+        return (last["step"] - first["step"]) / (last["time"] - first["time"]), cpu
+
+
+#: Variants of the IQN defaults, from the naive loop to the defaults.
+LEVERS: dict[str, dict] = {
+    "naive: 1 env, no pipeline, autograd, 1 thread": {
+        "n_envs": 1, "pipeline": False, "fused_backward": False, "threads": 1},
+    "16 envs batched, no pipeline, autograd, 1 thread": {
+        "pipeline": False, "fused_backward": False, "threads": 1},
+    "16 envs, no pipeline, fused backward, 1 thread": {"pipeline": False, "threads": 1},
+    "16 envs, no pipeline, fused backward, 2 threads": {"pipeline": False, "threads": 2},
+    "16 envs, pipeline, autograd": {"fused_backward": False},
+    "4 envs, pipeline, fused backward": {"n_envs": 4},
+    "64 envs, pipeline, fused backward": {"n_envs": 64},
+}
 
 
 def main() -> None:
@@ -50,19 +69,13 @@ def main() -> None:
     print(f"cores: {os.cpu_count()}, load average: {os.getloadavg()[0]:.2f}")
     rates = {}
     for algo in ("iqn", "dqn"):
-        rates[algo] = measure(replace(base, algo=algo), args.steps, args.warmup)
-        print(f"{algo}: {rates[algo]:,.0f} env steps/s (n_envs={base.n_envs}, pipeline on)")
+        rates[algo], cpu = measure(replace(base, algo=algo), args.steps, args.warmup)
+        print(f"{algo}: {rates[algo]:,.0f} env steps/s, {cpu:.2f} CPU ms per env step "
+              f"(defaults: n_envs={base.n_envs}, pipeline, fused backward)")
     if args.levers:
-        variants = {
-            "pipeline off (1 thread)": {"pipeline": False, "threads": 1},
-            "pipeline off (2 threads)": {"pipeline": False, "threads": 2},
-            "n_envs=1, pipeline off": {"n_envs": 1, "pipeline": False, "threads": 1},
-            "n_envs=4": {"n_envs": 4},
-            "n_envs=64": {"n_envs": 64},
-        }
-        for name, over in variants.items():
-            r = measure(replace(base, algo="iqn", **over), args.steps, args.warmup)
-            print(f"iqn, {name}: {r:,.0f} env steps/s")
+        for name, over in LEVERS.items():
+            r, cpu = measure(replace(base, algo="iqn", **over), args.steps, args.warmup)
+            print(f"iqn, {name:48s}: {r:7,.0f} env steps/s, {cpu:.2f} CPU ms/step")
     print(json.dumps({"iqn_env_steps_per_s": rates["iqn"], "dqn_env_steps_per_s": rates["dqn"]}))
 
 

@@ -25,8 +25,11 @@ from asvnav.training.replay import ReplayBuffer  # noqa: E402
 from asvnav.training.trainer import (  # noqa: E402
     dqn_loss,
     dqn_target,
+    dqn_td_target,
+    draw_taus,
     iqn_loss,
     iqn_target,
+    iqn_td_target,
     linear_schedule,
     quantile_huber_loss,
     run_name,
@@ -95,7 +98,8 @@ def test_dqn_target_and_loss_by_hand() -> None:
     q_net = _TableNet([[0.0, 3.0, 0.0], [0.0, 0.0, -2.5]], "dqn")
     batch = (torch.zeros(2, 39), torch.tensor([1, 2]), REWARD, torch.zeros(2, 39), TERMINAL)
     cfg = C.TrainConfig(algo="dqn", gamma=0.5)
-    loss, q = dqn_loss(q_net, target_net, batch, cfg, torch.Generator())
+    assert dqn_td_target(target_net, batch, None, cfg).tolist() == [3.5, -1.0]
+    loss, q = dqn_loss(q_net, batch, y, None, cfg)
     # Q(s,a) = (3, -2.5), targets (3.5, -1): |d| = (0.5, 1.5) -> Huber (0.125, 1.0), mean
     assert loss.item() == pytest.approx((0.125 + 1.0) / 2)
     assert q.item() == pytest.approx(0.25)
@@ -115,8 +119,12 @@ def test_fused_iqn_backward_equals_autograd(target: str) -> None:
     out = {}
     for fused in (False, True):
         cfg = C.TrainConfig(fused_backward=fused, kappa=0.7, target=target)
+        taus, target_taus = draw_taus(cfg, B, torch.Generator().manual_seed(3))
+        with torch.no_grad():
+            y = iqn_td_target(target_net, batch, target_taus, cfg)
+        assert y.shape == (B, 8)
         net.zero_grad()
-        loss, q = iqn_loss(net, target_net, batch, cfg, torch.Generator().manual_seed(3))
+        loss, q = iqn_loss(net, batch, y, taus, cfg)
         loss.backward()
         out[fused] = (loss.item(), q.item(), [p.grad.clone() for p in net.parameters()])
     assert out[True][0] == pytest.approx(out[False][0], rel=1e-5)
@@ -378,7 +386,7 @@ def test_learning_moves_q_values_sensibly(tmp_path: Path) -> None:
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
 def test_learns_easy_setting(algo: str, tmp_path: Path) -> None:
     """A short run's greedy policy reaches the goal in >= 90% of 20 fresh episodes."""
-    train(_easy(algo, 50_000), tmp_path / algo, progress=False)
+    train(_easy(algo, 30_000), tmp_path / algo, progress=False)
     net = network_from_checkpoint(load_checkpoint(tmp_path / algo / "checkpoints/latest.pt"))
     rng = np.random.default_rng(12345)
     fresh = [generate_scenario(rng, 1, 0, 0, 20.0) for _ in range(20)]
@@ -447,6 +455,20 @@ def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert rc == 0 and "finished" in out, out
     rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
     assert rc == 0 and "step 480" in out  # already finished: nothing to do
+
+
+def test_cli_seeds_in_parallel_processes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rc, out = _cli(capsys, "--schedule", "1x0x0", "--total-steps", "160", "--n-envs", "8",
+                   "--learning-starts", "80", "--eval-every", "160", "--eval-per-stage", "1",
+                   "--buffer-size", "2000", "--algo", "dqn", "--no-progress", "--seeds", "4",
+                   "5", "--procs", "2", "--out", str(tmp_path))
+    assert rc == 0, out
+    runs = sorted(tmp_path.iterdir())
+    assert [r.name.split("__")[2] for r in runs] == ["4", "5"]
+    seeds = [json.loads((r / "config.json").read_text())["seed"] for r in runs]
+    assert seeds == [4, 5] and out.count("finished") == 2
+    a, b = (load_checkpoint(r / "checkpoints/latest.pt")["model"] for r in runs)
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # different seeds, different nets
 
 
 def _fake_run(path: Path, algo: str, seed: int, curve: list[float]) -> Path:

@@ -114,39 +114,61 @@ def dqn_target(target_net: nn.Module, next_obs: torch.Tensor, reward: torch.Tens
     return reward + gamma * (1.0 - terminal) * target_net(next_obs).max(dim=-1).values
 
 
-def iqn_loss(q_net: nn.Module, target_net: nn.Module, batch: Batch, cfg: TrainConfig,
-             generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(quantile Huber loss, mean Z(s, a)) of a batch; taus tau, tau' ~ U(0, 1) (phi = 1).
+def draw_taus(cfg: TrainConfig, batch_size: int, generator: torch.Generator
+              ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """IQN: (taus [B, N], target taus [B, N']) ~ U(0, 1) (phi = 1 while learning);
+    DQN: (None, None)."""
+    if cfg.algo != "iqn":
+        return None, None
+    taus = torch.rand(batch_size, cfg.n_quantiles, generator=generator)
+    return taus, torch.rand(batch_size, cfg.n_target_quantiles, generator=generator)
+
+
+def iqn_td_target(target_net: nn.Module, batch: Batch, target_taus: torch.Tensor | None,
+                  cfg: TrainConfig) -> torch.Tensor:
+    """IQN TD targets [B, N'] of a batch (`iqn_target` with the config's target form)."""
+    _, _, reward, next_obs, terminal = batch
+    assert target_taus is not None
+    return iqn_target(target_net, next_obs, reward, terminal, cfg.gamma,
+                      target_taus.to(next_obs.device), cfg.target)
+
+
+def dqn_td_target(target_net: nn.Module, batch: Batch, target_taus: torch.Tensor | None,
+                  cfg: TrainConfig) -> torch.Tensor:
+    """DQN TD targets [B] of a batch."""
+    _, _, reward, next_obs, terminal = batch
+    return dqn_target(target_net, next_obs, reward, terminal, cfg.gamma)
+
+
+def iqn_loss(q_net: nn.Module, batch: Batch, target: torch.Tensor,
+             taus: torch.Tensor | None, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(quantile Huber loss, mean Z(s, a)) of a batch against its TD targets [B, N'].
 
     With cfg.fused_backward the online network's forward and backward pass are the
     hand-derived `FusedIQNLoss` (same loss and gradients to float rounding, fewer ops)."""
-    obs, action, reward, next_obs, terminal = batch
-    B = obs.shape[0]
-    taus = torch.rand(B, cfg.n_quantiles, generator=generator).to(obs.device)
-    target_taus = torch.rand(B, cfg.n_target_quantiles, generator=generator).to(obs.device)
-    with torch.no_grad():
-        target = iqn_target(target_net, next_obs, reward, terminal, cfg.gamma, target_taus,
-                            cfg.target)
+    obs, action = batch[0], batch[1]
+    assert taus is not None
+    taus = taus.to(obs.device)
     if cfg.fused_backward:
         return FusedIQNLoss.apply(obs, taus, action, target, cfg.kappa, q_net.cos_basis,
                                   *fused_parameters(q_net))
     z = q_net(obs, taus)  # [B, N, 9]
-    z_a = z.gather(2, action[:, None, None].expand(-1, cfg.n_quantiles, 1)).squeeze(2)
+    z_a = z.gather(2, action[:, None, None].expand(-1, taus.shape[1], 1)).squeeze(2)
     return quantile_huber_loss(z_a, target, taus, cfg.kappa), z_a.detach().mean()
 
 
-def dqn_loss(q_net: nn.Module, target_net: nn.Module, batch: Batch, cfg: TrainConfig,
-             generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(Huber TD loss, mean Q(s, a)) of a batch."""
-    obs, action, reward, next_obs, terminal = batch
-    with torch.no_grad():
-        target = dqn_target(target_net, next_obs, reward, terminal, cfg.gamma)
+def dqn_loss(q_net: nn.Module, batch: Batch, target: torch.Tensor,
+             taus: torch.Tensor | None, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Huber TD loss, mean Q(s, a)) of a batch against its TD targets [B]."""
+    obs, action = batch[0], batch[1]
     q_a = q_net(obs).gather(1, action[:, None]).squeeze(1)
     return F.smooth_l1_loss(q_a, target), q_a.detach().mean()
 
 
-LOSSES: dict[str, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {
-    "iqn": iqn_loss, "dqn": dqn_loss}
+#: algo -> (TD target, loss): with the network head, all that differs between the two.
+LEARNING_RULES: dict[str, tuple[Callable[..., torch.Tensor],
+                                Callable[..., tuple[torch.Tensor, torch.Tensor]]]] = {
+    "iqn": (iqn_td_target, iqn_loss), "dqn": (dqn_td_target, dqn_loss)}
 
 
 # -------------------------------------------------------------------------------------
@@ -381,7 +403,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
     threads = cfg.threads or (1 if cfg.pipeline else max(1, torch.get_num_threads()))
     torch.set_num_threads(threads)
     E = cfg.n_envs
-    loss_fn = LOSSES[cfg.algo]
+    td_target_fn, loss_fn = LEARNING_RULES[cfg.algo]
 
     # ---- seeding: independent streams for scenarios, exploration, replay sampling, taus
     random.seed(cfg.seed)
@@ -471,10 +493,29 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     # ---- one gradient step (runs in the learner thread when pipelined)
     def gradient_steps(n: int) -> None:
+        """n gradient steps. The batches and taus are drawn first (same order as one by
+        one); with the pipeline, the TD targets of step k + 1 are computed in a helper
+        thread during step k (not across a target copy), so results do not change."""
+        work = []
         for _ in range(n):
             batch = tuple(torch.from_numpy(a).to(device) for a in rb.sample(sample_rng,
                                                                             cfg.batch_size))
-            loss, q = loss_fn(q_net, target_net, batch, cfg, learn_gen)
+            work.append((batch, *draw_taus(cfg, cfg.batch_size, learn_gen)))
+
+        @torch.no_grad()
+        def target_of(k: int) -> torch.Tensor:
+            return td_target_fn(target_net, work[k][0], work[k][2], cfg)
+
+        pending = helper.submit(target_of, 0) if n else None
+        for k, (batch, taus, _) in enumerate(work):
+            assert pending is not None
+            target = pending.result()
+            # hard target copy after the update that completes a target period
+            step_of_update = cfg.learning_starts + (c.n_updates + 1) * cfg.train_freq
+            copy_after = step_of_update % cfg.target_update_freq < cfg.train_freq
+            if k + 1 < n and not copy_after:
+                pending = helper.submit(target_of, k + 1)
+            loss, q = loss_fn(q_net, batch, target, taus, cfg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(q_net.parameters(), cfg.max_grad_norm, foreach=True)
@@ -483,10 +524,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             c.acc["loss"] += float(loss.detach())
             c.acc["q"] += float(q)
             c.acc["updates"] += 1
-            # hard target copy after the update that completes a target period
-            step_of_update = cfg.learning_starts + c.n_updates * cfg.train_freq
-            if step_of_update % cfg.target_update_freq < cfg.train_freq:
+            if copy_after:
                 target_net.load_state_dict(q_net.state_dict())
+                if k + 1 < n:
+                    pending = helper.submit(target_of, k + 1)
 
     # ---- one batched environment step: act for every active vessel, step, reset
     actions = np.zeros((E, sim.R), dtype=np.int64)
@@ -566,10 +607,16 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             old_handlers[sig] = signal.signal(sig, lambda *_: stop_requested.set())
 
     stop_at = cfg.total_steps if until is None else min(cfg.total_steps, until)
-    executor: Any = ThreadPoolExecutor(1, thread_name_prefix="learner") if cfg.pipeline \
-        else _Inline()
+    # torch's thread setting is per thread for MKL: without the initializer a worker's
+    # matmuls use every core and run ~5x slower against the actor thread
+    executor: Any = ThreadPoolExecutor(1, thread_name_prefix="learner",
+                                       initializer=torch.set_num_threads,
+                                       initargs=(threads,)) if cfg.pipeline else _Inline()
+    helper: Any = ThreadPoolExecutor(1, thread_name_prefix="targets",
+                                     initializer=torch.set_num_threads,
+                                     initargs=(threads,)) if cfg.pipeline else _Inline()
     bar = _progress_bar(progress, cfg.total_steps, c.global_step, progress_position, run_id)
-    t_log, s_log = time.perf_counter(), c.global_step
+    t_log, cpu_log, s_log = time.perf_counter(), time.process_time(), c.global_step
     try:
         # ---- a resume without the replay buffer: refill it first, without learning
         if refill:
@@ -604,16 +651,22 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
             if c.global_step // cfg.log_every > c.last_log_step // cfg.log_every \
                     or c.global_step >= stop_at:
-                now = time.perf_counter()
+                now, cpu = time.perf_counter(), time.process_time()
                 row = _log_row(c, stages, eps, (c.global_step - s_log) / max(now - t_log, 1e-9),
                                len(rb))
+                row["charts/cpu_ms_per_step"] = 1e3 * (cpu - cpu_log) / max(1, c.global_step
+                                                                           - s_log)
                 write_metrics(row)
-                t_log, s_log = now, c.global_step
+                t_log, cpu_log, s_log = now, cpu, c.global_step
                 c.last_log_step = c.global_step
                 bar.set_postfix(_postfix(row, c), refresh=False)
             if c.global_step // cfg.eval_every > max(c.last_eval_step, 0) // cfg.eval_every \
                     or (c.global_step >= cfg.total_steps and c.last_eval_step < c.global_step):
+                t_eval, cpu_eval = time.perf_counter(), time.process_time()
                 evaluate_and_checkpoint()
+                # evaluation and checkpointing do not count in charts/steps_per_s
+                t_log += time.perf_counter() - t_eval
+                cpu_log += time.process_time() - cpu_eval
                 bar.set_postfix(_postfix({}, c), refresh=False)
         if c.last_eval_step != c.global_step:
             save_latest()
@@ -621,6 +674,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             write_metrics({"event": "done"})
     finally:
         executor.shutdown(wait=True)
+        helper.shutdown(wait=True)
         bar.close()
         metrics_file.close()
         for sig, h in old_handlers.items():
