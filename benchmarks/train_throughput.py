@@ -9,8 +9,16 @@ gradient step per 4 of them, as in the paper. The rate is measured over the step
 
     python benchmarks/train_throughput.py [--steps 20000] [--warmup 6000] [--levers]
 
---levers also measures the configuration variants (pipeline off, one env, ...) to show
-what each lever gives. Ends with ONE JSON line {"iqn_env_steps_per_s", "dqn_env_steps_per_s"}.
+--levers also measures the configuration variants (one env, autograd, threads, ...) to
+show what each lever gives.
+
+Tried and dropped (commit 526742c): overlapping the gradient steps (worker thread, plus a
+thread computing the next TD targets) with acting and simulation. On this 2-vCPU machine
+it ran at ~450-550 env steps/s against ~870-930 for the synchronous loop, with twice the
+CPU per step: GIL hand-offs between many small torch ops, and the two vCPUs do not give
+two cores' worth of AVX-512 throughput.
+
+Ends with ONE JSON line {"iqn_env_steps_per_s": ..., "dqn_env_steps_per_s": ...}.
 """
 
 from __future__ import annotations
@@ -47,15 +55,12 @@ def measure(cfg: TrainConfig, steps: int, warmup: int) -> tuple[float, float]:
 
 #: Variants of the IQN defaults, from the naive loop to the defaults.
 LEVERS: dict[str, dict] = {
-    "naive: 1 env, no pipeline, autograd, 1 thread": {
-        "n_envs": 1, "pipeline": False, "fused_backward": False, "threads": 1},
-    "16 envs batched, no pipeline, autograd, 1 thread": {
-        "pipeline": False, "fused_backward": False, "threads": 1},
-    "16 envs, no pipeline, fused backward, 1 thread": {"pipeline": False, "threads": 1},
-    "16 envs, no pipeline, fused backward, 2 threads": {"pipeline": False, "threads": 2},
-    "16 envs, pipeline, autograd": {"fused_backward": False},
-    "4 envs, pipeline, fused backward": {"n_envs": 4},
-    "64 envs, pipeline, fused backward": {"n_envs": 64},
+    "naive: 1 env, autograd": {"n_envs": 1, "fused_backward": False},
+    "1 env, fused backward": {"n_envs": 1},
+    "16 envs batched, autograd": {"fused_backward": False},
+    "4 envs, fused backward": {"n_envs": 4},
+    "64 envs, fused backward": {"n_envs": 64},
+    "16 envs, fused backward, 2 torch threads": {"threads": 2},
 }
 
 
@@ -71,7 +76,7 @@ def main() -> None:
     for algo in ("iqn", "dqn"):
         rates[algo], cpu = measure(replace(base, algo=algo), args.steps, args.warmup)
         print(f"{algo}: {rates[algo]:,.0f} env steps/s, {cpu:.2f} CPU ms per env step "
-              f"(defaults: n_envs={base.n_envs}, pipeline, fused backward)")
+              f"(defaults: n_envs={base.n_envs}, fused backward, {base.threads} thread)")
     if args.levers:
         for name, over in LEVERS.items():
             r, cpu = measure(replace(base, algo="iqn", **over), args.steps, args.warmup)

@@ -302,9 +302,8 @@ def test_end_to_end_writes_metrics_and_checkpoints(straight_run: Path) -> None:
     assert charts[0]["charts/epsilon"] > charts[-1]["charts/epsilon"]
     ck = load_checkpoint(run / "checkpoints/latest.pt")
     cfg = tiny()
-    # the paper's ratio: (S - learning_starts) / train_freq gradient steps, the updates of
-    # the last batched step being still owed to the next iteration (pipeline)
-    assert ck["counters"]["n_updates"] == updates_owed(2400 - cfg.n_envs, cfg)
+    # the paper's ratio: (S - learning_starts) / train_freq gradient steps after S steps
+    assert ck["counters"]["n_updates"] == updates_owed(2400, cfg) == (2400 - 400) // 4
     assert ck["step"] == 2400 and ck["config"] == C.to_dict(cfg)
     best = load_checkpoint(run / "checkpoints/best.pt")
     assert best["eval_success_rate"] == max(r["eval/success_rate"] for r in evals)
@@ -318,7 +317,8 @@ def test_resume_is_bit_exact(straight_run: Path, tmp_path: Path) -> None:
     train(tiny(), run, resume=True, progress=False)
     assert _same(_params(straight_run), _params(run))
     strip = lambda rows: [{k: v for k, v in r.items()  # noqa: E731
-                           if k not in ("time", "charts/steps_per_s", "eval/seconds")}
+                           if k not in ("time", "charts/steps_per_s", "eval/seconds",
+                                        "charts/cpu_ms_per_step")}
                           for r in rows if "event" not in r]
     a = [json.loads(x) for x in (straight_run / "metrics.jsonl").open()]
     b = [json.loads(x) for x in (run / "metrics.jsonl").open()]
@@ -337,12 +337,15 @@ def test_resume_without_replay_refills(tmp_path: Path) -> None:
     assert rows[-1].get("event") == "done"
 
 
-def test_pipeline_off_matches_update_count(tmp_path: Path) -> None:
-    cfg = tiny(pipeline=False, total_steps=1200, eval_every=1200, algo="dqn")
-    train(cfg, tmp_path / "sync", progress=False)
-    ck = load_checkpoint(tmp_path / "sync/checkpoints/latest.pt")
-    assert ck["counters"]["n_updates"] == updates_owed(1200 - cfg.n_envs, cfg)
-    assert ck["algo"] == "dqn"
+def test_dqn_end_to_end(tmp_path: Path) -> None:
+    cfg = tiny(total_steps=1200, eval_every=1200, algo="dqn", n_envs=7)
+    train(cfg, tmp_path / "dqn", progress=False)
+    ck = load_checkpoint(tmp_path / "dqn/checkpoints/latest.pt")
+    # 7 envs: the run stops after the batched step that reaches 1200 (172 * 7 = 1204)
+    assert ck["step"] == 1204 and ck["algo"] == "dqn"
+    assert ck["counters"]["n_updates"] == updates_owed(1204, cfg) == (1204 - 400) // 4
+    rows = [json.loads(x) for x in (tmp_path / "dqn/metrics.jsonl").open()]
+    assert [r["step"] for r in rows if "eval/success_rate" in r] == [1204]
 
 
 # ------------------------------------------------------------------ learning

@@ -101,10 +101,8 @@ class TrainConfig:
     """Environment steps between metrics lines (losses/, charts/)."""
     fused_backward: bool = True
     """IQN: hand-derived forward/backward of the online network (same gradients, faster)."""
-    pipeline: bool = True
-    """Overlap gradient steps with acting; the actor's weights lag one batched step."""
-    threads: int = 0
-    """torch threads per process; 0: 1 with the pipeline (2 busy threads), else all cores."""
+    threads: int = 1
+    """torch intra-op threads; 2 helps only on an otherwise idle machine (see benchmarks)."""
     device: str = field(default="cpu", metadata={"choices": DEVICES})
     """torch device of the networks."""
     save_replay: bool = False
@@ -164,7 +162,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for name in positive:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
-    for name in ("learning_starts", "eval_per_stage", "threads"):
+    if cfg.threads < 1:
+        raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    for name in ("learning_starts", "eval_per_stage"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
     if not 0.0 < cfg.gamma <= 1.0:

@@ -15,22 +15,19 @@ network head and the loss:
 - DQN: Huber (smooth L1) loss on r + gamma * max_a Q_target(s', a) - Q(s, a).
 
 Counting (see `asvnav.training.config`): `global_step` counts environment steps (one step
-of one environment, all its vessels). `n_envs` environments are stepped together, so one
-loop iteration adds `n_envs`. Gradient steps keep the paper's ratio exactly: after S
-environment steps, (S - learning_starts) // train_freq updates have been done or are being
-done. The target copy happens after the update that brings S to a multiple of
-`target_update_freq`.
-
-Pipeline (`pipeline=True`): the gradient steps owed for the steps so far run in a worker
-thread while the main thread chooses actions and steps the simulator; the actor's copy of
-the weights is refreshed after each iteration, so it lags the learner by one iteration's
-updates (n_envs / train_freq gradient steps), and updates never see the transitions of the
-iteration that is being collected. Both modes are deterministic given the seed.
+of one environment, all its vessels). `n_envs` environments are stepped together with one
+batched forward pass for all their vessels, so one loop iteration adds `n_envs` environment
+steps and is followed by the gradient steps they are owed: after S environment steps,
+exactly (S - learning_starts) // train_freq updates have been done, the paper's one per 4
+steps. The only difference to stepping one environment at a time is that the n_envs
+environments of an iteration act with the same weights (a lag of at most
+n_envs / train_freq = 4 updates). The target copy happens after the update that brings S
+to a multiple of `target_update_freq`. Runs are deterministic given the seed, and a resume
+from a checkpoint continues bit for bit.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import math
@@ -39,7 +36,6 @@ import signal
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -334,18 +330,6 @@ def _np_restore(d: dict[str, Any]) -> np.random.Generator:
     return rng
 
 
-class _Inline:
-    """An executor that runs jobs at submission (pipeline off)."""
-
-    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
-        fut: Future = Future()
-        fut.set_result(fn(*args))
-        return fut
-
-    def shutdown(self, wait: bool = True) -> None:
-        """Nothing to stop."""
-
-
 @dataclass
 class Counters:
     """Progress counters saved in checkpoints."""
@@ -400,8 +384,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
     stages: tuple[Stage, ...] = resolve_schedule(cfg.schedule, cfg.total_steps)
     config_hash = compute_config_hash(learning_dict(cfg))
     device = torch.device(cfg.device)
-    threads = cfg.threads or (1 if cfg.pipeline else max(1, torch.get_num_threads()))
-    torch.set_num_threads(threads)
+    torch.set_num_threads(cfg.threads)
     E = cfg.n_envs
     td_target_fn, loss_fn = LEARNING_RULES[cfg.algo]
 
@@ -480,7 +463,6 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         _truncate_metrics(run_dir / METRICS, c.global_step)
     else:
         save_json(cfg, run_dir / CONFIG)
-    actor_net = copy.deepcopy(q_net) if cfg.pipeline else q_net
     metrics_file = open(run_dir / METRICS, "a")  # noqa: SIM115 (closed in finally)
     run_id = run_dir.name
 
@@ -491,62 +473,25 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     write_metrics({"event": "resume" if resume else "start", "config_hash": config_hash})
 
-    # ---- one gradient step (runs in the learner thread when pipelined)
-    def gradient_steps(n: int) -> None:
-        """n gradient steps. The batches and taus are drawn first (same order as one by
-        one); with the pipeline, the TD targets of step k + 1 are computed in a helper
-        thread during step k (not across a target copy), so results do not change."""
-        work = []
-        for _ in range(n):
-            batch = tuple(torch.from_numpy(a).to(device) for a in rb.sample(sample_rng,
-                                                                            cfg.batch_size))
-            work.append((batch, *draw_taus(cfg, cfg.batch_size, learn_gen)))
-
-        @torch.no_grad()
-        def target_of(k: int) -> torch.Tensor:
-            return td_target_fn(target_net, work[k][0], work[k][2], cfg)
-
-        pending = helper.submit(target_of, 0) if n else None
-        for k, (batch, taus, _) in enumerate(work):
-            assert pending is not None
-            target = pending.result()
-            # hard target copy after the update that completes a target period
-            step_of_update = cfg.learning_starts + (c.n_updates + 1) * cfg.train_freq
-            copy_after = step_of_update % cfg.target_update_freq < cfg.train_freq
-            if k + 1 < n and not copy_after:
-                pending = helper.submit(target_of, k + 1)
-            loss, q = loss_fn(q_net, batch, target, taus, cfg)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(q_net.parameters(), cfg.max_grad_norm, foreach=True)
-            optimizer.step()
-            c.n_updates += 1
-            c.acc["loss"] += float(loss.detach())
-            c.acc["q"] += float(q)
-            c.acc["updates"] += 1
-            if copy_after:
-                target_net.load_state_dict(q_net.state_dict())
-                if k + 1 < n:
-                    pending = helper.submit(target_of, k + 1)
-
-    # ---- one batched environment step: act for every active vessel, step, reset
+    # ---- one batched environment step: act for every active vessel, step, store, reset
     actions = np.zeros((E, sim.R), dtype=np.int64)
 
-    def env_step(eps: float) -> tuple[np.ndarray, ...]:
+    def env_step(eps: float) -> None:
         live = sim.active & sim.running[:, None]  # every env runs (finished ones reset)
         obs = sim.obs[live].astype(np.float32)  # [n, 39]
         n = len(obs)
         explore = act_rng.random(n) < eps
         acts = act_rng.integers(0, N_ACTIONS, size=n)
-        if not explore.all():  # the network only for vessels that act greedily
+        if not explore.all():  # one forward pass for the vessels that act greedily
             greedy = ~explore
-            acts[greedy] = greedy_actions(actor_net, torch.from_numpy(obs[greedy]).to(device),
+            acts[greedy] = greedy_actions(q_net, torch.from_numpy(obs[greedy]).to(device),
                                           cfg.n_action_quantiles, cfg.cvar, act_gen).cpu().numpy()
         actions[:] = 0
         actions[live] = acts
         res = sim.step(actions)
-        trans = (obs, acts, res.reward[live].astype(np.float32),
-                 res.obs[live].astype(np.float32), res.terminated[live])
+        # every active vessel's transition; terminal = collision or goal (not the time limit)
+        rb.add(obs, acts, res.reward[live].astype(np.float32),
+               res.obs[live].astype(np.float32), res.terminated[live])
         ep_return[...] += res.reward
         ep_reached[...] |= res.reached & ~res.collision
         for e in np.flatnonzero(res.done):  # episode over: log it, start the next one
@@ -560,7 +505,27 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             ep_reached[e] = False
             sim.reset_at(int(e), generate_for_stage(scen_rng, stage_at(stages,
                                                                         c.global_step)[1]))
-        return trans
+
+    # ---- one gradient step
+    def gradient_step() -> None:
+        batch = tuple(torch.from_numpy(a).to(device) for a in rb.sample(sample_rng,
+                                                                        cfg.batch_size))
+        taus, target_taus = draw_taus(cfg, cfg.batch_size, learn_gen)
+        with torch.no_grad():
+            target = td_target_fn(target_net, batch, target_taus, cfg)
+        loss, q = loss_fn(q_net, batch, target, taus, cfg)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(q_net.parameters(), cfg.max_grad_norm, foreach=True)
+        optimizer.step()
+        c.n_updates += 1
+        c.acc["loss"] += float(loss.detach())
+        c.acc["q"] += float(q)
+        c.acc["updates"] += 1
+        # hard target copy after the update that completes a target period
+        if (cfg.learning_starts + c.n_updates * cfg.train_freq) % cfg.target_update_freq \
+                < cfg.train_freq:
+            target_net.load_state_dict(q_net.state_dict())
 
     # ---- checkpointing and evaluation
     def checkpoint(path: str) -> None:
@@ -607,14 +572,6 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             old_handlers[sig] = signal.signal(sig, lambda *_: stop_requested.set())
 
     stop_at = cfg.total_steps if until is None else min(cfg.total_steps, until)
-    # torch's thread setting is per thread for MKL: without the initializer a worker's
-    # matmuls use every core and run ~5x slower against the actor thread
-    executor: Any = ThreadPoolExecutor(1, thread_name_prefix="learner",
-                                       initializer=torch.set_num_threads,
-                                       initargs=(threads,)) if cfg.pipeline else _Inline()
-    helper: Any = ThreadPoolExecutor(1, thread_name_prefix="targets",
-                                     initializer=torch.set_num_threads,
-                                     initargs=(threads,)) if cfg.pipeline else _Inline()
     bar = _progress_bar(progress, cfg.total_steps, c.global_step, progress_position, run_id)
     t_log, cpu_log, s_log = time.perf_counter(), time.process_time(), c.global_step
     try:
@@ -624,7 +581,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
                                   cfg.eps_fraction * cfg.total_steps, c.global_step)
             collected = 0
             for _ in range(math.ceil(cfg.learning_starts / E)):
-                rb.add(*env_step(eps))
+                env_step(eps)
                 collected += E
             write_metrics({"event": "replay_refill", "env_steps": collected,
                            "transitions": len(rb)})
@@ -635,18 +592,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         while c.global_step < stop_at and not stop_requested.is_set():
             eps = linear_schedule(cfg.eps_start, cfg.eps_end,
                                   cfg.eps_fraction * cfg.total_steps, c.global_step)
-            owed = updates_owed(c.global_step, cfg) - c.n_updates
-            if len(rb) == 0:
-                owed = 0
-            job = executor.submit(gradient_steps, owed)  # learner (in parallel if pipelined)
-            trans = env_step(eps)  # actor + simulator
-            job.result()
-            rb.add(*trans)
+            env_step(eps)  # n_envs environment steps
             c.global_step += E
-            if cfg.pipeline:
-                with torch.no_grad():
-                    for p_a, p in zip(actor_net.parameters(), q_net.parameters(), strict=True):
-                        p_a.copy_(p)
+            for _ in range(updates_owed(c.global_step, cfg) - c.n_updates):
+                gradient_step()  # one per train_freq environment steps
             bar.update(E)
 
             if c.global_step // cfg.log_every > c.last_log_step // cfg.log_every \
@@ -673,8 +622,6 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         if c.global_step >= cfg.total_steps:
             write_metrics({"event": "done"})
     finally:
-        executor.shutdown(wait=True)
-        helper.shutdown(wait=True)
         bar.close()
         metrics_file.close()
         for sig, h in old_handlers.items():
