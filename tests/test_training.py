@@ -351,14 +351,26 @@ def test_dqn_end_to_end(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ learning
 
 
-def _easy(algo: str, steps: int) -> C.TrainConfig:
-    return C.TrainConfig(algo=algo, schedule="1x0x0@20", total_steps=steps, n_envs=16,
-                         time_limit=200, learning_starts=1000, learning_rate=1e-3,
-                         target_update_freq=1000, eval_every=steps, eval_per_stage=10,
-                         eval_min_start_goal=20, eval_time_limit=200, buffer_size=100_000,
-                         log_every=2000)
+def _easy(algo: str, steps: int, **kw: object) -> C.TrainConfig:
+    """One vessel in still water without obstacles, start-goal >= 20 m."""
+    base = dict(algo=algo, schedule="1x0x0@20", total_steps=steps, n_envs=16,
+                time_limit=200, learning_starts=1000, learning_rate=1e-3,
+                target_update_freq=1000, eval_every=steps, eval_per_stage=10,
+                eval_min_start_goal=20, eval_time_limit=200, buffer_size=100_000,
+                log_every=2000)
+    base.update(kw)
+    return C.TrainConfig(**base)  # type: ignore[arg-type]
 
 
+def _fresh_success(run: Path) -> dict:
+    """Greedy success of the run's final network on 20 fresh easy episodes."""
+    net = network_from_checkpoint(load_checkpoint(run / "checkpoints/latest.pt"))
+    rng = np.random.default_rng(12345)
+    fresh = [generate_scenario(rng, 1, 0, 0, 20.0) for _ in range(20)]
+    return evaluate_network(net, fresh, [0] * 20, time_limit=200, seed=1)
+
+
+@pytest.mark.slow
 def test_learning_moves_q_values_sensibly(tmp_path: Path) -> None:
     """Fast check: on the easy setting the TD loss starts small, Q(s,a) follows the
     returns (which are positive once the goal is found), and greedy actions change."""
@@ -385,15 +397,21 @@ def test_learning_moves_q_values_sensibly(tmp_path: Path) -> None:
         assert net(near, taus).mean(1).max() > net(far, taus).mean(1).max()
 
 
+def test_iqn_learns_easy_setting(tmp_path: Path) -> None:
+    """A 20k-step IQN run's greedy policy reaches the goal in >= 90% of 20 fresh episodes
+    (about 25 s; 4 of 4 seeds tried reach 100%; untrained: 0%)."""
+    train(_easy("iqn", 20_000, target_update_freq=500, eps_fraction=0.1), tmp_path / "iqn",
+          progress=False)
+    res = _fresh_success(tmp_path / "iqn")
+    assert res["success_rate"] >= 0.9, res
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
 def test_learns_easy_setting(algo: str, tmp_path: Path) -> None:
-    """A short run's greedy policy reaches the goal in >= 90% of 20 fresh episodes."""
+    """A 30k-step run's greedy policy reaches the goal in >= 90% of 20 fresh episodes."""
     train(_easy(algo, 30_000), tmp_path / algo, progress=False)
-    net = network_from_checkpoint(load_checkpoint(tmp_path / algo / "checkpoints/latest.pt"))
-    rng = np.random.default_rng(12345)
-    fresh = [generate_scenario(rng, 1, 0, 0, 20.0) for _ in range(20)]
-    res = evaluate_network(net, fresh, [0] * 20, time_limit=200, seed=1)
+    res = _fresh_success(tmp_path / algo)
     assert res["success_rate"] >= 0.9, res
 
 
