@@ -2,8 +2,9 @@
 against environment steps, mean and standard-error band over seeds, one line per algorithm.
 
 Runs are grouped by the `algo` of their config.json; the curves come from the `eval/`
-lines of their metrics.jsonl. At each evaluation step the mean and standard error are over
-the runs that reached that step (seeds of unequal length are allowed).
+lines of their metrics.jsonl; dotted lines mark the curriculum's stage boundaries. At each
+evaluation step the mean and standard error are over the runs that reached that step
+(seeds of unequal length are allowed).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from asvnav.errors import UserError
+from asvnav.training.config import resolve_schedule
 
 COLORS = {"iqn": "tab:blue", "dqn": "tab:orange"}
 METRICS = (("eval/success_rate", "success rate"), ("eval/mean_return", "mean return"))
@@ -34,6 +36,8 @@ class RunCurves:
     """Seed from config.json."""
     steps: np.ndarray
     """[T] evaluation steps."""
+    stage_ends: list[int]
+    """Environment steps where the run's curriculum stages end (all but the last)."""
     values: dict[str, np.ndarray]
     """metric name -> [T] values (NaN where missing)."""
 
@@ -48,6 +52,11 @@ def load_run(path: str | Path) -> RunCurves:
         algo, seed = str(cfg["algo"]), int(cfg.get("seed", 0))
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UserError(f"{path}: unreadable config.json ({exc})") from None
+    try:
+        stages = resolve_schedule(str(cfg["schedule"]), int(cfg["total_steps"]))
+        stage_ends = [int(x) for x in np.cumsum([st.steps for st in stages])[:-1]]
+    except (KeyError, ValueError, TypeError):
+        stage_ends = []
     rows: dict[int, dict] = {}
     try:
         with open(path / "metrics.jsonl") as fh:
@@ -64,7 +73,7 @@ def load_run(path: str | Path) -> RunCurves:
         raise UserError(f"{path}: metrics.jsonl has no evaluation lines yet")
     steps = np.array(sorted(rows))
     values = {k: np.array([_num(rows[s].get(k)) for s in steps]) for k, _ in METRICS}
-    return RunCurves(path, algo, seed, steps, values)
+    return RunCurves(path, algo, seed, steps, stage_ends, values)
 
 
 def _num(v: object) -> float:
@@ -112,7 +121,11 @@ def plot_learning_curves(run_dirs: Sequence[str | Path], out: str | Path,
                     label=f"{algo.upper()} ({len(group)} seed{'s' * (len(group) > 1)})")
             ax.fill_between(steps, mean - se, mean + se, color=color, alpha=0.25, lw=0)
             ax.set_ylabel(label)
+    ends = {tuple(r.stage_ends) for r in runs}
     for ax in axes:
+        if len(ends) == 1:  # one curriculum for all runs: mark its stage boundaries
+            for x in next(iter(ends)):
+                ax.axvline(x, color="gray", ls=":", lw=0.8)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
