@@ -23,7 +23,10 @@ steps. The only difference to stepping one environment at a time is that the n_e
 environments of an iteration act with the same weights (a lag of at most
 n_envs / train_freq = 4 updates). The target copy happens after the update that brings S
 to a multiple of `target_update_freq`. Runs are deterministic given the seed, and a resume
-from a checkpoint continues bit for bit.
+from a checkpoint continues bit for bit when the replay buffer was saved with it
+(`save_replay`); without it, the buffer is first refilled with `learning_starts`
+environment steps of the current policy that are not counted (a "replay_refill" event in
+metrics.jsonl).
 """
 
 from __future__ import annotations
@@ -441,6 +444,12 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise UserError(f"{run_dir / LATEST}: incomplete or corrupt training state "
                             f"({type(exc).__name__}: {exc})") from None
+        if c.global_step >= cfg.total_steps:
+            log.warning("%s: already finished (%d steps)", run_dir, c.global_step)
+            return {"run_dir": str(run_dir), "step": c.global_step, "updates": c.n_updates,
+                    "eval_success_rate": c.eval_success_rate,
+                    "best_success_rate": c.best_success_rate, "finished": True,
+                    "interrupted": False}
         replay_path = run_dir / REPLAY
         loaded = None
         if replay_path.exists():
@@ -454,12 +463,6 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             rb = ReplayBuffer(cfg.buffer_size)
             loaded = None
         refill = loaded is None
-        if c.global_step >= cfg.total_steps:
-            log.warning("%s: already finished (%d steps)", run_dir, c.global_step)
-            return {"run_dir": str(run_dir), "step": c.global_step, "updates": c.n_updates,
-                    "eval_success_rate": c.eval_success_rate,
-                    "best_success_rate": c.best_success_rate, "finished": True,
-                    "interrupted": False}
         _truncate_metrics(run_dir / METRICS, c.global_step)
     else:
         save_json(cfg, run_dir / CONFIG)
@@ -471,7 +474,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
                            + "\n")
         metrics_file.flush()
 
-    write_metrics({"event": "resume" if resume else "start", "config_hash": config_hash})
+    write_metrics({"event": "resume" if resume else "start", "config_hash": config_hash,
+                   **({"replay": "refill" if refill else "restored"} if resume else {})})
 
     # ---- one batched environment step: act for every active vessel, step, store, reset
     actions = np.zeros((E, sim.R), dtype=np.int64)
@@ -575,7 +579,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
     bar = _progress_bar(progress, cfg.total_steps, c.global_step, progress_position, run_id)
     t_log, cpu_log, s_log = time.perf_counter(), time.process_time(), c.global_step
     try:
-        # ---- a resume without the replay buffer: refill it first, without learning
+        # ---- a resume without the replay buffer: refill it first, without learning (these
+        # environment steps do not count: global_step, epsilon and the stage stay put)
         if refill:
             eps = linear_schedule(cfg.eps_start, cfg.eps_end,
                                   cfg.eps_fraction * cfg.total_steps, c.global_step)
