@@ -88,6 +88,9 @@ class ReplayBuffer:
                          size=np.int64(n), obs=self.obs[:n], next_obs=self.next_obs[:n],
                          action=self.action[:n], reward=self.reward[:n],
                          terminal=self.terminal[:n])
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; use the usual permissions
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
