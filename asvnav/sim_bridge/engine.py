@@ -43,11 +43,13 @@ SWITCH_INTERVAL = 1e-4
 class StartTimeout(RuntimeError):
     """Not every expected vessel showed up in time; `missing` lists their ids."""
 
-    def __init__(self, missing: Sequence[int], timeout: float, run: str) -> None:
+    def __init__(self, missing: Sequence[int], timeout: float, run: str,
+                 detail: str = "") -> None:
         self.missing = sorted(missing)
         super().__init__(
             f"run {run}: vessel(s) {', '.join(map(str, self.missing))} did not show up within "
-            f"{timeout:g} s (start them with `asvnav vessel --run {run} --id <id>`)")
+            f"{timeout:g} s (start them with `asvnav vessel --run {run} --id <id>`)"
+            + (f"; {detail}" if detail else ""))
 
 
 @dataclass(slots=True)

@@ -131,20 +131,44 @@ class ZenohVessels:
         RuntimeError carrying it (e.g. "vessel 3 exited").
         """
         end = time.monotonic() + timeout
-        with self._cond:
-            while True:
+        next_poll = time.monotonic() + 1.0
+        while True:
+            with self._cond:
                 why = abort() if abort is not None else None
                 if why:
                     raise RuntimeError(why)
-                missing = [i for i in range(self.n) if i not in self._present
-                           or not self._pubs[i].matching_status.matching]
+                no_token = [i for i in range(self.n) if i not in self._present]
+                no_sub = [i for i in range(self.n)
+                          if not self._pubs[i].matching_status.matching]
+                missing = sorted(set(no_token) | set(no_sub))
                 if not missing:
                     self._started = True
                     return
                 left = end - time.monotonic()
                 if left <= 0:
-                    raise StartTimeout(missing, timeout, self.run)
+                    detail = ", ".join(
+                        part for part in (
+                            f"no liveliness token from {no_token}" if no_token else "",
+                            f"no observation subscriber of {no_sub}" if no_sub else "")
+                        if part)
+                    raise StartTimeout(missing, timeout, self.run, detail)
                 self._cond.wait(min(left, 0.05))
+            if no_token and time.monotonic() >= next_poll:
+                # the liveliness subscriber can miss a token declared while this session's
+                # routes were still being set up (seen through a brokering peer under load):
+                # ask for the current tokens as well, once a second
+                next_poll = time.monotonic() + 1.0
+                self._poll_tokens()
+
+    def _poll_tokens(self) -> None:
+        """Query the current liveliness tokens and mark their vessels present."""
+        try:
+            for reply in self.session.liveliness().get(P.any_vessel_key(self.run, "alive"),
+                                                       timeout=0.5):
+                if reply.ok is not None and reply.ok.kind == zenoh.SampleKind.PUT:
+                    self._on_alive(reply.ok)
+        except zenoh.ZError as exc:
+            log.debug("run %s: liveliness query failed: %s", self.run, exc)
 
     def present(self) -> set[int]:
         """Ids whose liveliness token is there now."""
