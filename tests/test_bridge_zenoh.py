@@ -147,8 +147,11 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
     hub = f"tcp/127.0.0.1:{port}"
     ends: list = []
     with VesselFleet(tmp_path / "logs") as fleet:
+        # the first bridge is the network's router (the documented deployment): peers
+        # meeting only through another peer were not reliably routed to each other
         fleet.start("bridge-iso-a", bridge_command("iso-a", runs["iso-a"],
-                                                   tmp_path / "a.mcap", hub))
+                                                   tmp_path / "a.mcap", hub, None,
+                                                   "--zenoh-mode", "router"))
         wait_port(port)
         # a listener of our own on the same network: the end-of-episode messages
         session = zenoh.open(build_config(connect=[hub], multicast_scouting=False))
