@@ -337,8 +337,9 @@ def test_demo_runs_and_leaves_no_process(tmp_path):
 def test_demo_ctrl_c_stops_every_process(tmp_path):
     import subprocess
 
+    # realtime: the episode lasts minutes, so the interrupt surely lands mid-run
     proc = subprocess.Popen([PY, "-m", "asvnav", "demo", "--out", str(tmp_path / "d.png"),
-                             "--start-timeout", "60"],
+                             "--start-timeout", "60", "--mode", "realtime"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     tag = f"--run demo-{proc.pid} "
     end = time.monotonic() + 30

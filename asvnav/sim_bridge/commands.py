@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="PNG to write (default out/demo.png); the MCAP file goes next to it")
     p.add_argument("--start-timeout", type=float, default=60.0,
                    help="seconds to wait for the vessel processes (default 60)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: as fast as the vessels answer (default); realtime: one "
+                   "step every 0.5 s, as on the water")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
@@ -133,7 +136,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"{sc.name}: {sc.n_vessels} vessels, {sc.n_cores} vortices, {sc.n_obstacles} "
           f"obstacles; policy {policy}{f' ({model})' if model else ''}; run {run} on {endpoint}",
           flush=True)
-    opts = BridgeOptions(run=run, out=mcap, time_limit=args.time_limit,
+    opts = BridgeOptions(run=run, out=mcap, time_limit=args.time_limit, mode=args.mode,
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
                          scenario_spec=args.scenario,

@@ -7,14 +7,16 @@ SIGKILLs what is left. Use the fleet as a context manager: it stops even on Ctrl
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 
@@ -43,6 +45,29 @@ def vessel_command(vessel: int, run: str, policy: str, connect: Sequence[str] = 
     return cmd + list(extra)
 
 
+_DEFERRED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM/SIGHUP back while inside, then deliver them to the old handlers.
+
+    Only on the main thread (elsewhere Python cannot change handlers; nothing is deferred).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    old = {sig: signal.signal(sig, lambda s, f: pending.append(s)) for sig in _DEFERRED}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in pending:
+            signal.raise_signal(sig)
+
+
 class VesselFleet:
     """A set of child processes, each in its own process group; stopped as a whole."""
 
@@ -63,14 +88,15 @@ class VesselFleet:
             fh = open(path, "wb")  # noqa: SIM115 - the child keeps it; closed below
             self._logs[name] = path
             out = fh
-        try:
-            proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=out,
-                                    stderr=subprocess.STDOUT, start_new_session=True,
-                                    env=env)
-        finally:
-            if fh is not None:
-                fh.close()
-        self.procs[name] = proc
+        with _signals_deferred():  # a Ctrl-C now must not orphan an unregistered child
+            try:
+                proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=out,
+                                        stderr=subprocess.STDOUT, start_new_session=True,
+                                        env=env)
+            finally:
+                if fh is not None:
+                    fh.close()
+            self.procs[name] = proc
         log.debug("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
         return proc
 
