@@ -147,20 +147,18 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
     hub = f"tcp/127.0.0.1:{port}"
     ends: list = []
     with VesselFleet(tmp_path / "logs") as fleet:
-        # the first bridge is the network's router (the documented deployment): peers
-        # meeting only through another peer were not reliably routed to each other
-        fleet.start("bridge-iso-a", bridge_command("iso-a", runs["iso-a"],
-                                                   tmp_path / "a.mcap", hub, None,
-                                                   "--zenoh-mode", "router"))
+        # the rendezvous is a Python session in router mode (the documented deployment),
+        # which is also our own listener for the end-of-episode messages; both bridges and
+        # every vessel connect to it
+        session = zenoh.open(build_config(mode="router", listen=[hub],
+                                          multicast_scouting=False))
         wait_port(port)
-        # a listener of our own on the same network: the end-of-episode messages
-        session = zenoh.open(build_config(connect=[hub], multicast_scouting=False))
         sub = session.declare_subscriber("asvnav/*/episode",
                                          lambda s: ends.append(P.decode_episode(
                                              s.payload.to_bytes())))
-        # the second bridge joins the first one's network; every vessel connects to the hub
-        fleet.start("bridge-iso-b", bridge_command("iso-b", runs["iso-b"],
-                                                   tmp_path / "b.mcap", None, hub))
+        for run, spec in runs.items():
+            fleet.start(f"bridge-{run}", bridge_command(run, spec, tmp_path / f"{run[-1]}.mcap",
+                                                        None, hub))
         for run, spec in runs.items():
             for i in range(load_scenario(spec).n_vessels):
                 fleet.start(f"{run}-v{i}", vessel_command(i, run, "apf", [hub]))
