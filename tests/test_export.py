@@ -209,6 +209,38 @@ def test_int8_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert not (tmp_path / "q2.onnx").exists()
 
 
+def test_gptq_rows_beats_plain_rounding_on_the_same_grid() -> None:
+    rng = np.random.default_rng(3)
+    # strongly correlated, non-negative inputs, as after a ReLU in a trained network
+    x = rng.normal(size=(2000, 8)) @ rng.normal(size=(8, 40))
+    x = np.maximum(x + 0.1 * rng.normal(size=x.shape), 0.0)
+    w = rng.normal(size=(40, 12))
+    scale = np.abs(w).max(axis=0) / 127.0
+    q = onnx_export.gptq_rows(w, scale, x)
+    assert q.dtype == np.int8 and q.shape == w.shape
+    assert np.abs(q.astype(int)).max() <= 127
+    rtn = np.clip(np.round(w / scale), -127, 127)
+    err_gptq = np.linalg.norm(x @ w - x @ (q * scale))
+    err_rtn = np.linalg.norm(x @ w - x @ (rtn * scale))
+    assert err_gptq < 0.8 * err_rtn
+    # it only moves weights by a few grid steps
+    assert np.abs(q - rtn).max() <= 8
+
+
+def test_int8_graph_keeps_per_channel_scales(tmp_path: Path) -> None:
+    from onnx import numpy_helper
+
+    export_model(build_network("iqn"), "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
+    graph = onnx.load(tmp_path / "q.onnx").graph
+    inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    matmuls = [n for n in graph.node if n.op_type == "MatMulInteger"]
+    assert len(matmuls) == len(onnx_export.INT8_LAYERS["iqn"])
+    for mm in matmuls:
+        q = inits[mm.input[1]]
+        scale = inits[mm.input[1].removesuffix("_quantized") + "_scale"]
+        assert q.dtype == np.int8 and scale.shape == (q.shape[1],)
+
+
 # -------------------------------------------------------------- reference import
 
 
