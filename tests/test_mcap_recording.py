@@ -163,6 +163,54 @@ def test_foxglove_scene(apf_run):
             sc.init_theta[i], abs=1e-5)
 
 
+def _to_proto_json(obj, key=None):
+    """Foxglove's JSON form -> protobuf's JSON mapping: {"sec", "nsec"} times become
+    RFC 3339 strings (Timestamp) or "<s>s" (Duration); everything else is unchanged."""
+    if isinstance(obj, dict):
+        if set(obj) == {"sec", "nsec"}:
+            from google.protobuf.duration_pb2 import Duration
+            from google.protobuf.timestamp_pb2 import Timestamp
+
+            kind = Duration() if key == "lifetime" else Timestamp()
+            kind.seconds, kind.nanos = obj["sec"], obj["nsec"]
+            return kind.ToJsonString()
+        return {k: _to_proto_json(v, k) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to_proto_json(v, key) for v in obj]
+    return obj
+
+
+def test_foxglove_messages_conform_to_the_published_schemas(apf_run):
+    """Every SceneUpdate and FrameTransforms message parses into Foxglove's own protobuf
+    definitions (foxglove-schemas-protobuf) with unknown fields refused: field names, types
+    and enum values are the ones Foxglove reads."""
+    json_format = pytest.importorskip("google.protobuf.json_format")
+    fg_scene = pytest.importorskip("foxglove_schemas_protobuf.SceneUpdate_pb2")
+    fg_tf = pytest.importorskip("foxglove_schemas_protobuf.FrameTransforms_pb2")
+    path, _, _ = apf_run
+    _, msgs, _, _ = read_all(path)
+    kinds = {"foxglove.SceneUpdate": fg_scene.SceneUpdate,
+             "foxglove.FrameTransforms": fg_tf.FrameTransforms}
+    seen = {name: 0 for name in kinds}
+    entity_kinds = set()
+    for schema, _, m in msgs:
+        if schema.name not in kinds:
+            continue
+        proto = json_format.ParseDict(_to_proto_json(json.loads(m.data)), kinds[schema.name](),
+                                      ignore_unknown_fields=False)
+        seen[schema.name] += 1
+        if schema.name == "foxglove.SceneUpdate":
+            for e in proto.entities:
+                entity_kinds |= {f.name for f, _ in e.ListFields()
+                                 if f.name in ("arrows", "cubes", "cylinders", "lines", "texts")}
+    assert seen["foxglove.SceneUpdate"] > 10 and seen["foxglove.FrameTransforms"] > 10, seen
+    assert entity_kinds == {"arrows", "cubes", "cylinders", "lines", "texts"}
+    # a misspelt field is refused, so the check has teeth
+    bad = {"entities": [{"id": "x", "frame_id": "world", "cubez": []}]}
+    with pytest.raises(json_format.ParseError):
+        json_format.ParseDict(bad, fg_scene.SceneUpdate(), ignore_unknown_fields=False)
+
+
 def _result_vessels(apf_run) -> list:
     return apf_run[1].record["vessels"]
 
