@@ -1,12 +1,15 @@
 """Single-decision latency (B=1, one thread) of the ONNX policies: IQN K=32 fp32 and int8, DQN.
 
-Models are imported from tests/data/reference_pretrained into a temp dir. Measured: the full
+The IQN is the shipped model's training checkpoint (training_runs/<run id of models/iqn.onnx>/
+checkpoints/best.pt, or --iqn-checkpoint), exported to fp32 and int8 in a temp dir; without one,
+the reference IQN from tests/data/reference_pretrained is imported instead. The DQN is always
+the imported reference one (its latency does not depend on the weights). Measured: the full
 `policy.act` path, and the raw onnxruntime call (`session.run` with a feed dict, and
 `run_with_iobinding` on preallocated buffers). Ends with one JSON line.
 
 Targets: IQN K=32 p50 <= 150 us; DQN p50 <= 30 us; int8 >= 1.5x faster than fp32.
 
-    python benchmarks/policy_latency.py [--n 5000]
+    python benchmarks/policy_latency.py [--n 5000] [--iqn-checkpoint PATH]
 """
 
 from __future__ import annotations
@@ -26,7 +29,31 @@ from asvnav.export.reference import import_reference
 from asvnav.policies.learned import DQNPolicy, IQNPolicy, OnnxModel
 from asvnav.sim import sample_observations
 
-REF = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference_pretrained"
+ROOT = Path(__file__).resolve().parents[1]
+REF = ROOT / "tests" / "data" / "reference_pretrained"
+
+
+def shipped_checkpoint() -> Path | None:
+    """best.pt of the run that models/iqn.onnx was exported from, if it is committed."""
+    model = ROOT / "models" / "iqn.onnx"
+    if not model.is_file():
+        return None
+    run_id = OnnxModel.load(model).metadata.get("asvnav.run_id", "")
+    ckpt = ROOT / "training_runs" / run_id / "checkpoints" / "best.pt"
+    return ckpt if run_id and ckpt.is_file() else None
+
+
+def iqn_exports(tmp: Path, checkpoint: Path | None) -> tuple[str, Path, object]:
+    """(description, fp32 model path, int8 export report) of the measured IQN."""
+    if checkpoint is None:
+        fp32 = import_reference(REF / "IQN", tmp / "iqn.onnx").path
+        return "reference IQN (imported)", fp32, import_reference(
+            REF / "IQN", tmp / "iqn8.onnx", int8=True)
+    from asvnav.export.onnx_export import export_checkpoint
+
+    fp32 = export_checkpoint(checkpoint, tmp / "iqn.onnx").path
+    return f"asvnav IQN {checkpoint}", fp32, export_checkpoint(
+        checkpoint, tmp / "iqn8.onnx", int8=True)
 
 
 def percentiles(fn: Callable[[int], object], n: int, warmup: int = 500) -> tuple[float, float]:
@@ -65,7 +92,7 @@ def raw_calls(model: OnnxModel, obs: np.ndarray, k: int) -> dict[str, Callable[[
     }
 
 
-def measure(n: int = 5000) -> dict[str, float]:
+def measure(n: int = 5000, checkpoint: Path | None = None) -> dict[str, float]:
     """Measure every case, print a table, and return the summary figures."""
     logging.basicConfig(level=logging.ERROR)
     obs = sample_observations(1000, seed=11)
@@ -74,8 +101,9 @@ def measure(n: int = 5000) -> dict[str, float]:
     results: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="asvnav-bench-") as tmp:
         t = Path(tmp)
-        fp32 = OnnxModel.load(import_reference(REF / "IQN", t / "iqn.onnx").path)
-        report8 = import_reference(REF / "IQN", t / "iqn8.onnx", int8=True)
+        what, fp32_path, report8 = iqn_exports(t, checkpoint)
+        print(f"IQN measured: {what}")
+        fp32 = OnnxModel.load(fp32_path)
         int8 = OnnxModel.load(report8.path)
         dqn = OnnxModel.load(import_reference(REF / "DQN", t / "dqn.onnx").path)
         print(
@@ -124,8 +152,11 @@ def measure(n: int = 5000) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000, help="timed decisions per measurement")
+    ap.add_argument("--iqn-checkpoint", type=Path, default=None,
+                    help="asvnav IQN checkpoint to export and measure (default: the shipped "
+                         "model's best.pt under training_runs/, else the reference IQN)")
     args = ap.parse_args()
-    print(json.dumps(measure(args.n)))
+    print(json.dumps(measure(args.n, args.iqn_checkpoint or shipped_checkpoint())))
 
 
 if __name__ == "__main__":

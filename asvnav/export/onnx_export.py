@@ -15,7 +15,7 @@ hold for trained networks whose values reach ~100.
 With `int8`, the K-dependent matmuls are quantized with onnxruntime's `quantize_dynamic`
 (per-channel int8 weights, uint8 activations scaled per call), and the weights' plain
 rounding is replaced by error-compensating rounding on the same grid (GPTQ), calibrated on
-1,000 simulator observations other than the check's. On the shipped-scale IQN this takes
+4,000 simulator observations other than the check's. On the shipped-scale IQN this takes
 the agreement from ~97% (plain rounding; ~92% with per-tensor weights) to ~99% at the same
 speed. The report gives the greedy-action agreement with the fp32 model over 10,000 single
 decisions (B=1, as on a vessel: dynamic quantization scales activations per call, so the
@@ -65,7 +65,7 @@ PARITY_TOL = 1e-5
 N_VERIFY = 1000
 N_INT8_AGREEMENT = 10_000
 #: Observations used to calibrate the int8 weights (a different draw from the check's).
-N_INT8_CALIBRATION = 1000
+N_INT8_CALIBRATION = 4000
 #: Target greedy-action agreement of int8 with fp32 (warning below).
 MIN_INT8_AGREEMENT = 0.99
 #: Below this agreement an int8 export is refused.
@@ -223,12 +223,15 @@ def to_onnx(net: IQN | DQN, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:
 
 def gptq_rows(w: np.ndarray, scale: np.ndarray, x: np.ndarray, damp: float = 0.01) -> np.ndarray:
     """Error-compensating rounding of w [in, out] to the int8 grid `scale` [out] (GPTQ,
-    Frantar et al. 2023): rows (input channels) are rounded one at a time and the rounding
-    error is pushed onto the rows not yet rounded, weighted by the inverse Hessian of the
-    calibration inputs x [n, in], so that x @ w changes as little as possible.
-    Returns int8 [in, out]."""
-    w = w.astype(np.float64).copy()
-    h = x.T.astype(np.float64) @ x.astype(np.float64)
+    Frantar et al. 2023): rows (input channels) are rounded one at a time, those with the
+    most input energy first, and each rounding error is pushed onto the rows not yet
+    rounded, weighted by the inverse Hessian of the calibration inputs x [n, in], so that
+    x @ w changes as little as possible. Returns int8 [in, out]."""
+    x = x.astype(np.float64)
+    h = x.T @ x
+    order = np.argsort(-np.diag(h), kind="stable")
+    h = h[np.ix_(order, order)]
+    w = w.astype(np.float64)[order].copy()
     dead = np.diag(h) == 0
     h[dead, dead] = 1.0
     w[dead, :] = 0.0
@@ -242,7 +245,7 @@ def gptq_rows(w: np.ndarray, scale: np.ndarray, x: np.ndarray, damp: float = 0.0
         out[i] = q
         err = (w[i] - q * s) / u[i, i]
         w[i + 1 :] -= np.outer(u[i, i + 1 :], err)
-    return out
+    return out[np.argsort(order)]
 
 
 def quantize_int8(
