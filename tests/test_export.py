@@ -227,14 +227,16 @@ def test_gptq_rows_beats_plain_rounding_on_the_same_grid() -> None:
     assert np.abs(q - rtn).max() <= 8
 
 
-def test_int8_graph_keeps_per_channel_scales(tmp_path: Path) -> None:
+@pytest.mark.parametrize("algo", ["iqn", "dqn"])
+def test_int8_graph_keeps_per_channel_scales(tmp_path: Path, algo: str) -> None:
+    """Also for the DQN, whose Gemm weights the quantizer stores transposed."""
     from onnx import numpy_helper
 
-    export_model(build_network("iqn"), "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
+    export_model(build_network(algo), algo, tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
     graph = onnx.load(tmp_path / "q.onnx").graph
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     matmuls = [n for n in graph.node if n.op_type == "MatMulInteger"]
-    assert len(matmuls) == len(onnx_export.INT8_LAYERS["iqn"])
+    assert len(matmuls) == len(onnx_export.INT8_LAYERS[algo])
     for mm in matmuls:
         q = inits[mm.input[1]]
         scale = inits[mm.input[1].removesuffix("_quantized") + "_scale"]

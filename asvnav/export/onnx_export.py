@@ -303,25 +303,25 @@ def quantize_int8(
         q_rtn = numpy_helper.to_array(inits[q_name])
         if np.any(zero != 0) or scale.shape != (q_rtn.shape[1],):
             raise ExportError(f"int8: {mm.name} is not symmetric per-channel as expected")
-        w = q_rtn.astype(np.float64) * scale  # == the fp32 weights up to rounding
-        w_fp32 = _fp32_weight(model, base, q_rtn.shape)
-        if w_fp32 is not None:
-            w = w_fp32
+        w = _fp32_weight(model, base, q_rtn.shape)
         q = gptq_rows(w, scale, x.reshape(-1, x.shape[-1]))
         inits[q_name].CopyFrom(numpy_helper.from_array(q, q_name))
     return quantized
 
 
-def _fp32_weight(model: onnx.ModelProto, name: str, shape: tuple[int, ...]) -> np.ndarray | None:
-    """The float weight [in, out] named `name` in the fp32 model (transposed if stored
-    [out, in], as a Gemm's), or None if the quantizer renamed it."""
+def _fp32_weight(model: onnx.ModelProto, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """The float weight [in, out] behind the quantizer's `name` in the fp32 model: a
+    MatMul's own initializer, or a Gemm's [out, in] one (the quantizer names its transpose
+    "<name>_Transposed"). Raises ExportError if there is none."""
     from onnx import numpy_helper
 
     for t in model.graph.initializer:
-        if t.name == name:
+        if t.name == name or t.name + "_Transposed" == name:
             w = numpy_helper.to_array(t)
-            return w if w.shape == shape else w.T if w.T.shape == shape else None
-    return None
+            w = w if t.name == name else w.T
+            if w.shape == shape:
+                return w
+    raise ExportError(f"int8: no float weight {name} of shape {shape} in the fp32 graph")
 
 
 def single_decision_q(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
