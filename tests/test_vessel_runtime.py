@@ -191,7 +191,13 @@ class Sim:
     def publish(self, run: str, vessel: int, payload: bytes) -> None:
         key = P.obs_key(run, vessel)
         if key not in self._pubs:
-            self._pubs[key] = self.session.declare_publisher(key, express=True)
+            pub = self.session.declare_publisher(key, express=True)
+            # a fresh publisher may not know the vessel's subscriber yet (a put then goes
+            # nowhere); wait for the match, as the bridge does
+            deadline = time.monotonic() + 5.0
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            self._pubs[key] = pub
         self._pubs[key].put(payload)
 
     def send(self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray) -> None:
