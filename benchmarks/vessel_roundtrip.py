@@ -118,7 +118,8 @@ class SimSide:
 
     def measure(self, run: str, obs: np.ndarray, warmup: int) -> tuple[np.ndarray, np.ndarray]:
         """Round trips (ms) [N] and vessel decision latencies (ms) [N] after `warmup` steps."""
-        pub = self.session.declare_publisher(P.obs_key(run, 0), express=True)
+        pub = self.session.declare_publisher(  # as the bridge publishes
+            P.obs_key(run, 0), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         rtt, decision = [], []
         try:
             for step, o in enumerate(obs):

@@ -191,7 +191,10 @@ class Sim:
     def publish(self, run: str, vessel: int, payload: bytes) -> None:
         key = P.obs_key(run, vessel)
         if key not in self._pubs:
-            pub = self.session.declare_publisher(key, express=True)
+            # BLOCK, as the bridge publishes: with the default DROP, a burst of puts on a
+            # loaded machine overflows the transmit queue and the last ones are lost
+            pub = self.session.declare_publisher(
+                key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
             # a fresh publisher may not know the vessel's subscriber yet (a put then goes
             # nowhere); wait for the match, as the bridge does
             deadline = time.monotonic() + 5.0
@@ -552,8 +555,10 @@ def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
     assert not sim.request(run, 0, 0, 12, good).nonfinite_obs
     assert sim.request(run, 0, 1, 0, good).episode == 1  # a new episode restarts the steps
     sim.send(run, 0, 0, 500, good)  # an older episode: stale
-    sim.session.put(P.episode_key(run), P.encode_episode(run, 0, reason="done"))
-    sim.session.put(P.episode_key(run), b"{broken")
+    block = zenoh.CongestionControl.BLOCK
+    sim.session.put(P.episode_key(run), P.encode_episode(run, 0, reason="done"),
+                    congestion_control=block)
+    sim.session.put(P.episode_key(run), b"{broken", congestion_control=block)
     # observations and queries are served on different threads: let the stale one land
     # before the reset, or it would count as the first step after it
     assert sim.wait_status(run, 0, lambda s: s["stale"] == 2)["stale"] == 2
