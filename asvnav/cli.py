@@ -75,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"asvnav: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file system failure the command did not foresee: no traceback
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"asvnav: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     return int(rc or 0)
 
 

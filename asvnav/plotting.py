@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from asvnav.errors import UserError
+from asvnav.paths import atomic_path
 from asvnav.sim.batch import current_at
 from asvnav.sim.scenario import Scenario
 
@@ -102,7 +103,9 @@ def render_scenario_png(sc: Scenario, out: str | Path, trajectories: Sequence[np
     ax.set_title(title or (sc.name or "scenario"))
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format=out.suffix.lstrip(".").lower() or "png")
+    finally:
+        plt.close(fig)
     return out

@@ -278,3 +278,9 @@ def test_cut_file_reads_up_to_the_cut(apf_run, tmp_path):
         assert log.truncated and log.error
         assert 0 < log.last_step < result.steps
         assert verify(log).ok
+        # the log ends before the episode: vessels still under way are not timeouts
+        rec = episode_from_log(log)
+        assert rec["truncated"] is True and rec["timeouts"] == 0
+        under_way = [v for v in rec["vessels"] if v["outcome"] == "unfinished"]
+        assert under_way and rec["unfinished"] == len(under_way)
+    assert "truncated" not in episode_from_log(read_run(path))

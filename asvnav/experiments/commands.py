@@ -8,7 +8,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
+from asvnav.paths import write_bytes_atomic
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "A method whose model is missing is skipped with its reason.")
     p.add_argument("--set", choices=["obstacles", "no-obstacles", "both"], default="both",
                    help="scenario set(s) (default both)")
-    p.add_argument("--episodes-per-level", type=int, default=100, metavar="N",
+    p.add_argument("--episodes-per-level", type=positive_int, default=100, metavar="N",
                    help="the first N scenarios of each level (default 100: all)")
     p.add_argument("--methods", default="adaptive-iqn,iqn,dqn,apf,rvo",
                    help="comma-separated methods (default adaptive-iqn,iqn,dqn,apf,rvo)")
@@ -33,10 +35,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "ref-adaptive-iqn, ref-iqn, ref-dqn")
     p.add_argument("--runs", nargs="+", default=[], metavar="RUN_DIR",
                    help="training run directories for the Fig. 3 learning curves")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policies' randomness")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    p.add_argument("--out", default="results", help="output directory (default results/)")
-    p.add_argument("--docs", default=None, metavar="MD",
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of the policies' randomness")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="processes (default: all cores)")
+    p.add_argument("--out", default="results", type=output_dir,
+                   help="output directory (default results/)")
+    p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
                    help="also write this Markdown report (e.g. docs/results.md) and copy the "
                    "figures next to it, into figures/")
     p.add_argument("--report-only", action="store_true",
@@ -61,10 +66,7 @@ def _print_rates(results: dict[str, Any]) -> None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data))
-    tmp.replace(path)
+    write_bytes_atomic(path, json.dumps(data).encode())
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from asvnav.argtypes import output_file, positive_int
 from asvnav.cli import add_group
 from asvnav.errors import UserError
 
@@ -46,8 +47,6 @@ def _print_report(report: ExportReport, as_json: bool) -> None:
 def _cmd_export(args: argparse.Namespace) -> int:
     from asvnav.export.onnx_export import export_checkpoint
 
-    if args.k < 1:
-        raise UserError(f"--k must be positive, got {args.k}")
     report = export_checkpoint(args.checkpoint, args.out, int8=args.int8, default_k=args.k)
     _print_report(report, args.json)
     return 0
@@ -93,13 +92,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("checkpoint", help="checkpoint file written by `asvnav train`")
-    p.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    p.add_argument("--out", required=True, type=output_file(".onnx"), help="output .onnx path")
     p.add_argument(
         "--int8",
         action="store_true",
         help="dynamic int8 quantization; reports greedy-action agreement and speed-up vs fp32",
     )
-    p.add_argument("--k", type=int, default=32, help="default number of quantile samples K")
+    p.add_argument("--k", type=positive_int, default=32,
+                   help="default number of quantile samples K")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
     p.set_defaults(func=_cmd_export)
 
@@ -112,7 +112,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("directory", type=Path, help="reference checkpoint directory")
-    p.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    p.add_argument("--out", required=True, type=output_file(".onnx"), help="output .onnx path")
     p.add_argument(
         "--check-forward",
         type=Path,

@@ -16,7 +16,8 @@ never imports onnxruntime and the registry itself imports nothing heavy.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import inspect
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -84,6 +85,19 @@ def resolve_factory(name: str) -> Callable[..., Policy]:
         factory = getattr(importlib.import_module(module_name), attr)
         _REGISTRY[name] = factory
     return factory
+
+
+def unexpected_params(name: str, params: Mapping[str, Any]) -> list[str]:
+    """The keys of `params` that policy `name`'s factory does not take (none if it takes
+    **kwargs). Raises ValueError for an unknown name."""
+    factory = resolve_factory(name)
+    try:
+        sig = inspect.signature(factory)
+    except (TypeError, ValueError):
+        return []
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+        return []
+    return [k for k in params if k not in sig.parameters]
 
 
 def make_policy(name: str, **params: Any) -> Policy:

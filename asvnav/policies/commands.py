@@ -7,7 +7,9 @@ import json
 import time
 from pathlib import Path
 
+from asvnav.argtypes import non_negative_int, output_file, positive_int
 from asvnav.errors import UserError
+from asvnav.paths import write_bytes_atomic
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,9 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "trajectories). An episode succeeds only if every vessel reaches its goal in time.")
     p.add_argument("--scenarios", required=True,
                    help="scenario file, or paper:obstacles / paper:no-obstacles")
-    p.add_argument("--levels", type=int, nargs="+", default=None, metavar="L",
+    p.add_argument("--levels", type=non_negative_int, nargs="+", default=None, metavar="L",
                    help="only these levels (default: all)")
-    p.add_argument("--limit", type=int, default=None,
+    p.add_argument("--limit", type=positive_int, default=None,
                    help="only the first N scenarios (after --levels)")
     p.add_argument("--policy", required=True, help="apf, rvo, steer, iqn, adaptive-iqn, dqn")
     p.add_argument("--model", default=None, help="ONNX model file for learned policies")
@@ -30,21 +32,31 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="learned IQN: greedy, adaptive, or a CVaR level phi in (0, 1]")
     p.add_argument("--taus", choices=["random", "grid"], default=None,
                    help="IQN quantile samples (default random, seeded)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policies' randomness")
-    p.add_argument("--time-limit", type=int, default=360, help="steps of 0.5 s (default 360)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of the policies' randomness")
+    p.add_argument("--time-limit", type=positive_int, default=360,
+                   help="steps of 0.5 s (default 360)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="processes (default: all cores)")
     p.add_argument("--no-trajectories", action="store_true",
                    help="leave trajectories out of results.json (much smaller)")
-    p.add_argument("--out", default="results.json", help="output JSON (default results.json)")
+    p.add_argument("--out", default="results.json", type=output_file(".json"),
+                   help="output JSON (default results.json)")
     p.set_defaults(func=cmd_evaluate)
 
 
-def policy_params(args: argparse.Namespace) -> dict:
-    """Policy constructor parameters from --model/--risk/--taus (only those given)."""
+def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
+    """Policy constructor parameters from --model/--risk/--taus (only those given).
+
+    With `policy`, parameters that policy does not take are an error (e.g. --model with
+    apf). Raises UserError."""
     params: dict = {}
     if args.model is not None:
-        if not Path(args.model).is_file():
-            raise UserError(f"{args.model}: no such model file")
+        model = Path(args.model)
+        if model.is_dir():
+            raise UserError(f"{model}: is a directory, not a model file")
+        if not model.is_file():
+            raise UserError(f"{model}: no such model file")
         params["model"] = args.model
     if args.risk is not None:
         risk: str | float = args.risk
@@ -59,6 +71,17 @@ def policy_params(args: argparse.Namespace) -> dict:
         params["risk"] = risk
     if getattr(args, "taus", None) is not None:
         params["taus"] = args.taus
+    if policy is not None:
+        from asvnav.policies.base import unexpected_params
+
+        try:
+            extra = unexpected_params(policy, params)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        if extra:
+            raise UserError(f"policy {policy!r} takes no "
+                            f"{', '.join('--' + k for k in extra)} (those go with a learned "
+                            "policy: iqn, adaptive-iqn, dqn)")
     return params
 
 
@@ -74,8 +97,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.policy not in policy_names():
         raise UserError(f"unknown policy {args.policy!r}; choose one of "
                         f"{', '.join(policy_names())}")
-    if args.time_limit < 1:
-        raise UserError("--time-limit must be at least 1")
     try:
         scenarios = load_scenarios(args.scenarios)
     except ScenarioError as exc:
@@ -86,7 +107,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UserError(f"no scenario of level {args.levels} in {args.scenarios}")
     if args.limit is not None:
         scenarios = scenarios[: args.limit]
-    spec = PolicySpec(args.policy, policy_params(args))
+    spec = PolicySpec(args.policy, policy_params(args, args.policy))
     try:  # fail fast, in this process, on a bad model or parameter
         spec.build(seed=args.seed)
     except (ValueError, TypeError, OSError) as exc:
@@ -109,10 +130,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "episodes": records,
     }
     path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(out))
-    tmp.replace(path)
+    write_bytes_atomic(path, json.dumps(out).encode())
     print(format_table(summary, title=f"{args.policy} on {args.scenarios} "
                                       f"({len(records)} episodes, {wall:.1f} s)"))
     print(f"wrote {path}")

@@ -600,8 +600,6 @@ def main(
     extra_params: more make_policy parameters (e.g. {"taus": "grid", "K": 32, "seed": 1}).
     Raises UserError for bad ids, an unknown policy or an unusable model at startup.
     """
-    import zenoh
-
     try:
         run = P.validate_run_id(run)
         vessel_id = P.validate_vessel_id(vessel_id)
@@ -614,7 +612,9 @@ def main(
     except (ValueError, OSError) as exc:  # ModelError is a ValueError
         raise UserError(f"cannot create policy {policy_name}: {exc}") from None
     stop = stop or threading.Event()
-    session = zenoh.open(config)
+    from asvnav.runtime.zenoh_config import open_session
+
+    session = open_session(config)
     try:
         runtime = VesselRuntime(
             session, run, vessel_id, policy_name, policy, params, watch_interval

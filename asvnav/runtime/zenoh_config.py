@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import os
+import re
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -92,7 +93,7 @@ def build_config(
         try:
             config = zenoh.Config.from_file(path)
         except zenoh.ZError as exc:
-            raise UserError(f"invalid Zenoh config file {path}: {exc}") from None
+            raise UserError(f"invalid Zenoh config file {path}: {zenoh_message(exc)}") from None
     else:
         config = zenoh.Config()
     overrides: list[tuple[str, object]] = []
@@ -110,9 +111,27 @@ def build_config(
         try:
             config.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
-            raise UserError(f"invalid Zenoh setting {key}={value!r}: {exc}") from None
+            raise UserError(
+                f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}") from None
     log.debug("zenoh config overrides: %s", overrides)
     return config
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A zenoh error's text without the Rust source locations (" at /path/file.rs:123.")."""
+    text = re.sub(r"\s*at \S+\.rs:\d+\.?", "", str(exc))
+    return re.sub(r"\s+", " ", text).strip() or type(exc).__name__
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """zenoh.open(config), with a failure (cannot listen, cannot connect, ...) raised as a
+    UserError whose one line says what went wrong."""
+    import zenoh
+
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot open the Zenoh session: {zenoh_message(exc)}") from None
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:

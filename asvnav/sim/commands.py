@@ -6,6 +6,12 @@ import argparse
 import importlib.util
 import sys
 
+from asvnav.argtypes import (
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    positive_int,
+)
 from asvnav.cli import add_group
 from asvnav.errors import UserError
 
@@ -20,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "largest absolute error in states, observations, rewards and current "
                      "samples, and any flag mismatch. Exits 1 if anything exceeds --tol.")
     p.add_argument("files", nargs="+", metavar="FILE", help="trace files (.json or .json.gz)")
-    p.add_argument("--tol", type=float, default=1e-9, help="tolerance (default 1e-9)")
+    p.add_argument("--tol", type=non_negative_float, default=1e-9,
+                   help="tolerance (default 1e-9)")
     p.set_defaults(func=cmd_verify_trace)
 
     p = g.add_parser("render", help="draw a scenario's current field and objects to a PNG",
@@ -30,31 +37,37 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scenario file (or paper:obstacles / paper:no-obstacles), "
                    "optionally FILE:INDEX")
     p.add_argument("--index", type=int, default=None, help="scenario index in the file")
-    p.add_argument("--out", required=True, help="output PNG")
+    p.add_argument("--out", required=True, type=output_file(".png"), help="output PNG")
     p.set_defaults(func=cmd_render)
 
     p = g.add_parser("convert", help="convert scenario files between formats",
                      description="Read scenarios in either format and write them in asvnav's "
                      "format (default) or the reference format. A .gz output is gzipped.")
-    p.add_argument("input", help="scenario file")
-    p.add_argument("--out", required=True, help="output file (.json or .json.gz)")
+    p.add_argument("input", help="scenario file, optionally FILE:INDEX for one scenario")
+    p.add_argument("--out", required=True, type=output_file(".json", ".json.gz"),
+                   help="output file (.json or .json.gz)")
     p.add_argument("--format", choices=["asvnav", "reference"], default="asvnav")
     p.set_defaults(func=cmd_convert)
 
     p = g.add_parser("generate", help="generate scenarios with the reference rules",
                      description="Draw scenarios by seeded rejection sampling with the "
                      "reference rules, for a paper evaluation level or explicit counts.")
-    p.add_argument("--count", type=int, default=1, help="number of scenarios")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--count", type=positive_int, default=1, help="number of scenarios")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (>= 0)")
     p.add_argument("--level", type=int, choices=range(5), default=None,
                    help="paper evaluation level 0..4 (3+L vessels, 4+L vortices)")
     p.add_argument("--obstacles", action="store_true", help="with --level: add 4+L obstacles")
-    p.add_argument("--vessels", type=int, default=3)
-    p.add_argument("--vortices", type=int, default=4)
-    p.add_argument("--n-obstacles", type=int, default=0)
-    p.add_argument("--min-start-goal", type=float, default=40.0)
+    p.add_argument("--vessels", type=positive_int, default=None,
+                   help="vessels (default 3; not with --level)")
+    p.add_argument("--vortices", type=non_negative_int, default=None,
+                   help="vortices (default 4; not with --level)")
+    p.add_argument("--n-obstacles", type=non_negative_int, default=None,
+                   help="obstacles (default 0; not with --level)")
+    p.add_argument("--min-start-goal", type=non_negative_float, default=None,
+                   help="smallest start-goal distance (default 40; not with --level)")
     p.add_argument("--format", choices=["asvnav", "reference"], default="asvnav")
-    p.add_argument("--out", required=True, help="output file (.json or .json.gz)")
+    p.add_argument("--out", required=True, type=output_file(".json", ".json.gz"),
+                   help="output file (.json or .json.gz)")
     p.set_defaults(func=cmd_generate)
 
     if importlib.util.find_spec("asvnav.sim_bridge.run") is not None:
@@ -79,7 +92,9 @@ def cmd_verify_trace(args: argparse.Namespace) -> int:
             name = f"{path}[{k}]"
             try:
                 rep = verify_trace(tr, name, tol=args.tol)
-            except (KeyError, TypeError, ScenarioError) as exc:
+            except KeyError as exc:
+                raise UserError(f"{name}: not a valid trace: missing field {exc}") from None
+            except (TypeError, ValueError, IndexError, ScenarioError) as exc:
                 raise UserError(f"{name}: not a valid trace: {exc}") from None
             ok = rep.ok(args.tol)
             failed += not ok
@@ -116,11 +131,12 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from asvnav.sim.files import load_scenarios, save_scenarios
+    from asvnav.sim.files import load_scenario, load_scenarios, save_scenarios, split_index
     from asvnav.sim.scenario import ScenarioError
 
     try:
-        scs = load_scenarios(args.input)
+        path, index = split_index(args.input)
+        scs = load_scenarios(path) if index is None else [load_scenario(path, index)]
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
     save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
@@ -134,13 +150,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from asvnav.sim.files import save_scenarios
     from asvnav.sim.generate import GenerationError, eval_level_stage, generate_scenario
 
-    if args.count < 1:
-        raise UserError("--count must be at least 1")
+    explicit = {"--vessels": args.vessels, "--vortices": args.vortices,
+                "--n-obstacles": args.n_obstacles, "--min-start-goal": args.min_start_goal}
     if args.level is not None:
+        given = [k for k, v in explicit.items() if v is not None]
+        if given:
+            raise UserError(f"{', '.join(given)} cannot be combined with --level (the level "
+                            "sets the counts)")
         st = eval_level_stage(args.level, args.obstacles)
         counts = (st.n_vessels, st.n_cores, st.n_obstacles, st.min_start_goal)
     else:
-        counts = (args.vessels, args.vortices, args.n_obstacles, args.min_start_goal)
+        if args.obstacles:
+            raise UserError("--obstacles goes with --level; use --n-obstacles N otherwise")
+        counts = (3 if args.vessels is None else args.vessels,
+                  4 if args.vortices is None else args.vortices,
+                  0 if args.n_obstacles is None else args.n_obstacles,
+                  40.0 if args.min_start_goal is None else args.min_start_goal)
     rng = np.random.default_rng(args.seed)
     try:
         scs = [generate_scenario(rng, *counts, level=args.level) for _ in range(args.count)]

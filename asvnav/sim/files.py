@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from asvnav.paths import write_bytes_atomic
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -35,7 +36,9 @@ def split_index(spec: str) -> tuple[str, int | None]:
     if spec in BUILTIN_SETS:
         return spec, None
     head, sep, tail = spec.rpartition(":")
-    if sep and tail.isdigit() and head:
+    if sep and head and tail.lstrip("+-").isdigit() and not Path(spec).exists():
+        if not tail.isdigit():
+            raise ScenarioError(f"{spec}: bad scenario index {tail!r} (want 0, 1, ...)")
         return head, int(tail)
     return spec, None
 
@@ -82,6 +85,8 @@ def load_scenario(spec: str | os.PathLike[str], index: int | None = None) -> Sce
     """One scenario: `spec` may be 'file' or 'file:INDEX' (index 0 if the file has several)."""
     path, idx = split_index(str(spec))
     if index is not None:
+        if idx is not None and idx != index:
+            raise ScenarioError(f"{spec}: the file's index {idx} and --index {index} disagree")
         idx = index
     scs = load_scenarios(path)
     idx = 0 if idx is None else idx
@@ -106,6 +111,4 @@ def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Sce
     p = Path(path)
     if p.suffix == ".gz":
         payload = gzip.compress(payload, mtime=0)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_bytes(payload)
-    os.replace(tmp, p)
+    write_bytes_atomic(p, payload)

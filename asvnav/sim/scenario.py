@@ -12,6 +12,7 @@ Two dict formats are understood (file reading and writing is in `asvnav.sim.file
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -176,6 +177,8 @@ class Scenario:
                 need(len(vp.a) == 3 and len(vp.w) == 3, f"robots.a/w[{i}]",
                      "the action table needs 3 accelerations and 3 angular velocities")
         need(self.world.r0 > 0, "env.r", "core radius must be positive")
+        need(self.world.width > 0, "env.width", "must be positive")
+        need(self.world.height > 0, "env.height", "must be positive")
 
     # ------------------------------------------------------------------ conversions
     def to_reference_dict(self) -> dict[str, Any]:
@@ -300,6 +303,14 @@ class _Reader:
             raise ScenarioError(f"{self.source}: field {path!r}: non-finite value")
         return arr
 
+    def point(self, value: Any, path: str) -> np.ndarray:
+        """An [x, y] pair, float64 [2]."""
+        arr = self.array(value, path)
+        if arr.shape != (2,):
+            raise ScenarioError(f"{self.source}: field {path!r}: expected [x, y], got "
+                                f"{arr.shape[0]} number(s)")
+        return arr
+
     def number(self, value: Any, path: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ScenarioError(f"{self.source}: field {path!r}: expected a number")
@@ -407,6 +418,20 @@ def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
     return sc
 
 
+#: validate()'s field names (reference format) -> the same fields in asvnav's format
+_ASVNAV_FIELD_NAMES = {
+    "cores.clockwise": "vortices[].clockwise", "cores.Gamma": "vortices[].gamma",
+    "core_pos": "vortices[].x/y", "core_gamma": "vortices[].gamma",
+    "obstacles.r": "obstacles[].r", "obstacle_pos": "obstacles[].x/y",
+    "obstacle_r": "obstacles[].r", "robots.start": "vessels", "start": "vessels[].start",
+    "robots.goal": "vessels[].goal", "goal": "vessels[].goal",
+    "robots.init_theta": "vessels[].heading", "init_theta": "vessels[].heading",
+    "robots.init_speed": "vessels[].speed", "init_speed": "vessels[].speed",
+    "env.r": "world.r0", "env.width": "world.width", "env.height": "world.height",
+    "robots": "vessels",
+}
+
+
 def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
     """Parse a scenario in asvnav's own format. Raises ScenarioError naming the field."""
     rd = _Reader(source)
@@ -417,6 +442,8 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         raise ScenarioError(f"{source}: field 'version': unsupported version {version!r} "
                             f"(this asvnav reads version {ASVNAV_FORMAT_VERSION})")
     wdict = rd.get(d, "world", "", {})
+    if not isinstance(wdict, dict):
+        raise ScenarioError(f"{source}: field 'world': expected an object")
     wd = WorldParams()
     kw: dict[str, Any] = {}
     for key in ("width", "height", "r0", "v_rel_max", "p", "clear_r", "timestep_penalty",
@@ -465,8 +492,8 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
             obstacle_pos=[[rd.number(o["x"], f"obstacles[{i}].x"),
                            rd.number(o["y"], f"obstacles[{i}].y")] for i, o in enumerate(obs)],
             obstacle_r=[rd.number(o["r"], f"obstacles[{i}].r") for i, o in enumerate(obs)],
-            start=[rd.array(v["start"], f"vessels[{i}].start") for i, v in enumerate(ves)],
-            goal=[rd.array(v["goal"], f"vessels[{i}].goal") for i, v in enumerate(ves)],
+            start=[rd.point(v["start"], f"vessels[{i}].start") for i, v in enumerate(ves)],
+            goal=[rd.point(v["goal"], f"vessels[{i}].goal") for i, v in enumerate(ves)],
             init_theta=[rd.number(v["heading"], f"vessels[{i}].heading")
                         for i, v in enumerate(ves)],
             init_speed=[rd.number(v["speed"], f"vessels[{i}].speed") for i, v in enumerate(ves)],
@@ -476,7 +503,12 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
             name=d.get("name"),
         )
     except ScenarioError as exc:
-        raise ScenarioError(str(exc).replace("scenario:", f"{source}:", 1)) from None
+        # validate() names fields as the reference format does; say them in this format
+        msg = str(exc).replace("scenario:", f"{source}:", 1)
+        for ref_name, own in _ASVNAV_FIELD_NAMES.items():
+            msg = msg.replace(f"field {ref_name!r}", f"field {own!r}")
+        msg = re.sub(r"field 'robots\.([\w./]+)\[(\d+)\]'", r"field 'vessels[\2].params.\1'", msg)
+        raise ScenarioError(msg) from None
     except ValueError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
     return sc

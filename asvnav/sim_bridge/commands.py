@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from asvnav.argtypes import output_file, positive_float, positive_int
 from asvnav.errors import UserError
 
 
@@ -27,10 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default=None,
                    help="vessel policy (default adaptive-iqn with models/iqn.onnx, else apf)")
     p.add_argument("--model", default=None, help="ONNX model for a learned policy")
-    p.add_argument("--time-limit", type=int, default=360)
-    p.add_argument("--out", default="out/demo.png",
+    p.add_argument("--time-limit", type=positive_int, default=360,
+                   help="steps of 0.5 s (default 360)")
+    p.add_argument("--out", default="out/demo.png", type=output_file(".png"),
                    help="PNG to write (default out/demo.png); the MCAP file goes next to it")
-    p.add_argument("--start-timeout", type=float, default=60.0,
+    p.add_argument("--start-timeout", type=positive_float, default=60.0,
                    help="seconds to wait for the vessel processes (default 60)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: as fast as the vessels answer (default); realtime: one "
@@ -49,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "episode (.gif). Without options: --summary.")
     p.add_argument("file", metavar="RUN.mcap")
     p.add_argument("--verify", action="store_true", help="re-simulate and compare states")
-    p.add_argument("--render", metavar="OUT.png|OUT.gif", default=None)
+    p.add_argument("--render", metavar="OUT.png|OUT.gif", default=None,
+                   type=output_file(".png", ".gif"),
+                   help="draw the trajectories (.png) or animate the episode (.gif)")
     p.add_argument("--summary", action="store_true", help="print the summary")
     p.add_argument("--json", action="store_true", help="print the episode record as JSON")
     p.set_defaults(func=cmd_replay)
@@ -99,13 +103,23 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
+    from asvnav.policies.base import policy_names
+    from asvnav.policies.commands import policy_params
     from asvnav.policies.learned import DEFAULT_MODELS
 
     if args.policy is not None:
+        if args.policy not in policy_names():
+            raise UserError(f"unknown policy {args.policy!r}; choose one of "
+                            f"{', '.join(policy_names())}")
+        policy_params(args, args.policy)  # checks --model (exists, fits the policy)
         return args.policy, args.model
-    model = Path(args.model) if args.model else DEFAULT_MODELS["iqn"]
+    if args.model is not None:  # a model named by the user must exist: no silent fallback
+        policy_params(args, "adaptive-iqn")
+        return "adaptive-iqn", args.model
+    model = DEFAULT_MODELS["iqn"]
     if model.is_file():
         return "adaptive-iqn", str(model)
+    print(f"note: {model} not found: the demo's vessels use APF", file=sys.stderr)
     return "apf", None
 
 
@@ -113,9 +127,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Entry point of `asvnav demo`: bridge in this process, vessels as child processes."""
     import os
 
-    import zenoh
-
-    from asvnav.runtime.zenoh_config import build_config
+    from asvnav.runtime.zenoh_config import build_config, open_session
     from asvnav.sim.files import load_scenario, split_index
     from asvnav.sim.scenario import ScenarioError
     from asvnav.sim_bridge.engine import StartTimeout
@@ -146,8 +158,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     session: Any = None
     with sigterm_as_interrupt():
         try:
-            session = zenoh.open(build_config(mode="peer", listen=[endpoint],
-                                              multicast_scouting=False))
+            session = open_session(build_config(mode="peer", listen=[endpoint],
+                                                multicast_scouting=False))
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model))
 

@@ -159,7 +159,8 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
     """The episode record (shape of `asvnav evaluate`'s episodes entries) from the steps.
 
     Built from the logged states, actions and reward flags alone, so it works on a truncated
-    log too (vessels still under way then count as "timeout", as in `rollout`).
+    log too: if the log ends before the episode, vessels still under way are "unfinished"
+    and the record says "truncated": true.
     """
     from asvnav.sim_bridge.engine import episode_record
 
@@ -194,7 +195,16 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
                 elif rw["truncated"][k]:
                     outcome[i] = "timeout"
     index = int(run.config.get("index", 0) or 0)
-    return episode_record(sc, index, outcome, steps, energy, traj, decimals)
+    record = episode_record(sc, index, outcome, steps, energy, traj, decimals)
+    if run.truncated and run.episode is None:
+        # the log ends before the episode did: vessels still under way did not time out
+        for i, vessel in enumerate(record["vessels"]):
+            if not outcome[i]:
+                vessel["outcome"] = "unfinished"
+        record["timeouts"] = sum(v["outcome"] == "timeout" for v in record["vessels"])
+        record["unfinished"] = sum(v["outcome"] == "unfinished" for v in record["vessels"])
+        record["truncated"] = True
+    return record
 
 
 @dataclass
@@ -338,8 +348,9 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     status = "succeeded" if rec["success"] else "failed"
     if run.truncated and run.episode is None:
         status = "unfinished (log truncated)"
+    unfinished = f", {rec['unfinished']} unfinished" if rec.get("unfinished") else ""
     lines.append(f"outcome: episode {status}; {rec['collisions']} collision(s), "
-                 f"{rec['timeouts']} timeout(s), {run.last_step} steps")
+                 f"{rec['timeouts']} timeout(s){unfinished}, {run.last_step} steps")
     models = {}
     for msg in run.actions.values():
         for k, i in enumerate(msg["ids"]):

@@ -25,7 +25,9 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from asvnav.argtypes import non_negative_int, output_file, positive_float, positive_int
 from asvnav.errors import UserError
+from asvnav.paths import check_output_file
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +86,14 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
                      "optionally with :INDEX")
     src.add_argument("--level", type=int, choices=range(5),
                      help="generate a scenario of paper evaluation level L (with --seed)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the generated scenario")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of the generated scenario")
     p.add_argument("--obstacles", action="store_true", help="with --level: add obstacles")
     p.add_argument("--run", default=None, metavar="RUN",
                    help="run id (key space asvnav/<RUN>/; default run-<time>-<pid>)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="stepping mode (default lockstep)")
-    p.add_argument("--period", type=float, default=0.5,
+    p.add_argument("--period", type=positive_float, default=0.5,
                    help="realtime step period in seconds (default 0.5)")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--vessels-external", action="store_true",
@@ -101,13 +104,15 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--risk", default=None, help="IQN --policy: greedy, adaptive or phi")
     p.add_argument("--taus", choices=("random", "grid"), default=None,
                    help="IQN --policy quantile fractions")
-    p.add_argument("--action-timeout", type=float, default=2.0, metavar="S",
+    p.add_argument("--action-timeout", type=positive_float, default=2.0, metavar="S",
                    help="lockstep: seconds to wait for a step's actions (default 2)")
-    p.add_argument("--start-timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--start-timeout", type=positive_float, default=30.0, metavar="S",
                    help="seconds to wait for every vessel to appear (default 30)")
-    p.add_argument("--time-limit", type=int, default=360, help="steps of 0.5 s (default 360)")
-    p.add_argument("--out", default=None, help="MCAP file (default runs/<RUN>.mcap)")
-    p.add_argument("--flush-every", type=int, default=10,
+    p.add_argument("--time-limit", type=positive_int, default=360,
+                   help="steps of 0.5 s (default 360)")
+    p.add_argument("--out", default=None, type=output_file(".mcap"),
+                   help="MCAP file (default runs/<RUN>.mcap)")
+    p.add_argument("--flush-every", type=positive_int, default=10,
                    help="steps per MCAP chunk written to disk (default 10)")
     p.add_argument("--json", action="store_true",
                    help="print the episode record as one JSON line on stdout")
@@ -292,22 +297,12 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         P.validate_run_id(run)
     except P.ProtocolError as exc:
         raise UserError(str(exc)) from None
-    if args.time_limit < 1:
-        raise UserError("--time-limit must be at least 1")
-    if args.action_timeout <= 0 or args.start_timeout <= 0 or args.period <= 0:
-        raise UserError("--action-timeout, --start-timeout and --period must be positive")
     if args.policy is None and (args.model or args.risk or args.taus):
         raise UserError("--model/--risk/--taus go with --policy")
-    params: dict[str, Any] = {}
-    if args.model is not None:
-        if not Path(args.model).is_file():
-            raise UserError(f"{args.model}: no such model file")
-        params["model"] = args.model
-    if args.risk is not None:
-        params["risk"] = args.risk if args.risk in ("greedy", "adaptive") else float(args.risk)
-    if args.taus is not None:
-        params["taus"] = args.taus
-    out = Path(args.out) if args.out else Path("runs") / f"{run}.mcap"
+    from asvnav.policies.commands import policy_params
+
+    params: dict[str, Any] = policy_params(args, args.policy) if args.policy else {}
+    out = Path(args.out) if args.out else check_output_file(Path("runs") / f"{run}.mcap")
     opts = BridgeOptions(
         run=run, out=out, mode=args.mode, time_limit=args.time_limit,
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,
@@ -320,9 +315,9 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     try:
         with sigterm_as_interrupt():
             if args.policy is None:
-                import zenoh
+                from asvnav.runtime.zenoh_config import open_session
 
-                session = zenoh.open(zenoh_config(args))
+                session = open_session(zenoh_config(args))
                 print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
                       f"(asvnav vessel --run {run} --id 0..{scenario.n_vessels - 1})",
                       file=sys.stderr, flush=True)

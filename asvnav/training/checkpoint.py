@@ -173,6 +173,9 @@ def load_checkpoint(
     """Read and validate a checkpoint; raises UserError naming the path for a missing,
     corrupt or wrong file. trusted=True allows arbitrary pickled objects."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory; give a checkpoint file (e.g. "
+                        f"{path / 'checkpoints' / 'best.pt'})")
     if not path.is_file():
         raise UserError(f"{path}: checkpoint not found")
     if not zipfile.is_zipfile(path):

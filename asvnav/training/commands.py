@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from asvnav.argtypes import output_file
 from asvnav.errors import UserError
 from asvnav.training import config as C
 
@@ -53,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "environment steps, mean and standard-error band over seeds, "
                          "grouping runs by the algo of their config.json.")
     pp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories")
-    pp.add_argument("--out", required=True, help="output PNG")
+    pp.add_argument("--out", required=True, type=output_file(".png"), help="output PNG")
     pp.add_argument("--title", default=None, help="figure title")
     pp.set_defaults(func=cmd_plot)
 

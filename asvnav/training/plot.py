@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from asvnav.errors import UserError
+from asvnav.paths import atomic_path
 from asvnav.training.config import resolve_schedule
 
 COLORS = {"iqn": "tab:blue", "dqn": "tab:orange"}
@@ -133,7 +134,9 @@ def plot_learning_curves(run_dirs: Sequence[str | Path], out: str | Path,
     fig.suptitle(title or "evaluation during training (mean +- standard error over seeds)")
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format=out.suffix.lstrip(".").lower() or "png")
+    finally:
+        plt.close(fig)
     return out

@@ -1,0 +1,181 @@
+"""Bad input to the commands: a one-line error and exit code 2, before any work, and no
+file (final or temporary) left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from asvnav.cli import main
+from asvnav.errors import UserError
+from asvnav.paths import atomic_path, check_output_file
+from asvnav.sim.files import load_scenarios, save_scenarios
+
+
+@pytest.fixture
+def scenario(tmp_path):
+    path = tmp_path / "s.json"
+    save_scenarios(path, load_scenarios("paper:obstacles")[450])
+    return path
+
+
+def run(argv: list[str], capsys) -> tuple[int, str]:
+    """main(argv) -> (exit code, stderr); argparse errors (SystemExit) count as codes."""
+    try:
+        rc = main(argv)
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return rc, err
+
+
+def listing(d) -> list[str]:
+    return sorted(p.name for p in d.iterdir())
+
+
+@pytest.mark.parametrize(
+    "out, message",
+    [
+        ("afile/x.png", "afile is not a directory"),
+        ("adir", "must end with .png"),
+        ("", "output path is empty"),
+        ("x.txt", "must end with .png"),
+        ("/proc/asvnav/x.png", "cannot write"),
+    ],
+)
+def test_bad_output_paths_are_refused_up_front(tmp_path, scenario, capsys, monkeypatch, out,
+                                               message):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("a file")
+    (tmp_path / "adir").mkdir()
+    before = listing(tmp_path)
+    rc, err = run(["sim", "render", str(scenario), "--out", out], capsys)
+    assert rc == 2 and message in err, err
+    assert listing(tmp_path) == before
+
+
+def test_a_directory_as_output_file(tmp_path, scenario, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "out.json").mkdir()
+    rc, err = run(["sim", "convert", str(scenario), "--out", "out.json"], capsys)
+    assert rc == 2 and "is a directory" in err
+    assert listing(tmp_path) == ["out.json", "s.json"]
+
+
+def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
+    (tmp_path / "afile").write_text("")
+    rc, err = run(["evaluate", "--scenarios", str(scenario), "--policy", "apf",
+                   "--out", str(tmp_path / "afile" / "r.json")], capsys)
+    assert rc == 2 and "afile is not a directory" in err
+    assert "apf on" not in capsys.readouterr().out  # no evaluation ran
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["evaluate", "--scenarios", "S", "--policy", "apf", "--limit", "0"], "--limit"),
+        (["evaluate", "--scenarios", "S", "--policy", "apf", "--workers", "-2"], "--workers"),
+        (["evaluate", "--scenarios", "S", "--policy", "apf", "--model", "S"],
+         "policy 'apf' takes no --model"),
+        (["evaluate", "--scenarios", "S", "--policy", "iqn", "--risk", "foo"], "--risk"),
+        (["sim", "run", "--scenario", "S", "--policy", "apf", "--seed", "-1"], "--seed"),
+        (["sim", "run", "--scenario", "S", "--policy", "apf", "--flush-every", "0"],
+         "--flush-every"),
+        (["sim", "run", "--scenario", "S", "--policy", "iqn", "--risk", "foo"], "--risk"),
+        (["sim", "generate", "--level", "1", "--vessels", "5", "--out", "OUT.json"],
+         "cannot be combined with --level"),
+        (["sim", "generate", "--obstacles", "--out", "OUT.json"], "--obstacles goes with --level"),
+        (["sim", "generate", "--seed", "-1", "--out", "OUT"], "--seed"),
+        (["sim", "verify-trace", "--tol", "-1", "S"], "--tol"),
+        (["sim", "render", "S:-1", "--out", "OUT.png"], "bad scenario index"),
+        (["sim", "render", "S:0", "--index", "1", "--out", "OUT.png"], "disagree"),
+        (["demo", "--time-limit", "-1", "--out", "OUT.png"], "--time-limit"),
+        (["demo", "--policy", "nope", "--out", "OUT.png"], "unknown policy 'nope'"),
+        (["demo", "--model", "missing.onnx", "--out", "OUT.png"], "no such model file"),
+    ],
+)
+def test_bad_arguments(tmp_path, scenario, capsys, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    argv = [a.replace("S", str(scenario)) if a.startswith("S") else a for a in argv]
+    argv = [a.replace("OUT", str(tmp_path / "out")) for a in argv]
+    rc, err = run(argv, capsys)
+    assert rc == 2 and message in err, err
+    assert listing(tmp_path) == ["s.json"], "nothing may be written"
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.__setitem__("world", "x"), "field 'world': expected an object"),
+        (lambda d: d["world"].__setitem__("width", -50), "field 'world.width': must be positive"),
+        (lambda d: d["vessels"][0].__setitem__("start", [1.0]),
+         "field 'vessels[0].start': expected [x, y]"),
+        (lambda d: d["world"].__setitem__("r0", -1), "field 'world.r0'"),
+        (lambda d: d["vessels"][0].__setitem__("speed", -1), "field 'vessels[].speed'"),
+    ],
+)
+def test_bad_scenario_values_name_the_field(tmp_path, scenario, capsys, edit, message):
+    d = json.loads(scenario.read_text())
+    edit(d)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(d))
+    for argv in (["sim", "render", str(bad), "--out", str(tmp_path / "r.png")],
+                 ["evaluate", "--scenarios", str(bad), "--policy", "apf",
+                  "--out", str(tmp_path / "r.json")]):
+        rc, err = run(argv, capsys)
+        assert rc == 2 and message in err, err
+    assert listing(tmp_path) == ["bad.json", "s.json"]
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda t: t["steps"][0].__setitem__("actions", [99] * 3), "out of range 0..8"),
+        (lambda t: t["steps"][0].__setitem__("actions", ["x"] * 3), "invalid literal"),
+        (lambda t: t.__setitem__("initial_states", t["initial_states"][:1]), "not a valid"),
+        (lambda t: t.pop("steps"), "missing field 'steps'"),
+    ],
+)
+def test_bad_trace_contents(tmp_path, traces, capsys, edit, message):
+    trace = json.loads(json.dumps(traces[0]))
+    edit(trace)
+    bad = tmp_path / "t.json"
+    bad.write_text(json.dumps(trace))
+    rc, err = run(["sim", "verify-trace", str(bad)], capsys)
+    assert rc == 2 and "not a valid trace" in err and message in err, err
+
+
+def test_zenoh_failure_is_one_line(capsys):
+    rc, err = run(["vessel", "--id", "0", "--run", "r1", "--policy", "apf",
+                   "--no-multicast-scouting", "--listen", "tcp/192.0.2.1:7447"], capsys)
+    assert rc == 2 and "cannot open the Zenoh session" in err, err
+    assert ".rs:" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "x.bin"
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("crash")
+    assert listing(tmp_path) == []
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(b"whole")
+    assert target.read_bytes() == b"whole" and listing(tmp_path) == ["x.bin"]
+    assert oct(target.stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+
+
+def test_check_output_file_creates_parents(tmp_path):
+    p = check_output_file(tmp_path / "a" / "b" / "c.json", (".json", ".json.gz"))
+    assert p.parent.is_dir() and not p.exists()
+    assert check_output_file(tmp_path / "d.JSON.GZ", (".json", ".json.gz")).name == "d.JSON.GZ"
+    with pytest.raises(UserError, match="must end with"):
+        check_output_file(tmp_path / "e.gz", (".json", ".json.gz"))
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
