@@ -13,7 +13,6 @@ greedy actions. The check runs before the file is moved into place.
 
 from __future__ import annotations
 
-import gzip
 import hashlib
 import json
 from pathlib import Path
@@ -96,13 +95,17 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
 
 
 def load_forward(path: str | Path) -> dict[str, np.ndarray]:
-    """A reference forward file (gzip JSON, like forward_seed5.json.gz) as arrays."""
+    """A reference forward file (JSON, gzipped or not, like forward_seed5.json.gz) as arrays."""
+    from asvnav.sim.files import read_json
+    from asvnav.sim.scenario import ScenarioError
+
     path = Path(path)
     try:
-        with gzip.open(path, "rt") as fh:
-            raw = json.load(fh)
-    except (OSError, ValueError) as exc:
-        raise ExportError(f"{path}: unreadable forward file: {exc}") from None
+        raw = read_json(path)
+    except ScenarioError as exc:
+        raise ExportError(f"unreadable forward file: {exc}") from None
+    if not isinstance(raw, dict):
+        raise ExportError(f"{path}: not a forward file (expected a JSON object)")
     return {k: np.asarray(v) for k, v in raw.items() if k != "note"}
 
 
