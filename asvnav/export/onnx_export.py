@@ -16,16 +16,17 @@ With `int8`, the K-dependent matmuls are quantized with onnxruntime's `quantize_
 (per-channel int8 weights, uint8 activations scaled per call), and the weights' plain
 rounding is replaced by error-compensating rounding on the same grid (GPTQ), calibrated on
 4,000 simulator observations other than the check's. On the shipped-scale IQN this takes
-the agreement from ~97% (plain rounding; ~92% with per-tensor weights) to 98.9-99.3% at the
-same speed. Also tried, and no better on held-out observations: bias correction, clipped
-scales, SmoothQuant-style rescaling, more calibration data, and end-to-end fine-tuning of
-the rounding (straight-through) against the fp32 Q values. The report gives the greedy-action agreement with the fp32 model over 10,000 single
-decisions (B=1, as on a vessel: dynamic quantization scales activations per call, so the
-batch size changes results) and the latency ratio. The target is >= 99% agreement; below
-it the export still succeeds with a warning, because the paper's IQN has many near-ties
-(fp32 itself changes its greedy action on ~7% of observations when the taus are redrawn,
-reported as `fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is
-considered broken and nothing is written.
+the agreement from ~97% (plain rounding; ~92% with per-tensor weights) to 98.9-99.3% at
+the same speed. Also tried, and no better on held-out observations: bias correction,
+clipped scales, SmoothQuant-style rescaling, more calibration data, and end-to-end fine-
+tuning of the rounding (straight-through) against the fp32 Q values. The report gives the
+greedy-action agreement with the fp32 model over 10,000 single decisions (B=1, as on a
+vessel: dynamic quantization scales activations per call, so the batch size changes
+results) and the latency ratio. The target is >= 99% agreement; below it the export still
+succeeds with a warning, because the paper's IQN has many near-ties (fp32 itself changes
+its greedy action on ~7% of observations when the taus are redrawn, reported as
+`fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is considered
+broken and nothing is written.
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ import ast
 import dataclasses
 import inspect
 import json
+import math
 import re
 import textwrap
 import typing
@@ -156,6 +157,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         if choices and getattr(cfg, f.name) not in choices:
             raise ValueError(f"{f.name}: {getattr(cfg, f.name)!r} is not one of "
                              f"{', '.join(choices)}")
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{f.name} must be a finite number, got {value}")
     positive = ("total_steps", "n_envs", "time_limit", "buffer_size", "batch_size",
                 "train_freq", "target_update_freq", "n_quantiles", "n_target_quantiles",
                 "n_action_quantiles", "eval_every", "eval_time_limit", "log_every")
@@ -169,8 +174,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
     if not 0.0 < cfg.gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {cfg.gamma}")
-    if cfg.learning_rate <= 0 or cfg.max_grad_norm <= 0 or cfg.kappa <= 0:
-        raise ValueError("learning_rate, max_grad_norm and kappa must be > 0")
+    for name in ("learning_rate", "max_grad_norm", "kappa"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(cfg, name)}")
     for name in ("eps_start", "eps_end", "eps_fraction"):
         if not 0.0 <= getattr(cfg, name) <= 1.0:
             raise ValueError(f"{name} must be in [0, 1], got {getattr(cfg, name)}")
