@@ -11,6 +11,7 @@ import argparse
 import importlib
 import importlib.util
 import logging
+import os
 import sys
 
 from asvnav import __version__
@@ -75,9 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"asvnav: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`asvnav replay ... | head`): stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
     except OSError as exc:  # a file system failure the command did not foresee: no traceback
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"asvnav: error:{where}: {exc.strerror or exc}", file=sys.stderr)
+        where = f" {exc.filename}:" if exc.filename else ""
+        print(f"asvnav: error:{where} {exc.strerror or exc}", file=sys.stderr)
         return 2
     return int(rc or 0)
 
