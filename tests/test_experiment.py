@@ -327,3 +327,36 @@ def test_fig3_draws_learning_curves_of_runs(tmp_path):
     F.fig3(runs, tmp_path / "fig3.png")
     px = _png_pixels(tmp_path / "fig3.png")
     assert px.std() > 20
+
+
+def test_sign_test_p_values():
+    from asvnav.experiments.report import sign_test_p
+
+    assert sign_test_p(0, 0) == 1.0 and sign_test_p(3, 3) == 1.0
+    assert sign_test_p(0, 6) == pytest.approx(2 / 64)
+    assert sign_test_p(8, 2) == pytest.approx(2 * (1 + 10 + 45) / 1024)
+    assert sign_test_p(2, 8) == sign_test_p(8, 2)
+
+
+def test_paired_comparison_counts_episodes_one_by_one(run):
+    from asvnav.experiments.report import paired, render
+
+    results, _, _ = run
+    res = copy.deepcopy(results)
+    for s in res["sets"].values():  # stand-ins: apf as ours, rvo as the reference
+        s["methods"]["adaptive-iqn"] = s["methods"]["apf"]
+        s["methods"]["ref-adaptive-iqn"] = s["methods"]["rvo"]
+    cmp = paired(res, "obstacles", "adaptive-iqn", "ref-adaptive-iqn")
+    ours = res["sets"]["obstacles"]["methods"]["apf"]["episodes"]
+    theirs = res["sets"]["obstacles"]["methods"]["rvo"]["episodes"]
+    for level, row in cmp.items():
+        pairs = [(a["success"], b["success"]) for a, b in zip(ours, theirs, strict=True)
+                 if str(a["level"]) == level]
+        assert row["n"] == len(pairs) == PER_LEVEL
+        assert row["only_left"] == sum(a and not b for a, b in pairs)
+        assert row["only_right"] == sum(b and not a for a, b in pairs)
+        assert row["both"] + row["only_left"] + row["only_right"] + row["neither"] == row["n"]
+    text = render(res, {}, "asvnav experiment ...")
+    assert "| obstacles | 0 | 2 |" in text and "McNemar" in text
+    assert paired(results, "obstacles", "adaptive-iqn", "ref-adaptive-iqn") is None
+    assert "McNemar" not in render(results, {}, "asvnav experiment ...")

@@ -107,6 +107,62 @@ def targets(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def sign_test_p(b: int, c: int) -> float:
+    """Two-sided exact McNemar (sign) test p-value for b vs c discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired(results: dict[str, Any], set_name: str, left: str,
+           right: str) -> dict[str, dict[str, Any]] | None:
+    """Episode-by-episode comparison of two methods on the same scenarios, per level:
+    {level: {"n", "both", "only_left", "only_right", "neither", "p"}} (p: `sign_test_p` of
+    the discordant pairs), or None if either method was not run on the set."""
+    methods = results["sets"].get(set_name, {}).get("methods", {})
+    if left not in methods or right not in methods:
+        return None
+
+    def key(ep: dict[str, Any]) -> Any:
+        return ep.get("file_index", ep.get("index"))
+
+    right_by = {key(ep): ep for ep in methods[right]["episodes"]}
+    out: dict[str, dict[str, Any]] = {}
+    for ep in methods[left]["episodes"]:
+        other = right_by.get(key(ep))
+        if other is None:
+            continue
+        row = out.setdefault(str(ep["level"]), {"n": 0, "both": 0, "only_left": 0,
+                                                "only_right": 0, "neither": 0})
+        row["n"] += 1
+        a, b = bool(ep["success"]), bool(other["success"])
+        row["both" if a and b else "only_left" if a else "only_right" if b else "neither"] += 1
+    for row in out.values():
+        row["p"] = sign_test_p(row["only_left"], row["only_right"])
+    return dict(sorted(out.items()))
+
+
+def _paired_table(results: dict[str, Any]) -> list[str]:
+    """Markdown: asvnav vs reference adaptive IQN, scenario by scenario (empty if not run)."""
+    rows = []
+    for set_name in SETS:
+        cmp = paired(results, set_name, "adaptive-iqn", "ref-adaptive-iqn")
+        for level, r in (cmp or {}).items():
+            rows.append(f"| {set_name} | {level} | {r['n']} | {r['both']} | {r['only_left']} | "
+                        f"{r['only_right']} | {r['neither']} | {r['p']:.2g} |")
+    if not rows:
+        return []
+    return ["Target (a) scenario by scenario: both adaptive IQNs run the same episodes, so "
+            "the difference per level is in the episodes only one of them solves. p is the "
+            "two-sided exact McNemar (sign) test on those; a small p (< 0.05) means the "
+            "difference is unlikely to be noise.", "",
+            "| set | level | episodes | both succeed | only asvnav | only reference | "
+            "neither | p |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            *rows, ""]
+
+
 def _stat(s: dict[str, Any], digits: int = 1) -> str:
     if s["median"] is None:
         return "-"
@@ -179,6 +235,7 @@ def render(results: dict[str, Any], figures: dict[str, Any], command: str) -> st
         for reason, n in reasons.items():
             L.append(f"  - not evaluated ({n} comparison{'s' * (n > 1)}): {reason}")
     L.append("")
+    L += _paired_table(results)
     for set_name, set_result in results["sets"].items():
         L += [f"## Set `{set_result['scenarios']}`", ""]
         first = next(iter(set_result["methods"].values()))
