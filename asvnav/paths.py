@@ -31,19 +31,7 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...] = 
         raise UserError(f"{p}: the output must end with {' or '.join(suffixes)}")
     if p.is_dir():
         raise UserError(f"{p}: is a directory; give a file name")
-    parent = p.parent
-    for ancestor in (parent, *parent.parents):
-        if ancestor.exists():
-            if not ancestor.is_dir():
-                raise UserError(f"cannot write {p}: {ancestor} is not a directory")
-            break
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=parent, prefix=f".{p.name}.", suffix=".probe")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise UserError(f"cannot write {p}: {exc.strerror or exc}") from None
+    _make_writable_dir(p.parent, f"cannot write {p}")
     return p
 
 
@@ -55,19 +43,24 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
     p = Path(text)
     if p.exists() and not p.is_dir():
         raise UserError(f"{p}: exists and is not a directory")
-    for ancestor in p.parents:
+    _make_writable_dir(p, f"cannot write in {p}")
+    return p
+
+
+def _make_writable_dir(d: Path, what: str) -> None:
+    """mkdir -p `d`, then prove it writable with a temporary file; UserError(what: why)."""
+    for ancestor in (d, *d.parents):
         if ancestor.exists():
             if not ancestor.is_dir():
-                raise UserError(f"cannot create {p}: {ancestor} is not a directory")
+                raise UserError(f"{what}: {ancestor} is not a directory")
             break
     try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=p, prefix=".asvnav.", suffix=".probe")
+        d.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=d, prefix=".asvnav.", suffix=".probe")
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise UserError(f"cannot write in {p}: {exc.strerror or exc}") from None
-    return p
+        raise UserError(f"{what}: {exc.strerror or exc}") from None
 
 
 @contextlib.contextmanager
