@@ -10,6 +10,7 @@ import argparse
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from asvnav.errors import UserError
 from asvnav.paths import check_output_dir, check_output_file
@@ -32,36 +33,28 @@ def _float(text: str) -> float:
     return value
 
 
-def positive_int(text: str) -> int:
-    """An integer >= 1."""
-    value = _int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+def _checked(convert: Callable[[str], Any], ok: Callable[[Any], bool],
+             rule: str) -> Callable[[str], Any]:
+    """An argparse type: convert(text), then refuse a value for which ok() is false."""
+
+    def parse(text: str) -> Any:
+        value = convert(text)
+        if not ok(value):
+            shown = f"{value:g}" if isinstance(value, float) else value
+            raise argparse.ArgumentTypeError(f"{rule}, got {shown}")
+        return value
+
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """An integer >= 0."""
-    value = _int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0."""
-    value = _float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value:g}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    """A finite number >= 0."""
-    value = _float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value:g}")
-    return value
+#: An integer >= 1.
+positive_int = _checked(_int, lambda v: v >= 1, "must be at least 1")
+#: An integer >= 0.
+non_negative_int = _checked(_int, lambda v: v >= 0, "must be >= 0")
+#: A finite number > 0.
+positive_float = _checked(_float, lambda v: v > 0, "must be > 0")
+#: A finite number >= 0.
+non_negative_float = _checked(_float, lambda v: v >= 0, "must be >= 0")
 
 
 def output_file(*suffixes: str) -> Callable[[str], Path]:
