@@ -34,7 +34,6 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-import os
 import tempfile
 import time
 import warnings
@@ -50,6 +49,7 @@ import torch
 
 from asvnav.errors import UserError
 from asvnav.export.metadata import DEFAULT_K, build_metadata, stamp
+from asvnav.paths import atomic_path
 from asvnav.policies.learned import (
     GRAPH_INPUTS,
     GRAPH_OUTPUTS,
@@ -385,23 +385,11 @@ def single_decision_p50_us(model: OnnxModel, n: int = 2000, warmup: int = 200) -
     return float(np.percentile(times, 50) / 1e3)
 
 
-def _chmod_default(path: Path) -> None:
-    """Give a mkstemp file (mode 0600) the mode a plain open() would: 0666 minus umask."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
 def _write_verified(data: bytes, out: Path, verify: Any) -> tuple[OnnxModel, Any]:
     """Write `data` to a temp file next to `out`, run verify(OnnxModel), then os.replace.
     On any failure the temp file is removed and ExportError says why."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        _chmod_default(tmp)
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(data)
         try:
             model = OnnxModel.load(tmp)
         except ModelError as exc:
@@ -409,10 +397,6 @@ def _write_verified(data: bytes, out: Path, verify: Any) -> tuple[OnnxModel, Any
                 f"{out}: exported model does not load: {exc}; no file written"
             ) from None
         result = verify(model)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     model.path = out
     return model, result
 

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pickle
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -37,6 +35,7 @@ import torch
 from torch import nn
 
 from asvnav.errors import UserError
+from asvnav.paths import atomic_path
 from asvnav.training.networks import ALGOS, DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
 
 CHECKPOINT_FORMAT = "asvnav-checkpoint"
@@ -103,13 +102,6 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
     return out
 
 
-def _chmod_default(path: Path) -> None:
-    """Give a mkstemp file (mode 0600) the mode a plain open() would: 0666 minus umask."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
 def save_checkpoint(
     path: str | Path,
     *,
@@ -149,16 +141,8 @@ def save_checkpoint(
         **extra,
     }
     validate_checkpoint(ckpt, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(ckpt, fh)
-        _chmod_default(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        torch.save(ckpt, fh)
     return path
 
 

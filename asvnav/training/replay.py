@@ -11,13 +11,12 @@ uncompressed as float32 npz (the same 318 MB when full; writing takes about a se
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from asvnav.paths import atomic_path
 from asvnav.sim.layout import OBS_DIM
 
 REPLAY_FORMAT = "asvnav-replay-1"
@@ -78,23 +77,13 @@ class ReplayBuffer:
         """Write the filled rows and the ring position atomically (npz, float32).
         `step` (environment steps) lets a resume check the file matches its checkpoint."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         n = self.size
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, format=np.array(REPLAY_FORMAT), step=np.int64(step),
-                         capacity=np.int64(self.capacity), pos=np.int64(self.pos),
-                         size=np.int64(n), obs=self.obs[:n], next_obs=self.next_obs[:n],
-                         action=self.action[:n], reward=self.reward[:n],
-                         terminal=self.terminal[:n])
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; use the usual permissions
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, format=np.array(REPLAY_FORMAT), step=np.int64(step),
+                     capacity=np.int64(self.capacity), pos=np.int64(self.pos),
+                     size=np.int64(n), obs=self.obs[:n], next_obs=self.next_obs[:n],
+                     action=self.action[:n], reward=self.reward[:n],
+                     terminal=self.terminal[:n])
         return path
 
     def load(self, path: str | Path) -> int:
