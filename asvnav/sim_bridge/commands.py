@@ -90,12 +90,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         rc = 0 if rep.ok else 1
     if args.render:
         out = Path(args.render)
-        if out.suffix.lower() == ".gif":
-            path = render_gif(run, out)
-        elif out.suffix.lower() == ".png":
-            path = render_png(run, out)
-        else:
-            raise UserError(f"--render needs a .png or .gif file, got {out}")
+        # --render is checked to end with .png or .gif
+        path = render_gif(run, out) if out.suffix.lower() == ".gif" else render_png(run, out)
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
         print(json.dumps(record))
@@ -103,15 +99,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
-    from asvnav.policies.base import policy_names
     from asvnav.policies.commands import policy_params
     from asvnav.policies.learned import DEFAULT_MODELS
 
     if args.policy is not None:
-        if args.policy not in policy_names():
-            raise UserError(f"unknown policy {args.policy!r}; choose one of "
-                            f"{', '.join(policy_names())}")
-        policy_params(args, args.policy)  # checks --model (exists, fits the policy)
+        policy_params(args, args.policy)  # checks the name and --model (exists, fits)
         return args.policy, args.model
     if args.model is not None:  # a model named by the user must exist: no silent fallback
         policy_params(args, "adaptive-iqn")
