@@ -179,3 +179,21 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_demo_takes_a_named_model_file(tmp_path):
+    """demo has --model but no --risk/--taus: policy_params must cope (it once raised
+    AttributeError here)."""
+    import argparse
+
+    from asvnav.sim_bridge.commands import _demo_policy
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"x")
+    args = argparse.Namespace(policy=None, model=str(model))
+    assert _demo_policy(args) == ("adaptive-iqn", str(model))
+    args = argparse.Namespace(policy="dqn", model=str(model))
+    assert _demo_policy(args) == ("dqn", str(model))
+    with pytest.raises(UserError, match="takes no --model"):
+        _demo_policy(argparse.Namespace(policy="apf", model=str(model)))
+

@@ -58,7 +58,7 @@ def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
         if not model.is_file():
             raise UserError(f"{model}: no such model file")
         params["model"] = args.model
-    if args.risk is not None:
+    if getattr(args, "risk", None) is not None:  # `demo` has no --risk
         risk: str | float = args.risk
         if risk not in ("greedy", "adaptive"):
             try:
