@@ -227,6 +227,87 @@ def test_gptq_rows_beats_plain_rounding_on_the_same_grid() -> None:
     assert np.abs(q - rtn).max() <= 8
 
 
+def test_weight_splits_go_to_the_rows_of_outlier_weights() -> None:
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(30, 6))
+    w[7, 2], w[11, 4] = 40.0, -25.0  # two outliers, each dominating its column
+    copies = onnx_export.weight_splits(w, 3)
+    assert copies.dtype == np.int64 and copies.sum() == 30 + 3
+    assert copies[7] == 3 and copies[11] == 2  # 40/3 still beats 25/2 only until it is split
+    eff = np.abs(w) / copies[:, None]
+    assert eff.max() < 0.5 * np.abs(w).max()
+    assert np.array_equal(onnx_export.weight_splits(w, 0), np.ones(30, np.int64))
+
+
+@pytest.mark.parametrize("algo", ["iqn", "dqn"])
+def test_split_channels_computes_the_same_function(algo: str) -> None:
+    torch.manual_seed(5)
+    net = build_network(algo)
+    with torch.no_grad():  # outliers for the splits to find
+        net.hidden_layer.weight[3, 17] = 5.0
+        net.hidden_layer_2.weight[9, 40] = -4.0
+    wide = onnx_export.split_channels(net, {"hidden_layer": 6, "hidden_layer_2": 4})
+    assert wide.net.hidden_layer.in_features == 312 + 6
+    assert wide.net.hidden_layer.out_features == 156 + 4
+    assert wide.net.hidden_layer_2.in_features == 156 + 4
+    # the net itself is left alone
+    assert net.hidden_layer.in_features == 312 and net.hidden_layer.weight[3, 17] == 5.0
+    # and the outliers were split
+    assert wide.net.hidden_layer.weight.abs().max() < 5.0
+    assert wide.net.hidden_layer_2.weight.abs().max() < 4.0
+    inputs = onnx_export.verification_inputs(64, 8, seed=3)
+    names = ("obs", "taus", "cvar") if algo == "iqn" else ("obs",)
+    args = [torch.from_numpy(inputs[k]) for k in names]
+    with torch.no_grad():
+        ours, ref = wide(*args), onnx_export.export_wrapper(net)(*args)
+    pairs = zip(ours, ref, strict=True) if algo == "iqn" else [(ours, ref)]
+    for a, b in pairs:
+        assert a.shape == b.shape
+        assert torch.allclose(a, b, rtol=0, atol=1e-5 * max(1.0, float(b.abs().max())))
+
+
+def test_int8_iqn_graph_has_the_split_channels(tmp_path: Path) -> None:
+    from onnx import numpy_helper
+
+    export_model(build_network("iqn"), "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
+    graph = onnx.load(tmp_path / "q.onnx").graph
+    inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    shapes = sorted(inits[n.input[1]].shape for n in graph.node if n.op_type == "MatMulInteger")
+    n1, n2 = (onnx_export.INT8_SPLITS["iqn"][k] for k in ("hidden_layer", "hidden_layer_2"))
+    assert shapes == sorted([(64, 312 + n1), (312 + n1, 156 + n2), (156 + n2, 156)])
+
+
+def test_int8_export_refuses_a_channel_split_that_changes_the_function(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = onnx_export.split_channels
+
+    def broken(net: object, splits: dict[str, int]) -> torch.nn.Module:
+        wide = real(net, splits)
+        with torch.no_grad():
+            wide.net.hidden_layer.bias.add_(1.0)
+        return wide
+
+    monkeypatch.setattr(onnx_export, "split_channels", broken)
+    with pytest.raises(ExportError, match="channel-split graph differs from fp32"):
+        export_model(build_network("iqn"), "iqn", tmp_path / "q.onnx", int8=True)
+    assert not (tmp_path / "q.onnx").exists()
+
+
+SHIPPED_IQN_CHECKPOINT = (
+    Path(__file__).parents[1] / "training_runs/paper__iqn__1__20261213-193059/checkpoints/best.pt"
+)
+
+
+@pytest.mark.skipif(not SHIPPED_IQN_CHECKPOINT.exists(), reason="training run not in this tree")
+def test_int8_export_of_the_shipped_iqn_meets_the_agreement_target(tmp_path: Path) -> None:
+    """The >= 99% target on the full 10,000-decision check, for the checkpoint of
+    models/iqn.onnx (~10 s). The latency ratio is checked by benchmarks/policy_latency.py."""
+    report = export_checkpoint(SHIPPED_IQN_CHECKPOINT, tmp_path / "q.onnx", int8=True)
+    assert report.n_int8_agreement == 10_000
+    assert report.int8_agreement >= onnx_export.MIN_INT8_AGREEMENT
+
+
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
 def test_int8_graph_keeps_per_channel_scales(tmp_path: Path, algo: str) -> None:
     """Also for the DQN, whose Gemm weights the quantizer stores transposed."""

@@ -34,6 +34,7 @@ def _report_json(report: ExportReport) -> str:
             "fp32_resample_agreement": report.fp32_resample_agreement,
             "fp32_p50_us": report.fp32_p50_us,
             "int8_p50_us": report.int8_p50_us,
+            "int8_splits": report.int8_splits,
             "checks": report.checks,
         },
         default=str,

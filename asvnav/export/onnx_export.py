@@ -13,25 +13,31 @@ differ by a few ulps of the largest intermediate values, so a bare absolute 1e-5
 hold for trained networks whose values reach ~100.
 
 With `int8`, the K-dependent matmuls are quantized with onnxruntime's `quantize_dynamic`
-(per-channel int8 weights, uint8 activations scaled per call), and the weights' plain
-rounding is replaced by error-compensating rounding on the same grid (GPTQ), calibrated on
-4,000 simulator observations other than the check's. On the shipped-scale IQN this takes
-the agreement from ~97% (plain rounding; ~92% with per-tensor weights) to 98.9-99.3% at
-the same speed. Also tried, and no better on held-out observations: bias correction,
-clipped scales, SmoothQuant-style rescaling, more calibration data, and end-to-end fine-
-tuning of the rounding (straight-through) against the fp32 Q values. The report gives the
-greedy-action agreement with the fp32 model over 10,000 single decisions (B=1, as on a
-vessel: dynamic quantization scales activations per call, so the batch size changes
-results) and the latency ratio. The target is >= 99% agreement; below it the export still
-succeeds with a warning, because the paper's IQN has many near-ties (fp32 itself changes
-its greedy action on ~7% of observations when the taus are redrawn, reported as
-`fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is considered
-broken and nothing is written.
+(per-channel int8 weights, uint8 activations scaled per call). Two things make the IQN's
+int8 weights lose less, at the same int8 arithmetic:
+- outlier channel splitting (`split_channels`): before quantizing, the input channels that
+  hold the largest weights of the hidden layers are duplicated and share those weights, an
+  exact rewrite of the fp32 network that shrinks the per-column int8 steps;
+- error-compensating rounding on the same grid (GPTQ, `gptq_rows`), calibrated on 4,000
+  simulator observations other than the check's.
+On the paper-scale IQNs plain rounding agrees with fp32 on ~97% of greedy actions, GPTQ
+alone on 98.8-98.9%, and both on 99.3-99.4%, for ~6% more int8 time. Also tried, and no
+better on held-out observations: bias correction, clipped scales, SmoothQuant-style
+rescaling, splitting the channels with the largest activations, more calibration data, and
+end-to-end fine-tuning of the rounding (straight-through) against the fp32 Q values. The
+report gives the greedy-action agreement with the fp32 model over 10,000 single decisions
+(B=1, as on a vessel: dynamic quantization scales activations per call, so the batch size
+changes results) and the latency ratio. The target is >= 99% agreement; below it the
+export still succeeds with a warning, because the paper's IQN has many near-ties (fp32
+itself changes its greedy action on ~7% of observations when the taus are redrawn,
+reported as `fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is
+considered broken and nothing is written.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import logging
 import tempfile
@@ -80,6 +86,14 @@ INT8_LAYERS: dict[str, tuple[str, ...]] = {
     "iqn": ("cos_embedding", "hidden_layer", "hidden_layer_2"),
     "dqn": ("hidden_layer", "hidden_layer_2"),
 }
+#: Outlier channel splitting before int8 (`split_channels`): per hidden layer, how many
+#: input channels get one more copy, each sharing the channel's weights. Chosen on the two
+#: paper-scale IQN seeds by agreement on held-out observations (16 to 64 splits per layer
+#: all gave 99.1-99.4%, against 98.8-98.9% without; the DQN gained nothing, so it has none).
+INT8_SPLITS: dict[str, dict[str, int]] = {
+    "iqn": {"hidden_layer": 32, "hidden_layer_2": 32},
+    "dqn": {},
+}
 
 
 class ExportError(UserError):
@@ -108,6 +122,8 @@ class ExportReport:
     n_int8_agreement: int = 0
     fp32_p50_us: float | None = None
     int8_p50_us: float | None = None
+    #: int8: input channels split per hidden layer before quantizing (`split_channels`)
+    int8_splits: dict[str, int] = field(default_factory=dict)
     #: extra checks (for example against reference forward data)
     checks: dict[str, Any] = field(default_factory=dict)
 
@@ -130,6 +146,9 @@ class ExportReport:
                 f"{100 * MIN_INT8_AGREEMENT:.0f}%: {met}); mean Q regret "
                 f"{self.int8_mean_regret:.4g}"
             )
+        if self.int8_splits:
+            split = ", ".join(f"{n} in {layer}" for layer, n in self.int8_splits.items())
+            lines.append(f"int8 outlier channel splitting: {split}")
         if self.fp32_resample_agreement is not None:
             lines.append(
                 "for scale: fp32 greedy-action agreement between two tau draws: "
@@ -187,10 +206,13 @@ def _quiet_export() -> Iterator[None]:
         root.removeFilter(drop)
 
 
-def to_onnx(net: IQN | DQN, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:
-    """Trace `net` (eval mode, CPU, float32) into an ONNX model with dynamic B and K."""
+def to_onnx(
+    net: IQN | DQN, opset: int = DEFAULT_OPSET, wrapper: torch.nn.Module | None = None
+) -> onnx.ModelProto:
+    """Trace `net` (eval mode, CPU, float32) into an ONNX model with dynamic B and K; or,
+    given, `wrapper`: an export wrapper of `net` with changed weights (`split_channels`)."""
     net = net.to("cpu", torch.float32).eval()
-    wrapper = export_wrapper(net).eval()
+    wrapper = (export_wrapper(net) if wrapper is None else wrapper).eval()
     algo = net.algo
     obs = torch.zeros(2, OBS_DIM)
     if algo == "iqn":
@@ -249,6 +271,63 @@ def gptq_rows(w: np.ndarray, scale: np.ndarray, x: np.ndarray, damp: float = 0.0
         err = (w[i] - q * s) / u[i, i]
         w[i + 1 :] -= np.outer(u[i, i + 1 :], err)
     return out[np.argsort(order)]
+
+
+def weight_splits(w: np.ndarray, n: int) -> np.ndarray:
+    """Copies per input row of w [in, out] (int [in], >= 1) after n greedy splits.
+
+    With per-output-column int8 scales, one large weight coarsens its whole column. Each
+    split gives the row that holds the largest weight of the most outlier-dominated column
+    (max |w| / rms) one more copy; the copies share the row's weights equally, and the
+    input channel is duplicated to feed them, so the layer computes the same sums."""
+    copies = np.ones(w.shape[0], np.int64)
+    magnitude = np.abs(w.astype(np.float64))
+    rms = np.sqrt(np.mean(magnitude**2, axis=0)) + 1e-30
+    for _ in range(n):
+        eff = magnitude / copies[:, None]
+        column = int(np.argmax(eff.max(axis=0) / rms))
+        copies[int(np.argmax(eff[:, column]))] += 1
+    return copies
+
+
+def split_channels(net: IQN | DQN, splits: dict[str, int]) -> torch.nn.Module:
+    """An export wrapper of `net` that computes the same function with more input channels
+    into its hidden layers and smaller weights on them (outlier channel splitting, Zhao et
+    al. 2019), so that int8 rounding per output column loses less.
+
+    `splits[layer]` is the number of `weight_splits` for "hidden_layer" and
+    "hidden_layer_2". Exact in real arithmetic: the copies of an input channel come from
+    duplicated output rows of the layers that feed it (the fused encoder and, for IQN, the
+    cosine embedding, whose elementwise product feeds "hidden_layer"; "hidden_layer" feeds
+    "hidden_layer_2"), and each copy carries weight / copies. Returns an eval-mode module
+    for `to_onnx(net, wrapper=...)`."""
+    wrapper = export_wrapper(copy.deepcopy(net).to("cpu", torch.float32).eval()).eval()
+    inner = wrapper.net
+
+    def params(layer: torch.nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+        """(weight [out, in], bias [out]) float64"""
+        return layer.weight.detach().double().numpy(), layer.bias.detach().double().numpy()
+
+    def linear(weight: np.ndarray, bias: np.ndarray) -> torch.nn.Linear:
+        out = torch.nn.Linear(weight.shape[1], weight.shape[0])
+        with torch.no_grad():
+            out.weight.copy_(torch.from_numpy(weight))
+            out.bias.copy_(torch.from_numpy(bias))
+        return out
+
+    (w1, b1), (w2, b2) = params(inner.hidden_layer), params(inner.hidden_layer_2)
+    copies1 = weight_splits(w1.T, splits.get("hidden_layer", 0))
+    copies2 = weight_splits(w2.T, splits.get("hidden_layer_2", 0))
+    i1 = np.repeat(np.arange(len(copies1)), copies1)  # source channel of each copy
+    i2 = np.repeat(np.arange(len(copies2)), copies2)
+    enc_w, enc_b = params(wrapper.encoder)
+    wrapper.encoder = linear(enc_w[i1], enc_b[i1])
+    if isinstance(inner, IQN):
+        emb_w, emb_b = params(inner.cos_embedding)
+        inner.cos_embedding = linear(emb_w[i1], emb_b[i1])
+    inner.hidden_layer = linear((w1[:, i1] / copies1[i1])[i2], b1[i2])
+    inner.hidden_layer_2 = linear(w2[:, i2] / copies2[i2], b2)
+    return wrapper
 
 
 def quantize_int8(
@@ -385,6 +464,25 @@ def single_decision_p50_us(model: OnnxModel, n: int = 2000, warmup: int = 200) -
     return float(np.percentile(times, 50) / 1e3)
 
 
+def _check_same_function(
+    model: onnx.ModelProto, fp32: OnnxModel, inputs: dict[str, np.ndarray], out: Path
+) -> None:
+    """Raise ExportError unless `model` (the channel-split graph) gives fp32's outputs on
+    `inputs` within the export parity tolerance."""
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    names = list(GRAPH_OUTPUTS[fp32.algo])
+    feeds = {k: v[:500] for k, v in _feeds(fp32, inputs).items()}
+    for name, ours, ref in zip(
+        names, session.run(names, feeds), fp32.session.run(names, feeds), strict=True
+    ):
+        diff, tol = parity(ours, ref)
+        if not diff <= tol:
+            raise ExportError(
+                f"{out}: int8: the channel-split graph differs from fp32 on {name} "
+                f"(max abs diff {diff:.3g} > {tol:.3g}); no file written"
+            )
+
+
 def _write_verified(data: bytes, out: Path, verify: Any) -> tuple[OnnxModel, Any]:
     """Write `data` to a temp file next to `out`, run verify(OnnxModel), then os.replace.
     On any failure the temp file is removed and ExportError says why."""
@@ -505,7 +603,11 @@ def export_model(
         calibration["cvar"] = adaptive_cvar(calibration["obs"].astype(np.float64)).astype(
             np.float32
         )
-        int8_bytes, _ = stamp(quantize_int8(fp32_model, algo, calibration), meta("int8"))
+        graph = fp32_model
+        if INT8_SPLITS[algo]:
+            graph = to_onnx(net, opset, split_channels(net, INT8_SPLITS[algo]))
+            _check_same_function(graph, fp32, calibration, out)
+        int8_bytes, _ = stamp(quantize_int8(graph, algo, calibration), meta("int8"))
         agree_inputs = verification_inputs(n_int8_agreement, default_k, seed + 7)
         agree_inputs["cvar"] = adaptive_cvar(agree_inputs["obs"].astype(np.float64)).astype(
             np.float32
@@ -562,6 +664,7 @@ def export_model(
         n_int8_agreement=n_int8_agreement,
         fp32_p50_us=p50_fp32,
         int8_p50_us=p50_int8,
+        int8_splits=dict(INT8_SPLITS[algo]),
         checks=checks,
     )
 
