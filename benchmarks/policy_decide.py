@@ -127,10 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(obs)} observations ({'reference file' if DATA.exists() else 'random'})")
     results: dict = run(args.policies, args.batch_sizes, args.seconds, obs)
     if not args.no_learned:
-        from policy_latency import measure  # the learned policies' B = 1 latency
+        # the learned policies' B = 1 latency, on the shipped IQN's checkpoint if committed
+        from policy_latency import measure, shipped_checkpoint
 
-        print("single-decision latency of the ONNX policies (reference weights, one thread):")
-        results.update(measure())
+        print("single-decision latency of the ONNX policies (one thread):")
+        results.update(measure(checkpoint=shipped_checkpoint()))
     print(json.dumps(results))
     return 0
 
