@@ -155,6 +155,24 @@ def test_zenoh_failure_is_one_line(capsys):
     assert ".rs:" not in err and len(err.strip().splitlines()) == 1
 
 
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("{ mode: ", "invalid Zenoh config file"),  # not JSON5
+        ('{ mode: "satellite" }', "invalid Zenoh config file"),  # JSON5, not a Zenoh config
+        (None, "Zenoh config file not found"),
+    ],
+)
+def test_bad_zenoh_config_file_is_one_line(tmp_path, capsys, text, message):
+    cfg = tmp_path / "z.json5"
+    if text is not None:
+        cfg.write_text(text)
+    rc, err = run(["vessel", "--id", "0", "--run", "r1", "--policy", "apf",
+                   "--zenoh-config", str(cfg)], capsys)
+    assert rc == 2 and message in err and str(cfg) in err, err
+    assert ".rs:" not in err and len(err.strip().splitlines()) == 1
+
 def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     target = tmp_path / "x.bin"
     with pytest.raises(RuntimeError), atomic_path(target) as tmp:
