@@ -320,3 +320,35 @@ def test_keyed_taus_do_not_depend_on_the_batch(iqn: OnnxModel) -> None:
     assert not np.array_equal(keyed_uniform(11, keys, 32), keyed_uniform(12, keys, 32))
     u = keyed_uniform(0, np.stack([np.arange(5000), np.zeros(5000, int)], 1), 32)
     assert 0.0 < u.min() and u.max() < 1.0 and abs(u.mean() - 0.5) < 0.01
+
+
+SHIPPED = Path(__file__).parents[1] / "models"
+
+
+@pytest.mark.skipif(not (SHIPPED / "iqn-int8.onnx").exists(), reason="no shipped int8 model")
+def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
+    """models/iqn-int8.onnx: same run and checkpoint as models/iqn.onnx, and nearly the same
+    greedy actions on 10,000 single decisions other than the export's check set. There the
+    export measured 99.44%; on six other sets of 10,000 it is 98.97-99.34% (mean 99.19%),
+    so the bound here is 98.5%, far above plain rounding's ~97%."""
+    fp32, int8 = OnnxModel.load(SHIPPED / "iqn.onnx"), OnnxModel.load(SHIPPED / "iqn-int8.onnx")
+    assert (fp32.precision, int8.precision) == ("fp32", "int8")
+    for key in ("run_id", "config_hash", "step"):
+        assert int8.metadata[META[key]] == fp32.metadata[META[key]]
+    ops = {n.op_type for n in onnx.load(SHIPPED / "iqn-int8.onnx").graph.node}
+    assert "MatMulInteger" in ops
+    from asvnav.sim import sample_observations
+
+    obs = np.asarray(sample_observations(10_000, 21), np.float64).reshape(10_000, -1)
+    taus = np.random.default_rng(21).random((10_000, 32), dtype=np.float32)
+    cvar = adaptive_cvar(obs).astype(np.float32)
+    chosen = []
+    for model in (fp32, int8):
+        run = model.session.run
+        chosen.append([
+            run(["q"], {"obs": obs[i : i + 1].astype(np.float32), "taus": taus[i : i + 1],
+                        "cvar": cvar[i : i + 1]})[0].argmax()
+            for i in range(len(obs))
+        ])
+    agreement = np.mean(np.equal(*chosen))
+    assert agreement >= 0.985, agreement

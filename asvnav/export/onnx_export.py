@@ -440,28 +440,39 @@ def _greedy(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
     return model.session.run(["q"], _feeds(model, inputs))[0].argmax(axis=1)
 
 
-def single_decision_p50_us(model: OnnxModel, n: int = 2000, warmup: int = 200) -> float:
-    """p50 of one B=1 session run (IO binding, preallocated buffers), microseconds."""
+def single_decision_p50_us(
+    models: list[OnnxModel], rounds: int = 7, n: int = 500, warmup: int = 200
+) -> list[float]:
+    """p50 of one B=1 session run (IO binding, preallocated buffers) per model, in
+    microseconds: the median over `rounds` rounds of n timed runs, the models taking turns
+    within each round, so that a busy spell of a shared machine hits them alike."""
     rng = np.random.default_rng(0)
-    arrays = {"obs": rng.normal(size=(1, OBS_DIM)).astype(np.float32)}
-    if model.algo == "iqn":
-        arrays["taus"] = rng.random((1, model.default_k), dtype=np.float32)
-        arrays["cvar"] = np.ones(1, np.float32)
-    binding = model.session.io_binding()
-    keep = [ort.OrtValue.ortvalue_from_numpy(a) for a in arrays.values()]
-    for name, value in zip(arrays, keep, strict=True):
-        binding.bind_ortvalue_input(name, value)
-    for name in GRAPH_OUTPUTS[model.algo]:
-        binding.bind_output(name)
-    run = model.session.run_with_iobinding
-    for _ in range(warmup):
-        run(binding)
+    runs = []
+    for model in models:
+        arrays = {"obs": rng.normal(size=(1, OBS_DIM)).astype(np.float32)}
+        if model.algo == "iqn":
+            arrays["taus"] = rng.random((1, model.default_k), dtype=np.float32)
+            arrays["cvar"] = np.ones(1, np.float32)
+        binding = model.session.io_binding()
+        keep = [ort.OrtValue.ortvalue_from_numpy(a) for a in arrays.values()]
+        for name, value in zip(arrays, keep, strict=True):
+            binding.bind_ortvalue_input(name, value)
+        for name in GRAPH_OUTPUTS[model.algo]:
+            binding.bind_output(name)
+        run = model.session.run_with_iobinding
+        for _ in range(warmup):
+            run(binding)
+        runs.append((run, binding, keep))
+    p50 = np.empty((rounds, len(models)))
     times = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter_ns()
-        run(binding)
-        times[i] = time.perf_counter_ns() - t0
-    return float(np.percentile(times, 50) / 1e3)
+    for r in range(rounds):
+        for j, (run, binding, _keep) in enumerate(runs):
+            for i in range(n):
+                t0 = time.perf_counter_ns()
+                run(binding)
+                times[i] = time.perf_counter_ns() - t0
+            p50[r, j] = np.percentile(times, 50)
+    return [float(v) for v in np.median(p50, axis=0) / 1e3]
 
 
 def _check_same_function(
@@ -642,7 +653,7 @@ def export_model(
                     regret,
                 )
             checks = run_extra(model)
-            p50_fp32, p50_int8 = single_decision_p50_us(fp32), single_decision_p50_us(model)
+            p50_fp32, p50_int8 = single_decision_p50_us([fp32, model])
             return agreement, regret, p50_fp32, p50_int8, checks
 
         model, (agreement, regret, p50_fp32, p50_int8, checks) = _write_verified(
