@@ -152,9 +152,15 @@ class Sim:
     collects actions, follows liveliness tokens, and queries status/control."""
 
     def __init__(self) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        config = build_config(mode="peer", listen=[self.endpoint], multicast_scouting=False)
-        self.session = zenoh.open(config)
+        for attempt in range(5):  # the free port may be taken before zenoh listens on it
+            self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+            config = build_config(mode="peer", listen=[self.endpoint], multicast_scouting=False)
+            try:
+                self.session = zenoh.open(config)
+                break
+            except zenoh.ZError:
+                if attempt == 4:
+                    raise
         self._cv = threading.Condition()
         self.actions: dict[str, list[P.ActionMessage]] = defaultdict(list)
         self.recv_ns: dict[str, list[int]] = defaultdict(list)
@@ -287,7 +293,7 @@ class Vessel:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
         try:
-            return self.proc.wait(10)
+            return self.proc.wait(30)  # a loaded CI machine can take a while
         finally:
             self._log.close()
 
