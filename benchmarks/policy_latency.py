@@ -5,7 +5,8 @@ checkpoints/best.pt, or --iqn-checkpoint), exported to fp32 and int8 in a temp d
 the reference IQN from tests/data/reference_pretrained is imported instead. The DQN is always
 the imported reference one (its latency does not depend on the weights). Measured: the full
 `policy.act` path, and the raw onnxruntime call (`session.run` with a feed dict, and
-`run_with_iobinding` on preallocated buffers). Ends with one JSON line.
+`run_with_iobinding` on preallocated buffers), the cases taking turns in 5 rounds.
+Ends with one JSON line.
 
 Targets: IQN K=32 p50 <= 150 us; DQN p50 <= 30 us; int8 >= 1.5x faster than fp32.
 
@@ -56,18 +57,29 @@ def iqn_exports(tmp: Path, checkpoint: Path | None) -> tuple[str, Path, object]:
         checkpoint, tmp / "iqn8.onnx", int8=True)
 
 
-def percentiles(fn: Callable[[int], object], n: int, warmup: int = 500) -> tuple[float, float]:
-    """(p50, p99) in microseconds of fn(i), i = 0..n-1, after `warmup` calls."""
-    for i in range(warmup):
-        fn(i)
-    times = np.empty(n)
+def percentiles(
+    fns: dict[str, Callable[[int], object]], n: int, rounds: int = 5, warmup: int = 500
+) -> dict[str, tuple[float, float]]:
+    """name -> (p50, p99) in microseconds of fn(i), i = 0..n-1, after `warmup` calls. The
+    n calls are made in `rounds` turns, the cases taking turns, so that a busy spell of a
+    shared machine hits all cases alike (the ratios between them are what is compared)."""
+    for fn in fns.values():
+        for i in range(warmup):
+            fn(i)
+    per_round = -(-n // rounds)
+    times = {name: np.empty(per_round * rounds) for name in fns}
     clock = time.perf_counter_ns
-    for i in range(n):
-        t0 = clock()
-        fn(i)
-        times[i] = clock() - t0
-    p50, p99 = np.percentile(times, [50, 99]) / 1e3
-    return float(p50), float(p99)
+    for r in range(rounds):
+        for name, fn in fns.items():
+            out = times[name]
+            for i in range(r * per_round, (r + 1) * per_round):
+                t0 = clock()
+                fn(i)
+                out[i] = clock() - t0
+    return {
+        name: tuple(float(v) for v in np.percentile(t, [50, 99]) / 1e3)  # type: ignore[misc]
+        for name, t in times.items()
+    }
 
 
 def raw_calls(model: OnnxModel, obs: np.ndarray, k: int) -> dict[str, Callable[[int], object]]:
@@ -120,16 +132,21 @@ def measure(n: int = 5000, checkpoint: Path | None = None) -> dict[str, float]:
         }
         models = {"iqn": fp32, "iqn_int8": int8, "dqn": dqn}
         print(f"{'case':<34}{'p50 us':>10}{'p99 us':>10}")
-        for name, policy in cases.items():
-            act = policy.act
-            p50, p99 = percentiles(lambda i, act=act: act(rows[i % m]), n)
+        acts = {
+            name: (lambda i, act=policy.act: act(rows[i % m])) for name, policy in cases.items()
+        }
+        for name, (p50, p99) in percentiles(acts, n).items():
             results[f"{name}_p50_us"], results[f"{name}_p99_us"] = p50, p99
             print(f"{name + ' policy.act':<34}{p50:>10.1f}{p99:>10.1f}")
-        for name, model in models.items():
-            for how, fn in raw_calls(model, obs, 32).items():
-                p50, p99 = percentiles(fn, n)
-                results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
-                print(f"{name + ' ' + how:<34}{p50:>10.1f}{p99:>10.1f}")
+        raw = {
+            f"{name} {how}": fn
+            for name, model in models.items()
+            for how, fn in raw_calls(model, obs, 32).items()
+        }
+        for label, (p50, p99) in percentiles(raw, n).items():
+            name, how = label.split(" ")
+            results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
+            print(f"{label:<34}{p50:>10.1f}{p99:>10.1f}")
     ratio = results["iqn_p50_us"] / results["iqn_int8_p50_us"]
     print(
         f"targets: iqn p50 {results['iqn_p50_us']:.1f} <= 150 us "
