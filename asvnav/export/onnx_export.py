@@ -20,18 +20,18 @@ int8 weights lose less, at the same int8 arithmetic:
   exact rewrite of the fp32 network that shrinks the per-column int8 steps;
 - error-compensating rounding on the same grid (GPTQ, `gptq_rows`), calibrated on 4,000
   simulator observations other than the check's.
-On the paper-scale IQNs plain rounding agrees with fp32 on ~97% of greedy actions, GPTQ
-alone on 98.8-98.9%, and both on 99.3-99.4%, for ~6% more int8 time. Also tried, and no
-better on held-out observations: bias correction, clipped scales, SmoothQuant-style
-rescaling, splitting the channels with the largest activations, more calibration data, and
-end-to-end fine-tuning of the rounding (straight-through) against the fp32 Q values. The
-report gives the greedy-action agreement with the fp32 model over 10,000 single decisions
-(B=1, as on a vessel: dynamic quantization scales activations per call, so the batch size
-changes results) and the latency ratio. The target is >= 99% agreement; below it the
-export still succeeds with a warning, because the paper's IQN has many near-ties (fp32
-itself changes its greedy action on ~7% of observations when the taus are redrawn,
-reported as `fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the quantization is
-considered broken and nothing is written.
+On the check set of the paper-scale IQNs, plain rounding agrees with fp32 on ~97% of greedy
+actions, GPTQ alone on 98.8-98.9%, and both on 99.3-99.4%, for ~6% more int8 time.
+Also tried, and no better on held-out observations: bias correction, clipped scales,
+SmoothQuant-style rescaling, splitting the channels with the largest activations, more
+calibration data, and end-to-end fine-tuning of the rounding (straight-through) against
+the fp32 Q values. The report gives the greedy-action agreement with the fp32 model over
+10,000 single decisions (B=1, as on a vessel: dynamic quantization scales activations per
+call, so the batch size changes results) and the latency ratio. The target is >= 99%
+agreement; below it the export still succeeds with a warning, because the paper's IQN has
+many near-ties (fp32 itself changes its greedy action on ~7% of observations when the taus
+are redrawn, reported as `fp32_resample_agreement`). Below `INT8_AGREEMENT_FLOOR` the
+quantization is considered broken and nothing is written.
 """
 
 from __future__ import annotations
@@ -88,8 +88,9 @@ INT8_LAYERS: dict[str, tuple[str, ...]] = {
 }
 #: Outlier channel splitting before int8 (`split_channels`): per hidden layer, how many
 #: input channels get one more copy, each sharing the channel's weights. Chosen on the two
-#: paper-scale IQN seeds by agreement on held-out observations (16 to 64 splits per layer
-#: all gave 99.1-99.4%, against 98.8-98.9% without; the DQN gained nothing, so it has none).
+#: paper-scale IQN seeds by agreement on 30,000 held-out decisions (16 to 96 splits per layer
+#: gave 99.1-99.4%, against 98.7-99.0% without, each 16 splits costing ~3% more int8 time);
+#: the DQN gained nothing, so it has none.
 INT8_SPLITS: dict[str, dict[str, int]] = {
     "iqn": {"hidden_layer": 32, "hidden_layer_2": 32},
     "dqn": {},
