@@ -329,7 +329,7 @@ SHIPPED = Path(__file__).parents[1] / "models"
 def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
     """models/iqn-int8.onnx: same run and checkpoint as models/iqn.onnx, and nearly the same
     greedy actions on 10,000 single decisions other than the export's check set. There the
-    export measured 99.44%; on six other sets of 10,000 it is 98.97-99.34% (mean 99.19%),
+    export measured 99.44%; on six other sets of 10,000 it is 98.97-99.34% (mean 99.15%),
     so the bound here is 98.5%, far above plain rounding's ~97%."""
     fp32, int8 = OnnxModel.load(SHIPPED / "iqn.onnx"), OnnxModel.load(SHIPPED / "iqn-int8.onnx")
     assert (fp32.precision, int8.precision) == ("fp32", "int8")
