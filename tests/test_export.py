@@ -447,3 +447,22 @@ def test_stamp_replaces_metadata() -> None:
     assert props[META["step"]] == "5" and props[META["eval_success_rate"]] == "null"
     with pytest.raises(ValueError, match="clashes"):
         build_metadata("dqn", source="t", opset=17, extra={META["algo"]: "x"})
+
+
+def test_model_list_shows_each_model_and_flags_broken_ones(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from asvnav.policies import learned
+
+    export_model(build_network("dqn"), "dqn", tmp_path / "dqn.onnx")
+    (tmp_path / "broken.onnx").write_bytes(b"not a model")
+    monkeypatch.setattr(learned, "shipped_models_dir", lambda: tmp_path)
+    assert main(["model", "list"]) == 0
+    out = capsys.readouterr().out
+    assert f"shipped models in {tmp_path}" in out
+    assert "broken.onnx" in out and "NOT USABLE" in out
+    assert "dqn.onnx" in out and "dqn fp32" in out
+    assert main(["model", "list", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [m["valid"] for m in listed["models"]] == [False, True]
+

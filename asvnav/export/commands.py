@@ -81,6 +81,41 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_model_list(args: argparse.Namespace) -> int:
+    from asvnav.policies.learned import ModelError, OnnxModel, shipped_models_dir
+
+    folder = shipped_models_dir()
+    rows = []
+    for path in sorted(folder.glob("*.onnx")):
+        try:
+            model = OnnxModel.load(path)
+        except ModelError as exc:
+            rows.append({"path": str(path), "valid": False, "error": str(exc)})
+            continue
+        meta = model.metadata
+        rows.append({
+            "path": str(path), "valid": True, "algo": model.algo, "precision": model.precision,
+            "model_id": model.model_id, "run_id": meta.get("asvnav.run_id", ""),
+            "step": meta.get("asvnav.step", ""),
+        })
+    if args.json:
+        print(json.dumps({"directory": str(folder), "models": rows}, indent=2))
+        return 0
+    if not rows:
+        print(f"no models in {folder}")
+        return 0
+    print(f"shipped models in {folder}:")
+    width = max(len(Path(r["path"]).name) for r in rows)
+    for r in rows:
+        name = Path(r["path"]).name
+        if not r["valid"]:
+            print(f"  {name:<{width}}  NOT USABLE: {r['error']}")
+            continue
+        print(f"  {name:<{width}}  {r['algo']} {r['precision']}  id {r['model_id']}  "
+              f"run {r['run_id'] or '-'} step {r['step'] or '-'}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the export, import-reference and model commands."""
     p = sub.add_parser(
@@ -133,3 +168,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("model", type=Path, help="model .onnx file")
     p.add_argument("--json", action="store_true", help="print the metadata as JSON")
     p.set_defaults(func=_cmd_model_info)
+
+    p = models.add_parser(
+        "list",
+        help="list the shipped models and where they are",
+        description=(
+            "List the models shipped with asvnav (the defaults of `asvnav vessel`, `demo` and "
+            "`evaluate`): models/ of a source tree, or <prefix>/share/asvnav/models where a "
+            "wheel installs them. Any of them can be passed on with --model PATH."
+        ),
+    )
+    p.add_argument("--json", action="store_true", help="print the list as JSON")
+    p.set_defaults(func=_cmd_model_list)

@@ -27,6 +27,7 @@ import hashlib
 import json
 import logging
 import math
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -81,9 +82,21 @@ VESSEL_RADIUS = 0.8
 CVAR_DISTANCE = 10.0
 
 _REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def shipped_models_dir() -> Path:
+    """Where the shipped models are: models/ of the source tree (a clone, an editable
+    install), else <prefix>/share/asvnav/models, where installing a wheel puts them."""
+    candidates = (_REPO_ROOT / "models", Path(sys.prefix) / "share" / "asvnav" / "models")
+    for d in candidates:
+        if any((d / f"{algo}.onnx").is_file() for algo in ("iqn", "dqn")):
+            return d
+    return candidates[0]
+
+
+#: The default model file per algorithm (`shipped_models_dir()`, at import).
 DEFAULT_MODELS: dict[str, Path] = {
-    "iqn": _REPO_ROOT / "models" / "iqn.onnx",
-    "dqn": _REPO_ROOT / "models" / "dqn.onnx",
+    algo: shipped_models_dir() / f"{algo}.onnx" for algo in ("iqn", "dqn")
 }
 
 
