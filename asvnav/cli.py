@@ -53,6 +53,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+#: Optional dependencies (top-level module -> the pyproject extra that installs it).
+OPTIONAL_MODULES = {
+    "torch": "train",
+    "onnx": "train",
+    "matplotlib": "viz",
+    "pettingzoo": "pettingzoo",
+    "numba": "fast",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `asvnav` console script. Returns the process exit code."""
     if argv is None:
@@ -73,6 +83,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except ModuleNotFoundError as exc:  # an optional dependency this install does not have
+        extra = OPTIONAL_MODULES.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"asvnav: error: this command needs {exc.name}, which this install does not "
+            f"have: pip install 'asvnav[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
     except UserError as exc:
         print(f"asvnav: error: {exc}", file=sys.stderr)
         return 2
@@ -92,20 +112,6 @@ def add_group(sub: argparse._SubParsersAction, name: str, help: str) -> argparse
     p = sub.add_parser(name, help=help, description=help)
     p.set_defaults(func=None, _group_parser=p)
     return p.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND")
-
-
-def require_matplotlib():
-    """Import matplotlib with the Agg backend, or raise a UserError naming the extra."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        raise UserError(
-            "this command draws, and needs matplotlib: pip install 'asvnav[viz]'"
-        ) from exc
-    return plt
 
 
 if __name__ == "__main__":

@@ -215,3 +215,56 @@ def test_demo_takes_a_named_model_file(tmp_path):
     with pytest.raises(UserError, match="takes no --model"):
         _demo_policy(argparse.Namespace(policy="apf", model=str(model)))
 
+
+
+def test_demo_without_matplotlib_keeps_its_log_and_skips_the_png(tmp_path, monkeypatch, capsys):
+    """A lean install (no [viz]) still runs the demo: the drawing is skipped with a note."""
+    import importlib.util
+
+    from asvnav.sim_bridge import commands
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec",
+        lambda name, *a: None if name == "matplotlib" else real(name, *a),
+    )
+    assert commands._draw_if_possible(object(), tmp_path / "d.png") is None
+    assert "no PNG drawn: matplotlib is not installed" in capsys.readouterr().err
+    assert not (tmp_path / "d.png").exists()
+
+
+def test_missing_optional_dependency_names_its_extra(tmp_path, monkeypatch, capsys):
+    """`asvnav export` on a vessel-host install (no onnx, no torch): one line naming the
+    extra. Simulated by hiding onnx and the already imported export module."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnx", None)  # `import onnx` now fails
+    monkeypatch.delitem(sys.modules, "asvnav.export.onnx_export", raising=False)
+    rc, err = run(["export", str(tmp_path / "c.pt"), "--out", str(tmp_path / "m.onnx")], capsys)
+    assert rc == 2, err
+    assert "needs onnx" in err and "pip install 'asvnav[train]'" in err
+    assert len(err.strip().splitlines()) == 1
+    # a missing module that is not an optional dependency is a bug: it is not hidden
+    from asvnav.export import commands
+
+    def broken(args):
+        raise ModuleNotFoundError("No module named 'no_such_module'", name="no_such_module")
+
+    monkeypatch.setattr(commands, "_cmd_model_info", broken)
+    with pytest.raises(ModuleNotFoundError):
+        main(["model", "info", str(tmp_path / "m.onnx")])
+
+
+def test_experiment_without_matplotlib_fails_before_evaluating(tmp_path, monkeypatch, capsys):
+    """The figures are the point of `asvnav experiment`: no matplotlib is an error up front,
+    not after minutes of evaluation whose results would then be lost."""
+    import sys
+
+    from asvnav.experiments import protocol
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    monkeypatch.setattr(protocol, "run_experiment",
+                        lambda config: pytest.fail("evaluated without matplotlib"))
+    rc, err = run(["experiment", "--methods", "apf", "--episodes-per-level", "1",
+                   "--out", str(tmp_path / "ex")], capsys)
+    assert rc == 2 and "needs matplotlib" in err and "asvnav[viz]" in err, err

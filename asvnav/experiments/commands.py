@@ -73,7 +73,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from asvnav.experiments.figures import draw_figures
     from asvnav.experiments.protocol import SETS, ExperimentConfig, run_experiment
     from asvnav.experiments.report import write_report
+    from asvnav.plotting import pyplot
 
+    pyplot()  # fails before the evaluation, not after it, if matplotlib is missing
     t0 = time.perf_counter()
     out = Path(args.out)
     results_path = out / "results.json"

@@ -124,7 +124,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.sim.scenario import ScenarioError
     from asvnav.sim_bridge.engine import StartTimeout
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
-    from asvnav.sim_bridge.replay import read_run, render_png, summary_text
+    from asvnav.sim_bridge.replay import read_run, summary_text
     from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
 
     try:
@@ -177,8 +177,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
     log_ = read_run(mcap)
     print(summary_text(log_, result.record))
     reached = sum(v["outcome"] == "goal" for v in result.record["vessels"])
-    out = render_png(log_, png)
+    out = _draw_if_possible(log_, png)
     print(f"{result.steps} steps in {wall:.1f} s (processes included); {reached}/{sc.n_vessels} "
           f"vessels reached their goal")
-    print(f"wrote {mcap} and {out}")
+    print(f"wrote {mcap}" + (f" and {out}" if out is not None else ""))
     return 0
+
+
+def _draw_if_possible(log_: Any, png: Path) -> Path | None:
+    """The demo's PNG, or None with a note if matplotlib is missing (a lean vessel-host
+    install): the run and its log are what matter, the drawing can be made later with
+    `asvnav replay LOG --render OUT.png` where matplotlib is."""
+    import importlib.util
+
+    from asvnav.sim_bridge.replay import render_png
+
+    if importlib.util.find_spec("matplotlib") is None:
+        print("note: no PNG drawn: matplotlib is not installed (pip install 'asvnav[viz]')",
+              file=sys.stderr)
+        return None
+    return render_png(log_, png)
