@@ -239,6 +239,14 @@ def test_weight_splits_go_to_the_rows_of_outlier_weights() -> None:
     assert np.array_equal(onnx_export.weight_splits(w, 0), np.ones(30, np.int64))
 
 
+@pytest.mark.parametrize(
+    "splits", [{"hidden_layr": 4}, {"hidden_layer": -1}, {"hidden_layer": 1.5}]
+)
+def test_split_channels_rejects_bad_splits(splits: dict) -> None:
+    with pytest.raises(ValueError, match="splits"):
+        onnx_export.split_channels(build_network("dqn"), splits)
+
+
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
 def test_split_channels_computes_the_same_function(algo: str) -> None:
     torch.manual_seed(5)
@@ -294,18 +302,42 @@ def test_int8_export_refuses_a_channel_split_that_changes_the_function(
     assert not (tmp_path / "q.onnx").exists()
 
 
-SHIPPED_IQN_CHECKPOINT = (
-    Path(__file__).parents[1] / "training_runs/paper__iqn__1__20261213-193059/checkpoints/best.pt"
-)
+def _shipped_iqn_checkpoint() -> Path:
+    """best.pt of the run that models/iqn.onnx records as its own (may not exist)."""
+    root = Path(__file__).parents[1]
+    model = root / "models" / "iqn.onnx"
+    run_id = OnnxModel.load(model).metadata.get(META["run_id"], "") if model.exists() else ""
+    return root / "training_runs" / (run_id or "none") / "checkpoints" / "best.pt"
+
+
+SHIPPED_IQN_CHECKPOINT = _shipped_iqn_checkpoint()
 
 
 @pytest.mark.skipif(not SHIPPED_IQN_CHECKPOINT.exists(), reason="training run not in this tree")
-def test_int8_export_of_the_shipped_iqn_meets_the_agreement_target(tmp_path: Path) -> None:
+def test_shipped_iqn_int8_export_meets_the_target_and_model_compare_agrees(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The >= 99% target on the full 10,000-decision check, for the checkpoint of
-    models/iqn.onnx (~10 s). The latency ratio is checked by benchmarks/policy_latency.py."""
+    models/iqn.onnx (the latency ratio is for benchmarks/policy_latency.py); and `asvnav
+    model compare` (no torch) on the fp32 and int8 exports measures the same agreement as
+    the export did: same observations, samples and rule."""
+    from asvnav.export import commands
+    from asvnav.policies import model_checks
+
+    assert commands.CHECK_SEED == model_checks.CHECK_SEED
+    fp32 = export_checkpoint(SHIPPED_IQN_CHECKPOINT, tmp_path / "f.onnx").path
     report = export_checkpoint(SHIPPED_IQN_CHECKPOINT, tmp_path / "q.onnx", int8=True)
     assert report.n_int8_agreement == 10_000
     assert report.int8_agreement >= onnx_export.MIN_INT8_AGREEMENT
+    assert main(["model", "compare", str(fp32), str(report.path), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["decisions"] == report.n_int8_agreement
+    assert got["greedy_agreement"] == report.int8_agreement
+    assert got["mean_q_regret"] == pytest.approx(report.int8_mean_regret)
+    assert got["other_id"] == report.model_id and got["speedup"] > 0
+    # and a model compared with itself agrees everywhere
+    assert main(["model", "compare", str(fp32), str(fp32), "--n", "200", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["greedy_agreement"] == 1.0
 
 
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
@@ -465,4 +497,16 @@ def test_model_list_shows_each_model_and_flags_broken_ones(
     assert main(["model", "list", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert [m["valid"] for m in listed["models"]] == [False, True]
+
+
+def test_model_list_without_models_says_where_it_looked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from asvnav.policies import learned
+
+    monkeypatch.setattr(learned, "models_search_path", lambda: [tmp_path / "a", tmp_path / "b"])
+    monkeypatch.setattr(learned, "shipped_models_dir", lambda: tmp_path / "a")
+    assert main(["model", "list"]) == 2
+    err = capsys.readouterr().err
+    assert "no shipped models found" in err and str(tmp_path / "b") in err
 

@@ -1,4 +1,4 @@
-"""CLI: `asvnav export`, `asvnav import-reference`, `asvnav model info`.
+"""CLI: `asvnav export`, `asvnav import-reference`, `asvnav model info|list|compare`.
 
 Only argparse at import time; torch, onnx and onnxruntime are imported inside handlers.
 """
@@ -10,12 +10,16 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from asvnav.argtypes import output_file, positive_int
+from asvnav.argtypes import non_negative_int, output_file, positive_int
 from asvnav.cli import add_group
 from asvnav.errors import UserError
 
 if TYPE_CHECKING:
     from asvnav.export.onnx_export import ExportReport
+    from asvnav.policies.learned import OnnxModel
+
+#: = asvnav.policies.model_checks.CHECK_SEED (not imported here: that loads onnxruntime)
+CHECK_SEED = 7
 
 
 def _report_json(report: ExportReport) -> str:
@@ -82,9 +86,18 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_list(args: argparse.Namespace) -> int:
-    from asvnav.policies.learned import ModelError, OnnxModel, shipped_models_dir
+    from asvnav.policies.learned import (
+        ModelError,
+        OnnxModel,
+        models_search_path,
+        shipped_models_dir,
+    )
 
     folder = shipped_models_dir()
+    if not any(folder.glob("*.onnx")):
+        looked = ", ".join(str(d) for d in models_search_path())
+        raise UserError(f"no shipped models found (looked in: {looked}); pass a model file "
+                        "with --model, or reinstall asvnav from a wheel that carries them")
     rows = []
     for path in sorted(folder.glob("*.onnx")):
         try:
@@ -101,9 +114,6 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"directory": str(folder), "models": rows}, indent=2))
         return 0
-    if not rows:
-        print(f"no models in {folder}")
-        return 0
     print(f"shipped models in {folder}:")
     width = max(len(Path(r["path"]).name) for r in rows)
     for r in rows:
@@ -113,6 +123,50 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
             continue
         print(f"  {name:<{width}}  {r['algo']} {r['precision']}  id {r['model_id']}  "
               f"run {r['run_id'] or '-'} step {r['step'] or '-'}")
+    return 0
+
+
+def _load(path: Path) -> OnnxModel:
+    """The model at `path`, or a UserError saying why it cannot be used."""
+    from asvnav.policies.learned import ModelError, OnnxModel
+
+    try:
+        return OnnxModel.load(path)
+    except ModelError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _cmd_model_compare(args: argparse.Namespace) -> int:
+    from asvnav.policies.model_checks import (
+        deployed_inputs,
+        greedy_agreement,
+        single_decision_p50_us,
+        single_decision_q,
+    )
+
+    ref, other = _load(args.reference), _load(args.other)
+    inputs = deployed_inputs(args.n, ref.default_k, args.seed)
+    q_ref = single_decision_q(ref, inputs)
+    agreement, regret = greedy_agreement(q_ref, single_decision_q(other, inputs))
+    p50_ref, p50_other = single_decision_p50_us([ref, other])
+    result = {
+        "reference": str(args.reference), "reference_id": ref.model_id,
+        "other": str(args.other), "other_id": other.model_id,
+        "decisions": args.n, "seed": args.seed, "k": ref.default_k,
+        "greedy_agreement": agreement, "mean_q_regret": regret,
+        "reference_p50_us": p50_ref, "other_p50_us": p50_other,
+        "speedup": p50_ref / p50_other,
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"reference {args.reference} ({ref.algo} {ref.precision}, id {ref.model_id})")
+    print(f"other     {args.other} ({other.algo} {other.precision}, id {other.model_id})")
+    print(f"greedy-action agreement: {100 * agreement:.2f}% of {args.n} single decisions "
+          f"(simulator observations, seed {args.seed}, adaptive phi, K={ref.default_k}); "
+          f"mean Q regret {regret:.4g}")
+    print(f"single-decision latency p50 on this machine: reference {p50_ref:.1f} us, other "
+          f"{p50_other:.1f} us (reference/other = {p50_ref / p50_other:.2f}x)")
     return 0
 
 
@@ -180,3 +234,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the list as JSON")
     p.set_defaults(func=_cmd_model_list)
+
+    p = models.add_parser(
+        "compare",
+        help="greedy-action agreement and speed of two models, on this machine",
+        description=(
+            "Run two models on the same simulator observations and quantile samples, one "
+            "decision at a time as on a vessel, and print how often OTHER picks the greedy "
+            "action of REFERENCE, and both models' single-decision latency. Needs no torch: "
+            "for instance, check an int8 model on the CPU of the vessel that will run it "
+            "(int8 kernels differ between CPUs). The default --seed is the check set of "
+            "`asvnav export --int8`."
+        ),
+    )
+    p.add_argument("reference", type=Path, help="reference model .onnx (e.g. the fp32 one)")
+    p.add_argument("other", type=Path, help="model .onnx to compare with it")
+    p.add_argument("--n", type=positive_int, default=10_000,
+                   help="decisions (default 10000)")
+    p.add_argument("--seed", type=non_negative_int, default=CHECK_SEED,
+                   help=f"seed of the observations and samples (default {CHECK_SEED})")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    p.set_defaults(func=_cmd_model_compare)
+

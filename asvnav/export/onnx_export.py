@@ -21,7 +21,7 @@ int8 weights lose less, at the same int8 arithmetic:
 - error-compensating rounding on the same grid (GPTQ, `gptq_rows`), calibrated on 4,000
   simulator observations other than the check's.
 On the check set of the paper-scale IQNs, plain rounding agrees with fp32 on ~97% of greedy
-actions, GPTQ alone on 98.8-98.9%, and both on 99.3-99.4%, for ~6% more int8 time.
+actions, GPTQ alone on 98.8-98.9%, and both on 99.3-99.5%, for ~6% more int8 time.
 Also tried, and no better on held-out observations: bias correction, clipped scales,
 SmoothQuant-style rescaling, splitting the channels with the largest activations, more
 calibration data, and end-to-end fine-tuning of the rounding (straight-through) against
@@ -41,7 +41,6 @@ import copy
 import io
 import logging
 import tempfile
-import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -61,7 +60,16 @@ from asvnav.policies.learned import (
     GRAPH_OUTPUTS,
     ModelError,
     OnnxModel,
-    adaptive_cvar,
+)
+from asvnav.policies.model_checks import (  # noqa: F401  (verification_* are part of this API)
+    CHECK_SEED,
+    deployed_inputs,
+    greedy_agreement,
+    model_feeds,
+    single_decision_p50_us,
+    single_decision_q,
+    verification_inputs,
+    verification_observations,
 )
 from asvnav.sim.layout import OBS_DIM
 from asvnav.training.networks import DQN, IQN, export_wrapper
@@ -167,23 +175,6 @@ class ExportReport:
 
 
 # ------------------------------------------------------------------ observations
-
-
-def verification_observations(n: int, seed: int = 0) -> np.ndarray:
-    """n realistic observations float64 [n, 39] (simulator rollouts) to verify exports on."""
-    from asvnav.sim import sample_observations
-
-    return np.asarray(sample_observations(n, seed), dtype=np.float64).reshape(n, OBS_DIM)
-
-
-def verification_inputs(n: int, k: int, seed: int) -> dict[str, np.ndarray]:
-    """float32 graph inputs: observations, U(0,1) taus [n, k], cvar U(0.05, 1] [n]."""
-    rng = np.random.default_rng([seed, 1])
-    return {
-        "obs": verification_observations(n, seed).astype(np.float32),
-        "taus": rng.random((n, k), dtype=np.float32),
-        "cvar": (1.0 - 0.95 * rng.random(n)).astype(np.float32),
-    }
 
 
 # ----------------------------------------------------------------------- export
@@ -301,7 +292,12 @@ def split_channels(net: IQN | DQN, splits: dict[str, int]) -> torch.nn.Module:
     duplicated output rows of the layers that feed it (the fused encoder and, for IQN, the
     cosine embedding, whose elementwise product feeds "hidden_layer"; "hidden_layer" feeds
     "hidden_layer_2"), and each copy carries weight / copies. Returns an eval-mode module
-    for `to_onnx(net, wrapper=...)`."""
+    for `to_onnx(net, wrapper=...)`; only its own forward is meant to be used (its `net`
+    keeps the 312-channel attributes of the original). `net` itself is not changed."""
+    unknown = set(splits) - {"hidden_layer", "hidden_layer_2"}
+    if unknown or any(int(n) != n or n < 0 for n in splits.values()):
+        raise ValueError(f"splits: expected counts >= 0 for hidden_layer and hidden_layer_2, "
+                         f"got {splits}")
     wrapper = export_wrapper(copy.deepcopy(net).to("cpu", torch.float32).eval()).eval()
     inner = wrapper.net
 
@@ -407,17 +403,6 @@ def _fp32_weight(model: onnx.ModelProto, name: str, shape: tuple[int, ...]) -> n
     raise ExportError(f"int8: no float weight {name} of shape {shape} in the fp32 graph")
 
 
-def single_decision_q(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
-    """q [n, 9] computed one decision (B=1) at a time."""
-    feeds = _feeds(model, inputs)
-    n = len(inputs["obs"])
-    out = np.empty((n, 9), np.float32)
-    run = model.session.run
-    for i in range(n):
-        out[i] = run(["q"], {k: v[i : i + 1] for k, v in feeds.items()})[0][0]
-    return out
-
-
 def _torch_outputs(net: IQN | DQN, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
     """Reference outputs of the *unfused* torch network, float32."""
     obs = torch.from_numpy(inputs["obs"])
@@ -433,49 +418,6 @@ def parity(ours: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     return float(np.max(np.abs(ours - ref))), PARITY_TOL * max(1.0, float(np.max(np.abs(ref))))
 
 
-def _feeds(model: OnnxModel, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {name: inputs[name] for name in GRAPH_INPUTS[model.algo]}
-
-
-def _greedy(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
-    return model.session.run(["q"], _feeds(model, inputs))[0].argmax(axis=1)
-
-
-def single_decision_p50_us(
-    models: list[OnnxModel], rounds: int = 7, n: int = 500, warmup: int = 200
-) -> list[float]:
-    """p50 of one B=1 session run (IO binding, preallocated buffers) per model, in
-    microseconds: the median over `rounds` rounds of n timed runs, the models taking turns
-    within each round, so that a busy spell of a shared machine hits them alike."""
-    rng = np.random.default_rng(0)
-    runs = []
-    for model in models:
-        arrays = {"obs": rng.normal(size=(1, OBS_DIM)).astype(np.float32)}
-        if model.algo == "iqn":
-            arrays["taus"] = rng.random((1, model.default_k), dtype=np.float32)
-            arrays["cvar"] = np.ones(1, np.float32)
-        binding = model.session.io_binding()
-        keep = [ort.OrtValue.ortvalue_from_numpy(a) for a in arrays.values()]
-        for name, value in zip(arrays, keep, strict=True):
-            binding.bind_ortvalue_input(name, value)
-        for name in GRAPH_OUTPUTS[model.algo]:
-            binding.bind_output(name)
-        run = model.session.run_with_iobinding
-        for _ in range(warmup):
-            run(binding)
-        runs.append((run, binding, keep))
-    p50 = np.empty((rounds, len(models)))
-    times = np.empty(n)
-    for r in range(rounds):
-        for j, (run, binding, _keep) in enumerate(runs):
-            for i in range(n):
-                t0 = time.perf_counter_ns()
-                run(binding)
-                times[i] = time.perf_counter_ns() - t0
-            p50[r, j] = np.percentile(times, 50)
-    return [float(v) for v in np.median(p50, axis=0) / 1e3]
-
-
 def _check_same_function(
     model: onnx.ModelProto, fp32: OnnxModel, inputs: dict[str, np.ndarray], out: Path
 ) -> None:
@@ -483,7 +425,7 @@ def _check_same_function(
     `inputs` within the export parity tolerance."""
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     names = list(GRAPH_OUTPUTS[fp32.algo])
-    feeds = {k: v[:500] for k, v in _feeds(fp32, inputs).items()}
+    feeds = {k: v[:500] for k, v in model_feeds(fp32, inputs).items()}
     for name, ours, ref in zip(
         names, session.run(names, feeds), fp32.session.run(names, feeds), strict=True
     ):
@@ -568,7 +510,7 @@ def export_model(
     def check_fp32(model: OnnxModel) -> tuple[dict[str, float], dict[str, float]]:
         diffs: dict[str, float] = {}
         tols: dict[str, float] = {}
-        outs = model.session.run(list(GRAPH_OUTPUTS[algo]), _feeds(model, inputs))
+        outs = model.session.run(list(GRAPH_OUTPUTS[algo]), model_feeds(model, inputs))
         for name, ours, ref in zip(GRAPH_OUTPUTS[algo], outs, reference, strict=True):
             diffs[name], tols[name] = parity(ours, ref)
             if not diffs[name] <= tols[name]:  # also catches NaN
@@ -578,7 +520,7 @@ def export_model(
                 )
         # dynamic shapes: another B and K must run and agree too
         small = {k: v[:3, :5] if v.ndim == 2 and k == "taus" else v[:3] for k, v in inputs.items()}
-        got = model.session.run(list(GRAPH_OUTPUTS[algo]), _feeds(model, small))
+        got = model.session.run(list(GRAPH_OUTPUTS[algo]), model_feeds(model, small))
         for name, ours, ref in zip(
             GRAPH_OUTPUTS[algo], got, _torch_outputs(net, small), strict=True
         ):
@@ -611,19 +553,13 @@ def export_model(
     with tempfile.TemporaryDirectory(prefix="asvnav-export-") as tmp:
         fp32, (diffs, tols) = _write_verified(fp32_bytes, Path(tmp) / "fp32.onnx", check_fp32)
         # calibrated on the deployed risk rule (adaptive phi), on other draws than the check
-        calibration = verification_inputs(N_INT8_CALIBRATION, default_k, seed + 11)
-        calibration["cvar"] = adaptive_cvar(calibration["obs"].astype(np.float64)).astype(
-            np.float32
-        )
+        calibration = deployed_inputs(N_INT8_CALIBRATION, default_k, seed + 11)
         graph = fp32_model
         if INT8_SPLITS[algo]:
             graph = to_onnx(net, opset, split_channels(net, INT8_SPLITS[algo]))
             _check_same_function(graph, fp32, calibration, out)
         int8_bytes, _ = stamp(quantize_int8(graph, algo, calibration), meta("int8"))
-        agree_inputs = verification_inputs(n_int8_agreement, default_k, seed + 7)
-        agree_inputs["cvar"] = adaptive_cvar(agree_inputs["obs"].astype(np.float64)).astype(
-            np.float32
-        )
+        agree_inputs = deployed_inputs(n_int8_agreement, default_k, seed + CHECK_SEED)
         q_fp32 = single_decision_q(fp32, agree_inputs)
         resample = None
         if algo == "iqn":
@@ -635,9 +571,7 @@ def export_model(
             resample = float(np.mean(q_redrawn.argmax(axis=1) == q_fp32.argmax(axis=1)))
 
         def check_int8(model: OnnxModel) -> tuple[float, float, float, float, dict[str, Any]]:
-            chosen = single_decision_q(model, agree_inputs).argmax(axis=1)
-            agreement = float(np.mean(chosen == q_fp32.argmax(axis=1)))
-            regret = float(np.mean(q_fp32.max(axis=1) - q_fp32[np.arange(len(chosen)), chosen]))
+            agreement, regret = greedy_agreement(q_fp32, single_decision_q(model, agree_inputs))
             if agreement < INT8_AGREEMENT_FLOOR:
                 raise ExportError(
                     f"{out}: int8 model agrees with fp32 on only {100 * agreement:.2f}% of "

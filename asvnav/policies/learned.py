@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import math
-import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -84,10 +83,33 @@ CVAR_DISTANCE = 10.0
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def _installed_models_dir() -> Path | None:
+    """The folder of the models an installed wheel brought (share/asvnav/models under the
+    install scheme's data path, whichever scheme: venv, --user, --prefix, distro), found
+    from the distribution's own file list; None if there is none."""
+    from importlib import metadata
+
+    try:
+        files = metadata.distribution("asvnav").files or []
+    except metadata.PackageNotFoundError:
+        return None
+    for f in files:
+        if f.name.endswith(".onnx") and f.parent.parts[-3:] == ("share", "asvnav", "models"):
+            return Path(str(f.locate())).resolve().parent
+    return None
+
+
+def models_search_path() -> list[Path]:
+    """Where the shipped models are looked for, in order: models/ of the source tree (a
+    clone, an editable install), then where installing a wheel put them."""
+    installed = _installed_models_dir()
+    return [_REPO_ROOT / "models"] + ([installed] if installed is not None else [])
+
+
 def shipped_models_dir() -> Path:
-    """Where the shipped models are: models/ of the source tree (a clone, an editable
-    install), else <prefix>/share/asvnav/models, where installing a wheel puts them."""
-    candidates = (_REPO_ROOT / "models", Path(sys.prefix) / "share" / "asvnav" / "models")
+    """The first folder of `models_search_path()` that holds iqn.onnx or dqn.onnx (else the
+    first one, so that error messages name a sensible place)."""
+    candidates = models_search_path()
     for d in candidates:
         if any((d / f"{algo}.onnx").is_file() for algo in ("iqn", "dqn")):
             return d
