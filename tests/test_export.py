@@ -510,3 +510,14 @@ def test_model_list_without_models_says_where_it_looked(
     err = capsys.readouterr().err
     assert "no shipped models found" in err and str(tmp_path / "b") in err
 
+
+def test_export_summary_says_when_int8_is_not_faster(tmp_path: Path) -> None:
+    report = onnx_export.ExportReport(
+        tmp_path / "m.onnx", "dqn", "id", "int8", 17, {}, 1000,
+        int8_agreement=0.99, int8_mean_regret=0.0, n_int8_agreement=10,
+        fp32_p50_us=9.0, int8_p50_us=12.0,
+    )
+    assert "prefer the fp32 model" in report.summary()
+    report.int8_p50_us = 6.0
+    assert "prefer the fp32 model" not in report.summary()
+

@@ -168,6 +168,8 @@ class ExportReport:
             lines.append(
                 f"single-decision latency p50: fp32 {self.fp32_p50_us:.1f} us, int8 "
                 f"{self.int8_p50_us:.1f} us (fp32/int8 = {ratio:.2f}x)"
+                + ("; int8 is not faster for this network here: prefer the fp32 model"
+                   if ratio < 1.0 else "")
             )
         for name, value in self.checks.items():
             lines.append(f"{name}: {value}")
