@@ -731,17 +731,17 @@ def _default_model(algo: str) -> Path:
 
 
 def make_iqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> IQNPolicy:
-    """IQN policy (risk="greedy" unless given); model defaults to models/iqn.onnx."""
+    """IQN policy (risk="greedy" unless given); model defaults to the shipped iqn.onnx."""
     return IQNPolicy(model if model is not None else _default_model("iqn"), **kw)
 
 
 def make_adaptive_iqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> IQNPolicy:
-    """Adaptive-CVaR IQN policy; model defaults to models/iqn.onnx."""
+    """Adaptive-CVaR IQN policy; model defaults to the shipped iqn.onnx."""
     if kw.setdefault("risk", "adaptive") != "adaptive":
         raise ValueError(f"adaptive-iqn always uses risk='adaptive', got risk={kw['risk']!r}")
     return IQNPolicy(model if model is not None else _default_model("iqn"), **kw)
 
 
 def make_dqn(model: str | Path | OnnxModel | None = None, **kw: Any) -> DQNPolicy:
-    """DQN policy; model defaults to models/dqn.onnx."""
+    """DQN policy; model defaults to the shipped dqn.onnx."""
     return DQNPolicy(model if model is not None else _default_model("dqn"), **kw)

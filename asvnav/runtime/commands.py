@@ -17,11 +17,12 @@ asvnav/<RUN>/vessel/<ID>/obs, answers each with an action on .../action (same ep
 step), serves its status on .../status (JSON) and holds the liveliness token .../alive
 while it runs. SIGINT or SIGTERM stop it cleanly.
 
-Learned policies (iqn, adaptive-iqn, dqn) run an asvnav ONNX model (--model, default
-models/<algo>.onnx). The model file is watched: replace it atomically (write a temporary
-file next to it, then rename it over the old one) and the vessel validates the new model
-and swaps it in between two decisions; a bad file keeps the old model and shows up in the
-status. A query on .../control/reload with {"path": NEW} switches to another file.
+Learned policies (iqn, adaptive-iqn, dqn) run an asvnav ONNX model (--model, default the
+shipped <algo>.onnx: see `asvnav model list`). The model file is watched: replace it
+atomically (write a temporary file next to it, then rename it over the old one) and the
+vessel validates the new model and swaps it in between two decisions; a bad file keeps the
+old model and shows up in the status. A query on .../control/reload with {"path": NEW}
+switches to another file.
 """
 
 _EPILOG = """\
@@ -52,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--model",
         metavar="PATH",
-        help="ONNX model for iqn/adaptive-iqn/dqn (default models/iqn.onnx or models/dqn.onnx); "
-        "watched for changes",
+        help="ONNX model for iqn/adaptive-iqn/dqn (default the shipped iqn.onnx or dqn.onnx, "
+        "see `asvnav model list`); watched for changes",
     )
     p.add_argument(
         "--risk",

@@ -20,13 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Start the simulator bridge and one `asvnav vessel` process per vessel on "
         "loopback Zenoh, run one episode of a paper evaluation scenario (default: level 4 of "
         "the obstacle set, 7 vessels), write the MCAP log and a PNG of the trajectories and "
-        "print the summary. The vessels use the shipped model models/iqn.onnx with "
+        "print the summary. The vessels use the shipped model iqn.onnx with "
         "adaptive-iqn if it exists, APF otherwise. Every process started is stopped at the "
         "end, also on Ctrl-C.")
     p.add_argument("--scenario", default="paper:obstacles:450",
                    help="scenario FILE[:INDEX] (default paper:obstacles:450)")
     p.add_argument("--policy", default=None,
-                   help="vessel policy (default adaptive-iqn with models/iqn.onnx, else apf)")
+                   help="vessel policy (default adaptive-iqn with the shipped iqn.onnx, else apf)")
     p.add_argument("--model", default=None, help="ONNX model for a learned policy")
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
