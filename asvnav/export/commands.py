@@ -65,15 +65,21 @@ def _cmd_import_reference(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_model_info(args: argparse.Namespace) -> int:
-    from asvnav.export.metadata import parse_metadata_value
+def _load(path: Path) -> OnnxModel:
+    """The model at `path`, or a UserError saying why it cannot be used."""
     from asvnav.policies.learned import ModelError, OnnxModel
 
-    path = Path(args.model)
     try:
-        model = OnnxModel.load(path)
+        return OnnxModel.load(path)
     except ModelError as exc:
         raise UserError(str(exc)) from None
+
+
+def _cmd_model_info(args: argparse.Namespace) -> int:
+    from asvnav.export.metadata import parse_metadata_value
+
+    path = Path(args.model)
+    model = _load(path)
     if args.json:
         meta = {k: parse_metadata_value(k, v) for k, v in sorted(model.metadata.items())}
         print(json.dumps({"path": str(path), "valid": True, "metadata": meta}, indent=2))
@@ -124,16 +130,6 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
         print(f"  {name:<{width}}  {r['algo']} {r['precision']}  id {r['model_id']}  "
               f"run {r['run_id'] or '-'} step {r['step'] or '-'}")
     return 0
-
-
-def _load(path: Path) -> OnnxModel:
-    """The model at `path`, or a UserError saying why it cannot be used."""
-    from asvnav.policies.learned import ModelError, OnnxModel
-
-    try:
-        return OnnxModel.load(path)
-    except ModelError as exc:
-        raise UserError(str(exc)) from None
 
 
 def _cmd_model_compare(args: argparse.Namespace) -> int:
@@ -228,8 +224,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="list the shipped models and where they are",
         description=(
             "List the models shipped with asvnav (the defaults of `asvnav vessel`, `demo` and "
-            "`evaluate`): models/ of a source tree, or <prefix>/share/asvnav/models where a "
-            "wheel installs them. Any of them can be passed on with --model PATH."
+            "`evaluate`): models/ of a source tree, or share/asvnav/models in the data folder of "
+            "the environment a wheel was installed into. Any model can be passed on with "
+            "--model PATH."
         ),
     )
     p.add_argument("--json", action="store_true", help="print the list as JSON")
