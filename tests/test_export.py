@@ -335,9 +335,12 @@ def test_shipped_iqn_int8_export_meets_the_target_and_model_compare_agrees(
     assert got["greedy_agreement"] == report.int8_agreement
     assert got["mean_q_regret"] == pytest.approx(report.int8_mean_regret)
     assert got["other_id"] == report.model_id and got["speedup"] > 0
+    # int8 only flips near-ties: where it differs, the fp32 choice was far from clear
+    assert got["median_top2_gap_where_they_differ"] < 0.2 * got["median_top2_gap"]
     # and a model compared with itself agrees everywhere
     assert main(["model", "compare", str(fp32), str(fp32), "--n", "200", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["greedy_agreement"] == 1.0
+    same = json.loads(capsys.readouterr().out)
+    assert same["greedy_agreement"] == 1.0 and same["median_top2_gap_where_they_differ"] is None
 
 
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])

@@ -133,6 +133,8 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_compare(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from asvnav.policies.model_checks import (
         deployed_inputs,
         greedy_agreement,
@@ -143,13 +145,20 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
     ref, other = _load(args.reference), _load(args.other)
     inputs = deployed_inputs(args.n, ref.default_k, args.seed)
     q_ref = single_decision_q(ref, inputs)
-    agreement, regret = greedy_agreement(q_ref, single_decision_q(other, inputs))
+    q_other = single_decision_q(other, inputs)
+    agreement, regret = greedy_agreement(q_ref, q_other)
+    top2 = np.sort(q_ref, axis=1)[:, -2:]
+    gap = top2[:, 1] - top2[:, 0]  # how clear the reference's own choice is
+    differ = q_other.argmax(axis=1) != q_ref.argmax(axis=1)
+    gap_all = float(np.median(gap))
+    gap_differ = float(np.median(gap[differ])) if differ.any() else None
     p50_ref, p50_other = single_decision_p50_us([ref, other])
     result = {
         "reference": str(args.reference), "reference_id": ref.model_id,
         "other": str(args.other), "other_id": other.model_id,
         "decisions": args.n, "seed": args.seed, "k": ref.default_k,
         "greedy_agreement": agreement, "mean_q_regret": regret,
+        "median_top2_gap": gap_all, "median_top2_gap_where_they_differ": gap_differ,
         "reference_p50_us": p50_ref, "other_p50_us": p50_other,
         "speedup": p50_ref / p50_other,
     }
@@ -161,6 +170,9 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
     print(f"greedy-action agreement: {100 * agreement:.2f}% of {args.n} single decisions "
           f"(simulator observations, seed {args.seed}, adaptive phi, K={ref.default_k}); "
           f"mean Q regret {regret:.4g}")
+    if gap_differ is not None:
+        print(f"the reference's gap between its best and second-best Q: median {gap_all:.3g} "
+              f"over all decisions, {gap_differ:.3g} where the two models differ")
     print(f"single-decision latency p50 on this machine: reference {p50_ref:.1f} us, other "
           f"{p50_other:.1f} us (reference/other = {p50_ref / p50_other:.2f}x)")
     return 0
