@@ -337,18 +337,15 @@ def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
         assert int8.metadata[META[key]] == fp32.metadata[META[key]]
     ops = {n.op_type for n in onnx.load(SHIPPED / "iqn-int8.onnx").graph.node}
     assert "MatMulInteger" in ops
+    from asvnav.policies.model_checks import greedy_agreement, single_decision_q
     from asvnav.sim import sample_observations
 
     obs = np.asarray(sample_observations(10_000, 21), np.float64).reshape(10_000, -1)
-    taus = np.random.default_rng(21).random((10_000, 32), dtype=np.float32)
-    cvar = adaptive_cvar(obs).astype(np.float32)
-    chosen = []
-    for model in (fp32, int8):
-        run = model.session.run
-        chosen.append([
-            run(["q"], {"obs": obs[i : i + 1].astype(np.float32), "taus": taus[i : i + 1],
-                        "cvar": cvar[i : i + 1]})[0].argmax()
-            for i in range(len(obs))
-        ])
-    agreement = np.mean(np.equal(*chosen))
+    inputs = {
+        "obs": obs.astype(np.float32),
+        "taus": np.random.default_rng(21).random((10_000, 32), dtype=np.float32),
+        "cvar": adaptive_cvar(obs).astype(np.float32),
+    }
+    q_fp32, q_int8 = single_decision_q(fp32, inputs), single_decision_q(int8, inputs)
+    agreement, _ = greedy_agreement(q_fp32, q_int8)
     assert agreement >= 0.985, agreement

@@ -23,6 +23,7 @@ because cos(pi i tau') is even and a negative phi would act like |phi|.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -83,10 +84,11 @@ CVAR_DISTANCE = 10.0
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+@functools.cache
 def _installed_models_dir() -> Path | None:
     """The folder of the models an installed wheel brought (share/asvnav/models under the
     install scheme's data path, whichever scheme: venv, --user, --prefix, distro), found
-    from the distribution's own file list; None if there is none."""
+    from the distribution's own file list (read once); None if there is none."""
     from importlib import metadata
 
     try:
@@ -99,6 +101,10 @@ def _installed_models_dir() -> Path | None:
     return None
 
 
+def _has_models(folder: Path) -> bool:
+    return any((folder / f"{algo}.onnx").is_file() for algo in ("iqn", "dqn"))
+
+
 def models_search_path() -> list[Path]:
     """Where the shipped models are looked for, in order: models/ of the source tree (a
     clone, an editable install), then where installing a wheel put them."""
@@ -108,18 +114,18 @@ def models_search_path() -> list[Path]:
 
 def shipped_models_dir() -> Path:
     """The first folder of `models_search_path()` that holds iqn.onnx or dqn.onnx (else the
-    first one, so that error messages name a sensible place)."""
-    candidates = models_search_path()
-    for d in candidates:
-        if any((d / f"{algo}.onnx").is_file() for algo in ("iqn", "dqn")):
-            return d
-    return candidates[0]
+    source tree's, so that error messages name a sensible place). The installed wheel's
+    file list is only read when the source tree has no models."""
+    source = _REPO_ROOT / "models"
+    if _has_models(source):
+        return source
+    installed = _installed_models_dir()
+    return installed if installed is not None and _has_models(installed) else source
 
 
 #: The default model file per algorithm (`shipped_models_dir()`, at import).
-DEFAULT_MODELS: dict[str, Path] = {
-    algo: shipped_models_dir() / f"{algo}.onnx" for algo in ("iqn", "dqn")
-}
+_SHIPPED = shipped_models_dir()
+DEFAULT_MODELS: dict[str, Path] = {algo: _SHIPPED / f"{algo}.onnx" for algo in ("iqn", "dqn")}
 
 
 class ModelError(ValueError):
