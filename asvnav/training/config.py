@@ -108,6 +108,8 @@ class TrainConfig:
     """torch device of the networks."""
     save_replay: bool = False
     """Save the replay buffer with the latest checkpoint (float32 npz) for exact resumes."""
+    init_from: str = ""
+    """Checkpoint whose online network starts the run (fine-tuning); empty: a fresh init."""
 
 
 #: Fields that do not change what is learned: not hashed, may change on resume.

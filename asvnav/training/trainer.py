@@ -401,6 +401,12 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     # ---- networks, optimizer, replay buffer, environments, evaluation set
     q_net = build_network(cfg.algo).to(device)
+    if cfg.init_from and not resume:  # fine-tuning: start from a checkpoint's online network
+        init = load_checkpoint(cfg.init_from)
+        if init["algo"] != cfg.algo:
+            raise UserError(f"{cfg.init_from}: a {init['algo']} checkpoint cannot start a "
+                            f"{cfg.algo} run")
+        q_net.load_state_dict(init["model"])
     target_net = build_network(cfg.algo).to(device)
     target_net.load_state_dict(q_net.state_dict())
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.learning_rate, fused=True)
