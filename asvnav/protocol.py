@@ -214,7 +214,12 @@ ACTION_SIZE: Final = ACTION_STRUCT.size  # 152
 ACTION_FLAG_NONFINITE_OBS: Final = 0x0001
 #: Action flag: the policy failed on this observation, so the vessel sent the HOLD action.
 ACTION_FLAG_POLICY_ERROR: Final = 0x0002
-_ACTION_FLAGS_KNOWN: Final = ACTION_FLAG_NONFINITE_OBS | ACTION_FLAG_POLICY_ERROR
+#: Action flag: the vessel's safety layer changed its base policy's action.
+ACTION_FLAG_SHIELD_CHANGED: Final = 0x0004
+#: Action flag: the vessel's safety layer saw no safe action (with SHIELD_CHANGED or not).
+ACTION_FLAG_SHIELD_NONE_SAFE: Final = 0x0008
+_ACTION_FLAGS_KNOWN: Final = (ACTION_FLAG_NONFINITE_OBS | ACTION_FLAG_POLICY_ERROR
+                              | ACTION_FLAG_SHIELD_CHANGED | ACTION_FLAG_SHIELD_NONE_SAFE)
 #: Observation flags: none defined in version 1 (the byte must be 0).
 _OBS_FLAGS_KNOWN: Final = 0
 

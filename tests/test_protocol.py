@@ -253,7 +253,7 @@ def test_action_layout_matches_the_documented_byte_table():
         (lambda b: _patched(b, 0, b"ASVO"), "magic"),
         (lambda b: _patched(b, 4, b"\x09"), "version"),
         (lambda b: _patched(b, 5, b"\x09"), "action index"),
-        (lambda b: _patched(b, 6, b"\x04\x00"), "flags"),
+        (lambda b: _patched(b, 6, b"\x10\x00"), "flags"),
         (lambda b: _patched(b, 48, struct.pack("<d", math.nan)), "latency"),
         (lambda b: _patched(b, 48, struct.pack("<d", math.inf)), "latency"),
         (lambda b: _patched(b, 48, struct.pack("<d", -1.0)), "latency"),

@@ -42,7 +42,15 @@ import numpy as np
 
 from asvnav.errors import UserError
 from asvnav.policies.base import Policy, register_policy
-from asvnav.policies.evaluate import CHUNK, PolicySpec, evaluate, rollout, summarize
+from asvnav.policies.evaluate import (
+    CHUNK,
+    PolicySpec,
+    chunk_policy,
+    evaluate,
+    rollout,
+    scenario_key,
+    summarize,
+)
 from asvnav.sim.batch import EVAL_TIME_LIMIT
 from asvnav.sim.scenario import Scenario
 
@@ -293,7 +301,7 @@ def select_scenarios(set_spec: str, per_level: int) -> tuple[list[Scenario], lis
 
 class _Recorder:
     """Wraps a policy, deciding exactly as it does, and logs the observations and actions
-    of one episode (global episode index `episode`) via the harness's keyed calls."""
+    of one episode (its key `episode`, see `scenario_key`) via the harness's keyed calls."""
 
     def __init__(self, inner: Policy, episode: int) -> None:
         self.inner = inner
@@ -318,19 +326,14 @@ class _Recorder:
         return acts
 
 
-def chunk_seed(seed: int, chunk_id: int) -> int:
-    """The policy seed of chunk `chunk_id`: the rule of asvnav.policies.evaluate's chunk
-    runner (a rerun that does not reproduce the evaluation is detected and reported)."""
-    return seed * 1_000_003 + chunk_id
-
-
 def rerun_episode(scenarios: Sequence[Scenario], index: int, method: Method, seed: int,
                   time_limit: int) -> tuple[dict[str, Any], list[tuple[int, int, np.ndarray, int]]]:
     """Rerun the chunk holding episode `index` as the evaluation ran it, with trajectories;
     returns the episode's record and its logged decisions (step, vessel, obs, action)."""
     chunk_id = index // CHUNK
     first = chunk_id * CHUNK
-    policy = _Recorder(method.spec().build(seed=chunk_seed(seed, chunk_id)), index)
+    policy = _Recorder(chunk_policy(method.spec(), seed, chunk_id),
+                       scenario_key(scenarios[index], index))
     records = rollout(scenarios[first:first + CHUNK], policy, time_limit,
                       keep_trajectories=True, first_index=first)
     return records[index - first], policy.log

@@ -67,13 +67,32 @@ def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
     _REGISTRY[name] = factory
 
 
+#: Suffix of a policy name that puts the policy behind the safety layer
+#: (`asvnav.policies.shield`), e.g. "adaptive-iqn+shield".
+SHIELD_SUFFIX = "+shield"
+
+
 def policy_names() -> list[str]:
-    """Names accepted by `make_policy`."""
-    return sorted(_REGISTRY)
+    """Names accepted by `make_policy` (each registered name also with "+shield")."""
+    return sorted(list(_REGISTRY) + [n + SHIELD_SUFFIX for n in _REGISTRY])
+
+
+def _shielded_factory(base_name: str) -> Callable[..., Policy]:
+    def factory(**params: Any) -> Policy:
+        from asvnav.policies.shield import ShieldedPolicy, split_shield_params
+
+        base_params, shield_params = split_shield_params(params)
+        return ShieldedPolicy(resolve_factory(base_name)(**base_params), **shield_params)
+
+    factory.__doc__ = f"{base_name} behind the safety layer (shield_* parameters)"
+    return factory
 
 
 def resolve_factory(name: str) -> Callable[..., Policy]:
-    """The factory registered as `name` (importing its module on first use)."""
+    """The factory registered as `name` (importing its module on first use); a name with
+    the "+shield" suffix gives its base policy behind the safety layer."""
+    if name.endswith(SHIELD_SUFFIX) and name[: -len(SHIELD_SUFFIX)] in _REGISTRY:
+        return _shielded_factory(name[: -len(SHIELD_SUFFIX)])
     try:
         factory = _REGISTRY[name]
     except KeyError:
@@ -90,6 +109,13 @@ def resolve_factory(name: str) -> Callable[..., Policy]:
 def unexpected_params(name: str, params: Mapping[str, Any]) -> list[str]:
     """The keys of `params` that policy `name`'s factory does not take (none if it takes
     **kwargs). Raises ValueError for an unknown name."""
+    if name.endswith(SHIELD_SUFFIX):
+        from asvnav.policies.shield import SHIELD_PARAMS
+
+        resolve_factory(name)  # unknown base names raise here
+        base = {k: v for k, v in params.items() if not k.startswith("shield_")}
+        return (unexpected_params(name[: -len(SHIELD_SUFFIX)], base)
+                + [k for k in params if k.startswith("shield_") and k not in SHIELD_PARAMS])
     factory = resolve_factory(name)
     try:
         sig = inspect.signature(factory)

@@ -32,8 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="learned IQN: greedy, adaptive, or a CVaR level phi in (0, 1]")
     p.add_argument("--taus", choices=["random", "grid"], default=None,
                    help="IQN quantile samples (default random, seeded)")
-    p.add_argument("--seed", type=non_negative_int, default=0,
-                   help="seed of the policies' randomness")
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=non_negative_int, default=0,
+                       help="seed of the policies' randomness")
+    seeds.add_argument("--seeds", type=non_negative_int, nargs="+", default=None,
+                       metavar="S", help="evaluate once per seed and report the mean and "
+                       "spread over seeds per level")
+    add_shield_args(p)
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
     p.add_argument("--workers", type=positive_int, default=None,
@@ -43,6 +48,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results.json", type=output_file(".json"),
                    help="output JSON (default results.json)")
     p.set_defaults(func=cmd_evaluate)
+
+
+def add_shield_args(p: argparse.ArgumentParser) -> None:
+    """--shield and its parameters (see asvnav.policies.shield)."""
+    g = p.add_argument_group("safety layer (asvnav.policies.shield)")
+    g.add_argument("--shield", action="store_true",
+                   help="put the policy behind the safety layer (same as the policy name "
+                   "with '+shield')")
+    g.add_argument("--shield-horizon", type=float, default=None, metavar="S",
+                   help="prediction horizon in seconds (default 2.0)")
+    g.add_argument("--shield-margin", type=float, default=None, metavar="M",
+                   help="clearance in metres a safe action must keep (default 1.0)")
+    g.add_argument("--shield-current", choices=["constant", "linear"], default=None,
+                   help="current model of the prediction (default linear)")
+
+
+def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tuple[str, dict]:
+    """(policy name, params) with the --shield options applied. Raises UserError."""
+    from asvnav.policies.base import SHIELD_SUFFIX
+
+    extra = {f"shield_{k}": getattr(args, f"shield_{k}", None)
+             for k in ("horizon", "margin", "current")}
+    extra = {k: v for k, v in extra.items() if v is not None}
+    if getattr(args, "shield", False) and not policy.endswith(SHIELD_SUFFIX):
+        policy += SHIELD_SUFFIX
+    if extra and not policy.endswith(SHIELD_SUFFIX):
+        raise UserError(f"{', '.join('--' + k.replace('_', '-') for k in extra)} need "
+                        "--shield (or a policy name ending in +shield)")
+    return policy, {**params, **extra}
 
 
 def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
@@ -90,7 +124,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from asvnav import __version__
     from asvnav.policies.base import policy_names
-    from asvnav.policies.evaluate import PolicySpec, evaluate, format_table, summarize
+    from asvnav.policies.evaluate import (
+        PolicySpec,
+        evaluate,
+        format_seeds_table,
+        format_table,
+        summarize,
+        summarize_seeds,
+    )
     from asvnav.sim.files import load_scenarios
     from asvnav.sim.scenario import ScenarioError
 
@@ -107,31 +148,47 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise UserError(f"no scenario of level {args.levels} in {args.scenarios}")
     if args.limit is not None:
         scenarios = scenarios[: args.limit]
-    spec = PolicySpec(args.policy, policy_params(args, args.policy))
+    name, params = shielded_policy(args, args.policy, policy_params(args, args.policy))
+    spec = PolicySpec(name, params)
+    seeds = args.seeds if args.seeds is not None else [args.seed]
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds repeats a seed: {' '.join(map(str, seeds))}")
     try:  # fail fast, in this process, on a bad model or parameter
-        spec.build(seed=args.seed)
+        spec.build(seed=seeds[0])
     except (ValueError, TypeError, OSError) as exc:
-        raise UserError(f"cannot create policy {args.policy!r}: {exc}") from None
+        raise UserError(f"cannot create policy {name!r}: {exc}") from None
     t0 = time.perf_counter()
-    with tqdm(total=len(scenarios), unit="ep", desc=f"evaluate {args.policy}") as bar:
-        records = evaluate(scenarios, spec, seed=args.seed, time_limit=args.time_limit,
-                           workers=args.workers, keep_trajectories=not args.no_trajectories,
-                           progress=bar.update)
+    per_seed: dict[int, list[dict]] = {}
+    with tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
+        for seed in seeds:
+            per_seed[seed] = evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
+                                      workers=args.workers,
+                                      keep_trajectories=not args.no_trajectories,
+                                      progress=bar.update)
     wall = time.perf_counter() - t0
-    summary = summarize(records)
-    out = {
+    summaries = {seed: summarize(recs) for seed, recs in per_seed.items()}
+    out: dict = {
         "asvnav_version": __version__,
         "scenarios": str(args.scenarios),
-        "policy": args.policy,
+        "policy": name,
         "policy_params": spec.params,
-        "seed": args.seed,
         "time_limit": args.time_limit,
-        "summary": summary,
-        "episodes": records,
     }
+    title = f"{name} on {args.scenarios}"
+    if args.seeds is None:
+        records = per_seed[args.seed]
+        out.update(seed=args.seed, summary=summaries[args.seed], episodes=records)
+        table = format_table(summaries[args.seed],
+                             title=f"{title} ({len(records)} episodes, {wall:.1f} s)")
+    else:
+        over = summarize_seeds(list(summaries.values()))
+        out.update(seeds=seeds, summary_over_seeds=over,
+                   per_seed={str(k): {"summary": v, "episodes": per_seed[k]}
+                             for k, v in summaries.items()})
+        table = format_seeds_table(over, title=f"{title} (seeds {' '.join(map(str, seeds))}, "
+                                               f"{len(scenarios)} episodes each, {wall:.1f} s)")
     path = Path(args.out)
     write_bytes_atomic(path, json.dumps(out).encode())
-    print(format_table(summary, title=f"{args.policy} on {args.scenarios} "
-                                      f"({len(records)} episodes, {wall:.1f} s)"))
+    print(table)
     print(f"wrote {path}")
     return 0

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from asvnav.policies.base import Policy, make_policy, resolve_factory
+from asvnav.sim import kernels as K
 from asvnav.sim.batch import EVAL_TIME_LIMIT, BatchSim
 from asvnav.sim.layout import action_energy
 from asvnav.sim.scenario import Scenario
@@ -54,10 +55,45 @@ class PolicySpec:
         return make_policy(self.name, **params)
 
 
+def scenario_key(scenario: Scenario, default: int) -> int:
+    """The episode identity that keys a policy's random draws and its per-vessel memory:
+    the scenario's index in its file (the ":N" its name ends with), else `default`.
+
+    The bridge's in-process source and the vessel processes key by the same number (the
+    scenario index of `FILE:INDEX`), so that every path decides alike."""
+    head, sep, tail = (scenario.name or "").rpartition(":")
+    if sep and tail.isdigit():
+        return int(tail)
+    return int(default)
+
+
+def collision_kinds(sim: BatchSim, live: np.ndarray, collided: np.ndarray
+                     ) -> list[tuple[int, int, str]]:
+    """(env, vessel, "obstacle" | "vessel" | "both") for each collision of the step just
+    taken. live: bool [E, R] vessels active before the step; collided: bool [E, R]."""
+    out = []
+    rad = sim.vessel_params[..., K.VP_RADIUS]
+    for e, r in np.argwhere(collided):
+        p = sim.pos[e, r]
+        n_o = int(sim.n_obstacles[e])
+        d_o = np.hypot(*(sim.obstacle_pos[e, :n_o] - p).T) if n_o else np.zeros(0)
+        hit_o = bool(np.any(d_o <= sim.obstacle_r[e, :n_o] + rad[e, r]))
+        others = live[e].copy()
+        others[r] = False
+        d_v = np.hypot(*(sim.pos[e, others] - p).T)
+        hit_v = bool(np.any(d_v <= rad[e, others] + rad[e, r]))
+        out.append((int(e), int(r), "both" if hit_o and hit_v else
+                    "vessel" if hit_v else "obstacle"))
+    return out
+
+
 def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVAL_TIME_LIMIT,
             keep_trajectories: bool = True, decimals: int = 3,
             first_index: int = 0) -> list[dict[str, Any]]:
-    """Run every scenario to its end with one batched simulation; one record per episode."""
+    """Run every scenario to its end with one batched simulation; one record per episode.
+
+    Keyed policies (`act_keyed`) decide with keys (episode, vessel id, step), the episode
+    being `scenario_key(scenario, first_index + e)`; a policy with `reset` is reset first."""
     E = len(scenarios)
     sim = BatchSim(E, max_vessels=max(s.n_vessels for s in scenarios),
                    max_cores=max(1, max(s.n_cores for s in scenarios)),
@@ -72,6 +108,12 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
                                           for e in range(E)]
     actions = np.zeros((E, R), dtype=np.int64)
     keyed = hasattr(policy, "act_keyed")
+    if hasattr(policy, "reset"):
+        policy.reset()
+    episode_keys = np.array([scenario_key(sc, first_index + e)
+                             for e, sc in enumerate(scenarios)], dtype=np.int64)
+    collision_kind = np.full((E, R), "", dtype=object)
+    interventions = np.zeros((E, R), dtype=np.int64)
     t = 0
     while sim.running.any():
         live = sim.active & sim.running[:, None]
@@ -80,9 +122,12 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
         if keyed:
             # (episode index, vessel id, step): the keys the bridge and the vessel processes
             # use too, so that a distributed run reproduces this one exactly
-            keys = np.column_stack([idx[:, 0] + first_index, idx[:, 1],
+            keys = np.column_stack([episode_keys[idx[:, 0]], idx[:, 1],
                                     np.full(len(idx), t)]).astype(np.int64)
             acts = policy.act_keyed(obs, keys)
+            changed = getattr(policy, "last_changed", None)  # a safety layer's changes
+            if changed is not None and len(changed) == len(acts):
+                interventions[live] += changed
         else:
             acts = policy.act(obs)
         actions[:] = 0
@@ -91,6 +136,9 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
         steps[live] += 1
         res = sim.step(actions)
         t += 1
+        if res.collision.any():
+            for e, r, kind in collision_kinds(sim, live, res.collision):
+                collision_kind[e, r] = kind
         outcome[res.collision] = "collision"
         outcome[res.reached & ~res.collision] = "goal"
         outcome[res.truncated] = "timeout"
@@ -110,6 +158,10 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
                 "time": float(steps[e, r] * dt_action[e][r]),
                 "energy": float(round(energy[e, r], 9)),
             }
+            if collision_kind[e, r]:
+                rec["collision_with"] = collision_kind[e, r]
+            if interventions[e, r]:
+                rec["interventions"] = int(interventions[e, r])
             if keep_trajectories:
                 rec["trajectory"] = np.round(np.array(traj[e][r]), decimals).tolist()
             vessels.append(rec)
@@ -121,15 +173,30 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
             "success": all(v["outcome"] == "goal" for v in vessels),
             "collisions": sum(v["outcome"] == "collision" for v in vessels),
             "timeouts": sum(v["outcome"] == "timeout" for v in vessels),
+            "collisions_obstacle": sum(v.get("collision_with") in ("obstacle", "both")
+                                       for v in vessels),
+            "collisions_vessel": sum(v.get("collision_with") in ("vessel", "both")
+                                     for v in vessels),
+            "interventions": sum(v.get("interventions", 0) for v in vessels),
             "vessels": vessels,
         })
     return records
 
 
+def chunk_policy(spec: PolicySpec, seed: int, chunk_id: int) -> Policy:
+    """The policy that runs chunk `chunk_id`. Keyed policies draw by (seed, episode, vessel,
+    step), the same in every path that runs them, so they get `seed` itself; the others
+    get a seed of their own per chunk."""
+    policy = spec.build(seed=seed)
+    if not hasattr(policy, "act_keyed"):
+        policy = spec.build(seed=seed * 1_000_003 + chunk_id)
+    return policy
+
+
 def _run_chunk(args: tuple[list[Scenario], PolicySpec, int, int, int, bool]) -> list[dict]:
     scenarios, spec, seed, chunk_id, time_limit, keep = args
-    policy = spec.build(seed=seed * 1_000_003 + chunk_id)
-    return rollout(scenarios, policy, time_limit, keep, first_index=chunk_id * CHUNK)
+    return rollout(scenarios, chunk_policy(spec, seed, chunk_id), time_limit, keep,
+                   first_index=chunk_id * CHUNK)
 
 
 def evaluate(scenarios: Sequence[Scenario], spec: PolicySpec, seed: int = 0,
@@ -188,13 +255,71 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "episodes": len(recs),
             "success_rate": (sum(r["success"] for r in recs) / len(recs)) if recs else math.nan,
             "collisions": sum(r["collisions"] for r in recs),
+            "collisions_obstacle": sum(r.get("collisions_obstacle", 0) for r in recs),
+            "collisions_vessel": sum(r.get("collisions_vessel", 0) for r in recs),
             "timeouts": sum(r["timeouts"] for r in recs),
+            "interventions": sum(r.get("interventions", 0) for r in recs),
             "vessels": sum(r["n_vessels"] for r in recs),
             "vessels_reached": len(ok),
             "time": _stats([v["time"] for v in ok]),
             "energy": _stats([v["energy"] for v in ok]),
         }
     return out
+
+
+def summarize_seeds(per_seed: Sequence[dict[str, dict[str, Any]]]
+                    ) -> dict[str, dict[str, Any]]:
+    """Per level, over the `summarize` outputs of several seeds: the mean, standard
+    deviation (ddof 1), min and max of the success rate, the means of collisions (all, with
+    obstacles, between vessels), timeouts and interventions, and the mean of the median
+    travel time and energy."""
+    out: dict[str, dict[str, Any]] = {}
+    levels = list(per_seed[0]) if per_seed else []
+    for key in levels:
+        rows = [s[key] for s in per_seed if key in s]
+        rate = np.array([r["success_rate"] for r in rows], dtype=np.float64)
+
+        def mean_of(name: str, rows: list[dict[str, Any]] = rows) -> float:
+            return float(np.mean([r.get(name, 0) for r in rows]))
+
+        def mean_stat(name: str, rows: list[dict[str, Any]] = rows) -> float | None:
+            vals = [r[name]["median"] for r in rows if r[name]["median"] is not None]
+            return float(np.mean(vals)) if vals else None
+
+        out[key] = {
+            "seeds": len(rows), "episodes": rows[0]["episodes"],
+            "success_mean": float(rate.mean()),
+            "success_std": float(rate.std(ddof=1)) if len(rate) > 1 else 0.0,
+            "success_min": float(rate.min()), "success_max": float(rate.max()),
+            "collisions_mean": mean_of("collisions"),
+            "collisions_obstacle_mean": mean_of("collisions_obstacle"),
+            "collisions_vessel_mean": mean_of("collisions_vessel"),
+            "timeouts_mean": mean_of("timeouts"),
+            "interventions_mean": mean_of("interventions"),
+            "time_median_mean": mean_stat("time"),
+            "energy_median_mean": mean_stat("energy"),
+        }
+    return out
+
+
+def format_seeds_table(summary: dict[str, dict[str, Any]], title: str = "") -> str:
+    """A compact text table of a `summarize_seeds` output."""
+    lines = [title] if title else []
+    lines.append(f"{'level':>6} {'episodes':>8} {'success (mean +- sd, min-max)':>30} "
+                 f"{'coll.obst':>9} {'coll.vess':>9} {'timeouts':>8} {'time med':>9} "
+                 f"{'energy med':>10}")
+
+    def fmt(x: float | None, spec: str) -> str:
+        return "-" if x is None else format(x, spec)
+
+    for key, s in summary.items():
+        rate = (f"{s['success_mean'] * 100:5.1f}% +- {s['success_std'] * 100:4.1f} "
+                f"({s['success_min'] * 100:.0f}-{s['success_max'] * 100:.0f})")
+        lines.append(f"{key:>6} {s['episodes']:>8d} {rate:>30} "
+                     f"{s['collisions_obstacle_mean']:>9.1f} {s['collisions_vessel_mean']:>9.1f} "
+                     f"{s['timeouts_mean']:>8.1f} {fmt(s['time_median_mean'], '9.1f')} "
+                     f"{fmt(s['energy_median_mean'], '10.1f')}")
+    return "\n".join(lines)
 
 
 def format_table(summary: dict[str, dict[str, Any]], title: str = "") -> str:

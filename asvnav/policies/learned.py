@@ -657,6 +657,13 @@ class IQNPolicy:
         """Like `act`, with samples keyed by `keys` int [B, 3] (episode, vessel id, step)."""
         return self._run(obs, keys).q.argmax(axis=1)
 
+    def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(actions int64 [B], q float32 [B, 9]): `act` (or `act_keyed`) with the
+        (CVaR) values it chose by; q is a view of a buffer reused by the next call."""
+        q = self._run(obs, keys).q
+        return q.argmax(axis=1), q
+
     def act_with_info(self, obs: np.ndarray, keys: np.ndarray | None = None,
                       ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Like `act` (or `act_keyed` with keys), plus quantiles [B,K,9], q [B,9], cvar [B],
@@ -714,6 +721,13 @@ class DQNPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (argmax of Q)."""
         return self._run(obs).q.argmax(axis=1)
+
+    def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(actions int64 [B], q float32 [B, 9]); keys are ignored (a DQN decision is
+        deterministic); q is a view of a buffer reused by the next call."""
+        q = self._run(obs).q
+        return q.argmax(axis=1), q
 
     def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Like `act`, plus q [B, 9] (float32)."""

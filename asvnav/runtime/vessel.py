@@ -203,6 +203,9 @@ class VesselRuntime:
         self.episodes_ended = 0
         self.last_episode: int | None = None
         self.swaps = 0
+        #: decisions a safety layer changed; fresh starts of the policy's memory
+        self.interventions = 0
+        self.memory_starts = 0
         # model state
         model = getattr(policy, "model", None)
         # absolute, but symlinks kept: switching a symlink is a way to deploy
@@ -345,6 +348,7 @@ class VesselRuntime:
                         action = int(self._act_keyed(msg.obs[None, :], keys)[0])
                     else:
                         action = int(self.policy.act(msg.obs[None, :])[0])
+                    flags = self._shield_flags()
                     if not 0 <= action < N_ACTIONS:
                         raise ValueError(f"policy returned action {action}")
                 except Exception as exc:  # the loop must go on: hold and report
@@ -377,6 +381,25 @@ class VesselRuntime:
             self._latency.add(latency)
             self.decisions += 1
 
+    def _shield_flags(self) -> int:
+        """Action flags of a safety layer's last decision (0 without one); counts its
+        interventions and the fresh starts of its memory."""
+        changed = getattr(self.policy, "last_changed", None)
+        if changed is None:
+            return 0
+        starts = int(getattr(self.policy, "memory_starts", 0))
+        if starts != self.memory_starts:
+            log.info("vessel %d: the policy's memory starts afresh (start %d of this "
+                     "process)", self.vessel_id, starts)
+            self.memory_starts = starts
+        flags = 0
+        if len(changed) and bool(changed[0]):
+            flags |= P.ACTION_FLAG_SHIELD_CHANGED
+            self.interventions += 1
+        if bool(getattr(self.policy, "last_none_safe", np.zeros(1, bool))[0]):
+            flags |= P.ACTION_FLAG_SHIELD_NONE_SAFE
+        return flags
+
     # ------------------------------------------------------------------ status / control
 
     def status(self) -> dict[str, Any]:
@@ -404,6 +427,8 @@ class VesselRuntime:
                 "warnings": list(self._warnings),
                 "last_error": self.last_error,
                 "swaps": self.swaps,
+                "interventions": self.interventions,
+                "memory_resets": self.memory_starts,
                 "episodes_ended": self.episodes_ended,
                 "last_episode_ended": self.last_episode,
                 "uptime_s": time.monotonic() - self._t_start,

@@ -17,6 +17,7 @@ The episode record has the shape of one entry of `asvnav evaluate`'s episodes li
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 import time
@@ -27,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from asvnav.policies.base import Policy
+from asvnav.policies.evaluate import collision_kinds
 from asvnav.sim.batch import EVAL_TIME_LIMIT, BatchSim
 from asvnav.sim.layout import HOLD_ACTION, action_energy
 from asvnav.sim.scenario import Scenario
@@ -66,6 +68,20 @@ class Decision:
     """From the observation leaving the bridge to the action arriving (bridge clock)."""
     reason: str = ""
     """Why a fallback was applied."""
+    shield: dict[str, Any] | None = None
+    """A safety layer's intervention (it changed the base policy's action): base_action,
+    none_safe and, where known, the predicted clearance of each action (m)."""
+
+
+def shield_details(info: dict[str, np.ndarray], i: int) -> dict[str, Any] | None:
+    """The intervention details of row i of a shielded policy's `act_with_info` info, or
+    None if the layer did not change that decision."""
+    changed = info.get("shield_changed")
+    if changed is None or not bool(changed[i]):
+        return None
+    return {"base_action": int(info["base_action"][i]),
+            "none_safe": bool(info["shield_none_safe"][i]),
+            "clearance": [round(float(c), 3) for c in info["shield_clearance"][i]]}
 
 
 @dataclass(slots=True)
@@ -105,10 +121,13 @@ class PolicySource:
     """Decisions from an in-process policy, batched over the active vessels like `rollout`."""
 
     def __init__(self, policy: Policy, episode_index: int = 0) -> None:
-        """policy: any asvnav Policy; episode_index: first key of keyed policies."""
+        """policy: any asvnav Policy; episode_index: first key of keyed policies (the
+        scenario index, as `asvnav evaluate` keys it). A policy with memory is reset."""
         self.policy = policy
         self.episode_index = int(episode_index)
         self.model_id = str(getattr(policy, "model_id", "") or getattr(policy, "name", ""))
+        if hasattr(policy, "reset"):
+            policy.reset()
 
     def decide(self, step: int, ids: Sequence[int], obs: np.ndarray, deadline: float,
                wait_all: bool, while_waiting: Callable[[], None] | None = None
@@ -117,15 +136,21 @@ class PolicySource:
         if while_waiting is not None:
             while_waiting()
         t0 = time.perf_counter()
+        info: dict[str, np.ndarray] = {}
         if hasattr(self.policy, "act_keyed"):
             idx = np.asarray(ids, dtype=np.int64)
             keys = np.column_stack([np.full(len(idx), self.episode_index), idx,
                                     np.full(len(idx), step)]).astype(np.int64)
-            acts = self.policy.act_keyed(obs, keys)
+            if hasattr(self.policy, "last_changed"):  # a safety layer: keep its details
+                acts, info = self.policy.act_with_info(obs, keys)  # type: ignore[call-arg]
+            else:
+                acts = self.policy.act_keyed(obs, keys)
         else:
             acts = self.policy.act(obs)
         dt = (time.perf_counter() - t0) / max(1, len(ids))
-        return [Decision(int(a), "policy", self.model_id, dt, dt) for a in acts]
+        return [Decision(int(a), "policy", self.model_id, dt, dt,
+                         shield=shield_details(info, i) if info else None)
+                for i, a in enumerate(acts)]
 
     def events(self) -> list[SourceEvent]:
         """In-process policies never get lost."""
@@ -147,17 +172,22 @@ class EpisodeResult:
     step_vessels: list[int] = field(default_factory=list)
     """Active vessels at every step."""
     fallbacks: int = 0
+    interventions: int = 0
+    """Decisions a safety layer changed."""
     reason: str = ""
 
 
 def episode_record(scenario: Scenario, index: int, outcome: Sequence[str],
                    steps: np.ndarray, energy: np.ndarray,
                    trajectories: Sequence[Sequence[Sequence[float]]] | None,
-                   decimals: int = 3) -> dict[str, Any]:
+                   decimals: int = 3, collision_with: Sequence[str] | None = None,
+                   interventions: np.ndarray | None = None) -> dict[str, Any]:
     """Build the `rollout`-shaped record of one episode.
 
     outcome: [n] "goal"/"collision"/"timeout" ("" counts as timeout); steps: int [n];
-    energy: float [n]; trajectories: per vessel [T_i, 2] positions (start included) or None.
+    energy: float [n]; trajectories: per vessel [T_i, 2] positions (start included) or None;
+    collision_with: [n] "obstacle"/"vessel"/"both"/"" per vessel; interventions: int [n]
+    decisions a safety layer changed.
     """
     vessels = []
     for r in range(scenario.n_vessels):
@@ -168,6 +198,10 @@ def episode_record(scenario: Scenario, index: int, outcome: Sequence[str],
             "time": float(steps[r] * (vp.dt * vp.n_sub)),
             "energy": float(round(energy[r], 9)),
         }
+        if collision_with is not None and collision_with[r]:
+            rec["collision_with"] = collision_with[r]
+        if interventions is not None and interventions[r]:
+            rec["interventions"] = int(interventions[r])
         if trajectories is not None:
             rec["trajectory"] = np.round(np.array(trajectories[r]), decimals).tolist()
         vessels.append(rec)
@@ -179,6 +213,11 @@ def episode_record(scenario: Scenario, index: int, outcome: Sequence[str],
         "success": all(v["outcome"] == "goal" for v in vessels),
         "collisions": sum(v["outcome"] == "collision" for v in vessels),
         "timeouts": sum(v["outcome"] == "timeout" for v in vessels),
+        "collisions_obstacle": sum(v.get("collision_with") in ("obstacle", "both")
+                                   for v in vessels),
+        "collisions_vessel": sum(v.get("collision_with") in ("vessel", "both")
+                                 for v in vessels),
+        "interventions": sum(v.get("interventions", 0) for v in vessels),
         "vessels": vessels,
     }
 
@@ -236,6 +275,8 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
     steps = np.zeros(n, dtype=np.int64)
     energy = np.zeros(n)
     outcome = ["" for _ in range(n)]
+    collision_with = ["" for _ in range(n)]
+    interventions = np.zeros(n, dtype=np.int64)
     traj: list[list[list[float]]] = [[sim.pos[0, r].tolist()] for r in range(n)]
     actions = np.zeros((1, R), dtype=np.int64)
     result = EpisodeResult(record={}, steps=0)
@@ -277,12 +318,22 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
                 result.fallbacks += 1
                 if recorder is not None and d.reason:
                     recorder.event(step, "fallback", i, d.reason)
+            elif d.shield is not None:
+                result.interventions += 1
+                interventions[i] += 1
+                if recorder is not None:
+                    recorder.event(step, "shield_intervention", i,
+                                   json.dumps({"action": d.action, **d.shield}))
         actions[:] = 0
         actions[0, live] = acts
         energy[live] += action_energy(acts)
         steps[live] += 1
+        live_before = sim.active.copy()
         res = sim.step(actions)
         step += 1
+        if res.collision.any():
+            for _, r, kind in collision_kinds(sim, live_before, res.collision):
+                collision_with[r] = kind
         ended = []
         for i in ids:
             traj[i].append(sim.pos[0, i].tolist())
@@ -307,7 +358,8 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
     flush_pending()
     result.steps = step
     result.reason = "time_limit" if step >= time_limit else "all_done"
-    result.record = episode_record(scenario, index, outcome, steps, energy, traj)
+    result.record = episode_record(scenario, index, outcome, steps, energy, traj,
+                                   collision_with=collision_with, interventions=interventions)
     info = {"steps": step, "success": result.record["success"],
             "outcomes": [v["outcome"] for v in result.record["vessels"]]}
     source.end(result.reason, info)

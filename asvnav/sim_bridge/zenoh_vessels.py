@@ -233,8 +233,11 @@ class ZenohVessels:
                         self._events.append(SourceEvent(
                             "model_swapped", i, f"{prev} -> {msg.model_id}"))
                 self._model[i] = msg.model_id
+                shield = None
+                if msg.flags & P.ACTION_FLAG_SHIELD_CHANGED:  # the vessel's safety layer
+                    shield = {"none_safe": bool(msg.flags & P.ACTION_FLAG_SHIELD_NONE_SAFE)}
                 out.append(Decision(msg.action, "vessel", msg.model_id, msg.decision_latency_s,
-                                    (t_recv - t_sent) / 1e9))
+                                    (t_recv - t_sent) / 1e9, shield=shield))
             elif i in lost:
                 out.append(Decision(FALLBACK_ACTION, "fallback", self._model.get(i, ""),
                                     reason=""))
