@@ -382,6 +382,7 @@ class ShieldedPolicy:
         self._has_scores = hasattr(base, "act_scores")
         self._slots: dict[tuple[int, int], int] = {}
         self._alloc(64)
+        self._warm_up()
         self.interventions = 0
         """Decisions changed by the layer so far."""
         self.decisions = 0
@@ -392,6 +393,18 @@ class ShieldedPolicy:
         """bool [B]: which decisions of the latest call saw no safe action."""
         self.memory_starts = 0
         """Memories started afresh (a new episode, a vessel that joins, a gap in steps)."""
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernel now, not at the first decision."""
+        obs = np.zeros((1, 39))
+        obs[0, 0], obs[0, 4:7] = 10.0, (3.0, 0.0, 1.0)
+        _shield_rows(obs, np.full(1, -1, dtype=np.int64), np.ones(1, dtype=np.bool_),
+                     self._mem, np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.int64),
+                     float(self.vp.dt), int(self.vp.n_sub), float(self.vp.max_speed),
+                     self._acc, self._ang, float(self.vp.r), self.other_radius, self.n_steps,
+                     self.margin, MAX_CURRENT, self.current == "linear", RIDGE, MAX_GRADIENT,
+                     np.zeros(1, dtype=np.int64), np.zeros((1, N_ACTIONS)),
+                     np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.bool_))
 
     # ----------------------------------------------------------------- memory
 

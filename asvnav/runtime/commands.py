@@ -9,7 +9,9 @@ import argparse
 
 from asvnav.runtime.zenoh_config import add_zenoh_args, config_from_args
 
-POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
+_BASE_POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
+#: Each base policy, also behind the safety layer ("+shield", see docs/safety.md).
+POLICIES = _BASE_POLICIES + tuple(f"{p}+shield" for p in _BASE_POLICIES)
 
 _DESCRIPTION = """\
 Run the decision loop of one vessel. The vessel subscribes to its observations on
@@ -49,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--run", required=True, metavar="RUN", help="run id ([A-Za-z0-9_.-], up to 32 chars)"
     )
-    p.add_argument("--policy", required=True, choices=POLICIES, help="decision policy")
+    p.add_argument("--policy", required=True, choices=POLICIES, metavar="POLICY",
+                   help="decision policy: adaptive-iqn, iqn, dqn, apf or rvo; with "
+                   "'+shield' (e.g. adaptive-iqn+shield) behind the safety layer")
     p.add_argument(
         "--model",
         metavar="PATH",
@@ -76,21 +80,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="SEC",
         help="how often the model file is checked for a new version (default 0.5)",
     )
+    from asvnav.policies.commands import add_shield_args
+
+    add_shield_args(p)
     add_zenoh_args(p, modes=("peer", "client"))
     p.set_defaults(func=_run_vessel)
 
 
 def _run_vessel(args: argparse.Namespace) -> int:
     from asvnav.errors import UserError
+    from asvnav.policies.commands import shielded_policy
     from asvnav.runtime import vessel
 
     extra: dict[str, object] = {}
     for name, key in (("taus", "taus"), ("k", "K"), ("seed", "seed")):
         value = getattr(args, name)
         if value is not None:
-            if args.policy not in ("iqn", "adaptive-iqn"):
+            if args.policy.removesuffix("+shield") not in ("iqn", "adaptive-iqn"):
                 raise UserError(f"--{name} applies to iqn policies, not to --policy {args.policy}")
             extra[key] = value
+    policy, extra = shielded_policy(args, args.policy, extra)
     if args.watch_interval <= 0:
         raise UserError("--watch-interval must be positive")
     try:
@@ -101,7 +110,7 @@ def _run_vessel(args: argparse.Namespace) -> int:
         config_from_args(args),
         vessel_id,
         args.run,
-        args.policy,
+        policy,
         model=args.model,
         risk=args.risk,
         extra_params=extra,

@@ -121,6 +121,7 @@ def policy_params(
     Raises UserError for combinations that make no sense (a model for apf, --risk for dqn).
     """
     params: dict[str, Any] = {}
+    policy_name = policy_name.removesuffix("+shield")  # the base policy's parameters
     if policy_name in MODEL_POLICIES:
         if model is not None:
             params["model"] = os.fspath(model)

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="paper:obstacles:450",
                    help="scenario FILE[:INDEX] (default paper:obstacles:450)")
     p.add_argument("--policy", default=None,
-                   help="vessel policy (default adaptive-iqn with the shipped iqn.onnx, else apf)")
+                   help="vessel policy (default adaptive-iqn+shield with the shipped iqn.onnx, "
+                   "else apf)")
     p.add_argument("--model", default=None, help="ONNX model for a learned policy")
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
@@ -98,6 +99,28 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return rc
 
 
+#: The demo's default policy: the shipped IQN with adaptive risk behind the safety layer.
+DEMO_POLICY = "adaptive-iqn+shield"
+
+
+def explain_failure(record: dict[str, Any]) -> str | None:
+    """One line on why an episode failed (which vessels hit what, or ran out of time, and
+    when), or None if it succeeded."""
+    if record.get("success"):
+        return None
+    parts = []
+    for i, v in enumerate(record["vessels"]):
+        t = f"at {v['time']:.1f} s (step {v['steps']})"
+        if v["outcome"] == "collision":
+            what = {"obstacle": "an obstacle", "vessel": "another vessel",
+                    "both": "an obstacle and another vessel"}.get(
+                        v.get("collision_with", ""), "something")
+            parts.append(f"vessel {i} hit {what} {t}")
+        elif v["outcome"] != "goal":
+            parts.append(f"vessel {i} did not reach its goal in time ({v['outcome']})")
+    return "episode failed: " + "; ".join(parts)
+
+
 def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
     from asvnav.policies.commands import policy_params
     from asvnav.policies.learned import DEFAULT_MODELS
@@ -106,11 +129,11 @@ def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
         policy_params(args, args.policy)  # checks the name and --model (exists, fits)
         return args.policy, args.model
     if args.model is not None:  # a model named by the user must exist: no silent fallback
-        policy_params(args, "adaptive-iqn")
-        return "adaptive-iqn", args.model
+        policy_params(args, DEMO_POLICY)
+        return DEMO_POLICY, args.model
     model = DEFAULT_MODELS["iqn"]
     if model.is_file():
-        return "adaptive-iqn", str(model)
+        return DEMO_POLICY, str(model)
     print(f"note: {model} not found: the demo's vessels use APF", file=sys.stderr)
     return "apf", None
 
@@ -180,6 +203,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = _draw_if_possible(log_, png)
     print(f"{result.steps} steps in {wall:.1f} s (processes included); {reached}/{sc.n_vessels} "
           f"vessels reached their goal")
+    if policy.endswith("+shield"):
+        print(f"safety layer: {result.interventions} of "
+              f"{sum(v['steps'] for v in result.record['vessels'])} decisions changed")
+    why = explain_failure(result.record)
+    if why:
+        print(why)
     print(f"wrote {mcap}" + (f" and {out}" if out is not None else ""))
     return 0
 

@@ -75,7 +75,7 @@ TOPIC_TF = "/tf"
 
 #: Event types written on `/asvnav/event`.
 EVENT_TYPES = ("run_started", "collision", "goal", "timeout", "fallback", "vessel_lost",
-               "vessel_joined", "model_swapped", "episode_end")
+               "vessel_joined", "model_swapped", "episode_end", "shield_intervention")
 
 
 def _num_list(kind: str = "number") -> dict[str, Any]:

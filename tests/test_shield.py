@@ -1,0 +1,161 @@
+"""The safety layer (asvnav.policies.shield): hand-built encounters, its memory, its
+neutrality when nothing is near, and the policy registry's '+shield' names."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from asvnav.policies.base import make_policy, policy_names, unexpected_params
+from asvnav.policies.evaluate import rollout
+from asvnav.policies.shield import M_SP, ShieldedPolicy
+from asvnav.policies.steer import SteerToGoalPolicy
+from asvnav.sim.batch import BatchSim
+from asvnav.sim.scenario import Scenario
+
+
+def scenario(start, goal, theta, speed, obstacles=(), radii=(), cores=(), gammas=(),
+             name="hand:0") -> Scenario:
+    """A hand-built scenario: vessels [R, 2] start/goal, headings, speeds; obstacles."""
+    return Scenario(core_pos=np.array(cores, dtype=float).reshape(-1, 2),
+                    core_clockwise=np.zeros(len(gammas), dtype=bool),
+                    core_gamma=np.array(gammas, dtype=float),
+                    obstacle_pos=np.array(obstacles, dtype=float).reshape(-1, 2),
+                    obstacle_r=np.array(radii, dtype=float), start=np.array(start, float),
+                    goal=np.array(goal, float), init_theta=np.array(theta, float),
+                    init_speed=np.array(speed, float), name=name)
+
+
+HEAD_ON = scenario(start=[(10.0, 25.0), (40.0, 25.0)], goal=[(45.0, 25.0), (5.0, 25.0)],
+                   theta=[0.0, math.pi], speed=[1.0, 1.0])
+OBSTACLE = scenario(start=[(10.0, 25.0)], goal=[(45.0, 25.0)], theta=[0.0], speed=[1.0],
+                    obstacles=[(25.0, 25.0)], radii=[1.5])
+
+
+@pytest.mark.parametrize("sc, hit", [(HEAD_ON, "vessel"), (OBSTACLE, "obstacle")])
+def test_the_shield_turns_a_collision_into_a_goal(sc, hit):
+    # steer-to-goal ignores everything: it runs into the other vessel / the obstacle
+    plain = rollout([sc], SteerToGoalPolicy(), keep_trajectories=False)[0]
+    assert [v["outcome"] for v in plain["vessels"]] == ["collision"] * sc.n_vessels
+    assert {v["collision_with"] for v in plain["vessels"]} == {hit}
+    shield = ShieldedPolicy(SteerToGoalPolicy())
+    safe = rollout([sc], shield, keep_trajectories=False)[0]
+    assert safe["collisions"] == 0, safe["vessels"]
+    assert safe["interventions"] > 0 and shield.interventions == safe["interventions"]
+    if hit == "vessel":  # the two vessels pass each other and go on to their goals
+        assert safe["success"], safe["vessels"]
+    # (steer-to-goal, which always turns back towards the goal, stays stuck in front of the
+    # obstacle: the layer keeps vessels safe, the base policy must find the way round)
+
+
+def test_nothing_near_means_no_change():
+    rng = np.random.default_rng(5)
+    obs = np.zeros((500, 39))
+    obs[:, 0:2] = rng.uniform(-60, 60, (500, 2))
+    obs[:, 2:4] = rng.uniform(-2, 3, (500, 2))
+    # half the rows see objects, all beyond the horizon's reach (2 s x (2 + 4) m/s + 1 m)
+    far = rng.uniform(14.4, 15.0, 250)
+    ang = rng.uniform(0, 2 * math.pi, 250)
+    obs[:250, 4] = far * np.cos(ang)
+    obs[:250, 5] = far * np.sin(ang)
+    obs[:250, 6] = 0.5
+    base = make_policy("adaptive-iqn", taus="grid")
+    shield = ShieldedPolicy(make_policy("adaptive-iqn", taus="grid"))
+    keys = np.column_stack([np.arange(500), np.zeros(500), np.zeros(500)]).astype(np.int64)
+    acts, info = shield.act_with_info(obs, keys)
+    np.testing.assert_array_equal(acts, base.act(obs))
+    assert not info["shield_changed"].any() and shield.interventions == 0
+    assert (info["shield_clearance"] == 1e9).all() and info["shield_safe"].all()
+
+
+def test_info_shows_masked_actions_and_clearances():
+    # a vessel 2.2 m from an obstacle straight ahead, moving at 1 m/s towards it; steer to
+    # goal accelerates straight on (action 7)
+    obs = np.zeros((1, 39))
+    obs[0, 0:4] = (30.0, 0.0, 1.0, 0.0)
+    obs[0, 4:7] = (4.0, 0.0, 1.0)
+    shield = ShieldedPolicy(SteerToGoalPolicy())
+    acts, info = shield.act_with_info(obs)
+    safe, clear = info["shield_safe"][0], info["shield_clearance"][0]
+    assert safe.shape == (9,) and clear.shape == (9,)
+    # accelerating straight on (action 7) is unsafe; the decision is a safe action
+    assert not safe[7] and clear[7] < 1.0
+    assert safe[acts[0]] and info["shield_changed"][0]
+    assert info["base_action"][0] != acts[0]
+    assert not info["shield_none_safe"][0]
+
+
+def test_memory_tracks_the_own_speed_exactly_in_still_water():
+    sc = scenario(start=[(10.0, 10.0)], goal=[(45.0, 40.0)], theta=[0.3], speed=[0.7])
+    sim = BatchSim(1, max_vessels=1, max_cores=1, max_obstacles=1)
+    sim.reset([sc])
+    shield = ShieldedPolicy(SteerToGoalPolicy())
+    for t in range(30):
+        keys = np.array([[7, 0, t]])
+        act = shield.act_keyed(sim.obs[0, :1], keys)
+        slot = shield._slots[(7, 0)]
+        # the estimate the decision used is the true speed through water at this step
+        assert shield._mem[slot, M_SP] == pytest.approx(sim.speed[0, 0], abs=1e-12)
+        actions = np.zeros((1, 1), dtype=np.int64)
+        actions[0, 0] = act[0]
+        sim.step(actions)
+    assert shield.memories == 1 and shield.memory_starts == 1
+
+
+def test_memory_restarts_on_a_gap_and_on_reset():
+    shield = ShieldedPolicy(SteerToGoalPolicy())
+    obs = np.zeros((1, 39))
+    obs[0, 0:4] = (20.0, 0.0, 1.0, 0.0)
+    for step in (0, 1, 2):
+        shield.act_keyed(obs, np.array([[1, 4, step]]))
+    assert shield.memory_starts == 1
+    shield.act_keyed(obs, np.array([[1, 4, 9]]))  # a gap: the vessel was away
+    assert shield.memory_starts == 2
+    shield.act_keyed(obs, np.array([[2, 4, 10]]))  # another episode: another memory
+    assert shield.memory_starts == 3 and shield.memories == 2
+    shield.reset(np.array([[1, 4]]))
+    assert shield.memories == 1
+    shield.reset()
+    assert shield.memories == 0
+
+
+def test_keyed_decisions_do_not_depend_on_the_batch():
+    from asvnav.sim.files import load_scenarios
+
+    scs = [s for s in load_scenarios("paper:obstacles") if s.level == 4][:4]
+    together = rollout(scs, make_policy("adaptive-iqn+shield", seed=3),
+                       keep_trajectories=True)
+    alone = [rollout([s], make_policy("adaptive-iqn+shield", seed=3),
+                     keep_trajectories=True)[0] for s in scs]
+    for a, b in zip(together, alone, strict=True):
+        a.pop("index"), b.pop("index")  # the position in the batch, not the scenario key
+    assert together == alone
+
+
+def test_registry_names_and_parameters():
+    assert {"apf+shield", "rvo+shield", "dqn+shield", "adaptive-iqn+shield"} <= set(
+        policy_names())
+    p = make_policy("apf+shield", shield_margin=1.5, shield_horizon=3.0)
+    assert isinstance(p, ShieldedPolicy) and p.margin == 1.5 and p.n_steps == 6
+    assert p.name == "apf+shield"
+    assert unexpected_params("apf+shield", {"shield_margin": 1.0}) == []
+    assert unexpected_params("apf+shield", {"shield_size": 1.0}) == ["shield_size"]
+    assert unexpected_params("apf+shield", {"model": "x"}) == ["model"]
+    for bad in ({"shield_margin": -1.0}, {"shield_horizon": math.nan},
+                {"shield_current": "vortex"}, {"shield_horizon": 0}):
+        with pytest.raises(ValueError, match="shield"):
+            make_policy("apf+shield", **bad)
+
+
+def test_a_hot_swap_keeps_the_memory():
+    from asvnav.policies.learned import DEFAULT_MODELS, _as_model as load_model
+
+    shield = make_policy("adaptive-iqn+shield")
+    obs = np.zeros((1, 39))
+    obs[0, 0:4] = (20.0, 0.0, 1.0, 0.0)
+    shield.act_keyed(obs, np.array([[0, 0, 0]]))
+    shield.swap_model(load_model(DEFAULT_MODELS["iqn"]))
+    shield.act_keyed(obs, np.array([[0, 0, 1]]))
+    assert shield.memory_starts == 1 and shield.memories == 1
