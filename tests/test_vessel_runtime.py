@@ -383,6 +383,35 @@ def test_actions_equal_the_in_process_policy(sim, vessels, tmp_path, models):
     assert sim.status(run, 3)["model_id"] == "apf"
 
 
+def test_a_shielded_vessel_decides_like_the_in_process_policy(sim, vessels, tmp_path, models):
+    """The safety layer's memory (own speed, heading, current samples) lives in the vessel
+    process; keyed by (episode, vessel, step) it decides exactly as in process."""
+    run = new_run()
+    iqn_path = tmp_path / "iqn.onnx"
+    iqn_path.write_bytes(models["iqn_a"])
+    proc = vessels(run, 4, "adaptive-iqn+shield", "--model", str(iqn_path), "--seed", "5",
+                   "--shield-horizon", "3")
+    policy = make_policy("adaptive-iqn+shield", model=iqn_path, seed=5, shield_horizon=3.0)
+    base = make_policy("adaptive-iqn", model=iqn_path, seed=5)
+    proc.wait_ready()
+    # observations close to obstacles and vessels, so that the layer acts
+    obs = make_observations(120, seed=12)
+    obs[:, 4:7] = np.column_stack([np.full(120, 3.0), np.linspace(-2, 2, 120), np.ones(120)])
+    got, expected, unshielded, flagged = [], [], [], 0
+    for step, o in enumerate(obs):
+        msg = sim.request(run, 4, 9, step, o)
+        got.append(msg.action)
+        flagged += bool(msg.flags & P.ACTION_FLAG_SHIELD_CHANGED)
+        expected.append(decide_like_vessel(policy, o, 9, 4, step))
+        unshielded.append(decide_like_vessel(base, o, 9, 4, step))
+    assert got == expected
+    changed = sum(a != b for a, b in zip(expected, unshielded, strict=True))
+    assert changed > 0 and flagged == changed == policy.interventions
+    status = sim.status(run, 4)
+    assert status["interventions"] == changed and status["memory_resets"] == 1
+    assert status["policy"] == "adaptive-iqn+shield"
+
+
 REFERENCE = Path(__file__).parent / "data" / "reference_pretrained"
 
 

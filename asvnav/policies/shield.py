@@ -495,7 +495,10 @@ class ShieldedPolicy:
         tviol = np.empty((B, N_ACTIONS))
         none_safe = np.empty(B, dtype=np.bool_)
         vp = self.vp
-        _shield_rows(np.ascontiguousarray(obs), slots, fresh, self._mem, scores, base_act,
+        # a writeable float64 C array: the type the kernel was compiled for (a read-only
+        # one, e.g. decoded from a message, would make numba compile another version)
+        obs = np.array(obs, dtype=np.float64, order="C")
+        _shield_rows(obs, slots, fresh, self._mem, scores, base_act,
                      float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
                      float(vp.r), self.other_radius, self.n_steps, self.margin, MAX_CURRENT,
                      self.current == "linear", RIDGE, MAX_GRADIENT, acts, clear, tviol,
