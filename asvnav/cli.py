@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "import-reference": "asvnav.export.commands",
     "model": "asvnav.export.commands",
     "experiment": "asvnav.experiments.commands",
+    "safety": "asvnav.experiments.safety",
 }
 COMMAND_MODULES: list[str] = list(dict.fromkeys(COMMANDS.values()))
 

@@ -82,7 +82,10 @@ def _shielded_factory(base_name: str) -> Callable[..., Policy]:
         from asvnav.policies.shield import ShieldedPolicy, split_shield_params
 
         base_params, shield_params = split_shield_params(params)
-        return ShieldedPolicy(resolve_factory(base_name)(**base_params), **shield_params)
+        base = resolve_factory(base_name)
+        if "seed" in base_params and unexpected_params(base_name, {"seed": 0}):
+            del base_params["seed"]  # a harness passes a seed to every policy that takes one
+        return ShieldedPolicy(base(**base_params), **shield_params)
 
     factory.__doc__ = f"{base_name} behind the safety layer (shield_* parameters)"
     return factory

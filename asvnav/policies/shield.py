@@ -123,8 +123,8 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
 
 @jit
 def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
-                 r_other, n_steps, margin, max_c, linear, ridge, max_grad, out_act,
-                 out_clear, out_tviol, out_none):
+                 r_other, n_steps, margin0, margin_per_current, max_c, linear, ridge, max_grad,
+                 out_act, out_clear, out_tviol, out_none, out_margin):
     """The safety layer for B decisions.
 
     obs [B, 39]; slots int [B] memory row per decision (-1: no memory); fresh bool [B]
@@ -134,14 +134,15 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
     that keeps the margin, else the best over all follow-ups; 1e9 when nothing is in
     reach), out_tviol [B, 9] (latest first violation over the
     follow-ups, n_steps * nsub * dt + 1 if some follow-up never violates), out_none bool
-    [B] (no action is safe)."""
+    [B] (no action is safe), out_margin [B] (the margin applied: margin0 plus
+    margin_per_current (s) times the measured current speed)."""
     B = obs.shape[0]
     H = HISTORY
     k_drag = max(acc[0], max(acc[1], acc[2])) / vmax
     never = n_steps * nsub * dt + 1.0
     t_action = nsub * dt
     horizon = n_steps * t_action
-    reach = horizon * (vmax + max_c) + margin
+    reach0 = horizon * (vmax + max_c)
     ox = np.empty(5)
     oy = np.empty(5)
     orad = np.empty(5)
@@ -237,6 +238,9 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
                 j01 = -ga * s2 + gb * c2
         j10 = j01
         j11 = -j00
+        margin = margin0 + margin_per_current * math.sqrt(cx0 * cx0 + cy0 * cy0)
+        out_margin[b] = margin
+        reach = reach0 + margin
         # ---- the objects within reach of the horizon
         no = 0
         for k in range(5):
@@ -346,13 +350,14 @@ class ShieldedPolicy:
     as a vessel seen for the first time (no memory). Not thread-safe.
 
     Parameters: base policy; horizon (s) of the prediction; margin (m), the clearance an
-    action must keep; current model ("constant" or "linear"); the vessel's own constants
+    action must keep, plus margin_per_current (s) times the measured current speed (m/s);
+    current model ("constant" or "linear"); the vessel's own constants
     (`VesselParams`, the paper's by default) and the radius assumed for other vessels.
     """
 
     def __init__(self, base: Policy, horizon: float = 2.0, margin: float = 1.0,
-                 current: str = "linear", vessel: VesselParams | None = None,
-                 other_radius: float = 0.8) -> None:
+                 current: str = "linear", margin_per_current: float = 0.0,
+                 vessel: VesselParams | None = None, other_radius: float = 0.8) -> None:
         vp = vessel if vessel is not None else VesselParams()
         if not (isinstance(horizon, int | float) and math.isfinite(horizon) and
                 0 < horizon <= 10):
@@ -360,6 +365,10 @@ class ShieldedPolicy:
         if not (isinstance(margin, int | float) and math.isfinite(margin) and
                 0 <= margin <= 10):
             raise ValueError(f"shield margin must be in [0, 10] m, got {margin!r}")
+        if not (isinstance(margin_per_current, int | float) and
+                math.isfinite(margin_per_current) and 0 <= margin_per_current <= 10):
+            raise ValueError(f"shield margin_per_current must be in [0, 10] s, got "
+                             f"{margin_per_current!r}")
         if current not in CURRENT_MODELS:
             raise ValueError(f"shield current model must be one of "
                              f"{', '.join(CURRENT_MODELS)}, got {current!r}")
@@ -367,6 +376,7 @@ class ShieldedPolicy:
         self.name = f"{base.name}+shield"
         self.horizon = float(horizon)
         self.margin = float(margin)
+        self.margin_per_current = float(margin_per_current)
         self.current = current
         self.vp = vp
         self.other_radius = float(other_radius)
@@ -402,9 +412,10 @@ class ShieldedPolicy:
                      self._mem, np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.int64),
                      float(self.vp.dt), int(self.vp.n_sub), float(self.vp.max_speed),
                      self._acc, self._ang, float(self.vp.r), self.other_radius, self.n_steps,
-                     self.margin, MAX_CURRENT, self.current == "linear", RIDGE, MAX_GRADIENT,
+                     self.margin, self.margin_per_current, MAX_CURRENT,
+                     self.current == "linear", RIDGE, MAX_GRADIENT,
                      np.zeros(1, dtype=np.int64), np.zeros((1, N_ACTIONS)),
-                     np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.bool_))
+                     np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.bool_), np.zeros(1))
 
     # ----------------------------------------------------------------- memory
 
@@ -494,15 +505,16 @@ class ShieldedPolicy:
         clear = np.empty((B, N_ACTIONS))
         tviol = np.empty((B, N_ACTIONS))
         none_safe = np.empty(B, dtype=np.bool_)
+        margin = np.empty(B)
         vp = self.vp
         # a writeable float64 C array: the type the kernel was compiled for (a read-only
         # one, e.g. decoded from a message, would make numba compile another version)
         obs = np.array(obs, dtype=np.float64, order="C")
         _shield_rows(obs, slots, fresh, self._mem, scores, base_act,
                      float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
-                     float(vp.r), self.other_radius, self.n_steps, self.margin, MAX_CURRENT,
-                     self.current == "linear", RIDGE, MAX_GRADIENT, acts, clear, tviol,
-                     none_safe)
+                     float(vp.r), self.other_radius, self.n_steps, self.margin,
+                     self.margin_per_current, MAX_CURRENT, self.current == "linear", RIDGE,
+                     MAX_GRADIENT, acts, clear, tviol, none_safe, margin)
         if keys is not None:
             self._mem[slots, M_ACTION] = acts
             self._last_step[slots] = keys[:, 2]
@@ -514,7 +526,8 @@ class ShieldedPolicy:
         self.interventions += int(changed.sum())
         if want_info:
             info = dict(info)
-            info.update(shield_safe=clear >= self.margin, shield_clearance=clear,
+            info.update(shield_safe=clear >= margin[:, None], shield_clearance=clear,
+                        shield_margin=margin,
                         shield_none_safe=none_safe, shield_changed=changed,
                         base_action=base_act)
         return acts, info
@@ -579,7 +592,8 @@ class ShieldedPolicy:
 
 
 #: make_policy parameters that configure the shield (prefix "shield_").
-SHIELD_PARAMS = ("shield_horizon", "shield_margin", "shield_current")
+SHIELD_PARAMS = ("shield_horizon", "shield_margin", "shield_current",
+                 "shield_margin_per_current")
 
 
 def split_shield_params(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -1,0 +1,335 @@
+"""`asvnav safety`: the safe-navigation experiment, judged over seeds.
+
+Each method (by default the shipped adaptive IQN, unshielded and behind the safety layer)
+runs every scenario of the chosen sets once per seed. Per set, method and level it reports
+the mean and spread over seeds of the success rate, collisions with obstacles and between
+vessels, timeouts, interventions, and the median travel time and energy; it pairs the
+shielded method with its base episode by episode (McNemar sign test over the discordant
+pairs of all seeds), and it checks the issue's targets. The paper's two sets are the test:
+tune on sets of your own (`--scenarios FILE ...`, e.g. from `asvnav sim generate`).
+
+With `--docs docs/results.md` the report replaces the block between
+`<!-- safety:begin -->` and `<!-- safety:end -->` (appended if absent); the rest of the file
+is left as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
+from asvnav.errors import UserError
+from asvnav.paths import write_bytes_atomic
+
+BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
+#: The safety layer's settings chosen on the validation sets (docs/safety.md).
+SHIELD_DEFAULTS: dict[str, Any] = {"shield_horizon": 3.0}
+DEFAULT_METHODS = ("adaptive-iqn", "adaptive-iqn+shield")
+TEST_SETS = {"obstacles": "paper:obstacles", "no-obstacles": "paper:no-obstacles"}
+#: Targets: (set, level or "all", minimum mean success rate).
+TARGETS = [("obstacles", "4", 0.90), ("obstacles", "3", 0.93)] + [
+    ("no-obstacles", str(lv), 0.95) for lv in range(5)]
+#: Largest allowed rise of the median travel time and energy over the unshielded method.
+COST_LIMIT = 0.05
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `safety` command."""
+    p = sub.add_parser(
+        "safety", help="the safe-navigation experiment: methods over seeds, targets, report",
+        description="Run each method on every scenario of the paper's two sets (or of "
+        "--scenarios files) once per seed; print per level the mean and spread over seeds "
+        "of success, collisions (with obstacles, between vessels), timeouts and "
+        "interventions; compare the shielded method with its base episode by episode; "
+        "check the targets; write results.json, a figure and optionally the safety block "
+        "of docs/results.md.")
+    p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), metavar="POLICY",
+                   help="policy names; '+shield' ones use the chosen layer settings "
+                   f"{SHIELD_DEFAULTS} unless --shield-* are given (default: "
+                   f"{' '.join(DEFAULT_METHODS)})")
+    p.add_argument("--seeds", type=non_negative_int, nargs="+", default=[0, 1, 2],
+                   metavar="S", help="seeds (default 0 1 2)")
+    p.add_argument("--scenarios", nargs="+", default=None, metavar="FILE",
+                   help="scenario files to run instead of the paper's sets (validation)")
+    p.add_argument("--levels", type=non_negative_int, nargs="+", default=None, metavar="L",
+                   help="only these levels")
+    p.add_argument("--shield-horizon", type=float, default=None, metavar="S")
+    p.add_argument("--shield-margin", type=float, default=None, metavar="M")
+    p.add_argument("--shield-margin-per-current", type=float, default=None, metavar="T")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="processes (default: all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", default="out/safety", type=output_dir,
+                   help="output directory (default out/safety)")
+    p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
+                   help="also write the safety block of this Markdown file (e.g. "
+                   "docs/results.md) and its figure next to it, in figures/")
+    p.set_defaults(func=cmd_safety)
+
+
+def _method_params(name: str, args: argparse.Namespace) -> dict[str, Any]:
+    if not name.endswith("+shield"):
+        return {}
+    params = dict(SHIELD_DEFAULTS)
+    for key in ("horizon", "margin", "margin_per_current"):
+        value = getattr(args, f"shield_{key}", None)
+        if value is not None:
+            params[f"shield_{key}"] = value
+    return params
+
+
+def paired_over_seeds(left: dict[int, list[dict[str, Any]]],
+                      right: dict[int, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per level: episodes only `left` solved, only `right` solved, over every seed's pairs
+    of the same scenario, and the two-sided sign-test p of those discordant pairs."""
+    from asvnav.experiments.report import sign_test_p
+
+    out: dict[str, dict[str, Any]] = {}
+    for seed, eps in left.items():
+        for a, b in zip(eps, right[seed], strict=True):
+            row = out.setdefault(str(a["level"]), {"pairs": 0, "only_left": 0, "only_right": 0})
+            row["pairs"] += 1
+            row["only_left"] += bool(a["success"]) and not b["success"]
+            row["only_right"] += bool(b["success"]) and not a["success"]
+    for row in out.values():
+        row["p"] = sign_test_p(row["only_left"], row["only_right"])
+    return dict(sorted(out.items()))
+
+
+def run_safety(sets: dict[str, str], methods: dict[str, dict[str, Any]], seeds: list[int],
+               levels: list[int] | None, workers: int | None, progress: bool
+               ) -> dict[str, Any]:
+    """Evaluate; returns the results dict (see the module docstring)."""
+    from tqdm import tqdm
+
+    from asvnav.policies.evaluate import PolicySpec, evaluate, summarize, summarize_seeds
+    from asvnav.sim.files import load_scenarios
+    from asvnav.sim.scenario import ScenarioError
+
+    loaded = {}
+    for set_name, spec in sets.items():
+        try:
+            scs = load_scenarios(spec)
+        except ScenarioError as exc:
+            raise UserError(str(exc)) from None
+        if levels is not None:
+            scs = [s for s in scs if s.level in set(levels)]
+        if not scs:
+            raise UserError(f"{spec}: no scenario of the levels asked for")
+        loaded[set_name] = scs
+    for name, params in methods.items():  # fail fast on a bad name or parameter
+        try:
+            PolicySpec(name, params).build(seed=seeds[0])
+        except (ValueError, TypeError, OSError) as exc:
+            raise UserError(f"cannot create policy {name!r}: {exc}") from None
+    total = sum(len(s) for s in loaded.values()) * len(methods) * len(seeds)
+    results: dict[str, Any] = {"seeds": seeds, "methods": methods, "sets": {}}
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="ep", desc="safety", disable=not progress) as bar:
+        for set_name, scs in loaded.items():
+            set_out: dict[str, Any] = {"scenarios": sets[set_name], "episodes": len(scs),
+                                       "methods": {}}
+            episodes: dict[str, dict[int, list[dict[str, Any]]]] = {}
+            for name, params in methods.items():
+                per_seed = {}
+                t_m = time.perf_counter()
+                for seed in seeds:
+                    per_seed[seed] = evaluate(scs, PolicySpec(name, params), seed=seed,
+                                              workers=workers, keep_trajectories=False,
+                                              progress=bar.update)
+                episodes[name] = per_seed
+                summaries = [summarize(recs) for recs in per_seed.values()]
+                set_out["methods"][name] = {
+                    "params": params, "over_seeds": summarize_seeds(summaries),
+                    "per_seed": {str(s): sm for s, sm in zip(seeds, summaries, strict=True)},
+                    "wall_s": time.perf_counter() - t_m}
+            pairs = {}
+            for name in methods:
+                base = name.removesuffix("+shield")
+                if name.endswith("+shield") and base in methods:
+                    pairs[name] = {"base": base, "levels": paired_over_seeds(
+                        episodes[name], episodes[base])}
+            set_out["paired"] = pairs
+            results["sets"][set_name] = set_out
+    results["wall_time_s"] = time.perf_counter() - t0
+    results["targets"] = check_targets(results)
+    return results
+
+
+def check_targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's targets for every shielded method with its base in the results."""
+    out = []
+    for set_name, set_res in results["sets"].items():
+        for name, pair in set_res.get("paired", {}).items():
+            shielded = set_res["methods"][name]["over_seeds"]
+            base = set_res["methods"][pair["base"]]["over_seeds"]
+            for t_set, level, floor in TARGETS:
+                if t_set == set_name and level in shielded:
+                    got = shielded[level]["success_mean"]
+                    out.append({"check": f"{set_name} level {level}: {name} success >= "
+                                f"{floor:.0%}", "value": got, "holds": got >= floor})
+            for level in (k for k in shielded if k != "all"):
+                got, ref = shielded[level]["success_mean"], base[level]["success_mean"]
+                out.append({"check": f"{set_name} level {level}: {name} success >= "
+                            f"{pair['base']}", "value": got, "base": ref, "holds": got >= ref})
+                for stat in ("time_median_mean", "energy_median_mean"):
+                    a, b = shielded[level][stat], base[level][stat]
+                    if a is None or b is None:
+                        continue
+                    rise = a / b - 1.0
+                    out.append({"check": f"{set_name} level {level}: {name} "
+                                f"{stat.split('_')[0]} (median) within +{COST_LIMIT:.0%} of "
+                                f"{pair['base']}", "value": rise,
+                                "holds": rise <= COST_LIMIT})
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def render(results: dict[str, Any], command: str, figure: str | None) -> str:
+    """The Markdown safety block."""
+    seeds = " ".join(map(str, results["seeds"]))
+    L = [BEGIN, "", "## Safe navigation: the safety layer, over seeds", "",
+         f"Generated by `{command}` ({results['wall_time_s'] / 60:.1f} min). Every method ran "
+         f"every scenario once per seed ({seeds}); cells give the mean success rate over the "
+         "seeds +- its standard deviation, then, per seed on average, the vessels that hit an "
+         "obstacle / hit another vessel / ran out of time. The layer's settings were chosen on validation "
+         "scenarios generated for the purpose (docs/safety.md); the paper's sets below are "
+         "the test.", ""]
+    for set_res in results["sets"].values():
+        methods = list(set_res["methods"])
+        first = set_res["methods"][methods[0]]["over_seeds"]
+        levels = [k for k in first if k != "all"] + ["all"]
+        L += [f"### {set_res['scenarios']} ({set_res['episodes']} episodes per seed)", "",
+              "| method | " + " | ".join(f"level {lv}" if lv != "all" else "all"
+                                         for lv in levels) + " |",
+              "|---" * (len(levels) + 1) + "|"]
+        for name in methods:
+            s = set_res["methods"][name]["over_seeds"]
+            cells = [f"{_pct(s[lv]['success_mean'])} +- {100 * s[lv]['success_std']:.1f} "
+                     f"({s[lv]['collisions_obstacle_mean']:.1f} / "
+                     f"{s[lv]['collisions_vessel_mean']:.1f} / {s[lv]['timeouts_mean']:.1f})"
+                     for lv in levels]
+            L.append(f"| {name} | " + " | ".join(cells) + " |")
+        L += ["", "Median travel time / energy of the vessels that reached their goal (mean "
+              "over seeds):", "", "| method | " + " | ".join(levels) + " |",
+              "|---" * (len(levels) + 1) + "|"]
+        for name in methods:
+            s = set_res["methods"][name]["over_seeds"]
+
+            def cell(lv: str, s: dict[str, Any] = s) -> str:
+                t, e = s[lv]["time_median_mean"], s[lv]["energy_median_mean"]
+                return "-" if t is None else f"{t:.1f} s / {e:.1f}"
+
+            L.append(f"| {name} | " + " | ".join(cell(lv) for lv in levels) + " |")
+        for name, pair in set_res.get("paired", {}).items():
+            L += ["", f"{name} against {pair['base']}, episode by episode over all seeds: "
+                  "episodes only one of them solved, and the sign-test p:", "",
+                  "| level | pairs | only " + name + " | only " + pair["base"] + " | p |",
+                  "|---|---|---|---|---|"]
+            for lv, r in pair["levels"].items():
+                L.append(f"| {lv} | {r['pairs']} | {r['only_left']} | {r['only_right']} | "
+                         f"{r['p']:.2g} |")
+        L.append("")
+    if results.get("targets"):
+        L += ["### Targets", "", "| check | value | verdict |", "|---|---|---|"]
+        for t in results["targets"]:
+            v = t["value"]
+            val = f"{v:+.1%}" if "within" in t["check"] else _pct(v)
+            if "base" in t:
+                val += f" vs {_pct(t['base'])}"
+            L.append(f"| {t['check']} | {val} | {'holds' if t['holds'] else 'does not hold'} |")
+        L.append("")
+    if figure:
+        L += [f"![Success rate per level, mean over seeds with min-max bars.]({figure})", ""]
+    L.append(END)
+    return "\n".join(L)
+
+
+def draw(results: dict[str, Any], out: Path) -> Path:
+    """Success rate per level and method, per set: mean over seeds, min-max bars."""
+    from asvnav.plotting import pyplot
+
+    plt = pyplot()
+    sets = list(results["sets"])
+    fig, axes = plt.subplots(1, len(sets), figsize=(5 * len(sets), 3.6), squeeze=False)
+    for ax, set_name in zip(axes[0], sets, strict=True):
+        set_res = results["sets"][set_name]
+        methods = list(set_res["methods"])
+        width = 0.8 / len(methods)
+        for j, name in enumerate(methods):
+            s = set_res["methods"][name]["over_seeds"]
+            levels = [k for k in s if k != "all"]
+            x = np.arange(len(levels)) + (j - (len(methods) - 1) / 2) * width
+            mean = np.array([s[lv]["success_mean"] for lv in levels]) * 100
+            lo = mean - np.array([s[lv]["success_min"] for lv in levels]) * 100
+            hi = np.array([s[lv]["success_max"] for lv in levels]) * 100 - mean
+            ax.bar(x, mean, width, yerr=[lo, hi], capsize=2, label=name)
+            ax.set_xticks(np.arange(len(levels)), [f"L{lv}" for lv in levels])
+        ax.set_ylim(0, 100)
+        ax.set_title(set_res["scenarios"])
+        ax.set_ylabel("success rate (%)")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_block(md: Path, block: str) -> None:
+    """Replace the safety block of md (or append it)."""
+    text = md.read_text() if md.exists() else ""
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        tail = rest.split(END, 1)[1]
+        text = head + block + tail
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    md.write_text(text)
+
+
+def cmd_safety(args: argparse.Namespace) -> int:
+    import importlib.util
+    import shlex
+    import shutil
+    import sys
+
+    if importlib.util.find_spec("matplotlib") is None:
+        raise UserError("asvnav safety draws a figure: pip install 'asvnav[viz]'")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise UserError("--seeds repeats a seed")
+    sets = ({Path(f).name: f for f in args.scenarios} if args.scenarios else dict(TEST_SETS))
+    methods = {m: _method_params(m, args) for m in args.methods}
+    results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
+                         not args.no_progress)
+    command = "asvnav " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    results["command"] = command
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(out / "results.json", json.dumps(results).encode())
+    png = draw(results, out / "safety_success.png")
+    figure = None
+    if args.docs:
+        md = Path(args.docs)
+        dest = md.parent / "figures" / "safety_success.png"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(png, dest)
+        figure = "figures/safety_success.png"
+    block = render(results, command, figure)
+    print(block.replace(BEGIN, "").replace(END, "").strip())
+    if args.docs:
+        write_block(Path(args.docs), block)
+        print(f"wrote the safety block of {args.docs}")
+    print(f"wrote {out / 'results.json'} and {png}")
+    return 0
