@@ -29,8 +29,9 @@ from asvnav.errors import UserError
 from asvnav.paths import write_bytes_atomic
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
-#: The safety layer's settings chosen on the validation sets (docs/safety.md).
-SHIELD_DEFAULTS: dict[str, Any] = {"shield_horizon": 3.0}
+#: Settings of the safety layer beyond its defaults (which were chosen on the validation
+#: sets, docs/safety.md): none.
+SHIELD_DEFAULTS: dict[str, Any] = {}
 DEFAULT_METHODS = ("adaptive-iqn", "adaptive-iqn+shield")
 TEST_SETS = {"obstacles": "paper:obstacles", "no-obstacles": "paper:no-obstacles"}
 #: Targets: (set, level or "all", minimum mean success rate).
@@ -287,6 +288,87 @@ def draw(results: dict[str, Any], out: Path) -> Path:
     return out
 
 
+def decision_example() -> np.ndarray:
+    """A hand-built observation [39] for the decision figure: goal 30 m ahead, 1.2 m/s over
+    ground with a 0.6 m/s current to port, an obstacle ahead to starboard, a vessel crossing
+    from port."""
+    obs = np.zeros(39)
+    obs[0:4] = (30.0, 2.0, 1.5, 0.6)
+    obs[4:7] = (4.4, 0.6, 1.2)
+    obs[19:23] = (6.0, 4.5, -0.3, -1.2)
+    return obs
+
+
+def draw_decision(out: Path, obs: np.ndarray | None = None) -> Path:
+    """The safety layer at one decision: the 81 predicted trajectories (9 first actions,
+    each with 9 follow-ups) in the vessel's frame, green where the trajectory keeps the
+    margin, red where it does not; the chosen action bold; obstacles and the other vessel's predicted
+    track."""
+    from asvnav.plotting import pyplot
+    from asvnav.policies.shield import ShieldedPolicy
+    from asvnav.policies.steer import SteerToGoalPolicy
+
+    plt = pyplot()
+    obs = decision_example() if obs is None else obs
+    shield = ShieldedPolicy(SteerToGoalPolicy())
+    acts, info = shield.act_with_info(obs[None, :])
+    traj = shield.trajectories(obs)  # [9, 9, T, 2]
+    safe = info["shield_safe"][0]
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    # each trajectory's own smallest clearance (obstacles fixed, vessels at constant velocity)
+    n_t = traj.shape[2]
+    times = np.arange(n_t) * shield.vp.dt
+    clear = np.full(traj.shape[:3], np.inf)
+    for k in range(5):
+        x, y, r = obs[4 + 3 * k: 7 + 3 * k]
+        if abs(x) > 1e-3 or abs(y) > 1e-3:
+            d = np.hypot(traj[..., 0] - x, traj[..., 1] - y) - r - shield.vp.r
+            clear = np.minimum(clear, d)
+    for k in range(5):
+        x, y, vx, vy = obs[19 + 4 * k: 23 + 4 * k]
+        if abs(x) > 1e-3 or abs(y) > 1e-3:
+            d = np.hypot(traj[..., 0] - (x + vx * times), traj[..., 1] - (y + vy * times))
+            clear = np.minimum(clear, d - shield.vp.r - shield.other_radius)
+    ok = clear[..., 1:].min(axis=2) >= shield.margin  # [9, 9]
+    for a1 in range(9):
+        for f in range(9):
+            ax.plot(traj[a1, f, :, 0], traj[a1, f, :, 1], lw=0.6, alpha=0.5,
+                    color="tab:green" if ok[a1, f] else "tab:red")
+    chosen, base = int(acts[0]), int(info["base_action"][0])
+    ax.plot(traj[base, base, :, 0], traj[base, base, :, 1], lw=2.2, color="tab:red",
+            ls="--", label=f"base policy's action {base}, held")
+    ax.plot(traj[chosen, chosen, :, 0], traj[chosen, chosen, :, 1], lw=2.4, color="k",
+            label=f"chosen action {chosen}, held")
+    for k in range(5):
+        x, y, r = obs[4 + 3 * k: 7 + 3 * k]
+        if abs(x) > 1e-3 or abs(y) > 1e-3:
+            ax.add_patch(plt.Circle((x, y), r, color="0.4"))
+            ax.add_patch(plt.Circle((x, y), r + 0.8 + shield.margin, fill=False, ls=":",
+                                    color="0.4"))
+    t = shield.n_steps * shield.t_action
+    for k in range(5):
+        x, y, vx, vy = obs[19 + 4 * k: 23 + 4 * k]
+        if abs(x) > 1e-3 or abs(y) > 1e-3:
+            ax.plot([x, x + vx * t], [y, y + vy * t], color="tab:blue", lw=1.5)
+            ax.add_patch(plt.Circle((x, y), 0.8, color="tab:blue", alpha=0.6))
+    ax.add_patch(plt.Circle((0, 0), 0.8, color="k", alpha=0.3))
+    ax.annotate("", xy=(obs[2] * 1.5, obs[3] * 1.5), xytext=(0, 0),
+                arrowprops={"arrowstyle": "->"})
+    ax.set_aspect("equal")
+    ax.set_xlim(-2, 11)
+    ax.set_ylim(-5, 7)
+    ax.set_xlabel("x ahead (m), vessel frame")
+    ax.set_ylabel("y to port (m)")
+    ax.set_title(f"safety layer at one decision: {int(safe.sum())} of 9 first actions safe "
+                 f"({t:.0f} s horizon, {shield.margin:.0f} m margin)", fontsize=9)
+    ax.legend(loc="lower left", fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def write_block(md: Path, block: str) -> None:
     """Replace the safety block of md (or append it)."""
     text = md.read_text() if md.exists() else ""
@@ -325,6 +407,7 @@ def cmd_safety(args: argparse.Namespace) -> int:
         dest = md.parent / "figures" / "safety_success.png"
         dest.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(png, dest)
+        draw_decision(md.parent / "figures" / "safety_decision.png")
         figure = "figures/safety_success.png"
     block = render(results, command, figure)
     print(block.replace(BEGIN, "").replace(END, "").strip())

@@ -57,7 +57,7 @@ def add_shield_args(p: argparse.ArgumentParser) -> None:
                    help="put the policy behind the safety layer (same as the policy name "
                    "with '+shield')")
     g.add_argument("--shield-horizon", type=float, default=None, metavar="S",
-                   help="prediction horizon in seconds (default 2.0)")
+                   help="prediction horizon in seconds (default 3.0)")
     g.add_argument("--shield-margin", type=float, default=None, metavar="M",
                    help="clearance in metres a safe action must keep (default 1.0)")
     g.add_argument("--shield-current", choices=["constant", "linear"], default=None,

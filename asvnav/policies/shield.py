@@ -355,7 +355,7 @@ class ShieldedPolicy:
     (`VesselParams`, the paper's by default) and the radius assumed for other vessels.
     """
 
-    def __init__(self, base: Policy, horizon: float = 2.0, margin: float = 1.0,
+    def __init__(self, base: Policy, horizon: float = 3.0, margin: float = 1.0,
                  current: str = "linear", margin_per_current: float = 0.0,
                  vessel: VesselParams | None = None, other_radius: float = 0.8) -> None:
         vp = vessel if vessel is not None else VesselParams()
