@@ -62,7 +62,8 @@ def test_nothing_near_means_no_change():
     obs[:250, 5] = far * np.sin(ang)
     obs[:250, 6] = 0.5
     base = make_policy("adaptive-iqn", taus="grid")
-    shield = ShieldedPolicy(make_policy("adaptive-iqn", taus="grid"))
+    # (with the 3 s default every object in perception range is within reach)
+    shield = ShieldedPolicy(make_policy("adaptive-iqn", taus="grid"), horizon=2.0)
     keys = np.column_stack([np.arange(500), np.zeros(500), np.zeros(500)]).astype(np.int64)
     acts, info = shield.act_with_info(obs, keys)
     np.testing.assert_array_equal(acts, base.act(obs))
@@ -150,7 +151,8 @@ def test_registry_names_and_parameters():
 
 
 def test_a_hot_swap_keeps_the_memory():
-    from asvnav.policies.learned import DEFAULT_MODELS, _as_model as load_model
+    from asvnav.policies.learned import DEFAULT_MODELS
+    from asvnav.policies.learned import _as_model as load_model
 
     shield = make_policy("adaptive-iqn+shield")
     obs = np.zeros((1, 39))
