@@ -161,3 +161,27 @@ def test_a_hot_swap_keeps_the_memory():
     shield.swap_model(load_model(DEFAULT_MODELS["iqn"]))
     shield.act_keyed(obs, np.array([[0, 0, 1]]))
     assert shield.memory_starts == 1 and shield.memories == 1
+
+
+@pytest.mark.parametrize("clockwise", [False, True])
+def test_vortex_fit_recovers_a_single_vortex(clockwise):
+    from asvnav.policies.shield import vortex_fit
+    from asvnav.sim.batch import current_at
+
+    sc = scenario(start=[(5.0, 5.0)], goal=[(45.0, 45.0)], theta=[0.0], speed=[0.0],
+                  cores=[(20.0, 30.0)], gammas=[25.0])
+    sc.core_clockwise[:] = clockwise
+    p, h = np.array([[26.0, 24.0]]), 1e-5
+    c0 = current_at(sc, p)[0]
+    # the gradient by central differences: symmetric and traceless outside the core
+    du = (current_at(sc, p + [h, 0]) - current_at(sc, p - [h, 0]))[0] / (2 * h)
+    dv = (current_at(sc, p + [0, h]) - current_at(sc, p - [0, h]))[0] / (2 * h)
+    a, b = du[0], dv[0]
+    assert dv[1] == pytest.approx(-a, abs=1e-6) and du[1] == pytest.approx(b, abs=1e-6)
+    kre, kim, zx, zy = vortex_fit(c0[0], c0[1], a, b, p[0, 0], p[0, 1])
+    assert (zx, zy) == pytest.approx((20.0, 30.0), abs=1e-4)  # the centre, found
+    for q in ([30.0, 30.0], [12.0, 36.0], [24.0, 27.0]):  # elsewhere outside the core
+        dx, dy = q[0] - zx, q[1] - zy
+        w = complex(kre, kim) / complex(dx, dy)
+        assert (w.real, -w.imag) == pytest.approx(tuple(current_at(sc, np.array([q]))[0]),
+                                                   abs=1e-4)

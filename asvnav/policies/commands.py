@@ -60,7 +60,7 @@ def add_shield_args(p: argparse.ArgumentParser) -> None:
                    help="prediction horizon in seconds (default 3.0)")
     g.add_argument("--shield-margin", type=float, default=None, metavar="M",
                    help="clearance in metres a safe action must keep (default 1.0)")
-    g.add_argument("--shield-current", choices=["constant", "linear"], default=None,
+    g.add_argument("--shield-current", choices=["constant", "linear", "vortex"], default=None,
                    help="current model of the prediction (default linear)")
 
 

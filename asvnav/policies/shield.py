@@ -19,6 +19,9 @@ Per decision and vessel:
    decision adds one such sample (position, current) to a short history.
 3. **Current model** over the horizon (`current=`):
    - ``"constant"``: the measured current, held constant;
+   - ``"vortex"``: the single Rankine-free (point) vortex that has the measured current
+     and the fitted gradient below, w = u - i v = k / (z - z0), which grows towards its
+     centre as a real vortex does (clipped at `MAX_CURRENT`);
    - ``"linear"`` (default): the measured current plus a gradient fitted to the history.
      Outside vortex cores the current field is a potential flow, so its Jacobian is
      symmetric and traceless, J = [[a, b], [b, -a]]: two unknowns, which even a straight
@@ -52,7 +55,7 @@ from asvnav.sim.layout import N_ACTIONS, PAD_EPS
 from asvnav.sim.scenario import VesselParams
 
 #: Current models of the prediction.
-CURRENT_MODELS = ("constant", "linear")
+CURRENT_MODELS = ("constant", "linear", "vortex")
 #: Decision samples kept per vessel for the gradient fit.
 HISTORY = 4
 #: Ridge term of the gradient fit (m^2): keeps it small until the samples spread out.
@@ -75,18 +78,40 @@ MEM_COLS = M_C + 2 * HISTORY
 
 
 @jit
+def vortex_fit(u0, v0, a, b, sx, sy):
+    """The point vortex w(z) = u - i v = k / (z - z0) whose current at (sx, sy) is
+    (u0, v0) and whose gradient there is J = [[a, b], [b, -a]] (dw/dz = a - i b).
+    Returns (Re k, Im k, Re z0, Im z0); needs a, b not both 0."""
+    w0 = complex(u0, -v0)
+    wp = complex(a, -b)
+    z0 = complex(sx, sy) + w0 / wp
+    k = -w0 * w0 / wp
+    return k.real, k.imag, z0.real, z0.imag
+
+
+@jit
 def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag, cx0, cy0,
              j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv,
-             margin, never):
+             margin, never, vortex, kre, kim, z0x, z0y):
     """Integrate one action (nsub sub-steps) from position (x, y), heading (cos ch, sin sh),
     speed s at time t; the heading turns by (cos cw, sin sw) per sub-step. Tracks the
     smallest clearance cmin and the first time tv it falls below margin."""
     max_c2 = max_c * max_c
     for _ in range(nsub):
-        du = x - sx
-        dv = y - sy
-        cu = cx0 + j00 * du + j01 * dv
-        cv = cy0 + j10 * du + j11 * dv
+        if vortex:
+            # w = u - i v = k / (z - z0), the single vortex that fits c0 and J
+            dx = x - z0x
+            dy = y - z0y
+            den = dx * dx + dy * dy
+            if den < 1e-12:
+                den = 1e-12
+            cu = (kre * dx + kim * dy) / den
+            cv = -(kim * dx - kre * dy) / den
+        else:
+            du = x - sx
+            dv = y - sy
+            cu = cx0 + j00 * du + j01 * dv
+            cv = cy0 + j10 * du + j11 * dv
         cm2 = cu * cu + cv * cv
         if cm2 > max_c2:
             f = max_c / math.sqrt(cm2)
@@ -123,7 +148,7 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
 
 @jit
 def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
-                 r_other, n_steps, margin0, margin_per_current, max_c, linear, ridge, max_grad,
+                 r_other, n_steps, margin0, margin_per_current, max_c, model, ridge, max_grad,
                  out_act, out_clear, out_tviol, out_none, out_margin):
     """The safety layer for B decisions.
 
@@ -215,7 +240,7 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
             mem[slot, M_N] = n
             mem[slot, M_SP] = sp
             mem[slot, M_THETA] = theta
-            if linear and n > 1:
+            if model >= 1 and n > 1:
                 # potential-flow gradient J = [[a, b], [b, -a]], least squares over the
                 # differences to the newest sample (a closed form), with a ridge term
                 num_a = 0.0
@@ -238,6 +263,15 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
                 j01 = -ga * s2 + gb * c2
         j10 = j01
         j11 = -j00
+        # model 2: the single vortex w = k / (z - z0) with the measured w0 = c0 and
+        # dw/dz = a - i b at the sample point: z0 = zs + w0 / w', k = -w0^2 / w'
+        vortex = model == 2 and j00 * j00 + j01 * j01 > 1e-8
+        kre = 0.0
+        kim = 0.0
+        z0x = 0.0
+        z0y = 0.0
+        if vortex:
+            kre, kim, z0x, z0y = vortex_fit(cx0, cy0, j00, j01, sx, sy)
         margin = margin0 + margin_per_current * math.sqrt(cx0 * cx0 + cy0 * cy0)
         out_margin[b] = margin
         reach = reach0 + margin
@@ -284,7 +318,7 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
             x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
                 0.0, 0.0, 1.0, 0.0, sp, 0.0, 1e9, never, acc[a1 // 3], cw, sw, nsub, dt,
                 vmax, k_drag, cx0, cy0, j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad, no,
-                px0, py0, pvx, pvy, nv, rv, margin, never)
+                px0, py0, pvx, pvy, nv, rv, margin, never, vortex, kre, kim, z0x, z0y)
             best_c = -1e9
             best_t = 0.0
             for i in range(9):
@@ -307,7 +341,8 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
                     x, y, ch, sh, s, t, cmin, tv = _advance(
                         x, y, ch, sh, s, t, cmin, tv, acc[f // 3], cw, sw, nsub, dt, vmax,
                         k_drag, cx0, cy0, j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad,
-                        no, px0, py0, pvx, pvy, nv, rv, margin, never)
+                        no, px0, py0, pvx, pvy, nv, rv, margin, never, vortex, kre, kim,
+                        z0x, z0y)
                 if cmin > best_c:
                     best_c = cmin
                 if tv > best_t:
@@ -351,7 +386,7 @@ class ShieldedPolicy:
 
     Parameters: base policy; horizon (s) of the prediction; margin (m), the clearance an
     action must keep, plus margin_per_current (s) times the measured current speed (m/s);
-    current model ("constant" or "linear"); the vessel's own constants
+    current model ("constant", "linear" or "vortex"); the vessel's own constants
     (`VesselParams`, the paper's by default) and the radius assumed for other vessels.
     """
 
@@ -413,7 +448,7 @@ class ShieldedPolicy:
                      float(self.vp.dt), int(self.vp.n_sub), float(self.vp.max_speed),
                      self._acc, self._ang, float(self.vp.r), self.other_radius, self.n_steps,
                      self.margin, self.margin_per_current, MAX_CURRENT,
-                     self.current == "linear", RIDGE, MAX_GRADIENT,
+                     CURRENT_MODELS.index(self.current), RIDGE, MAX_GRADIENT,
                      np.zeros(1, dtype=np.int64), np.zeros((1, N_ACTIONS)),
                      np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.bool_), np.zeros(1))
 
@@ -513,7 +548,8 @@ class ShieldedPolicy:
         _shield_rows(obs, slots, fresh, self._mem, scores, base_act,
                      float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
                      float(vp.r), self.other_radius, self.n_steps, self.margin,
-                     self.margin_per_current, MAX_CURRENT, self.current == "linear", RIDGE,
+                     self.margin_per_current, MAX_CURRENT,
+                     CURRENT_MODELS.index(self.current), RIDGE,
                      MAX_GRADIENT, acts, clear, tviol, none_safe, margin)
         if keys is not None:
             self._mem[slots, M_ACTION] = acts
