@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -92,3 +93,59 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+class FileRefused(UserError):
+    """A file that is not read: missing, not a regular file, or larger than allowed. The
+    message says why, without the path (the caller prefixes it)."""
+
+
+class FileMissing(FileRefused):
+    """The file does not exist."""
+
+
+def read_regular_file(path: str | os.PathLike[str], max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most `max_bytes` bytes; raises FileRefused.
+
+    The file is opened non-blocking (a FIFO does not block the open), and its type and size
+    are checked on the open descriptor before anything is read: FIFOs, devices, sockets and
+    directories are refused, and so is a file larger than `max_bytes` (also one that grows
+    past it while being read, or a /proc file that claims size 0).
+    """
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        raise FileMissing("no such file") from None
+    except IsADirectoryError:
+        raise FileRefused("is a directory, not a file") from None
+    except OSError as exc:
+        raise FileRefused(f"cannot open: {exc.strerror or type(exc).__name__}") from None
+    except (ValueError, TypeError) as exc:  # embedded NUL, lone surrogate, not a path
+        raise FileRefused(f"not a usable path ({type(exc).__name__})") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise FileRefused("is a directory, not a file")
+        if not stat.S_ISREG(st.st_mode):
+            raise FileRefused("not a regular file (a FIFO, device or socket is never read)")
+        if st.st_size > max_bytes:
+            raise FileRefused(f"file too large ({st.st_size:,} bytes; the limit is "
+                              f"{max_bytes:,})")
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        chunks: list[bytes] = []
+        total = 0
+        while True:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > max_bytes:
+                raise FileRefused(f"file too large (more than {max_bytes:,} bytes)")
+        return b"".join(chunks)
+    except OSError as exc:
+        raise FileRefused(f"cannot read: {exc.strerror or type(exc).__name__}") from None
+    finally:
+        os.close(fd)

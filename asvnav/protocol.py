@@ -223,6 +223,8 @@ _ACTION_FLAGS_KNOWN: Final = (ACTION_FLAG_NONFINITE_OBS | ACTION_FLAG_POLICY_ERR
 #: Observation flags: none defined in version 1 (the byte must be 0).
 _OBS_FLAGS_KNOWN: Final = 0
 
+#: Largest observation magnitude; beyond it an observation counts as non-finite.
+FLOAT32_MAX: Final = float(np.finfo(np.float32).max)
 _U32_MAX: Final = 2**32 - 1
 _U64_MAX: Final = 2**64 - 1
 _I64_MIN: Final = -(2**63)
@@ -234,7 +236,8 @@ class ObsMessage:
     """A decoded observation message.
 
     obs: float64 [39], a read-only view on the message bytes (see asvnav.sim.layout).
-    finite: False when obs holds a NaN or an infinity (only possible with strict=False).
+    finite: False when obs holds a NaN, an infinity, or a value beyond float32's range (the
+    models' input type, where it would become an infinity); only possible with strict=False.
     """
 
     run: str
@@ -357,9 +360,9 @@ def decode_obs(buf: bytes | bytearray | memoryview, *, strict: bool = True) -> O
         raise ProtocolError(f"unknown observation flags 0x{flags:02x} / reserved 0x{reserved:04x}")
     run = validate_run_id(_unpack_text(run_raw, "run id"))
     obs = np.frombuffer(data, dtype="<f8", count=OBS_DIM, offset=OBS_HEADER_SIZE)
-    finite = bool(np.isfinite(obs).all())
+    finite = bool((np.abs(obs) <= FLOAT32_MAX).all())  # False for NaN too
     if strict and not finite:
-        raise ProtocolError("observation holds non-finite values")
+        raise ProtocolError("observation holds non-finite values (or beyond float32 range)")
     return ObsMessage(run, vessel, episode, step, t_sent, obs, finite)
 
 

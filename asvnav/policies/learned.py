@@ -37,6 +37,7 @@ import onnxruntime as ort
 
 from asvnav.policies.base import check_obs
 from asvnav.sim.layout import (
+    HOLD_ACTION,
     N_ACTIONS,
     N_DYNAMIC,
     N_STATIC,
@@ -130,6 +131,15 @@ DEFAULT_MODELS: dict[str, Path] = {algo: _SHIPPED / f"{algo}.onnx" for algo in (
 
 class ModelError(ValueError):
     """A model file that cannot be used: missing, corrupt, or incompatible."""
+
+
+#: Largest model file read (bytes). The shipped models are under 0.5 MB.
+MAX_MODEL_BYTES = 64 * 1024 * 1024
+#: Largest number of quantile samples K (a model's default K, or a policy's K argument);
+#: the paper uses 32.
+MAX_K = 1024
+#: Largest metadata entry read from a model (bytes of its value).
+MAX_METADATA_VALUE = 64 * 1024
 
 
 # --------------------------------------------------------------------------- model id
@@ -288,12 +298,14 @@ class OnnxModel:
         def fail(what: str) -> ModelError:
             return ModelError(f"{path}: {what}")
 
+        from asvnav.paths import FileMissing, FileRefused, read_regular_file
+
         try:
-            data = path.read_bytes()
-        except FileNotFoundError:
+            data = read_regular_file(path, MAX_MODEL_BYTES)
+        except FileMissing:
             raise fail("model file not found") from None
-        except OSError as exc:
-            raise fail(f"cannot read model file ({exc.strerror or exc})") from exc
+        except FileRefused as exc:
+            raise fail(f"model file refused: {exc}") from None
         if not data:
             raise fail("empty file, not an ONNX model")
         try:
@@ -310,6 +322,10 @@ class OnnxModel:
                 f"onnxruntime cannot load it (corrupt or not an ONNX model): {msg}"
             ) from None
         meta = dict(session.get_modelmeta().custom_metadata_map)
+        for key, value in meta.items():
+            if len(value) > MAX_METADATA_VALUE:
+                raise fail(f"metadata entry {key[:60]!r} is longer than {MAX_METADATA_VALUE} "
+                           "characters")
         version = meta.get(META["format_version"])
         if version is None:
             raise fail("not an asvnav model (no asvnav metadata; export it with `asvnav export`)")
@@ -334,12 +350,12 @@ class OnnxModel:
         problem = _check_layout(meta)
         if problem:
             raise fail(f"incompatible with this asvnav: {problem}")
-        try:
-            default_k = int(meta.get(META["default_k"], "32"))
-        except ValueError:
-            raise fail(f"unreadable default K {meta.get(META['default_k'])!r}") from None
-        if default_k < 1:
-            raise fail(f"default K must be positive, got {default_k}")
+        k_text = meta.get(META["default_k"], "32")
+        if not (k_text.isascii() and k_text.isdigit() and len(k_text) <= 6):
+            raise fail(f"unreadable default K {k_text[:40]!r} (want an integer in 1..{MAX_K})")
+        default_k = int(k_text)
+        if not 1 <= default_k <= MAX_K:
+            raise fail(f"default K must be in 1..{MAX_K}, got {default_k}")
         inputs = tuple(i.name for i in session.get_inputs())
         outputs = tuple(o.name for o in session.get_outputs())
         if inputs != GRAPH_INPUTS[algo] or outputs != GRAPH_OUTPUTS[algo]:
@@ -351,24 +367,30 @@ class OnnxModel:
         model._test_inference(fail)
         return model
 
+    #: True once `probe` passed: the model gives finite values on realistic observations.
+    probed: bool = False
+
     def _test_inference(self, fail: Any) -> None:
-        """Run the graph on a zero observation batch (B=2) and check shapes and finiteness."""
-        b, k = 2, min(self.default_k, 8)
-        feed: dict[str, np.ndarray] = {"obs": np.zeros((b, OBS_DIM), np.float32)}
-        expected: list[tuple[int, ...]] = [(b, N_ACTIONS)]
-        if self.algo == "iqn":
-            feed["taus"] = np.full((b, k), 0.5, np.float32)
-            feed["cvar"] = np.ones(b, np.float32)
-            expected = [(b, k, N_ACTIONS), (b, N_ACTIONS)]
-        try:
-            outs = self.session.run(None, feed)
-        except Exception as exc:
-            raise fail(f"test inference failed: {str(exc).strip()[:300]}") from None
-        for out, shape in zip(outs, expected, strict=True):
-            if out.shape != shape or out.dtype != np.float32:
-                raise fail(f"test inference gave {out.dtype} {out.shape}, expected float32 {shape}")
-            if not np.all(np.isfinite(out)):
-                raise fail("test inference gave non-finite values")
+        """Probe the model; raise `fail(why)` if it does not pass."""
+        problem = self.probe_problem()
+        if problem is not None:
+            raise fail(problem)
+
+    def probe_problem(self) -> str | None:
+        """Run the graph on the probe set (realistic observations, see
+        `asvnav.policies.model_checks.probe_problem`); None and `probed` set if it gives
+        finite outputs of the right shapes, else why not."""
+        from asvnav.policies.model_checks import probe_problem
+
+        problem = probe_problem(self)
+        self.probed = problem is None
+        return problem
+
+    def probe(self) -> None:
+        """`probe_problem`, raising ModelError naming the file if the model fails it."""
+        problem = self.probe_problem()
+        if problem is not None:
+            raise ModelError(f"{self.path}: {problem}")
 
 
 def _as_model(model: str | Path | OnnxModel) -> OnnxModel:
@@ -460,6 +482,10 @@ class _Runner:
     _MAX_CACHED = 8
 
     def __init__(self, model: OnnxModel, k: int, grid: bool = False) -> None:
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_K:
+            raise ValueError(f"K must be an integer in 1..{MAX_K}, got {k!r}")
+        if not model.probed:  # a model built without `load`: probe it before it decides
+            model.probe()
         self.model = model
         self.k = k
         self.grid = grid
@@ -489,6 +515,32 @@ def _fast_check_obs(obs: Any) -> np.ndarray:
     if obs.shape[0] == 0:
         raise ValueError("observations must have at least one row (B >= 1)")
     return obs
+
+
+def _decide(policy: Any, buf: _Buffers) -> np.ndarray:
+    """Greedy actions int64 [B] from buf.q [B, 9]; HOLD_ACTION in every row whose float32
+    observation (NaN, infinite, or beyond float32's range before the cast) or whose Q-values
+    are not finite. Such rows are counted in `policy.nonfinite_obs` / `policy.nonfinite_q`."""
+    actions = buf.q.argmax(axis=1)
+    if len(actions) <= _SCALAR_ROWS:  # plain sums: a NaN or an inf anywhere makes them so
+        ok = math.isfinite(sum(buf.q.ravel().tolist()) + sum(buf.obs.ravel().tolist()))
+    else:
+        ok = bool(np.isfinite(buf.q).all() and np.isfinite(buf.obs).all())
+    if not ok:  # (a sum can also overflow: the exact check below finds nothing then)
+        bad_obs = ~np.isfinite(buf.obs).all(axis=1)
+        bad_q = ~np.isfinite(buf.q).all(axis=1) & ~bad_obs
+        actions[bad_obs | bad_q] = HOLD_ACTION
+        for attr, rows in (("nonfinite_obs", bad_obs), ("nonfinite_q", bad_q)):
+            n = int(rows.sum())
+            if n:
+                total = getattr(policy, attr) + n
+                setattr(policy, attr, total)
+                if total.bit_length() != (total - n).bit_length():  # passing 1, 2, 4, 8, ...
+                    log.warning("%s: %d decision(s) held (action %d): %s; %d so far",
+                                policy.name, n, HOLD_ACTION,
+                                "non-finite observation" if attr == "nonfinite_obs"
+                                else "the model gave non-finite Q-values", total)
+    return actions
 
 
 def _parse_risk(risk: str | float) -> float | None:
@@ -574,6 +626,10 @@ class IQNPolicy:
     Not thread-safe: one policy per decision loop. `act` reuses preallocated buffers.
     """
 
+    #: Decisions held (HOLD_ACTION) because the observation or the Q-values were not finite.
+    nonfinite_obs = 0
+    nonfinite_q = 0
+
     def __init__(
         self,
         model: str | Path | OnnxModel,
@@ -651,11 +707,11 @@ class IQNPolicy:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (argmax of the mean over quantiles)."""
-        return self._run(obs).q.argmax(axis=1)
+        return _decide(self, self._run(obs))
 
     def act_keyed(self, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Like `act`, with samples keyed by `keys` int [B, 3] (episode, vessel id, step)."""
-        return self._run(obs, keys).q.argmax(axis=1)
+        return _decide(self, self._run(obs, keys))
 
     def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -669,19 +725,23 @@ class IQNPolicy:
         """Like `act` (or `act_keyed` with keys), plus quantiles [B,K,9], q [B,9], cvar [B],
         taus [B,K] (float32)."""
         buf = self._run(obs, keys)
+        actions = _decide(self, buf)
         info = {
             "quantiles": buf.quantiles.copy(),
             "q": buf.q.copy(),
             "cvar": buf.cvar.copy(),
             "taus": buf.taus.copy(),
         }
-        return info["q"].argmax(axis=1), info
+        return actions, info
 
 
 class DQNPolicy:
     """DQN policy on an ONNX model: argmax of Q. Not thread-safe."""
 
     name = "dqn"
+    #: Decisions held (HOLD_ACTION) because the observation or the Q-values were not finite.
+    nonfinite_obs = 0
+    nonfinite_q = 0
 
     def __init__(self, model: str | Path | OnnxModel, seed: int | None = None) -> None:
         """`seed` is accepted for a uniform policy interface; a DQN decision is deterministic."""
@@ -720,7 +780,7 @@ class DQNPolicy:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (argmax of Q)."""
-        return self._run(obs).q.argmax(axis=1)
+        return _decide(self, self._run(obs))
 
     def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -731,8 +791,8 @@ class DQNPolicy:
 
     def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Like `act`, plus q [B, 9] (float32)."""
-        q = self._run(obs).q.copy()
-        return q.argmax(axis=1), {"q": q}
+        buf = self._run(obs)
+        return _decide(self, buf), {"q": buf.q.copy()}
 
 
 # ------------------------------------------------------------------------ factories

@@ -5,13 +5,15 @@ run: for instance to measure an int8 model's agreement on its own CPU)."""
 
 from __future__ import annotations
 
+import functools
 import time
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
 from asvnav.policies.learned import GRAPH_INPUTS, GRAPH_OUTPUTS, OnnxModel
-from asvnav.sim.layout import OBS_DIM
+from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 
 #: Seed (added to the export's seed, 0 by default) of the export's int8 agreement check set;
 #: `asvnav model compare` uses it too by default, so that it reproduces that figure.
@@ -33,6 +35,67 @@ def verification_inputs(n: int, k: int, seed: int) -> dict[str, np.ndarray]:
         "taus": rng.random((n, k), dtype=np.float32),
         "cvar": (1.0 - 0.95 * rng.random(n)).astype(np.float32),
     }
+
+
+#: The stored probe set: the first PROBE_ROWS rows of verification_observations(n, PROBE_SEED).
+PROBE_FILE = Path(__file__).resolve().parent.parent / "data" / "probe_observations_seed0.npy"
+PROBE_ROWS = 128
+PROBE_SEED = 0
+
+
+@functools.cache
+def probe_observations() -> np.ndarray:
+    """The probe observations, float32 [PROBE_ROWS + 1, 39]: the first rows of the export's
+    check set (stored in asvnav/data, so that no simulator runs at load), and an all-zero
+    row (nothing observed, at the goal's bearing 0)."""
+    obs = np.load(PROBE_FILE, allow_pickle=False)
+    if obs.shape != (PROBE_ROWS, OBS_DIM) or obs.dtype != np.float64:
+        raise RuntimeError(f"{PROBE_FILE}: damaged probe set ({obs.dtype} {obs.shape})")
+    out = np.zeros((PROBE_ROWS + 1, OBS_DIM), np.float32)
+    out[:PROBE_ROWS] = obs
+    out.setflags(write=False)
+    return out
+
+
+def probe_inputs(algo: str, k: int) -> dict[str, np.ndarray]:
+    """Graph inputs of the probe: `probe_observations()`, and for IQN taus U(0, 1) [n, k]
+    and cvar [n], U(0.05, 1] with the first and last rows at 1 (greedy)."""
+    obs = probe_observations()
+    n = len(obs)
+    feeds = {"obs": obs}
+    if algo == "iqn":
+        rng = np.random.default_rng([PROBE_SEED, 1])
+        feeds["taus"] = rng.random((n, k), dtype=np.float32)
+        cvar = (1.0 - 0.95 * rng.random(n)).astype(np.float32)
+        cvar[0] = cvar[-1] = 1.0
+        feeds["cvar"] = cvar
+    return feeds
+
+
+def probe_problem(model: OnnxModel) -> str | None:
+    """Run `model` on the probe inputs (B = 129, K = its default K, and B = 1 on one row);
+    None if every output has the contract's dtype and shape and is finite, else why not."""
+    k = model.default_k
+    feeds = probe_inputs(model.algo, k)
+    n = len(feeds["obs"])
+    for b in (n, 1):
+        part = {name: v[:b] for name, v in feeds.items()}
+        try:
+            outs = model.session.run(list(GRAPH_OUTPUTS[model.algo]), part)
+        except Exception as exc:  # onnxruntime raises several private exception types
+            text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            return f"the graph fails on the probe observations: {text[:300]}"
+        shapes = [(b, k, N_ACTIONS), (b, N_ACTIONS)] if model.algo == "iqn" else [(b, N_ACTIONS)]
+        for name, out, shape in zip(GRAPH_OUTPUTS[model.algo], outs, shapes, strict=True):
+            if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32:
+                got = (f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray)
+                       else type(out).__name__)
+                return f"its {name} output on the probe is {got}, expected float32 {shape}"
+            if not np.all(np.isfinite(out)):
+                bad = int(np.flatnonzero(~np.isfinite(out.reshape(b, -1)).all(axis=1))[0])
+                return (f"it outputs non-finite {name} values on realistic observations "
+                        f"(probe row {bad} of {b})")
+    return None
 
 
 def model_feeds(model: OnnxModel, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

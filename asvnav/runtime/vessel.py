@@ -197,6 +197,8 @@ class VesselRuntime:
         self.rejected = 0
         self.nonfinite = 0
         self.policy_errors = 0
+        #: Decisions held because the model gave non-finite Q-values (also policy_errors).
+        self.nonfinite_q = 0
         self.warning_count = 0
         self._warnings: deque[str] = deque(maxlen=WARNINGS_KEPT)
         self.last_error: str | None = None
@@ -332,7 +334,7 @@ class VesselRuntime:
                 action = HOLD_ACTION
                 flags = P.ACTION_FLAG_NONFINITE_OBS
                 self.nonfinite += 1
-                bad = np.flatnonzero(~np.isfinite(msg.obs)).tolist()
+                bad = np.flatnonzero(~(np.abs(msg.obs) <= P.FLOAT32_MAX)).tolist()
                 self._warn(
                     f"episode {msg.episode} step {msg.step}: non-finite observation "
                     f"(slots {bad}); sent HOLD action {HOLD_ACTION}"
@@ -342,6 +344,7 @@ class VesselRuntime:
                     self.vessel_id, msg.step,
                 )
             else:
+                held_q = getattr(self.policy, "nonfinite_q", 0)
                 try:
                     if self._act_keyed is not None:
                         keys = self._keys
@@ -352,10 +355,13 @@ class VesselRuntime:
                     flags = self._shield_flags()
                     if not 0 <= action < N_ACTIONS:
                         raise ValueError(f"policy returned action {action}")
+                    if getattr(self.policy, "nonfinite_q", 0) != held_q:
+                        raise ValueError("the model gave non-finite Q-values")
                 except Exception as exc:  # the loop must go on: hold and report
                     action = HOLD_ACTION
                     flags = P.ACTION_FLAG_POLICY_ERROR
                     self.policy_errors += 1
+                    self.nonfinite_q += getattr(self.policy, "nonfinite_q", 0) != held_q
                     self.last_error = f"policy failed at step {msg.step}: {exc!r}"
                     self._warn(self.last_error)
                     self._rlog.warning("policy", "vessel %d: %s", self.vessel_id, self.last_error)
@@ -424,6 +430,7 @@ class VesselRuntime:
                 "last_rejection": self.last_rejection,
                 "nonfinite_obs": self.nonfinite,
                 "policy_errors": self.policy_errors,
+                "nonfinite_q": self.nonfinite_q,
                 "warning_count": self.warning_count,
                 "warnings": list(self._warnings),
                 "last_error": self.last_error,

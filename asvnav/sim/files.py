@@ -10,10 +10,11 @@ from __future__ import annotations
 import gzip
 import json
 import os
+import zlib
 from pathlib import Path
 from typing import Any
 
-from asvnav.paths import write_bytes_atomic
+from asvnav.paths import FileRefused, read_regular_file, write_bytes_atomic
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -31,36 +32,120 @@ def resolve_path(path: str | os.PathLike[str]) -> Path:
     return BUILTIN_SETS.get(str(path), Path(path))
 
 
+def _exists(path: str) -> bool:
+    try:
+        return os.path.exists(path)
+    except (ValueError, TypeError):  # embedded NUL, lone surrogate
+        return False
+
+
 def split_index(spec: str) -> tuple[str, int | None]:
     """'file.json:3' -> ('file.json', 3); 'file.json' -> ('file.json', None)."""
     if spec in BUILTIN_SETS:
         return spec, None
     head, sep, tail = spec.rpartition(":")
-    if sep and head and tail.lstrip("+-").isdigit() and not Path(spec).exists():
+    if sep and head and tail.lstrip("+-").isdigit() and not _exists(spec):
         if not tail.isdigit():
             raise ScenarioError(f"{spec}: bad scenario index {tail!r} (want 0, 1, ...)")
         return head, int(tail)
     return spec, None
 
 
+#: Largest scenario (or other JSON) file read, as stored on disk (compressed or not).
+MAX_FILE_BYTES = 64 * 1024 * 1024
+#: Largest JSON text accepted after gzip decompression (a gzip bomb stops here).
+MAX_JSON_BYTES = 128 * 1024 * 1024
+#: Deepest nesting of JSON arrays and objects accepted (scenario files need 5, traces 6).
+MAX_JSON_DEPTH = 64
+#: Most scenarios in one file.
+MAX_SCENARIOS_PER_FILE = 100_000
+
+def json_depth(value: Any, limit: int = MAX_JSON_DEPTH) -> int:
+    """Nesting depth of parsed JSON (a scalar: 0, [1]: 1, [[1]]: 2, ...), counted without
+    recursion; the walk stops as soon as the depth passes `limit` (and returns it)."""
+    if not isinstance(value, list | dict):
+        return 0
+    deepest = 1
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        obj, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if depth > limit:
+            return depth
+        for item in obj.values() if isinstance(obj, dict) else obj:
+            if isinstance(item, list | dict):
+                stack.append((item, depth + 1))
+    return deepest
+
+
+def _gunzip(raw: bytes, limit: int) -> bytes:
+    """Decompress gzip data (all members) to at most `limit` bytes; ValueError beyond it,
+    OSError/EOFError/zlib.error on corrupt data."""
+    out: list[bytes] = []
+    total = 0
+    data = raw
+    while data:
+        d = zlib.decompressobj(wbits=16 + zlib.MAX_WBITS)
+        chunk = d.decompress(data, limit + 1 - total)
+        while True:
+            total += len(chunk)
+            out.append(chunk)
+            if total > limit:
+                raise ValueError(f"decompresses to more than {limit:,} bytes (the limit)")
+            if d.eof or not d.unconsumed_tail:
+                break
+            chunk = d.decompress(d.unconsumed_tail, limit + 1 - total)
+        if not d.eof:
+            raise EOFError("compressed file ended before the end-of-stream marker")
+        data = d.unused_data.lstrip(b"\x00")  # gzip allows zero padding between members
+        if data and data[:2] != _GZIP_MAGIC:
+            raise OSError("trailing garbage after the compressed data")
+    return b"".join(out)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number in JSON")
+
+
 def read_json(path: str | os.PathLike[str]) -> Any:
-    """Read a JSON file, gzip-compressed or not. Raises ScenarioError naming the file."""
+    """Read a JSON file, gzip-compressed or not. Raises ScenarioError naming the file.
+
+    Refused before anything is read: a missing file, a directory, a FIFO or device, a file
+    over `MAX_FILE_BYTES`. Refused while decoding: more than `MAX_JSON_BYTES` of JSON text
+    after decompression, nesting deeper than `MAX_JSON_DEPTH`, NaN/Infinity literals, and
+    every kind of corrupt gzip data, bad UTF-8 or bad JSON.
+    """
     p = Path(path)
     try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: no such file") from None
-    except OSError as exc:
-        raise ScenarioError(f"{p}: cannot read: {exc.strerror or exc}") from None
+        raw = read_regular_file(p, MAX_FILE_BYTES)
+    except FileRefused as exc:
+        raise ScenarioError(f"{p}: {exc}") from None
     if raw[:2] == _GZIP_MAGIC:
         try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as exc:
+            raw = _gunzip(raw, MAX_JSON_BYTES)
+        except ValueError as exc:
+            raise ScenarioError(f"{p}: refused: {exc}") from None
+        except (OSError, EOFError, zlib.error) as exc:
             raise ScenarioError(f"{p}: corrupt gzip data: {exc}") from None
+    elif len(raw) > MAX_JSON_BYTES:
+        raise ScenarioError(f"{p}: refused: more than {MAX_JSON_BYTES:,} bytes of JSON")
     try:
-        return json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = json.loads(raw, parse_constant=_reject_constant)
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid JSON: not UTF-8 text ({exc.reason} at byte "
+                            f"{exc.start})") from None
+    except json.JSONDecodeError as exc:
         raise ScenarioError(f"{p}: not valid JSON: {exc}") from None
+    except ValueError as exc:  # an integer beyond Python's digit limit, NaN/Infinity
+        raise ScenarioError(f"{p}: not valid JSON: {str(exc).splitlines()[0][:200]}") from None
+    except RecursionError:  # the parser's own guard, at Python's recursion limit
+        raise ScenarioError(f"{p}: refused: JSON nested deeper than {MAX_JSON_DEPTH}") from None
+    except MemoryError:
+        raise ScenarioError(f"{p}: cannot parse the JSON (out of memory)") from None
+    depth = json_depth(data)
+    if depth > MAX_JSON_DEPTH:
+        raise ScenarioError(f"{p}: refused: JSON nested deeper than {MAX_JSON_DEPTH}")
+    return data
 
 
 def load_scenarios(path: str | os.PathLike[str]) -> list[Scenario]:
@@ -70,6 +155,9 @@ def load_scenarios(path: str | os.PathLike[str]) -> list[Scenario]:
     items = data if isinstance(data, list) else [data]
     if not items:
         raise ScenarioError(f"{p}: the file holds an empty list")
+    if len(items) > MAX_SCENARIOS_PER_FILE:
+        raise ScenarioError(f"{p}: {len(items):,} scenarios in one file; the limit is "
+                            f"{MAX_SCENARIOS_PER_FILE:,}")
     out = []
     stem = p.name
     for i, item in enumerate(items):

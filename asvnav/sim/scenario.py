@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,116 @@ ASVNAV_FORMAT_VERSION = 1
 
 class ScenarioError(ValueError):
     """A scenario (or scenario file) is malformed. The message names the source and field."""
+
+
+# Limits of a scenario, generously above the paper's (its evaluation sets have at most 7
+# vessels, 8 obstacles and 8 vortices on a 50 m map). They keep every state finite and every
+# run bounded in time, whatever a scenario file says; docs/scenarios.md lists them.
+
+#: Most vessels in one scenario.
+MAX_VESSELS = 128
+#: Most static obstacles in one scenario.
+MAX_OBSTACLES = 2048
+#: Most vortices in one scenario.
+MAX_VORTICES = 512
+#: Largest |x| or |y| (m) of a start, goal, vortex centre or obstacle centre.
+MAX_COORD = 1e6
+#: Largest |Gamma| (m^2/s) of a vortex (the paper's is at most 2 pi 0.5 10 = 31.4).
+MAX_GAMMA = 1e4
+#: Largest |initial heading| (rad).
+MAX_HEADING = 1e4
+#: Largest length of a scenario name (characters).
+MAX_NAME_LEN = 1000
+
+#: Vessel constants: attribute, reference-format name, low, high, low excluded, integer.
+VESSEL_LIMITS: tuple[tuple[str, str, float, float, bool, bool], ...] = (
+    ("dt", "dt", 1e-4, 1.0, False, False),
+    ("n_sub", "N", 1, 100, False, True),
+    ("length", "length", 0.0, 1e3, True, False),
+    ("width", "width", 0.0, 1e3, True, False),
+    ("r", "r", 0.0, 1e3, True, False),
+    ("detect_r", "detect_r", 0.0, 1e3, False, False),
+    ("goal_dis", "goal_dis", 0.0, 1e4, True, False),
+    ("obs_dis", "obs_dis", 0.0, 1e4, False, False),
+    ("max_speed", "max_speed", 0.0, 1e3, True, False),
+    ("perception_range", "perception.range", 0.0, 1e4, True, False),
+)
+#: Largest |entry| of the action table: accelerations (m/s^2) and angular velocities (rad/s).
+MAX_ACTION_ENTRY = 1e3
+#: World constants: attribute, reference-format name, low, high, low excluded.
+WORLD_LIMITS: tuple[tuple[str, str, float, float, bool], ...] = (
+    ("width", "width", 0.0, MAX_COORD, True),
+    ("height", "height", 0.0, MAX_COORD, True),
+    ("r0", "r", 1e-3, 1e3, False),
+    ("v_rel_max", "v_rel_max", 0.0, 1e4, True),
+    ("p", "p", 0.0, 1e3, False),
+    ("clear_r", "clear_r", 0.0, MAX_COORD, False),
+    ("timestep_penalty", "timestep_penalty", -1e9, 1e9, False),
+    ("collision_penalty", "collision_penalty", -1e9, 1e9, False),
+    ("goal_reward", "goal_reward", -1e9, 1e9, False),
+)
+#: World ranges [lo, hi]: attribute, reference-format name, low, high, low excluded.
+WORLD_RANGES: tuple[tuple[str, str, float, float, bool], ...] = (
+    ("v_range", "v_range", 0.0, 1e4, False),
+    ("obs_r_range", "obs_r_range", 0.0, 1e4, True),
+)
+
+
+def _is_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | float | np.integer
+                                                      | np.floating)
+
+
+def check_number(value: Any, lo: float, hi: float, lo_open: bool = False,
+                 integer: bool = False) -> str | None:
+    """None if `value` is a real number (not a bool) in [lo, hi] ((lo, hi] if lo_open),
+    an integer if asked; else why not."""
+    if not _is_number(value):
+        return f"expected a number, got {type(value).__name__}"
+    try:
+        x = float(value)
+    except OverflowError:
+        return "out of range"
+    if not math.isfinite(x):
+        return "non-finite value"
+    if integer and not x.is_integer():
+        return f"expected an integer, got {x!r}"
+    if x < lo or (lo_open and x == lo) or x > hi:
+        return f"{x!r} is out of range {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    return None
+
+
+def check_seed(seed: Any) -> str | None:
+    """None if `seed` is None or an integer in [0, 2^64), else why not."""
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not (
+            0 <= int(seed) < 2**64):
+        return "expected null or an integer in [0, 2^64)"
+    return None
+
+
+def check_name(name: Any) -> str | None:
+    """None if `name` is None or a printable string of at most MAX_NAME_LEN characters."""
+    if name is None:
+        return None
+    if not isinstance(name, str):
+        return f"expected a string, got {type(name).__name__}"
+    if len(name) > MAX_NAME_LEN:
+        return f"longer than {MAX_NAME_LEN} characters"
+    if not name.isprintable():
+        return "holds control or unprintable characters"
+    return None
+
+
+def check_level(level: Any) -> str | None:
+    """None if `level` is None or an integer in [0, 10^6]."""
+    if level is None:
+        return None
+    if isinstance(level, bool) or not isinstance(level, int | np.integer) or not (
+            0 <= int(level) <= 10**6):
+        return "expected null or an integer in [0, 1000000]"
+    return None
 
 
 @dataclass(frozen=True)
@@ -119,6 +229,13 @@ class Scenario:
     """Optional identifier, e.g. "eval_obstacles_seed3:17"."""
 
     def __post_init__(self) -> None:
+        try:
+            self._as_arrays()
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ScenarioError(f"scenario: arrays of the wrong shape or type: {exc}") from None
+        self.validate()
+
+    def _as_arrays(self) -> None:
         self.core_pos = np.asarray(self.core_pos, dtype=np.float64).reshape(-1, 2)
         self.core_clockwise = np.asarray(self.core_clockwise, dtype=bool).reshape(-1)
         self.core_gamma = np.asarray(self.core_gamma, dtype=np.float64).reshape(-1)
@@ -128,7 +245,6 @@ class Scenario:
         self.goal = np.asarray(self.goal, dtype=np.float64).reshape(-1, 2)
         self.init_theta = np.asarray(self.init_theta, dtype=np.float64).reshape(-1)
         self.init_speed = np.asarray(self.init_speed, dtype=np.float64).reshape(-1)
-        self.validate()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -148,13 +264,31 @@ class Scenario:
         return self.vessels[i] if self.vessels is not None else VesselParams()
 
     def validate(self, source: str = "scenario") -> None:
-        """Check shapes and values; raise ScenarioError naming the field."""
+        """Check shapes, types, finiteness and ranges (see the limits at the top of this
+        module); raise ScenarioError naming the field. Vessel parameters that pass are
+        normalized to float (n_sub to int, a and w to tuples of floats)."""
         v, o, r = self.n_cores, self.n_obstacles, self.n_vessels
 
         def need(ok: bool, fieldname: str, why: str) -> None:
             if not ok:
                 raise ScenarioError(f"{source}: field {fieldname!r}: {why}")
 
+        def each(ok: np.ndarray, fieldname: str, why: str) -> None:
+            """need() for an elementwise check over the rows of an array field."""
+            if not bool(np.all(ok)):
+                rows = ok.reshape(ok.shape[0], -1).all(axis=1) if ok.ndim else ok
+                first = int(np.flatnonzero(~rows)[0]) if ok.ndim else 0
+                raise ScenarioError(f"{source}: field {fieldname!r}: entry {first}: {why}")
+
+        def number(value: Any, fieldname: str, lo: float, hi: float, lo_open: bool = False,
+                   integer: bool = False) -> None:
+            why = check_number(value, lo, hi, lo_open, integer)
+            need(why is None, fieldname, why or "")
+
+        need(r <= MAX_VESSELS, "robots.start", f"{r:,} vessels; the limit is {MAX_VESSELS}")
+        need(o <= MAX_OBSTACLES, "obstacles.positions",
+             f"{o:,} obstacles; the limit is {MAX_OBSTACLES}")
+        need(v <= MAX_VORTICES, "cores.positions", f"{v:,} vortices; the limit is {MAX_VORTICES}")
         need(self.core_clockwise.shape == (v,), "cores.clockwise", f"expected {v} entries")
         need(self.core_gamma.shape == (v,), "cores.Gamma", f"expected {v} entries")
         need(self.obstacle_r.shape == (o,), "obstacles.r", f"expected {o} entries")
@@ -164,21 +298,53 @@ class Scenario:
         need(self.init_speed.shape == (r,), "robots.init_speed", f"expected {r} entries")
         for name in ("core_pos", "core_gamma", "obstacle_pos", "obstacle_r", "start", "goal",
                      "init_theta", "init_speed"):
-            need(bool(np.all(np.isfinite(getattr(self, name)))), name, "non-finite value")
-        need(bool(np.all(self.obstacle_r > 0)), "obstacles.r", "radii must be positive")
-        need(bool(np.all(self.init_speed >= 0)), "robots.init_speed", "must be >= 0")
+            each(np.isfinite(getattr(self, name)), name, "non-finite value")
+        for name in ("core_pos", "obstacle_pos", "start", "goal"):
+            each(np.abs(getattr(self, name)) <= MAX_COORD, name,
+                 f"coordinates must be within +-{MAX_COORD:g} m")
+        each(np.abs(self.core_gamma) <= MAX_GAMMA, "cores.Gamma",
+             f"|Gamma| must be at most {MAX_GAMMA:g}")
+        each(self.obstacle_r > 0, "obstacles.r", "radii must be positive")
+        each(self.obstacle_r <= 1e4, "obstacles.r", "radii must be at most 10000 m")
+        each(np.abs(self.init_theta) <= MAX_HEADING, "robots.init_theta",
+             f"|heading| must be at most {MAX_HEADING:g} rad")
+        each(self.init_speed >= 0, "robots.init_speed", "must be >= 0")
+        each(self.init_speed <= 1e3, "robots.init_speed", "must be at most 1000 m/s")
         if self.vessels is not None:
-            need(len(self.vessels) == r, "robots", f"expected parameters for {r} vessels")
+            need(isinstance(self.vessels, list) and len(self.vessels) == r, "robots",
+                 f"expected parameters for {r} vessels")
             for i, vp in enumerate(self.vessels):
+                need(isinstance(vp, VesselParams), f"robots[{i}]", "expected VesselParams")
+                for attr, ref, lo, hi, lo_open, integer in VESSEL_LIMITS:
+                    number(getattr(vp, attr), f"robots.{ref}[{i}]", lo, hi, lo_open, integer)
+                number(vp.perception_angle, f"robots.perception.angle[{i}]", 0, 10)
                 need(abs(vp.perception_angle - 2 * math.pi) < 1e-9,
                      f"robots.perception.angle[{i}]", "only 2 pi (360 degree) is supported")
-                need(vp.n_sub >= 1 and vp.dt > 0, f"robots.dt/N[{i}]", "must be positive")
-                need(vp.max_speed > 0, f"robots.max_speed[{i}]", "must be positive")
-                need(len(vp.a) == 3 and len(vp.w) == 3, f"robots.a/w[{i}]",
-                     "the action table needs 3 accelerations and 3 angular velocities")
-        need(self.world.r0 > 0, "env.r", "core radius must be positive")
-        need(self.world.width > 0, "env.width", "must be positive")
-        need(self.world.height > 0, "env.height", "must be positive")
+                for key in ("a", "w"):
+                    table = getattr(vp, key)
+                    need(isinstance(table, tuple | list) and len(table) == 3,
+                         f"robots.{key}[{i}]", "the action table needs 3 accelerations and 3 "
+                         "angular velocities")
+                    for j, x in enumerate(table):
+                        number(x, f"robots.{key}[{i}][{j}]", -MAX_ACTION_ENTRY, MAX_ACTION_ENTRY)
+            self.vessels = [_normalized(vp) for vp in self.vessels]
+        w = self.world
+        need(isinstance(w, WorldParams), "env", "expected WorldParams")
+        for attr, ref, lo, hi, lo_open in WORLD_LIMITS:
+            number(getattr(w, attr), f"env.{ref}", lo, hi, lo_open)
+        for attr, ref, lo, hi, lo_open in WORLD_RANGES:
+            rng = getattr(w, attr)
+            need(isinstance(rng, tuple | list) and len(rng) == 2, f"env.{ref}",
+                 "expected [low, high]")
+            for j, x in enumerate(rng):
+                number(x, f"env.{ref}[{j}]", lo, hi, lo_open)
+            need(rng[0] <= rng[1], f"env.{ref}", "low must not exceed high")
+        why = check_seed(w.seed)
+        need(why is None, "env.seed", why or "")
+        why = check_level(self.level)
+        need(why is None, "level", why or "")
+        why = check_name(self.name)
+        need(why is None, "name", why or "")
 
     # ------------------------------------------------------------------ conversions
     def to_reference_dict(self) -> dict[str, Any]:
@@ -264,6 +430,18 @@ class Scenario:
         return out
 
 
+def _normalized(vp: VesselParams) -> VesselParams:
+    """A checked VesselParams with plain float fields (n_sub int, a and w float tuples)."""
+    return VesselParams(
+        dt=float(vp.dt), n_sub=int(vp.n_sub), length=float(vp.length), width=float(vp.width),
+        r=float(vp.r), detect_r=float(vp.detect_r), goal_dis=float(vp.goal_dis),
+        obs_dis=float(vp.obs_dis), max_speed=float(vp.max_speed),
+        a=tuple(float(x) for x in vp.a), w=tuple(float(x) for x in vp.w),
+        perception_range=float(vp.perception_range),
+        perception_angle=float(vp.perception_angle),
+    )
+
+
 def _vessel_params_dict(vp: VesselParams) -> dict[str, Any]:
     return {
         "dt": vp.dt, "n_sub": vp.n_sub, "length": vp.length, "width": vp.width, "r": vp.r,
@@ -271,6 +449,16 @@ def _vessel_params_dict(vp: VesselParams) -> dict[str, Any]:
         "max_speed": vp.max_speed, "a": list(vp.a), "w": list(vp.w),
         "perception_range": vp.perception_range, "perception_angle": vp.perception_angle,
     }
+
+
+#: Longest list read as an array (every per-object list is far shorter under the limits).
+_MAX_LIST = 4 * (MAX_VESSELS + MAX_OBSTACLES + MAX_VORTICES)
+
+
+def _short(value: Any) -> str:
+    """repr of a value, cut to 40 characters."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 class _Reader:
@@ -289,9 +477,12 @@ class _Reader:
         return d[key]
 
     def array(self, value: Any, path: str, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
+        if isinstance(value, list) and len(value) > _MAX_LIST:
+            raise ScenarioError(f"{self.source}: field {path!r}: {len(value):,} entries; the "
+                                f"limit is {_MAX_LIST:,}")
         try:
             arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ScenarioError(f"{self.source}: field {path!r}: not numeric") from None
         if arr.size == 0:
             arr = arr.reshape((0, *shape_tail))
@@ -312,11 +503,19 @@ class _Reader:
         return arr
 
     def number(self, value: Any, path: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ScenarioError(f"{self.source}: field {path!r}: expected a number")
-        if not math.isfinite(value):
-            raise ScenarioError(f"{self.source}: field {path!r}: non-finite value")
+        why = check_number(value, -math.inf, math.inf)
+        if why is not None:
+            raise ScenarioError(f"{self.source}: field {path!r}: {why}")
         return float(value)
+
+    def flag(self, value: Any, path: str) -> bool:
+        """A boolean: true/false, or the integers 0 and 1."""
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        raise ScenarioError(f"{self.source}: field {path!r}: expected true or false, got "
+                            f"{_short(value)}")
 
 
 def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
@@ -347,6 +546,9 @@ def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
     )
     core_pos = rd.array(rd.get(cores, "positions", "env.cores"), "env.cores.positions", (2,))
     clockwise = rd.array(rd.get(cores, "clockwise", "env.cores"), "env.cores.clockwise")
+    if not np.all((clockwise == 0) | (clockwise == 1)):
+        raise ScenarioError(f"{source}: field 'env.cores.clockwise': expected 0/1 or "
+                            "true/false entries")
     gamma = rd.array(rd.get(cores, "Gamma", "env.cores"), "env.cores.Gamma")
     opos = rd.array(rd.get(obst, "positions", "env.obstacles"), "env.obstacles.positions", (2,))
     orad = rd.array(rd.get(obst, "r", "env.obstacles"), "env.obstacles.r")
@@ -423,6 +625,7 @@ _ASVNAV_FIELD_NAMES = {
     "cores.clockwise": "vortices[].clockwise", "cores.Gamma": "vortices[].gamma",
     "core_pos": "vortices[].x/y", "core_gamma": "vortices[].gamma",
     "obstacles.r": "obstacles[].r", "obstacle_pos": "obstacles[].x/y",
+    "obstacles.positions": "obstacles", "cores.positions": "vortices",
     "obstacle_r": "obstacles[].r", "robots.start": "vessels", "start": "vessels[].start",
     "robots.goal": "vessels[].goal", "goal": "vessels[].goal",
     "robots.init_theta": "vessels[].heading", "init_theta": "vessels[].heading",
@@ -432,13 +635,31 @@ _ASVNAV_FIELD_NAMES = {
 }
 
 
+_VESSEL_PARAM_KEYS = tuple(f.name for f in fields(VesselParams))
+_RECORD_LIMITS = {"vortices": MAX_VORTICES, "obstacles": MAX_OBSTACLES, "vessels": MAX_VESSELS}
+_VESSEL_ATTR = {ref: attr for attr, ref, *_ in VESSEL_LIMITS} | {
+    "perception.angle": "perception_angle"}
+_WORLD_ATTR = {ref: attr for attr, ref, *_ in WORLD_LIMITS + WORLD_RANGES} | {"seed": "seed"}
+
+
+def _asvnav_field_names(msg: str) -> str:
+    """validate()'s messages name fields as the reference format does; say them as asvnav's."""
+    for ref_name, own in _ASVNAV_FIELD_NAMES.items():
+        msg = msg.replace(f"field {ref_name!r}", f"field {own!r}")
+    msg = re.sub(r"field 'robots\.([\w./]+)\[(\d+)\]((?:\[\d+\])?)'",
+                 lambda m: f"field 'vessels[{m[2]}].params.{_VESSEL_ATTR.get(m[1], m[1])}{m[3]}'",
+                 msg)
+    return re.sub(r"field 'env\.(\w+)((?:\[\d+\])?)'",
+                  lambda m: f"field 'world.{_WORLD_ATTR.get(m[1], m[1])}{m[2]}'", msg)
+
+
 def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
     """Parse a scenario in asvnav's own format. Raises ScenarioError naming the field."""
     rd = _Reader(source)
     if rd.get(d, "format", "") != ASVNAV_FORMAT:
         raise ScenarioError(f"{source}: field 'format': expected {ASVNAV_FORMAT!r}")
     version = rd.get(d, "version", "")
-    if version != ASVNAV_FORMAT_VERSION:
+    if isinstance(version, bool) or version != ASVNAV_FORMAT_VERSION:
         raise ScenarioError(f"{source}: field 'version': unsupported version {version!r} "
                             f"(this asvnav reads version {ASVNAV_FORMAT_VERSION})")
     wdict = rd.get(d, "world", "", {})
@@ -460,6 +681,10 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         recs = rd.get(d, key, "", [])
         if not isinstance(recs, list):
             raise ScenarioError(f"{source}: field {key!r}: expected a list")
+        limit = _RECORD_LIMITS[key]
+        if len(recs) > limit:
+            raise ScenarioError(f"{source}: field {key!r}: {len(recs):,} {key}; the limit is "
+                                f"{limit:,}")
         for i, rec in enumerate(recs):
             for f in fields:
                 rd.get(rec, f, f"{key}[{i}]")
@@ -474,6 +699,12 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         if p is None:
             vessels.append(VesselParams())
             continue
+        if not isinstance(p, dict):
+            raise ScenarioError(f"{source}: field 'vessels[{i}].params': expected an object")
+        unknown = sorted(set(p) - set(_VESSEL_PARAM_KEYS))
+        if unknown:
+            raise ScenarioError(f"{source}: field 'vessels[{i}].params': unknown parameter "
+                                f"{_short(unknown[0])} (known: {', '.join(_VESSEL_PARAM_KEYS)})")
         try:
             p = dict(p)
             if "a" in p:
@@ -487,7 +718,8 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         sc = Scenario(
             core_pos=[[rd.number(v["x"], f"vortices[{i}].x"), rd.number(v["y"], f"vortices[{i}].y")]
                       for i, v in enumerate(vort)],
-            core_clockwise=[bool(v["clockwise"]) for v in vort],
+            core_clockwise=[rd.flag(v["clockwise"], f"vortices[{i}].clockwise")
+                            for i, v in enumerate(vort)],
             core_gamma=[rd.number(v["gamma"], f"vortices[{i}].gamma") for i, v in enumerate(vort)],
             obstacle_pos=[[rd.number(o["x"], f"obstacles[{i}].x"),
                            rd.number(o["y"], f"obstacles[{i}].y")] for i, o in enumerate(obs)],
@@ -505,10 +737,7 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
     except ScenarioError as exc:
         # validate() names fields as the reference format does; say them in this format
         msg = str(exc).replace("scenario:", f"{source}:", 1)
-        for ref_name, own in _ASVNAV_FIELD_NAMES.items():
-            msg = msg.replace(f"field {ref_name!r}", f"field {own!r}")
-        msg = re.sub(r"field 'robots\.([\w./]+)\[(\d+)\]'", r"field 'vessels[\2].params.\1'", msg)
-        raise ScenarioError(msg) from None
+        raise ScenarioError(_asvnav_field_names(msg)) from None
     except ValueError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
     return sc
