@@ -321,7 +321,10 @@ class OnnxModel:
             raise fail(
                 f"onnxruntime cannot load it (corrupt or not an ONNX model): {msg}"
             ) from None
-        meta = dict(session.get_modelmeta().custom_metadata_map)
+        try:
+            meta = dict(session.get_modelmeta().custom_metadata_map)
+        except (UnicodeDecodeError, RuntimeError, ValueError) as exc:
+            raise fail(f"unreadable model metadata ({type(exc).__name__})") from None
         for key, value in meta.items():
             if len(value) > MAX_METADATA_VALUE:
                 raise fail(f"metadata entry {key[:60]!r} is longer than {MAX_METADATA_VALUE} "
@@ -351,13 +354,16 @@ class OnnxModel:
         if problem:
             raise fail(f"incompatible with this asvnav: {problem}")
         k_text = meta.get(META["default_k"], "32")
-        if not (k_text.isascii() and k_text.isdigit() and len(k_text) <= 6):
+        if not (k_text.isascii() and k_text.isdigit() and len(k_text) <= 12):
             raise fail(f"unreadable default K {k_text[:40]!r} (want an integer in 1..{MAX_K})")
         default_k = int(k_text)
         if not 1 <= default_k <= MAX_K:
             raise fail(f"default K must be in 1..{MAX_K}, got {default_k}")
-        inputs = tuple(i.name for i in session.get_inputs())
-        outputs = tuple(o.name for o in session.get_outputs())
+        try:
+            inputs = tuple(i.name for i in session.get_inputs())
+            outputs = tuple(o.name for o in session.get_outputs())
+        except (UnicodeDecodeError, RuntimeError, ValueError) as exc:
+            raise fail(f"unreadable graph inputs/outputs ({type(exc).__name__})") from None
         if inputs != GRAPH_INPUTS[algo] or outputs != GRAPH_OUTPUTS[algo]:
             raise fail(
                 f"{algo} graph must have inputs {GRAPH_INPUTS[algo]} and outputs "
