@@ -164,7 +164,7 @@ def test_size_limits(own: dict, ref: dict) -> None:
     d = copy.deepcopy(own)
     d["obstacles"] = [{"x": 1.0, "y": 1.0, "r": 1.0}] * 200_000
     t0 = time.perf_counter()
-    _refused(d, "200,000 obstacles; the limit is 2,048")
+    _refused(d, "200,000 obstacles; the limit is 1,024")
     assert time.perf_counter() - t0 < 5  # refused up front, not simulated (generous bound)
     d = copy.deepcopy(own)
     d["vortices"] = d["vortices"][:1] * (MAX_VORTICES + 1)

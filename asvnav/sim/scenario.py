@@ -31,11 +31,11 @@ class ScenarioError(ValueError):
 # run bounded in time, whatever a scenario file says; docs/scenarios.md lists them.
 
 #: Most vessels in one scenario.
-MAX_VESSELS = 128
+MAX_VESSELS = 64
 #: Most static obstacles in one scenario.
-MAX_OBSTACLES = 2048
+MAX_OBSTACLES = 1024
 #: Most vortices in one scenario.
-MAX_VORTICES = 512
+MAX_VORTICES = 256
 #: Largest |x| or |y| (m) of a start, goal, vortex centre or obstacle centre.
 MAX_COORD = 1e6
 #: Largest |Gamma| (m^2/s) of a vortex (the paper's is at most 2 pi 0.5 10 = 31.4).
