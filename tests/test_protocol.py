@@ -367,7 +367,7 @@ def test_fuzz_decode_obs_raises_only_protocol_error(buf, strict):
     except P.ProtocolError:
         return
     assert len(buf) == P.OBS_SIZE and msg.obs.shape == (OBS_DIM,)
-    assert msg.finite == bool(np.isfinite(msg.obs).all())
+    assert msg.finite == bool((np.abs(msg.obs) <= P.FLOAT32_MAX).all())  # float32 range
     assert P.encode_obs(msg.run, msg.vessel, msg.episode, msg.step, msg.obs, msg.t_sent_ns) == buf
 
 

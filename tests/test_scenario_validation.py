@@ -67,15 +67,15 @@ def _refused(d: dict, match: str) -> str:
 @pytest.mark.parametrize("key, value, why", [
     ("dt", "abc", "expected a number, got str"),
     ("dt", math.inf, "non-finite"),
-    ("dt", 0.0, "out of range"),
+    ("dt", 0.0, "must be at least 0.0001, got 0.0"),
     ("goal_dis", math.nan, "non-finite"),
     ("max_speed", math.inf, "non-finite"),
-    ("r", -5, "out of range"),
+    ("r", -5, "must be positive, got -5.0"),
     ("n_sub", 2.5, "expected an integer"),
     ("n_sub", True, "expected a number, got bool"),
-    ("n_sub", 10**6, "out of range"),
+    ("n_sub", 10**6, "must be at most 100"),
     ("length", None, "expected a number"),
-    ("perception_range", 1e300, "out of range"),
+    ("perception_range", 1e300, "must be at most 10000"),
     ("a", [0.1, 0.2], "3 accelerations"),
     ("a", "abc", "a\\[0\\]"),
     ("w", [0.1, math.nan, 0.0], "w\\[1\\]': non-finite"),
@@ -423,3 +423,41 @@ def test_fuzz_file_bytes_give_only_scenario_errors(tmp_path_factory, data) -> No
 def test_fuzz_mutated_scenarios_long(own: dict, ref: dict, data) -> None:
     base = data.draw(st.sampled_from([own, ref]))
     _only_scenario_errors(data.draw(_mutations(base)))
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+@pytest.mark.parametrize("params, why", [
+    ({"dt": "abc"}, "vessels[0].params.dt': expected a number"),
+    ({"dt": 1e999}, "vessels[0].params.dt': non-finite"),  # json.dumps writes Infinity
+    ({"n_sub": 2.5}, "vessels[0].params.n_sub': expected an integer"),
+    ({"max_speed": 1e999}, "params.max_speed"),
+    ({"clockwise": "false"}, "vortices[0].clockwise"),
+    ({"start": [1e308, 0.0]}, "coordinates must be within"),
+])
+def test_evaluate_refuses_bad_scenarios_in_one_line_without_hanging(
+        tmp_path: Path, own: dict, params: dict, why: str) -> None:
+    """`asvnav evaluate` used to hang at 0% on dt = inf: now exit 2, one line, promptly."""
+    import subprocess
+    import sys
+
+    d = copy.deepcopy(own)
+    if "clockwise" in params:
+        d["vortices"][0]["clockwise"] = params["clockwise"]
+    elif "start" in params:
+        d["vessels"][0]["start"] = params["start"]
+    else:
+        d["vessels"][0]["params"].update(params)
+    bad = tmp_path / "bad.json"
+    # json.dumps writes inf as Infinity, which read_json refuses: write it as a number that
+    # overflows to inf instead, so that the scenario check itself is what refuses it
+    bad.write_text(json.dumps(d).replace("Infinity", "1e999"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "asvnav", "evaluate", "--scenarios", str(bad), "--policy", "apf",
+         "--workers", "1", "--out", str(tmp_path / "r.json")],
+        capture_output=True, text=True, timeout=120)
+    err = proc.stderr.strip()
+    assert proc.returncode == 2 and why in err and "Traceback" not in err, err
+    assert len(err.splitlines()) == 1
+    assert not (tmp_path / "r.json").exists()

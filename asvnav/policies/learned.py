@@ -465,7 +465,7 @@ class _Buffers:
     ) -> None:
         self.obs = np.zeros((b, OBS_DIM), np.float32)
         self.q = np.zeros((b, N_ACTIONS), np.float32)
-        arrays = {"obs": self.obs, "q": self.q}
+        arrays: dict[str, np.ndarray] = {"obs": self.obs, "q": self.q}
         if algo == "iqn":
             self.taus = np.zeros((b, k), np.float32)
             if grid:  # midpoints (k + 0.5) / K, the same for every decision

@@ -193,7 +193,7 @@ def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Sce
     if fmt not in ("asvnav", "reference"):
         raise ValueError(f"unknown scenario format {fmt!r}; use 'asvnav' or 'reference'")
     single = isinstance(scenarios, Scenario)
-    items = [scenarios] if single else list(scenarios)
+    items = [scenarios] if isinstance(scenarios, Scenario) else list(scenarios)
     dicts = [s.to_asvnav_dict() if fmt == "asvnav" else s.to_reference_dict() for s in items]
     payload = json.dumps(dicts[0] if single else dicts).encode()
     p = Path(path)

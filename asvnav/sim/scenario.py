@@ -93,13 +93,17 @@ def check_number(value: Any, lo: float, hi: float, lo_open: bool = False,
     try:
         x = float(value)
     except OverflowError:
-        return "out of range"
+        return "out of range (too large for a float)"
     if not math.isfinite(x):
         return "non-finite value"
     if integer and not x.is_integer():
         return f"expected an integer, got {x!r}"
-    if x < lo or (lo_open and x == lo) or x > hi:
-        return f"{x!r} is out of range {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    if lo_open and lo == 0 and x <= 0:
+        return f"must be positive, got {x!r}"
+    if x < lo or (lo_open and x == lo):
+        return f"must be {'above' if lo_open else 'at least'} {lo:g}, got {x!r}"
+    if x > hi:
+        return f"must be at most {hi:g}, got {x!r}"
     return None
 
 
@@ -430,14 +434,19 @@ class Scenario:
         return out
 
 
+def _triple(values: Any) -> tuple[float, float, float]:
+    """Three numbers as a tuple of floats (checked to be 3 before)."""
+    a, b, c = (float(x) for x in values)
+    return a, b, c
+
+
 def _normalized(vp: VesselParams) -> VesselParams:
     """A checked VesselParams with plain float fields (n_sub int, a and w float tuples)."""
     return VesselParams(
         dt=float(vp.dt), n_sub=int(vp.n_sub), length=float(vp.length), width=float(vp.width),
         r=float(vp.r), detect_r=float(vp.detect_r), goal_dis=float(vp.goal_dis),
         obs_dis=float(vp.obs_dis), max_speed=float(vp.max_speed),
-        a=tuple(float(x) for x in vp.a), w=tuple(float(x) for x in vp.w),
-        perception_range=float(vp.perception_range),
+        a=_triple(vp.a), w=_triple(vp.w), perception_range=float(vp.perception_range),
         perception_angle=float(vp.perception_angle),
     )
 
@@ -597,7 +606,7 @@ def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
             width=float(cols["width"][i]), r=float(cols["r"][i]),
             detect_r=float(cols["detect_r"][i]), goal_dis=float(cols["goal_dis"][i]),
             obs_dis=float(cols["obs_dis"][i]), max_speed=float(cols["max_speed"][i]),
-            a=tuple(float(x) for x in cols["a"][i]), w=tuple(float(x) for x in cols["w"][i]),
+            a=_triple(cols["a"][i]), w=_triple(cols["w"][i]),
             perception_range=float(prange_arr[i]), perception_angle=float(pangle_arr[i]),
         )
         for i in range(n)
@@ -715,20 +724,28 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         except TypeError as exc:
             raise ScenarioError(f"{source}: field 'vessels[{i}].params': {exc}") from None
     try:
+        f64 = np.float64
         sc = Scenario(
-            core_pos=[[rd.number(v["x"], f"vortices[{i}].x"), rd.number(v["y"], f"vortices[{i}].y")]
-                      for i, v in enumerate(vort)],
-            core_clockwise=[rd.flag(v["clockwise"], f"vortices[{i}].clockwise")
-                            for i, v in enumerate(vort)],
-            core_gamma=[rd.number(v["gamma"], f"vortices[{i}].gamma") for i, v in enumerate(vort)],
-            obstacle_pos=[[rd.number(o["x"], f"obstacles[{i}].x"),
-                           rd.number(o["y"], f"obstacles[{i}].y")] for i, o in enumerate(obs)],
-            obstacle_r=[rd.number(o["r"], f"obstacles[{i}].r") for i, o in enumerate(obs)],
-            start=[rd.point(v["start"], f"vessels[{i}].start") for i, v in enumerate(ves)],
-            goal=[rd.point(v["goal"], f"vessels[{i}].goal") for i, v in enumerate(ves)],
-            init_theta=[rd.number(v["heading"], f"vessels[{i}].heading")
-                        for i, v in enumerate(ves)],
-            init_speed=[rd.number(v["speed"], f"vessels[{i}].speed") for i, v in enumerate(ves)],
+            core_pos=np.array([[rd.number(v["x"], f"vortices[{i}].x"),
+                                rd.number(v["y"], f"vortices[{i}].y")]
+                               for i, v in enumerate(vort)], f64).reshape(-1, 2),
+            core_clockwise=np.array([rd.flag(v["clockwise"], f"vortices[{i}].clockwise")
+                                     for i, v in enumerate(vort)], bool),
+            core_gamma=np.array([rd.number(v["gamma"], f"vortices[{i}].gamma")
+                                 for i, v in enumerate(vort)], f64),
+            obstacle_pos=np.array([[rd.number(o["x"], f"obstacles[{i}].x"),
+                                    rd.number(o["y"], f"obstacles[{i}].y")]
+                                   for i, o in enumerate(obs)], f64).reshape(-1, 2),
+            obstacle_r=np.array([rd.number(o["r"], f"obstacles[{i}].r")
+                                 for i, o in enumerate(obs)], f64),
+            start=np.array([rd.point(v["start"], f"vessels[{i}].start")
+                            for i, v in enumerate(ves)], f64).reshape(-1, 2),
+            goal=np.array([rd.point(v["goal"], f"vessels[{i}].goal")
+                           for i, v in enumerate(ves)], f64).reshape(-1, 2),
+            init_theta=np.array([rd.number(v["heading"], f"vessels[{i}].heading")
+                                 for i, v in enumerate(ves)], f64),
+            init_speed=np.array([rd.number(v["speed"], f"vessels[{i}].speed")
+                                 for i, v in enumerate(ves)], f64),
             world=world,
             vessels=None if all(v == VesselParams() for v in vessels) else vessels,
             level=d.get("level"),
