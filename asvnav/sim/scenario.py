@@ -563,6 +563,9 @@ def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
     orad = rd.array(rd.get(obst, "r", "env.obstacles"), "env.obstacles.r")
     start = rd.array(rd.get(robots, "start", "robots"), "robots.start", (2,))
     n = start.shape[0]
+    if n > MAX_VESSELS:  # before any per-vessel work
+        raise ScenarioError(f"{source}: field 'robots.start': {n:,} vessels; the limit is "
+                            f"{MAX_VESSELS}")
     goal = rd.array(rd.get(robots, "goal", "robots"), "robots.goal", (2,))
     theta = rd.array(rd.get(robots, "init_theta", "robots"), "robots.init_theta")
     speed = rd.array(rd.get(robots, "init_speed", "robots"), "robots.init_speed")
