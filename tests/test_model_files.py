@@ -229,9 +229,22 @@ def test_non_finite_q_at_decision_gives_hold_and_is_counted(tmp_path: Path, algo
     assert policy.nonfinite_q == 4
     a, info = policy.act_with_info(obs[1:2])
     assert a[0] == HOLD_ACTION and not np.isfinite(info["q"]).all()
+    acts, scores = policy.act_scores(obs[1:2])
+    assert acts[0] == HOLD_ACTION and policy.nonfinite_q == 6
     if algo == "iqn":
         keyed = policy.act_keyed(obs[1:2], np.array([[0, 0, 7]]))
-        assert keyed[0] == HOLD_ACTION and policy.nonfinite_q == 6
+        assert keyed[0] == HOLD_ACTION and policy.nonfinite_q == 7
+
+
+def test_a_shielded_policy_counts_non_finite_q_of_its_base(tmp_path: Path) -> None:
+    from asvnav.policies.base import make_policy
+
+    path = _file(tmp_path, "trigger.onnx", tiny_model("dqn", "trigger"))
+    policy = make_policy("dqn+shield", model=path)
+    obs = _realistic(3)
+    obs[1, 0] = 5000.0
+    policy.act_keyed(obs, np.array([[0, 0, 1], [0, 1, 1], [0, 2, 1]]))
+    assert policy.nonfinite_q == 1  # the vessel runtime reads it through the wrapper
 
 
 @pytest.mark.parametrize("algo", ["dqn", "iqn"])

@@ -723,8 +723,8 @@ class IQNPolicy:
                    ) -> tuple[np.ndarray, np.ndarray]:
         """(actions int64 [B], q float32 [B, 9]): `act` (or `act_keyed`) with the
         (CVaR) values it chose by; q is a view of a buffer reused by the next call."""
-        q = self._run(obs, keys).q
-        return q.argmax(axis=1), q
+        buf = self._run(obs, keys)
+        return _decide(self, buf), buf.q
 
     def act_with_info(self, obs: np.ndarray, keys: np.ndarray | None = None,
                       ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -792,8 +792,8 @@ class DQNPolicy:
                    ) -> tuple[np.ndarray, np.ndarray]:
         """(actions int64 [B], q float32 [B, 9]); keys are ignored (a DQN decision is
         deterministic); q is a view of a buffer reused by the next call."""
-        q = self._run(obs).q
-        return q.argmax(axis=1), q
+        buf = self._run(obs)
+        return _decide(self, buf), buf.q
 
     def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Like `act`, plus q [B, 9] (float32)."""
