@@ -16,8 +16,9 @@ from asvnav import protocol as P  # noqa: E402
 from asvnav.sim.layout import HOLD_ACTION  # noqa: E402
 
 
-def test_vessel_holds_on_out_of_range_obs_and_non_finite_q(sim, vessels, tmp_path):  # noqa: F811
-    policy = "dqn"  # a shielded vessel reads the counter through the wrapper (test_model_files)
+@pytest.mark.parametrize("policy", ["dqn", "dqn+shield"])
+def test_vessel_holds_on_out_of_range_obs_and_non_finite_q(sim, vessels, tmp_path,  # noqa: F811
+                                                           policy):
     run = new_run()
     path = tmp_path / "trigger.onnx"
     path.write_bytes(tiny_model("dqn", "trigger"))
