@@ -209,7 +209,7 @@ def test_demo_takes_a_named_model_file(tmp_path):
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
     args = argparse.Namespace(policy=None, model=str(model))
-    assert _demo_policy(args) == ("adaptive-iqn", str(model))
+    assert _demo_policy(args) == ("adaptive-iqn+shield", str(model))
     args = argparse.Namespace(policy="dqn", model=str(model))
     assert _demo_policy(args) == ("dqn", str(model))
     with pytest.raises(UserError, match="takes no --model"):

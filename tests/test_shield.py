@@ -145,7 +145,7 @@ def test_registry_names_and_parameters():
     assert unexpected_params("apf+shield", {"shield_size": 1.0}) == ["shield_size"]
     assert unexpected_params("apf+shield", {"model": "x"}) == ["model"]
     for bad in ({"shield_margin": -1.0}, {"shield_horizon": math.nan},
-                {"shield_current": "vortex"}, {"shield_horizon": 0}):
+                {"shield_current": "potential"}, {"shield_horizon": 0}):
         with pytest.raises(ValueError, match="shield"):
             make_policy("apf+shield", **bad)
 
