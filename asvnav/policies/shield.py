@@ -551,6 +551,9 @@ class ShieldedPolicy:
                      self.margin_per_current, MAX_CURRENT,
                      CURRENT_MODELS.index(self.current), RIDGE,
                      MAX_GRADIENT, acts, clear, tviol, none_safe, margin)
+        held = ~np.isfinite(scores).all(axis=1)
+        if held.any():  # the base policy held on a non-finite value: the hold stands
+            acts[held] = base_act[held]
         if keys is not None:
             self._mem[slots, M_ACTION] = acts
             self._last_step[slots] = keys[:, 2]
