@@ -43,12 +43,12 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     """
     import zenoh
 
-    from asvnav.runtime.zenoh_config import build_config
     from asvnav.sim.files import load_scenario
     from asvnav.sim_bridge.engine import run_episode
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.recorder import RunRecorder
     from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
+    from asvnav.zenoh_session import build_config
 
     class EveryOtherStep(RunRecorder):
         """Records the even decision steps only (the overhead measurement)."""

@@ -33,8 +33,8 @@ import numpy as np
 import zenoh
 
 from asvnav import protocol as P
-from asvnav.runtime.zenoh_config import build_config
 from asvnav.sim.layout import OBS_DIM
+from asvnav.zenoh_session import build_config
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "tests" / "data" / "reference_pretrained"

@@ -22,10 +22,10 @@ import zenoh
 from asvnav import protocol as P
 from asvnav.policies.base import make_policy
 from asvnav.policies.evaluate import rollout
-from asvnav.runtime.zenoh_config import build_config
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
 from asvnav.sim_bridge.replay import read_run
+from asvnav.zenoh_session import build_config
 
 REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable

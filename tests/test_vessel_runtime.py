@@ -37,8 +37,8 @@ from asvnav.policies.learned import (  # noqa: E402
     layout_json,
     model_content_hash,
 )
-from asvnav.runtime.zenoh_config import build_config  # noqa: E402
 from asvnav.sim.layout import HOLD_ACTION, OBS_DIM  # noqa: E402
+from asvnav.zenoh_session import build_config  # noqa: E402
 
 START_TIMEOUT = 30.0
 REPLY_TIMEOUT = 5.0
@@ -614,7 +614,7 @@ _FLAKY_VESSEL = textwrap.dedent(
     import numpy as np
     from asvnav.policies.base import register_policy
     from asvnav.runtime import vessel
-    from asvnav.runtime.zenoh_config import build_config
+    from asvnav.zenoh_session import build_config
 
     class Flaky:
         # action 1, except: raises for goal_x > 1000, returns 12 for goal_x < -1000

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from asvnav.runtime.zenoh_config import add_zenoh_args, config_from_args
+from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
 _BASE_POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
 #: Each base policy, also behind the safety layer ("+shield", see docs/safety.md).

@@ -622,7 +622,7 @@ def main(
 ) -> int:
     """Run one vessel until SIGINT/SIGTERM (or `stop` is set); returns the exit code 0.
 
-    config: the zenoh.Config to open the session with (see asvnav.runtime.zenoh_config).
+    config: the zenoh.Config to open the session with (see asvnav.zenoh_session).
     extra_params: more make_policy parameters (e.g. {"taus": "grid", "K": 32, "seed": 1}).
     Raises UserError for bad ids, an unknown policy or an unusable model at startup.
     """
@@ -638,7 +638,7 @@ def main(
     except (ValueError, OSError) as exc:  # ModelError is a ValueError
         raise UserError(f"cannot create policy {policy_name}: {exc}") from None
     stop = stop or threading.Event()
-    from asvnav.runtime.zenoh_config import open_session
+    from asvnav.zenoh_session import open_session
 
     session = open_session(config)
     try:

@@ -142,13 +142,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Entry point of `asvnav demo`: bridge in this process, vessels as child processes."""
     import os
 
-    from asvnav.runtime.zenoh_config import build_config, open_session
     from asvnav.sim.files import load_scenario, split_index
     from asvnav.sim.scenario import ScenarioError
     from asvnav.sim_bridge.engine import StartTimeout
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.replay import read_run, summary_text
     from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
+    from asvnav.zenoh_session import build_config, open_session
 
     try:
         sc = load_scenario(args.scenario)

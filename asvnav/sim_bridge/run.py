@@ -56,7 +56,7 @@ def add_bridge_zenoh_args(parser: argparse.ArgumentParser) -> None:
 
 def zenoh_config(args: argparse.Namespace) -> Any:
     """The zenoh.Config described by `add_bridge_zenoh_args`' options."""
-    from asvnav.runtime.zenoh_config import build_config
+    from asvnav.zenoh_session import build_config
 
     return build_config(config_file=args.zenoh_config, mode=args.zenoh_mode,
                         connect=args.connect or (), listen=args.listen or (),
@@ -315,7 +315,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     try:
         with sigterm_as_interrupt():
             if args.policy is None:
-                from asvnav.runtime.zenoh_config import open_session
+                from asvnav.zenoh_session import open_session
 
                 session = open_session(zenoh_config(args))
                 print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
