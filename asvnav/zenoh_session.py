@@ -2,7 +2,18 @@
 
 The configuration is built in layers: a JSON5 file (``--zenoh-config FILE``, Zenoh's own
 format), then the command-line overrides ``--mode``, ``--connect``, ``--listen`` and
-``--no-multicast-scouting`` on top. Importing this module does not import zenoh.
+``--[no-]multicast-scouting`` on top, then asvnav's safe defaults for what neither set:
+
+- listen on loopback only (``tcp/127.0.0.1:0`` for a peer, ``tcp/127.0.0.1:7447`` for a
+  router; ``tls/...`` when the file restricts the links to TLS), never on every interface
+  as Zenoh's own default does; a multi-host run says ``--listen`` explicitly;
+- no UDP multicast scouting unless ``--multicast-scouting`` or the file asks for it.
+
+Relative certificate and key paths under ``transport/link/tls`` in a file are taken
+relative to the file's folder (Zenoh itself would take them relative to the working
+directory), so that a folder written by ``asvnav fleet keys issue`` can be copied anywhere.
+`effective_settings` reads back what is in force (for the run's log). Importing this module
+does not import zenoh.
 """
 
 from __future__ import annotations
@@ -13,7 +24,7 @@ import logging
 import os
 import re
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from asvnav.errors import UserError
 
@@ -23,22 +34,36 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+#: Loopback listen endpoints used when neither the file nor --listen names any.
+LOOPBACK_LISTEN = {"peer": "127.0.0.1:0", "router": "127.0.0.1:7447"}
+#: The path-valued TLS settings (Zenoh 1.x, under transport/link/tls).
+TLS_PATH_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificate",
+                 "connect_private_key", "connect_certificate")
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES) -> None:
-    """Add the Zenoh connection options to `parser` (in their own argument group)."""
+def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES,
+                   mode_option: str = "--mode") -> None:
+    """Add the Zenoh connection options to `parser` (in their own argument group).
+
+    The session mode goes to ``args.zenoh_mode`` whatever `mode_option` is called (the
+    bridge says ``--zenoh-mode``, its ``--mode`` being the stepping mode).
+    """
     group = parser.add_argument_group(
-        "zenoh", "How to reach the Zenoh network (the file first, then these overrides)."
-    )
+        "zenoh", "How to reach the Zenoh network: the file first, then these overrides, then "
+        "the safe defaults (listen on loopback only, no multicast scouting).")
     group.add_argument(
         "--zenoh-config",
         metavar="FILE",
-        help="Zenoh configuration file (JSON5, Zenoh's own format)",
+        help="Zenoh configuration file (JSON5, Zenoh's own format), e.g. one written by "
+        "`asvnav fleet keys issue` (TLS certificates and access control)",
     )
     group.add_argument(
-        "--mode",
+        mode_option,
+        dest="zenoh_mode",
         choices=list(modes),
-        help="Zenoh session mode (default: the file's, else peer)",
+        help="Zenoh session mode (default: the file's, else peer)"
+        + ("; router makes this process the rendezvous point of the other hosts"
+           if "router" in modes else ""),
     )
     group.add_argument(
         "--connect",
@@ -52,12 +77,24 @@ def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+        help="endpoint to listen on, e.g. tcp/192.168.1.10:7447 (repeatable; default: "
+        "the file's, else loopback only)",
     )
-    group.add_argument(
+    scout = group.add_mutually_exclusive_group()
+    scout.add_argument(
+        "--multicast-scouting",
+        dest="multicast_scouting",
+        action="store_const",
+        const=True,
+        default=None,
+        help="discover other nodes by UDP multicast (default: the file's, else off)",
+    )
+    scout.add_argument(
         "--no-multicast-scouting",
-        action="store_true",
-        help="disable UDP multicast discovery (use with --connect/--listen)",
+        dest="multicast_scouting",
+        action="store_const",
+        const=False,
+        help="no UDP multicast discovery, even if the file turns it on",
     )
 
 
@@ -71,6 +108,49 @@ def _check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+#: Largest Zenoh config file read (a config is a few kB; this refuses a mistaken big file).
+CONFIG_MAX_BYTES = 1 << 20
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    """The value of `key` in `config` as a Python object (None if unset or unknown)."""
+    import zenoh
+
+    try:
+        return json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def _insert(config: zenoh.Config, key: str, value: object) -> None:
+    import zenoh
+
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise UserError(f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}") from None
+
+
+def _load_file(path: str) -> zenoh.Config:
+    import zenoh
+
+    if not os.path.isfile(path):  # also refuses a directory, a FIFO or a device
+        raise UserError(f"Zenoh config file not found (or not a regular file): {path}")
+    if os.path.getsize(path) > CONFIG_MAX_BYTES:
+        raise UserError(f"Zenoh config file {path} is larger than {CONFIG_MAX_BYTES} bytes")
+    try:
+        config = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise UserError(f"invalid Zenoh config file {path}: {zenoh_message(exc)}") from None
+    base = os.path.dirname(os.path.abspath(path))
+    for name in TLS_PATH_KEYS:  # relative certificate paths: relative to the file
+        key = f"transport/link/tls/{name}"
+        value = _get(config, key)
+        if isinstance(value, str) and value and not os.path.isabs(value):
+            _insert(config, key, os.path.join(base, value))
+    return config
+
+
 def build_config(
     config_file: str | os.PathLike[str] | None = None,
     mode: str | None = None,
@@ -78,24 +158,16 @@ def build_config(
     listen: Sequence[str] = (),
     multicast_scouting: bool | None = None,
 ) -> zenoh.Config:
-    """Build a zenoh.Config: `config_file` (JSON5) if given, then the overrides.
+    """Build a zenoh.Config: `config_file` (JSON5) if given, the overrides, the safe defaults.
 
     `connect`/`listen` replace the file's endpoint lists when non-empty;
-    `multicast_scouting` (None: leave as is) switches UDP multicast discovery.
-    Raises UserError for a missing or invalid file or a bad override.
+    `multicast_scouting` (None: the file's, else off) switches UDP multicast discovery.
+    Listen endpoints that neither the file nor `listen` set become loopback only
+    (`LOOPBACK_LISTEN`). Raises UserError for a missing or invalid file or a bad override.
     """
     import zenoh
 
-    if config_file is not None:
-        path = os.fspath(config_file)
-        if not os.path.isfile(path):
-            raise UserError(f"Zenoh config file not found: {path}")
-        try:
-            config = zenoh.Config.from_file(path)
-        except zenoh.ZError as exc:
-            raise UserError(f"invalid Zenoh config file {path}: {zenoh_message(exc)}") from None
-    else:
-        config = zenoh.Config()
+    config = _load_file(os.fspath(config_file)) if config_file is not None else zenoh.Config()
     overrides: list[tuple[str, object]] = []
     if mode is not None:
         if mode not in MODES:
@@ -108,13 +180,42 @@ def build_config(
     if multicast_scouting is not None:
         overrides.append(("scouting/multicast/enabled", bool(multicast_scouting)))
     for key, value in overrides:
-        try:
-            config.insert_json5(key, json.dumps(value))
-        except zenoh.ZError as exc:
-            raise UserError(
-                f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}") from None
+        _insert(config, key, value)
+    # Safe defaults, for what neither the file nor the command line said.
+    if _get(config, "scouting/multicast/enabled") is None:
+        _insert(config, "scouting/multicast/enabled", False)
+    if _get(config, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
+        effective_mode = _get(config, "mode") or "peer"
+        protocols = _get(config, "transport/link/protocols")
+        proto = "tls" if isinstance(protocols, list) and "tcp" not in protocols else "tcp"
+        address = LOOPBACK_LISTEN.get(effective_mode)
+        _insert(config, "listen/endpoints", [f"{proto}/{address}"] if address else [])
     log.debug("zenoh config overrides: %s", overrides)
     return config
+
+
+def effective_settings(config: zenoh.Config) -> dict[str, Any]:
+    """What `config` puts in force, for the record: mode, endpoints, scouting, TLS, ACL."""
+    tls = _get(config, "transport/link/tls") or {}
+    acl = _get(config, "access_control") or {}
+    listen = _get(config, "listen/endpoints")
+    connect = _get(config, "connect/endpoints")
+    mode = _get(config, "mode") or "peer"
+    if isinstance(listen, dict):  # Zenoh's mode-dependent form
+        listen = listen.get(mode, [])
+    if isinstance(connect, dict):
+        connect = connect.get(mode, [])
+    return {
+        "mode": mode,
+        "listen": listen,
+        "connect": connect,
+        "multicast_scouting": bool(_get(config, "scouting/multicast/enabled")),
+        "protocols": _get(config, "transport/link/protocols"),
+        "tls": bool(tls.get("root_ca_certificate")),
+        "mtls": bool(tls.get("enable_mtls")),
+        "access_control": bool(acl.get("enabled")),
+        "access_control_default": acl.get("default_permission") if acl.get("enabled") else None,
+    }
 
 
 def zenoh_message(exc: BaseException) -> str:
@@ -138,8 +239,8 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """Build the zenoh.Config described by the options `add_zenoh_args` added."""
     return build_config(
         config_file=getattr(args, "zenoh_config", None),
-        mode=getattr(args, "mode", None),
+        mode=getattr(args, "zenoh_mode", None),
         connect=getattr(args, "connect", None) or (),
         listen=getattr(args, "listen", None) or (),
-        multicast_scouting=False if getattr(args, "no_multicast_scouting", False) else None,
+        multicast_scouting=getattr(args, "multicast_scouting", None),
     )

@@ -148,7 +148,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.replay import read_run, summary_text
     from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
-    from asvnav.zenoh_session import build_config, open_session
+    from asvnav.zenoh_session import build_config, effective_settings, open_session
 
     try:
         sc = load_scenario(args.scenario)
@@ -167,14 +167,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
                          scenario_spec=args.scenario,
-                         zenoh={"mode": "peer", "listen": [endpoint], "multicast": False})
+                         zenoh={})
     t0 = time.perf_counter()
     fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
     session: Any = None
     with sigterm_as_interrupt():
         try:
-            session = open_session(build_config(mode="peer", listen=[endpoint],
-                                                multicast_scouting=False))
+            config = build_config(mode="peer", listen=[endpoint], multicast_scouting=False)
+            opts.zenoh = effective_settings(config)
+            session = open_session(config)
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model))
 

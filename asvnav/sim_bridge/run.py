@@ -39,28 +39,16 @@ def add_bridge_zenoh_args(parser: argparse.ArgumentParser) -> None:
 
     (`--mode` of `sim run` is the stepping mode, lockstep or realtime.)
     """
-    g = parser.add_argument_group(
-        "zenoh", "How to reach the Zenoh network (the file first, then these overrides).")
-    g.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh configuration file (JSON5, Zenoh's own format)")
-    g.add_argument("--zenoh-mode", choices=ZENOH_MODES,
-                   help="Zenoh session mode (default: the file's, else peer); router makes "
-                   "this process the rendezvous point of the other hosts")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    g.add_argument("--no-multicast-scouting", action="store_true",
-                   help="disable UDP multicast discovery (use with --connect/--listen)")
+    from asvnav.zenoh_session import add_zenoh_args
+
+    add_zenoh_args(parser, modes=ZENOH_MODES, mode_option="--zenoh-mode")
 
 
 def zenoh_config(args: argparse.Namespace) -> Any:
     """The zenoh.Config described by `add_bridge_zenoh_args`' options."""
-    from asvnav.zenoh_session import build_config
+    from asvnav.zenoh_session import config_from_args
 
-    return build_config(config_file=args.zenoh_config, mode=args.zenoh_mode,
-                        connect=args.connect or (), listen=args.listen or (),
-                        multicast_scouting=False if args.no_multicast_scouting else None)
+    return config_from_args(args)
 
 
 def register_sim_run(sub: argparse._SubParsersAction) -> None:
@@ -308,16 +296,20 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,
         period=args.period, flush_every=args.flush_every, policy=args.policy,
         policy_params=params, index=index, scenario_spec=spec,
-        zenoh={"config": args.zenoh_config, "mode": args.zenoh_mode,
-               "connect": args.connect, "listen": args.listen,
-               "multicast_scouting": not args.no_multicast_scouting})
+        zenoh={})
+    config = None
+    if args.policy is None:
+        from asvnav.zenoh_session import effective_settings
+
+        config = zenoh_config(args)
+        opts.zenoh = {"config": args.zenoh_config, **effective_settings(config)}
     session = None
     try:
         with sigterm_as_interrupt():
-            if args.policy is None:
+            if config is not None:
                 from asvnav.zenoh_session import open_session
 
-                session = open_session(zenoh_config(args))
+                session = open_session(config)
                 print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
                       f"(asvnav vessel --run {run} --id 0..{scenario.n_vessels - 1})",
                       file=sys.stderr, flush=True)
