@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "asvnav.policies.commands",
     "vessel": "asvnav.runtime.commands",
     "replay": "asvnav.sim_bridge.commands",
+    "fleet": "asvnav.fleet.commands",
     "train": "asvnav.training.commands",
     "export": "asvnav.export.commands",
     "import-reference": "asvnav.export.commands",

@@ -38,6 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: as fast as the vessels answer (default); realtime: one "
                    "step every 0.5 s, as on the water")
+    p.add_argument("--fleet", metavar="DIR", default=None,
+                   help="run secured: mutual TLS and access control with the configs of a "
+                   "fleet folder made by `asvnav fleet keys` (DIR/bridge and DIR/vessel-<i> "
+                   "for every vessel; endpoints are replaced by a free loopback port)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
@@ -158,7 +162,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     png = Path(args.out)
     mcap = png.with_suffix(".mcap")
     port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if args.fleet else 'tcp'}/127.0.0.1:{port}"
+    bridge_file, vessel_files = _demo_fleet_configs(args.fleet, sc.n_vessels)
     run = f"demo-{os.getpid()}"
     print(f"{sc.name}: {sc.n_vessels} vessels, {sc.n_cores} vortices, {sc.n_obstacles} "
           f"obstacles; policy {policy}{f' ({model})' if model else ''}; run {run} on {endpoint}",
@@ -173,11 +178,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     session: Any = None
     with sigterm_as_interrupt():
         try:
-            config = build_config(mode="peer", listen=[endpoint], multicast_scouting=False)
+            config = build_config(bridge_file, mode=None if bridge_file else "peer",
+                                  listen=[endpoint], multicast_scouting=False)
             opts.zenoh = effective_settings(config)
             session = open_session(config)
             for i in range(sc.n_vessels):
-                fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model))
+                extra = ["--zenoh-config", vessel_files[i]] if vessel_files else []
+                fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model,
+                                                         extra))
 
             def abort() -> str | None:
                 dead = fleet.dead()
@@ -212,6 +220,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(why)
     print(f"wrote {mcap}" + (f" and {out}" if out is not None else ""))
     return 0
+
+
+def _demo_fleet_configs(fleet: str | None, n_vessels: int) -> tuple[str | None, list[str]]:
+    """The Zenoh config files of `asvnav demo --fleet DIR`: the bridge's and one per vessel."""
+    if fleet is None:
+        return None, []
+    root = Path(fleet)
+    files = [root / "bridge" / "zenoh.json5"]
+    files += [root / f"vessel-{i}" / "zenoh.json5" for i in range(n_vessels)]
+    missing = [str(f.parent.name) for f in files if not f.is_file()]
+    if missing:
+        raise UserError(f"--fleet {fleet} has no config for {', '.join(missing)}: issue them "
+                        f"with `asvnav fleet keys issue {fleet} --role bridge|vessel ...`")
+    return str(files[0]), [str(f) for f in files[1:]]
 
 
 def _draw_if_possible(log_: Any, png: Path) -> Path | None:

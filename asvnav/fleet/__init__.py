@@ -1,0 +1,1 @@
+"""Fleet operations: `asvnav fleet ...` (keys: asvnav.fleet.keys)."""
