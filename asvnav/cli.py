@@ -62,6 +62,7 @@ OPTIONAL_MODULES = {
     "matplotlib": "viz",
     "pettingzoo": "pettingzoo",
     "numba": "fast",
+    "cryptography": "secure",
 }
 
 
