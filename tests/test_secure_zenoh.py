@@ -428,3 +428,23 @@ def test_secure_demo_runs_and_replays_bit_for_bit(tmp_path):
                            "paper:obstacles:100", "--out", str(png)], capture_output=True,
                           text=True, timeout=60)
     assert demo.returncode == 2 and "no config for vessel-3" in demo.stderr
+
+
+def test_a_vessel_host_needs_no_cryptography(tmp_path, fleet_dir):
+    """A node given its files runs without `cryptography`; issuing without it is one line."""
+    root, _ = fleet_dir
+    code = (
+        "import sys; sys.modules['cryptography'] = None\n"
+        "from asvnav.cli import build_parser, main\n"
+        "import asvnav.runtime.vessel, asvnav.sim_bridge.run\n"
+        "from asvnav.zenoh_session import build_config, effective_settings\n"
+        f"assert effective_settings(build_config({str(root / 'vessel-1' / 'zenoh.json5')!r}))"
+        "['tls']\n"
+        "build_parser(['--help'])\n"
+        f"sys.exit(main(['fleet', 'keys', 'init', {str(tmp_path / 'f')!r}]))\n"
+    )
+    proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "asvnav: error: this command needs cryptography, which this install does not have: "
+        "pip install 'asvnav[secure]'"]
