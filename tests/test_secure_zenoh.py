@@ -323,6 +323,57 @@ def test_vessel3_cannot_act_or_speak_for_vessel0(fleet_dir, bridge):
         tok_forged.undeclare()
         tok_own.undeclare()
 
+        # status: vessel 3 serves its own, but a reply in vessel 0's name is dropped
+        def answer(query: zenoh.Query) -> None:
+            query.reply(P.status_key(run, 0), P.encode_json({"vessel": 0, "forged": True}))
+            query.reply(P.status_key(run, 3), P.encode_json({"vessel": 3}))
+
+        q3 = v3.declare_queryable(P.status_key(run, 3), answer)
+        q0 = v3.declare_queryable(P.status_key(run, 0), answer)  # denied at the bridge
+        keys_seen: list[str] = []
+
+        def status_replies() -> bool:
+            keys_seen[:] = [str(r.ok.key_expr) for r in bridge.get(
+                P.any_vessel_key(run, "status"), timeout=2.0) if r.ok is not None]
+            return bool(keys_seen)
+        wait_for(status_replies, what="vessel 3's status reply")
+        assert keys_seen == [P.status_key(run, 3)]
+        q3.undeclare()
+        q0.undeclare()
+
+
+def test_only_the_bridge_publishes_observations_and_episodes(fleet_dir, bridge):
+    root, _ = fleet_dir
+    run = "acl-episode"
+    got: list[bytes] = []
+    with open_as(root, "vessel-0") as v0, open_as(root, "vessel-3") as v3, \
+            open_as(root, "operator-0") as op:
+        v0.declare_subscriber(P.episode_key(run), lambda s: got.append(s.payload.to_bytes()))
+        v0.declare_subscriber(P.obs_key(run, 0), lambda s: got.append(s.payload.to_bytes()))
+        # wait until the subscriptions are routed: the bridge's messages arrive
+
+        def routed() -> bool:
+            bridge.put(P.episode_key(run), b"bridge episode 1")
+            bridge.put(P.obs_key(run, 0), b"bridge observation 1")
+            return b"bridge episode 1" in got and b"bridge observation 1" in got
+        wait_for(routed, what="the bridge's episode message and observation")
+        got.clear()
+        marks: list[str] = []
+        bridge.declare_subscriber(P.action_key(run, 3), lambda s: marks.append("v3"))
+        for sender in (v3, op):
+            sender.put(P.episode_key(run), b"forged episode")
+            sender.put(P.obs_key(run, 0), b"forged observation")
+            sender.delete(P.obs_key(run, 0))
+        # markers behind the forged messages on the same links: once the bridge (the router)
+        # has them, it has handled the forged ones; what it forwarded to vessel 0 then
+        # arrives there before the bridge's next observation
+        wait_for(lambda: (v3.put(P.action_key(run, 3), action_bytes(run, 3, 1)),
+                          bool(marks))[1], what="vessel 3's marker")
+        list(op.get(P.status_key(run, 0), timeout=5.0))
+        bridge.put(P.obs_key(run, 0), b"bridge observation 2")
+        wait_for(lambda: b"bridge observation 2" in got, what="the bridge's observation")
+        assert [g for g in got if not g.startswith(b"bridge")] == []
+
 
 @pytest.fixture()
 def vessel0_process(fleet_dir, tmp_path):
