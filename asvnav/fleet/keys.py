@@ -131,7 +131,7 @@ def fleet_acl(n_vessels: int) -> dict[str, Any]:
             "subjects": subjects, "policies": policies}
 
 
-def node_config(role: str, n_vessels: int, mode: str, listen: Sequence[str],
+def node_config(n_vessels: int, mode: str, listen: Sequence[str],
                 connect: Sequence[str]) -> dict[str, Any]:
     """A node's Zenoh config (as a dict): TLS-only links, mutual TLS, the fleet's ACL.
 
@@ -432,7 +432,7 @@ def issue(root: str | os.PathLike[str], role: str, node_id: str | int | None = N
     os.chmod(folder, 0o700)
     if not force and any(folder.iterdir()):
         raise UserError(f"{folder} already holds files (pass --force to issue it again)")
-    config = node_config(role, fleet.vessels, mode, listen, connect)
+    config = node_config(fleet.vessels, mode, listen, connect)
     header = (f"// asvnav fleet node {folder_name} (certificate CN {cn}), written by "
               "`asvnav fleet keys issue`.\n// Use: --zenoh-config zenoh.json5. Certificate "
               "paths are relative to this file's folder.\n")
