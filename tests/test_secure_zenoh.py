@@ -499,3 +499,13 @@ def test_a_vessel_host_needs_no_cryptography(tmp_path, fleet_dir):
     assert proc.stderr.strip().splitlines() == [
         "asvnav: error: this command needs cryptography, which this install does not have: "
         "pip install 'asvnav[secure]'"]
+
+
+def test_fleet_file_must_be_a_small_regular_file(tmp_path):
+    os.mkfifo(tmp_path / keys.FLEET_FILE)
+    with pytest.raises(UserError, match="not a regular file"):
+        keys.load_fleet(tmp_path)
+    (tmp_path / keys.FLEET_FILE).unlink()
+    (tmp_path / keys.FLEET_FILE).write_bytes(b" " * (keys.PEM_MAX_BYTES + 1))
+    with pytest.raises(UserError, match="larger than"):
+        keys.load_fleet(tmp_path)

@@ -191,16 +191,18 @@ def _write_new(path: Path, data: bytes, mode: int, overwrite: bool) -> None:
 
 
 def _read_small(path: Path, what: str) -> bytes:
-    """Read a small regular file (checked before it is opened for reading)."""
+    """Read a small regular file; its type and size are checked on the open file before
+    anything is read (a FIFO does not block the open: O_NONBLOCK)."""
     try:
-        st = os.stat(path)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except FileNotFoundError:
         raise UserError(f"{what} not found: {path}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise UserError(f"{what} is not a regular file: {path}")
-    if st.st_size > PEM_MAX_BYTES:
-        raise UserError(f"{what} {path} is larger than {PEM_MAX_BYTES} bytes")
-    with open(path, "rb") as fh:
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{what} is not a regular file: {path}")
+        if st.st_size > PEM_MAX_BYTES:
+            raise UserError(f"{what} {path} is larger than {PEM_MAX_BYTES} bytes")
         return fh.read(PEM_MAX_BYTES + 1)
 
 
