@@ -1,0 +1,246 @@
+"""Zenoh configuration from command-line options, shared by `asvnav vessel` and the bridge.
+
+The configuration is built in layers: a JSON5 file (``--zenoh-config FILE``, Zenoh's own
+format), then the command-line overrides ``--mode``, ``--connect``, ``--listen`` and
+``--[no-]multicast-scouting`` on top, then asvnav's safe defaults for what neither set:
+
+- listen on loopback only (``tcp/127.0.0.1:0`` for a peer, ``tcp/127.0.0.1:7447`` for a
+  router; ``tls/...`` when the file restricts the links to TLS), never on every interface
+  as Zenoh's own default does; a multi-host run says ``--listen`` explicitly;
+- no UDP multicast scouting unless ``--multicast-scouting`` or the file asks for it.
+
+Relative certificate and key paths under ``transport/link/tls`` in a file are taken
+relative to the file's folder (Zenoh itself would take them relative to the working
+directory), so that a folder written by ``asvnav fleet keys issue`` can be copied anywhere.
+`effective_settings` reads back what is in force (for the run's log). Importing this module
+does not import zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from asvnav.errors import UserError
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger(__name__)
+
+MODES = ("peer", "client", "router")
+#: Loopback listen endpoints used when neither the file nor --listen names any.
+LOOPBACK_LISTEN = {"peer": "127.0.0.1:0", "router": "127.0.0.1:7447"}
+#: The path-valued TLS settings (Zenoh 1.x, under transport/link/tls).
+TLS_PATH_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificate",
+                 "connect_private_key", "connect_certificate")
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES,
+                   mode_option: str = "--mode") -> None:
+    """Add the Zenoh connection options to `parser` (in their own argument group).
+
+    The session mode goes to ``args.zenoh_mode`` whatever `mode_option` is called (the
+    bridge says ``--zenoh-mode``, its ``--mode`` being the stepping mode).
+    """
+    group = parser.add_argument_group(
+        "zenoh", "How to reach the Zenoh network: the file first, then these overrides, then "
+        "the safe defaults (listen on loopback only, no multicast scouting).")
+    group.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh configuration file (JSON5, Zenoh's own format), e.g. one written by "
+        "`asvnav fleet keys issue` (TLS certificates and access control)",
+    )
+    group.add_argument(
+        mode_option,
+        dest="zenoh_mode",
+        choices=list(modes),
+        help="Zenoh session mode (default: the file's, else peer)"
+        + ("; router makes this process the rendezvous point of the other hosts"
+           if "router" in modes else ""),
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/192.168.1.10:7447 (repeatable; default: "
+        "the file's, else loopback only)",
+    )
+    scout = group.add_mutually_exclusive_group()
+    scout.add_argument(
+        "--multicast-scouting",
+        dest="multicast_scouting",
+        action="store_const",
+        const=True,
+        default=None,
+        help="discover other nodes by UDP multicast (default: the file's, else off)",
+    )
+    scout.add_argument(
+        "--no-multicast-scouting",
+        dest="multicast_scouting",
+        action="store_const",
+        const=False,
+        help="no UDP multicast discovery, even if the file turns it on",
+    )
+
+
+def _check_endpoint(endpoint: str) -> str:
+    proto, sep, address = endpoint.partition("/")
+    if not sep or not proto or not address or any(c.isspace() for c in endpoint):
+        raise UserError(
+            f"invalid Zenoh endpoint {endpoint!r}: expected PROTOCOL/ADDRESS, "
+            "e.g. tcp/127.0.0.1:7447"
+        )
+    return endpoint
+
+
+#: Largest Zenoh config file read (a config is a few kB; this refuses a mistaken big file).
+CONFIG_MAX_BYTES = 1 << 20
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    """The value of `key` in `config` as a Python object (None if unset or unknown)."""
+    import zenoh
+
+    try:
+        return json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def _insert(config: zenoh.Config, key: str, value: object) -> None:
+    import zenoh
+
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise UserError(f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}") from None
+
+
+def _load_file(path: str) -> zenoh.Config:
+    import zenoh
+
+    if not os.path.isfile(path):  # also refuses a directory, a FIFO or a device
+        raise UserError(f"Zenoh config file not found (or not a regular file): {path}")
+    if os.path.getsize(path) > CONFIG_MAX_BYTES:
+        raise UserError(f"Zenoh config file {path} is larger than {CONFIG_MAX_BYTES} bytes")
+    try:
+        config = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise UserError(f"invalid Zenoh config file {path}: {zenoh_message(exc)}") from None
+    base = os.path.dirname(os.path.abspath(path))
+    for name in TLS_PATH_KEYS:  # relative certificate paths: relative to the file
+        key = f"transport/link/tls/{name}"
+        value = _get(config, key)
+        if isinstance(value, str) and value and not os.path.isabs(value):
+            _insert(config, key, os.path.join(base, value))
+    return config
+
+
+def build_config(
+    config_file: str | os.PathLike[str] | None = None,
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool | None = None,
+) -> zenoh.Config:
+    """Build a zenoh.Config: `config_file` (JSON5) if given, the overrides, the safe defaults.
+
+    `connect`/`listen` replace the file's endpoint lists when non-empty;
+    `multicast_scouting` (None: the file's, else off) switches UDP multicast discovery.
+    Listen endpoints that neither the file nor `listen` set become loopback only
+    (`LOOPBACK_LISTEN`). Raises UserError for a missing or invalid file or a bad override.
+    """
+    import zenoh
+
+    config = _load_file(os.fspath(config_file)) if config_file is not None else zenoh.Config()
+    overrides: list[tuple[str, object]] = []
+    if mode is not None:
+        if mode not in MODES:
+            raise UserError(f"invalid Zenoh mode {mode!r}; choose one of {', '.join(MODES)}")
+        overrides.append(("mode", mode))
+    if connect:
+        overrides.append(("connect/endpoints", [_check_endpoint(e) for e in connect]))
+    if listen:
+        overrides.append(("listen/endpoints", [_check_endpoint(e) for e in listen]))
+    if multicast_scouting is not None:
+        overrides.append(("scouting/multicast/enabled", bool(multicast_scouting)))
+    for key, value in overrides:
+        _insert(config, key, value)
+    # Safe defaults, for what neither the file nor the command line said.
+    if _get(config, "scouting/multicast/enabled") is None:
+        _insert(config, "scouting/multicast/enabled", False)
+    if _get(config, "listen/endpoints") == _get(zenoh.Config(), "listen/endpoints"):
+        effective_mode = _get(config, "mode") or "peer"
+        protocols = _get(config, "transport/link/protocols")
+        proto = "tls" if isinstance(protocols, list) and "tcp" not in protocols else "tcp"
+        address = LOOPBACK_LISTEN.get(effective_mode)
+        _insert(config, "listen/endpoints", [f"{proto}/{address}"] if address else [])
+    log.debug("zenoh config overrides: %s", overrides)
+    return config
+
+
+def effective_settings(config: zenoh.Config) -> dict[str, Any]:
+    """What `config` puts in force, for the record: mode, endpoints, scouting, TLS, ACL."""
+    tls = _get(config, "transport/link/tls") or {}
+    acl = _get(config, "access_control") or {}
+    listen = _get(config, "listen/endpoints")
+    connect = _get(config, "connect/endpoints")
+    mode = _get(config, "mode") or "peer"
+    if isinstance(listen, dict):  # Zenoh's mode-dependent form
+        listen = listen.get(mode, [])
+    if isinstance(connect, dict):
+        connect = connect.get(mode, [])
+    return {
+        "mode": mode,
+        "listen": listen,
+        "connect": connect,
+        "multicast_scouting": bool(_get(config, "scouting/multicast/enabled")),
+        "protocols": _get(config, "transport/link/protocols"),
+        "tls": bool(tls.get("root_ca_certificate")),
+        "mtls": bool(tls.get("enable_mtls")),
+        "access_control": bool(acl.get("enabled")),
+        "access_control_default": acl.get("default_permission") if acl.get("enabled") else None,
+    }
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A zenoh error's text without the Rust source locations (" at /path/file.rs:123.")."""
+    text = re.sub(r"\s*at \S+\.rs:\d+\.?", "", str(exc))
+    return re.sub(r"\s+", " ", text).strip() or type(exc).__name__
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """zenoh.open(config), with a failure (cannot listen, cannot connect, ...) raised as a
+    UserError whose one line says what went wrong."""
+    import zenoh
+
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise UserError(f"cannot open the Zenoh session: {zenoh_message(exc)}") from None
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """Build the zenoh.Config described by the options `add_zenoh_args` added."""
+    return build_config(
+        config_file=getattr(args, "zenoh_config", None),
+        mode=getattr(args, "zenoh_mode", None),
+        connect=getattr(args, "connect", None) or (),
+        listen=getattr(args, "listen", None) or (),
+        multicast_scouting=getattr(args, "multicast_scouting", None),
+    )
