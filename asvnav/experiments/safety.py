@@ -72,6 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
                    help="also write the safety block of this Markdown file (e.g. "
                    "docs/results.md) and its figure next to it, in figures/")
+    p.add_argument("--report-only", action="store_true",
+                   help="do not evaluate: redraw and rewrite the report from "
+                   "<out>/results.json")
     p.set_defaults(func=cmd_safety)
 
 
@@ -272,8 +275,8 @@ def draw(results: dict[str, Any], out: Path) -> Path:
             levels = [k for k in s if k != "all"]
             x = np.arange(len(levels)) + (j - (len(methods) - 1) / 2) * width
             mean = np.array([s[lv]["success_mean"] for lv in levels]) * 100
-            lo = mean - np.array([s[lv]["success_min"] for lv in levels]) * 100
-            hi = np.array([s[lv]["success_max"] for lv in levels]) * 100 - mean
+            lo = np.maximum(mean - np.array([s[lv]["success_min"] for lv in levels]) * 100, 0)
+            hi = np.maximum(np.array([s[lv]["success_max"] for lv in levels]) * 100 - mean, 0)
             ax.bar(x, mean, width, yerr=[lo, hi], capsize=2, label=name)
             ax.set_xticks(np.arange(len(levels)), [f"L{lv}" for lv in levels])
         ax.set_ylim(0, 100)
@@ -391,15 +394,23 @@ def cmd_safety(args: argparse.Namespace) -> int:
         raise UserError("asvnav safety draws a figure: pip install 'asvnav[viz]'")
     if len(set(args.seeds)) != len(args.seeds):
         raise UserError("--seeds repeats a seed")
-    sets = ({Path(f).name: f for f in args.scenarios} if args.scenarios else dict(TEST_SETS))
-    methods = {m: _method_params(m, args) for m in args.methods}
-    results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
-                         not args.no_progress)
-    command = "asvnav " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    results["command"] = command
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(out / "results.json", json.dumps(results).encode())
+    if args.report_only:
+        try:
+            results = json.loads((out / "results.json").read_text())
+            command = results["command"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise UserError(f"{out / 'results.json'}: cannot read results ({exc})") from None
+    else:
+        sets = ({Path(f).name: f for f in args.scenarios} if args.scenarios
+                else dict(TEST_SETS))
+        methods = {m: _method_params(m, args) for m in args.methods}
+        results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
+                             not args.no_progress)
+        command = "asvnav " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        results["command"] = command
+        out.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(out / "results.json", json.dumps(results).encode())
     png = draw(results, out / "safety_success.png")
     figure = None
     if args.docs:
