@@ -41,7 +41,9 @@ def test_agreement_with_reference_decisions(name: str) -> None:
     assert actions.dtype == np.int64 and actions.shape == (len(obs),)
     agreement = float((actions == ref[name]).mean())
     logger.info("%s agreement with the reference: %.4f", name, agreement)
-    assert agreement >= 0.995, f"{name}: {agreement:.4f} of decisions agree"
+    # every one of the 3,000 reference decisions is reproduced (measured): require all
+    differ = np.flatnonzero(actions != ref[name])
+    assert differ.size == 0, f"{name}: {differ.size} decisions differ, rows {differ[:10]}"
 
 
 def test_rvo_fallback_rows_are_exercised() -> None:

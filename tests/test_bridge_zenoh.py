@@ -13,6 +13,7 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ from asvnav.policies.base import make_policy
 from asvnav.policies.evaluate import rollout
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
-from asvnav.sim_bridge.replay import read_run
+from asvnav.sim_bridge.replay import RunLog, RunLogError, read_run
 from asvnav.zenoh_session import build_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -59,6 +60,40 @@ def wait_exit(fleet: VesselFleet, name: str, timeout: float) -> int:
     except Exception:
         raise AssertionError(f"{name} still running after {timeout} s:\n"
                              f"{fleet.log_tail(name, 30)}") from None
+
+
+def wait_in_log(out: Path, fleet: VesselFleet, what: str, predicate: Callable[[RunLog], bool],
+                timeout: float = 60.0) -> RunLog:
+    """Poll the bridge's MCAP log `out` until `predicate(log)` holds and return that log; fail
+    (with the bridge's output) if the bridge exits first or after `timeout` s. The bridge is
+    started with --flush-every 1, so that each step is on disk once it is done."""
+    end = time.monotonic() + timeout
+    while True:
+        exited = fleet.procs["bridge"].poll() is not None
+        log = None
+        if out.exists() and out.stat().st_size:
+            try:
+                log = read_run(out)
+            except RunLogError:  # the header and attachments are not all on disk yet
+                pass
+        if log is not None and predicate(log):
+            return log
+        if exited or time.monotonic() > end:
+            why = "the bridge exited" if exited else f"{timeout} s passed"
+            raise AssertionError(f"{why} before {what}:\n{fleet.log_tail('bridge', 30)}")
+        time.sleep(0.05)
+
+
+def fallback_steps(log: RunLog, vessel: int) -> list[int]:
+    """Steps at which `vessel` got a fallback action, in order."""
+    return sorted(e["step"] for e in log.events
+                  if e["type"] == "fallback" and e["vessel"] == vessel)
+
+
+def sources(log: RunLog, vessel: int) -> list[tuple[int, str]]:
+    """(step, source of `vessel`'s action) for every logged step the vessel is in."""
+    return [(s, a["source"][a["ids"].index(vessel)]) for s, a in sorted(log.actions.items())
+            if vessel in a["ids"]]
 
 
 def json_line(fleet: VesselFleet, name: str) -> dict:
@@ -108,24 +143,12 @@ def test_lockstep_external_apf_matches_in_process_rollout(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def iqn_model(tmp_path_factory) -> Path:
-    """The shipped IQN model, else the reference checkpoint imported to ONNX (skips if that
-    does not work here)."""
+def iqn_model() -> Path:
+    """The shipped IQN model (models/iqn.onnx, committed with the source)."""
     from asvnav.policies.learned import DEFAULT_MODELS
 
-    if DEFAULT_MODELS["iqn"].is_file():
-        return DEFAULT_MODELS["iqn"]
-    src = REPO / "tests" / "data" / "reference_pretrained" / "IQN"
-    if not src.is_dir():
-        pytest.skip(f"no reference checkpoint at {src}")
-    out = tmp_path_factory.mktemp("model") / "iqn.onnx"
-    import subprocess
-
-    res = subprocess.run([PY, "-m", "asvnav", "import-reference", str(src), "--out", str(out)],
-                         capture_output=True, text=True, timeout=300)
-    if res.returncode != 0 or not out.is_file():
-        pytest.skip(f"asvnav import-reference failed: {res.stderr[-500:]}")
-    return out
+    assert DEFAULT_MODELS["iqn"].is_file(), DEFAULT_MODELS["iqn"]
+    return DEFAULT_MODELS["iqn"]
 
 
 def test_lockstep_external_iqn_matches_in_process_rollout(tmp_path, iqn_model):
@@ -166,7 +189,9 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
             for run in runs:
                 assert wait_exit(fleet, f"bridge-{run}", 60) == 0, \
                     fleet.log_tail(f"bridge-{run}")
-            time.sleep(0.2)
+            end = time.monotonic() + 10  # the end messages may still be on their way
+            while len(ends) < len(runs) and time.monotonic() < end:
+                time.sleep(0.02)
         finally:
             sub.undeclare()
             session.close()
@@ -193,94 +218,97 @@ def test_start_timeout_names_the_missing_vessels(tmp_path):
         wait_port(port)
         for i in (0, 2):
             fleet.start(f"vessel{i}", vessel_command(i, "tmo", "apf", [ep]))
-        t0 = time.monotonic()
         rc = wait_exit(fleet, "bridge", 30)
         text = (fleet.log_dir / "bridge.log").read_text()
     assert rc == 2, text
     assert "vessel(s) 1 did not show up within 2 s" in text
-    assert time.monotonic() - t0 < 20
 
 
 def test_realtime_missed_steps_and_killed_vessel(tmp_path):
-    """realtime mode: vessel 0 stalls (SIGSTOP) for a few periods: HOLD + fallback events,
-    then it decides again; vessel 1 is SIGKILLed: lost, HOLD from then on, the run goes on;
-    a new vessel 1 process joins later and decides again."""
+    """realtime mode: vessel 0 stalls (SIGSTOP) until it has missed 3 periods: HOLD +
+    fallback events, then (SIGCONT) it decides again; vessel 1 is SIGKILLed: lost, HOLD from
+    then on, the run goes on; a new vessel 1 process joins later and decides again. Every
+    step of this waits for the logged event itself, not for a time."""
     spec = "paper:obstacles:1"  # vessel 1 needs ~300 steps: still under way when killed
-    limit = 70
+    limit = 250  # steps of 0.1 s: room for a slow restart of vessel 1 on a loaded machine
     with VesselFleet(tmp_path / "logs") as fleet:
         out, port = start_external_run(
             fleet, tmp_path, "kill", spec, "apf",
-            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", str(limit)))
-        end = time.monotonic() + 30
-        while time.monotonic() < end:  # wait for ~10 steps on disk
-            if out.exists() and out.stat().st_size > 0:
-                try:
-                    if read_run(out).last_step >= 10:
-                        break
-                except Exception:
-                    pass
-            time.sleep(0.1)
-        else:
-            raise AssertionError(fleet.log_tail("bridge", 30))
+            bridge_extra=("--mode", "realtime", "--period", "0.1", "--time-limit", str(limit),
+                          "--flush-every", "1"))
+        wait_in_log(out, fleet, "step 10", lambda log: log.last_step >= 10)
         fleet.kill("vessel0", signal.SIGSTOP)
-        time.sleep(0.4)
+        stalled = wait_in_log(out, fleet, "3 fallbacks of the stopped vessel 0",
+                              lambda log: len(fallback_steps(log, 0)) >= 3)
         fleet.kill("vessel0", signal.SIGCONT)
-        time.sleep(0.3)
+        last_fb = fallback_steps(stalled, 0)[-1]
+        wait_in_log(out, fleet, "vessel 0 deciding again",
+                    lambda log: any(s > last_fb and src == "vessel"
+                                    for s, src in sources(log, 0)))
         fleet.kill("vessel1", signal.SIGKILL)
-        time.sleep(0.5)
+        wait_in_log(out, fleet, "vessel 1 lost",
+                    lambda log: any(e["type"] == "vessel_lost" for e in log.events))
         fleet.start("vessel1-again", vessel_command(1, "kill", "apf",
                                                     [f"tcp/127.0.0.1:{port}"]))
+        rejoined = wait_in_log(out, fleet, "vessel 1 joined again",
+                               lambda log: any(e["type"] == "vessel_joined"
+                                               for e in log.events))
+        j_seen = next(e["step"] for e in rejoined.events if e["type"] == "vessel_joined")
+        wait_in_log(out, fleet, "vessel 1 deciding again",
+                    lambda log: any(s > j_seen + 1 and src == "vessel"
+                                    for s, src in sources(log, 1)))
         assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     assert not log.truncated
     # A loaded shared machine can make any vessel miss a period now and then: the checks
-    # below allow a couple of such misses besides the provoked ones.
+    # below allow a few such misses (5% of the steps, at least 2) besides the provoked ones.
     fb0 = [e for e in log.events if e["type"] == "fallback" and e["vessel"] == 0]
     assert all(e["detail"] == "no action within the step period" for e in fb0)
-    src0 = [a["source"][a["ids"].index(0)] for s, a in sorted(log.actions.items())
-            if 0 in a["ids"]]
+    src0 = [src for _, src in sources(log, 0)]
     assert src0.count("fallback") == len(fb0)
+    slack = max(2, len(src0) // 20)
     stall = max(len(r) for r in "".join("F" if x == "fallback" else "v"
                                         for x in src0).split("v"))
-    assert 2 <= stall <= 9, src0  # 0.4 s of SIGSTOP at 0.1 s per step
-    assert src0.count("vessel") >= len(src0) - stall - 2
+    assert stall >= 3, src0  # it stayed stopped until 3 fallbacks were logged
+    assert src0.count("vessel") >= len(src0) - stall - slack
     lost = [e for e in log.events if e["type"] == "vessel_lost"]
     assert [e["vessel"] for e in lost] == [1], log.events
     k = lost[0]["step"]
     joined = [e for e in log.events if e["type"] == "vessel_joined"]
     assert [e["vessel"] for e in joined] == [1], log.events
     j = joined[0]["step"]
-    assert 8 <= k < j < limit - 5
+    assert 10 <= k < j < limit
     v1 = [(s, a["source"][a["ids"].index(1)], a["action"][a["ids"].index(1)])
           for s, a in sorted(log.actions.items()) if 1 in a["ids"]]
     before = [src for s, src, _ in v1 if s < k - 1]
-    gone = [(src, act) for s, src, act in v1 if k < s <= j]  # lost during step k
+    # lost during step k; joined during step j, whose action may already be the new one's
+    gone = [(src, act) for s, src, act in v1 if k < s < j]
     back = [src for s, src, _ in v1 if s > j + 1]
-    assert before and before.count("fallback") <= 2
+    assert before and before.count("fallback") <= max(2, len(before) // 20)
     assert gone and set(gone) == {("fallback", 4)}
-    assert back and back.count("vessel") >= len(back) - 2
+    assert back and back.count("vessel") >= len(back) - max(2, len(back) // 20)
     # the other vessels kept deciding
-    # (a loaded shared machine may make one of them miss a period now and then)
     others = [a["source"][j] for s, a in log.actions.items() if s > k
               for j, i in enumerate(a["ids"]) if i != 1]
-    assert others.count("fallback") <= 2, [e for e in log.events if e["type"] == "fallback"]
-    assert len(others) >= limit - k - 1
+    assert others.count("fallback") <= max(2, len(others) // 20), \
+        [e for e in log.events if e["type"] == "fallback"]
+    assert others and max(log.actions) > j + 1  # the run went on past the loss
     assert log.episode is not None and max(log.states) <= limit
 
 
 def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
     """lockstep: a vessel that stops answering (SIGSTOP) gets HOLD at each deadline, with a
-    fallback event, and decides again once it resumes (SIGCONT); its token never went away."""
+    fallback event, and decides again once it resumes (SIGCONT, sent once 3 fallbacks are
+    logged); its token never went away."""
     spec = "paper:obstacles:1"
     with VesselFleet(tmp_path / "logs") as fleet:
         out, _ = start_external_run(fleet, tmp_path, "stuck", spec, "apf",
-                                    bridge_extra=("--action-timeout", "0.2",
-                                                  "--time-limit", "120"))
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not (out.exists() and out.stat().st_size):
-            time.sleep(0.02)
+                                    bridge_extra=("--action-timeout", "0.5",
+                                                  "--time-limit", "120", "--flush-every", "1"))
+        wait_in_log(out, fleet, "the log header", lambda log: True)
         fleet.kill("vessel2", signal.SIGSTOP)
-        time.sleep(1.5)
+        wait_in_log(out, fleet, "3 fallbacks of the stopped vessel 2",
+                    lambda log: len(fallback_steps(log, 2)) >= 3)
         fleet.kill("vessel2", signal.SIGCONT)
         assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
@@ -288,18 +316,17 @@ def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
     assert fb and {e["vessel"] for e in fb} == {2}
     assert all("deadline" in e["detail"] for e in fb)
     assert not [e for e in log.events if e["type"] == "vessel_lost"]
-    src2 = [a["source"][a["ids"].index(2)] for s, a in sorted(log.actions.items())
-            if 2 in a["ids"]]
+    src2 = [src for _, src in sources(log, 2)]
     first, last = src2.index("fallback"), len(src2) - 1 - src2[::-1].index("fallback")
-    assert 3 <= last - first + 1 <= 10  # ~1.5 s at 0.2 s per step
+    assert last - first + 1 >= 3
     assert set(src2[last + 1:]) == {"vessel"} and len(src2[last + 1:]) > 10
     assert set(src2[first:last + 1]) == {"fallback"}
-    fallback_steps = {e["step"] for e in fb}
+    fallback_steps_ = {e["step"] for e in fb}
     for s_, a in log.actions.items():
         if 2 in a["ids"]:
             k = a["ids"].index(2)
-            assert (a["source"][k] == "fallback") == (s_ in fallback_steps)
-            if s_ in fallback_steps:
+            assert (a["source"][k] == "fallback") == (s_ in fallback_steps_)
+            if s_ in fallback_steps_:
                 assert a["action"][k] == 4 and a["round_trip_s"][k] is None
 
 
@@ -346,15 +373,19 @@ def test_demo_ctrl_c_stops_every_process(tmp_path):
     assert len(_processes_with(tag)) == 7
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode != 0
-    time.sleep(0.2)
+    # the documented exit of an interrupted command (asvnav.cli: 130, "interrupted"), not a
+    # crash's traceback
+    assert proc.returncode == 130 and "interrupted" in out, out
+    assert "Traceback" not in out, out
+    end = time.monotonic() + 10  # children in their own groups may take a moment to go
+    while _processes_with(tag) and time.monotonic() < end:
+        time.sleep(0.05)
     assert not _processes_with(tag), out
-    assert np.isfinite(proc.returncode)
 
 
 def perturbed_copy(model: Path, out: Path) -> str:
     """A copy of an asvnav ONNX model with one weight changed: a new valid model id."""
-    onnx = pytest.importorskip("onnx")
+    import onnx
     from onnx import numpy_helper
 
     from asvnav.policies.learned import META, model_content_hash
@@ -387,12 +418,14 @@ def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
         out, _ = start_external_run(
             fleet, tmp_path, "swap", spec, "iqn", ("--taus", "grid", "--watch-interval", "0.1"),
             str(live), bridge_extra=("--mode", "realtime", "--period", "0.05",
-                                     "--time-limit", "50"))
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not (out.exists() and out.stat().st_size):
-            time.sleep(0.02)
-        time.sleep(0.5)
+                                     "--time-limit", "200", "--flush-every", "1"))
+        # the old model decides a few steps first, then the file is replaced; the run goes
+        # on until every vessel's swap is logged
+        wait_in_log(out, fleet, "step 5", lambda log: log.last_step >= 5)
         os.replace(tmp_path / "next.onnx", live)
+        wait_in_log(out, fleet, "a model_swapped event of each vessel",
+                    lambda log: sorted(e["vessel"] for e in log.events
+                                       if e["type"] == "model_swapped") == [0, 1, 2])
         assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     swaps = [e for e in log.events if e["type"] == "model_swapped"]

@@ -8,7 +8,6 @@ tests that need them are skipped.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -310,8 +309,6 @@ def test_fig3_skips_with_a_reason(tmp_path):
     assert not (tmp_path / "fig3.png").exists()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("asvnav.training.plot") is None,
-                    reason="asvnav.training.plot not available")
 def test_fig3_draws_learning_curves_of_runs(tmp_path):
     runs = []
     for algo, seed in (("iqn", 0), ("iqn", 1), ("dqn", 0)):

@@ -325,21 +325,31 @@ def test_keyed_taus_do_not_depend_on_the_batch(iqn: OnnxModel) -> None:
 SHIPPED = Path(__file__).parents[1] / "models"
 
 
-@pytest.mark.skipif(not (SHIPPED / "iqn-int8.onnx").exists(), reason="no shipped int8 model")
 def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
     """models/iqn-int8.onnx: same run and checkpoint as models/iqn.onnx, and nearly the same
-    greedy actions on 10,000 single decisions other than the export's check set. There the
-    export measured 99.44%; on six other sets of 10,000 it is 98.97-99.34% (mean 99.15%),
-    so the bound here is 98.5%, far above plain rounding's ~97%."""
+    greedy actions on single decisions. The >= 99% target (MIN_INT8_AGREEMENT) is stated on
+    the export's own check set of 10,000 deployed decisions (model_checks.CHECK_SEED); there
+    the shipped pair measures 99.44%. On a held-out set (seed 21) it measures 98.97%: the
+    target does not carry over to every other set, so the held-out bound is what is
+    achieved (98.9%), still far above plain rounding's ~97%."""
+    from asvnav.export.onnx_export import MIN_INT8_AGREEMENT
+    from asvnav.policies.model_checks import (
+        CHECK_SEED,
+        deployed_inputs,
+        greedy_agreement,
+        single_decision_q,
+    )
+    from asvnav.sim import sample_observations
+
     fp32, int8 = OnnxModel.load(SHIPPED / "iqn.onnx"), OnnxModel.load(SHIPPED / "iqn-int8.onnx")
     assert (fp32.precision, int8.precision) == ("fp32", "int8")
     for key in ("run_id", "config_hash", "step"):
         assert int8.metadata[META[key]] == fp32.metadata[META[key]]
     ops = {n.op_type for n in onnx.load(SHIPPED / "iqn-int8.onnx").graph.node}
     assert "MatMulInteger" in ops
-    from asvnav.policies.model_checks import greedy_agreement, single_decision_q
-    from asvnav.sim import sample_observations
-
+    check = deployed_inputs(10_000, fp32.default_k, CHECK_SEED)
+    agreement, _ = greedy_agreement(single_decision_q(fp32, check), single_decision_q(int8, check))
+    assert agreement >= MIN_INT8_AGREEMENT, agreement
     obs = np.asarray(sample_observations(10_000, 21), np.float64).reshape(10_000, -1)
     inputs = {
         "obs": obs.astype(np.float32),
@@ -348,4 +358,4 @@ def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
     }
     q_fp32, q_int8 = single_decision_q(fp32, inputs), single_decision_q(int8, inputs)
     agreement, _ = greedy_agreement(q_fp32, q_int8)
-    assert agreement >= 0.985, agreement
+    assert agreement >= 0.989, agreement

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from asvnav import __version__
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge import recorder as R
-from asvnav.sim_bridge.replay import episode_from_log, read_run, verify
+from asvnav.sim_bridge.replay import RunLogError, episode_from_log, read_run, verify
 from asvnav.sim_bridge.run import BridgeOptions, run_bridge
 
 PY = sys.executable
@@ -184,9 +184,9 @@ def test_foxglove_messages_conform_to_the_published_schemas(apf_run):
     """Every SceneUpdate and FrameTransforms message parses into Foxglove's own protobuf
     definitions (foxglove-schemas-protobuf) with unknown fields refused: field names, types
     and enum values are the ones Foxglove reads."""
-    json_format = pytest.importorskip("google.protobuf.json_format")
-    fg_scene = pytest.importorskip("foxglove_schemas_protobuf.SceneUpdate_pb2")
-    fg_tf = pytest.importorskip("foxglove_schemas_protobuf.FrameTransforms_pb2")
+    from foxglove_schemas_protobuf import FrameTransforms_pb2 as fg_tf
+    from foxglove_schemas_protobuf import SceneUpdate_pb2 as fg_scene
+    from google.protobuf import json_format
     path, _, _ = apf_run
     _, msgs, _, _ = read_all(path)
     kinds = {"foxglove.SceneUpdate": fg_scene.SceneUpdate,
@@ -215,8 +215,9 @@ def _result_vessels(apf_run) -> list:
     return apf_run[1].record["vessels"]
 
 
-def test_logging_overhead_is_small(apf_run):
-    """The recorder's own time per step, measured in process (the benchmark has the real one)."""
+def test_recorder_accounts_its_write_time(apf_run):
+    """The recorder sums its own write time (what benchmarks/bridge_step.py reports as the
+    logging overhead, mean and p99 per step; no timing target is checked in a test)."""
     sc = load_scenario(SPEC)
     from asvnav.policies.base import make_policy
     from asvnav.sim_bridge.engine import PolicySource, run_episode
@@ -225,9 +226,11 @@ def test_logging_overhead_is_small(apf_run):
     path = apf_run[0].with_name("overhead.mcap")
     rec = RunRecorder(path, sc, {})
     rec.start({})
+    t0 = time.perf_counter()
     res = run_episode(sc, PolicySource(make_policy("apf")), rec)
-    per_step = rec.write_seconds / res.steps
-    assert per_step < 2e-3, f"{per_step * 1e3:.2f} ms per step"
+    elapsed = time.perf_counter() - t0
+    assert 0 < rec.write_seconds < elapsed
+    assert read_run(path).last_step == res.steps
 
 
 def test_killed_bridge_leaves_a_readable_file(tmp_path):
@@ -245,7 +248,7 @@ def test_killed_bridge_leaves_a_readable_file(tmp_path):
                 try:
                     if read_run(out).last_step >= 30:
                         break
-                except Exception:
+                except RunLogError:  # the header and attachments are not all on disk yet
                     pass
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be killed"

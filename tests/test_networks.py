@@ -84,11 +84,21 @@ def test_iqn_quantile_samples_are_an_input() -> None:
     obs = torch.randn(3, 39)
     taus = torch.rand(3, 5)
     with torch.no_grad():
-        a, b = net(obs, taus), net(obs, taus)
+        torch.manual_seed(1)
+        a = net(obs, taus)
+        torch.manual_seed(2)  # a network that drew its own samples would now differ
+        b = net(obs, taus.clone())
         c = net(obs, torch.rand(3, 5))
+        # each row depends on its own taus only: change row 1's, rows 0 and 2 stay
+        other = taus.clone()
+        other[1] = torch.rand(5)
+        d = net(obs, other)
+        rows = [net(obs[i : i + 1], taus[i : i + 1])[0] for i in range(3)]
     assert a.shape == (3, 5, 9)
-    assert torch.equal(a, b)  # deterministic given the taus
+    assert torch.equal(a, b)  # a function of (obs, taus) alone, no hidden sampling
     assert not torch.allclose(a, c)
+    assert torch.equal(d[[0, 2]], a[[0, 2]]) and not torch.allclose(d[1], a[1])
+    torch.testing.assert_close(torch.stack(rows), a)
 
 
 def test_export_wrapper_forms_distorted_taus_and_mean() -> None:

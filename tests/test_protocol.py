@@ -143,12 +143,16 @@ def test_obs_layout_matches_the_documented_byte_table():
     assert struct.unpack_from("<39d", buf, 64) == tuple(float(i) for i in range(OBS_DIM))
 
 
-def test_obs_defaults_time_to_now_and_accepts_a_batch_of_one():
-    import time
+def test_obs_defaults_time_to_now_and_accepts_a_batch_of_one(monkeypatch):
+    import itertools
 
-    before = time.time_ns()
+    # a clock that counts (a sequence number per reading), not the wall clock, which may
+    # step: the default stamp is exactly the reading taken while encoding
+    clock = itertools.count(1_000)
+    monkeypatch.setattr(P.time, "time_ns", lambda: next(clock))
     msg = P.decode_obs(P.encode_obs(RUN, 0, 0, 0, _obs()[None, :]))
-    assert before <= msg.t_sent_ns <= time.time_ns()
+    assert msg.t_sent_ns == 1_000 and next(clock) == 1_001
+    assert P.decode_obs(P.encode_obs(RUN, 0, 0, 1, _obs(), t_sent_ns=7)).t_sent_ns == 7
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

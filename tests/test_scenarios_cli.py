@@ -76,7 +76,6 @@ def test_bad_files_name_file_and_field(tmp_path):
 
 
 def test_pettingzoo_parallel_api():
-    pytest.importorskip("pettingzoo")
     from pettingzoo.test import parallel_api_test
 
     from asvnav.sim.pettingzoo_env import MarineParallelEnv
@@ -141,7 +140,8 @@ def test_verify_trace_cli(tmp_path, capsys):
 
 
 def test_render_and_generate_cli(tmp_path):
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (the viz extra: a broken install fails here)
+
     out = tmp_path / "f.png"
     assert main(["sim", "render", "paper:obstacles", "--index", "450", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000

@@ -160,10 +160,27 @@ def test_bad_actions_name_env_and_vessel():
         sim.step(np.zeros((3, sim.R), dtype=int))
     with pytest.raises(ValueError, match="integers"):
         sim.step(np.full((2, sim.R), "a"))
-    # an invalid action of an inactive (unused) slot is ignored
+    # an invalid action of an inactive (unused) slot is ignored: the step is the one a
+    # valid action there gives, and the unused slot's state stays as it was
+    twin = BatchSim(2)
+    rng = np.random.default_rng(0)
+    twin.reset([generate_scenario(rng, 3, 4, 0, 30.0) for _ in range(2)])
+    assert not sim.active[:, 5].any()
+    fields = ("pos", "theta", "speed", "vel", "goal", "active", "steps", "running", "obs")
+    for name in fields:
+        np.testing.assert_array_equal(getattr(sim, name), getattr(twin, name), err_msg=name)
+    slot_before = {name: getattr(sim, name)[:, 5].copy() for name in fields[:6] + ("obs",)}
     acts = np.full((2, sim.R), 4)
     acts[:, 5] = -100
-    sim.step(acts)
+    got = sim.step(acts)
+    want = twin.step(np.full((2, sim.R), 4))
+    for name in fields:
+        np.testing.assert_array_equal(getattr(sim, name), getattr(twin, name), err_msg=name)
+    for name, before in slot_before.items():
+        np.testing.assert_array_equal(getattr(sim, name)[:, 5], before, err_msg=name)
+    for name in ("obs", "reward", "terminated", "truncated", "collision"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert (sim.steps == 1).all()
 
 
 def test_integral_float_actions_are_accepted():

@@ -11,18 +11,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-
-from asvnav.cli import main as cli_main  # noqa: E402
-from asvnav.errors import UserError  # noqa: E402
-from asvnav.sim.generate import generate_scenario  # noqa: E402
-from asvnav.training import config as C  # noqa: E402
-from asvnav.training.checkpoint import load_checkpoint, network_from_checkpoint  # noqa: E402
-from asvnav.training.evaluation import evaluate_network, greedy_actions  # noqa: E402
-from asvnav.training.networks import build_network  # noqa: E402
-from asvnav.training.replay import ReplayBuffer  # noqa: E402
-from asvnav.training.trainer import (  # noqa: E402
+from asvnav.cli import main as cli_main
+from asvnav.errors import UserError
+from asvnav.sim.generate import generate_scenario
+from asvnav.training import config as C
+from asvnav.training.checkpoint import load_checkpoint, network_from_checkpoint
+from asvnav.training.evaluation import evaluate_network, greedy_actions
+from asvnav.training.networks import build_network
+from asvnav.training.replay import ReplayBuffer
+from asvnav.training.trainer import (
     dqn_loss,
     dqn_target,
     dqn_td_target,
@@ -307,7 +306,14 @@ def test_end_to_end_writes_metrics_and_checkpoints(straight_run: Path) -> None:
     assert ck["step"] == 2400 and ck["config"] == C.to_dict(cfg)
     best = load_checkpoint(run / "checkpoints/best.pt")
     assert best["eval_success_rate"] == max(r["eval/success_rate"] for r in evals)
-    network_from_checkpoint(ck)
+    net = network_from_checkpoint(ck)
+    assert not net.training, "the rebuilt network must be in eval mode"
+    state = net.state_dict()
+    assert state.keys() == ck["model"].keys()
+    assert all(torch.equal(state[k], ck["model"][k]) for k in state)
+    # trained weights, not a fresh initialisation (and not the target network's copy)
+    assert any(not torch.equal(state[k], build_network(ck["algo"], ck.get("net_params"))
+                               .state_dict()[k]) for k in state)
 
 
 def test_resume_is_bit_exact(straight_run: Path, tmp_path: Path) -> None:
@@ -503,7 +509,6 @@ def _fake_run(path: Path, algo: str, seed: int, curve: list[float]) -> Path:
 
 
 def test_plot_learning_curves(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    pytest.importorskip("matplotlib")
     from asvnav.training.plot import aggregate, load_run
 
     runs = [_fake_run(tmp_path / f"i{s}", "iqn", s, [0.1 * s, 0.5, 0.9]) for s in (1, 2, 3)]

@@ -23,22 +23,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
+from onnx import TensorProto, helper, numpy_helper
 
-zenoh = pytest.importorskip("zenoh")
-onnx = pytest.importorskip("onnx")
-
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
-
-from asvnav import protocol as P  # noqa: E402
-from asvnav.policies.base import make_policy  # noqa: E402
-from asvnav.policies.learned import (  # noqa: E402
+from asvnav import protocol as P
+from asvnav.policies.base import make_policy
+from asvnav.policies.learned import (
     META,
     action_table_json,
     layout_json,
     model_content_hash,
 )
-from asvnav.sim.layout import HOLD_ACTION, OBS_DIM  # noqa: E402
-from asvnav.zenoh_session import build_config  # noqa: E402
+from asvnav.sim.layout import HOLD_ACTION, OBS_DIM
+from asvnav.zenoh_session import build_config
 
 START_TIMEOUT = 30.0
 REPLY_TIMEOUT = 5.0
@@ -209,8 +206,9 @@ class Sim:
             self._pubs[key] = pub
         self._pubs[key].put(payload)
 
-    def send(self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray) -> None:
-        self.publish(run, vessel, P.encode_obs(run, vessel, episode, step, obs))
+    def send(self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray,
+             t_sent_ns: int | None = None) -> None:
+        self.publish(run, vessel, P.encode_obs(run, vessel, episode, step, obs, t_sent_ns))
 
     def count(self, run: str, vessel: int) -> int:
         with self._cv:
@@ -218,13 +216,13 @@ class Sim:
 
     def request(
         self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray,
-        timeout: float = REPLY_TIMEOUT,
+        timeout: float = REPLY_TIMEOUT, t_sent_ns: int | None = None,
     ) -> P.ActionMessage:
         """Send one observation and wait for the action with the same episode and step."""
         key = P.action_key(run, vessel)
         with self._cv:
             start = len(self.actions[key])
-        self.send(run, vessel, episode, step, obs)
+        self.send(run, vessel, episode, step, obs, t_sent_ns)
 
         def answered() -> bool:
             return any(
@@ -356,11 +354,13 @@ def test_actions_equal_the_in_process_policy(sim, vessels, tmp_path, models):
     for vid, (_, policy, model_id) in procs.items():
         got, expected = [], []
         for step, o in enumerate(obs):
-            t_before = time.time_ns()
-            msg = sim.request(run, vid, 0, step, o)
+            # the observation's send stamp is a sequence number here, not the wall clock
+            # (two processes' clocks give no order): the action must echo exactly it
+            seq = 1_000_000 * vid + step + 1
+            msg = sim.request(run, vid, 0, step, o, t_sent_ns=seq)
             assert (msg.run, msg.vessel, msg.episode, msg.step) == (run, vid, 0, step)
             assert msg.model_id == model_id and msg.flags == 0
-            assert t_before <= msg.t_obs_sent_ns <= msg.t_sent_ns
+            assert msg.t_obs_sent_ns == seq
             assert msg.decision_latency_s > 0
             got.append(msg.action)
             expected.append(decide_like_vessel(policy, o, 0, vid, step))
@@ -419,7 +419,6 @@ REFERENCE = Path(__file__).parent / "data" / "reference_pretrained"
 def reference_models(tmp_path_factory) -> dict[str, Path]:
     """The paper's pretrained IQN and DQN, imported as `asvnav import-reference` does (in
     one subprocess, so that torch is imported once and never in this process)."""
-    pytest.importorskip("torch")
     out = tmp_path_factory.mktemp("reference")
     paths = {algo: out / f"{algo}.onnx" for algo in ("iqn", "dqn")}
     script = "; ".join(
@@ -455,13 +454,10 @@ def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, m
     vessel = vessels(run, 0, "iqn", "--model", str(path), "--seed", "2").wait_ready()
     obs = make_observations(2000, seed=12)
     received: list[P.ActionMessage] = []
-    rtts: list[float] = []
     step = 0
     deployed_at = None
     while step < len(obs):
-        t0 = time.perf_counter()
         received.append(sim.request(run, 0, 0, step, obs[step]))
-        rtts.append(time.perf_counter() - t0)
         step += 1
         if step == 100:
             deploy(path, models["iqn_b"])
@@ -489,7 +485,7 @@ def test_hot_swap_mid_stream_loses_and_repeats_nothing(sim, vessels, tmp_path, m
             policy.swap_model(OnnxModel.load(path))
         expected.append(decide_like_vessel(policy, obs[i], 0, 0, i))
     assert [m.action for m in received] == expected
-    assert max(rtts) < 1.0, f"a gap of {max(rtts):.3f} s in the stream"
+    # (the stream's round trip times are benchmarks/vessel_roundtrip.py's: no timing here)
     status = sim.status(run, 0)
     assert status["model_id"] == id_b and status["swaps"] == 1 and status["last_error"] is None
     assert status["decisions"] == step
@@ -512,7 +508,9 @@ def test_bad_model_files_keep_the_old_model(sim, vessels, tmp_path, models):
     assert decide().model_id == id_a
     bad_files = {
         "corrupt": (os.urandom(3000), "not an ONNX model"),
-        "half-written": (models["iqn_b"][: len(models["iqn_b"]) // 2], ""),
+        # (a watcher that looks between the truncation and the write sees "empty file, not
+        # an ONNX model": the same words)
+        "half-written": (models["iqn_b"][: len(models["iqn_b"]) // 2], "not an ONNX model"),
         "dqn for an iqn vessel": (models["dqn"], "cannot replace the running iqn"),
         "wrong layout": (models["iqn_wrong_layout"], "observation layout"),
         "empty": (b"", "empty"),
@@ -679,13 +677,13 @@ def test_two_runs_on_one_network_do_not_cross_talk(sim, vessels):
     obs = make_observations(20, 4)
     for step, o in enumerate(obs):
         assert sim.request(run_a, 0, 0, step, o).run == run_a
-    time.sleep(0.2)
-    assert sim.count(run_b, 0) == 0 and sim.status(run_b, 0)["decisions"] == 0
+    # no sleep to "let cross-talk land": the status queries go over the same session after
+    # the observations, so each vessel has handled every observation it got before replying
+    assert sim.status(run_b, 0)["decisions"] == 0 and sim.count(run_b, 0) == 0
     for step, o in enumerate(obs[:5]):
         assert sim.request(run_b, 0, 0, step, o).run == run_b
-    time.sleep(0.2)
+    assert sim.status(run_a, 0)["decisions"] == 20 and sim.status(run_b, 0)["decisions"] == 5
     assert sim.count(run_a, 0) == 20 and sim.count(run_b, 0) == 5
-    assert sim.status(run_a, 0)["decisions"] == 20
 
 
 _IMPORT_PROBE = textwrap.dedent(
@@ -751,7 +749,8 @@ def test_cli_rejects_bad_arguments(capsys):
         (["--policy", "dqn", "--risk", "0.5", "--model", "x.onnx"], "--risk applies"),
         (["--policy", "adaptive-iqn", "--risk", "greedy"], "adaptive"),
         (["--policy", "iqn", "--model", "/nonexistent/m.onnx"], "not found"),
-        (["--policy", "iqn", "--risk", "1.5", "--model", "/nonexistent/m.onnx"], ""),
+        (["--policy", "iqn", "--risk", "1.5", "--model", "/nonexistent/m.onnx"],
+         "CVaR threshold must be in (0, 1], got 1.5"),
         (["--policy", "apf", "--k", "3"], "--k applies"),
     ]
     for args, message in cases:
