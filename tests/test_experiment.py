@@ -1,8 +1,8 @@
 """`asvnav experiment` end to end on a small subset: results.json, figures, docs/results.md.
 
-The reference methods run if the reference checkpoints are available (tests/data/
-reference_pretrained, or the shared reference folder next to the checkout); else the
-tests that need them are skipped.
+asvnav's own adaptive IQN runs from the shipped models (models/), the reference methods from
+the reference checkpoints in tests/data/reference_pretrained (both committed); a method whose
+model is missing is checked on its own, small run.
 """
 
 from __future__ import annotations
@@ -29,24 +29,20 @@ from asvnav.policies.evaluate import summarize
 
 PER_LEVEL = 2
 _HERE = Path(__file__).resolve().parent
-_REF_CANDIDATES = [_HERE / "data" / "reference_pretrained",
-                   _HERE.parents[1] / "shared" / "reference" / "pretrained"]
-REFERENCE = next((p for p in _REF_CANDIDATES if (p / "IQN").is_dir() and (p / "DQN").is_dir()),
-                 None)
-needs_reference = pytest.mark.skipif(REFERENCE is None, reason="no reference checkpoints")
+REFERENCE = _HERE / "data" / "reference_pretrained"
+MODELS = _HERE.parent / "models"  # the shipped models: asvnav's own adaptive IQN runs
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """One small experiment through the CLI: (results, out dir, docs path)."""
     tmp = tmp_path_factory.mktemp("experiment")
-    out, docs, models = tmp / "results", tmp / "docs" / "results.md", tmp / "no-models"
-    models.mkdir()
+    out, docs = tmp / "results", tmp / "docs" / "results.md"
+    assert (MODELS / "iqn.onnx").is_file() and (REFERENCE / "IQN").is_dir()
     argv = ["experiment", "--episodes-per-level", str(PER_LEVEL),
-            "--methods", "adaptive-iqn,apf,rvo", "--models", str(models),
-            "--out", str(out), "--docs", str(docs), "--workers", "2"]
-    if REFERENCE is not None:
-        argv += ["--compare-reference", str(REFERENCE)]
+            "--methods", "adaptive-iqn,apf,rvo", "--models", str(MODELS),
+            "--out", str(out), "--docs", str(docs), "--workers", "2",
+            "--compare-reference", str(REFERENCE)]
     assert main(argv) == 0
     results = json.loads((out / "results.json").read_text())
     return results, out, docs
@@ -60,14 +56,12 @@ def _strip(records):
     return out
 
 
-def test_results_structure_and_skips(run):
+def test_results_structure(run):
     results, _, _ = run
     assert set(results["sets"]) == {"obstacles", "no-obstacles"}
-    expected = {"apf", "rvo"} | ({"ref-adaptive-iqn", "ref-iqn", "ref-dqn"} if REFERENCE else set())
+    expected = {"adaptive-iqn", "apf", "rvo", "ref-adaptive-iqn", "ref-iqn", "ref-dqn"}
     assert {m["name"] for m in results["methods"]} == expected
-    # the asvnav model is missing: skipped, with the reason, never silently
-    assert "adaptive-iqn" in results["skipped"]
-    assert "model missing" in results["skipped"]["adaptive-iqn"]
+    assert results["skipped"] == {}
     for set_name, s in results["sets"].items():
         assert set(s["methods"]) == expected
         for res in s["methods"].values():
@@ -81,6 +75,21 @@ def test_results_structure_and_skips(run):
                 assert with_traj == [results["fig6"]["position"]]
             else:
                 assert with_traj == []
+
+
+def test_missing_model_is_skipped_with_its_reason(tmp_path):
+    """An empty models folder: adaptive IQN is skipped with the reason, never silently, in
+    results.json and in the report (one set, one episode per level, APF only besides)."""
+    models, out, docs = tmp_path / "no-models", tmp_path / "out", tmp_path / "docs" / "r.md"
+    models.mkdir()
+    assert main(["experiment", "--set", "no-obstacles", "--episodes-per-level", "1",
+                 "--methods", "adaptive-iqn,apf", "--models", str(models), "--out", str(out),
+                 "--docs", str(docs), "--workers", "1"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert "model missing" in results["skipped"]["adaptive-iqn"]
+    assert set(results["sets"]["no-obstacles"]["methods"]) == {"apf"}
+    text = docs.read_text()
+    assert "not evaluated" in text and "model missing" in text
 
 
 def test_episodes_are_the_first_of_each_level(run):
@@ -120,7 +129,7 @@ def _png_pixels(path: Path) -> np.ndarray:
 
 def test_every_figure_is_a_real_image(run):
     results, out, docs = run
-    drawn = {"fig4", "fig6"} | ({"fig5"} if REFERENCE else set())
+    drawn = {"fig4", "fig5", "fig6"}
     assert {k for k, v in results["figures"].items() if "file" in v} == drawn
     assert "skipped" in results["figures"]["fig3"]  # no --runs
     for name in drawn:
@@ -131,9 +140,6 @@ def test_every_figure_is_a_real_image(run):
             assert px.std() > 20, f"{name} looks blank"
             # many distinct colours: a drawing, not a flat fill
             assert len(np.unique(px.reshape(-1, 3), axis=0)) > 20
-    if not REFERENCE:
-        assert "skipped" in results["figures"]["fig5"]
-        assert not (out / "figures" / F.FIGURE_FILES["fig5"]).exists()
 
 
 def test_fig4_draws_the_numbers_of_results_json(run, tmp_path):
@@ -161,7 +167,7 @@ def test_fig6_episode_follows_the_rule(run, tmp_path):
         ("obstacles", 4, 7, 8, 8)
     per_method = results["sets"]["obstacles"]["methods"]
     primary = f6["primary"]
-    assert primary == ("ref-adaptive-iqn" if REFERENCE else "apf")
+    assert primary == "adaptive-iqn"  # asvnav's own model, when it was evaluated
     pos = f6["position"]
 
     def lost(i):
@@ -191,11 +197,10 @@ def test_fig6_episode_follows_the_rule(run, tmp_path):
                      for m, r in per_method.items()}
 
 
-@needs_reference
 def test_fig5_distributions(run, tmp_path):
     results, _, _ = run
     f5 = results["fig5"]
-    assert f5["logged_run"] == "ref-adaptive-iqn" and len(f5["instants"]) == 2
+    assert f5["logged_run"] == "adaptive-iqn" and len(f5["instants"]) == 2
     for inst in f5["instants"]:
         adaptive, greedy = inst["distributions"]
         assert (adaptive["risk"], greedy["risk"]) == ("adaptive", "greedy")
@@ -224,7 +229,7 @@ def test_report(run):
     assert results["command"] in text and "--docs" in results["command"]
     assert "## Targets" in text
     assert "(a) asvnav adaptive IQN >= reference adaptive IQN" in text
-    assert "not evaluated" in text and "model missing" in text
+    assert "model missing" not in text
     for set_name in ("paper:obstacles", "paper:no-obstacles"):
         assert f"## Set `{set_name}`" in text
     apf = results["sets"]["obstacles"]["methods"]["apf"]["summary"]["4"]
@@ -355,5 +360,11 @@ def test_paired_comparison_counts_episodes_one_by_one(run):
         assert row["both"] + row["only_left"] + row["only_right"] + row["neither"] == row["n"]
     text = render(res, {}, "asvnav experiment ...")
     assert "| obstacles | 0 | 2 |" in text and "McNemar" in text
-    assert paired(results, "obstacles", "adaptive-iqn", "ref-adaptive-iqn") is None
-    assert "McNemar" not in render(results, {}, "asvnav experiment ...")
+    # the real pair (asvnav's adaptive IQN and the reference's) is compared too
+    real = paired(results, "obstacles", "adaptive-iqn", "ref-adaptive-iqn")
+    assert real is not None and all(row["n"] == PER_LEVEL for row in real.values())
+    without = copy.deepcopy(results)
+    for s in without["sets"].values():
+        del s["methods"]["adaptive-iqn"]
+    assert paired(without, "obstacles", "adaptive-iqn", "ref-adaptive-iqn") is None
+    assert "McNemar" not in render(without, {}, "asvnav experiment ...")
