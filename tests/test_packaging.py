@@ -1,14 +1,20 @@
 """A wheel, installed into a fresh environment, carries the shipped models as the defaults:
 in a venv's own scheme and with `pip install --prefix` (where data files do not go under
-sys.prefix)."""
+sys.prefix). The install is real: pip resolves the wheel's declared base dependencies from a
+wheelhouse of their wheels (`pip download` of the versions this environment runs, taken from
+pip's cache or the package index), offline (--no-index), into an empty venv that sees nothing
+of this environment."""
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
-import sysconfig
+import zipfile
+from email.parser import Parser
+from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -33,25 +39,32 @@ def _run(cmd: list[str], **kw: object) -> str:
     return res.stdout
 
 
-def _fresh_env(path: Path, wheel: Path, prefix: Path | None = None) -> Path:
-    """A venv without pip, with `wheel` installed into it (or into `prefix`), that then
-    borrows this environment's dependencies (numpy, onnxruntime, ...) through a .pth file:
-    searched after its own site-packages, and the borrowed folder's own .pth files (such as
-    an editable asvnav's) are not run. pip runs on the new venv (--python) and ignores what
-    is installed, so that it never uninstalls this environment's asvnav: with --prefix it
-    would otherwise do just that."""
+def base_requirements(wheel: Path) -> list[str]:
+    """The wheel's declared base dependencies (Requires-Dist without an extra), as names."""
+    with zipfile.ZipFile(wheel) as zf:
+        (meta,) = [n for n in zf.namelist() if n.endswith(".dist-info/METADATA")]
+        msg = Parser().parsestr(zf.read(meta).decode())
+    reqs = [r for r in msg.get_all("Requires-Dist") or [] if "extra ==" not in r]
+    return [re.match(r"[A-Za-z0-9._-]+", r).group(0) for r in reqs]  # type: ignore[union-attr]
+
+
+def _fresh_env(path: Path, wheel: Path, wheelhouse: Path, prefix: Path | None = None) -> Path:
+    """A venv without pip, with `wheel` and its dependencies installed into it (or into
+    `prefix`) from `wheelhouse` alone: pip resolves the declared dependencies itself. pip runs
+    on the new venv (--python) and ignores what is installed, so that it never uninstalls
+    this environment's asvnav: with --prefix it would otherwise do just that."""
     _run([sys.executable, "-m", "venv", "--without-pip", str(path)])
     python = path / "bin" / "python"
     where = ["--prefix", str(prefix)] if prefix is not None else []
-    _run([*PIP, "--python", str(python), "install", "--no-deps", "--no-index",
-          "--ignore-installed", "-q", *where, str(wheel)])
-    (path / SITE / "borrowed.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    _run([*PIP, "--python", str(python), "install", "--no-index", "--find-links",
+          str(wheelhouse), "--ignore-installed", "-q", *where, str(wheel)])
     return python
 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("setuptools")  # --no-build-isolation builds with this environment's
+    import setuptools  # noqa: F401  (--no-build-isolation builds with this environment's)
+
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"  # build from a copy, so that the build leaves nothing in the tree
     src.mkdir()
@@ -66,7 +79,27 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return built
 
 
+@pytest.fixture(scope="module")
+def wheelhouse(tmp_path_factory: pytest.TempPathFactory, wheel: Path) -> Path:
+    """Wheels of the base dependencies (and theirs), at the versions this environment runs."""
+    out = tmp_path_factory.mktemp("wheelhouse")
+    pins = [f"{name}=={metadata.version(name)}" for name in base_requirements(wheel)]
+    _run([*PIP, "download", "-q", "--only-binary=:all:", "-d", str(out), *pins])
+    return out
+
+
+#: What a vessel host's base install may hold: the declared base dependencies and theirs.
+BASE_CLOSURE = {"asvnav", "numpy", "onnxruntime", "eclipse-zenoh", "mcap", "tqdm",
+                "flatbuffers", "packaging", "protobuf", "sympy", "mpmath", "coloredlogs",
+                "humanfriendly", "lz4", "zstandard"}
+DISTS = ("import json, importlib.metadata as m; "
+         "print(json.dumps(sorted({d.metadata['Name'].lower() for d in m.distributions()})))")
+
+
 def _check(python: Path, env: dict[str, str], cwd: Path, site: Path, models: Path) -> None:
+    dists = set(json.loads(_run([str(python), "-c", DISTS], env=env, cwd=cwd)))
+    assert {"asvnav", "numpy", "onnxruntime", "eclipse-zenoh", "mcap", "tqdm"} <= dists
+    assert dists <= BASE_CLOSURE, f"more than the base install: {sorted(dists - BASE_CLOSURE)}"
     got = json.loads(_run([str(python), "-c", PROBE], env=env, cwd=cwd))
     assert Path(got["module"]).is_relative_to(site), got
     assert Path(got["iqn"]) == models / "iqn.onnx"
@@ -80,18 +113,18 @@ def _check(python: Path, env: dict[str, str], cwd: Path, site: Path, models: Pat
     ]
 
 
-@pytest.mark.skipif(not (ROOT / "models" / "iqn.onnx").exists(), reason="no shipped models")
-def test_wheel_in_a_venv_finds_the_shipped_models(tmp_path: Path, wheel: Path) -> None:
-    python = _fresh_env(tmp_path / "venv", wheel)
+def test_wheel_in_a_venv_finds_the_shipped_models(tmp_path: Path, wheel: Path,
+                                                  wheelhouse: Path) -> None:
+    python = _fresh_env(tmp_path / "venv", wheel, wheelhouse)
     env = {"PATH": "/usr/bin:/bin"}
     _check(python, env, tmp_path, tmp_path / "venv" / SITE,
            tmp_path / "venv" / "share" / "asvnav" / "models")
 
 
-@pytest.mark.skipif(not (ROOT / "models" / "iqn.onnx").exists(), reason="no shipped models")
-def test_wheel_installed_with_prefix_finds_the_shipped_models(tmp_path: Path, wheel: Path) -> None:
+def test_wheel_installed_with_prefix_finds_the_shipped_models(tmp_path: Path, wheel: Path,
+                                                              wheelhouse: Path) -> None:
     prefix = tmp_path / "pfx"
-    python = _fresh_env(tmp_path / "venv", wheel, prefix)
+    python = _fresh_env(tmp_path / "venv", wheel, wheelhouse, prefix)
     env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(prefix / SITE)}
     _check(python, env, tmp_path, prefix / SITE, prefix / "share" / "asvnav" / "models")
 
