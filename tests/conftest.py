@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,17 @@ def load_data(name: str):
 @pytest.fixture(scope="session")
 def traces() -> list:
     return load_data("traces_seed101.json.gz")
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """With ASVNAV_TEST_NO_SKIPS=1 (set by .ci/run), a run that skipped any test fails: on a
+    full install as root, every test of the default suite must run."""
+    if os.environ.get("ASVNAV_TEST_NO_SKIPS") != "1" or exitstatus != 0:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    if skipped:
+        reporter.ensure_newline()
+        reporter.write_line(f"ASVNAV_TEST_NO_SKIPS=1: {len(skipped)} test(s) skipped; failing",
+                            red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -93,18 +93,26 @@ class Hosts:
             sh("ip", "netns", "del", ns)
 
 
+def _cannot(reason: str) -> None:
+    """Skip (a user may lack root or iproute2), except where ASVNAV_TEST_NETNS=require: CI
+    runs as root and sets it, so that there these tests run or fail, never skip."""
+    if os.environ.get("ASVNAV_TEST_NETNS") == "require":
+        pytest.fail(f"{reason} (and ASVNAV_TEST_NETNS=require)")
+    pytest.skip(reason)
+
+
 @pytest.fixture
 def hosts():
     if shutil.which("ip") is None:
-        pytest.skip("the `ip` tool (iproute2) is not installed")
+        _cannot("the `ip` tool (iproute2) is not installed")
     if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
+        _cannot("network namespaces need root")
     h = Hosts()
     try:
         h.up()
     except OSError as exc:
         h.down()
-        pytest.skip(f"cannot create network namespaces here: {exc}")
+        _cannot(f"cannot create network namespaces here: {exc}")
     try:
         yield h
     finally:
