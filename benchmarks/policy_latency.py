@@ -1,16 +1,16 @@
-"""Single-decision latency (B=1, one thread) of the ONNX policies: IQN K=32 fp32 and int8, DQN.
+"""Single-decision latency (B=1, one thread) of the shipped ONNX models: IQN K=32 fp32, int8, DQN.
 
-The IQN is the shipped model's training checkpoint (training_runs/<run id of models/iqn.onnx>/
-checkpoints/best.pt, or --iqn-checkpoint), exported to fp32 and int8 in a temp dir; without one,
-the reference IQN from tests/data/reference_pretrained is imported instead. The DQN is always
-the imported reference one (its latency does not depend on the weights). Measured: the full
-`policy.act` path, and the raw onnxruntime call (`session.run` with a feed dict, and
-`run_with_iobinding` on preallocated buffers), the cases taking turns in 5 rounds.
-Ends with one JSON line.
+The files measured are the ones a vessel runs: models/iqn.onnx, models/iqn-int8.onnx and
+models/dqn.onnx (or those of --models DIR), loaded as they are, with no re-export and no
+torch. Measured: the full `policy.act` path, and the raw onnxruntime call (`session.run` with
+a feed dict, and `run_with_iobinding` on preallocated buffers), the cases taking turns in 5
+rounds. The int8 greedy-action agreement with fp32 is measured on the export's own check
+set (asvnav.policies.model_checks: 10,000 deployed decisions, CHECK_SEED), where the >= 99%
+target is stated. Ends with one JSON line.
 
 Targets: IQN K=32 p50 <= 150 us; DQN p50 <= 30 us; int8 >= 1.5x faster than fp32.
 
-    python benchmarks/policy_latency.py [--n 5000] [--iqn-checkpoint PATH]
+    python benchmarks/policy_latency.py [--n 5000] [--models DIR]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import tempfile
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,35 +26,26 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from asvnav.export.reference import import_reference
-from asvnav.policies.learned import DQNPolicy, IQNPolicy, OnnxModel
+from asvnav.policies.learned import DEFAULT_MODELS, DQNPolicy, IQNPolicy, OnnxModel
+from asvnav.policies.model_checks import (
+    CHECK_SEED,
+    deployed_inputs,
+    greedy_agreement,
+    single_decision_q,
+)
 from asvnav.sim import sample_observations
 
-ROOT = Path(__file__).resolve().parents[1]
-REF = ROOT / "tests" / "data" / "reference_pretrained"
+MIN_INT8_AGREEMENT = 0.99  # asvnav.export.onnx_export.MIN_INT8_AGREEMENT (no torch here)
 
 
-def shipped_checkpoint() -> Path | None:
-    """best.pt of the run that models/iqn.onnx was exported from, if it is committed."""
-    model = ROOT / "models" / "iqn.onnx"
-    if not model.is_file():
-        return None
-    run_id = OnnxModel.load(model).metadata.get("asvnav.run_id", "")
-    ckpt = ROOT / "training_runs" / run_id / "checkpoints" / "best.pt"
-    return ckpt if run_id and ckpt.is_file() else None
-
-
-def iqn_exports(tmp: Path, checkpoint: Path | None) -> tuple[str, Path, object]:
-    """(description, fp32 model path, int8 export report) of the measured IQN."""
-    if checkpoint is None:
-        fp32 = import_reference(REF / "IQN", tmp / "iqn.onnx").path
-        return "reference IQN (imported)", fp32, import_reference(
-            REF / "IQN", tmp / "iqn8.onnx", int8=True)
-    from asvnav.export.onnx_export import export_checkpoint
-
-    fp32 = export_checkpoint(checkpoint, tmp / "iqn.onnx").path
-    return f"asvnav IQN {checkpoint}", fp32, export_checkpoint(
-        checkpoint, tmp / "iqn8.onnx", int8=True)
+def shipped_models(models_dir: Path | None) -> dict[str, Path]:
+    """{"iqn", "iqn_int8", "dqn"} -> the model files to measure."""
+    if models_dir is None:
+        iqn = DEFAULT_MODELS["iqn"]
+        return {"iqn": iqn, "iqn_int8": iqn.with_name("iqn-int8.onnx"),
+                "dqn": DEFAULT_MODELS["dqn"]}
+    return {"iqn": models_dir / "iqn.onnx", "iqn_int8": models_dir / "iqn-int8.onnx",
+            "dqn": models_dir / "dqn.onnx"}
 
 
 def percentiles(
@@ -104,56 +95,61 @@ def raw_calls(model: OnnxModel, obs: np.ndarray, k: int) -> dict[str, Callable[[
     }
 
 
-def measure(n: int = 5000, checkpoint: Path | None = None) -> dict[str, float]:
+def measure(n: int = 5000, models_dir: Path | None = None) -> dict[str, float]:
     """Measure every case, print a table, and return the summary figures."""
     logging.basicConfig(level=logging.ERROR)
+    paths = shipped_models(models_dir)
+    for name, path in paths.items():
+        if not path.is_file():
+            raise SystemExit(f"policy_latency: no {name} model at {path}")
     obs = sample_observations(1000, seed=11)
     rows = [obs[i : i + 1] for i in range(len(obs))]
     m = len(rows)
     results: dict[str, float] = {}
-    with tempfile.TemporaryDirectory(prefix="asvnav-bench-") as tmp:
-        t = Path(tmp)
-        what, fp32_path, report8 = iqn_exports(t, checkpoint)
-        print(f"IQN measured: {what}")
-        fp32 = OnnxModel.load(fp32_path)
-        int8 = OnnxModel.load(report8.path)
-        dqn = OnnxModel.load(import_reference(REF / "DQN", t / "dqn.onnx").path)
-        print(
-            f"int8 greedy-action agreement with fp32: {100 * report8.int8_agreement:.2f}% "
-            f"(target >= 99%), fp32 vs itself with redrawn taus: "
-            f"{100 * report8.fp32_resample_agreement:.2f}%"
-        )
-        cases = {
-            "iqn": IQNPolicy(fp32, risk="greedy", K=32),
-            "adaptive_iqn": IQNPolicy(fp32, risk="adaptive", K=32),
-            "iqn_int8": IQNPolicy(int8, risk="greedy", K=32),
-            "adaptive_iqn_int8": IQNPolicy(int8, risk="adaptive", K=32),
-            "dqn": DQNPolicy(dqn),
-        }
-        models = {"iqn": fp32, "iqn_int8": int8, "dqn": dqn}
-        print(f"{'case':<34}{'p50 us':>10}{'p99 us':>10}")
-        acts = {
-            name: (lambda i, act=policy.act: act(rows[i % m])) for name, policy in cases.items()
-        }
-        for name, (p50, p99) in percentiles(acts, n).items():
-            results[f"{name}_p50_us"], results[f"{name}_p99_us"] = p50, p99
-            print(f"{name + ' policy.act':<34}{p50:>10.1f}{p99:>10.1f}")
-        raw = {
-            f"{name} {how}": fn
-            for name, model in models.items()
-            for how, fn in raw_calls(model, obs, 32).items()
-        }
-        for label, (p50, p99) in percentiles(raw, n).items():
-            name, how = label.split(" ")
-            results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
-            print(f"{label:<34}{p50:>10.1f}{p99:>10.1f}")
+    fp32, int8, dqn = (OnnxModel.load(paths[k]) for k in ("iqn", "iqn_int8", "dqn"))
+    for name, model in (("iqn", fp32), ("iqn_int8", int8), ("dqn", dqn)):
+        print(f"{name}: {paths[name]} (model {model.model_id}, {model.precision}, run "
+              f"{model.metadata.get('asvnav.run_id', '?')}, step "
+              f"{model.metadata.get('asvnav.step', '?')})")
+    check = deployed_inputs(10_000, fp32.default_k, CHECK_SEED)
+    agreement, regret = greedy_agreement(single_decision_q(fp32, check),
+                                         single_decision_q(int8, check))
+    print(f"int8 greedy-action agreement with fp32 on the export's check set: "
+          f"{100 * agreement:.2f}% of 10,000 (target >= 99%), mean Q regret {regret:.2g}")
+    cases = {
+        "iqn": IQNPolicy(fp32, risk="greedy", K=32),
+        "adaptive_iqn": IQNPolicy(fp32, risk="adaptive", K=32),
+        "iqn_int8": IQNPolicy(int8, risk="greedy", K=32),
+        "adaptive_iqn_int8": IQNPolicy(int8, risk="adaptive", K=32),
+        "dqn": DQNPolicy(dqn),
+    }
+    models = {"iqn": fp32, "iqn_int8": int8, "dqn": dqn}
+    print(f"load average {os.getloadavg()[0]:.2f} (a shared machine: p99 is mostly its noise)")
+    print(f"{'case':<34}{'p50 us':>10}{'p99 us':>10}")
+    acts = {
+        name: (lambda i, act=policy.act: act(rows[i % m])) for name, policy in cases.items()
+    }
+    for name, (p50, p99) in percentiles(acts, n).items():
+        results[f"{name}_p50_us"], results[f"{name}_p99_us"] = p50, p99
+        print(f"{name + ' policy.act':<34}{p50:>10.1f}{p99:>10.1f}")
+    raw = {
+        f"{name} {how}": fn
+        for name, model in models.items()
+        for how, fn in raw_calls(model, obs, 32).items()
+    }
+    for label, (p50, p99) in percentiles(raw, n).items():
+        name, how = label.split(" ")
+        results[f"{name}_raw_{how.replace('.', '_')}_p50_us"] = p50
+        print(f"{label:<34}{p50:>10.1f}{p99:>10.1f}")
     ratio = results["iqn_p50_us"] / results["iqn_int8_p50_us"]
     print(
         f"targets: iqn p50 {results['iqn_p50_us']:.1f} <= 150 us "
         f"[{'ok' if results['iqn_p50_us'] <= 150 else 'MISSED'}]; dqn p50 "
         f"{results['dqn_p50_us']:.1f} <= 30 us "
         f"[{'ok' if results['dqn_p50_us'] <= 30 else 'MISSED'}]; "
-        f"int8 speed-up {ratio:.2f}x >= 1.5x [{'ok' if ratio >= 1.5 else 'MISSED'}]"
+        f"int8 speed-up {ratio:.2f}x >= 1.5x [{'ok' if ratio >= 1.5 else 'MISSED'}]; "
+        f"int8 agreement {100 * agreement:.2f}% >= 99% "
+        f"[{'ok' if agreement >= MIN_INT8_AGREEMENT else 'MISSED'}]"
     )
     keys = ["iqn_p50_us", "iqn_p99_us", "dqn_p50_us", "iqn_int8_p50_us"]
     summary = {k: round(results[k], 1) for k in keys}
@@ -161,7 +157,7 @@ def measure(n: int = 5000, checkpoint: Path | None = None) -> dict[str, float]:
         adaptive_iqn_p50_us=round(results["adaptive_iqn_p50_us"], 1),
         dqn_p99_us=round(results["dqn_p99_us"], 1),
         iqn_int8_speedup=round(ratio, 2),
-        iqn_int8_agreement=round(report8.int8_agreement, 4),
+        iqn_int8_agreement=round(agreement, 4),
     )
     return summary
 
@@ -169,11 +165,11 @@ def measure(n: int = 5000, checkpoint: Path | None = None) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=5000, help="timed decisions per measurement")
-    ap.add_argument("--iqn-checkpoint", type=Path, default=None,
-                    help="asvnav IQN checkpoint to export and measure (default: the shipped "
-                         "model's best.pt under training_runs/, else the reference IQN)")
+    ap.add_argument("--models", type=Path, default=None,
+                    help="directory with iqn.onnx, iqn-int8.onnx and dqn.onnx (default: the "
+                         "shipped models)")
     args = ap.parse_args()
-    print(json.dumps(measure(args.n, args.iqn_checkpoint or shipped_checkpoint())))
+    print(json.dumps(measure(args.n, args.models)))
 
 
 if __name__ == "__main__":
