@@ -3,18 +3,20 @@
 For each policy (APF, and IQN if a model is available: --iqn-model, default models/iqn.onnx)
 7 `asvnav vessel` processes are started once; the bridge (this process) then runs
 `--episodes` episodes of paper:obstacles:478 (7 vessels, 8 vortices, 8 obstacles; with APF all
-7 stay under way for 125 steps), alternating MCAP logging on and off. The step time is the
+7 stay under way for 125 steps), logging to MCAP in every other episode. The step time is the
 bridge's wall time per step: publish the observations, wait for every action, simulate,
-record. Only steps with all 7 vessels active
-count. Targets: p50 <= 3 ms, p99 <= 15 ms; logging must add at most 10 % to the step time.
+record (a step's time includes the recording of the step before it).
 
-"mcap_overhead" is measured in episodes where only every other step is recorded: the median
-time of the steps that carry a recording over that of their neighbours that do not, minus 1
-(neighbouring steps see the same load, which matters on a shared machine); the ratio of the
-means is printed too. The recorder works while the vessels think, so only part of its own
-time shows. "mcap_write_fraction" is the
-recorder's own time per step over the median step time without logging (what logging would
-cost if it could not overlap).
+Step figures (targets p50 <= 3 ms, p99 <= 15 ms) are over the steps with all 7 vessels
+active. The MCAP overhead is what a user pays, over every step: the first, the partial ones
+at the end, the chunk flushes (every 10 steps) and the scene/trail writes (every 20):
+- "mean": the episodes' wall time (recorder start and finish included) per step, logged
+  over not logged, minus 1 (target <= 10 %);
+- "p99": the 99th percentile step time, logged over not logged, minus 1.
+The ratio of the median step times (the figure this benchmark used to report, in which
+flushes vanish) is printed beside them. The recorder's own time per recorded step (mean, p99,
+max: the flush steps are the tail) and its start and finish times are printed too. Logged and
+unlogged episodes alternate, so that both see the same load of a shared machine.
 
 Ends with one JSON line of the figures.
 """
@@ -24,23 +26,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
 def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, ...],
                workdir: Path, scenario: str) -> dict[str, float]:
-    """Figures for one vessel policy: step p50/p99 (ms) with and without logging, overhead.
-
-    Episodes cycle through three kinds: no logging, full MCAP logging, and logging of every
-    other step only. The overhead comes from the third kind: within one episode, steps that
-    carry a recording are compared with their neighbours that do not, so both see the same
-    load (the machine may be shared).
-    """
+    """Figures for one vessel policy: step times (ms) with and without logging, overheads."""
     import zenoh
 
     from asvnav.sim.files import load_scenario
@@ -50,71 +48,94 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
     from asvnav.zenoh_session import build_config
 
-    class EveryOtherStep(RunRecorder):
-        """Records the even decision steps only (the overhead measurement)."""
+    class TimedRecorder(RunRecorder):
+        """A RunRecorder that times each recorded step, its start and its finish."""
 
-        def record_step(self, step: int, *args: object, **kw: object) -> None:
-            if step % 2 == 0:
-                super().record_step(step, *args, **kw)  # type: ignore[arg-type]
+        def __init__(self, *args: Any, **kw: Any) -> None:
+            super().__init__(*args, **kw)
+            self.step_s: list[float] = []
+            self.start_s = self.finish_s = 0.0
+
+        def start(self, *args: Any, **kw: Any) -> None:
+            t0 = time.perf_counter()
+            super().start(*args, **kw)
+            self.start_s = time.perf_counter() - t0
+
+        def record_step(self, *args: Any, **kw: Any) -> None:
+            t0 = time.perf_counter()
+            super().record_step(*args, **kw)
+            self.step_s.append(time.perf_counter() - t0)
+
+        def finish(self, *args: Any, **kw: Any) -> None:
+            t0 = time.perf_counter()
+            super().finish(*args, **kw)
+            self.finish_s = time.perf_counter() - t0
 
     sc = load_scenario(scenario)
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
-    run = f"bench-{policy}"
-    times: dict[str, list[float]] = {"off": [], "on": [], "with": [], "without": []}
-    write_s: list[float] = []
-    write_cpu: list[float] = []
-    n_steps_logged = 0
+    run = f"bench-{policy}-{time.time_ns() % 10**9}"
+    full: dict[str, list[float]] = {"off": [], "on": []}  # all-7-active steps
+    every: dict[str, list[float]] = {"off": [], "on": []}  # every step
+    wall: dict[str, float] = {"off": 0.0, "on": 0.0}
+    n_steps: dict[str, int] = {"off": 0, "on": 0}
+    rec_step: list[float] = []
+    rec_start: list[float] = []
+    rec_finish: list[float] = []
     session = zenoh.open(build_config(mode="peer", listen=[ep], multicast_scouting=False))
     try:
         with VesselFleet(workdir / f"logs-{policy}") as fleet:
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [ep], model, extra))
             for k in range(episodes + 1):  # episode 0 warms up
-                kind = ("off", "on", "alternate")[k % 3]
+                kind = ("on", "off")[k % 2]
                 vessels = ZenohVessels(session, run, sc.n_vessels, episode=k)
                 vessels.wait_ready(60.0)
+                t0 = time.perf_counter()
                 rec = None
-                if kind != "off":
-                    cls = RunRecorder if kind == "on" else EveryOtherStep
-                    rec = cls(workdir / f"{policy}-{k}.mcap", sc, {"bench": True})
+                if kind == "on":
+                    rec = TimedRecorder(workdir / f"{policy}-{k}.mcap", sc, {"bench": True})
                     rec.start({})
                 res = run_episode(sc, vessels, rec, action_timeout=5.0)
+                elapsed = time.perf_counter() - t0
                 vessels.close()
                 if res.fallbacks:
                     print(f"  warning: {res.fallbacks} fallback actions in episode {k}",
                           file=sys.stderr)
                 if k == 0:
                     continue
-                full = [(s, t) for s, (t, n) in enumerate(zip(res.step_times, res.step_vessels,
-                                                               strict=True))
-                        if n == sc.n_vessels and s > 0]
-                if kind == "alternate":
-                    # step s's time includes the recording of step s - 1 (see run_episode)
-                    times["with"] += [t for s, t in full if (s - 1) % 2 == 0]
-                    times["without"] += [t for s, t in full if (s - 1) % 2 == 1]
-                else:
-                    times[kind] += [t for _, t in full]
-                if kind == "on" and rec is not None:
-                    write_s.append(rec.write_seconds)
-                    write_cpu.append(rec.write_cpu_seconds)
-                    n_steps_logged += res.steps
+                wall[kind] += elapsed
+                n_steps[kind] += len(res.step_times)
+                every[kind] += list(res.step_times)
+                full[kind] += [t for t, n in zip(res.step_times, res.step_vessels, strict=True)
+                               if n == sc.n_vessels]
+                if rec is not None:
+                    rec_step += rec.step_s
+                    rec_start.append(rec.start_s)
+                    rec_finish.append(rec.finish_s)
     finally:
         session.close()
     out: dict[str, float] = {}
     for kind, tag in (("off", "nolog"), ("on", "mcap")):
-        a = np.asarray(times[kind]) * 1e3
+        a = np.asarray(full[kind]) * 1e3
         out[f"{tag}_p50_ms"] = float(np.percentile(a, 50))
         out[f"{tag}_p99_ms"] = float(np.percentile(a, 99))
         out[f"{tag}_mean_ms"] = float(a.mean())
         out[f"{tag}_steps"] = int(a.size)
-    w, wo = np.asarray(times["with"]), np.asarray(times["without"])
-    out["mcap_overhead"] = float(np.median(w) / np.median(wo)) - 1.0
-    out["mcap_overhead_mean"] = float(w.mean() / wo.mean()) - 1.0
-    out["mcap_overhead_steps"] = int(w.size + wo.size)
-    out["mcap_write_ms_per_step"] = 1e3 * sum(write_s) / max(1, n_steps_logged)
-    out["mcap_write_fraction"] = out["mcap_write_ms_per_step"] / out["nolog_p50_ms"]
-    out["mcap_write_cpu_ms_per_step"] = 1e3 * sum(write_cpu) / max(1, n_steps_logged)
+        e = np.asarray(every[kind]) * 1e3
+        out[f"{tag}_all_p99_ms"] = float(np.percentile(e, 99))
+        out[f"{tag}_episode_ms_per_step"] = 1e3 * wall[kind] / max(1, n_steps[kind])
+    out["mcap_overhead_mean"] = out["mcap_episode_ms_per_step"] / out[
+        "nolog_episode_ms_per_step"] - 1.0
+    out["mcap_overhead_p99"] = out["mcap_all_p99_ms"] / out["nolog_all_p99_ms"] - 1.0
+    out["mcap_overhead_median"] = float(np.median(every["on"]) / np.median(every["off"])) - 1.0
+    out["mcap_overhead_steps"] = n_steps["on"] + n_steps["off"]
+    r = np.asarray(rec_step) * 1e3
+    out["recorder_step_mean_ms"] = float(r.mean())
+    out["recorder_step_p99_ms"] = float(np.percentile(r, 99))
+    out["recorder_step_max_ms"] = float(r.max())
+    out["recorder_start_ms"] = 1e3 * float(np.mean(rec_start))
+    out["recorder_finish_ms"] = 1e3 * float(np.mean(rec_finish))
     return out
 
 
@@ -122,8 +143,8 @@ def main() -> None:
     """Run the benchmark and print the figures, then one JSON line."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=18,
-                    help="measured episodes per policy: a third without logging, a third "
-                    "logged, a third with every other step logged (default 18)")
+                    help="measured episodes per policy, logged and not logged in turn "
+                    "(default 18)")
     ap.add_argument("--scenario", default="paper:obstacles:478",
                     help="a 7-vessel scenario (default paper:obstacles:478)")
     ap.add_argument("--iqn-model", default=None,
@@ -147,24 +168,30 @@ def main() -> None:
             t0 = time.perf_counter()
             r = run_policy(name, mdl, args.episodes, extra, work, args.scenario)
             print(f"{name}: step p50 {r['nolog_p50_ms']:.2f} ms, p99 {r['nolog_p99_ms']:.2f} ms "
-                  f"without logging ({r['nolog_steps']} steps); with MCAP p50 "
-                  f"{r['mcap_p50_ms']:.2f} ms, p99 {r['mcap_p99_ms']:.2f} ms; overhead "
-                  f"{r['mcap_overhead'] * 100:+.1f} % of the median step time "
-                  f"({r['mcap_overhead_mean'] * 100:+.1f} % of the mean, "
-                  f"{r['mcap_overhead_steps']} steps); recorder "
-                  f"{r['mcap_write_ms_per_step']:.3f} ms/step, "
-                  f"{r['mcap_write_cpu_ms_per_step']:.3f} ms CPU "
-                  f"({r['mcap_write_fraction'] * 100:.1f} % of a step) "
-                  f"[{time.perf_counter() - t0:.0f} s]")
+                  f"without logging ({r['nolog_steps']} steps, all 7 active); with MCAP p50 "
+                  f"{r['mcap_p50_ms']:.2f} ms, p99 {r['mcap_p99_ms']:.2f} ms")
+            print(f"  MCAP overhead over every step ({r['mcap_overhead_steps']} steps): mean "
+                  f"{r['mcap_overhead_mean'] * 100:+.1f} % ({r['nolog_episode_ms_per_step']:.2f}"
+                  f" -> {r['mcap_episode_ms_per_step']:.2f} ms per step, start and finish "
+                  f"included), p99 {r['mcap_overhead_p99'] * 100:+.1f} % "
+                  f"({r['nolog_all_p99_ms']:.2f} -> {r['mcap_all_p99_ms']:.2f} ms); "
+                  f"ratio of medians {r['mcap_overhead_median'] * 100:+.1f} %")
+            print(f"  recorder per step: mean {r['recorder_step_mean_ms']:.3f} ms, p99 "
+                  f"{r['recorder_step_p99_ms']:.3f} ms, max {r['recorder_step_max_ms']:.3f} ms;"
+                  f" start {r['recorder_start_ms']:.2f} ms, finish "
+                  f"{r['recorder_finish_ms']:.2f} ms [{time.perf_counter() - t0:.0f} s]")
             figures[f"{name}_step_p50_ms"] = r["nolog_p50_ms"]
             figures[f"{name}_step_p99_ms"] = r["nolog_p99_ms"]
             figures[f"{name}_mcap_step_p50_ms"] = r["mcap_p50_ms"]
             figures[f"{name}_mcap_step_p99_ms"] = r["mcap_p99_ms"]
-            figures[f"{name}_mcap_overhead"] = r["mcap_overhead"]
-            figures[f"{name}_mcap_write_fraction"] = r["mcap_write_fraction"]
-    key = "iqn" if figures.get("iqn_mcap_overhead") is not None else "apf"
-    figures["mcap_overhead"] = figures[f"{key}_mcap_overhead"]
-    print("targets: p50 <= 3 ms, p99 <= 15 ms, MCAP overhead <= 10 %")
+            for key in ("mcap_overhead_mean", "mcap_overhead_p99", "mcap_overhead_median",
+                        "recorder_step_mean_ms", "recorder_step_p99_ms"):
+                figures[f"{name}_{key}"] = r[key]
+    key = "iqn" if figures.get("iqn_mcap_overhead_mean") is not None else "apf"
+    figures["mcap_overhead_mean"] = figures[f"{key}_mcap_overhead_mean"]
+    figures["mcap_overhead_p99"] = figures[f"{key}_mcap_overhead_p99"]
+    print("targets: p50 <= 3 ms, p99 <= 15 ms, MCAP overhead (mean) <= 10 %; load average "
+          f"{os.getloadavg()[0]:.2f} (a shared machine: the figures vary from run to run)")
     print(json.dumps(figures))
 
 
