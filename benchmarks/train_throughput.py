@@ -27,7 +27,7 @@ rate, measured then on a quieter machine), with twice the CPU per step: GIL hand
 between many small torch ops, and the two vCPUs do not give two cores' worth of AVX-512
 throughput. The committed IQN runs (4.2-6M steps each) recorded 615-690 inner-loop (median
 per run) and 505-675 end-to-end env steps/s, on a shared machine; the DQN run about 1,470
-and 1,100. Evaluation and checkpointing cost well under 1 % at the real cadence (about 1 s
+and 1,100. Evaluation and checkpointing cost about 1 % at the real cadence (about 1 s
 per 60,000 steps): the gap between the two rates of a real run is the machine's varying
 load over hours (a median of rates against steps over wall time), not evaluation.
 
