@@ -11,9 +11,7 @@ import json
 import subprocess
 
 import pytest
-
-pytest.importorskip("cryptography")
-from test_bridge_netns import (  # noqa: E402
+from test_bridge_netns import (
     PY,
     SPEC,
     hosts,  # noqa: F401 - the fixture
@@ -22,12 +20,12 @@ from test_bridge_netns import (  # noqa: E402
     wait_listening,
 )
 
-from asvnav.fleet import keys  # noqa: E402
-from asvnav.policies.base import make_policy  # noqa: E402
-from asvnav.policies.evaluate import rollout  # noqa: E402
-from asvnav.sim.files import load_scenario  # noqa: E402
-from asvnav.sim_bridge.processes import VesselFleet  # noqa: E402
-from asvnav.sim_bridge.replay import read_run  # noqa: E402
+from asvnav.fleet import keys
+from asvnav.policies.base import make_policy
+from asvnav.policies.evaluate import rollout
+from asvnav.sim.files import load_scenario
+from asvnav.sim_bridge.processes import VesselFleet
+from asvnav.sim_bridge.replay import read_run
 
 pytestmark = pytest.mark.netns
 PORT = 7447

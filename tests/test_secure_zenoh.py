@@ -16,21 +16,19 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("cryptography")
-import zenoh  # noqa: E402
-from cryptography import x509  # noqa: E402
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: E402
-
-from asvnav import protocol as P  # noqa: E402
-from asvnav.cli import main  # noqa: E402
-from asvnav.errors import UserError  # noqa: E402
-from asvnav.fleet import keys  # noqa: E402
-from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command  # noqa: E402
-from asvnav.sim_bridge.replay import read_run  # noqa: E402
-from asvnav.zenoh_session import build_config, effective_settings, open_session  # noqa: E402
+from asvnav import protocol as P
+from asvnav.cli import main
+from asvnav.errors import UserError
+from asvnav.fleet import keys
+from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
+from asvnav.sim_bridge.replay import read_run
+from asvnav.zenoh_session import build_config, effective_settings, open_session
 
 PY = sys.executable
 
