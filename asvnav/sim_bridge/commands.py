@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run secured: mutual TLS and access control with the configs of a "
                    "fleet folder made by `asvnav fleet keys` (DIR/bridge and DIR/vessel-<i> "
                    "for every vessel; endpoints are replaced by a free loopback port)")
+    from asvnav.sim_bridge.run import add_log_args
+
+    add_log_args(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
@@ -151,7 +154,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.engine import StartTimeout
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.replay import read_run, summary_text
-    from asvnav.sim_bridge.run import BridgeOptions, run_bridge, sigterm_as_interrupt
+    from asvnav.sim_bridge.run import (
+        BridgeOptions,
+        run_bridge,
+        sigterm_as_interrupt,
+        start_live_view,
+    )
     from asvnav.zenoh_session import build_config, effective_settings, open_session
 
     try:
@@ -161,6 +169,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     policy, model = _demo_policy(args)
     png = Path(args.out)
     mcap = png.with_suffix(".mcap")
+    if mcap.exists() and not args.overwrite:  # before any process starts
+        raise UserError(f"{mcap} exists: refusing to overwrite a run log (use --overwrite, "
+                        "or another --out)")
     port = free_tcp_port()
     endpoint = f"{'tls' if args.fleet else 'tcp'}/127.0.0.1:{port}"
     bridge_file, vessel_files = _demo_fleet_configs(args.fleet, sc.n_vessels)
@@ -171,13 +182,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     opts = BridgeOptions(run=run, out=mcap, time_limit=args.time_limit, mode=args.mode,
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
-                         scenario_spec=args.scenario,
+                         scenario_spec=args.scenario, overwrite=args.overwrite,
                          zenoh={})
     t0 = time.perf_counter()
     fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
     session: Any = None
     with sigterm_as_interrupt():
         try:
+            opts.live = start_live_view(args.foxglove)
             config = build_config(bridge_file, mode=None if bridge_file else "peer",
                                   listen=[endpoint], multicast_scouting=False)
             opts.zenoh = effective_settings(config)
@@ -205,6 +217,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
             fleet.stop()
             if session is not None:
                 session.close()
+            if opts.live is not None:
+                opts.live.close()
     wall = time.perf_counter() - t0
     log_ = read_run(mcap)
     print(summary_text(log_, result.record))

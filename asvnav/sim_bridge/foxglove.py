@@ -90,7 +90,20 @@ _ENTITY = {
     },
 }
 
-#: JSON schema of foxglove.SceneUpdate (the fields asvnav writes and their siblings).
+def _strict(schema: Any) -> Any:
+    """A copy of `schema` where every object requires all its properties (as Foxglove's
+    published schemas do: a reader may rely on every field being there)."""
+    if isinstance(schema, dict):
+        out = {k: _strict(v) for k, v in schema.items()}
+        if isinstance(schema.get("properties"), dict) and schema.get("type") == "object":
+            out["required"] = list(schema["properties"])
+        return out
+    if isinstance(schema, list):
+        return [_strict(v) for v in schema]
+    return schema
+
+
+#: JSON schema of foxglove.SceneUpdate (every field required, as in Foxglove's own).
 SCENE_UPDATE_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "foxglove.SceneUpdate",
@@ -105,6 +118,7 @@ SCENE_UPDATE_SCHEMA: dict[str, Any] = {
         "entities": {"type": "array", "items": _ENTITY},
     },
 }
+SCENE_UPDATE_SCHEMA = _strict(SCENE_UPDATE_SCHEMA)
 
 _FRAME_TRANSFORM = {
     "type": "object",
@@ -122,6 +136,12 @@ FRAME_TRANSFORMS_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {"transforms": {"type": "array", "items": _FRAME_TRANSFORM}},
 }
+FRAME_TRANSFORMS_SCHEMA = _strict(FRAME_TRANSFORMS_SCHEMA)
+
+#: The primitive lists of a SceneEntity: Foxglove's schema requires all of them (empty ones
+#: included).
+PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
+              "models")
 
 
 #: RGB of `asvnav.plotting.VESSEL_COLORS` (no matplotlib needed to record).
@@ -154,8 +174,15 @@ def _entity(eid: str, stamp: dict[str, int], **prims: Any) -> dict[str, Any]:
     ent: dict[str, Any] = {"timestamp": stamp, "frame_id": WORLD_FRAME, "id": eid,
                            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
                            "metadata": []}
+    ent.update({k: [] for k in PRIMITIVES})
     ent.update(prims)
     return ent
+
+
+def _with_empty_primitives(entity_json: str) -> str:
+    """Entity JSON text (ending in "}") with the primitive lists it lacks added, empty."""
+    missing = "".join(f',"{k}":[]' for k in PRIMITIVES if f'"{k}":' not in entity_json)
+    return entity_json[:-1] + missing + "}"
 
 
 class SceneBuilder:
@@ -238,8 +265,9 @@ class SceneBuilder:
                 ent = _entity(e["id"], {"sec": 1234567, "nsec": 7654321})
                 ent.update({k: v for k, v in e.items() if k != "id"})
                 ents.append(ent)
+            # allow_nan=False: a non-finite scenario value is refused, never written as JSON
             self._static_cache = json.dumps({"deletions": [], "entities": ents},
-                                            separators=(",", ":")).encode()
+                                            separators=(",", ":"), allow_nan=False).encode()
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         return self._static_cache.replace(b'"sec":1234567,"nsec":7654321',
                                           b'"sec":%d,"nsec":%d' % (sec, nsec))
@@ -257,32 +285,85 @@ class SceneBuilder:
                  for i in range(len(self._vessel_tpl))]
         return ('{"deletions":[],"entities":[' + ",".join(parts) + "]}").encode()
 
-    def trail_update(self, stamp_ns: int, trails: list[str]) -> bytes:
-        """SceneUpdate of the trails: one line strip per vessel.
+    def trail_update(self, stamp_ns: int, trails: list[list[str]],
+                     max_points: int | None = None) -> bytes:
+        """SceneUpdate of the trails: one line strip per vessel, each a whole track.
 
-        trails[i]: vessel i's points already as JSON objects joined by commas (see
-        `trail_point`), so that a growing trail costs one point per step to format.
+        trails[i]: vessel i's points already as JSON text (see `trail_point`), so that a
+        growing trail costs one point per step to format. max_points: at most this many
+        points per vessel (None: all): a longer track is thinned to every 2^k-th point (the
+        last one always kept), so that a message stays bounded and the log linear in the
+        steps, while every message still holds the whole track (seeking shows it).
         """
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        parts = [self._trail_tpl[i][0] % (sec, nsec) + pts + self._trail_tpl[i][1]
-                 for i, pts in enumerate(trails)]
+        parts = [self._trail_tpl[i][0] % (sec, nsec) + ",".join(thin_trail(pts, max_points))
+                 + self._trail_tpl[i][1] for i, pts in enumerate(trails)]
         return ('{"deletions":[],"entities":[' + ",".join(parts) + "]}").encode()
 
+    def marker_update(self, stamp_ns: int, vessel: int, kind: str,
+                      lifetime_ns: int) -> bytes:
+        """SceneUpdate with a marker on `vessel` for an event of `kind` (e.g.
+        "shield_intervention"): a red ring and a label in the vessel's frame, frame-locked,
+        that Foxglove removes by itself after `lifetime_ns`."""
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        lsec, lnsec = divmod(int(lifetime_ns), 1_000_000_000)
+        red = {"r": 0.9, "g": 0.1, "b": 0.1, "a": 0.9}
+        pts = [{"x": 1.2 * math.cos(a), "y": 1.2 * math.sin(a), "z": 0.6}
+               for a in np.linspace(0.0, 2 * math.pi, 17)]
+        ent = _entity(f"marker{vessel}", {"sec": sec, "nsec": nsec},
+                      frame_id=f"vessel{vessel}", frame_locked=True,
+                      lifetime={"sec": lsec, "nsec": lnsec},
+                      metadata=[{"key": "event", "value": kind}],
+                      lines=[{"type": 1, "pose": _pose(0.0, 0.0), "thickness": 0.12,
+                              "scale_invariant": False, "points": pts, "color": red,
+                              "colors": [], "indices": []}],
+                      texts=[{"pose": _pose(0.0, 0.0, 1.8), "billboard": True,
+                              "font_size": 12.0, "scale_invariant": True, "color": red,
+                              "text": kind}])
+        return json.dumps({"deletions": [], "entities": [ent]}, separators=(",", ":"),
+                          allow_nan=False).encode()
+
     def frame_transforms(self, stamp_ns: int, states: np.ndarray) -> bytes:
-        """FrameTransforms world -> vessel<i> for every vessel. states: [n, 6]."""
+        """FrameTransforms world -> vessel<i> for every vessel. states: [n, 6].
+
+        A vessel whose position or heading is not finite gets no transform (JSON has no inf).
+        """
         half = 0.5 * states[:, 2]
         qz = np.sin(half).tolist()
         qw = np.cos(half).tolist()
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         xy = states[:, :2].tolist()
-        parts = [_TF_TPL % (sec, nsec, i, xy[i][0], xy[i][1], qz[i], qw[i])
-                 for i in range(states.shape[0])]
+        rows = range(states.shape[0])
+        if not np.isfinite(states[:, :3]).all():  # a vessel that left the reals: no transform
+            rows = np.flatnonzero(np.isfinite(states[:, :3]).all(axis=1)).tolist()
+        parts = [_TF_TPL % (sec, nsec, i, xy[i][0], xy[i][1], qz[i], qw[i]) for i in rows]
         return ('{"transforms":[' + ",".join(parts) + "]}").encode()
 
 
 def trail_point(x: float, y: float) -> str:
-    """One trail point as the JSON text `SceneBuilder.trail_update` expects."""
+    """One trail point as the JSON text `SceneBuilder.trail_update` expects ("" for a
+    non-finite point: it is left out)."""
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return ""
     return '{"x":%.3f,"y":%.3f,"z":0.02}' % (x, y)
+
+
+def thin_trail(points: list[str], max_points: int | None) -> list[str]:
+    """`points` thinned to at most `max_points` (every 2^k-th point, the last one kept).
+
+    The stride is a power of two, so the kept points stay the same from one message to
+    the next until the stride doubles: the drawn track does not jitter.
+    """
+    if max_points is None or len(points) <= max_points:
+        return points
+    keep = max(2, int(max_points))
+    stride = 1
+    while -(-len(points) // stride) > keep - 1:
+        stride *= 2
+    out = points[::stride]
+    if (len(points) - 1) % stride:
+        out.append(points[-1])
+    return out
 
 
 def _json_color(c: dict[str, float]) -> str:
@@ -298,7 +379,7 @@ def _vessel_template(i: int, length: float, width: float, alpha: float) -> str:
     """%-template (sec, nsec) of vessel i's frame-locked entity in frame ``vessel<i>``."""
     c = _json_color(_vessel_rgba(i, alpha))
     ident = '{"x":0,"y":0,"z":0,"w":1}'
-    return (
+    return _with_empty_primitives(
         '{"timestamp":{"sec":%d,"nsec":%d},'
         f'"frame_id":"vessel{i}","id":"vessel{i}","lifetime":{{"sec":0,"nsec":0}},'
         '"frame_locked":true,"metadata":[],'
@@ -322,4 +403,100 @@ def _trail_template(i: int) -> tuple[str, str]:
             '"orientation":{"x":0,"y":0,"z":0,"w":1}},"thickness":0.1,'
             '"scale_invariant":false,"points":[')
     tail = f'],"color":{c},"colors":[],"indices":[]}}]}}'
+    head, tail = _with_empty_primitives(head + "\x00" + tail).split("\x00")
     return head, tail
+
+
+# ---------------------------------------------------------------------------- live view
+DEFAULT_LIVE_HOST = "127.0.0.1"
+
+
+class LiveError(ValueError):
+    """The live view cannot start (foxglove-sdk missing, bad address, port taken)."""
+
+
+def parse_host_port(spec: str) -> tuple[str, int]:
+    """"[HOST:]PORT" -> (host, port); the host defaults to loopback. Port 0: any free one."""
+    text = str(spec).strip()
+    host, sep, port_s = text.rpartition(":")
+    if not sep:
+        host, port_s = DEFAULT_LIVE_HOST, text
+    host = host.strip("[]") or DEFAULT_LIVE_HOST
+    if not port_s.isdigit() or not 0 <= int(port_s) <= 65535 or len(port_s) > 5:
+        raise LiveError(f"--foxglove {text[:80]!r}: expected [HOST:]PORT with a port 0..65535")
+    return host, int(port_s)
+
+
+class LiveServer:
+    """asvnav's channels served live over Foxglove's WebSocket protocol
+    (foxglove.websocket.v1, through the `foxglove-sdk` package: extra ``live``).
+
+    A recorder LiveSink: the recorder declares its channels (`add_channel`) and sends every
+    message it writes (`log`), so a Foxglove app connected to ws://HOST:PORT sees the same
+    topics, schemas and messages as in the MCAP file while the run goes on.
+    """
+
+    def __init__(self, host: str = DEFAULT_LIVE_HOST, port: int = 8765,
+                 name: str = "asvnav") -> None:
+        """Start the server on host:port (port 0: a free one, see `port`)."""
+        try:
+            import foxglove
+        except ImportError:
+            raise LiveError("--foxglove needs the foxglove-sdk package: "
+                            "pip install 'asvnav[live]'") from None
+        self._fg = foxglove
+        self._ctx = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(name=name, host=host, port=port,
+                                                 context=self._ctx)
+        except Exception as exc:  # the SDK raises its own error types (port in use, ...)
+            raise LiveError(f"--foxglove {host}:{port}: cannot serve: {exc}") from None
+        self.host = host
+        self._channels: dict[str, Any] = {}
+
+    @property
+    def port(self) -> int:
+        """The port actually bound."""
+        return int(self._server.port)
+
+    @property
+    def url(self) -> str:
+        """ws://host:port of the server."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    def add_channel(self, topic: str, schema_name: str, schema: bytes) -> None:
+        """Declare a JSON channel with a JSON schema (idempotent per topic)."""
+        if topic in self._channels:
+            return
+        fg = self._fg
+        self._channels[topic] = fg.Channel(
+            topic, schema=fg.Schema(name=schema_name, encoding="jsonschema", data=schema),
+            message_encoding="json", context=self._ctx)
+
+    def log(self, topic: str, payload: bytes, log_time: int) -> None:
+        """Send one message (JSON bytes) on `topic` with log time `log_time` (ns)."""
+        ch = self._channels.get(topic)
+        if ch is not None:
+            ch.log(payload, log_time=int(log_time))
+
+    def close(self) -> None:
+        """Stop the server."""
+        try:
+            self._server.stop()
+        except Exception:  # already stopped
+            pass
+
+
+def start_live(spec: str | None) -> LiveServer | None:
+    """A LiveServer for a `--foxglove [HOST:]PORT` option (None: no live view); says where
+    it serves on stderr."""
+    if spec is None:
+        return None
+    import sys
+
+    host, port = parse_host_port(spec)
+    server = LiveServer(host, port)
+    print(f"foxglove: serving the run live on {server.url} (Foxglove: open connection, "
+          "Foxglove WebSocket)", file=sys.stderr, flush=True)
+    return server

@@ -25,24 +25,34 @@ Metadata records: ``asvnav`` (version, host, python), ``scenario``, ``config``, 
 ``scenario.json`` (asvnav scenario format, floats exact), ``config.json``, ``vessels.json``
 and ``episode.json`` (the `asvnav evaluate` episode record).
 
-Crash safety: messages go into chunks that are closed and flushed to the OS every
-`flush_every` steps, so a killed process leaves a file readable up to its last chunk
-(no summary section; `asvnav replay` reads such a file sequentially and says so).
+Crash safety: messages go into chunks that are closed every `flush_every` steps. Each
+time, the new chunk and its message indexes go to the file in one write together with a
+provisional summary section and footer (the next write starts over them): a killed
+process (even SIGKILL) leaves a complete, indexed MCAP file up to its last chunk, which
+any MCAP reader opens. SIGINT/SIGTERM end the run through `close()`, which writes the
+final summary. The file is opened exclusively: an existing file is never overwritten
+unless `overwrite=True`.
 """
 
 from __future__ import annotations
 
 import base64
+import copy
 import json
 import logging
+import math
 import os
 import platform
+import re
+import signal
 import socket
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
@@ -71,11 +81,38 @@ TOPIC_EPISODE = "/asvnav/episode"
 TOPIC_SCENE = "/scene"
 TOPIC_SCENE_STATIC = "/scene/static"
 TOPIC_SCENE_TRAILS = "/scene/trails"
+TOPIC_SCENE_MARKERS = "/scene/markers"
 TOPIC_TF = "/tf"
 
-#: Event types written on `/asvnav/event`.
+#: Event types the bridge itself writes on `/asvnav/event`. Any other kind that matches
+#: EVENT_KIND_RE may be logged too (e.g. "shield_intervention" from a safety layer).
 EVENT_TYPES = ("run_started", "collision", "goal", "timeout", "fallback", "vessel_lost",
-               "vessel_joined", "model_swapped", "episode_end", "shield_intervention")
+               "vessel_joined", "model_swapped", "episode_end", "shield_intervention",
+               "interrupted", "non_finite", "invalid_event")
+#: What an event kind may look like: short, lower case, no spaces or control characters.
+EVENT_KIND_RE = re.compile(r"[a-z][a-z0-9_.\-]{0,63}")
+#: Event kinds that draw a marker on their vessel in the 3D scene (`/scene/markers`).
+MARKER_EVENTS = ("shield_intervention",)
+#: How long a marker stays in the scene after its event (ns of log time).
+MARKER_LIFETIME_NS = 3_000_000_000
+#: Longest event detail kept (characters).
+MAX_DETAIL = 1000
+#: Points per vessel in one `/scene/trails` message (longer tracks are thinned).
+TRAIL_MAX_POINTS = 400
+
+
+class RecorderError(ValueError):
+    """The recorder refuses an input (an existing file, an unknown vessel, a bad kind)."""
+
+
+class LiveSink(Protocol):
+    """Where the recorder also sends every message as it is written (a live view)."""
+
+    def add_channel(self, topic: str, schema_name: str, schema: bytes) -> None:
+        """Declare a channel (JSON messages, JSON schema `schema`)."""
+
+    def log(self, topic: str, payload: bytes, log_time: int) -> None:
+        """Send one message of `topic`."""
 
 
 def _num_list(kind: str = "number") -> dict[str, Any]:
@@ -127,8 +164,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     },
     "asvnav.Event": {
         "type": "object", "title": "asvnav.Event",
+        "description": "An event: the bridge's own kinds (run_started, collision, goal, "
+                       "timeout, fallback, vessel_lost, vessel_joined, model_swapped, "
+                       "episode_end, interrupted, non_finite) or any other kind "
+                       "(e.g. shield_intervention); vessel null: about the run.",
         "properties": {"step": {"type": "integer"},
-                       "type": {"type": "string", "enum": list(EVENT_TYPES)},
+                       "type": {"type": "string", "pattern": "^[a-z][a-z0-9_.\\-]{0,63}$"},
                        "vessel": {"type": ["integer", "null"]},
                        "detail": {"type": "string"}},
     },
@@ -150,6 +191,7 @@ CHANNELS: dict[str, str] = {
     TOPIC_SCENE: "foxglove.SceneUpdate",
     TOPIC_SCENE_STATIC: "foxglove.SceneUpdate",
     TOPIC_SCENE_TRAILS: "foxglove.SceneUpdate",
+    TOPIC_SCENE_MARKERS: "foxglove.SceneUpdate",
     TOPIC_TF: "foxglove.FrameTransforms",
 }
 
@@ -158,15 +200,125 @@ def _bools(values: np.ndarray) -> str:
 
 
 def _strs(values: Sequence[str]) -> str:
-    return json.dumps(list(values), separators=(",", ":"))
+    return json.dumps([str(v) for v in values], separators=(",", ":"))
 
 
 def _floats(values: Sequence[float | None]) -> str:
-    return ",".join(["null" if v is None else "%.6g" % v for v in values])
+    """Numbers as JSON text; None and non-finite values become null."""
+    return ",".join(["null" if v is None or not math.isfinite(v) else "%.6g" % v
+                     for v in values])
+
+
+def _fixed3(values: list[float]) -> str:
+    """"%.3f" numbers as JSON text, non-finite ones as null (JSON has no inf or NaN)."""
+    return ",".join(["%.3f" % v if math.isfinite(v) else "null" for v in values])
+
+
+def json_safe(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (nested dicts/lists/tuples)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def dumps_safe(value: Any, **kw: Any) -> str:
+    """json.dumps that never writes NaN or Infinity (they become null)."""
+    try:
+        return json.dumps(value, allow_nan=False, **kw)
+    except ValueError:
+        return json.dumps(json_safe(value), allow_nan=False, **kw)
 
 
 def _meta_str(value: Any) -> str:
-    return value if isinstance(value, str) else json.dumps(value, default=str)
+    return value if isinstance(value, str) else dumps_safe(value, default=str)
+
+
+class _CommitSink:
+    """The mcap Writer's output: bytes collect in memory and go to the file in `commit`.
+
+    commit(tail) writes everything collected since the last commit plus `tail` (a
+    provisional summary and footer) with one positioned write at the end of the committed
+    data, so the file on disk is a complete MCAP file after every commit; the next commit
+    overwrites the old tail.
+    """
+
+    # not an io.RawIOBase: the mcap Writer would wrap one in a BufferedWriter
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._base = 0
+        self._buf = bytearray()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        self._buf += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self._base + len(self._buf)
+
+    def flush(self) -> None:
+        """Nothing: bytes reach the file in `commit` only."""
+
+    def commit(self, tail: bytes = b"") -> None:
+        data = bytes(self._buf) + tail
+        view = memoryview(data)
+        pos = self._base
+        while view:
+            n = os.pwrite(self._fd, view, pos)
+            view = view[n:]
+            pos += n
+        self._base += len(self._buf)
+        self._buf.clear()
+        if os.fstat(self._fd).st_size > pos:
+            os.ftruncate(self._fd, pos)
+
+
+class _OffsetBuffer:
+    """An in-memory stream whose tell() starts at `base` (a provisional summary's home)."""
+
+    def __init__(self, base: int) -> None:
+        self._base = base
+        self.data = bytearray()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        self.data += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self._base + len(self.data)
+
+    def flush(self) -> None:
+        """Nothing to flush."""
+
+
+@contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM/SIGHUP back while inside (main thread), so that a second Ctrl-C
+    cannot cut the summary short; they are delivered on leaving."""
+    sigs = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _floats_exact(values: list[float]) -> str:
+    """Numbers as shortest round-trip JSON text; non-finite ones as null."""
+    return ",".join([repr(v) if math.isfinite(v) else "null" for v in values])
 
 
 def host_info() -> dict[str, str]:
@@ -186,11 +338,17 @@ class RunRecorder:
     def __init__(self, path: str | os.PathLike[str], scenario: Scenario,
                  config: dict[str, Any], *, flush_every: int = 10, trail_every: int = 20,
                  static_every: int = 20, step_seconds: float = 0.5,
-                 compression: str = "lz4") -> None:
+                 compression: str = "lz4", overwrite: bool = False,
+                 live: LiveSink | None = None,
+                 marker_events: Sequence[str] = MARKER_EVENTS,
+                 trail_max_points: int = TRAIL_MAX_POINTS) -> None:
         """Open `path` for writing (parent folders are created).
 
         flush_every: steps per chunk (crash safety); trail_every/static_every: steps between
-        trail and static scene messages; step_seconds: simulated time per step.
+        trail and static scene messages; step_seconds: simulated time per step; overwrite:
+        replace an existing file (otherwise RecorderError); live: also send every message
+        there; marker_events: event kinds that put a marker on their vessel in the scene;
+        trail_max_points: points per vessel in a trail message.
         """
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -202,16 +360,33 @@ class RunRecorder:
         self.step_ns = int(round(step_seconds * 1e9))
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[compression]
-        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in finish()/close()
-        self._writer = Writer(self._fh, chunk_size=4 * 1024 * 1024, compression=comp)
+        flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0)
+        flags |= os.O_TRUNC if overwrite else os.O_EXCL
+        try:
+            self._fd = os.open(self.path, flags, 0o644)
+        except FileExistsError:
+            raise RecorderError(f"{self.path} exists: refusing to overwrite a run log "
+                                "(use --overwrite, or another --out/--run)") from None
+        except OSError as exc:
+            raise RecorderError(f"{self.path}: cannot create: {exc.strerror or exc}") from None
+        self._sink = _CommitSink(self._fd)
+        self._writer = Writer(self._sink, chunk_size=64 * 1024 * 1024, compression=comp)
+        self._live = live
+        self.marker_events = tuple(marker_events)
+        self.trail_max_points = max(2, int(trail_max_points))
+        self.event_counts: dict[tuple[str, int | None], int] = {}
+        """(kind, vessel) -> events logged."""
+        self._non_finite_seen = False
+        self._last_step = 0
         self._channels: dict[str, int] = {}
         self._seq = 0
         self._t0_ns = time.time_ns()
         self._scene = SceneBuilder(scenario)
         n = scenario.n_vessels
         self._ids_json = json.dumps(list(range(n)), separators=(",", ":"))
-        self._trails: list[str] = [
-            trail_point(float(scenario.start[i, 0]), float(scenario.start[i, 1]))
+        self._trails: list[list[str]] = [
+            [p] if (p := trail_point(float(scenario.start[i, 0]),
+                                     float(scenario.start[i, 1]))) else []
             for i in range(n)]
         self._steps_since_flush = 0
         self._active: np.ndarray | None = None
@@ -229,8 +404,43 @@ class RunRecorder:
 
     def _put(self, topic: str, step: int, payload: bytes) -> None:
         self._seq += 1
-        self._writer.add_message(self._channels[topic], log_time=self.log_time(step),
+        lt = self.log_time(step)
+        self._writer.add_message(self._channels[topic], log_time=lt,
                                  data=payload, publish_time=time.time_ns(), sequence=self._seq)
+        if self._live is not None:
+            try:
+                self._live.log(topic, payload, lt)
+            except Exception as exc:  # a live view never stops the recording
+                log.warning("live view: %s; no more live messages", exc)
+                self._live = None
+
+    def _commit(self) -> None:
+        """Close the chunk in progress and put it on disk with a provisional summary.
+
+        The provisional summary is what `Writer.finish` would write now, produced by a copy
+        of the writer (chunk, schema, channel, metadata and attachment indexes included),
+        so that the file is a complete MCAP file until the next commit replaces its tail.
+        """
+        with _signals_held():
+            self._commit_held()
+
+    def _commit_held(self) -> None:
+        self._writer.flush()
+        scratch = _OffsetBuffer(self._sink.tell())
+        shadow = copy.copy(self._writer)
+        state = vars(shadow)
+        if {"_Writer__stream", "_Writer__record_builder", "_Writer__summary_offsets"} <= \
+                set(state):
+            # finish() only appends summary offsets and writes through the record builder
+            # (the chunk in progress is empty after flush): a shallow copy with those
+            # three replaced leaves the real writer untouched, at O(1) copying cost
+            state["_Writer__stream"] = scratch
+            state["_Writer__record_builder"] = type(state["_Writer__record_builder"])()
+            state["_Writer__summary_offsets"] = list(state["_Writer__summary_offsets"])
+        else:  # another mcap version: copy everything
+            shadow = copy.deepcopy(self._writer, {id(self._sink): scratch})
+        shadow.finish()
+        self._sink.commit(bytes(scratch.data))
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, vessel_meta: dict[int, dict[str, Any]] | None = None) -> None:
@@ -238,12 +448,23 @@ class RunRecorder:
 
         vessel_meta: per vessel id, what is known about it (model id, host, status...).
         """
+        try:
+            self._start(vessel_meta)
+        except BaseException:
+            os.close(self._fd)
+            self._open = False
+            self.path.unlink(missing_ok=True)
+            raise
+
+    def _start(self, vessel_meta: dict[int, dict[str, Any]] | None) -> None:
         w = self._writer
         w.start(profile=PROFILE, library=LIBRARY)
         schema_ids = {name: w.register_schema(name, "jsonschema", json.dumps(s).encode())
                       for name, s in SCHEMAS.items()}
         for topic, schema in CHANNELS.items():
             self._channels[topic] = w.register_channel(topic, "json", schema_ids[schema])
+            if self._live is not None:
+                self._live.add_channel(topic, schema, json.dumps(SCHEMAS[schema]).encode())
         now = time.time_ns()
         sc = self.scenario
         w.add_metadata("asvnav", host_info())
@@ -251,18 +472,22 @@ class RunRecorder:
             "name": str(sc.name), "level": str(sc.level), "n_vessels": str(sc.n_vessels),
             "n_cores": str(sc.n_cores), "n_obstacles": str(sc.n_obstacles)})
         w.add_metadata("config", {k: _meta_str(v) for k, v in self.config.items()})
-        scen = json.dumps(sc.to_asvnav_dict()).encode()
+        try:
+            scen = json.dumps(sc.to_asvnav_dict(), allow_nan=False).encode()
+        except ValueError:
+            raise RecorderError("the scenario holds a non-finite number: not logged "
+                                "(JSON has no inf or NaN)") from None
         w.add_attachment(now, now, "scenario.json", "application/json", scen)
         w.add_attachment(now, now, "config.json", "application/json",
-                         json.dumps(self.config, indent=1, default=str).encode())
+                         dumps_safe(self.config, indent=1, default=str).encode())
         for vid, meta in sorted((vessel_meta or {}).items()):
             self.set_vessel_meta(vid, meta)
         if vessel_meta:
             w.add_attachment(now, now, "vessels.json", "application/json",
-                             json.dumps({str(k): v for k, v in vessel_meta.items()},
+                             dumps_safe({str(k): v for k, v in vessel_meta.items()},
                                         default=str).encode())
         self._put(TOPIC_SCENE_STATIC, 0, self._scene.static_update(self.log_time(0)))
-        w.flush()
+        self._commit()
 
     def set_vessel_meta(self, vessel: int, meta: dict[str, Any]) -> None:
         """Write a ``vessel.<id>`` metadata record (model id, host, model metadata...)."""
@@ -280,13 +505,20 @@ class RunRecorder:
         exact = np.ascontiguousarray(states, dtype="<f8")
         cols = exact[:, :4].T.tolist()
         n = exact.shape[0]
-        f3 = ",".join(["%.3f"] * n)
+        if np.isfinite(exact).all():
+            f3 = ",".join(["%.3f"] * n)
+            x, y, th, sp = (f3 % tuple(c) for c in cols)
+        else:  # display columns get null; `exact` keeps the bits
+            x, y, th, sp = (_fixed3(c) for c in cols)
+            if not self._non_finite_seen:
+                self._non_finite_seen = True
+                bad = np.flatnonzero(~np.isfinite(exact).all(axis=1)).tolist()
+                self.event(step, "non_finite", int(bad[0]),
+                           f"non-finite state of vessel(s) {bad} (logged as null)")
         msg = ('{"step":%d,"t":%s,"ids":%s,"x":[%s],"y":[%s],"theta":[%s],"speed":[%s],'
                '"active":[%s],"exact":"%s"}' % (
-                   step, repr(step * self.step_ns / 1e9), self._ids_json,
-                   f3 % tuple(cols[0]), f3 % tuple(cols[1]), f3 % tuple(cols[2]),
-                   f3 % tuple(cols[3]), _bools(active),
-                   base64.b64encode(exact.tobytes()).decode("ascii")))
+                   step, repr(step * self.step_ns / 1e9), self._ids_json, x, y, th, sp,
+                   _bools(active), base64.b64encode(exact.tobytes()).decode("ascii")))
         self._put(TOPIC_STATE, step, msg.encode())
         lt = self.log_time(step)
         self._put(TOPIC_TF, step, self._scene.frame_transforms(lt, states))
@@ -316,69 +548,122 @@ class RunRecorder:
         self._put(TOPIC_ACTION, step, (
             '{"step":%d,"ids":%s,"action":[%s],"source":%s,"model_id":%s,'
             '"decision_latency_s":[%s],"round_trip_s":[%s]}' % (
-                step, ids_json, ",".join(map(str, decisions["action"])),
+                step, ids_json, ",".join([str(int(a)) for a in decisions["action"]]),
                 _strs(decisions["source"]), _strs(decisions["model_id"]),
                 _floats(decisions["decision_latency_s"]),
                 _floats(decisions["round_trip_s"]))).encode())
         self._put(TOPIC_REWARD, step, (
             '{"step":%d,"ids":%s,"reward":[%s],"collision":[%s],"reached":[%s],'
             '"truncated":[%s]}' % (
-                step, ids_json, ",".join(map(repr, reward[ids].tolist())),
+                step, ids_json, _floats_exact(reward[ids].tolist()),
                 _bools(collision[ids]), _bools(reached[ids]), _bools(truncated[ids]))
         ).encode())
         nxt = step + 1
         self._put_state(nxt, states, active)
         xy = states[ids, :2].tolist()
         for i, (x, y) in zip(ids, xy, strict=True):
-            self._trails[i] += "," + trail_point(x, y)
+            p = trail_point(x, y)
+            if p:
+                self._trails[i].append(p)
         if nxt % self.trail_every == 0:
             self._put(TOPIC_SCENE_TRAILS, nxt,
-                      self._scene.trail_update(self.log_time(nxt), self._trails))
+                      self._scene.trail_update(self.log_time(nxt), self._trails,
+                                               self.trail_max_points))
         if nxt % self.static_every == 0:
             self._put(TOPIC_SCENE_STATIC, nxt, self._scene.static_update(self.log_time(nxt)))
+        self._last_step = max(self._last_step, nxt)
         self._steps_since_flush += 1
         if self._steps_since_flush >= self.flush_every:
-            self._writer.flush()
+            self._commit()
             self._steps_since_flush = 0
         self.write_cpu_seconds += time.thread_time() - c
         self.write_seconds += time.perf_counter() - t
 
     def event(self, step: int, type: str, vessel: int | None = None, detail: str = "") -> None:
-        """Log an event (one of EVENT_TYPES) at `step`, about `vessel` (None: the run)."""
-        if type not in EVENT_TYPES:
-            raise ValueError(f"unknown event type {type!r}")
+        """Log an event at `step`, about `vessel` (None: the run).
+
+        type: one of EVENT_TYPES or any other kind matching EVENT_KIND_RE: this is the hook
+        for other layers (e.g. a safety layer's "shield_intervention", forwarded by an
+        ActionSource's events()). Kinds in `marker_events` also put a marker on their
+        vessel in the scene (`/scene/markers`). Events may come from the network, so
+        nothing here raises: a bad kind is logged as "invalid_event", a vessel id that is
+        not one of the scenario's as None, both with the original in `detail` (escaped),
+        which is cut to MAX_DETAIL characters.
+        """
+        n = self.scenario.n_vessels
+        notes = []
+        if not isinstance(type, str) or not EVENT_KIND_RE.fullmatch(type):
+            notes.append(f"kind {str(type)[:80]!r}")
+            type = "invalid_event"
+        if vessel is not None:
+            if isinstance(vessel, bool) or not isinstance(vessel, int | np.integer) \
+                    or not 0 <= int(vessel) < n:
+                notes.append(f"vessel {str(vessel)[:40]!r}")
+                vessel = None
+            else:
+                vessel = int(vessel)
+        detail = str(detail)
+        if notes:
+            detail = "invalid " + ", ".join(notes) + (f": {detail}" if detail else "")
+        step = int(step)
         t = time.perf_counter()
+        detail = str(detail)[:MAX_DETAIL]
         log.info("event step %d %s vessel %s %s", step, type, vessel, detail)
         self._put(TOPIC_EVENT, step, json.dumps({"step": step, "type": type, "vessel": vessel,
                                                  "detail": detail}).encode())
+        key = (type, vessel)
+        self.event_counts[key] = self.event_counts.get(key, 0) + 1
+        if vessel is not None and type in self.marker_events:
+            self._put(TOPIC_SCENE_MARKERS, step, self._scene.marker_update(
+                self.log_time(step), vessel, type, MARKER_LIFETIME_NS))
         self.write_seconds += time.perf_counter() - t
 
     def finish(self, record: dict[str, Any], step: int) -> None:
         """Log the episode record (topic, metadata, attachment) and close the file."""
         if not self._open:
             return
+        # the last trail message holds every point (one message: the log stays linear)
         self._put(TOPIC_SCENE_TRAILS, step, self._scene.trail_update(self.log_time(step),
                                                                       self._trails))
-        payload = json.dumps(record).encode()
+        payload = dumps_safe(record).encode()
         self._put(TOPIC_EPISODE, step, payload)
         w = self._writer
         w.flush()
         w.add_metadata("episode", {
             "success": str(record.get("success")), "collisions": str(record.get("collisions")),
             "timeouts": str(record.get("timeouts")), "steps": str(step),
-            "outcomes": json.dumps([v["outcome"] for v in record.get("vessels", [])])})
+            "outcomes": json.dumps([str(v.get("outcome")) for v in record.get("vessels", [])])})
         now = time.time_ns()
         w.add_attachment(now, now, "episode.json", "application/json", payload)
-        w.finish()
-        self._fh.close()
-        self._open = False
+        self._finish_file()
 
-    def close(self) -> None:
-        """Flush what was recorded and close the file without a summary (an aborted run)."""
+    def _finish_file(self) -> None:
+        with _signals_held():
+            try:
+                self._writer.finish()
+                self._sink.commit()
+            finally:
+                os.close(self._fd)
+                self._open = False
+
+    def abandon(self) -> None:
+        """Before `start`: close and remove the file (the run never began)."""
+        if self._open and self._seq == 0:
+            os.close(self._fd)
+            self._open = False
+            self.path.unlink(missing_ok=True)
+
+    def close(self, reason: str = "interrupted") -> None:
+        """End an aborted run (interrupt, signal, error): log an "interrupted" event, then
+        write the summary and footer, so the file is complete (without an episode record)."""
         if not self._open:
             return
         try:
-            self._writer.flush()
-        finally:
-            self._fh.close()
-            self._open = False
+            try:
+                self.event(self._last_step, "interrupted", None, reason)
+                self._put(TOPIC_SCENE_TRAILS, self._last_step, self._scene.trail_update(
+                    self.log_time(self._last_step), self._trails, self.trail_max_points))
+            finally:
+                self._finish_file()
+        except OSError as exc:
+            log.warning("could not finish %s: %s", self.path, exc)

@@ -102,10 +102,32 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
                    help="MCAP file (default runs/<RUN>.mcap)")
     p.add_argument("--flush-every", type=positive_int, default=10,
                    help="steps per MCAP chunk written to disk (default 10)")
+    add_log_args(p)
     p.add_argument("--json", action="store_true",
                    help="print the episode record as one JSON line on stdout")
     add_bridge_zenoh_args(p)
     p.set_defaults(func=cmd_sim_run)
+
+
+def add_log_args(p: argparse.ArgumentParser) -> None:
+    """--overwrite and --foxglove (shared by `sim run` and `demo`)."""
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing MCAP file (default: refuse to start)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None,
+                   help="also serve the run live over Foxglove's WebSocket protocol while it "
+                   "records (host default 127.0.0.1; needs pip install 'asvnav[live]')")
+
+
+def start_live_view(spec: str | None) -> Any:
+    """The LiveServer of --foxglove (None without it); a one-line UserError if it fails."""
+    if spec is None:
+        return None
+    from asvnav.sim_bridge.foxglove import LiveError, start_live
+
+    try:
+        return start_live(spec)
+    except LiveError as exc:
+        raise UserError(str(exc)) from None
 
 
 def default_run_id() -> str:
@@ -159,6 +181,10 @@ class BridgeOptions:
     scenario_spec: str = ""
     zenoh: dict[str, Any] = field(default_factory=dict)
     """Resolved Zenoh options, for the record only."""
+    overwrite: bool = False
+    """Replace an existing log file (otherwise the run refuses to start)."""
+    live: Any = None
+    """A recorder LiveSink (asvnav.sim_bridge.foxglove.LiveServer) or None."""
 
     def config(self) -> dict[str, Any]:
         """The resolved configuration written to the MCAP file."""
@@ -181,8 +207,12 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
     (then without the episode record).
     """
     from asvnav.sim_bridge.engine import PolicySource, run_episode
-    from asvnav.sim_bridge.recorder import RunRecorder
+    from asvnav.sim_bridge.recorder import RecorderError, RunRecorder
 
+    if opts.out is not None and not opts.overwrite and os.path.lexists(opts.out):
+        # early, before waiting for vessels; the recorder's exclusive create is the guarantee
+        raise UserError(f"{opts.out} exists: refusing to overwrite a run log (use "
+                        "--overwrite, or another --out/--run)")
     source: Any
     vessels = None
     vessel_meta: dict[int, dict[str, Any]] = {}
@@ -220,17 +250,25 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
                               "status": st}
     recorder = None
     if opts.out is not None:
-        recorder = RunRecorder(opts.out, scenario, opts.config(), flush_every=opts.flush_every,
-                               step_seconds=scenario.vessel_params(0).dt
-                               * scenario.vessel_params(0).n_sub)
-        recorder.start(vessel_meta)
+        try:
+            recorder = RunRecorder(opts.out, scenario, opts.config(),
+                                   flush_every=opts.flush_every,
+                                   step_seconds=scenario.vessel_params(0).dt
+                                   * scenario.vessel_params(0).n_sub,
+                                   overwrite=opts.overwrite, live=opts.live)
+            recorder.start(vessel_meta)
+        except RecorderError as exc:
+            if vessels is not None:
+                vessels.close()
+            raise UserError(str(exc)) from None
     try:
         result = run_episode(scenario, source, recorder, mode=opts.mode,
                              time_limit=opts.time_limit, action_timeout=opts.action_timeout,
                              period=opts.period, index=opts.index)
-    except BaseException:
-        if recorder is not None:
-            recorder.close()
+    except BaseException as exc:
+        if recorder is not None:  # SIGINT/SIGTERM arrive as KeyboardInterrupt: finish the file
+            recorder.close("interrupted (signal)" if isinstance(exc, KeyboardInterrupt)
+                           else f"{type(exc).__name__}: {exc}"[:200])
         if vessels is not None:
             try:
                 vessels.end("aborted", {})
@@ -296,7 +334,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,
         period=args.period, flush_every=args.flush_every, policy=args.policy,
         policy_params=params, index=index, scenario_spec=spec,
-        zenoh={})
+        zenoh={}, overwrite=args.overwrite)
     config = None
     if args.policy is None:
         from asvnav.zenoh_session import effective_settings
@@ -306,6 +344,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     session = None
     try:
         with sigterm_as_interrupt():
+            opts.live = start_live_view(args.foxglove)
             if config is not None:
                 from asvnav.zenoh_session import open_session
 
@@ -322,6 +361,8 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     finally:
         if session is not None:
             session.close()
+        if opts.live is not None:
+            opts.live.close()
     print(format_result(result, scenario), file=sys.stderr)
     print(f"wrote {out}", file=sys.stderr)
     if args.json:
