@@ -233,12 +233,12 @@ def test_recorder_accounts_its_write_time(apf_run):
     assert read_run(path).last_step == res.steps
 
 
-def test_killed_bridge_leaves_a_readable_file(tmp_path):
-    """SIGKILL the bridge mid-run: the file reads up to its last chunk and verifies."""
-    out = tmp_path / "killed.mcap"
+def _stopped_bridge(tmp_path: Path, sig: signal.Signals, name: str) -> tuple[Path, int]:
+    """A realtime bridge run stopped by `sig` once 30 steps are on disk; (log, exit code)."""
+    out = tmp_path / f"{name}.mcap"
     proc = subprocess.Popen(
         [PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy", "apf", "--mode",
-         "realtime", "--period", "0.02", "--flush-every", "5", "--run", "killed",
+         "realtime", "--period", "0.02", "--flush-every", "5", "--run", name,
          "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
     try:
@@ -251,24 +251,71 @@ def test_killed_bridge_leaves_a_readable_file(tmp_path):
                 except RunLogError:  # the header and attachments are not all on disk yet
                     pass
             time.sleep(0.05)
-        assert proc.poll() is None, "the run ended before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
+        assert proc.poll() is None, "the run ended before it could be stopped"
+        proc.send_signal(sig)
+        rc = proc.wait(20)
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait(10)
+    return out, rc
+
+
+def _standard_readers(path: Path) -> dict[str, int]:
+    """Messages read by the mcap library's readers: seeking (make_reader on a file, with its
+    summary), non-seeking in log-time order (its default) and in file order."""
+    from mcap.reader import NonSeekingReader
+
+    out = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        out["seeking"] = sum(1 for _ in reader.iter_messages())
+        assert out["seeking"] == summary.statistics.message_count
+    with open(path, "rb") as fh:
+        out["non-seeking"] = sum(1 for _ in NonSeekingReader(fh).iter_messages())
+    with open(path, "rb") as fh:
+        out["non-seeking unordered"] = sum(
+            1 for _ in NonSeekingReader(fh).iter_messages(log_time_order=False))
+    return out
+
+
+def test_killed_bridge_leaves_a_complete_file(tmp_path):
+    """SIGKILL the bridge mid-run: the file is a complete MCAP file up to its last chunk,
+    which every standard reader opens, and which verifies."""
+    out, rc = _stopped_bridge(tmp_path, signal.SIGKILL, "killed")
+    assert rc == -signal.SIGKILL
     log = read_run(out)
-    assert log.truncated and log.episode is None
+    assert log.truncated and log.episode is None and not log.interrupted
     assert log.last_step >= 30
     assert log.last_step % 5 == 0, "a chunk holds whole steps"
+    counts = _standard_readers(out)
+    assert set(counts.values()) == {log.messages}, counts
     assert verify(log).ok
     rec = episode_from_log(log)
     assert rec["n_vessels"] == 7 and len(rec["vessels"][0]["trajectory"]) >= 2
+    assert rec["truncated"] is True
     res = subprocess.run([PY, "-m", "asvnav", "replay", str(out), "--summary", "--verify"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert "TRUNCATED" in res.stdout and "verify: ok" in res.stdout
     assert "truncated" in res.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupted_bridge_finishes_its_file(tmp_path, sig):
+    """SIGINT/SIGTERM: the bridge writes an "interrupted" event, the summary and the footer."""
+    out, rc = _stopped_bridge(tmp_path, sig, f"stopped-{sig.name}")
+    assert rc == 130
+    log = read_run(out)
+    assert not log.truncated and log.interrupted and log.episode is None
+    assert log.events[-1]["type"] == "interrupted"
+    assert log.error is None
+    counts = _standard_readers(out)
+    assert set(counts.values()) == {log.messages}, counts
+    assert verify(log).ok
+    assert "unfinished" in {v["outcome"] for v in episode_from_log(log)["vessels"]}
 
 
 def test_cut_file_reads_up_to_the_cut(apf_run, tmp_path):

@@ -122,6 +122,7 @@ def test_json_record_has_the_evaluate_shape(good):
     from asvnav.policies.evaluate import PolicySpec, evaluate
 
     want = evaluate([load_scenario(SPEC)], PolicySpec("apf"), workers=1)[0]
+    assert rec.pop("events")["episode_end"] == {"run": 1}  # events per kind and vessel
     assert rec.keys() == want.keys()
     assert rec["vessels"][0].keys() == want["vessels"][0].keys()
     assert {k: v for k, v in rec.items() if k != "index"} == \

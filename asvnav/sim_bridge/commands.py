@@ -102,7 +102,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         path = render_gif(run, out) if out.suffix.lower() == ".gif" else render_png(run, out)
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
-        print(json.dumps(record))
+        from asvnav.sim_bridge.replay import event_counts
+
+        # the evaluate-shaped record, plus the events per kind and vessel
+        print(json.dumps({**record, "events": event_counts(run)}))
     return rc
 
 

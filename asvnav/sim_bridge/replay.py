@@ -13,9 +13,14 @@ energy, events and latency statistics, `render_png` / `render_gif` draw it.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import logging
 import os
+import stat
+import struct
+import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from asvnav.sim.layout import OBS_DIM, action_energy
-from asvnav.sim.scenario import Scenario, scenario_from_dict
+from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 from asvnav.sim_bridge import recorder as R
 
 log = logging.getLogger(__name__)
@@ -52,27 +57,70 @@ class RunLog:
     episode: dict[str, Any] | None = None
     """The episode record the bridge wrote at the end (None if it never got there)."""
     truncated: bool = False
-    """The file ends before its footer (the writer was killed or the file was cut)."""
+    """The log ends before the run did: the file ends before its footer (cut), or it ends
+    without the episode record and without an "interrupted" event (the writer was killed
+    after a chunk: the recorder keeps the file complete up to its last chunk)."""
+    interrupted: bool = False
+    """The run was stopped (SIGINT/SIGTERM, an error): an "interrupted" event, no episode."""
     error: str | None = None
     """What stopped the reading early, if anything."""
     messages: int = 0
     topics: dict[str, int] = field(default_factory=dict)
     schemas: dict[str, str] = field(default_factory=dict)
     """topic -> schema name."""
+    _scenario: Scenario | None = field(default=None, repr=False)
+    bad_messages: int = 0
+    """Messages skipped because they did not decode or did not fit (counted, not fatal)."""
+    bad_examples: list[str] = field(default_factory=list)
+    """What was wrong with the first few of them."""
+    corrupt_records: int = 0
+    """MCAP records skipped because they did not parse (a damaged chunk, a bad CRC)."""
+    stopped_early: bool = False
+    """Reading stopped before the end of the file: what follows could not be read."""
+
+    def bad(self, what: str) -> None:
+        """Count one skipped message, keeping the first few reasons."""
+        self.bad_messages += 1
+        if len(self.bad_examples) < MAX_EXAMPLES:
+            self.bad_examples.append(what[:200])
 
     @property
     def scenario(self) -> Scenario:
-        """The logged scenario (from the scenario.json attachment, floats exact)."""
-        raw = self.attachments.get("scenario.json")
-        if raw is None:
-            raise RunLogError(f"{self.path}: no scenario.json attachment")
-        return scenario_from_dict(json.loads(raw), source=f"{self.path}:scenario.json")
+        """The logged scenario (from the scenario.json attachment, floats exact).
+
+        Raises RunLogError if it is missing or not a valid scenario."""
+        if self._scenario is None:
+            raw = self.attachments.get("scenario.json")
+            if raw is None:
+                raise RunLogError(f"{self.path}: no scenario.json attachment")
+            try:
+                self._scenario = scenario_from_dict(json.loads(raw),
+                                                    source=f"{self.path}:scenario.json")
+            except (ValueError, RecursionError, TypeError, KeyError, AttributeError,
+                    IndexError, OverflowError) as exc:
+                # ScenarioError is a ValueError; the others are what a hostile file gives
+                msg = str(exc) if isinstance(exc, ScenarioError) else \
+                    f"{type(exc).__name__}: {str(exc)[:120]}"
+                raise RunLogError(f"{self.path}: bad scenario.json attachment: "
+                                  f"{msg}") from None
+        return self._scenario
 
     @property
     def config(self) -> dict[str, Any]:
-        """The resolved run configuration (config.json attachment)."""
+        """The resolved run configuration (config.json attachment; {} if unreadable)."""
         raw = self.attachments.get("config.json")
-        return json.loads(raw) if raw else {}
+        try:
+            cfg = json.loads(raw) if raw else {}
+        except (ValueError, RecursionError):
+            return {}
+        return cfg if isinstance(cfg, dict) else {}
+
+    def config_number(self, key: str, default: float, lo: float, hi: float) -> float:
+        """A number of the config, `default` if missing or outside lo..hi."""
+        v = self.config.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= v <= hi:
+            return default
+        return v
 
     @property
     def last_step(self) -> int:
@@ -80,79 +128,348 @@ class RunLog:
         return max(self.states) if self.states else -1
 
 
+MAGIC = b"\x89MCAP0\r\n"
+#: Largest record, and largest decompressed chunk, the reader accepts (bytes).
+MAX_RECORD = 1 << 30
+#: Largest vessel id and step accepted in a message.
+MAX_ID = 100_000
+MAX_STEP = 10**9
+#: Undecodable messages described in `RunLog.bad_examples`.
+MAX_EXAMPLES = 5
+#: Topics that --verify needs.
+VERIFY_TOPICS = (R.TOPIC_STATE, R.TOPIC_ACTION, R.TOPIC_REWARD, R.TOPIC_OBS)
+
+
+class _Bad(ValueError):
+    """One message is not what its topic says (caught per message and counted)."""
+
+
+def _int(v: Any, what: str, lo: int = 0, hi: int = MAX_STEP) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise _Bad(f"{what} is not an integer in {lo}..{hi}")
+    return v
+
+
+def _ids(msg: dict[str, Any]) -> list[int]:
+    ids = msg.get("ids")
+    if not isinstance(ids, list) or len(ids) > MAX_ID:
+        raise _Bad("ids is not a list")
+    out = [_int(i, "an id", 0, MAX_ID) for i in ids]
+    if len(set(out)) != len(out):
+        raise _Bad("ids repeat")
+    return out
+
+
+def _col(msg: dict[str, Any], key: str, k: int, kinds: tuple[type, ...],
+         nullable: bool = False) -> list[Any]:
+    col = msg.get(key)
+    if not isinstance(col, list) or len(col) != k:
+        raise _Bad(f"{key} is not a list of {k}")
+    for v in col:
+        if v is None and nullable:
+            continue
+        if not isinstance(v, kinds) or (bool not in kinds and isinstance(v, bool)):
+            raise _Bad(f"{key} holds a {type(v).__name__}")
+    return col
+
+
+def _floats_b64(text: Any, shape: tuple[int, int], key: str) -> np.ndarray:
+    if not isinstance(text, str) or len(text) > 4 * (shape[0] * shape[1] * 8 + 2) // 3 + 4:
+        raise _Bad(f"{key} is not base64 of float64 {list(shape)}")
+    try:
+        raw = base64.b64decode(text, validate=True)
+    except ValueError:
+        raise _Bad(f"{key} is not base64") from None
+    if len(raw) != shape[0] * shape[1] * 8:
+        raise _Bad(f"{key} holds {len(raw)} bytes, not float64 {list(shape)}")
+    return np.frombuffer(raw, dtype="<f8").reshape(shape)
+
+
 def _decode(topic: str, data: bytes, run: RunLog) -> None:
-    msg = json.loads(data)
-    if topic == R.TOPIC_STATE:
-        n = len(msg["ids"])
-        msg["exact"] = np.frombuffer(base64.b64decode(msg["exact"]), dtype="<f8").reshape(n, 6)
-        run.states[int(msg["step"])] = msg
-    elif topic == R.TOPIC_OBS:
-        k = len(msg["ids"])
-        msg["obs"] = np.frombuffer(base64.b64decode(msg["obs"]), dtype="<f8").reshape(k, OBS_DIM)
-        run.observations[int(msg["step"])] = msg
-    elif topic == R.TOPIC_ACTION:
-        run.actions[int(msg["step"])] = msg
-    elif topic == R.TOPIC_REWARD:
-        run.rewards[int(msg["step"])] = msg
-    elif topic == R.TOPIC_EVENT:
-        run.events.append(msg)
-    elif topic == R.TOPIC_EPISODE:
+    """Decode and check one message of an asvnav topic into `run`; raises _Bad."""
+    if topic not in _TOPICS:
+        return
+    try:
+        msg = json.loads(data)
+    except (ValueError, RecursionError) as exc:
+        raise _Bad(f"not JSON ({type(exc).__name__})") from None
+    if not isinstance(msg, dict):
+        raise _Bad("not a JSON object")
+    if topic == R.TOPIC_EPISODE:
         run.episode = msg
+        return
+    step = _int(msg.get("step"), "step")
+    if topic == R.TOPIC_EVENT:
+        kind = msg.get("type")
+        vessel = msg.get("vessel")
+        if not isinstance(kind, str) or not R.EVENT_KIND_RE.fullmatch(kind):
+            raise _Bad("event type is not an event kind")
+        if vessel is not None:
+            _int(vessel, "event vessel", 0, MAX_ID)
+        if not isinstance(msg.get("detail", ""), str):
+            raise _Bad("event detail is not a string")
+        run.events.append(msg)
+        return
+    ids = _ids(msg)
+    k = len(ids)
+    if topic == R.TOPIC_STATE:
+        msg["exact"] = _floats_b64(msg.get("exact"), (k, 6), "exact")
+        _col(msg, "active", k, (bool,))
+        run.states[step] = msg
+    elif topic == R.TOPIC_OBS:
+        msg["obs"] = _floats_b64(msg.get("obs"), (k, OBS_DIM), "obs")
+        run.observations[step] = msg
+    elif topic == R.TOPIC_ACTION:
+        for a in _col(msg, "action", k, (int,)):
+            _int(a, "an action", 0, 8)
+        _col(msg, "source", k, (str,))
+        _col(msg, "model_id", k, (str,))
+        _col(msg, "decision_latency_s", k, (int, float), nullable=True)
+        _col(msg, "round_trip_s", k, (int, float), nullable=True)
+        run.actions[step] = msg
+    elif topic == R.TOPIC_REWARD:
+        _col(msg, "reward", k, (int, float), nullable=True)
+        for key in ("collision", "reached", "truncated"):
+            _col(msg, key, k, (bool,))
+        run.rewards[step] = msg
+
+
+_TOPICS = frozenset({R.TOPIC_STATE, R.TOPIC_OBS, R.TOPIC_ACTION, R.TOPIC_REWARD,
+                     R.TOPIC_EVENT, R.TOPIC_EPISODE})
+
+
+@dataclass
+class _Scan:
+    """What `_scan_records` found besides the records themselves."""
+
+    footer: bool = False
+    cut: bool = False
+    """The file ends inside a record (a killed writer, a cut copy)."""
+    stopped: str | None = None
+    """Why reading stopped before the end of the file (unreadable bytes after it)."""
+    corrupt: int = 0
+    """Records skipped because their content did not parse (bad chunk, bad CRC...)."""
+    first_corrupt: str | None = None
+
+
+def _decompress(chunk: Any) -> bytes:
+    size = int(chunk.uncompressed_size)
+    if size > MAX_RECORD:
+        raise ValueError(f"chunk claims {size} bytes uncompressed")
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        d = lz4.frame.LZ4FrameDecompressor()
+        data = d.decompress(chunk.data, max_length=size + 1)
+        if not d.eof:
+            raise ValueError("lz4 frame incomplete or larger than announced")
+    elif chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unknown compression {str(chunk.compression)[:20]!r}")
+    if len(data) != size:
+        raise ValueError(f"chunk holds {len(data)} bytes, announced {size}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    return bytes(data)
+
+
+def _records_in(data: bytes, outer: bool) -> Iterator[Any]:
+    """Parse MCAP records from `data` (a chunk's content when not outer)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import (
+        Attachment,
+        Channel,
+        Chunk,
+        DataEnd,
+        Footer,
+        Message,
+        Metadata,
+        Schema,
+    )
+
+    pos = 0
+    end = len(data)
+    while pos < end:
+        if end - pos < 9:
+            raise ValueError("record header cut")
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        pos += 9
+        if length > end - pos:
+            raise ValueError("record longer than its container")
+        body = data[pos:pos + length]
+        pos += length
+        stream = ReadDataStream(io.BytesIO(body))
+        if opcode == 0x03:
+            yield Schema.read(stream)
+        elif opcode == 0x04:
+            yield Channel.read(stream)
+        elif opcode == 0x05:
+            yield Message.read(stream, length)
+        elif outer and opcode == 0x06:
+            yield Chunk.read(stream)
+        elif outer and opcode == 0x0C:
+            yield Metadata.read(stream)
+        elif outer and opcode == 0x09:
+            yield Attachment.read(stream)
+        elif outer and opcode == 0x0F:
+            yield DataEnd.read(stream)
+        elif outer and opcode == 0x02:
+            yield Footer.read(stream)
+
+
+_PARSE_ERRORS = (ValueError, struct.error, EOFError, OverflowError, MemoryError, IndexError,
+                 KeyError, TypeError)
+
+
+def _scan_records(fh: Any, size: int, scan: _Scan) -> Iterator[Any]:
+    """Every readable record of an MCAP file, chunks opened: Schema, Channel, Message,
+    Metadata, Attachment (others skipped). Never raises on bad content: a record that does
+    not parse is skipped and counted (its length is known); a length past the end of the
+    file is a cut; a length beyond MAX_RECORD stops the reading (scan.stopped)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Chunk, DataEnd, Footer
+
+    pos = len(MAGIC)
+    in_summary = False
+    while True:
+        head = fh.read(9)
+        if not head:
+            return
+        if len(head) < 9:
+            scan.cut = True
+            return
+        opcode, length = struct.unpack("<BQ", head)
+        pos += 9
+        if length > size - pos:
+            scan.cut = True
+            return
+        if length > MAX_RECORD:
+            scan.stopped = f"a record of {length} bytes at offset {pos - 9}"
+            return
+        if opcode == 0x02 and length == 20 and pos + length == size - len(MAGIC):
+            scan.footer = True  # the footer, followed by the closing magic
+            return
+        if in_summary:  # summary section: everything it holds is in the data section
+            fh.seek(length, os.SEEK_CUR)
+            pos += length
+            continue
+        body = fh.read(length)
+        pos += length
+        try:
+            recs = list(_records_in(head + body, outer=True))
+            for rec in recs:
+                if isinstance(rec, Chunk):
+                    inner = list(_records_in(_decompress(rec), outer=False))
+                    yield from inner
+                elif isinstance(rec, DataEnd):
+                    in_summary = True
+                elif not isinstance(rec, Footer):
+                    yield rec
+        except (McapError, *_PARSE_ERRORS) as exc:
+            scan.corrupt += 1
+            if scan.first_corrupt is None:
+                scan.first_corrupt = (f"record at offset {pos - length - 9}: "
+                                      f"{type(exc).__name__}: {str(exc)[:120]}")
+
+
+def _iter_log(path: Path, scan: _Scan) -> Iterator[Any]:
+    """Open `path` (a regular file only: no FIFO, no device) and scan its records."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise RunLogError(f"{path}: cannot open: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise RunLogError(f"{path}: not a regular file")
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise RunLogError(f"{path}: not an MCAP file (bad magic)")
+        yield from _scan_records(fh, st.st_size, scan)
 
 
 def read_run(path: str | os.PathLike[str]) -> RunLog:
-    """Read an asvnav run log; tolerate a truncated file (read what is there, flag it).
+    """Read an asvnav run log; tolerate a damaged file (read what is there, flag it).
 
-    Raises RunLogError if the file is missing or not an MCAP file at all.
+    Undecodable messages are skipped and counted (`bad_messages`), unreadable records too
+    (`corrupt_records`); a file cut short is `truncated`; bytes that cannot be read past
+    some point make `stopped_early`. Raises RunLogError if the file is missing, not an
+    MCAP file, or has no (valid) scenario.
     """
-    from mcap.exceptions import InvalidMagic, McapError
-    from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
     p = Path(path)
     run = RunLog(path=p)
-    try:
-        fh = open(p, "rb")  # noqa: SIM115 - closed below
-    except OSError as exc:
-        raise RunLogError(f"{p}: cannot open: {exc.strerror or exc}") from None
+    scan = _Scan()
     schemas: dict[int, str] = {}
     channels: dict[int, str] = {}
-    footer = False
-    with fh:
-        reader = StreamReader(fh, skip_magic=False)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                    run.schemas[rec.topic] = schemas.get(rec.schema_id, "")
-                elif isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id, "")
-                    run.messages += 1
-                    run.topics[topic] = run.topics.get(topic, 0) + 1
-                    _decode(topic, rec.data, run)
-                elif isinstance(rec, Metadata):
-                    run.metadata[rec.name] = dict(rec.metadata)
-                elif isinstance(rec, Attachment):
-                    run.attachments[rec.name] = bytes(rec.data)
-                elif isinstance(rec, Footer):
-                    footer = True
-        except InvalidMagic as exc:
-            if run.messages == 0 and not run.attachments:
-                raise RunLogError(f"{p}: not an MCAP file ({exc})") from None
-            run.error = f"bad magic: {exc}"
-        except (McapError, EOFError, ValueError, KeyError, OSError, Exception) as exc:
-            # a cut file ends in the middle of a record; anything after is unreadable
-            run.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    if not footer:
+    for rec in _iter_log(p, scan):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec.topic
+            run.schemas[rec.topic] = schemas.get(rec.schema_id, "")
+        elif isinstance(rec, Message):
+            topic = channels.get(rec.channel_id)
+            if topic is None:
+                run.bad(f"message on unknown channel {rec.channel_id}")
+                continue
+            run.messages += 1
+            run.topics[topic] = run.topics.get(topic, 0) + 1
+            try:
+                _decode(topic, rec.data, run)
+            except _Bad as exc:
+                run.bad(f"{topic}: {exc}")
+        elif isinstance(rec, Metadata):
+            run.metadata[str(rec.name)] = {str(k): str(v) for k, v in rec.metadata.items()}
+        elif isinstance(rec, Attachment):
+            run.attachments[str(rec.name)] = bytes(rec.data)
+    run.corrupt_records = scan.corrupt
+    run.stopped_early = scan.stopped is not None
+    if not scan.footer:
         run.truncated = True
-        if run.error is None:
-            run.error = "the file ends before its footer"
+    reasons = [r for r in (scan.stopped and f"reading stopped at {scan.stopped}",
+                           scan.first_corrupt and f"{scan.corrupt} unreadable record(s), "
+                           f"first {scan.first_corrupt}",
+                           scan.cut and "the file ends inside a record",
+                           not scan.footer and not scan.cut and not scan.stopped
+                           and "the file ends before its footer") if r]
+    run.interrupted = any(ev["type"] == "interrupted" for ev in run.events)
+    if run.episode is None and not run.interrupted and not run.truncated:
+        # a complete file (the writer's provisional summary) of a run that never ended
+        run.truncated = True
+        reasons.append("the log ends before the run did (no episode record, no "
+                       "interrupted event: the writer was killed)")
+    run.error = "; ".join(reasons) or None
     if "scenario.json" not in run.attachments:
         raise RunLogError(f"{p}: not an asvnav run log (no scenario.json attachment)"
-                          + (f"; reading stopped: {run.error}" if run.error else ""))
+                          + (f"; {run.error}" if run.error else ""))
+    _check_against_scenario(run)
     return run
+
+
+def _check_against_scenario(run: RunLog) -> None:
+    """Drop (and count) messages whose vessel ids are not the scenario's."""
+    n = run.scenario.n_vessels
+    for name, table in (("state", run.states), ("observation", run.observations),
+                        ("action", run.actions), ("reward", run.rewards)):
+        for step in list(table):
+            ids = table[step]["ids"]
+            if (name == "state" and len(ids) != n) or any(i >= n for i in ids):
+                del table[step]
+                run.bad(f"{name} of step {step}: ids {ids[:8]} do not fit the scenario's "
+                        f"{n} vessels")
+    keep = []
+    for ev in run.events:
+        if ev.get("vessel") is not None and ev["vessel"] >= n:
+            run.bad(f"event {ev['type']}: vessel {ev['vessel']} is not one of 0..{n - 1}")
+        else:
+            keep.append(ev)
+    run.events = keep
 
 
 def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
@@ -175,6 +492,7 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
     else:
         start = s0["exact"][:, :2]
     traj: list[list[list[float]]] = [[start[i].tolist()] for i in range(n)]
+    no_reward: set[int] = set()
     for step in sorted(run.actions):
         act = run.actions[step]
         nxt = run.states.get(step + 1)
@@ -185,18 +503,32 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
         energy[ids] += action_energy(acts)
         steps[ids] += 1
         rw = run.rewards.get(step)
-        for k, i in enumerate(ids):
+        flags = {} if rw is None else {
+            i: (rw["collision"][k], rw["reached"][k], rw["truncated"][k])
+            for k, i in enumerate(rw["ids"])}
+        for i in ids:
             traj[i].append(nxt["exact"][i, :2].tolist())
-            if rw is not None:
-                if rw["collision"][k]:
-                    outcome[i] = "collision"
-                elif rw["reached"][k]:
-                    outcome[i] = "goal"
-                elif rw["truncated"][k]:
-                    outcome[i] = "timeout"
-    index = int(run.config.get("index", 0) or 0)
+            if i not in flags:
+                no_reward.add(i)
+                continue
+            collided, reached, truncated = flags[i]
+            if collided:
+                outcome[i] = "collision"
+            elif reached:
+                outcome[i] = "goal"
+            elif truncated:
+                outcome[i] = "timeout"
+    index = int(run.config_number("index", 0, 0, 2**31))
     record = episode_record(sc, index, outcome, steps, energy, traj, decimals)
-    if run.truncated and run.episode is None:
+    unknown = [i for i in sorted(no_reward) if not outcome[i]]
+    if unknown:
+        # no reward flags logged for them: their outcome is not known (not a timeout)
+        for i in unknown:
+            record["vessels"][i]["outcome"] = "unknown"
+        record["success"] = False
+        record["timeouts"] = sum(v["outcome"] == "timeout" for v in record["vessels"])
+        record["unknown"] = len(unknown)
+    if run.episode is None and (run.truncated or run.interrupted):
         # the log ends before the episode did: vessels still under way did not time out
         for i, vessel in enumerate(record["vessels"]):
             if not outcome[i]:
@@ -205,6 +537,20 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
         record["unfinished"] = sum(v["outcome"] == "unfinished" for v in record["vessels"])
         record["truncated"] = True
     return record
+
+
+def event_counts(run: RunLog) -> dict[str, dict[str, int]]:
+    """Events per kind and vessel: {kind: {"run" or vessel id as text: count}}.
+
+    Every kind is counted, the bridge's own and any other (e.g. "shield_intervention"
+    from a safety layer), so a per-vessel tally of interventions comes out of any log."""
+    out: dict[str, dict[str, int]] = {}
+    for ev in run.events:
+        who = "run" if ev.get("vessel") is None else str(ev["vessel"])
+        per = out.setdefault(str(ev["type"]), {})
+        per[who] = per.get(who, 0) + 1
+    return {k: dict(sorted(v.items(), key=lambda kv: (kv[0] != "run", len(kv[0]), kv[0])))
+            for k, v in sorted(out.items())}
 
 
 @dataclass
@@ -227,9 +573,12 @@ def verify(run: RunLog) -> VerifyReport:
     """
     from asvnav.sim.batch import BatchSim
 
+    refused = _unverifiable(run)
+    if refused is not None:
+        return VerifyReport(False, 0, refused)
     sc = run.scenario
     n = sc.n_vessels
-    time_limit = int(run.config.get("time_limit", 360))
+    time_limit = int(run.config_number("time_limit", 360, 1, 10**7))
     sim = BatchSim(1, max_vessels=n, max_cores=max(1, sc.n_cores),
                    max_obstacles=max(1, sc.n_obstacles), time_limit=time_limit)
     sim.reset_at(0, sc)
@@ -277,6 +626,9 @@ def verify(run: RunLog) -> VerifyReport:
                                 f"deciding vessels {ids}, re-simulation has active {live}",
                                 step, extra[0])
         obs = run.observations.get(step)
+        if obs is not None and obs["ids"] != ids:
+            return VerifyReport(False, checked, f"step {step}: observations logged for "
+                                f"{obs['ids'][:8]}, actions for {ids[:8]}", step, None)
         if obs is not None:
             mine = sim.obs[0, ids]
             d = mine.view(np.int64) != np.ascontiguousarray(obs["obs"]).view(np.int64)
@@ -295,10 +647,36 @@ def verify(run: RunLog) -> VerifyReport:
             return bad
         checked += 1
         step += 1
-    if checked == 0 and not run.actions:
-        return VerifyReport(True, 0, "no steps logged (only the initial state was checked)")
+    if checked == 0:
+        return VerifyReport(False, 0, "nothing checked: no step has both its actions and "
+                            "the state after it" + (f" (actions logged from step "
+                                                    f"{min(run.actions)})" if run.actions
+                                                   else ""))
+    missing = sorted(set(range(min(run.actions), max(run.actions) + 1)) - set(run.actions))
+    if missing or step <= max(run.actions):
+        gap = missing[0] if missing else step
+        return VerifyReport(False, checked, f"step {gap}: the log has a gap (actions or "
+                            f"state missing); {checked} steps checked before it", gap, None)
+    note = f" (log truncated: {run.error})" if run.truncated else ""
     return VerifyReport(True, checked, f"all {checked} logged steps match the re-simulation "
-                        "bit for bit")
+                        f"bit for bit{note}")
+
+
+def _unverifiable(run: RunLog) -> str | None:
+    """Why `verify` cannot vouch for `run` before comparing anything (None: it can)."""
+    if run.stopped_early:
+        return f"reading stopped early: {run.error}"
+    if run.corrupt_records:
+        return f"{run.corrupt_records} unreadable record(s) in the log ({run.error})"
+    if run.bad_messages:
+        return (f"{run.bad_messages} undecodable message(s) in the log, first: "
+                f"{run.bad_examples[0] if run.bad_examples else '?'}")
+    absent = [t for t in VERIFY_TOPICS if t not in run.schemas]
+    if absent:
+        return f"the log has no {', '.join(absent)} channel (needed to verify)"
+    if 0 not in run.states:
+        return "the initial state (step 0) is not in the log"
+    return None
 
 
 def _pct(values: list[float]) -> str:
@@ -341,6 +719,7 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     if run.truncated:
         lines.append(f"TRUNCATED: the file was cut short ({run.error}); read up to step "
                      f"{run.last_step}")
+    lines.extend(damage_lines(run))
     lat = latency_stats(run)
     n_events: dict[str, int] = {}
     for ev in run.events:
@@ -348,6 +727,8 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     status = "succeeded" if rec["success"] else "failed"
     if run.truncated and run.episode is None:
         status = "unfinished (log truncated)"
+    elif run.interrupted and run.episode is None:
+        status = "unfinished (run interrupted)"
     unfinished = f", {rec['unfinished']} unfinished" if rec.get("unfinished") else ""
     lines.append(f"outcome: episode {status}; {rec['collisions']} collision(s), "
                  f"{rec['timeouts']} timeout(s){unfinished}, {run.last_step} steps")
@@ -359,17 +740,55 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     for i, v in enumerate(rec["vessels"]):
         lines.append(f"  vessel {i}: {v['outcome']:<9} time {v['time']:6.1f} s  energy "
                      f"{v['energy']:7.1f}  fallbacks {lat['fallbacks'].get(i, 0):3d}  "
-                     f"model {models.get(i, '-')}")
+                     f"model {printable(models.get(i, '-'))}")
     lines.append("events: " + (", ".join(f"{k} x{v}" for k, v in sorted(n_events.items()))
                                or "none"))
+    lines.extend(event_count_lines(event_counts(run)))
     for ev in run.events:
         if ev["type"] in ("run_started", "goal"):
             continue
         who = "" if ev.get("vessel") is None else f" vessel {ev['vessel']}"
-        lines.append(f"  step {ev['step']:4d} {ev['type']}{who}: {ev.get('detail', '')}")
+        lines.append(f"  step {ev['step']:4d} {ev['type']}{who}: "
+                     f"{printable(ev.get('detail', ''))}")
     lines.append(f"decision latency: {_pct(lat['decision_all'])}")
     lines.append(f"round trip:       {_pct(lat['round_trip_all'])}")
     return "\n".join(lines)
+
+
+def printable(text: Any, limit: int = 200) -> str:
+    """`text` safe for a terminal: control characters (escape sequences...) escaped, cut
+    to `limit` characters."""
+    s = str(text)[:limit]
+    if s.isprintable():
+        return s
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in s)
+
+
+def damage_lines(run: RunLog) -> list[str]:
+    """What was skipped while reading (empty for an intact log)."""
+    out = []
+    if run.stopped_early:
+        out.append(f"STOPPED EARLY: {run.error}")
+    if run.corrupt_records:
+        out.append(f"DAMAGED: {run.corrupt_records} unreadable record(s) skipped")
+    if run.bad_messages:
+        out.append(f"DAMAGED: {run.bad_messages} undecodable message(s) skipped, first: "
+                   + "; ".join(printable(e) for e in run.bad_examples[:3]))
+    absent = [t for t in (R.TOPIC_STATE, R.TOPIC_ACTION, R.TOPIC_REWARD) if t not in run.schemas]
+    if absent:
+        out.append(f"INCOMPLETE: no {', '.join(absent)} channel in the log")
+    return out
+
+
+def event_count_lines(counts: dict[str, dict[str, int]]) -> list[str]:
+    """Per-vessel counts of every event kind that concerns vessels."""
+    out = []
+    for kind, per in counts.items():
+        vessels = {k: v for k, v in per.items() if k != "run"}
+        if vessels:
+            out.append(f"  {kind} per vessel: " + ", ".join(f"{k}: {v}"
+                                                            for k, v in vessels.items()))
+    return out
 
 
 def _trajectories(rec: dict[str, Any]) -> list[np.ndarray]:
@@ -436,8 +855,8 @@ def render_gif(run: RunLog, out: str | os.PathLike[str], fps: int = 10,
     ex = np.stack([run.states[s]["exact"] for s in steps])  # [T, n, 6]
     act = np.stack([np.asarray(run.states[s]["active"], bool) for s in steps])  # [T, n]
     pos_of = {s: k for k, s in enumerate(steps)}
-    step_s = float(run.config.get("period", 0.5)) if run.config.get("mode") == "realtime" \
-        else 0.5
+    step_s = float(run.config_number("period", 0.5, 1e-6, 1e6)) \
+        if run.config.get("mode") == "realtime" else 0.5
 
     def draw(step: int) -> list[Any]:
         k = pos_of[step]
