@@ -64,6 +64,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="draw the trajectories (.png) or animate the episode (.gif)")
     p.add_argument("--summary", action="store_true", help="print the summary")
     p.add_argument("--json", action="store_true", help="print the episode record as JSON")
+    p.add_argument("--repair", metavar="OUT.mcap", default=None, type=output_file(".mcap"),
+                   help="write everything recoverable of a damaged or interrupted log to "
+                   "OUT.mcap as a complete, indexed MCAP file (any MCAP reader opens it)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None,
+                   help="serve the log over Foxglove's WebSocket protocol with the live "
+                   "view's layout (host default 127.0.0.1; needs 'asvnav[live]'); plays it "
+                   "once at --speed when the first client subscribes")
+    p.add_argument("--speed", type=positive_float, default=1.0,
+                   help="with --foxglove: playback speed (default 1: real time)")
     p.set_defaults(func=cmd_replay)
 
 
@@ -80,6 +89,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
         verify,
     )
 
+    if args.repair:
+        from asvnav.sim_bridge.replay import repair
+
+        try:
+            rep = repair(args.file, args.repair)
+        except RunLogError as exc:
+            raise UserError(str(exc)) from None
+        print(f"repaired {args.file} -> {args.repair}: {rep.messages} messages on "
+              f"{rep.channels} channels, {rep.metadata} metadata, {rep.attachments} "
+              f"attachments" + (f", {rep.dropped} message(s) without a channel dropped"
+                                if rep.dropped else "")
+              + (f" ({rep.damage})" if rep.damage else " (the source was intact)"),
+              file=sys.stderr)
+        if not (args.summary or args.verify or args.render or args.json or args.foxglove):
+            return 0
     try:
         run = read_run(args.file)
         record = episode_from_log(run)
@@ -89,7 +113,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"warning: {args.file} is truncated ({run.error}); read {run.messages} messages "
               f"up to step {run.last_step}", file=sys.stderr)
     rc = 0
-    if args.summary or not (args.verify or args.render or args.json):
+    if args.summary or not (args.verify or args.render or args.json or args.repair
+                            or args.foxglove):
         print(summary_text(run, record), file=sys.stderr if args.json else sys.stdout)
     if args.verify:
         rep = verify(run)
@@ -101,6 +126,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
         # --render is checked to end with .png or .gif
         path = render_gif(run, out) if out.suffix.lower() == ".gif" else render_png(run, out)
         print(f"wrote {path}", file=sys.stderr)
+    if args.foxglove:
+        from asvnav.sim_bridge.foxglove import LiveError, start_live
+        from asvnav.sim_bridge.replay import serve_log
+
+        def start(channels: dict[str, tuple[str, bytes]]) -> Any:
+            try:
+                return start_live(args.foxglove, channels)
+            except LiveError as exc:
+                raise UserError(str(exc)) from None
+
+        try:
+            n = serve_log(args.file, start, speed=args.speed)
+        except RunLogError as exc:
+            raise UserError(str(exc)) from None
+        print(f"foxglove: sent {n} messages", file=sys.stderr)
     if args.json:
         from asvnav.sim_bridge.replay import event_counts
 

@@ -437,22 +437,36 @@ class LiveServer:
     """
 
     def __init__(self, host: str = DEFAULT_LIVE_HOST, port: int = 8765,
+                 channels: dict[str, tuple[str, bytes]] | None = None,
                  name: str = "asvnav") -> None:
-        """Start the server on host:port (port 0: a free one, see `port`)."""
+        """Start the server on host:port (port 0: a free one, see `port`).
+
+        channels: topic -> (schema name, JSON schema), declared before the server starts:
+        foxglove-sdk 0.30 advertises a channel created while a client is connected before
+        it accepts subscriptions to it (the client's subscribe is refused as "unknown
+        channel"), so every channel known in advance is created first.
+        """
         try:
             import foxglove
         except ImportError:
             raise LiveError("--foxglove needs the foxglove-sdk package: "
                             "pip install 'asvnav[live]'") from None
+        import threading
+
         self._fg = foxglove
         self._ctx = foxglove.Context()
+        self.subscribed = threading.Event()
+        """Set once a client has subscribed to a channel."""
+        self._channels: dict[str, Any] = {}
+        for topic, (schema_name, schema) in (channels or {}).items():
+            self.add_channel(topic, schema_name, schema)
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port,
-                                                 context=self._ctx)
+                                                 context=self._ctx,
+                                                 server_listener=_Listener(self.subscribed))
         except Exception as exc:  # the SDK raises its own error types (port in use, ...)
             raise LiveError(f"--foxglove {host}:{port}: cannot serve: {exc}") from None
         self.host = host
-        self._channels: dict[str, Any] = {}
 
     @property
     def port(self) -> int:
@@ -488,15 +502,29 @@ class LiveServer:
             pass
 
 
-def start_live(spec: str | None) -> LiveServer | None:
-    """A LiveServer for a `--foxglove [HOST:]PORT` option (None: no live view); says where
-    it serves on stderr."""
+class _Listener:
+    """foxglove-sdk ServerListener: notes the first subscription."""
+
+    def __init__(self, event: Any) -> None:
+        self._event = event
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self._event.set()
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        """Nothing to do."""
+
+
+def start_live(spec: str | None,
+               channels: dict[str, tuple[str, bytes]] | None = None) -> LiveServer | None:
+    """A LiveServer for a `--foxglove [HOST:]PORT` option (None: no live view) with
+    `channels` (see LiveServer); says where it serves on stderr."""
     if spec is None:
         return None
     import sys
 
     host, port = parse_host_port(spec)
-    server = LiveServer(host, port)
+    server = LiveServer(host, port, channels)
     print(f"foxglove: serving the run live on {server.url} (Foxglove: open connection, "
           "Foxglove WebSocket)", file=sys.stderr, flush=True)
     return server

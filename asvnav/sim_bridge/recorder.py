@@ -195,6 +195,12 @@ CHANNELS: dict[str, str] = {
     TOPIC_TF: "foxglove.FrameTransforms",
 }
 
+def live_channels() -> dict[str, tuple[str, bytes]]:
+    """Every channel of a run log: topic -> (schema name, JSON schema bytes), as written."""
+    return {topic: (schema, json.dumps(SCHEMAS[schema]).encode())
+            for topic, schema in CHANNELS.items()}
+
+
 def _bools(values: np.ndarray) -> str:
     return ",".join(["true" if v else "false" for v in values.tolist()])
 

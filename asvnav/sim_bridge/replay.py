@@ -19,6 +19,7 @@ import logging
 import os
 import stat
 import struct
+import sys
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -470,6 +471,148 @@ def _check_against_scenario(run: RunLog) -> None:
         else:
             keep.append(ev)
     run.events = keep
+
+
+@dataclass
+class RepairReport:
+    """What `repair` recovered."""
+
+    messages: int
+    channels: int
+    metadata: int
+    attachments: int
+    dropped: int
+    """Messages left out (their channel was never declared)."""
+    damage: str | None
+    """What was wrong with the source (None: it was intact)."""
+
+
+def repair(src: str | os.PathLike[str], dst: str | os.PathLike[str],
+           overwrite: bool = False) -> RepairReport:
+    """Write everything recoverable of MCAP file `src` to `dst` as a complete, indexed MCAP
+    file (chunks, message indexes, summary, footer) that any MCAP reader opens.
+
+    Reads like `read_run` (a cut tail and unreadable records are skipped) but keeps every
+    record as it is: schemas, channels, messages (in file order), metadata, attachments.
+    Raises RunLogError if `src` is not an MCAP file or `dst` exists (unless overwrite).
+    """
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    src_p, dst_p = Path(src), Path(dst)
+    try:
+        if dst_p.exists() and src_p.exists() and os.path.samefile(src_p, dst_p):
+            raise RunLogError(f"{dst_p}: the repaired file must not replace its source")
+    except OSError as exc:
+        raise RunLogError(f"{dst_p}: {exc.strerror or exc}") from None
+    scan = _Scan()
+    records = _iter_log(src_p, scan)
+    first = next(records, None)  # opens and checks src before dst is created
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    try:
+        fd = os.open(dst_p, flags, 0o644)
+    except FileExistsError:
+        raise RunLogError(f"{dst_p} exists: refusing to overwrite it") from None
+    except OSError as exc:
+        raise RunLogError(f"{dst_p}: cannot create: {exc.strerror or exc}") from None
+    counts = {"messages": 0, "channels": 0, "metadata": 0, "attachments": 0, "dropped": 0}
+    with os.fdopen(fd, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.LZ4)
+        w.start(profile=R.PROFILE, library=f"{R.LIBRARY} (repaired)")
+        schema_ids: dict[int, int] = {}
+        chan_ids: dict[int, int] = {}
+        for rec in _chain_first(first, records):
+            if isinstance(rec, Schema):
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                if rec.id in chan_ids:
+                    continue
+                chan_ids[rec.id] = w.register_channel(
+                    rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
+                    dict(rec.metadata))
+                counts["channels"] += 1
+            elif isinstance(rec, Message):
+                cid = chan_ids.get(rec.channel_id)
+                if cid is None:
+                    counts["dropped"] += 1
+                    continue
+                w.add_message(cid, log_time=rec.log_time, data=rec.data,
+                              publish_time=rec.publish_time, sequence=rec.sequence)
+                counts["messages"] += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+                counts["metadata"] += 1
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                 rec.data)
+                counts["attachments"] += 1
+        w.finish()
+    damage = [r for r in (scan.stopped and f"reading stopped at {scan.stopped}",
+                          scan.corrupt and f"{scan.corrupt} unreadable record(s) skipped",
+                          scan.cut and "the file ended inside a record",
+                          not scan.footer and not scan.cut and "no footer") if r]
+    return RepairReport(damage="; ".join(damage) or None, **counts)
+
+
+def serve_log(path: str | os.PathLike[str], start_server: Any, speed: float = 1.0,
+              progress: bool | None = None) -> int:
+    """Serve the messages of a log live: the same channels and schemas as the file (the
+    live view's layout), played once in log-time order at `speed` times real time,
+    starting when the first client subscribes. start_server(channels) gives the server (a
+    foxglove.LiveServer, closed here). Returns the messages sent."""
+
+    from mcap.records import Channel, Message, Schema
+
+    scan = _Scan()
+    schemas: dict[int, tuple[str, str, bytes]] = {}
+    topics: dict[int, str] = {}
+    declared: dict[str, tuple[str, bytes]] = {}
+    msgs: list[tuple[int, str, bytes]] = []
+    for rec in _iter_log(Path(path), scan):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = (rec.name, rec.encoding, bytes(rec.data))
+        elif isinstance(rec, Channel):
+            name, enc, data = schemas.get(rec.schema_id, ("", "", b""))
+            if rec.message_encoding == "json" and enc == "jsonschema":
+                declared.setdefault(rec.topic, (name, data))
+                topics[rec.id] = rec.topic
+        elif isinstance(rec, Message) and rec.channel_id in topics:
+            msgs.append((int(rec.log_time), topics[rec.channel_id], bytes(rec.data)))
+    if not msgs:
+        raise RunLogError(f"{path}: no JSON messages to serve")
+    msgs.sort(key=lambda m: m[0])
+    server = start_server(declared)
+    try:
+        return _play(server, msgs, len(declared), speed, progress)
+    finally:
+        server.close()
+
+
+def _play(server: Any, msgs: list[tuple[int, str, bytes]], n_channels: int, speed: float,
+          progress: bool | None) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    print(f"foxglove: {len(msgs)} messages on {n_channels} channels; "
+          "waiting for a client to subscribe (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    while not server.subscribed.wait(0.2):
+        pass
+    t0 = time.monotonic()
+    lt0 = msgs[0][0]
+    for lt, topic, data in tqdm(msgs, desc="foxglove", unit="msg", disable=progress is False
+                                or (progress is None and not sys.stderr.isatty())):
+        delay = t0 + (lt - lt0) / 1e9 / speed - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)  # pacing the playback, not synchronisation
+        server.log(topic, data, lt)
+    return len(msgs)
+
+
+def _chain_first(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
+    if first is not None:
+        yield first
+    yield from rest
 
 
 def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:

@@ -123,9 +123,10 @@ def start_live_view(spec: str | None) -> Any:
     if spec is None:
         return None
     from asvnav.sim_bridge.foxglove import LiveError, start_live
+    from asvnav.sim_bridge.recorder import live_channels
 
     try:
-        return start_live(spec)
+        return start_live(spec, live_channels())
     except LiveError as exc:
         raise UserError(str(exc)) from None
 
