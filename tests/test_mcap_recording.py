@@ -334,3 +334,167 @@ def test_cut_file_reads_up_to_the_cut(apf_run, tmp_path):
         under_way = [v for v in rec["vessels"] if v["outcome"] == "unfinished"]
         assert under_way and rec["unfinished"] == len(under_way)
     assert "truncated" not in episode_from_log(read_run(path))
+
+
+def _strict_json(data: bytes):
+    """json.loads that refuses NaN/Infinity (they are not JSON)."""
+    def no_constant(name):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(data, parse_constant=no_constant)
+
+
+def test_every_message_validates_against_foxglove_json_schemas_and_its_own(apf_run):
+    """Every Foxglove message of a real run against Foxglove's official JSON schemas (from
+    @foxglove/schemas, tests/data/foxglove_jsonschema), and every message against the
+    JSON schema its channel declares in the file."""
+    jsonschema = pytest.importorskip("jsonschema")
+    data = Path(__file__).parent / "data" / "foxglove_jsonschema"
+    official = {name: jsonschema.Draft202012Validator(
+        json.loads((data / f"{name.split('.')[1]}.json").read_text()))
+        for name in ("foxglove.SceneUpdate", "foxglove.FrameTransforms")}
+    path, _, _ = apf_run
+    _, msgs, _, _ = read_all(path)
+    own = {}
+    seen = {name: 0 for name in official}
+    errors = []
+    for schema, channel, m in msgs:
+        doc = _strict_json(m.data)
+        if schema.name in official:
+            seen[schema.name] += 1
+            errors += [f"{channel.topic}: {e.message}" for e in official[schema.name]
+                       .iter_errors(doc)][:3]
+        v = own.setdefault(schema.id, jsonschema.Draft202012Validator(json.loads(schema.data)))
+        errors += [f"{channel.topic} (own schema): {e.message}" for e in v.iter_errors(doc)][:3]
+    assert not errors, errors[:10]
+    assert seen["foxglove.SceneUpdate"] > 20 and seen["foxglove.FrameTransforms"] > 100, seen
+    # the check has teeth: a missing empty primitive list is an error
+    ent = json.loads(next(m.data for s, _, m in msgs if s.name == "foxglove.SceneUpdate"))
+    del ent["entities"][0]["triangles"]
+    assert list(official["foxglove.SceneUpdate"].iter_errors(ent))
+
+
+def test_refuses_to_overwrite_a_log(apf_run, tmp_path):
+    from asvnav.sim_bridge.recorder import RecorderError, RunRecorder
+
+    path, _, sc = apf_run
+    before = path.read_bytes()
+    with pytest.raises(RecorderError, match="exists"):
+        RunRecorder(path, sc, {})
+    assert path.read_bytes() == before
+    # a second bridge with the same --out: one-line error, the first log intact
+    res = subprocess.run([PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy",
+                          "apf", "--out", str(path)], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 2 and "exists" in res.stderr and "Traceback" not in res.stderr
+    assert path.read_bytes() == before
+    # --overwrite replaces it
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(b"old")
+    res = subprocess.run([PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy",
+                          "apf", "--time-limit", "5", "--out", str(copy), "--overwrite"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert read_run(copy).last_step == 5
+    # the demo refuses before it starts anything
+    png = tmp_path / "demo.png"
+    png.with_suffix(".mcap").write_bytes(b"x")
+    res = subprocess.run([PY, "-m", "asvnav", "demo", "--out", str(png)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 2 and "exists" in res.stderr
+
+
+def test_non_finite_states_never_reach_the_log_as_invalid_json(tmp_path):
+    """States that overflow to inf/NaN: every message stays JSON (display columns null,
+    transforms and trail points left out), the exact bits are kept, an event says so."""
+    from asvnav.sim_bridge.recorder import RunRecorder
+
+    sc = load_scenario(SPEC)
+    n = sc.n_vessels
+    path = tmp_path / "inf.mcap"
+    rec = RunRecorder(path, sc, {"period": float("inf")}, flush_every=3, trail_every=2)
+    rec.start({0: {"model_id": "m", "x": float("nan")}})
+    states = np.zeros((n, 6))
+    states[:, :2] = sc.start
+    active = np.ones(n, bool)
+    rec.record_initial(states, active)
+    ids = list(range(n))
+    for step in range(6):
+        states = states.copy()
+        states[1, :] = [np.inf, -np.inf, np.nan, np.inf, 1.0, 2.0]
+        rw = np.full(n, np.nan)
+        rec.record_step(step, ids, np.full((n, 39), np.inf),
+                        {"action": [4] * n, "source": ["vessel"] * n, "model_id": ["m"] * n,
+                         "decision_latency_s": [float("inf")] * n,
+                         "round_trip_s": [float("nan")] * n},
+                        rw, np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool),
+                        states, active)
+    rec.event(6, "collision", 1, "detail with nan")
+    rec.finish({"success": False, "vessels": [{"outcome": "timeout",
+                                               "trajectory": [[float("inf"), 0.0]]}]}, 6)
+    _, msgs, meta, att = read_all(path)
+    for _, c, m in msgs:
+        _strict_json(m.data)
+    for a in att.values():
+        _strict_json(a.data)
+    for rec_meta in meta.values():
+        for v in rec_meta.values():
+            assert "Infinity" not in v and "NaN" not in v
+    st = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_STATE][-1]
+    assert st["x"][1] is None and st["x"][0] is not None
+    exact = np.frombuffer(base64.b64decode(st["exact"]), "<f8").reshape(n, 6)
+    assert np.isinf(exact[1, 0]) and np.isnan(exact[1, 2])
+    tf = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_TF][-1]
+    assert "vessel1" not in [t["child_frame_id"] for t in tf["transforms"]]
+    kinds = [json.loads(m.data)["type"] for _, c, m in msgs if c.topic == R.TOPIC_EVENT]
+    assert kinds.count("non_finite") == 1
+    log = read_run(path)
+    assert log.bad_messages == 0
+
+
+def test_any_event_kind_is_recorded_counted_and_marked(tmp_path):
+    """The hook for other layers: any event kind with a vessel id is logged, counted per
+    vessel and kind by replay, and a marker kind puts a marker on the vessel in the scene;
+    bad kinds or vessel ids from the network are logged as invalid_event, never raised."""
+    from asvnav.policies.base import make_policy
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+    from asvnav.sim_bridge.recorder import RunRecorder
+    from asvnav.sim_bridge.replay import event_counts, summary_text
+
+    sc = load_scenario(SPEC)
+    path = tmp_path / "events.mcap"
+    rec = RunRecorder(path, sc, {})
+    rec.start({})
+    orig = rec.record_step
+
+    def record_step(step, *a, **k):
+        orig(step, *a, **k)
+        if step in (3, 4, 9):
+            rec.event(step, "shield_intervention", 2, "speed limited")
+        if step == 5:
+            rec.event(step, "shield_intervention", 4, "turned")
+            rec.event(step, "my_layer.note", 0, "something")
+            rec.event(step, "Bad Kind\x1b[31m", 1, "x")
+            rec.event(step, "shield_intervention", 99, "no such vessel")
+
+    rec.record_step = record_step
+    run_episode(sc, PolicySource(make_policy("apf")), rec)
+    log = read_run(path)
+    counts = event_counts(log)
+    assert counts["shield_intervention"] == {"run": 1, "2": 3, "4": 1}
+    assert counts["my_layer.note"] == {"0": 1}
+    assert counts["invalid_event"] == {"1": 1}  # the kind was bad, the vessel fine
+    assert rec.event_counts[("shield_intervention", 2)] == 3
+    text = summary_text(log)
+    assert "shield_intervention per vessel: 2: 3, 4: 1" in text
+    assert "\x1b" not in text
+    _, msgs, _, _ = read_all(path)
+    markers = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_MARKERS]
+    assert len(markers) == 4
+    ent = markers[0]["entities"][0]
+    assert ent["id"] == "marker2" and ent["frame_id"] == "vessel2" and ent["frame_locked"]
+    assert ent["lifetime"]["sec"] > 0 and ent["texts"][0]["text"] == "shield_intervention"
+    res = subprocess.run([PY, "-m", "asvnav", "replay", str(path), "--json"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["events"]["shield_intervention"]["2"] == 3
