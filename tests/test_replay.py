@@ -186,3 +186,163 @@ def test_not_a_run_log(tmp_path):
     assert res.returncode == 2 and "not an MCAP file" in res.stderr
     res = asvnav("replay", str(tmp_path / "missing.mcap"))
     assert res.returncode == 2 and "cannot open" in res.stderr
+
+
+def rewrite_raw(src: Path, dst: Path, edit, drop_topics=()) -> None:
+    """Copy an MCAP file; edit(topic, data bytes) -> new bytes (None: unchanged); channels
+    of drop_topics are left out with their messages."""
+    def keep(topic, msg):
+        return None
+
+    with open(src, "rb") as fh, open(dst, "wb") as out:
+        w = Writer(out)
+        w.start()
+        schema_ids: dict[int, int] = {}
+        chan_ids: dict[int, int] = {}
+        topics: dict[int, str] = {}
+        for rec in StreamReader(fh).records:
+            if isinstance(rec, Schema):
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                topics[rec.id] = rec.topic
+                if rec.topic not in drop_topics:
+                    chan_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                          schema_ids[rec.schema_id])
+            elif isinstance(rec, Message):
+                if rec.channel_id not in chan_ids:
+                    continue
+                new = edit(topics[rec.channel_id], rec.data)
+                w.add_message(chan_ids[rec.channel_id], rec.log_time,
+                              rec.data if new is None else new, rec.publish_time)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                 rec.data)
+        w.finish()
+
+
+def test_undecodable_messages_are_skipped_and_counted(good, tmp_path):
+    """Bad messages in the middle: everything after them is still read; verify fails
+    and names them; the summary says so; no traceback."""
+    ref = read_run(good)
+    count = {"n": 0}
+
+    def spoil(topic, data):
+        msg = json.loads(data)
+        if topic == R.TOPIC_STATE and msg["step"] == 10:
+            return b"{not json"
+        if topic == R.TOPIC_ACTION and msg["step"] == 12:
+            msg["ids"] = [0, 99]  # out of range
+            return json.dumps(msg).encode()
+        if topic == R.TOPIC_REWARD and msg["step"] == 14:
+            msg["ids"] = "zero"
+            return json.dumps(msg).encode()
+        if topic == R.TOPIC_EVENT and count["n"] == 0:
+            count["n"] += 1
+            msg["vessel"] = 1000  # not one of the 5
+            return json.dumps(msg).encode()
+        return None
+
+    bad = tmp_path / "spoilt.mcap"
+    rewrite_raw(good, bad, spoil)
+    log = read_run(bad)
+    assert log.bad_messages == 4, log.bad_examples
+    assert log.last_step == ref.last_step, "reading goes on after a bad message"
+    assert 10 not in log.states and 12 not in log.actions and 14 not in log.rewards
+    rep = verify(log)
+    assert not rep.ok and "4 undecodable message(s)" in rep.message
+    res = asvnav("replay", str(bad), "--summary", "--verify")
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" not in res.stderr
+    assert "DAMAGED: 4 undecodable message(s) skipped" in res.stdout
+    assert "verify: MISMATCH" in res.stdout and "undecodable" in res.stdout
+
+
+@pytest.mark.parametrize("topic", [R.TOPIC_ACTION, R.TOPIC_REWARD, R.TOPIC_STATE])
+def test_verify_fails_without_a_channel_it_needs(good, tmp_path, topic):
+    bad = tmp_path / "nochannel.mcap"
+    rewrite_raw(good, bad, lambda t, d: None, drop_topics=(topic,))
+    log = read_run(bad)
+    rep = verify(log)
+    assert not rep.ok and topic in rep.message
+    res = asvnav("replay", str(bad), "--summary", "--verify")
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert f"INCOMPLETE: no {topic} channel" in res.stdout
+    if topic == R.TOPIC_REWARD:  # outcomes are unknown, not timeouts
+        rec = episode_from_log(log)
+        assert {v["outcome"] for v in rec["vessels"]} == {"unknown"}
+        assert rec["timeouts"] == 0 and not rec["success"]
+
+
+def test_verify_fails_when_nothing_was_checked(good, tmp_path):
+    bad = tmp_path / "onlystart.mcap"
+    rewrite_raw(good, bad, lambda t, d: None if t != R.TOPIC_STATE or
+                json.loads(d)["step"] == 0 else b"[]")
+    rep = verify(read_run(bad))
+    assert not rep.ok and "undecodable" in rep.message
+    # no steps at all (a valid log whose run stopped at once)
+    empty = tmp_path / "empty.mcap"
+    rewrite_raw(good, empty, lambda t, d: None,
+                drop_topics=(R.TOPIC_OBS, R.TOPIC_ACTION, R.TOPIC_REWARD))
+    rep = verify(read_run(empty))
+    assert not rep.ok
+
+
+def test_damaged_chunk_is_skipped_and_reading_goes_on(good, tmp_path):
+    """A chunk whose bytes are damaged (CRC) is skipped and counted; the chunks after it
+    are read; a damaged record header is resynchronised past."""
+    from mcap.reader import make_reader
+
+    with open(good, "rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 4
+    data = bytearray(good.read_bytes())
+    c = chunks[1]
+    data[c.chunk_start_offset + c.chunk_length - 5] ^= 0xFF  # inside chunk 1's data
+    h = chunks[3].chunk_start_offset
+    data[h + 1: h + 9] = (2**62).to_bytes(8, "little")  # chunk 3's length: nonsense
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    log = read_run(bad)
+    ref = read_run(good)
+    assert log.corrupt_records == 2, log.error
+    assert log.last_step == ref.last_step, "the chunks after the damage are read"
+    assert not verify(log).ok and "unreadable record" in verify(log).message
+
+
+def test_repair_writes_a_file_every_reader_opens(good, tmp_path):
+    """A file cut inside a chunk (a writer killed during a write): the mcap library's
+    readers fail on it; --repair writes a complete, indexed file that they all open."""
+    from mcap.reader import NonSeekingReader, make_reader
+
+    data = good.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with open(cut, "rb") as fh, pytest.raises(Exception):  # noqa: B017 - any mcap error
+        list(make_reader(fh).iter_messages())
+    with open(cut, "rb") as fh, pytest.raises(Exception):  # noqa: B017
+        list(NonSeekingReader(fh).iter_messages())
+    log = read_run(cut)
+    out = tmp_path / "fixed.mcap"
+    res = asvnav("replay", str(cut), "--repair", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "repaired" in res.stderr and "ended inside a record" in res.stderr
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        n_seek = sum(1 for _ in reader.iter_messages())
+        assert summary.chunk_indexes and summary.statistics.message_count == n_seek
+        assert {a.name for a in reader.iter_attachments()} >= {"scenario.json",
+                                                               "config.json"}
+    with open(out, "rb") as fh:
+        assert sum(1 for _ in NonSeekingReader(fh).iter_messages()) == n_seek
+    assert n_seek == log.messages
+    fixed = read_run(out)
+    assert fixed.last_step == log.last_step and fixed.truncated  # still no episode
+    assert verify(fixed).ok
+    # never over the source or an existing file
+    res = asvnav("replay", str(out), "--repair", str(out))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    res = asvnav("replay", str(cut), "--repair", str(out))
+    assert res.returncode == 2 and "exists" in res.stderr

@@ -346,9 +346,22 @@ def _scan_records(fh: Any, size: int, scan: _Scan) -> Iterator[Any]:
             return
         opcode, length = struct.unpack("<BQ", head)
         pos += 9
-        if length > size - pos:
-            scan.cut = True
-            return
+        if length > size - pos or opcode not in _OPCODES:
+            # a cut file, or a damaged record header: look for the next sound chunk
+            at = pos - 9
+            nxt = _resync(fh, at + 1, size, scan)
+            if nxt is None:
+                if opcode in _OPCODES and not in_summary:
+                    scan.cut = True
+                elif scan.stopped is None and not in_summary:
+                    scan.stopped = f"an unreadable record header at offset {at}"
+                return
+            scan.corrupt += 1
+            if scan.first_corrupt is None:
+                scan.first_corrupt = f"a damaged record header at offset {at}"
+            fh.seek(nxt)
+            pos = nxt
+            continue
         if length > MAX_RECORD:
             scan.stopped = f"a record of {length} bytes at offset {pos - 9}"
             return
@@ -376,6 +389,42 @@ def _scan_records(fh: Any, size: int, scan: _Scan) -> Iterator[Any]:
             if scan.first_corrupt is None:
                 scan.first_corrupt = (f"record at offset {pos - length - 9}: "
                                       f"{type(exc).__name__}: {str(exc)[:120]}")
+
+
+_OPCODES = frozenset(range(0x01, 0x10))
+#: Candidate positions `_resync` tries before it gives up.
+RESYNC_CANDIDATES = 2000
+
+
+def _resync(fh: Any, start: int, size: int, scan: _Scan) -> int | None:
+    """Offset of the next chunk record after `start` whose content checks out (CRC or
+    decompression), or None. Bounded: at most RESYNC_CANDIDATES tries, MAX_RECORD bytes."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    fh.seek(start)
+    rest = fh.read(min(size - start, MAX_RECORD))
+    i = -1
+    tries = 0
+    while tries < RESYNC_CANDIDATES:
+        i = rest.find(b"\x06", i + 1)
+        if i < 0 or len(rest) - i < 9:
+            return None
+        (length,) = struct.unpack_from("<Q", rest, i + 1)
+        if length > len(rest) - i - 9 or length < 40:
+            continue  # the cheap test: a length that fits (random bytes rarely do)
+        tries += 1
+        try:
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(rest[i + 9:i + 9 + length])))
+            if not chunk.uncompressed_crc:
+                continue
+            _decompress(chunk)
+        except Exception:  # noqa: BLE001 - a candidate that does not parse is not one
+            continue
+        return start + i
+    if scan.stopped is None:
+        scan.stopped = f"no readable record found after offset {start - 1}"
+    return None
 
 
 def _iter_log(path: Path, scan: _Scan) -> Iterator[Any]:
