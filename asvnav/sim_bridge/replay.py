@@ -261,13 +261,19 @@ def _decompress(chunk: Any) -> bytes:
         import lz4.frame
 
         d = lz4.frame.LZ4FrameDecompressor()
-        data = d.decompress(chunk.data, max_length=size + 1)
+        try:
+            data = d.decompress(chunk.data, max_length=size + 1)
+        except RuntimeError as exc:  # what lz4 raises for a damaged frame
+            raise ValueError(f"lz4: {exc}") from None
         if not d.eof:
             raise ValueError("lz4 frame incomplete or larger than announced")
     elif chunk.compression == "zstd":
         import zstandard
 
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+        try:
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+        except zstandard.ZstdError as exc:
+            raise ValueError(f"zstd: {exc}") from None
     elif chunk.compression == "":
         data = chunk.data
     else:
