@@ -347,14 +347,15 @@ class RunRecorder:
                  compression: str = "lz4", overwrite: bool = False,
                  live: LiveSink | None = None,
                  marker_events: Sequence[str] = MARKER_EVENTS,
-                 trail_max_points: int = TRAIL_MAX_POINTS) -> None:
+                 trail_max_points: int | None = TRAIL_MAX_POINTS) -> None:
         """Open `path` for writing (parent folders are created).
 
         flush_every: steps per chunk (crash safety); trail_every/static_every: steps between
         trail and static scene messages; step_seconds: simulated time per step; overwrite:
         replace an existing file (otherwise RecorderError); live: also send every message
         there; marker_events: event kinds that put a marker on their vessel in the scene;
-        trail_max_points: points per vessel in a trail message.
+        trail_max_points: points per vessel in a trail message (None: all, the log then
+        grows quadratically with the steps).
         """
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -379,7 +380,8 @@ class RunRecorder:
         self._writer = Writer(self._sink, chunk_size=64 * 1024 * 1024, compression=comp)
         self._live = live
         self.marker_events = tuple(marker_events)
-        self.trail_max_points = max(2, int(trail_max_points))
+        self.trail_max_points = None if trail_max_points is None else \
+            max(2, int(trail_max_points))
         self.event_counts: dict[tuple[str, int | None], int] = {}
         """(kind, vessel) -> events logged."""
         self._non_finite_seen = False
