@@ -433,7 +433,7 @@ def test_non_finite_states_never_reach_the_log_as_invalid_json(tmp_path):
     rec.finish({"success": False, "vessels": [{"outcome": "timeout",
                                                "trajectory": [[float("inf"), 0.0]]}]}, 6)
     _, msgs, meta, att = read_all(path)
-    for _, c, m in msgs:
+    for _, _c, m in msgs:
         _strict_json(m.data)
     for a in att.values():
         _strict_json(a.data)

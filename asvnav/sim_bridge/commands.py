@@ -93,14 +93,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from asvnav.sim_bridge.replay import repair
 
         try:
-            rep = repair(args.file, args.repair)
+            fixed = repair(args.file, args.repair)
         except RunLogError as exc:
             raise UserError(str(exc)) from None
-        print(f"repaired {args.file} -> {args.repair}: {rep.messages} messages on "
-              f"{rep.channels} channels, {rep.metadata} metadata, {rep.attachments} "
-              f"attachments" + (f", {rep.dropped} message(s) without a channel dropped"
-                                if rep.dropped else "")
-              + (f" ({rep.damage})" if rep.damage else " (the source was intact)"),
+        print(f"repaired {args.file} -> {args.repair}: {fixed.messages} messages on "
+              f"{fixed.channels} channels, {fixed.metadata} metadata, {fixed.attachments} "
+              f"attachments" + (f", {fixed.dropped} message(s) without a channel dropped"
+                                if fixed.dropped else "")
+              + (f" ({fixed.damage})" if fixed.damage else " (the source was intact)"),
               file=sys.stderr)
         if not (args.summary or args.verify or args.render or args.json or args.foxglove):
             return 0

@@ -333,7 +333,7 @@ class SceneBuilder:
         qw = np.cos(half).tolist()
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         xy = states[:, :2].tolist()
-        rows = range(states.shape[0])
+        rows: list[int] | range = range(states.shape[0])
         if not np.isfinite(states[:, :3]).all():  # a vessel that left the reals: no transform
             rows = np.flatnonzero(np.isfinite(states[:, :3]).all(axis=1)).tolist()
         parts = [_TF_TPL % (sec, nsec, i, xy[i][0], xy[i][1], qz[i], qw[i]) for i in rows]
@@ -463,7 +463,8 @@ class LiveServer:
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port,
                                                  context=self._ctx,
-                                                 server_listener=_Listener(self.subscribed))
+                                                 server_listener=_Listener(self.subscribed),  # type: ignore[arg-type]
+                                                 )
         except Exception as exc:  # the SDK raises its own error types (port in use, ...)
             raise LiveError(f"--foxglove {host}:{port}: cannot serve: {exc}") from None
         self.host = host

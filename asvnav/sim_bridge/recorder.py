@@ -377,7 +377,8 @@ class RunRecorder:
         except OSError as exc:
             raise RecorderError(f"{self.path}: cannot create: {exc.strerror or exc}") from None
         self._sink = _CommitSink(self._fd)
-        self._writer = Writer(self._sink, chunk_size=64 * 1024 * 1024, compression=comp)
+        self._writer = Writer(self._sink, chunk_size=64 * 1024 * 1024,  # type: ignore[arg-type]
+                              compression=comp)
         self._live = live
         self.marker_events = tuple(marker_events)
         self.trail_max_points = None if trail_max_points is None else \
