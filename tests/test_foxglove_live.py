@@ -124,3 +124,11 @@ def test_port_in_use_is_a_one_line_error(tmp_path):
                              timeout=60)
     assert res.returncode != 0
     assert "Traceback" not in res.stderr and "cannot serve" in res.stderr
+
+
+def test_demo_and_sim_run_have_the_log_options():
+    for cmd in (["demo"], ["sim", "run"]):
+        res = subprocess.run([PY, "-m", "asvnav", *cmd, "--help"], capture_output=True,
+                             text=True, timeout=60)
+        assert res.returncode == 0
+        assert "--foxglove [HOST:]PORT" in res.stdout and "--overwrite" in res.stdout

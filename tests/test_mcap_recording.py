@@ -494,6 +494,17 @@ def test_any_event_kind_is_recorded_counted_and_marked(tmp_path):
     ent = markers[0]["entities"][0]
     assert ent["id"] == "marker2" and ent["frame_id"] == "vessel2" and ent["frame_locked"]
     assert ent["lifetime"]["sec"] > 0 and ent["texts"][0]["text"] == "shield_intervention"
+    # markers are strict Foxglove messages too (official JSON schema and protobuf)
+    jsonschema = pytest.importorskip("jsonschema")
+    json_format = pytest.importorskip("google.protobuf.json_format")
+    fg_scene = pytest.importorskip("foxglove_schemas_protobuf.SceneUpdate_pb2")
+    official = jsonschema.Draft202012Validator(json.loads(
+        (Path(__file__).parent / "data" / "foxglove_jsonschema" / "SceneUpdate.json")
+        .read_text()))
+    for m in markers:
+        assert not list(official.iter_errors(m))
+        json_format.ParseDict(_to_proto_json(m), fg_scene.SceneUpdate(),
+                              ignore_unknown_fields=False)
     res = subprocess.run([PY, "-m", "asvnav", "replay", str(path), "--json"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
