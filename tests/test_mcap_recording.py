@@ -509,3 +509,26 @@ def test_any_event_kind_is_recorded_counted_and_marked(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["events"]["shield_intervention"]["2"] == 3
+
+
+def test_safety_layer_interventions_reach_the_log_replay_and_scene(tmp_path):
+    """The integrator's safety layer (a '+shield' policy) logs "shield_intervention" events
+    through the hook: replay counts them per vessel like the run's own record, and each
+    puts a marker on its vessel."""
+    from asvnav.sim_bridge.replay import event_counts
+
+    sc = load_scenario(SPEC)
+    out = tmp_path / "shield.mcap"
+    result = run_bridge(sc, BridgeOptions(run="shield", out=out, policy="apf+shield",
+                                          index=450, time_limit=120))
+    log = read_run(out)
+    rec = episode_from_log(log)
+    assert result.record["interventions"] > 0, "the scenario should make the layer act"
+    assert rec["interventions"] == result.record["interventions"]
+    assert [v.get("interventions", 0) for v in rec["vessels"]] == \
+        [v.get("interventions", 0) for v in result.record["vessels"]]
+    per = event_counts(log)["shield_intervention"]
+    assert sum(per.values()) == result.record["interventions"] and "run" not in per
+    _, msgs, _, _ = read_all(out)
+    markers = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_MARKERS]
+    assert len(markers) == result.record["interventions"]

@@ -717,7 +717,12 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
             elif truncated:
                 outcome[i] = "timeout"
     index = int(run.config_number("index", 0, 0, 2**31))
-    record = episode_record(sc, index, outcome, steps, energy, traj, decimals)
+    shielded = np.zeros(n, dtype=np.int64)  # a safety layer's interventions, from the events
+    for ev in run.events:
+        if ev["type"] == "shield_intervention" and ev.get("vessel") is not None:
+            shielded[ev["vessel"]] += 1
+    record = episode_record(sc, index, outcome, steps, energy, traj, decimals,
+                            interventions=shielded)
     unknown = [i for i in sorted(no_reward) if not outcome[i]]
     if unknown:
         # no reward flags logged for them: their outcome is not known (not a timeout)
