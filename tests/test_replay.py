@@ -346,3 +346,14 @@ def test_repair_writes_a_file_every_reader_opens(good, tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr
     res = asvnav("replay", str(cut), "--repair", str(out))
     assert res.returncode == 2 and "exists" in res.stderr
+
+
+def test_replay_refuses_fifos_and_directories_without_blocking(tmp_path):
+    import os
+
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    res = asvnav("replay", str(fifo), "--summary")  # a blocking open would hang (timeout)
+    assert res.returncode == 2 and "not a regular file" in res.stderr
+    res = asvnav("replay", str(tmp_path), "--summary")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
