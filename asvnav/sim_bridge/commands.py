@@ -49,12 +49,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "replay", help="read a run's MCAP log: summary, JSON record, verification, drawing",
-        description="Read an MCAP file written by `asvnav sim run` (a truncated file is read "
-        "up to its last complete chunk, and said so). --summary prints the outcome, time and "
+        description="Read an MCAP file written by `asvnav sim run` (a cut or damaged file is "
+        "read as far as it goes: undecodable messages and unreadable records are skipped, "
+        "counted and reported). --summary prints the outcome, time and "
         "energy per vessel, the events and latency statistics; --json prints the episode as "
         "one JSON record shaped like an entry of `asvnav evaluate`'s episodes; --verify "
         "re-simulates the logged scenario with the logged actions and checks every logged "
-        "state bit for bit (exit 1 at the first difference, naming step and vessel); "
+        "state bit for bit (exit 1 at the first difference, naming step and vessel, or "
+        "when the log is damaged, incomplete or has nothing to check); "
         "--render draws the trajectories over the current field (.png) or animates the "
         "episode (.gif). Without options: --summary.")
     p.add_argument("file", metavar="RUN.mcap")
