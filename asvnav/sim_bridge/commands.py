@@ -214,12 +214,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     policy, model = _demo_policy(args)
     png = Path(args.out)
     mcap = png.with_suffix(".mcap")
-    if mcap.exists() and not args.overwrite:  # before any process starts
-        raise UserError(f"{mcap} exists: refusing to overwrite a run log (use --overwrite, "
-                        "or another --out)")
     port = free_tcp_port()
     endpoint = f"{'tls' if args.fleet else 'tcp'}/127.0.0.1:{port}"
     bridge_file, vessel_files = _demo_fleet_configs(args.fleet, sc.n_vessels)
+    if mcap.exists() and not args.overwrite:  # before any process starts
+        raise UserError(f"{mcap} exists: refusing to overwrite a run log (use --overwrite, "
+                        "or another --out)")
     run = f"demo-{os.getpid()}"
     print(f"{sc.name}: {sc.n_vessels} vessels, {sc.n_cores} vortices, {sc.n_obstacles} "
           f"obstacles; policy {policy}{f' ({model})' if model else ''}; run {run} on {endpoint}",
