@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "replay": "asvnav.sim_bridge.commands",
     "fleet": "asvnav.fleet.commands",
     "train": "asvnav.training.commands",
+    "sweep": "asvnav.training.sweep",
     "export": "asvnav.export.commands",
     "import-reference": "asvnav.export.commands",
     "model": "asvnav.export.commands",
@@ -63,6 +64,7 @@ OPTIONAL_MODULES = {
     "pettingzoo": "pettingzoo",
     "numba": "fast",
     "cryptography": "secure",
+    "ray": "cluster",
 }
 
 

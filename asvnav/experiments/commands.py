@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seed of the policies' randomness")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
+    from asvnav.policies.commands import add_ray_argument
+
+    add_ray_argument(p)
     p.add_argument("--out", default="results", type=output_dir,
                    help="output directory (default results/)")
     p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
@@ -97,7 +100,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             seed=args.seed, workers=args.workers, out=out)
         if config.reference_dir is not None and not config.reference_dir.is_dir():
             raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
-        results = run_experiment(config)
+        from asvnav.policies.commands import ray_executor
+
+        with ray_executor(args.ray, args.workers) as executor:
+            config.executor = executor
+            results = run_experiment(config)
         results["command"] = config.command(docs=args.docs)
     figures, _ = draw_figures(results, out / "figures")
     results["figures"] = figures

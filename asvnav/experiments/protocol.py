@@ -162,6 +162,9 @@ class ExperimentConfig:
     cache_dir: Path | None = None
     """Where converted reference models are cached (default <out>/.cache)."""
     progress: bool = True
+    executor: Any = None
+    """Runs the evaluation chunks (`asvnav.policies.evaluate.Executor`, e.g. Ray's); None:
+    local processes. The results do not depend on it."""
 
     def command(self, docs: str | None = None) -> str:
         """The `asvnav experiment` command line that reproduces this configuration."""
@@ -461,7 +464,8 @@ def run_experiment(config: ExperimentConfig,
                 t0 = time.perf_counter()
                 records = evaluate(scenarios, m.spec(), seed=config.seed,
                                    time_limit=config.time_limit, workers=workers,
-                                   keep_trajectories=False, progress=bar.update)
+                                   keep_trajectories=False, progress=bar.update,
+                                   executor=config.executor)
                 for rec in records:
                     rec["file_index"] = file_index[rec["index"]]
                 per_method[m.name] = {"summary": summarize(records),

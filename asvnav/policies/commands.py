@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from asvnav.argtypes import non_negative_int, output_file, positive_int
@@ -45,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="processes (default: all cores)")
     p.add_argument("--no-trajectories", action="store_true",
                    help="leave trajectories out of results.json (much smaller)")
+    add_ray_argument(p)
     p.add_argument("--out", default="results.json", type=output_file(".json"),
                    help="output JSON (default results.json)")
     p.set_defaults(func=cmd_evaluate)
@@ -77,6 +80,16 @@ def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tupl
         raise UserError(f"{', '.join('--' + k.replace('_', '-') for k in extra)} need "
                         "--shield (or a policy name ending in +shield)")
     return policy, {**params, **extra}
+
+
+def add_ray_argument(p: argparse.ArgumentParser) -> None:
+    """`--ray ADDRESS|auto|local`: run the work units as Ray tasks (the `cluster` extra)."""
+    from asvnav.cluster import check_address
+
+    p.add_argument("--ray", default=None, type=check_address, metavar="ADDRESS",
+                   help="run the chunks of 20 scenarios as Ray tasks: local (a private "
+                   "Ray instance on this machine), auto (the cluster this machine joined) "
+                   "or the head's HOST:PORT; results identical to a run without --ray")
 
 
 def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
@@ -119,6 +132,21 @@ def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
     return params
 
 
+@contextlib.contextmanager
+def ray_executor(address: str | None, workers: int | None = None
+                 ) -> Iterator[Callable[..., list] | None]:
+    """None without --ray; else connected to Ray, the Ray executor's map (ray is imported
+    only here)."""
+    if address is None:
+        yield None
+        return
+    from asvnav.cluster import RayExecutor, connect
+
+    with connect(address, num_cpus=workers) as info:
+        print(info.describe())
+        yield RayExecutor().map
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -159,12 +187,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise UserError(f"cannot create policy {name!r}: {exc}") from None
     t0 = time.perf_counter()
     per_seed: dict[int, list[dict]] = {}
-    with tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
-        for seed in seeds:
-            per_seed[seed] = evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
-                                      workers=args.workers,
-                                      keep_trajectories=not args.no_trajectories,
-                                      progress=bar.update)
+    with ray_executor(args.ray, args.workers) as executor, \
+            tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
+
+        def one(seed: int) -> list[dict]:
+            return evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
+                            workers=args.workers, keep_trajectories=not args.no_trajectories,
+                            progress=bar.update, executor=executor)
+
+        if executor is not None and len(seeds) > 1:  # every seed's chunks at once on Ray
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(len(seeds)) as threads:
+                per_seed = dict(zip(seeds, threads.map(one, seeds), strict=True))
+        else:
+            for seed in seeds:
+                per_seed[seed] = one(seed)
     wall = time.perf_counter() - t0
     summaries = {seed: summarize(recs) for seed, recs in per_seed.items()}
     out: dict = {

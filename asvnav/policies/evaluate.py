@@ -199,36 +199,61 @@ def _run_chunk(args: tuple[list[Scenario], PolicySpec, int, int, int, bool]) -> 
                    first_index=chunk_id * CHUNK)
 
 
+#: A "map over work units": executor(fn, jobs, on_done) -> [fn(job) for job in jobs], in job
+#: order, calling on_done(k) as job k finishes. `process_map` is the local one; a Ray
+#: executor (`asvnav.cluster.RayExecutor.map`) runs each job as a Ray task. The jobs and
+#: what `fn` does with them are the executor's business only as picklable values.
+Executor = Callable[[Callable[[Any], Any], Sequence[Any], Callable[[int], None] | None],
+                    list[Any]]
+
+
+def process_map(fn: Callable[[Any], Any], jobs: Sequence[Any],
+                on_done: Callable[[int], None] | None = None,
+                workers: int | None = None) -> list[Any]:
+    """[fn(job) for job in jobs] in this process (workers <= 1) or a forked process pool."""
+    workers = workers or os.cpu_count() or 1
+    results: list[Any] = [None] * len(jobs)
+    if workers <= 1 or len(jobs) <= 1:
+        for k, job in enumerate(jobs):
+            results[k] = fn(job)
+            if on_done:
+                on_done(k)
+        return results
+    import multiprocessing as mp
+    from concurrent.futures import as_completed
+
+    ctx = mp.get_context("fork")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        futures = {pool.submit(fn, job): k for k, job in enumerate(jobs)}
+        for fut in as_completed(futures):
+            k = futures[fut]
+            results[k] = fut.result()
+            if on_done:
+                on_done(k)
+    return results
+
+
 def evaluate(scenarios: Sequence[Scenario], spec: PolicySpec, seed: int = 0,
              time_limit: int = EVAL_TIME_LIMIT, workers: int | None = None,
              keep_trajectories: bool = True,
-             progress: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
+             progress: Callable[[int], None] | None = None,
+             executor: Executor | None = None) -> list[dict[str, Any]]:
     """Evaluate a policy on scenarios; episode records in scenario order.
 
     workers: processes (default: every core). progress(n) is called with episodes done.
-    """
+    executor: runs the chunk jobs (default: `process_map` with `workers`); the results do
+    not depend on it."""
     chunks = [list(scenarios[i:i + CHUNK]) for i in range(0, len(scenarios), CHUNK)]
     jobs = [(c, spec, seed, k, time_limit, keep_trajectories) for k, c in enumerate(chunks)]
-    workers = workers or os.cpu_count() or 1
-    results: list[list[dict]] = [[] for _ in jobs]
-    if workers <= 1 or len(jobs) <= 1:
-        for k, job in enumerate(jobs):
-            results[k] = _run_chunk(job)
-            if progress:
-                progress(len(job[0]))
+
+    def on_done(k: int) -> None:
+        if progress:
+            progress(len(jobs[k][0]))
+
+    if executor is None:
+        results = process_map(_run_chunk, jobs, on_done, workers=workers)
     else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("fork")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-            futures = {pool.submit(_run_chunk, job): k for k, job in enumerate(jobs)}
-            from concurrent.futures import as_completed
-
-            for fut in as_completed(futures):
-                k = futures[fut]
-                results[k] = fut.result()
-                if progress:
-                    progress(len(jobs[k][0]))
+        results = executor(_run_chunk, jobs, on_done)
     return [rec for chunk in results for rec in chunk]
 
 

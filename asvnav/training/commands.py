@@ -33,8 +33,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train IQN or DQN (and plot learning curves)",
                        description=DESCRIPTION,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
-                   help="train one run per seed (instead of --seed)")
+    p.add_argument("--seeds", type=_seeds_arg, nargs="+", default=None, metavar="SEED",
+                   help="train one run per seed (instead of --seed); ranges like 1-30 "
+                   "are inclusive")
+    p.add_argument("--ray", default=None, type=_ray_address, metavar="ADDRESS",
+                   help="train each seed as a Ray task (the `cluster` extra): local, auto or "
+                   "the head's HOST:PORT; run directories OUT/{schedule}__{algo}__{seed} "
+                   "(no time stamp), so running the same command again skips finished "
+                   "seeds and resumes the others from their last checkpoints")
     p.add_argument("--procs", type=int, default=1,
                    help="seeds trained in parallel processes (default 1)")
     p.add_argument("--out", default="runs", help="parent directory of new runs (default runs/)")
@@ -60,6 +66,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- train
+
+
+def _seeds_arg(text: str) -> list[int]:
+    from asvnav.training.sweep import seeds_argument
+
+    return seeds_argument(text)
+
+
+def _ray_address(text: str) -> str:
+    from asvnav.cluster import check_address
+
+    return check_address(text)
 
 
 def read_run_config(run_dir: Path) -> C.TrainConfig:
@@ -124,7 +142,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise UserError(f"--procs must be >= 1, got {args.procs}")
     if args.until is not None and args.until < 1:
         raise UserError(f"--until must be >= 1, got {args.until}")
+    if args.seeds:  # each item is a seed or an inclusive range
+        args.seeds = [s for group in args.seeds for s in group]
     if args.resume:
+        if args.ray:
+            raise UserError("--ray cannot be used with --resume (give --seeds and --ray "
+                            "again instead: the runs resume where they stopped)")
         if args.seeds:
             raise UserError("--seeds cannot be used with --resume (a run has one seed)")
         run_dir = Path(args.resume)
@@ -149,6 +172,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
+    if args.ray:
+        return _train_on_ray(base, seeds, out, args)
     jobs = []
     for i, seed in enumerate(seeds):
         cfg = dataclasses.replace(base, seed=seed)
@@ -164,6 +189,23 @@ def cmd_train(args: argparse.Namespace) -> int:
             results = pool.map(_train_one, jobs, chunksize=1)
     else:
         results = [_train_one(job) for job in jobs]
+    _report(results)
+    return 0
+
+
+def _train_on_ray(base: C.TrainConfig, seeds: list[int], out: Path,
+                  args: argparse.Namespace) -> int:
+    """--ray: one Ray task per seed (asvnav.training.sweep), resumable run directories."""
+    from asvnav.training.sweep import SeedJob, run_jobs
+    from asvnav.training.trainer import run_name
+
+    jobs = []
+    for seed in seeds:
+        cfg = dataclasses.replace(base, seed=seed)
+        name = run_name(cfg).rsplit("__", 1)[0]  # {schedule}__{algo}__{seed}
+        jobs.append(SeedJob("", seed, C.to_dict(cfg), str(out / name), args.until))
+        print(f"run {out / name}")
+    results = run_jobs(jobs, args.ray, progress=not args.no_progress)
     _report(results)
     return 0
 

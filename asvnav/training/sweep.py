@@ -1,0 +1,801 @@
+"""Multi-seed training sweeps: `asvnav sweep FILE.toml [--ray ...]` and `asvnav train
+--seeds A-B --ray ...`.
+
+A *seed job* trains one seed of one configuration into its own run directory, exactly as
+`asvnav train` does (config.json, metrics.jsonl, checkpoints/), and resumes from that
+directory's latest checkpoint when it is run again: after a retry (its worker or node
+died), or when the whole sweep is started again after a stop. Every start of a seed job
+appends a `{"event": "task", ...}` line to the run's metrics.jsonl (sweep id, attempt,
+node, the step it resumed from), so retries are on record. A finished seed is not trained
+again.
+
+Seed jobs run in this process (or `--procs` processes), or as Ray tasks (`--ray`, see
+`asvnav.cluster`): Ray retries a task whose worker or node dies. Results (the table, the
+learning curves) are read from the run directories; when the nodes share no file system
+with the driver, each task sends its run's config.json, metrics.jsonl and checkpoints back
+with its result and the driver writes them under its own output directory.
+
+The sweep file (TOML):
+
+    name = "risk"              # optional (default: the file's stem)
+    out = "sweeps/risk"        # optional (default: sweeps/<name>, relative to the cwd)
+    seeds = "1-30"             # or [1, 2, 3]: the seeds of every configuration
+
+    [base]                     # TrainConfig fields shared by every configuration
+    algo = "iqn"
+    total_steps = 6000000
+
+    [grid]                     # every combination of these values is one configuration
+    cvar = [1.0, 0.5]
+
+    [[configs]]                # and/or a list of configurations (name optional)
+    name = "dqn"
+    algo = "dqn"
+    seeds = [1, 2]             # optional: this configuration's own seeds
+
+Layout: OUT/<configuration>/seed-<s>/ (run directories), OUT/sweep.json (the resolved
+sweep), OUT/results.json and OUT/results.md (the table: mean and standard deviation over
+seeds per configuration), OUT/curves/<configuration>.png (learning curves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import math
+import os
+import re
+import socket
+import sys
+import threading
+import time
+import tomllib
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from asvnav.errors import UserError
+from asvnav.training import config as C
+
+METRICS = "metrics.jsonl"
+CONFIG = "config.json"
+LATEST = "checkpoints/latest.pt"
+MARKER = ".sweep-driver"
+#: Files a task sends back when the driver cannot see its run directory.
+GATHERED = ("config.json", "metrics.jsonl", "checkpoints/latest.pt", "checkpoints/best.pt")
+MAX_SWEEP_BYTES = 1 << 20
+MAX_SEEDS = 10_000
+MAX_CONFIGS = 10_000
+MAX_SEED = 2**31 - 1
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=,+-]{0,127}$")
+
+
+# =====================================================================================
+# Seeds
+# =====================================================================================
+
+
+def parse_seeds(items: Sequence[str | int], what: str = "--seeds") -> list[int]:
+    """Seeds from items like 3, "7", "1-30" (inclusive); duplicates are an error."""
+    seeds: list[int] = []
+    for item in items:
+        if isinstance(item, bool):
+            raise UserError(f"{what}: expected seeds, got {item!r}")
+        if isinstance(item, int):
+            lo = hi = item
+        elif isinstance(item, str):
+            m = re.fullmatch(r"\s*(\d{1,10})\s*(?:-\s*(\d{1,10})\s*)?", item)
+            if m is None:
+                raise UserError(f"{what}: expected a seed or a range like 1-30, got {item!r}")
+            lo = int(m[1])
+            hi = int(m[2]) if m[2] is not None else lo
+        else:
+            raise UserError(f"{what}: expected seeds, got {item!r}")
+        if not 0 <= lo <= hi <= MAX_SEED:
+            raise UserError(f"{what}: {item!r} is not a range of seeds in 0..{MAX_SEED}")
+        if hi - lo + 1 + len(seeds) > MAX_SEEDS:
+            raise UserError(f"{what}: more than {MAX_SEEDS} seeds")
+        seeds.extend(range(lo, hi + 1))
+    if not seeds:
+        raise UserError(f"{what}: no seeds")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1}) if len(set(seeds)) < len(seeds) \
+        else []
+    if dup:
+        raise UserError(f"{what} has duplicates: {dup[:10]}")
+    return seeds
+
+
+def seeds_argument(text: str) -> list[int]:
+    """argparse type: one seed or an inclusive range A-B."""
+    try:
+        return parse_seeds([text])
+    except UserError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--seeds: ")) from None
+
+
+# =====================================================================================
+# Seed jobs: one seed of one configuration, in a worker
+# =====================================================================================
+
+
+@dataclass
+class SeedJob:
+    """One seed's training, as sent to a worker (plain values only)."""
+
+    name: str
+    """Configuration name ("" for `asvnav train`)."""
+    seed: int
+    config: dict[str, Any]
+    """TrainConfig as a dict (its seed is `seed`)."""
+    run_dir: str
+    until: int | None = None
+    sweep_id: str = ""
+    """Id of this invocation of the sweep (a new one every run of the command)."""
+    executor: str = "local"
+    """local or ray (recorded in the task line)."""
+    board: Any = None
+    """Ray actor collecting progress (None: no live progress)."""
+    progress: bool = True
+    """Local runs: the trainer's progress bar."""
+
+    @property
+    def label(self) -> str:
+        """configuration/seed for messages."""
+        return f"{self.name}/seed-{self.seed}" if self.name else f"seed {self.seed}"
+
+
+def _read_lines(path: Path) -> list[dict[str, Any]]:
+    rows = []
+    try:
+        with open(path) as fh:
+            for line in fh:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(row, dict):
+                    rows.append(row)
+    except FileNotFoundError:
+        pass
+    return rows
+
+
+def _node_id() -> str:
+    ray = sys.modules.get("ray")  # never imported here: a local sweep does not load ray
+    try:
+        if ray is not None and ray.is_initialized():
+            return str(ray.get_runtime_context().get_node_id())
+    except Exception:  # noqa: BLE001 (only a label)
+        pass
+    return socket.gethostname()
+
+
+def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
+    """Decide how the seed starts: (resume, from step). A run that died before its first
+    checkpoint starts over (its task lines are kept). Raises UserError if the directory
+    holds another configuration's run."""
+    run_dir = Path(job.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg_path = run_dir / CONFIG
+    if not cfg_path.exists():
+        return False, 0
+    try:
+        old = json.loads(cfg_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{cfg_path}: unreadable ({exc})") from None
+    if not isinstance(old, dict) or C.learning_dict(old) != C.learning_dict(cfg):
+        raise UserError(f"{run_dir}: holds a run with another configuration; "
+                        "use another output directory")
+    if not (run_dir / LATEST).is_file():  # died before its first checkpoint: start over
+        cfg_path.unlink()
+        keep = [r for r in _read_lines(run_dir / METRICS) if r.get("event") == "task"]
+        (run_dir / METRICS).write_text("".join(json.dumps(r) + "\n" for r in keep))
+        return False, 0
+    from asvnav.training.checkpoint import load_checkpoint
+
+    return True, int(load_checkpoint(run_dir / LATEST)["step"])
+
+
+def _record_task(job: SeedJob, step: int, resume: bool) -> int:
+    """Append this start's task line to metrics.jsonl; returns the attempt number within
+    this sweep invocation (2+ is a retry)."""
+    path = Path(job.run_dir) / METRICS
+    attempt = 1 + sum(1 for r in _read_lines(path) if r.get("event") == "task"
+                      and r.get("sweep_id") == job.sweep_id)
+    row = {"step": step, "time": time.time(), "event": "task", "sweep_id": job.sweep_id,
+           "executor": job.executor, "attempt": attempt, "retry": attempt > 1,
+           "node": _node_id(), "pid": os.getpid(), "resume_from": step if resume else None}
+    with open(path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
+    return attempt
+
+
+def _reporter(job: SeedJob, total: int, stop: threading.Event) -> None:
+    """Send the run's progress (from its metrics.jsonl) to the board every second."""
+    path = Path(job.run_dir) / METRICS
+    info: dict[str, Any] = {"step": 0, "total": total, "eval": None, "sps": None}
+    offset = 0
+    while not stop.wait(1.0):
+        try:
+            with open(path) as fh:
+                fh.seek(offset)
+                chunk = fh.read()
+        except OSError:
+            continue
+        last_nl = chunk.rfind("\n")
+        if last_nl < 0:
+            continue
+        offset += len(chunk[:last_nl + 1].encode())
+        for line in chunk[:last_nl + 1].splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if not isinstance(row, dict):
+                continue
+            if isinstance(row.get("step"), int):
+                info["step"] = row["step"]
+            if "eval/success_rate" in row:
+                info["eval"] = row["eval/success_rate"]
+            if "charts/steps_per_s" in row:
+                info["sps"] = row["charts/steps_per_s"]
+        try:
+            job.board.update.remote(job.label, dict(info))
+        except Exception:  # noqa: BLE001 (progress is best effort)
+            return
+
+
+def run_seed(job: SeedJob) -> dict[str, Any]:
+    """Train (or resume, or skip if finished) one seed; the worker entry point.
+
+    Returns train()'s summary plus name, seed, attempt and, when the driver cannot see
+    this run directory, its files (`files`: relative path -> bytes)."""
+    import logging
+
+    from asvnav.training.trainer import train
+
+    logging.basicConfig(level=logging.WARNING)
+    run_dir = Path(job.run_dir)
+    cfg = C.from_dict(job.config)
+    # the driver marks the directory before sending the job: if this worker does not see
+    # the mark, it shares no file system with the driver and must send the files back
+    marker = run_dir / MARKER
+    shared = marker.is_file() and marker.read_text().strip() == job.sweep_id
+    resume, step = _prepare(job, cfg)
+    attempt = _record_task(job, step, resume)
+    stop = threading.Event()
+    thread = None
+    if job.board is not None:
+        thread = threading.Thread(target=_reporter, args=(job, cfg.total_steps, stop),
+                                  daemon=True)
+        thread.start()
+    try:
+        res = train(cfg, run_dir, resume=resume, until=job.until, progress=job.progress
+                    and job.executor == "local", progress_position=None)
+    finally:
+        stop.set()
+        if thread is not None:
+            thread.join(timeout=5)
+    res.update(name=job.name, seed=job.seed, attempt=attempt)
+    if job.board is not None:
+        try:
+            job.board.update.remote(job.label, {"step": res["step"], "total": cfg.total_steps,
+                                                "eval": res["eval_success_rate"], "sps": None,
+                                                "done": True})
+        except Exception:  # noqa: BLE001
+            pass
+    if not shared and job.executor == "ray":
+        res["files"] = {rel: (run_dir / rel).read_bytes() for rel in GATHERED
+                        if (run_dir / rel).is_file()}
+    return res
+
+
+def _gather(job: SeedJob, res: dict[str, Any]) -> None:
+    """Write the files a task sent back into the driver's run directory."""
+    files = res.pop("files", None)
+    if not files:
+        return
+    run_dir = Path(job.run_dir)
+    for rel, data in files.items():
+        if rel not in GATHERED or not isinstance(data, bytes):
+            continue
+        dst = run_dir / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(dst.name + ".tmp")
+        tmp.write_bytes(data)
+        tmp.replace(dst)
+
+
+# =====================================================================================
+# Running seed jobs: locally or on Ray, with progress per seed and overall
+# =====================================================================================
+
+
+def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
+    """(last step on record, finished) of a run directory, from its metrics.jsonl."""
+    rows = _read_lines(run_dir / METRICS)
+    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    done = any(r.get("event") == "done" for r in rows) and (run_dir / LATEST).is_file()
+    return step, done and step >= total_steps
+
+
+def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1,
+             progress: bool = True, note: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Run the seed jobs; returns their summaries in job order. Finished seeds are not run
+    again (their summary comes from their metrics)."""
+    sweep_id = uuid.uuid4().hex[:12]
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    todo: list[int] = []
+    for k, job in enumerate(jobs):
+        job.sweep_id = sweep_id
+        job.progress = progress
+        total = int(job.config["total_steps"])
+        step, done = seed_state(Path(job.run_dir), total)
+        if done:
+            results[k] = {**summary_from_metrics(Path(job.run_dir)), "name": job.name,
+                          "seed": job.seed, "run_dir": job.run_dir, "skipped": True}
+            note(f"{job.label}: finished earlier ({step:,} steps), not trained again")
+        else:
+            todo.append(k)
+            if step:
+                note(f"{job.label}: resuming from its last checkpoint (on record: step "
+                     f"{step:,})")
+    if todo:
+        sub = [jobs[k] for k in todo]
+        if ray_address is None:
+            out = _run_local(sub, procs)
+        else:
+            out = _run_ray(sub, ray_address, progress, note)
+        for k, res in zip(todo, out, strict=True):
+            results[k] = res
+    assert all(r is not None for r in results)
+    return [r for r in results if r is not None]
+
+
+def _run_local(jobs: list[SeedJob], procs: int) -> list[dict[str, Any]]:
+    for job in jobs:
+        job.executor = "local"
+        Path(job.run_dir).mkdir(parents=True, exist_ok=True)
+    if procs > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(procs, len(jobs))) as pool:
+            return pool.map(run_seed, jobs, chunksize=1)
+    return [run_seed(job) for job in jobs]
+
+
+class _Board:
+    """Ray actor: the latest progress of every seed (label -> info)."""
+
+    def __init__(self) -> None:
+        self.state: dict[str, dict[str, Any]] = {}
+
+    def update(self, label: str, info: dict[str, Any]) -> None:
+        self.state[label] = info
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        return self.state
+
+
+def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
+             note: Callable[[str], None]) -> list[dict[str, Any]]:
+    from asvnav.cluster import HeadLostError, _task_error, connect, head_lost
+
+    with connect(address) as info:
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        note(info.describe())
+        here = ray.get_runtime_context().get_node_id()
+        board = ray.remote(num_cpus=0)(_Board).options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=True)).remote()
+        remote = ray.remote(run_seed)
+        pending: dict[Any, int] = {}
+        for k, job in enumerate(jobs):
+            job.executor, job.board = "ray", board
+            Path(job.run_dir).mkdir(parents=True, exist_ok=True)
+            (Path(job.run_dir) / MARKER).write_text(job.sweep_id + "\n")
+            threads = int(job.config.get("threads", 1))
+            ref = remote.options(num_cpus=threads, max_retries=3,
+                                 retry_exceptions=False, name=f"train {job.label}").remote(job)
+            pending[ref] = k
+        results: list[dict[str, Any] | None] = [None] * len(jobs)
+        view = _Progress(jobs, enabled=progress)
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+                for ref in ready:
+                    k = pending.pop(ref)
+                    res = ray.get(ref)
+                    _gather(jobs[k], res)
+                    results[k] = res
+                    view.finished(jobs[k], res)
+                try:
+                    view.update(ray.get(board.snapshot.remote(), timeout=5))
+                except Exception as exc:  # noqa: BLE001
+                    if head_lost(exc):
+                        raise
+        except UserError:
+            raise
+        except Exception as exc:
+            if head_lost(exc):
+                raise HeadLostError(
+                    f"lost the Ray cluster at {address} with {len(pending)} of {len(jobs)} "
+                    f"seeds unfinished ({type(exc).__name__}): finished seeds are kept; run "
+                    "the same command again to resume the rest from their checkpoints"
+                ) from None
+            err = _task_error(exc)
+            if err is exc:
+                raise
+            raise err from None
+        finally:
+            view.close()
+    return [r for r in results if r is not None]
+
+
+class _Progress:
+    """One bar per seed (steps, eval success, time left) and an overall bar."""
+
+    def __init__(self, jobs: list[SeedJob], enabled: bool) -> None:
+        from tqdm import tqdm
+
+        self.enabled = enabled
+        self.totals = {j.label: int(j.config["total_steps"]) for j in jobs}
+        self.stop_at = {j.label: min(self.totals[j.label], j.until or self.totals[j.label])
+                        for j in jobs}
+        self.overall = tqdm(total=sum(self.stop_at.values()), unit="step", unit_scale=True,
+                            desc=f"{len(jobs)} seeds", position=0, disable=not enabled,
+                            dynamic_ncols=True, smoothing=0.1)
+        self.bars = {j.label: tqdm(total=self.stop_at[j.label], unit="step", unit_scale=True,
+                                   desc=j.label, position=i + 1, disable=not enabled,
+                                   dynamic_ncols=True, leave=False, smoothing=0.1)
+                     for i, j in enumerate(jobs)}
+        self.seen: dict[str, int] = {}
+        self.done = 0
+
+    def update(self, state: dict[str, dict[str, Any]]) -> None:
+        for label, info in state.items():
+            bar = self.bars.get(label)
+            if bar is None:
+                continue
+            step = min(int(info.get("step") or 0), self.stop_at[label])
+            delta = step - bar.n
+            if delta:  # a retry that resumed from an earlier checkpoint goes back too
+                bar.update(delta)
+                self.overall.update(delta)
+            post = {}
+            if info.get("eval") is not None:
+                post["eval"] = f"{info['eval']:.2f}"
+            bar.set_postfix(post, refresh=False)
+        self.overall.set_postfix({"done": f"{self.done}/{len(self.bars)}"}, refresh=False)
+        for bar in (*self.bars.values(), self.overall):
+            bar.refresh()
+
+    def finished(self, job: SeedJob, res: dict[str, Any]) -> None:
+        self.done += 1
+        sr = res.get("eval_success_rate")
+        msg = (f"{job.label}: step {res['step']:,}, "
+               f"{'finished' if res.get('finished') else 'stopped'}, last eval success "
+               f"{'-' if sr is None else format(sr, '.3f')}"
+               f"{', after a retry' if res.get('attempt', 1) > 1 else ''}")
+        if self.enabled:
+            self.overall.write(msg)
+        else:
+            print(msg, flush=True)
+        self.update({job.label: {"step": res["step"], "eval": sr}})
+
+    def close(self) -> None:
+        for bar in (*self.bars.values(), self.overall):
+            bar.close()
+
+
+# =====================================================================================
+# Sweep files
+# =====================================================================================
+
+
+@dataclass
+class Sweep:
+    """A resolved sweep: named configurations with their seeds."""
+
+    name: str
+    out: Path
+    configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """name -> TrainConfig dict (seed field unused)."""
+    seeds: dict[str, list[int]] = field(default_factory=dict)
+    """name -> seeds."""
+
+    def jobs(self, until: int | None = None) -> list[SeedJob]:
+        """One SeedJob per configuration and seed, in file order."""
+        return [SeedJob(name, s, {**cfg, "seed": s}, str(self.out / name / f"seed-{s}"),
+                        until) for name, cfg in self.configs.items() for s in self.seeds[name]]
+
+
+def _fmt_value(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _check_table(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise UserError(f"{where}: expected a table")
+    return value
+
+
+def _config_dict(values: dict[str, Any], where: str) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(C.TrainConfig)}
+    for key in values:
+        if key == "seed":
+            raise UserError(f"{where}: give seeds with `seeds`, not `seed`")
+        if key not in names:
+            raise UserError(f"{where}: unknown training setting {key!r}")
+    try:
+        cfg = C.from_dict(values, source=where)
+    except (ValueError, TypeError) as exc:
+        raise UserError(str(exc)) from None
+    return C.to_dict(cfg)
+
+
+def _seeds_value(value: Any, where: str) -> list[int]:
+    if isinstance(value, str | int) and not isinstance(value, bool):
+        return parse_seeds([value], where)
+    if isinstance(value, list):
+        return parse_seeds(value, where)
+    raise UserError(f"{where}: expected seeds like \"1-30\" or [1, 2, 3], got {value!r}")
+
+
+def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -> Sweep:
+    """A validated sweep from TOML text. Raises UserError naming what is wrong."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{source}: not valid TOML ({exc})") from None
+    known = {"name", "out", "seeds", "base", "grid", "configs"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise UserError(f"{source}: unknown key(s) {', '.join(unknown)} (expected "
+                        f"{', '.join(sorted(known))})")
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise UserError(f"{source}: name must be a short file-name-safe string, got {name!r}")
+    out = data.get("out", f"sweeps/{name}")
+    if not isinstance(out, str) or not out.strip() or "\0" in out or len(out) > 4096:
+        raise UserError(f"{source}: out must be a directory path, got {out!r}")
+    seeds = _seeds_value(data["seeds"], f"{source}: seeds") if "seeds" in data else None
+    base = _check_table(data.get("base", {}), f"{source}: [base]")
+    grid = _check_table(data.get("grid", {}), f"{source}: [grid]")
+    listed = data.get("configs", [])
+    if not isinstance(listed, list) or not all(isinstance(c, dict) for c in listed):
+        raise UserError(f"{source}: configs must be an array of tables ([[configs]])")
+    entries: list[tuple[str, dict[str, Any], list[int] | None]] = []
+    if grid:
+        for key, values in grid.items():
+            if not isinstance(values, list) or not values:
+                raise UserError(f"{source}: [grid] {key} must be a non-empty list of values")
+        n = math.prod(len(v) for v in grid.values())
+        if n > MAX_CONFIGS:
+            raise UserError(f"{source}: the grid has {n} configurations (at most "
+                            f"{MAX_CONFIGS})")
+        for combo in itertools.product(*grid.values()):
+            point = dict(zip(grid, combo, strict=True))
+            label = ",".join(f"{k}={_fmt_value(v)}" for k, v in point.items())
+            entries.append((label, point, None))
+    for i, entry in enumerate(listed):
+        entry = dict(entry)
+        own_seeds = (_seeds_value(entry.pop("seeds"), f"{source}: configs[{i}].seeds")
+                     if "seeds" in entry else None)
+        label = entry.pop("name", None)
+        if label is None:
+            label = ",".join(f"{k}={_fmt_value(v)}" for k, v in entry.items()) or f"config{i}"
+        entries.append((label, entry, own_seeds))
+    if not entries:
+        entries.append(("base", {}, None))
+    if len(entries) > MAX_CONFIGS:
+        raise UserError(f"{source}: more than {MAX_CONFIGS} configurations")
+    sweep = Sweep(name, Path(out))
+    for label, values, own_seeds in entries:
+        if not isinstance(label, str) or not _NAME_RE.match(label):
+            raise UserError(f"{source}: configuration name {label!r} is not file-name-safe "
+                            "(letters, digits and ._=,+- only, at most 128)")
+        if label in sweep.configs:
+            raise UserError(f"{source}: two configurations are named {label!r}")
+        merged = {**base, **values}
+        sweep.configs[label] = _config_dict(merged, f"{source}: configuration {label!r}")
+        chosen = own_seeds if own_seeds is not None else seeds
+        if chosen is None:
+            raise UserError(f"{source}: configuration {label!r} has no seeds (give `seeds`)")
+        sweep.seeds[label] = chosen
+    n_jobs = sum(len(s) for s in sweep.seeds.values())
+    if n_jobs > MAX_SEEDS:
+        raise UserError(f"{source}: {n_jobs} seed runs (at most {MAX_SEEDS})")
+    return sweep
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file (a regular file of at most 1 MiB)."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such sweep file")
+    if not path.is_file():
+        raise UserError(f"{path}: not a regular file")
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_SWEEP_BYTES + 1)
+    except OSError as exc:
+        raise UserError(f"{path}: unreadable ({exc.strerror or exc})") from None
+    if len(raw) > MAX_SWEEP_BYTES:
+        raise UserError(f"{path}: larger than {MAX_SWEEP_BYTES} bytes; not a sweep file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not UTF-8 text") from None
+    return parse_sweep(text, str(path), default_name=_safe_stem(path))
+
+
+def _safe_stem(path: Path) -> str:
+    stem = re.sub(r"[^A-Za-z0-9._=,+-]", "_", path.stem)[:128] or "sweep"
+    return stem if stem[0].isalnum() else "s" + stem[:127]
+
+
+# =====================================================================================
+# Results: the table (mean and spread over seeds) and the learning curves
+# =====================================================================================
+
+
+def summary_from_metrics(run_dir: Path) -> dict[str, Any]:
+    """A run's result from its metrics.jsonl: steps, last and best evaluation, retries."""
+    rows = _read_lines(run_dir / METRICS)
+    evals = [r for r in rows if "eval/success_rate" in r]
+    tasks = [r for r in rows if r.get("event") == "task"]
+    last = evals[-1] if evals else {}
+    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    return {
+        "run_dir": str(run_dir), "step": step,
+        "finished": any(r.get("event") == "done" for r in rows),
+        "eval_success_rate": last.get("eval/success_rate"),
+        "eval_mean_return": last.get("eval/mean_return"),
+        "best_success_rate": max((r["eval/success_rate"] for r in evals), default=None),
+        "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry")),
+    }
+
+
+def _spread(values: list[float]) -> dict[str, float | int | None]:
+    vals = [v for v in values if isinstance(v, int | float) and math.isfinite(v)]
+    if not vals:
+        return {"n": 0, "mean": None, "sd": None, "min": None, "max": None}
+    n = len(vals)
+    mean = sum(vals) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else 0.0
+    return {"n": n, "mean": mean, "sd": sd, "min": min(vals), "max": max(vals)}
+
+
+def results_table(sweep: Sweep) -> dict[str, Any]:
+    """Per configuration: its seeds' results and the mean/sd over seeds."""
+    out: dict[str, Any] = {}
+    for name in sweep.configs:
+        runs = [summary_from_metrics(sweep.out / name / f"seed-{s}") for s in sweep.seeds[name]]
+        out[name] = {
+            "seeds": sweep.seeds[name],
+            "finished": sum(r["finished"] for r in runs),
+            "steps": _spread([r["step"] for r in runs]),
+            "eval_success_rate": _spread([r["eval_success_rate"] for r in runs]),
+            "best_success_rate": _spread([r["best_success_rate"] for r in runs]),
+            "eval_mean_return": _spread([r["eval_mean_return"] for r in runs]),
+            "retries": sum(r["retries"] for r in runs),
+            "runs": runs,
+        }
+    return out
+
+
+def format_markdown(sweep: Sweep, table: dict[str, Any]) -> str:
+    """The results table as Markdown."""
+
+    def ms(s: dict[str, Any], spec: str = ".3f") -> str:
+        if s["mean"] is None:
+            return "-"
+        return f"{format(s['mean'], spec)} ± {format(s['sd'], spec)}"
+
+    lines = [f"# sweep {sweep.name}", "",
+             "Mean ± standard deviation over seeds, from the last evaluation of each run "
+             "(best: the highest evaluation of each run).", "",
+             "| configuration | seeds (finished) | steps | last eval success | "
+             "best eval success | last eval return | retries |",
+             "|---|---|---|---|---|---|---|"]
+    for name, row in table.items():
+        lines.append(f"| {name} | {len(row['seeds'])} ({row['finished']}) | "
+                     f"{ms(row['steps'], ',.0f')} | {ms(row['eval_success_rate'])} | "
+                     f"{ms(row['best_success_rate'])} | {ms(row['eval_mean_return'], '.1f')} | "
+                     f"{row['retries']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(sweep: Sweep, plots: bool = True,
+                  note: Callable[[str], None] = print) -> dict[str, Any]:
+    """Write OUT/results.json, OUT/results.md and OUT/curves/<configuration>.png."""
+    from asvnav.paths import write_bytes_atomic
+
+    table = results_table(sweep)
+    write_bytes_atomic(sweep.out / "results.json",
+                       json.dumps({"sweep": sweep.name, "configs": table}, indent=1).encode())
+    md = format_markdown(sweep, table)
+    write_bytes_atomic(sweep.out / "results.md", md.encode())
+    if plots:
+        from asvnav.training.plot import plot_learning_curves
+
+        (sweep.out / "curves").mkdir(parents=True, exist_ok=True)
+        for name in sweep.configs:
+            dirs = [r["run_dir"] for r in table[name]["runs"]
+                    if any("eval/success_rate" in x for x in _read_lines(Path(r["run_dir"])
+                                                                         / METRICS))]
+            if not dirs:
+                note(f"{name}: no evaluation yet, no learning curves")
+                continue
+            plot_learning_curves(dirs, sweep.out / "curves" / f"{name}.png",
+                                 title=f"{sweep.name}: {name} ({len(dirs)} seeds)")
+    return table
+
+
+# =====================================================================================
+# `asvnav sweep`
+# =====================================================================================
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `sweep` command."""
+    from asvnav.cluster import check_address
+
+    p = sub.add_parser(
+        "sweep", help="train a grid or list of configurations over seeds (locally or on Ray)",
+        description="Train every configuration of a sweep file (TOML) with each of its "
+        "seeds, one run directory per seed (OUT/<configuration>/seed-<s>/), then write "
+        "OUT/results.md and results.json (mean and standard deviation over seeds per "
+        "configuration) and OUT/curves/<configuration>.png. Running the same sweep again "
+        "skips finished seeds and resumes the others from their last checkpoints. See "
+        "docs/cluster.md for the file format and for running on a Ray cluster.")
+    p.add_argument("file", metavar="FILE.toml", help="sweep file")
+    p.add_argument("--ray", default=None, type=check_address, metavar="ADDRESS",
+                   help="run each seed as a Ray task: local, auto or the head's HOST:PORT")
+    p.add_argument("--procs", type=int, default=1,
+                   help="without --ray: seeds trained in parallel processes (default 1)")
+    p.add_argument("--out", default=None, help="output directory (default: the file's `out`)")
+    p.add_argument("--until", type=int, default=None, metavar="STEPS",
+                   help="stop every seed with a checkpoint after this many steps")
+    p.add_argument("--report-only", action="store_true",
+                   help="do not train: rewrite the table and the curves from the run "
+                   "directories")
+    p.add_argument("--no-plots", action="store_true", help="no learning-curve PNGs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_sweep)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    sweep = load_sweep(args.file)
+    if args.out:
+        sweep.out = Path(args.out)
+    if args.procs < 1:
+        raise UserError(f"--procs must be >= 1, got {args.procs}")
+    if args.until is not None and args.until < 1:
+        raise UserError(f"--until must be >= 1, got {args.until}")
+    if sweep.out.exists() and not sweep.out.is_dir():
+        raise UserError(f"{sweep.out}: exists and is not a directory")
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    from asvnav.paths import write_bytes_atomic
+
+    write_bytes_atomic(sweep.out / "sweep.json", json.dumps(
+        {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds},
+        indent=1).encode())
+    jobs = sweep.jobs(args.until)
+    n_cfg = len(sweep.configs)
+    print(f"sweep {sweep.name}: {n_cfg} configuration{'s' * (n_cfg != 1)}, {len(jobs)} "
+          f"seed runs -> {sweep.out}")
+    t0 = time.perf_counter()
+    if not args.report_only:
+        run_jobs(jobs, args.ray, procs=args.procs, progress=not args.no_progress)
+    table = write_results(sweep, plots=not args.no_plots)
+    print(format_markdown(sweep, table))
+    print(f"wrote {sweep.out / 'results.md'}, results.json"
+          f"{'' if args.no_plots else ' and curves/'} ({time.perf_counter() - t0:.1f} s)")
+    return 0
