@@ -82,32 +82,127 @@ def connect(address: str, num_cpus: int | None = None) -> Iterator[ClusterInfo]:
 
     num_cpus: only for `local` (default: every core). Raises UserError when Ray is missing
     or the cluster cannot be reached."""
-    ray = import_ray()
-    if ray.is_initialized():  # a caller (a test, a notebook) already connected: reuse it
-        yield _info(ray, address)
-        return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    restore = None
     if address == "local":
-        # a single-machine instance: loopback only (Ray otherwise binds its services to the
-        # machine's network address, as for a cluster); inherited by its worker processes
-        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+        # A single-machine instance: loopback only. On Linux Ray binds its services to the
+        # machine's network address, as for a cluster; its switch for single-machine
+        # platforms (read when ray is imported, and inherited by its worker processes)
+        # makes it use 127.0.0.1.
+        restore = os.environ.get(_SINGLE_HOST_ENV)
+        os.environ[_SINGLE_HOST_ENV] = "0"
         kwargs.update(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False)
     else:
         kwargs["address"] = address
+    ray = import_ray()
+    if ray.is_initialized():  # a caller (a test, a notebook) already connected: reuse it
+        if address == "local":
+            _restore_env(restore)
+        yield _info(ray, address)
+        return
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    was_cluster = getattr(constants, "ENABLE_RAY_CLUSTER", None)
+    if address == "local" and was_cluster:  # ray was imported before the switch was set
+        constants.ENABLE_RAY_CLUSTER = False  # type: ignore[union-attr]
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
+        if address == "local":
+            _restore_env(restore)
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise UserError(f"--ray {address}: cannot connect to a Ray cluster ({first})"
                         ) from None
+    watchdog = None if address.startswith("ray://") else HeadWatchdog(ray, address)
     try:
         yield _info(ray, address)
     finally:
+        if watchdog is not None:
+            watchdog.stop()
         try:
             ray.shutdown()
         except Exception:  # noqa: BLE001 (a head that went away cannot be told goodbye)
             pass
+        if address == "local":
+            _restore_env(restore)
+            if was_cluster is not None:
+                constants.ENABLE_RAY_CLUSTER = was_cluster  # type: ignore[union-attr]
+
+
+_SINGLE_HOST_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def _restore_env(value: str | None) -> None:
+    if value is None:
+        os.environ.pop(_SINGLE_HOST_ENV, None)
+    else:
+        os.environ[_SINGLE_HOST_ENV] = value
+
+
+class HeadWatchdog:
+    """Ends the command with a clear message when the Ray head stops answering.
+
+    Without it, Ray's core worker ends the driver process by itself once the head's GCS
+    has been unreachable for `gcs_rpc_server_reconnect_timeout_s` (default 60 s), with a
+    log line about the GCS and exit code 1. The watchdog probes the GCS port every
+    second and, after `grace_s` seconds without an answer (less than Ray's timeout),
+    prints `HEAD_LOST_MESSAGE` and exits with code 3. Work already written to disk (the
+    finished seeds, the checkpoints) is kept: running the same command again resumes."""
+
+    def __init__(self, ray: Any, address: str, grace_s: float | None = None) -> None:
+        import threading
+
+        self.address = address
+        try:
+            host, _, port = str(ray.get_runtime_context().gcs_address).rpartition(":")
+            self.target: tuple[str, int] | None = (host.strip("[]"), int(port))
+        except (AttributeError, ValueError, TypeError):
+            self.target = None
+        ray_timeout = float(os.environ.get("RAY_gcs_rpc_server_reconnect_timeout_s", 60))
+        self.grace_s = grace_s if grace_s is not None else max(2.0, min(10.0,
+                                                                        ray_timeout - 3))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True,
+                                        name="asvnav-ray-head-watchdog")
+        if self.target is not None:
+            self._thread.start()
+
+    def _alive(self) -> bool:
+        import socket
+
+        assert self.target is not None
+        try:
+            with socket.create_connection(self.target, timeout=2.0):
+                return True
+        except OSError:
+            return False
+
+    def _watch(self) -> None:
+        import sys
+        import time
+
+        down_since: float | None = None
+        while not self._stop.wait(1.0):
+            if self._alive():
+                down_since = None
+                continue
+            now = time.monotonic()
+            down_since = down_since or now
+            if now - down_since >= self.grace_s and not self._stop.is_set():
+                print(f"asvnav: error: lost the Ray head at {self.address} (its GCS at "
+                      f"{self.target[0]}:{self.target[1]} has not answered for "  # type: ignore[index]
+                      f"{self.grace_s:.0f} s): {HEAD_LOST_MESSAGE}", file=sys.stderr,
+                      flush=True)
+                os._exit(3)
+
+    def stop(self) -> None:
+        """Stop watching (the command is done with the cluster)."""
+        self._stop.set()
+
+
+#: What a user does after losing the head.
+HEAD_LOST_MESSAGE = ("work already written (finished seeds, checkpoints) is kept; start the "
+                     "cluster again and run the same command to resume the rest")
 
 
 def _info(ray: Any, address: str) -> ClusterInfo:
@@ -145,21 +240,25 @@ class RayExecutor:
     def __init__(self, num_cpus: float = 1.0, max_retries: int = 3) -> None:
         self.num_cpus = num_cpus
         self.max_retries = max_retries
+        self.tasks_per_node: dict[str, int] = {}
+        """Node id -> tasks it ran (over every map call)."""
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any],
             on_done: Callable[[int], None] | None = None) -> list[Any]:
         """[fn(job) for job in jobs], one Ray task per job; on_done(k) as job k finishes."""
         ray = import_ray()
         remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
-                            retry_exceptions=False)(fn)
-        pending = {remote.remote(job): k for k, job in enumerate(jobs)}
+                            retry_exceptions=False)(_on_node)
+        fn_ref = ray.put(fn)
+        pending = {remote.remote(fn_ref, job): k for k, job in enumerate(jobs)}
         results: list[Any] = [None] * len(jobs)
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in ready:
                     k = pending.pop(ref)
-                    results[k] = ray.get(ref)
+                    node, results[k] = ray.get(ref)
+                    self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
                     if on_done:
                         on_done(k)
         except UserError:
@@ -176,6 +275,13 @@ class RayExecutor:
                 raise
             raise err from None
         return results
+
+
+def _on_node(fn: Callable[[Any], Any], job: Any) -> tuple[str, Any]:
+    """The Ray task: (id of the node that ran it, fn(job))."""
+    import ray
+
+    return str(ray.get_runtime_context().get_node_id()), fn(job)
 
 
 def _cancel(ray: Any, pending: dict[Any, int]) -> None:

@@ -144,7 +144,11 @@ def ray_executor(address: str | None, workers: int | None = None
 
     with connect(address, num_cpus=workers) as info:
         print(info.describe())
-        yield RayExecutor().map
+        executor = RayExecutor()
+        yield executor.map
+        used = executor.tasks_per_node
+        print(f"Ray: {sum(used.values())} tasks on {len(used)} node"
+              f"{'s' * (len(used) != 1)} ({', '.join(str(n) for n in sorted(used.values()))})")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -1,0 +1,363 @@
+"""Sweeps and the Ray executor, fast part: seed ranges, sweep files (and fuzzing them), the
+evaluation's executor seam, a local sweep end to end, no ray import on the plain paths,
+and one local Ray instance (in this process) for the Ray executor's results and errors.
+
+The multi-node Ray cluster tests (faults included) are in tests/test_cluster_ray.py (slow).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from asvnav.cli import main as cli_main
+from asvnav.errors import UserError
+from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
+from asvnav.sim.files import load_scenarios
+from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
+
+TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
+        "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
+        "time_limit": 150, "eval_time_limit": 150, "target_update_freq": 300}
+
+
+def _toml(d: dict) -> str:
+    return "\n".join(f"{k} = {json.dumps(v)}" for k, v in d.items())
+
+
+# ------------------------------------------------------------------ seeds
+
+
+def test_parse_seeds_ranges_and_lists() -> None:
+    assert parse_seeds(["1-5"]) == [1, 2, 3, 4, 5]
+    assert parse_seeds(["3", "7-8", 10]) == [3, 7, 8, 10]
+    assert parse_seeds(["0"]) == [0]
+    for bad in (["5-1"], ["a"], ["1-"], ["-3"], ["1-3", "2"], [True], [], ["1.5"],
+                [f"0-{10**6}"]):
+        with pytest.raises(UserError):
+            parse_seeds(bad)
+
+
+def test_train_seeds_argument_takes_ranges(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--seeds", "3-1", "--out", str(tmp_path)])
+    assert "not a range of seeds" in capsys.readouterr().err
+    assert cli_main(["train", "--seeds", "1-2", "2", "--out", str(tmp_path)]) == 2
+    assert "duplicates" in capsys.readouterr().err
+    assert cli_main(["train", "--resume", str(tmp_path), "--ray", "local"]) == 2
+    assert "--ray cannot be used with --resume" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--ray", "not an address", "--out", str(tmp_path)])
+
+
+# ------------------------------------------------------------------ sweep files
+
+
+def test_sweep_grid_and_list(tmp_path: Path) -> None:
+    text = f"""
+name = "risk"
+out = "{tmp_path / 'out'}"
+seeds = "1-3"
+[base]
+{_toml(TINY)}
+[grid]
+algo = ["iqn", "dqn"]
+cvar = [1.0, 0.5]
+[[configs]]
+name = "long"
+total_steps = 2400
+seeds = [7]
+"""
+    sw = parse_sweep(text)
+    assert list(sw.configs) == ["algo=iqn,cvar=1", "algo=iqn,cvar=0.5", "algo=dqn,cvar=1",
+                                "algo=dqn,cvar=0.5", "long"]
+    assert sw.configs["algo=dqn,cvar=0.5"]["algo"] == "dqn"
+    assert sw.configs["algo=dqn,cvar=0.5"]["cvar"] == 0.5
+    assert sw.configs["long"]["total_steps"] == 2400 and sw.configs["long"]["algo"] == "iqn"
+    assert sw.seeds["long"] == [7] and sw.seeds["algo=iqn,cvar=1"] == [1, 2, 3]
+    jobs = sw.jobs()
+    assert len(jobs) == 4 * 3 + 1
+    assert {j.config["seed"] for j in jobs} == {1, 2, 3, 7}
+    assert jobs[-1].run_dir == str(tmp_path / "out" / "long" / "seed-7")
+    # the file: default name from the stem, default out sweeps/<name>
+    f = tmp_path / "my sweep.toml"
+    f.write_text('seeds = [1]\n[base]\nalgo = "dqn"\n')
+    sw2 = load_sweep(f)
+    assert sw2.name == "my_sweep" and sw2.out == Path("sweeps/my_sweep")
+    assert list(sw2.configs) == ["base"]
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("seeds = [1]\n[base]\nseed = 3", "`seeds`, not `seed`"),
+    ("seeds = [1]\n[base]\nbogus = 3", "unknown training setting 'bogus'"),
+    ("seeds = [1]\n[base]\ntotal_steps = 'many'", "total_steps should be int"),
+    ("seeds = [1]\n[base]\nalgo = 'ppo'", "algo"),
+    ("seeds = [1]\n[grid]\nalgo = []", "non-empty list"),
+    ("seeds = [1]\n[grid]\nalgo = 'iqn'", "non-empty list"),
+    ("[base]\nalgo = 'iqn'", "has no seeds"),
+    ("seeds = '1-2'\nextra = 1", "unknown key"),
+    ("seeds = [1, 1]", "duplicates"),
+    ("seeds = [1]\nname = '../x'", "name must be"),
+    ("seeds = [1]\n[[configs]]\nname = 'a/b'", "not file-name-safe"),
+    ("seeds = [1]\n[[configs]]\nname = 'a'\n[[configs]]\nname = 'a'", "two configurations"),
+    ("seeds = [1\n", "not valid TOML"),
+    ("seeds = [1]\n[grid]\n" + "\n".join(f"lr{i} = [1,2,3,4,5,6,7,8,9,10]" for i in range(5)),
+     "at most"),
+])
+def test_sweep_file_errors(text: str, needle: str) -> None:
+    with pytest.raises(UserError, match=None) as info:
+        parse_sweep(text, "f.toml")
+    assert needle in str(info.value), str(info.value)
+
+
+def test_sweep_file_not_a_regular_file(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="no such sweep file"):
+        load_sweep(tmp_path / "missing.toml")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(UserError, match="not a regular file"):
+        load_sweep(fifo)  # would block forever if it were opened
+    big = tmp_path / "big.toml"
+    big.write_bytes(b"#" * (2 << 20))
+    with pytest.raises(UserError, match="larger than"):
+        load_sweep(big)
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"seeds = [1]\n\xff\xfe")
+    with pytest.raises(UserError, match="UTF-8"):
+        load_sweep(binary)
+
+
+_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=True)
+    | st.text(max_size=12),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                                max_size=4),
+    max_leaves=12)
+_keys = st.sampled_from(["name", "out", "seeds", "base", "grid", "configs", "algo", "seed",
+                         "total_steps", "cvar", "x"])
+
+
+def _to_toml_value(v: object) -> str:
+    if v is None:
+        return '""'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v == float("inf") else
+                                     "-inf" if v == float("-inf") else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_to_toml_value(x) for x in v) + "]"
+    assert isinstance(v, dict)
+    return "{" + ", ".join(f"{json.dumps(k)} = {_to_toml_value(x)}" for k, x in v.items()) + "}"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(_keys, _values, max_size=6))
+def test_fuzz_sweep_structures(doc: dict) -> None:
+    text = "\n".join(f"{k} = {_to_toml_value(v)}" for k, v in doc.items())
+    try:
+        parse_sweep(text)
+    except UserError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=300))
+def test_fuzz_sweep_text(text: str) -> None:
+    try:
+        parse_sweep(text)
+    except UserError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.text(max_size=12), st.integers(-5, 10**11), st.booleans(),
+                          st.none(), st.floats()), max_size=5))
+def test_fuzz_seeds(items: list) -> None:
+    try:
+        seeds = parse_seeds(items)
+    except UserError:
+        return
+    assert len(seeds) == len(set(seeds)) and all(0 <= s < 2**31 for s in seeds)
+
+
+# ------------------------------------------------------------------ the executor seam
+
+
+def _reversed_map(fn, jobs, on_done=None):  # noqa: ANN001, ANN202 (a test executor)
+    """Run the jobs last first: the results must still come back in job order."""
+    out = [None] * len(jobs)
+    for k in reversed(range(len(jobs))):
+        out[k] = fn(jobs[k])
+        if on_done:
+            on_done(k)
+    return out
+
+
+def test_evaluate_results_do_not_depend_on_the_executor() -> None:
+    scenarios = load_scenarios("paper:obstacles")[:50]
+    spec = PolicySpec("apf")
+    base = evaluate(scenarios, spec, seed=3, workers=1, keep_trajectories=False)
+    done: list[int] = []
+    other = evaluate(scenarios, spec, seed=3, keep_trajectories=False,
+                     executor=_reversed_map, progress=done.append)
+    assert other == base
+    assert sorted(done) == [10, 20, 20]  # progress in episodes per finished chunk
+    assert [r["index"] for r in base] == list(range(50))
+
+
+def test_process_map_order_and_errors() -> None:
+    assert process_map(abs, [-3, 2, -1], workers=1) == [3, 2, 1]
+    assert process_map(abs, [-3, 2, -1, 5], workers=2) == [3, 2, 1, 5]
+    with pytest.raises(TypeError):
+        process_map(abs, ["x", 1], workers=2)
+
+
+# ------------------------------------------------------------------ a local sweep
+
+
+def _write_sweep(path: Path, out: Path, seeds: str = "1-2", **extra: object) -> Path:
+    base = {**TINY, **extra}
+    path.write_text(f'name = "tiny"\nout = "{out}"\nseeds = "{seeds}"\n[base]\n{_toml(base)}\n'
+                    '[grid]\nalgo = ["iqn", "dqn"]\n')
+    return path
+
+
+def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "out"
+    f = _write_sweep(tmp_path / "s.toml", out, seeds="1")
+    assert cli_main(["sweep", str(f), "--no-progress", "--until", "600"]) == 0
+    # stopped at 600 of 1200 steps: a second run resumes both seeds and finishes them
+    assert cli_main(["sweep", str(f), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "resuming from its last checkpoint" in text
+    sweep = load_sweep(f)
+    table = results_table(sweep)
+    for name in ("algo=iqn", "algo=dqn"):
+        run = out / name / "seed-1"
+        assert (run / "config.json").is_file() and (run / "checkpoints/latest.pt").is_file()
+        cfg = json.loads((run / "config.json").read_text())
+        assert cfg["algo"] == name.split("=")[1] and cfg["seed"] == 1
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        tasks = [r for r in rows if r.get("event") == "task"]
+        assert [t["resume_from"] for t in tasks] == [None, 600]
+        assert all(t["attempt"] == 1 and not t["retry"] for t in tasks)  # two invocations
+        evals = [r["step"] for r in rows if "eval/success_rate" in r]
+        assert evals == [600, 1200]  # each evaluation once: none lost, none repeated
+        assert table[name]["finished"] == 1 and table[name]["steps"]["mean"] == 1200
+        assert (out / "curves" / f"{name}.png").stat().st_size > 1000
+    md = (out / "results.md").read_text()
+    assert "| algo=iqn | 1 (1) | 1,200 ± 0 |" in md
+    # a third run trains nothing
+    assert cli_main(["sweep", str(f), "--no-progress", "--no-plots"]) == 0
+    assert capsys.readouterr().out.count("finished earlier") == 2
+    # the directory now holds this configuration: another one there is refused
+    f2 = _write_sweep(tmp_path / "s2.toml", out, seeds="1", learning_rate=0.01,
+                      total_steps=2400)
+    assert cli_main(["sweep", str(f2), "--no-progress", "--no-plots"]) == 2
+    assert "another configuration" in capsys.readouterr().err
+
+
+def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
+    """A vessel host's modules, a plain training run and a local sweep do not load ray."""
+    pytest.importorskip("torch")
+    f = _write_sweep(tmp_path / "s.toml", tmp_path / "sw", seeds="1", total_steps=300,
+                     eval_every=300)
+    code = f"""
+import sys
+import asvnav.runtime.vessel, asvnav.runtime.commands, asvnav.policies.learned
+from asvnav.cli import main
+assert main(["train", "--schedule", "1x0x0", "--total-steps", "300", "--n-envs", "8",
+             "--learning-starts", "100", "--eval-every", "300", "--eval-per-stage", "1",
+             "--buffer-size", "5000", "--no-progress", "--out", {str(tmp_path / 'runs')!r}]) == 0
+assert main(["sweep", {str(f)!r}, "--no-progress", "--no-plots"]) == 0
+assert main(["evaluate", "--scenarios", "paper:obstacles", "--limit", "2", "--policy", "apf",
+             "--no-trajectories", "--out", {str(tmp_path / 'r.json')!r}]) == 0
+bad = sorted(m for m in sys.modules if m == "ray" or m.startswith("ray."))
+assert not bad, bad[:5]
+print("no ray")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "no ray" in r.stdout
+
+
+# ------------------------------------------------------------------ a local Ray instance
+
+
+@pytest.fixture(scope="module")
+def local_ray(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """One local Ray instance (1 CPU, loopback, a token of its own) for this module."""
+    pytest.importorskip("ray")
+    from asvnav.cluster import connect
+
+    tmp = tmp_path_factory.mktemp("ray")
+    token = tmp / "token"
+    token.write_text(os.urandom(16).hex())
+    saved = {k: os.environ.get(k) for k in ("RAY_AUTH_TOKEN_PATH",
+                                            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
+    try:
+        with connect("local", num_cpus=1) as info:
+            yield info
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _fail_on_three(x: int) -> int:
+    if x == 3:
+        raise UserError("job 3 is bad")
+    return x * 10
+
+
+def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  # noqa: ANN001
+    import ray
+
+    from asvnav.cluster import RayExecutor
+
+    assert local_ray.nodes == 1 and local_ray.cpus == 1
+    assert ray.nodes()[0]["NodeManagerAddress"] == "127.0.0.1"  # loopback only
+    scenarios = load_scenarios("paper:obstacles")[:45]
+    spec = PolicySpec("apf")
+    base = evaluate(scenarios, spec, seed=1, workers=1, keep_trajectories=True)
+    ex = RayExecutor()
+    got: list[int] = []
+    on_ray = evaluate(scenarios, spec, seed=1, keep_trajectories=True, executor=ex.map,
+                      progress=got.append)
+    assert json.dumps(on_ray) == json.dumps(base)  # bit-identical, trajectories included
+    assert sum(got) == 45 and sum(ex.tasks_per_node.values()) == 3
+    assert ex.map(_fail_on_three, [1, 2]) == [10, 20]
+    with pytest.raises(UserError, match="job 3 is bad"):
+        ex.map(_fail_on_three, [1, 3, 2])
+
+
+def test_check_address() -> None:
+    import argparse
+
+    from asvnav.cluster import check_address
+
+    for ok in ("local", "auto", "127.0.0.1:6379", "ray://head:10001", "[::1]:6379"):
+        assert check_address(ok) == ok
+    for bad in ("", "head", "127.0.0.1", "x y:1", "a:b"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            check_address(bad)
