@@ -20,6 +20,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -112,6 +113,8 @@ class Cluster:
                     "PATH": f"{BIN}:{os.environ.get('PATH', '')}"}
         self.env.pop("RAY_ADDRESS", None)
         self._netns = False
+        # Ray's sockets live under its temp dir: AF_UNIX paths must stay under 108 bytes
+        self.ray_tmp = Path(tempfile.mkdtemp(prefix="asvray-", dir="/tmp"))
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, timeout: float = 120.0) -> Cluster:
@@ -143,7 +146,7 @@ class Cluster:
         fh = open(log, "w")  # noqa: SIM115 (the child holds it)
         proc = subprocess.Popen(
             ["ip", "netns", "exec", self.ns, str(BIN / "ray"), "start", *args, "--block",
-             "--disable-usage-stats", f"--temp-dir={self.tmp / 'ray'}"],
+             "--disable-usage-stats", f"--temp-dir={self.ray_tmp}"],
             stdout=fh, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
         fh.close()
         return Node(name, proc, log)
@@ -168,6 +171,7 @@ class Cluster:
         if self._netns:
             subprocess.run(["ip", "netns", "del", self.ns], capture_output=True)
             self._netns = False
+        shutil.rmtree(self.ray_tmp, ignore_errors=True)
 
     def _kill_namespace_leftovers(self) -> None:
         r = subprocess.run(["ip", "netns", "pids", self.ns], capture_output=True, text=True)

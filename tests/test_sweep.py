@@ -361,3 +361,30 @@ def test_check_address() -> None:
     for bad in ("", "head", "127.0.0.1", "x y:1", "a:b"):
         with pytest.raises(argparse.ArgumentTypeError):
             check_address(bad)
+
+
+def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # noqa: ANN001
+    """Methods x sets x chunks as Ray tasks: the same results as local processes."""
+    from asvnav.cluster import RayExecutor
+    from asvnav.experiments.protocol import ExperimentConfig, run_experiment
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    if not (models / "iqn.onnx").is_file():
+        pytest.skip("no shipped models in this checkout")
+
+    def once(executor) -> dict:  # noqa: ANN001
+        cfg = ExperimentConfig(sets=("obstacles", "no-obstacles"), episodes_per_level=5,
+                               methods=("adaptive-iqn", "apf"), models_dir=models, seed=2,
+                               workers=1, out=tmp_path / "out", progress=False,
+                               executor=executor)
+        return run_experiment(cfg, note=lambda msg: None)
+
+    ex = RayExecutor()
+    a, b = once(None), once(ex.map)
+    assert sum(ex.tasks_per_node.values()) == 2 * 2 * 2  # 2 sets x 2 methods x 2 chunks
+    for key in ("sets", "fig6", "fig5"):
+        for d in (a, b):
+            for s in d["sets"].values():
+                for m in s["methods"].values():
+                    m.pop("wall_time_s", None)
+        assert json.dumps(a[key], sort_keys=True) == json.dumps(b[key], sort_keys=True), key
