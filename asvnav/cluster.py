@@ -223,7 +223,7 @@ def head_lost(exc: BaseException) -> bool:
     """True if `exc` means the driver lost its connection to the cluster (not a task's
     own failure)."""
     ray = import_ray()
-    lost = (ray.exceptions.RaySystemError, ConnectionError)
+    lost: tuple[type, ...] = (ray.exceptions.RaySystemError, ConnectionError)
     rpc = getattr(ray.exceptions, "RpcError", None)
     if rpc is not None:
         lost = (*lost, rpc)

@@ -45,7 +45,11 @@ def _sweep_file(path: Path, total_steps: int = 4000) -> Path:
 
 
 def _rows(run: Path) -> list[dict]:
-    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    """The metrics lines of a run ([] before its task started)."""
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    return [json.loads(x) for x in path.read_text().splitlines()]
 
 
 def _evals(run: Path) -> list[dict]:
@@ -219,8 +223,7 @@ def test_head_lost_then_rerun_resumes(local_sweep: Path, tmp_path: Path) -> None
 
         def one_done() -> bool:
             return any(any(r.get("event") == "done" for r in _rows(out / "base" / f"seed-{s}"))
-                       for s in range(1, 5) if (out / "base" / f"seed-{s}" /
-                                                "metrics.jsonl").is_file())
+                       for s in range(1, 5))
 
         try:
             _wait_for(one_done, 300, "no seed finished")

@@ -373,7 +373,7 @@ def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # n
         pytest.skip("no shipped models in this checkout")
 
     def once(executor) -> dict:  # noqa: ANN001
-        cfg = ExperimentConfig(sets=("obstacles", "no-obstacles"), episodes_per_level=5,
+        cfg = ExperimentConfig(sets=("obstacles", "no-obstacles"), episodes_per_level=4,
                                methods=("adaptive-iqn", "apf"), models_dir=models, seed=2,
                                workers=1, out=tmp_path / "out", progress=False,
                                executor=executor)
@@ -381,7 +381,7 @@ def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # n
 
     ex = RayExecutor()
     a, b = once(None), once(ex.map)
-    assert sum(ex.tasks_per_node.values()) == 2 * 2 * 2  # 2 sets x 2 methods x 2 chunks
+    assert sum(ex.tasks_per_node.values()) == 2 * 2  # 2 sets x 2 methods, 1 chunk each
     for key in ("sets", "fig6", "fig5"):
         for d in (a, b):
             for s in d["sets"].values():

@@ -415,7 +415,8 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
                     results[k] = res
                     view.finished(jobs[k], res)
                 try:
-                    view.update(ray.get(board.snapshot.remote(), timeout=5))
+                    snapshot: Any = board.snapshot.remote()  # type: ignore[attr-defined]
+                    view.update(ray.get(snapshot, timeout=5))
                 except Exception as exc:  # noqa: BLE001
                     if head_lost(exc):
                         raise
