@@ -250,7 +250,8 @@ class RayExecutor:
         remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
                             retry_exceptions=False)(_on_node)
         fn_ref = ray.put(fn)
-        pending = {remote.remote(fn_ref, job): k for k, job in enumerate(jobs)}
+        cwd = os.getcwd()
+        pending = {remote.remote(fn_ref, job, cwd): k for k, job in enumerate(jobs)}
         results: list[Any] = [None] * len(jobs)
         try:
             while pending:
@@ -277,11 +278,20 @@ class RayExecutor:
         return results
 
 
-def _on_node(fn: Callable[[Any], Any], job: Any) -> tuple[str, Any]:
-    """The Ray task: (id of the node that ran it, fn(job))."""
+def _on_node(fn: Callable[[Any], Any], job: Any, cwd: str) -> tuple[str, Any]:
+    """The Ray task: (id of the node that ran it, fn(job)), run in the driver's working
+    directory where this node has it (so relative paths, e.g. a model file, mean the same
+    as on the driver; a worker runs one task at a time)."""
     import ray
 
+    enter_directory(cwd)
     return str(ray.get_runtime_context().get_node_id()), fn(job)
+
+
+def enter_directory(cwd: str) -> None:
+    """chdir to the driver's working directory if this node has it (shared file system)."""
+    if cwd and os.path.isdir(cwd) and os.getcwd() != cwd:
+        os.chdir(cwd)
 
 
 def _cancel(ray: Any, pending: dict[Any, int]) -> None:

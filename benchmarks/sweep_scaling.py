@@ -14,10 +14,14 @@ cut into chunks of 20 scenarios, i.e. 50 work units. Measured:
    evaluation with the Ray executor (50 tasks), then 200 empty tasks one after another
    (a task's round trip).
 
-Per-task overhead = (1-node Ray wall - local wall) / tasks: what a task costs beyond its
-work (scheduling, argument and result transfer). It is given in ms, as a fraction of one
-20-episode task, and as a fraction of a 1,000-episode evaluation's local time (the
-target: <= 5 %). The results of every run are checked identical to the local one.
+Per-task overhead = (1-node Ray wall - the time the tasks' work took inside the tasks) /
+tasks: what a task costs beyond its work (scheduling, argument and result transfer, the
+driver's bookkeeping), measured in the same runs, so that the machine's load moves both
+terms alike. It is given in ms, as a fraction of one 20-episode task, and as a fraction
+of a 1,000-episode evaluation's local time (the target: <= 5 %). (1-node wall - local
+wall) / tasks is printed too; on a loaded machine it is mostly noise.) Each setting is
+timed `--repeat` times and the best is kept. The results of every run are checked
+identical to the local one.
 
 The machine is shared (2 cores, other engineers' tests, a training run): the 2-node
 speedup is bounded by the free share of the second core at the time; `load` in the output
@@ -59,8 +63,18 @@ def _noop(x: int) -> int:
     return x
 
 
-def driver(address: str, episodes: int, policy: str) -> dict:
-    """Inside the cluster's namespace: warm up, time the evaluation and empty tasks."""
+def _timed(fn, job):  # noqa: ANN001, ANN202
+    """(seconds fn(job) took inside the task, fn(job))."""
+    t0 = time.perf_counter()
+    out = fn(job)
+    return time.perf_counter() - t0, out
+
+
+def driver(address: str, episodes: int, policy: str, repeat: int) -> dict:
+    """Inside the cluster's namespace: warm up, time the evaluation (best of `repeat`;
+    the work inside the tasks timed too) and empty tasks."""
+    import functools
+
     import ray
 
     from asvnav.cluster import RayExecutor
@@ -75,10 +89,22 @@ def driver(address: str, episodes: int, policy: str) -> dict:
     evaluate(scenarios[: CHUNK * len(nodes)], spec, seed=0, keep_trajectories=False,
              executor=ex.map)
     cold = time.perf_counter() - t0
-    ex.tasks_per_node.clear()
-    t0 = time.perf_counter()
-    records = evaluate(scenarios, spec, seed=0, keep_trajectories=False, executor=ex.map)
-    wall = time.perf_counter() - t0
+    in_task: list[float] = []
+
+    def timed_map(fn, jobs, on_done=None):  # noqa: ANN001, ANN202
+        out = ex.map(functools.partial(_timed, fn), jobs, on_done)
+        in_task.append(sum(t for t, _ in out))
+        return [r for _, r in out]
+
+    walls = []
+    for _ in range(repeat):
+        ex.tasks_per_node.clear()
+        t0 = time.perf_counter()
+        records = evaluate(scenarios, spec, seed=0, keep_trajectories=False,
+                           executor=timed_map)
+        walls.append(time.perf_counter() - t0)
+    best = min(range(repeat), key=lambda i: walls[i])
+    wall, work = walls[best], in_task[best]
     per_node = dict(ex.tasks_per_node)
     remote = ray.remote(num_cpus=1)(_noop)
     ray.get(remote.remote(0))
@@ -87,14 +113,15 @@ def driver(address: str, episodes: int, policy: str) -> dict:
         ray.get(remote.remote(i))
     noop_ms = (time.perf_counter() - t0) / 200 * 1e3
     ray.shutdown()
-    return {"nodes": len(nodes), "cold_start_s": cold, "wall_s": wall,
+    return {"nodes": len(nodes), "cold_start_s": cold, "wall_s": wall, "walls_s": walls,
+            "task_work_s": work,
             "tasks": -(-len(scenarios) // CHUNK), "tasks_per_node": sorted(per_node.values()),
             "noop_roundtrip_ms": noop_ms, "digest": _digest(records)}
 
 
-def _run_driver(cluster, episodes: int, policy: str) -> dict:  # noqa: ANN001
+def _run_driver(cluster, episodes: int, policy: str, repeat: int) -> dict:  # noqa: ANN001
     r = cluster.run(sys.executable, __file__, "--driver", cluster.address, "--episodes",
-                    str(episodes), "--policy", policy, timeout=3600)
+                    str(episodes), "--policy", policy, "--repeat", str(repeat), timeout=3600)
     if r.returncode != 0:
         raise RuntimeError(f"driver failed:\n{r.stderr[-3000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -104,10 +131,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--policy", default="apf")
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs per setting (best kept)")
     ap.add_argument("--driver", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.driver:
-        print(json.dumps(driver(args.driver, args.episodes, args.policy)))
+        print(json.dumps(driver(args.driver, args.episodes, args.policy, args.repeat)))
         return 0
 
     from ray_nodes import Cluster
@@ -118,9 +146,12 @@ def main() -> int:
     spec = PolicySpec(args.policy)
     evaluate(scenarios[:CHUNK], spec, seed=0, workers=1, keep_trajectories=False)  # warm
     load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    local = evaluate(scenarios, spec, seed=0, workers=1, keep_trajectories=False)
-    t_local = time.perf_counter() - t0
+    walls = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        local = evaluate(scenarios, spec, seed=0, workers=1, keep_trajectories=False)
+        walls.append(time.perf_counter() - t0)
+    t_local = min(walls)
     digest = _digest(local)
     n_tasks = -(-len(scenarios) // CHUNK)
     print(f"local, 1 process: {len(scenarios)} episodes ({n_tasks} chunks of {CHUNK}) in "
@@ -130,7 +161,7 @@ def main() -> int:
         with Cluster(Path(tmp), workers=1, head_cpus=0) as c:
             c.wait_nodes(2)
             load1 = os.getloadavg()[0]
-            one = _run_driver(c, args.episodes, args.policy)
+            one = _run_driver(c, args.episodes, args.policy, args.repeat)
             print(f"Ray, 1 node x 1 CPU: {one['wall_s']:.2f} s = "
                   f"{len(scenarios) / one['wall_s']:.1f} episodes/s, tasks per node "
                   f"{one['tasks_per_node']}, cold start {one['cold_start_s']:.2f} s, empty "
@@ -139,14 +170,16 @@ def main() -> int:
             c.add_worker()
             c.wait_nodes(3)
             load2 = os.getloadavg()[0]
-            two = _run_driver(c, args.episodes, args.policy)
+            two = _run_driver(c, args.episodes, args.policy, args.repeat)
             print(f"Ray, 2 nodes x 1 CPU: {two['wall_s']:.2f} s = "
                   f"{len(scenarios) / two['wall_s']:.1f} episodes/s, tasks per node "
                   f"{two['tasks_per_node']}, cold start {two['cold_start_s']:.2f} s, empty "
                   f"task round trip {two['noop_roundtrip_ms']:.2f} ms (load {load2:.2f})",
                   flush=True)
     speedup = one["wall_s"] / two["wall_s"]
-    overhead_s = (one["wall_s"] - t_local) / n_tasks
+    # what a task costs beyond its work, on one node (one CPU: tasks one after another)
+    overhead_s = (one["wall_s"] - one["task_work_s"]) / n_tasks
+    vs_local_s = (one["wall_s"] - t_local) / n_tasks
     chunk_s = t_local / n_tasks
     per_1000 = t_local * 1000 / len(scenarios)
     identical = one["digest"] == digest and two["digest"] == digest
@@ -156,16 +189,26 @@ def main() -> int:
           f"of a {CHUNK}-episode task ({chunk_s * 1e3:.0f} ms), "
           f"{100 * overhead_s / per_1000:.2f} % of a 1,000-episode evaluation "
           f"({per_1000:.1f} s) (target <= 5 %); empty-task round trip "
-          f"{one['noop_roundtrip_ms']:.2f} ms")
+          f"{one['noop_roundtrip_ms']:.2f} ms; 1-node wall minus local wall per task: "
+          f"{vs_local_s * 1e3:.1f} ms (load-dependent)")
+    print(f"timed runs (s): local {[round(w, 2) for w in walls]}, 1 node "
+          f"{[round(w, 2) for w in one['walls_s']]}, 2 nodes "
+          f"{[round(w, 2) for w in two['walls_s']]}")
+    print(f"work inside the tasks (sum over the 50 tasks): 1 node {one['task_work_s']:.2f} s, "
+          f"2 nodes {two['task_work_s']:.2f} s (more on 2 nodes: the tasks themselves ran "
+          "slower, i.e. the two nodes did not get two free cores)")
     print(f"results identical to the local run: {identical}")
     print(json.dumps({
         "episodes": len(scenarios), "policy": args.policy, "tasks": n_tasks,
         "local_s": t_local, "ray_1node_s": one["wall_s"], "ray_2nodes_s": two["wall_s"],
         "speedup_2_vs_1": speedup, "speedup_2_vs_local": t_local / two["wall_s"],
-        "overhead_ms_per_task": overhead_s * 1e3,
+        "overhead_ms_per_task": overhead_s * 1e3, "vs_local_ms_per_task": vs_local_s * 1e3,
+        "local_walls_s": walls, "ray_1node_walls_s": one["walls_s"],
+        "ray_2nodes_walls_s": two["walls_s"],
         "overhead_pct_of_chunk": 100 * overhead_s / chunk_s,
         "overhead_pct_of_1000_episodes": 100 * overhead_s / per_1000,
         "noop_roundtrip_ms": one["noop_roundtrip_ms"],
+        "task_work_s": [one["task_work_s"], two["task_work_s"]],
         "cold_start_s": [one["cold_start_s"], two["cold_start_s"]],
         "load": [load0, load1, load2], "identical": identical, "cpu_count": os.cpu_count()}))
     return 0 if identical else 1

@@ -88,7 +88,7 @@ class Cluster:
     """Head (0 CPUs unless head_cpus) + `workers` nodes of 1 CPU each, in a netns."""
 
     def __init__(self, tmp: Path, workers: int = 2, head_cpus: int = 0,
-                 port: int = 46379) -> None:
+                 port: int = 46379, private_dir: Path | None = None) -> None:
         if os.geteuid() != 0 or shutil.which("ip") is None:
             raise Unavailable("needs root and ip netns")
         if not (BIN / "ray").exists():
@@ -99,6 +99,9 @@ class Cluster:
         self.port = port
         self.address = f"127.0.0.1:{port}"
         self.n_workers, self.head_cpus = workers, head_cpus
+        #: worker nodes see an empty tmpfs of their own at this path (a mount namespace
+        #: each): nodes that share no file system with the driver there
+        self.private_dir = private_dir
         self.nodes: list[Node] = []
         token = self.tmp / "ray-token"
         token.write_text(secrets.token_hex(32))
@@ -136,18 +139,25 @@ class Cluster:
         """Start one more 1-CPU worker node and wait until it has joined."""
         deadline = deadline or time.monotonic() + 120
         n = len(self.nodes)
-        node = self._start_node(f"worker{n}", [f"--address={self.address}", "--num-cpus=1"])
+        node = self._start_node(f"worker{n}", [f"--address={self.address}", "--num-cpus=1"],
+                                private=self.private_dir)
         self.nodes.append(node)
         node.wait_started(deadline)
         return node
 
-    def _start_node(self, name: str, args: list[str]) -> Node:
+    def _start_node(self, name: str, args: list[str], private: Path | None = None) -> Node:
         log = self.tmp / f"{name}.log"
         fh = open(log, "w")  # noqa: SIM115 (the child holds it)
+        wrap: list[str] = []
+        if private is not None:
+            Path(private).mkdir(parents=True, exist_ok=True)
+            wrap = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                    'mount -t tmpfs asvnav-private "$0" && exec "$@"', str(private)]
         proc = subprocess.Popen(
-            ["ip", "netns", "exec", self.ns, str(BIN / "ray"), "start", *args, "--block",
-             "--disable-usage-stats", f"--temp-dir={self.ray_tmp}"],
-            stdout=fh, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+            ["ip", "netns", "exec", self.ns, *wrap, str(BIN / "ray"), "start", *args,
+             "--block", "--disable-usage-stats", f"--temp-dir={self.ray_tmp}"],
+            stdout=fh, stderr=subprocess.STDOUT, env=self.env, start_new_session=True,
+            cwd=self.ray_tmp)  # not the driver's directory: relative paths must be mapped
         fh.close()
         return Node(name, proc, log)
 

@@ -31,6 +31,7 @@ from ray_nodes import Cluster, Unavailable  # noqa: E402
 
 pytestmark = pytest.mark.slow
 ASVNAV = str(Path(sys.executable).parent / "asvnav")
+ROOT = Path(__file__).resolve().parents[1]
 CFG = {"algo": "iqn", "schedule": "1x0x0", "total_steps": 4000, "n_envs": 8,
        "learning_starts": 400, "eval_every": 1000, "eval_per_stage": 2, "buffer_size": 20000,
        "log_every": 400, "time_limit": 200, "eval_time_limit": 200,
@@ -129,15 +130,17 @@ def test_sweep_and_evaluation_on_a_cluster_survive_a_dead_worker(
         cluster: Cluster, local_sweep: Path, tmp_path: Path) -> None:
     # ---- an evaluation split across the two worker nodes equals the local run
     local_json, ray_json = tmp_path / "local.json", tmp_path / "ray.json"
-    args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "100", "--policy", "apf",
-            "--no-trajectories", "--seed", "5"]
+    # a learned policy with a relative model path: the nodes run elsewhere (ray_nodes
+    # starts them in their temp dir), the tasks in the driver's directory
+    args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "100", "--policy", "iqn",
+            "--model", "models/iqn.onnx", "--no-trajectories", "--seed", "5"]
     t0 = time.perf_counter()
     r = subprocess.run([ASVNAV, *args, "--workers", "1", "--out", str(local_json)],
-                       capture_output=True, text=True, timeout=600)
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
     t_local = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-2000:]
     t0 = time.perf_counter()
-    r = cluster.run(ASVNAV, *args, "--ray", cluster.address, "--out", str(ray_json))
+    r = cluster.run(ASVNAV, *args, "--ray", cluster.address, "--out", str(ray_json), cwd=ROOT)
     t_ray = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]
     assert "3 nodes, 2 CPUs" in r.stdout
@@ -263,3 +266,34 @@ def test_head_lost_then_rerun_resumes(local_sweep: Path, tmp_path: Path) -> None
     print(f"\nhead killed with {len(finished)} of 4 seeds finished: the command said so and "
           f"exited 3 after {t_msg:.1f} s; the re-run kept them and resumed the rest; all 4 "
           "seeds equal the local run")
+
+
+def test_sweep_without_a_shared_file_system(local_sweep: Path, tmp_path: Path) -> None:
+    """Worker nodes that do not see the driver's output directory (a tmpfs of their own
+    over it): the tasks send the run files back and the driver writes them."""
+    out = tmp_path / "out"
+    f = tmp_path / "two.toml"
+    f.write_text(_sweep_file(tmp_path / "x.toml").read_text().replace('"1-4"', '"1-2"'))
+    try:
+        c = Cluster(tmp_path / "c", workers=2, head_cpus=0, private_dir=out)
+    except Unavailable as exc:
+        pytest.skip(str(exc))
+    try:
+        try:
+            c.start()
+        except Unavailable as exc:
+            pytest.skip(str(exc))
+        c.wait_nodes(3)
+        r = c.run(ASVNAV, "sweep", str(f), "--out", str(out), "--ray", c.address,
+                  "--no-progress", "--no-plots", timeout=900)
+    finally:
+        c.stop()
+    assert r.returncode == 0, r.stderr[-3000:]
+    for s in (1, 2):
+        run, ref = out / "base" / f"seed-{s}", local_sweep / "base" / f"seed-{s}"
+        for rel in ("config.json", "checkpoints/latest.pt", "checkpoints/best.pt"):
+            assert (run / rel).is_file(), rel
+        assert not (run / "checkpoints" / "replay.npz").exists()  # stays on the worker
+        assert _evals(run) == _evals(ref)
+        assert _same_weights(_weights(run), _weights(ref))
+    assert "| base | 2 (2) |" in (out / "results.md").read_text()

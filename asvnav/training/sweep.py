@@ -141,6 +141,9 @@ class SeedJob:
     """Ray actor collecting progress (None: no live progress)."""
     progress: bool = True
     """Local runs: the trainer's progress bar."""
+    cwd: str = ""
+    """The driver's working directory (relative paths mean the same on a worker that
+    shares its file system)."""
 
     @property
     def label(self) -> str:
@@ -259,6 +262,10 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
     from asvnav.training.trainer import train
 
     logging.basicConfig(level=logging.WARNING)
+    if job.executor == "ray":
+        from asvnav.cluster import enter_directory
+
+        enter_directory(job.cwd)
     run_dir = Path(job.run_dir)
     cfg = C.from_dict(job.config)
     # the driver marks the directory before sending the job: if this worker does not see
@@ -333,6 +340,7 @@ def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1
     for k, job in enumerate(jobs):
         job.sweep_id = sweep_id
         job.progress = progress
+        job.cwd = os.getcwd()
         total = int(job.config["total_steps"])
         step, done = seed_state(Path(job.run_dir), total)
         if done:
