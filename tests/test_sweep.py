@@ -388,3 +388,18 @@ def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # n
                 for m in s["methods"].values():
                     m.pop("wall_time_s", None)
         assert json.dumps(a[key], sort_keys=True) == json.dumps(b[key], sort_keys=True), key
+
+
+def test_evaluate_command_with_seeds_on_ray_equals_local(local_ray, tmp_path: Path,  # noqa: ANN001
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """`asvnav evaluate --seeds ... --ray`: every seed's chunks as Ray tasks at once; the
+    same results.json as without --ray."""
+    args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "30", "--policy", "apf",
+            "--seeds", "1", "2"]
+    assert cli_main([*args, "--workers", "1", "--out", str(tmp_path / "a.json")]) == 0
+    assert cli_main([*args, "--ray", "local", "--out", str(tmp_path / "b.json")]) == 0
+    assert "Ray: 4 tasks on 1 node" in capsys.readouterr().out
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert a == b

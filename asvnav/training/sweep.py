@@ -471,6 +471,9 @@ class _Progress:
             bar = self.bars.get(label)
             if bar is None:
                 continue
+            if label not in self.seen:  # the seed's task started: its rate counts from now
+                self.seen[label] = 1
+                bar.reset(total=self.stop_at[label])
             step = min(int(info.get("step") or 0), self.stop_at[label])
             delta = step - bar.n
             if delta:  # a retry that resumed from an earlier checkpoint goes back too
