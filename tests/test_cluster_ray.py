@@ -10,12 +10,13 @@ worker nodes of 1 CPU, separate processes, in a loopback-only network namespace)
   cluster keeps the finished seeds, resumes the rest, and the result equals the local run.
 
 Slow (each starts a cluster: ~20 s, and trains); needs root and `ip netns` (skips
-otherwise). The figures are printed (run with -s to see them).
+otherwise, fails with ASVNAV_TEST_NETNS=require). The figures are printed (run with -s to see them).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -23,11 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
-
-pytest.importorskip("ray")
-pytest.importorskip("torch")
-
-from ray_nodes import Cluster, Unavailable  # noqa: E402
+from ray_nodes import Cluster, Unavailable
 
 pytestmark = pytest.mark.slow
 ASVNAV = str(Path(sys.executable).parent / "asvnav")
@@ -36,6 +33,13 @@ CFG = {"algo": "iqn", "schedule": "1x0x0", "total_steps": 4000, "n_envs": 8,
        "learning_starts": 400, "eval_every": 1000, "eval_per_stage": 2, "buffer_size": 20000,
        "log_every": 400, "time_limit": 200, "eval_time_limit": 200,
        "target_update_freq": 400, "save_replay": True}
+
+
+def _unavailable(exc: Exception) -> None:
+    """Skip (a user may lack root or iproute2), except where ASVNAV_TEST_NETNS=require."""
+    if os.environ.get("ASVNAV_TEST_NETNS") == "require":
+        pytest.fail(f"{exc} (and ASVNAV_TEST_NETNS=require)")
+    pytest.skip(str(exc))
 
 
 def _sweep_file(path: Path, total_steps: int = 4000) -> Path:
@@ -77,12 +81,12 @@ def cluster(tmp_path: Path):  # noqa: ANN201
     try:
         c = Cluster(tmp_path / "cluster", workers=2, head_cpus=0)
     except Unavailable as exc:
-        pytest.skip(str(exc))
+        _unavailable(exc)
     try:
         try:
             c.start()
         except Unavailable as exc:
-            pytest.skip(str(exc))
+            _unavailable(exc)
         c.wait_nodes(3)
         yield c
     finally:
@@ -213,12 +217,12 @@ def test_head_lost_then_rerun_resumes(local_sweep: Path, tmp_path: Path) -> None
     try:
         c = Cluster(tmp_path / "c1", workers=2, head_cpus=0)
     except Unavailable as exc:
-        pytest.skip(str(exc))
+        _unavailable(exc)
     try:
         try:
             c.start()
         except Unavailable as exc:
-            pytest.skip(str(exc))
+            _unavailable(exc)
         c.wait_nodes(3)
         log = open(tmp_path / "driver1.log", "w")  # noqa: SIM115
         driver = c.popen(ASVNAV, "sweep", str(f), "--out", str(out), "--ray", c.address,
@@ -277,12 +281,12 @@ def test_sweep_without_a_shared_file_system(local_sweep: Path, tmp_path: Path) -
     try:
         c = Cluster(tmp_path / "c", workers=2, head_cpus=0, private_dir=out)
     except Unavailable as exc:
-        pytest.skip(str(exc))
+        _unavailable(exc)
     try:
         try:
             c.start()
         except Unavailable as exc:
-            pytest.skip(str(exc))
+            _unavailable(exc)
         c.wait_nodes(3)
         r = c.run(ASVNAV, "sweep", str(f), "--out", str(out), "--ray", c.address,
                   "--no-progress", "--no-plots", timeout=900)

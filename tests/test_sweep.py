@@ -237,8 +237,6 @@ def _write_sweep(path: Path, out: Path, seeds: str = "1-2", **extra: object) -> 
 
 def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("torch")
-    pytest.importorskip("matplotlib")
     out = tmp_path / "out"
     f = _write_sweep(tmp_path / "s.toml", out, seeds="1")
     assert cli_main(["sweep", str(f), "--no-progress", "--until", "600"]) == 0
@@ -275,7 +273,6 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
 
 def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
     """A vessel host's modules, a plain training run and a local sweep do not load ray."""
-    pytest.importorskip("torch")
     f = _write_sweep(tmp_path / "s.toml", tmp_path / "sw", seeds="1", total_steps=300,
                      eval_every=300)
     code = f"""
@@ -304,7 +301,6 @@ print("no ray")
 @pytest.fixture(scope="module")
 def local_ray(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     """One local Ray instance (1 CPU, loopback, a token of its own) for this module."""
-    pytest.importorskip("ray")
     from asvnav.cluster import connect
 
     tmp = tmp_path_factory.mktemp("ray")
@@ -368,9 +364,7 @@ def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # n
     from asvnav.cluster import RayExecutor
     from asvnav.experiments.protocol import ExperimentConfig, run_experiment
 
-    models = Path(__file__).resolve().parents[1] / "models"
-    if not (models / "iqn.onnx").is_file():
-        pytest.skip("no shipped models in this checkout")
+    models = Path(__file__).resolve().parents[1] / "models"  # the committed models
 
     def once(executor) -> dict:  # noqa: ANN001
         cfg = ExperimentConfig(sets=("obstacles", "no-obstacles"), episodes_per_level=4,
