@@ -1,0 +1,307 @@
+"""Ray connection helpers and the Ray executor (the optional `cluster` extra).
+
+Nothing here imports ray at module level, and nothing outside `--ray` code paths imports
+this module: a vessel host and a plain training run never load ray.
+
+`--ray` takes one of:
+
+- `local`: start a private single-node Ray instance in this process, bound to loopback
+  (a laptop or one big machine; it ends with the command);
+- `auto`: join the cluster this machine already belongs to (`ray start` on it, or the
+  RAY_ADDRESS environment variable);
+- `HOST:PORT` (the head's GCS address, as `ray start --head` prints it) or
+  `ray://HOST:PORT` (Ray Client).
+
+`RayExecutor.map(fn, jobs, on_done)` runs `fn(job)` as one Ray task per job and returns the
+results in job order, exactly as the local process pool does: it is the executor that
+`asvnav.policies.evaluate.evaluate` takes (see `Executor` there).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from asvnav.errors import UserError
+
+INSTALL_HINT = "pip install 'asvnav[cluster]'"
+#: How often (s) a waiting driver wakes up to refresh progress and check the head.
+POLL_S = 1.0
+_ADDRESS_RE = re.compile(r"^(ray://)?[A-Za-z0-9.\-\[\]:]+:\d{1,5}$")
+
+
+class HeadLostError(UserError):
+    """The connection to the Ray head was lost (the head node stopped or is unreachable)."""
+
+
+def check_address(text: str) -> str:
+    """argparse type of `--ray`: local, auto, HOST:PORT or ray://HOST:PORT."""
+    import argparse
+
+    text = text.strip()
+    if text in ("local", "auto") or (_ADDRESS_RE.match(text) and len(text) <= 300):
+        return text
+    raise argparse.ArgumentTypeError(
+        f"expected local, auto, HOST:PORT or ray://HOST:PORT, got {text!r}")
+
+
+def import_ray() -> Any:
+    """The ray module, or a UserError saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise UserError(f"--ray needs Ray, which this install does not have: {INSTALL_HINT}"
+                        ) from None
+    return ray
+
+
+@dataclass
+class ClusterInfo:
+    """What the driver is connected to."""
+
+    address: str
+    """The --ray value."""
+    nodes: int
+    """Alive nodes."""
+    cpus: float
+    """CPUs of the cluster."""
+
+    def describe(self) -> str:
+        """One line for the user."""
+        return (f"Ray cluster {self.address}: {self.nodes} node{'s' * (self.nodes != 1)}, "
+                f"{self.cpus:g} CPU{'s' * (self.cpus != 1)}")
+
+
+@contextmanager
+def connect(address: str, num_cpus: int | None = None) -> Iterator[ClusterInfo]:
+    """Connect to (or, for `local`, start) Ray for the duration of the block.
+
+    num_cpus: only for `local` (default: every core). Raises UserError when Ray is missing
+    or the cluster cannot be reached."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    restore = None
+    if address == "local":
+        # A single-machine instance: loopback only. On Linux Ray binds its services to the
+        # machine's network address, as for a cluster; its switch for single-machine
+        # platforms (read when ray is imported, and inherited by its worker processes)
+        # makes it use 127.0.0.1.
+        restore = os.environ.get(_SINGLE_HOST_ENV)
+        os.environ[_SINGLE_HOST_ENV] = "0"
+        kwargs.update(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False)
+    else:
+        kwargs["address"] = address
+    ray = import_ray()
+    if ray.is_initialized():  # a caller (a test, a notebook) already connected: reuse it
+        if address == "local":
+            _restore_env(restore)
+        yield _info(ray, address)
+        return
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    was_cluster = getattr(constants, "ENABLE_RAY_CLUSTER", None)
+    if address == "local" and was_cluster:  # ray was imported before the switch was set
+        constants.ENABLE_RAY_CLUSTER = False  # type: ignore[union-attr]
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
+        if address == "local":
+            _restore_env(restore)
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"--ray {address}: cannot connect to a Ray cluster ({first})"
+                        ) from None
+    watchdog = None if address.startswith("ray://") else HeadWatchdog(ray, address)
+    try:
+        yield _info(ray, address)
+    finally:
+        if watchdog is not None:
+            watchdog.stop()
+        try:
+            ray.shutdown()
+        except Exception:  # noqa: BLE001 (a head that went away cannot be told goodbye)
+            pass
+        if address == "local":
+            _restore_env(restore)
+            if was_cluster is not None:
+                constants.ENABLE_RAY_CLUSTER = was_cluster  # type: ignore[union-attr]
+
+
+_SINGLE_HOST_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def _restore_env(value: str | None) -> None:
+    if value is None:
+        os.environ.pop(_SINGLE_HOST_ENV, None)
+    else:
+        os.environ[_SINGLE_HOST_ENV] = value
+
+
+class HeadWatchdog:
+    """Ends the command with a clear message when the Ray head stops answering.
+
+    Without it, Ray's core worker ends the driver process by itself once the head's GCS
+    has been unreachable for `gcs_rpc_server_reconnect_timeout_s` (default 60 s), with a
+    log line about the GCS and exit code 1. The watchdog probes the GCS port every
+    second and, after `grace_s` seconds without an answer (less than Ray's timeout),
+    prints `HEAD_LOST_MESSAGE` and exits with code 3. Work already written to disk (the
+    finished seeds, the checkpoints) is kept: running the same command again resumes."""
+
+    def __init__(self, ray: Any, address: str, grace_s: float | None = None) -> None:
+        import threading
+
+        self.address = address
+        try:
+            host, _, port = str(ray.get_runtime_context().gcs_address).rpartition(":")
+            self.target: tuple[str, int] | None = (host.strip("[]"), int(port))
+        except (AttributeError, ValueError, TypeError):
+            self.target = None
+        ray_timeout = float(os.environ.get("RAY_gcs_rpc_server_reconnect_timeout_s", 60))
+        self.grace_s = grace_s if grace_s is not None else max(2.0, min(10.0,
+                                                                        ray_timeout - 3))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True,
+                                        name="asvnav-ray-head-watchdog")
+        if self.target is not None:
+            self._thread.start()
+
+    def _alive(self) -> bool:
+        import socket
+
+        assert self.target is not None
+        try:
+            with socket.create_connection(self.target, timeout=2.0):
+                return True
+        except OSError:
+            return False
+
+    def _watch(self) -> None:
+        import sys
+        import time
+
+        down_since: float | None = None
+        while not self._stop.wait(1.0):
+            if self._alive():
+                down_since = None
+                continue
+            now = time.monotonic()
+            down_since = down_since or now
+            if now - down_since >= self.grace_s and not self._stop.is_set():
+                print(f"asvnav: error: lost the Ray head at {self.address} (its GCS at "
+                      f"{self.target[0]}:{self.target[1]} has not answered for "  # type: ignore[index]
+                      f"{self.grace_s:.0f} s): {HEAD_LOST_MESSAGE}", file=sys.stderr,
+                      flush=True)
+                os._exit(3)
+
+    def stop(self) -> None:
+        """Stop watching (the command is done with the cluster)."""
+        self._stop.set()
+
+
+#: What a user does after losing the head.
+HEAD_LOST_MESSAGE = ("work already written (finished seeds, checkpoints) is kept; start the "
+                     "cluster again and run the same command to resume the rest")
+
+
+def _info(ray: Any, address: str) -> ClusterInfo:
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return ClusterInfo(address, len(nodes), float(ray.cluster_resources().get("CPU", 0.0)))
+
+
+def _task_error(exc: BaseException) -> BaseException:
+    """The exception a failed Ray task should raise in the driver: the task's own
+    exception where Ray can rebuild it (a UserError stays a UserError)."""
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, UserError):
+        return cause
+    return exc
+
+
+def head_lost(exc: BaseException) -> bool:
+    """True if `exc` means the driver lost its connection to the cluster (not a task's
+    own failure)."""
+    ray = import_ray()
+    lost: tuple[type, ...] = (ray.exceptions.RaySystemError, ConnectionError)
+    rpc = getattr(ray.exceptions, "RpcError", None)
+    if rpc is not None:
+        lost = (*lost, rpc)
+    return isinstance(exc, lost) and not isinstance(exc, ray.exceptions.RayTaskError)
+
+
+class RayExecutor:
+    """Run work units as Ray tasks; results in job order, whatever the order they finish.
+
+    A unit whose worker dies (its process or its whole node) is retried by Ray up to
+    `max_retries` times; an exception raised by the unit itself is not retried (it would
+    fail again) and is raised in the driver."""
+
+    def __init__(self, num_cpus: float = 1.0, max_retries: int = 3) -> None:
+        self.num_cpus = num_cpus
+        self.max_retries = max_retries
+        self.tasks_per_node: dict[str, int] = {}
+        """Node id -> tasks it ran (over every map call)."""
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any],
+            on_done: Callable[[int], None] | None = None) -> list[Any]:
+        """[fn(job) for job in jobs], one Ray task per job; on_done(k) as job k finishes."""
+        ray = import_ray()
+        remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
+                            retry_exceptions=False)(_on_node)
+        fn_ref = ray.put(fn)
+        cwd = os.getcwd()
+        pending = {remote.remote(fn_ref, job, cwd): k for k, job in enumerate(jobs)}
+        results: list[Any] = [None] * len(jobs)
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
+                for ref in ready:
+                    k = pending.pop(ref)
+                    node, results[k] = ray.get(ref)
+                    self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
+                    if on_done:
+                        on_done(k)
+        except UserError:
+            raise
+        except Exception as exc:
+            _cancel(ray, pending)
+            if head_lost(exc):
+                raise HeadLostError(
+                    f"lost the Ray cluster while {len(pending)} of {len(jobs)} tasks were "
+                    f"unfinished ({type(exc).__name__}): run the same command again once "
+                    "the head is back") from None
+            err = _task_error(exc)
+            if err is exc:
+                raise
+            raise err from None
+        return results
+
+
+def _on_node(fn: Callable[[Any], Any], job: Any, cwd: str) -> tuple[str, Any]:
+    """The Ray task: (id of the node that ran it, fn(job)), run in the driver's working
+    directory where this node has it (so relative paths, e.g. a model file, mean the same
+    as on the driver; a worker runs one task at a time)."""
+    import ray
+
+    enter_directory(cwd)
+    return str(ray.get_runtime_context().get_node_id()), fn(job)
+
+
+def enter_directory(cwd: str) -> None:
+    """chdir to the driver's working directory if this node has it (shared file system)."""
+    if cwd and os.path.isdir(cwd) and os.getcwd() != cwd:
+        os.chdir(cwd)
+
+
+def _cancel(ray: Any, pending: dict[Any, int]) -> None:
+    for ref in pending:
+        try:
+            ray.cancel(ref)
+        except Exception:  # noqa: BLE001 (best effort: the cluster may be gone)
+            pass
+
+
+def executor_for(address: str | None) -> RayExecutor | None:
+    """A RayExecutor when `--ray` was given (the caller must be inside `connect`)."""
+    return None if address is None else RayExecutor()
