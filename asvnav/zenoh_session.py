@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import re
+import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -34,6 +35,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MODES = ("peer", "client", "router")
+#: Default of --connect-timeout (s): how long a client keeps trying to reach its router.
+#: Long enough to start the vessels first and the bridge (the router) minutes later.
+DEFAULT_CONNECT_TIMEOUT = 300.0
 #: Loopback listen endpoints used when neither the file nor --listen names any.
 LOOPBACK_LISTEN = {"peer": "127.0.0.1:0", "router": "127.0.0.1:7447"}
 #: The path-valued TLS settings (Zenoh 1.x, under transport/link/tls).
@@ -95,6 +99,19 @@ def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES
         action="store_const",
         const=False,
         help="no UDP multicast discovery, even if the file turns it on",
+    )
+    add_connect_timeout_arg(group)
+
+
+def add_connect_timeout_arg(group: argparse._ActionsContainer) -> None:
+    """Add --connect-timeout (used by `asvnav vessel`, `sim run` and `fleet`)."""
+    group.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=DEFAULT_CONNECT_TIMEOUT,
+        metavar="S",
+        help="client mode: keep trying to reach the router for up to S seconds, so that "
+        "the router may start later (default %(default)g; 0: one try)",
     )
 
 
@@ -224,15 +241,54 @@ def zenoh_message(exc: BaseException) -> str:
     return re.sub(r"\s+", " ", text).strip() or type(exc).__name__
 
 
-def open_session(config: zenoh.Config) -> zenoh.Session:
+def _is_client(config: zenoh.Config) -> bool:
+    try:
+        return json.loads(config.get_json("mode")) == "client"
+    except (ValueError, TypeError, AttributeError):  # unreadable: treat as not a client
+        return False
+
+
+def open_session(config: zenoh.Config, connect_timeout: float | None = None) -> zenoh.Session:
     """zenoh.open(config), with a failure (cannot listen, cannot connect, ...) raised as a
-    UserError whose one line says what went wrong."""
+    UserError whose one line says what went wrong.
+
+    In client mode a session that cannot reach a router yet is tried again, with a log
+    line, until `connect_timeout` seconds have passed (None: DEFAULT_CONNECT_TIMEOUT; 0:
+    one try), so that vessels may start before their router. Other failures (a bad
+    endpoint, an address already in use) are raised at once.
+    """
     import zenoh
 
-    try:
-        return zenoh.open(config)
-    except zenoh.ZError as exc:
-        raise UserError(f"cannot open the Zenoh session: {zenoh_message(exc)}") from None
+    timeout = DEFAULT_CONNECT_TIMEOUT if connect_timeout is None else float(connect_timeout)
+    if not timeout >= 0:
+        raise UserError(f"--connect-timeout must be >= 0 seconds, got {connect_timeout!r}")
+    client = _is_client(config)
+    t0 = time.monotonic()
+    wait, tries, next_note = 0.2, 0, 0.0
+    while True:
+        tries += 1
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            message = zenoh_message(exc)
+            retry = client and ("Unable to connect" in message or "timeout" in message)
+            left = timeout - (time.monotonic() - t0)
+            if not retry or left <= 0:
+                waited = (f" (gave up after {time.monotonic() - t0:.0f} s and {tries} tries; "
+                          "see --connect-timeout)") if retry and tries > 1 else ""
+                raise UserError(f"cannot open the Zenoh session: {message}{waited}") from None
+            now = time.monotonic() - t0
+            if now >= next_note:
+                log.warning("cannot reach the Zenoh router yet (%s); trying again for up to "
+                            "%.0f s more (--connect-timeout)", message, left)
+                next_note = now + 10.0
+            time.sleep(min(wait, left))  # a retry back-off, not a synchronisation
+            wait = min(2.0, wait * 1.5)
+            continue
+        if tries > 1:
+            log.warning("reached the Zenoh router after %.1f s (%d tries)",
+                        time.monotonic() - t0, tries)
+        return session
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:

@@ -88,9 +88,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_vessel(args: argparse.Namespace) -> int:
+    import logging
+
     from asvnav.errors import UserError
     from asvnav.policies.commands import shielded_policy
     from asvnav.runtime import vessel
+
+    # the vessel's life events (up, model swaps, down) show at the default log level
+    runtime_log = logging.getLogger("asvnav.runtime")
+    if runtime_log.getEffectiveLevel() > logging.INFO:
+        runtime_log.setLevel(logging.INFO)
 
     extra: dict[str, object] = {}
     for name, key in (("taus", "taus"), ("k", "K"), ("seed", "seed")):
@@ -115,4 +122,5 @@ def _run_vessel(args: argparse.Namespace) -> int:
         risk=args.risk,
         extra_params=extra,
         watch_interval=args.watch_interval,
+        connect_timeout=args.connect_timeout,
     )

@@ -626,11 +626,14 @@ def main(
     watch_interval: float = WATCH_INTERVAL,
     stop: threading.Event | None = None,
     on_ready: Callable[[VesselRuntime], None] | None = None,
+    connect_timeout: float | None = None,
 ) -> int:
     """Run one vessel until SIGINT/SIGTERM (or `stop` is set); returns the exit code 0.
 
     config: the zenoh.Config to open the session with (see asvnav.zenoh_session).
     extra_params: more make_policy parameters (e.g. {"taus": "grid", "K": 32, "seed": 1}).
+    connect_timeout: client mode: how long to keep trying to reach the router (s; None:
+    the default of `open_session`).
     Raises UserError for bad ids, an unknown policy or an unusable model at startup.
     """
     try:
@@ -647,7 +650,7 @@ def main(
     stop = stop or threading.Event()
     from asvnav.zenoh_session import open_session
 
-    session = open_session(config)
+    session = open_session(config, connect_timeout)
     try:
         runtime = VesselRuntime(
             session, run, vessel_id, policy_name, policy, params, watch_interval

@@ -309,7 +309,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
             if config is not None:
                 from asvnav.zenoh_session import open_session
 
-                session = open_session(config)
+                session = open_session(config, getattr(args, "connect_timeout", None))
                 print(f"run {run}: waiting for {scenario.n_vessels} vessel(s) "
                       f"(asvnav vessel --run {run} --id 0..{scenario.n_vessels - 1})",
                       file=sys.stderr, flush=True)

@@ -1,0 +1,307 @@
+"""`asvnav fleet status | reload | watch` against real vessel processes on loopback Zenoh.
+
+No bridge: a plain Zenoh router (a Python session in router mode) and `asvnav vessel`
+processes in client mode. Status answers must all arrive from a freshly opened session on
+every try (the race of the old docs snippet gave 0 of 7 now and then).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zenoh")
+pytest.importorskip("onnx")
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from asvnav import protocol as P  # noqa: E402
+from asvnav.fleet import Fleet, FleetEvent, _decode_reply  # noqa: E402
+from asvnav.fleet.commands import status_row  # noqa: E402
+from asvnav.zenoh_session import build_config  # noqa: E402
+from asvnav.zenoh_session import open_session as zenoh_open  # noqa: E402
+from asvnav.sim.layout import OBS_DIM  # noqa: E402
+from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command  # noqa: E402
+from test_vessel_runtime import build_model, model_id_of  # noqa: E402
+
+ROUTER_SRC = """
+import json, signal, sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))
+print("router up", flush=True)
+while True:
+    time.sleep(0.5)
+"""
+
+N_APF = 3
+DQN_ID = N_APF  # vessel 3 runs dqn
+
+
+def asvnav(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "asvnav", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def wait_for(pred, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def fleet_env(tmp_path_factory):
+    """A router and 4 client-mode vessels (3 apf, 1 dqn) of one run; yields a dict."""
+    tmp = tmp_path_factory.mktemp("fleet")
+    models = tmp / "models"
+    models.mkdir()
+    data = build_model("dqn", seed=1)
+    (models / "dqn.onnx").write_bytes(data)
+    run = f"fleet-{uuid.uuid4().hex[:8]}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with VesselFleet(tmp / "logs") as procs:
+        procs.start("router", [sys.executable, "-c", ROUTER_SRC, ep])
+        for i in range(N_APF + 1):
+            policy, extra = ("apf", ()) if i < N_APF else (
+                "dqn", ("--model", str(models / "dqn.onnx")))
+            procs.start(f"vessel{i}", vessel_command(i, run, policy, [ep],
+                                                     extra=("--mode", "client", *extra)))
+        env = {"run": run, "ep": ep, "procs": procs, "models": models, "tmp": tmp,
+               "zargs": ["--connect", ep, "--no-multicast-scouting"],
+               "model_id": model_id_of(data)}
+        session = open_session(ep)
+        try:
+            f = Fleet(session, run)
+            wait_for(lambda: f.discover(time.monotonic() + 0.5) >= set(range(N_APF + 1))
+                     or procs.dead(), 60, "the vessels' liveliness tokens")
+            assert not procs.dead(), {n: procs.log_tail(n) for n in procs.dead()}
+            f.close()
+        finally:
+            session.close()
+        yield env
+
+
+def open_session(ep: str):
+    return zenoh_open(build_config(mode="client", connect=[ep], multicast_scouting=False),
+                      connect_timeout=30)
+
+
+def test_status_answers_on_every_fresh_session(fleet_env):
+    """20 back-to-back tries, each from a freshly opened session: every vessel answers."""
+    got = []
+    for _ in range(20):
+        session = open_session(fleet_env["ep"])
+        try:
+            f = Fleet(session, fleet_env["run"])
+            answers, expected = f.status(time.monotonic() + 10.0)
+            f.close()
+        finally:
+            session.close()
+        got.append((len([a for a in answers.values() if a.error is None]), len(expected)))
+    assert got == [(N_APF + 1, N_APF + 1)] * 20
+
+
+def test_status_cli(fleet_env):
+    r = asvnav("fleet", "status", "--run", fleet_env["run"], "--expect", str(N_APF + 1),
+               "--json", *fleet_env["zargs"])
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["ok"] and not out["missing"]
+    rows = {row["vessel"]: row for row in out["vessels"]}
+    assert sorted(rows) == list(range(N_APF + 1))
+    assert rows[DQN_ID]["model_id"] == fleet_env["model_id"]
+    assert rows[0]["model_id"] == "apf"
+    for row in rows.values():
+        assert row["fallbacks"] == 0 and row["uptime_s"] > 0 and row["host"]
+        assert row["memory_resets"] is None  # not reported by this runtime: shown as "-"
+    r = asvnav("fleet", "status", "--run", fleet_env["run"], *fleet_env["zargs"])
+    assert r.returncode == 0, r.stderr
+    assert "4 of 4 vessels answered" in r.stderr
+    assert r.stdout.splitlines()[0].split()[:3] == ["vessel", "model", "swaps"]
+
+
+def test_status_names_the_missing_and_fails(fleet_env):
+    # vessels 0..5 expected, 4 and 5 do not exist
+    r = asvnav("fleet", "status", "--run", fleet_env["run"], "--expect", "6", "--wait", "2",
+               *fleet_env["zargs"])
+    assert r.returncode == 1
+    assert "vessel 4 did not answer: no liveliness token" in r.stdout
+    assert "vessel 5 did not answer: no liveliness token" in r.stdout
+    r = asvnav("fleet", "status", "--run", "nobody-" + uuid.uuid4().hex[:6], "--wait", "1",
+               *fleet_env["zargs"])
+    assert r.returncode == 1 and "no vessel of run" in r.stdout
+
+
+def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
+    models, run, zargs = fleet_env["models"], fleet_env["run"], fleet_env["zargs"]
+    new = build_model("dqn", seed=2)
+    (models / "dqn-v2.onnx").write_bytes(new)
+    (models / "broken.onnx").write_bytes(b"not an onnx file")
+    (models / "iqn.onnx").write_bytes(build_model("iqn", seed=3))
+
+    def reload(ids: str, name: str) -> tuple[int, dict]:
+        r = asvnav("fleet", "reload", "--run", run, "--id", ids, "--model",
+                   str(models / name), "--json", *zargs)
+        return r.returncode, json.loads(r.stdout)
+
+    rc, out = reload(str(DQN_ID), "broken.onnx")
+    assert rc == 1
+    (res,) = out["vessels"]
+    assert not res["accepted"] and res["error"] and res["model_id"] == fleet_env["model_id"]
+    rc, out = reload(str(DQN_ID), "iqn.onnx")
+    assert rc == 1 and "cannot replace" in out["vessels"][0]["error"]
+    rc, out = reload("all", "dqn-v2.onnx")
+    assert rc == 1  # the apf vessels have no model to reload
+    by = {r["vessel"]: r for r in out["vessels"]}
+    assert sorted(by) == list(range(N_APF + 1))
+    assert by[DQN_ID]["accepted"] and by[DQN_ID]["swapped"]
+    assert by[DQN_ID]["model_id"] == model_id_of(new)
+    assert all(not by[i]["accepted"] and "no model" in by[i]["error"] for i in range(N_APF))
+    r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1), *zargs)
+    row = {v["vessel"]: v for v in json.loads(r.stdout)["vessels"]}[DQN_ID]
+    assert row["model_id"] == model_id_of(new) and row["swaps"] == 1
+    # the swap is in the vessel's log at the default log level (no -v)
+    log = fleet_env["procs"].log_tail(f"vessel{DQN_ID}", 200)
+    assert f"now deciding with model {model_id_of(new)}" in log
+    # a vessel that is not there
+    r = asvnav("fleet", "reload", "--run", run, "--id", "9", "--model", str(models / "x"),
+               "--wait", "1", *zargs)
+    assert r.returncode == 1 and "vessel 9: refused: no liveliness token" in r.stdout
+
+
+def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
+    import zenoh
+
+    run, ep, procs = fleet_env["run"], fleet_env["ep"], fleet_env["procs"]
+    session = open_session(ep)
+    events: list[FleetEvent] = []
+    cond = threading.Condition()
+
+    def on_event(ev: FleetEvent) -> None:
+        with cond:
+            events.append(ev)
+            cond.notify_all()
+
+    def wait_event(pred, what: str, timeout: float = 30.0) -> FleetEvent:
+        end = time.monotonic() + timeout
+        with cond:
+            while True:
+                for ev in events:
+                    if pred(ev):
+                        return ev
+                left = end - time.monotonic()
+                assert left > 0, f"no {what} event; got {[e.as_dict() for e in events]}"
+                cond.wait(left)
+
+    f = Fleet(session, run)
+    stop = f.watch(on_event)
+    try:
+        wait_event(lambda e: e.kind == "joined" and e.vessel == 0, "join")
+        pub = session.declare_publisher(P.obs_key(run, DQN_ID),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        answered: list[int] = []
+        action_sub = session.declare_subscriber(
+            P.action_key(run, DQN_ID),
+            lambda s: answered.append(P.decode_action(s.payload.to_bytes()).step))
+        obs = np.zeros(OBS_DIM)
+        obs[0:2] = (20.0, 3.0)
+        step = 1000
+
+        def send(o: np.ndarray) -> None:
+            nonlocal step
+            step += 1
+            pub.put(P.encode_obs(run, DQN_ID, 0, step, o, time.time_ns()))
+
+        wait_for(lambda: (send(obs), answered)[1], 30, "a first action")
+        bad = obs.copy()
+        bad[5] = np.nan
+        send(bad)
+        ev = wait_event(lambda e: e.kind == "fallback", "fallback")
+        assert ev.vessel == DQN_ID and "non-finite" in ev.detail
+        third = build_model("dqn", seed=4)
+        (fleet_env["models"] / "dqn-v3.onnx").write_bytes(third)
+        res = f.reload([DQN_ID], str(fleet_env["models"] / "dqn-v3.onnx"),
+                       time.monotonic() + 10, 30)
+        assert res[DQN_ID].body and res[DQN_ID].body["ok"], res
+        send(obs)
+        ev = wait_event(lambda e: e.kind == "swap", "swap")
+        assert ev.vessel == DQN_ID and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
+        procs.kill("vessel0")
+        wait_event(lambda e: e.kind == "lost" and e.vessel == 0, "loss")
+        action_sub.undeclare()
+        pub.undeclare()
+    finally:
+        stop()
+        f.close()
+        session.close()
+
+
+def test_watch_cli_runs_for_its_duration(fleet_env):
+    r = asvnav("fleet", "watch", "--run", fleet_env["run"], "--duration", "1", "--json",
+               *fleet_env["zargs"])
+    assert r.returncode == 0, r.stderr
+    joined = {json.loads(ln)["vessel"] for ln in r.stdout.splitlines()
+              if json.loads(ln)["event"] == "joined"}
+    assert {1, 2, DQN_ID} <= joined
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["status", "--run", "bad run"], "run id"),
+    (["status", "--run", "r", "--wait", "0"], "--wait"),
+    (["status", "--run", "r", "--wait", "nan"], "--wait"),
+    (["status", "--run", "r", "--expect", "0"], "--expect"),
+    (["reload", "--run", "r", "--id", "x", "--model", "m"], "--id"),
+    (["reload", "--run", "r", "--id", "-1", "--model", "m"], "--id"),
+    (["watch", "--run", "r", "--duration", "-1"], "--duration"),
+])
+def test_bad_arguments_are_one_line_errors(argv, msg):
+    r = asvnav("fleet", *argv, "--no-multicast-scouting", "--connect",
+               f"tcp/127.0.0.1:{free_tcp_port()}", "--mode", "peer")
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+
+
+class _Reply:
+    def __init__(self, ok: bytes | None, err: bytes | None) -> None:
+        class _S:
+            def __init__(self, raw: bytes) -> None:
+                self.payload = self
+                self._raw = raw
+
+            def to_bytes(self) -> bytes:
+                return self._raw
+
+        self.ok = _S(ok) if ok is not None else None
+        self.err = _S(err) if err is not None else None
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=300), st.booleans())
+def test_hostile_replies_give_answers_not_crashes(raw, as_ok):
+    a = _decode_reply(3, _Reply(raw if as_ok else None, None if as_ok else raw))
+    assert a.vessel == 3 and (a.body is not None or a.error)
+    if a.body is not None:
+        assert status_row(3, a.body)["vessel"] == 3
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.dictionaries(st.sampled_from(["model_id", "swaps", "decisions", "host",
+                                        "nonfinite_obs", "policy_errors", "uptime_s"]),
+                       st.one_of(st.none(), st.integers(0, 10**6), st.text(max_size=5))))
+def test_status_row_of_odd_bodies(body):
+    row = status_row(1, body)
+    assert row["vessel"] == 1
+    counts = [body.get(k) for k in ("nonfinite_obs", "policy_errors")]
+    if all(isinstance(c, int) for c in counts):
+        assert row["fallbacks"] == sum(counts)
