@@ -5,6 +5,9 @@ Needs root and `ip netns`; skips (saying why) where namespaces cannot be created
 Topologies (each host is a namespace; hosts on different links have no route to each other,
 so all traffic crosses the rendezvous host):
 
+The vessels start first, before anything listens on host A: client-mode vessels keep trying
+to reach their router (--connect-timeout) and join once it is up.
+
 - bridge-router: host A runs the bridge in router mode (the rendezvous); host B runs vessels
   0 and 1 in client mode, host C vessel 2 in peer mode, both connecting to A;
 - separate-router: host A runs a plain Python Zenoh session in router mode (no zenohd); the
@@ -19,6 +22,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 import uuid
 
 import pytest
@@ -137,6 +141,15 @@ def wait_listening(hosts: Hosts, host: str, port: int, timeout: float = 20.0) ->
     assert r.returncode == 0, f"nothing listens on port {port} in host {host}"
 
 
+def wait_in_log(fleet: VesselFleet, name: str, text: str, timeout: float = 30.0) -> None:
+    """Poll child `name`'s log until it contains `text` (or it exits, or `timeout`)."""
+    end = time.monotonic() + timeout
+    while text not in fleet.log_tail(name, 50):
+        assert fleet.procs[name].poll() is None, fleet.log_tail(name, 20)
+        assert time.monotonic() < end, f"{name} never logged {text!r}: {fleet.log_tail(name)}"
+        time.sleep(0.1)
+
+
 def bridge_argv(run: str, out, *zenoh_args: str) -> list[str]:
     return [PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--run", run, "--out",
             str(out), "--json", "--start-timeout", "40", "--no-multicast-scouting",
@@ -158,22 +171,28 @@ def test_three_hosts(hosts, tmp_path, topology):
     run = f"netns-{topology}"
     out = tmp_path / "run.mcap"
     a1, a2 = (f"tcp/{hosts.ip[k]}:{PORT}" for k in ("a1", "a2"))
+    if topology == "bridge-router":
+        vessels = [("b", 0, "client", a1), ("b", 1, "client", a1), ("c", 2, "peer", a2)]
+    else:
+        vessels = [("c", 0, "peer", a2), ("c", 1, "client", a2), ("c", 2, "peer", a2)]
     with VesselFleet(tmp_path / "logs") as fleet:
+        # start in any order: the vessels first, with nothing to connect to yet; the
+        # client-mode ones keep trying (--connect-timeout) until the router is up
+        for host, vid, mode, ep in vessels:
+            fleet.start(f"vessel{vid}", hosts.exec(host, vessel_command(
+                vid, run, "apf", [ep], extra=("--mode", mode))))
+        client = f"vessel{next(v for _, v, m, _ in vessels if m == 'client')}"
+        wait_in_log(fleet, client, "cannot reach the Zenoh router yet")
+        assert not fleet.dead(), {n: fleet.log_tail(n) for n in fleet.dead()}
         if topology == "bridge-router":
             fleet.start("bridge", hosts.exec("a", bridge_argv(
                 run, out, "--zenoh-mode", "router", "--listen", f"tcp/0.0.0.0:{PORT}")))
-            wait_listening(hosts, "a", PORT)
-            vessels = [("b", 0, "client", a1), ("b", 1, "client", a1), ("c", 2, "peer", a2)]
         else:
             fleet.start("router", hosts.exec("a", [PY, "-c", ROUTER_SRC,
                                                    f"tcp/0.0.0.0:{PORT}"]))
             wait_listening(hosts, "a", PORT)
             fleet.start("bridge", hosts.exec("b", bridge_argv(
                 run, out, "--zenoh-mode", "client", "--connect", a1)))
-            vessels = [("c", 0, "peer", a2), ("c", 1, "client", a2), ("c", 2, "peer", a2)]
-        for host, vid, mode, ep in vessels:
-            fleet.start(f"vessel{vid}", hosts.exec(host, vessel_command(
-                vid, run, "apf", [ep], extra=("--mode", mode))))
         try:
             rc = fleet.procs["bridge"].wait(60)
         except subprocess.TimeoutExpired:

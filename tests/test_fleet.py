@@ -22,6 +22,7 @@ pytest.importorskip("onnx")
 
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+from test_vessel_runtime import build_model, model_id_of  # noqa: E402
 
 from asvnav import protocol as P  # noqa: E402
 from asvnav.fleet import Fleet, FleetEvent, _decode_reply  # noqa: E402
@@ -30,7 +31,6 @@ from asvnav.zenoh_session import build_config  # noqa: E402
 from asvnav.zenoh_session import open_session as zenoh_open  # noqa: E402
 from asvnav.sim.layout import OBS_DIM  # noqa: E402
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command  # noqa: E402
-from test_vessel_runtime import build_model, model_id_of  # noqa: E402
 
 ROUTER_SRC = """
 import json, signal, sys, time, zenoh
@@ -305,3 +305,16 @@ def test_status_row_of_odd_bodies(body):
     counts = [body.get(k) for k in ("nonfinite_obs", "policy_errors")]
     if all(isinstance(c, int) for c in counts):
         assert row["fallbacks"] == sum(counts)
+
+
+def test_client_without_router_retries_then_gives_up_clearly():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    r = asvnav("vessel", "--id", "0", "--run", "noroute", "--policy", "apf", "--mode", "client",
+               "--connect", ep, "--no-multicast-scouting", "--connect-timeout", "1.5")
+    assert r.returncode == 2, r.stderr
+    assert "cannot reach the Zenoh router yet" in r.stderr  # the retry's log line
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("asvnav: error: cannot open the Zenoh session") and "gave up" in last
+    r = asvnav("fleet", "status", "--run", "x", "--mode", "client", "--connect", ep,
+               "--no-multicast-scouting", "--connect-timeout", "0")
+    assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
