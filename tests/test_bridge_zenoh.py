@@ -24,7 +24,7 @@ from asvnav.policies.base import make_policy
 from asvnav.policies.evaluate import rollout
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
-from asvnav.sim_bridge.replay import read_run
+from asvnav.sim_bridge.replay import model_timeline, read_run, summary_text
 from asvnav.zenoh_session import build_config
 
 REPO = Path(__file__).resolve().parent.parent
@@ -403,4 +403,9 @@ def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
                if i in a["ids"] and a["source"][a["ids"].index(i)] == "vessel"]
         k = ids.index(new_id)
         assert k > 0 and set(ids[:k]) == {old_id} and set(ids[k:]) == {new_id}
+        # the model timeline of replay --summary / --json: old model, then new from a step
+        (first, second) = model_timeline(log)[i]
+        assert first == {"from_step": 0, "model_id": old_id}
+        assert second["model_id"] == new_id and second["from_step"] > 0
+    assert f"{new_id} from step " in summary_text(log)
     assert log.metadata["vessel.0"]["model_id"] == old_id

@@ -118,6 +118,9 @@ def test_json_record_has_the_evaluate_shape(good):
     lines = res.stdout.strip().splitlines()
     assert len(lines) == 1
     rec = json.loads(lines[0])
+    # plus which model decided from which step (APF: its name, from step 0)
+    assert rec.pop("model_timeline") == {
+        str(i): [{"from_step": 0, "model_id": "apf"}] for i in range(rec["n_vessels"])}
     # the record `asvnav evaluate` gives for this scenario (its episodes entries)
     from asvnav.policies.evaluate import PolicySpec, evaluate
 

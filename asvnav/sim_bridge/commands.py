@@ -70,6 +70,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.replay import (
         RunLogError,
         episode_from_log,
+        model_timeline,
         read_run,
         render_gif,
         render_png,
@@ -99,7 +100,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         path = render_gif(run, out) if out.suffix.lower() == ".gif" else render_png(run, out)
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
-        print(json.dumps(record))
+        timeline = {str(i): e for i, e in sorted(model_timeline(run).items())}
+        print(json.dumps({**record, "model_timeline": timeline}))
     return rc
 
 

@@ -331,6 +331,33 @@ def latency_stats(run: RunLog) -> dict[str, Any]:
     return out
 
 
+def model_timeline(run: RunLog) -> dict[int, list[dict[str, Any]]]:
+    """Per vessel, which model decided from which step: {vessel: [{"from_step", "model_id"}]}.
+
+    Built from the logged actions' model ids (fallback actions carry the last model seen and
+    do not start a new entry); a hot swap shows as a second entry.
+    """
+    out: dict[int, list[dict[str, Any]]] = {}
+    for step in sorted(run.actions):
+        msg = run.actions[step]
+        for k, i in enumerate(msg["ids"]):
+            model = msg["model_id"][k]
+            if not model or msg["source"][k] == "fallback":
+                continue
+            entries = out.setdefault(int(i), [])
+            if not entries or entries[-1]["model_id"] != model:
+                entries.append({"from_step": int(step), "model_id": model})
+    return out
+
+
+def _timeline_text(entries: list[dict[str, Any]]) -> str:
+    if not entries:
+        return "-"
+    first, *rest = entries
+    return ", ".join([first["model_id"]] + [f"{e['model_id']} from step {e['from_step']}"
+                                            for e in rest])
+
+
 def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     """Human-readable summary: outcome, per-vessel time/energy, events, latency statistics."""
     rec = record or episode_from_log(run)
@@ -351,15 +378,11 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     unfinished = f", {rec['unfinished']} unfinished" if rec.get("unfinished") else ""
     lines.append(f"outcome: episode {status}; {rec['collisions']} collision(s), "
                  f"{rec['timeouts']} timeout(s){unfinished}, {run.last_step} steps")
-    models = {}
-    for msg in run.actions.values():
-        for k, i in enumerate(msg["ids"]):
-            if msg["model_id"][k]:
-                models.setdefault(i, msg["model_id"][k])
+    models = model_timeline(run)
     for i, v in enumerate(rec["vessels"]):
         lines.append(f"  vessel {i}: {v['outcome']:<9} time {v['time']:6.1f} s  energy "
                      f"{v['energy']:7.1f}  fallbacks {lat['fallbacks'].get(i, 0):3d}  "
-                     f"model {models.get(i, '-')}")
+                     f"model {_timeline_text(models.get(i, []))}")
     lines.append("events: " + (", ".join(f"{k} x{v}" for k, v in sorted(n_events.items()))
                                or "none"))
     for ev in run.events:
