@@ -39,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seed of the policies' randomness")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
-    p.add_argument("--out", default="results", type=output_dir,
-                   help="output directory (default results/)")
+    p.add_argument("--out", default="out/results", type=output_dir,
+                   help="output directory (default out/results/)")
     p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
                    help="also write this Markdown report (e.g. docs/results.md) and copy the "
                    "figures next to it, into figures/")

@@ -45,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="processes (default: all cores)")
     p.add_argument("--no-trajectories", action="store_true",
                    help="leave trajectories out of results.json (much smaller)")
-    p.add_argument("--out", default="results.json", type=output_file(".json"),
-                   help="output JSON (default results.json)")
+    p.add_argument("--out", default="out/results.json", type=output_file(".json"),
+                   help="output JSON (default out/results.json)")
     p.set_defaults(func=cmd_evaluate)
 
 

@@ -4,7 +4,7 @@
     asvnav vessel --run trial1 --id 0 --policy apf --connect tcp/<bridge-host>:7447  # x n
 
 The bridge waits for vessels 0..n-1 (liveliness), runs the episode in lockstep or realtime
-mode, publishes the end-of-episode message and writes runs/<RUN>.mcap. With --policy the same
+mode, publishes the end-of-episode message and writes out/<RUN>.mcap. With --policy the same
 loop runs with in-process policies and no Zenoh at all.
 """
 
@@ -67,7 +67,7 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n"
         "  asvnav sim run --scenario paper:obstacles:450 --run t1 --listen tcp/0.0.0.0:7447\n"
-        "  asvnav sim run --level 2 --seed 7 --obstacles --policy apf --out runs/apf.mcap\n")
+        "  asvnav sim run --level 2 --seed 7 --obstacles --policy apf --out out/apf.mcap\n")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--scenario", metavar="FILE[:INDEX]",
                      help="scenario file (or paper:obstacles / paper:no-obstacles), "
@@ -99,7 +99,7 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
     p.add_argument("--out", default=None, type=output_file(".mcap"),
-                   help="MCAP file (default runs/<RUN>.mcap)")
+                   help="MCAP file (default out/<RUN>.mcap)")
     p.add_argument("--flush-every", type=positive_int, default=10,
                    help="steps per MCAP chunk written to disk (default 10)")
     p.add_argument("--json", action="store_true",
@@ -290,7 +290,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     from asvnav.policies.commands import policy_params
 
     params: dict[str, Any] = policy_params(args, args.policy) if args.policy else {}
-    out = Path(args.out) if args.out else check_output_file(Path("runs") / f"{run}.mcap")
+    out = Path(args.out) if args.out else check_output_file(Path("out") / f"{run}.mcap")
     opts = BridgeOptions(
         run=run, out=out, mode=args.mode, time_limit=args.time_limit,
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,

@@ -1,0 +1,243 @@
+"""The documentation is tested: every code block of README.md and docs/*.md runs.
+
+Blocks run in order (README.md first, then docs/*.md by name) in one temporary copy of the
+clone, so that they cannot dirty it: a block may use what an earlier one wrote. Each block
+runs with the test's Python environment first on PATH and the copy first on PYTHONPATH,
+from the copy's root; ``127.0.0.1:7447`` is replaced by a free port. A block fails the test
+if it exits non-zero or takes longer than its time limit. At the end, the copy's git status
+may show new files under ``out/`` only: documented commands write there or where the user
+says, never over tracked files.
+
+Fence languages: ``bash``/``sh`` blocks run in bash (``-e -o pipefail``), ``python`` blocks
+in Python, ``json`` blocks must parse, ``text`` blocks are displays (a tree, a signature
+list) and do not run. A fence without a language fails the test. Markers, on the line
+before the fence (visible in the Markdown source):
+
+- ``<!-- doc-test: skip (reason) -->``: never run (several hosts, an install from PyPI);
+- ``<!-- doc-test: slow (reason) -->``: runs only in the slow test (``-m slow``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MARKER_RE = re.compile(r"<!--\s*doc-test:\s*(skip|slow)\s*\((.+?)\)\s*-->")
+FENCE_RE = re.compile(r"^(\s*)```\s*([A-Za-z0-9_+-]*)\s*$")
+RUN_LANGS = {"bash": "bash", "sh": "bash", "shell": "bash", "python": "python"}
+DATA_LANGS = {"json", "text"}
+BLOCK_TIMEOUT = 300.0
+SLOW_BLOCK_TIMEOUT = 3600.0
+
+
+@dataclass
+class Block:
+    """One fenced code block of a Markdown file."""
+
+    path: str  # relative to the clone
+    line: int  # 1-based line of the opening fence
+    lang: str
+    text: str
+    marker: str | None = None  # "skip" | "slow" | None
+    reason: str = ""
+
+    def where(self) -> str:
+        return f"{self.path}:{self.line}"
+
+
+def parse_blocks(path: str, text: str) -> list[Block]:
+    """The fenced blocks of a Markdown text, with their doc-test markers."""
+    lines = text.splitlines()
+    blocks: list[Block] = []
+    i = 0
+    while i < len(lines):
+        m = FENCE_RE.match(lines[i])
+        if not m:
+            i += 1
+            continue
+        indent, lang = m.group(1), m.group(2)
+        start = i
+        body: list[str] = []
+        i += 1
+        while i < len(lines) and lines[i].strip() != "```":
+            body.append(lines[i][len(indent):] if lines[i].startswith(indent) else lines[i])
+            i += 1
+        if i >= len(lines):
+            raise AssertionError(f"{path}:{start + 1}: code fence never closed")
+        marker = reason = None
+        k = start - 1
+        while k >= 0 and not lines[k].strip():
+            k -= 1
+        if k >= 0:
+            mm = MARKER_RE.search(lines[k])
+            if mm:
+                marker, reason = mm.group(1), mm.group(2).strip()
+        blocks.append(Block(path, start + 1, lang, "\n".join(body) + "\n", marker,
+                            reason or ""))
+        i += 1
+    return blocks
+
+
+def doc_files(root: Path) -> list[Path]:
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def all_blocks(root: Path) -> list[Block]:
+    out = []
+    for p in doc_files(root):
+        out += parse_blocks(str(p.relative_to(root)), p.read_text())
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def copy_clone(dest: Path) -> Path:
+    """Copy the clone's files (tracked and untracked, not ignored) to `dest`; commit them
+    in a fresh git repository there, so that `git status` shows what the blocks change."""
+    listed = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT,
+                            capture_output=True, check=True).stdout.decode().split("\0")
+    for rel in filter(None, listed):
+        src = ROOT / rel
+        if not src.is_file() and not src.is_symlink():
+            continue  # deleted in the work tree
+        dst = dest / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst, follow_symlinks=False)
+    shutil.copy2(ROOT / ".gitignore", dest / ".gitignore")
+    git = ["git", "-c", "user.name=doc-test", "-c", "user.email=doc-test@localhost"]
+    subprocess.run([*git, "init", "-q"], cwd=dest, check=True)
+    subprocess.run([*git, "add", "-A"], cwd=dest, check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "snapshot"], cwd=dest, check=True)
+    return dest
+
+
+def block_env(clone: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env["PYTHONPATH"] = str(clone)
+    env.pop("VIRTUAL_ENV", None)
+    env["MPLBACKEND"] = "Agg"
+    return env
+
+
+def run_block(block: Block, clone: Path, port: int, timeout: float) -> None:
+    """Run one block in `clone`; raise AssertionError saying where and why it failed."""
+    text = block.text.replace("127.0.0.1:7447", f"127.0.0.1:{port}")
+    script = clone / ".doc-test-block"
+    script.write_text(text)
+    argv = (["bash", "-e", "-o", "pipefail", str(script)] if RUN_LANGS[block.lang] == "bash"
+            else [sys.executable, str(script)])
+    proc = subprocess.Popen(argv, cwd=clone, env=block_env(clone), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+        rc = proc.returncode
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, _ = proc.communicate()
+        rc = None
+    finally:
+        try:  # whatever the block left running (background vessels) goes too
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        script.unlink(missing_ok=True)
+    if rc != 0:
+        why = f"timed out after {timeout:g} s" if rc is None else f"exit code {rc}"
+        tail = "\n".join(out.decode(errors="replace").splitlines()[-40:])
+        raise AssertionError(f"{block.where()}: the {block.lang} block failed ({why}):\n"
+                             f"{block.text}\n--- output (tail) ---\n{tail}")
+
+
+def check_block_kind(block: Block) -> str | None:
+    """Why `block` is not acceptable as written, or None."""
+    if block.marker is not None:
+        return None if block.reason else f"{block.where()}: a {block.marker} marker needs " \
+                                           "a reason in parentheses"
+    if block.lang in RUN_LANGS or block.lang in DATA_LANGS:
+        return None
+    return (f"{block.where()}: fence language {block.lang or '(none)'!r}: use bash or python "
+            "(runs), text (a display) or json, or mark it <!-- doc-test: skip (reason) -->")
+
+
+def run_docs(clone: Path, include_slow: bool) -> list[str]:
+    """Run every runnable block in order; returns the failures (empty: all ran)."""
+    failures = []
+    port = free_port()
+    for block in all_blocks(clone):
+        problem = check_block_kind(block)
+        if problem:
+            failures.append(problem)
+            continue
+        if block.marker == "skip" or (block.marker == "slow" and not include_slow):
+            continue
+        if block.lang == "json":
+            try:
+                json.loads(block.text)
+            except ValueError as exc:
+                failures.append(f"{block.where()}: json block does not parse: {exc}")
+            continue
+        if block.lang == "text":
+            continue
+        try:
+            run_block(block, clone, port,
+                      SLOW_BLOCK_TIMEOUT if block.marker == "slow" else BLOCK_TIMEOUT)
+        except AssertionError as exc:
+            failures.append(str(exc))
+    status = subprocess.run(["git", "status", "--porcelain", "--ignored", "-uall"], cwd=clone,
+                            capture_output=True, text=True, check=True).stdout
+    allowed = re.compile(r"^(\?\?|!!) (out/|.*__pycache__/|\.hypothesis/|.*\.pyc$)")
+    dirty = [ln for ln in status.splitlines() if not allowed.match(ln)]
+    if dirty:
+        failures.append("documented commands changed the clone outside out/:\n"
+                        + "\n".join(dirty))
+    return failures
+
+
+# ---------------------------------------------------------------------------------- tests
+
+def test_every_block_is_runnable_or_marked():
+    problems = [p for b in all_blocks(ROOT) if (p := check_block_kind(b))]
+    assert not problems, "\n".join(problems)
+    assert any(b.marker == "skip" for b in all_blocks(ROOT))  # the markers are in use
+
+
+def test_parser_and_runner_catch_a_broken_unmarked_block(tmp_path):
+    md = ("# t\n\n```bash\ntrue\n```\n\n<!-- doc-test: skip (needs three hosts) -->\n"
+          "```bash\nexit 3\n```\n\n```bash\necho broken; exit 4\n```\n\n```\nno language\n```\n")
+    blocks = parse_blocks("x.md", md)
+    assert [(b.line, b.lang, b.marker) for b in blocks] == [
+        (3, "bash", None), (8, "bash", "skip"), (12, "bash", None), (16, "", None)]
+    assert blocks[1].reason == "needs three hosts"
+    run_block(blocks[0], tmp_path, free_port(), 30)
+    with pytest.raises(AssertionError, match=r"x\.md:12: the bash block failed \(exit code 4"):
+        run_block(blocks[2], tmp_path, free_port(), 30)
+    assert check_block_kind(blocks[3]) and not check_block_kind(blocks[1])
+
+
+def test_docs_run(tmp_path):
+    """Every block not marked slow or skip runs, from a copy of the clone."""
+    failures = run_docs(copy_clone(tmp_path / "clone"), include_slow=False)
+    assert not failures, "\n\n".join(failures)
+
+
+@pytest.mark.slow
+def test_docs_run_with_the_slow_blocks(tmp_path):
+    """The slow blocks too (long evaluations, the experiments, the benchmarks)."""
+    failures = run_docs(copy_clone(tmp_path / "clone"), include_slow=True)
+    assert not failures, "\n\n".join(failures)
