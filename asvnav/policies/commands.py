@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="processes (default: all cores)")
     p.add_argument("--no-trajectories", action="store_true",
                    help="leave trajectories out of results.json (much smaller)")
-    p.add_argument("--out", default="out/results.json", type=output_file(".json"),
+    p.add_argument("--out", default=None, type=output_file(".json"),
                    help="output JSON (default out/results.json)")
     p.set_defaults(func=cmd_evaluate)
 
@@ -157,6 +157,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         spec.build(seed=seeds[0])
     except (ValueError, TypeError, OSError) as exc:
         raise UserError(f"cannot create policy {name!r}: {exc}") from None
+    if args.out is None:  # the default, made once the arguments are known to be good
+        from asvnav.paths import check_output_file
+
+        args.out = check_output_file("out/results.json", (".json",))
     t0 = time.perf_counter()
     per_seed: dict[int, list[dict]] = {}
     with tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
