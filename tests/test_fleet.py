@@ -125,7 +125,8 @@ def test_status_cli(fleet_env):
     assert rows[0]["model_id"] == "apf"
     for row in rows.values():
         assert row["fallbacks"] == 0 and row["uptime_s"] > 0 and row["host"]
-        assert row["memory_resets"] is None  # not reported by this runtime: shown as "-"
+        # apf/dqn: no memory, no safety layer (the counters are there, at 0)
+        assert row["memory_resets"] == 0 and row["interventions"] == 0
     r = asvnav("fleet", "status", "--run", fleet_env["run"], *fleet_env["zargs"])
     assert r.returncode == 0, r.stderr
     assert "4 of 4 vessels answered" in r.stderr

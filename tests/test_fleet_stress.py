@@ -25,5 +25,6 @@ def test_queries_during_a_realtime_run_are_all_answered(tmp_path):
     assert f["status_rounds"] > 5 and f["status_rounds_all_answered"] == f["status_rounds"]
     assert f["reloads"] >= 2 and f["reload_errors"] == []
     assert f["reload_answers_ok"] == f["reload_answers_expected"] == 3 * f["reloads"]
-    # each reload alternates fp32/int8: the actions show swaps (the last may land after the end)
-    assert f["swaps_in_actions"] >= 3 * (f["reloads"] - 1) - 3
+    # each reload alternates fp32/int8, so every vessel still under way shows swaps in its
+    # actions (a vessel that has left the world sends no more actions)
+    assert 3 <= f["swaps_in_actions"] <= 3 * f["reloads"]

@@ -264,8 +264,9 @@ class Fleet:
 
         Events: joined / lost (liveliness), swap (a vessel's actions carry a new model id),
         fallback (a vessel sent the safe HOLD action itself: non-finite observation or
-        policy error), intervention (an action flag this asvnav does not know, e.g. a
-        safety layer's), episode_end (the bridge's end-of-episode message).
+        policy error), intervention (the vessel's safety layer changed the action or saw
+        no safe one, from the action flags), episode_end (the bridge's end-of-episode
+        message).
         """
         z = self._zenoh
         models: dict[int, str] = {}
@@ -293,7 +294,17 @@ class Fleet:
             if flags & P.ACTION_FLAG_POLICY_ERROR:
                 on_event(FleetEvent(time.time(), "fallback", msg.vessel,
                                     f"HOLD at step {msg.step}: the policy failed", where))
-            other = flags & ~(P.ACTION_FLAG_NONFINITE_OBS | P.ACTION_FLAG_POLICY_ERROR)
+            changed = getattr(P, "ACTION_FLAG_SHIELD_CHANGED", 0)
+            none_safe = getattr(P, "ACTION_FLAG_SHIELD_NONE_SAFE", 0)
+            if flags & (changed | none_safe):
+                why = ("the safety layer changed the action" if flags & changed
+                       else "the safety layer kept the action")
+                if flags & none_safe:
+                    why += "; it saw no safe action"
+                on_event(FleetEvent(time.time(), "intervention", msg.vessel,
+                                    f"step {msg.step}: {why} (action {msg.action})", where))
+            other = flags & ~(P.ACTION_FLAG_NONFINITE_OBS | P.ACTION_FLAG_POLICY_ERROR
+                              | changed | none_safe)
             if other:
                 on_event(FleetEvent(time.time(), "intervention", msg.vessel,
                                     f"action flags 0x{other:04x} at step {msg.step}", where))

@@ -19,8 +19,6 @@ any Zenoh router) or a vessel's --listen endpoint; or use multicast scouting on 
 No bridge is needed: the vessels are found by their liveliness tokens.
 """
 
-STATUS_FIELDS = ("model_id", "swaps", "memory_resets", "decisions", "fallbacks", "host",
-                 "uptime_s")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -132,6 +130,7 @@ def status_row(vid: int, body: dict[str, Any]) -> dict[str, Any]:
             fallbacks = sum(counts)
     return {"vessel": vid, "model_id": body.get("model_id"), "swaps": body.get("swaps"),
             "memory_resets": body.get("memory_resets"), "decisions": body.get("decisions"),
+            "interventions": body.get("interventions"),
             "fallbacks": fallbacks, "host": body.get("host"), "uptime_s": body.get("uptime_s"),
             "policy": body.get("policy"), "last_error": body.get("last_error")}
 
@@ -170,16 +169,17 @@ def _status(args: argparse.Namespace) -> int:
                           "status": {str(v): a.body for v, a in sorted(answers.items())}}))
     else:
         header = ("vessel", "model", "swaps", "memory resets", "decisions", "fallbacks",
-                  "host", "uptime s")
+                  "interventions", "host", "uptime s")
         table = [header] + [
             (str(r["vessel"]), _cell(r["model_id"]), _cell(r["swaps"]),
              _cell(r["memory_resets"]), _cell(r["decisions"]), _cell(r["fallbacks"]),
-             _cell(r["host"]), _cell(r["uptime_s"])) for r in rows]
+             _cell(r["interventions"]), _cell(r["host"]), _cell(r["uptime_s"]))
+            for r in rows]
         widths = [max(len(row[i]) for row in table) for i in range(len(header))]
         for row in table:
             print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
-        if any(r["memory_resets"] is None for r in rows):
-            print("(memory resets: '-' where the vessel does not report them)")
+        if any(r["memory_resets"] is None or r["interventions"] is None for r in rows):
+            print("('-': not reported by that vessel's runtime)")
         for m in missing:
             print(f"vessel {m['vessel']} did not answer: {m['reason']}")
         if not rows and not missing:
