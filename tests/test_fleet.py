@@ -241,6 +241,13 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         assert ev.vessel == DQN_ID and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
         procs.kill("vessel0")
         wait_event(lambda e: e.kind == "lost" and e.vessel == 0, "loss")
+        # a safety layer's intervention, as a vessel running a +shield policy flags it
+        now = time.time_ns()
+        session.put(P.action_key(run, 7), P.encode_action(
+            run, 7, 0, 5, 3, "apf", t_obs_sent_ns=now, t_obs_recv_ns=now,
+            decision_latency_s=0.001, flags=P.ACTION_FLAG_SHIELD_CHANGED))
+        ev = wait_event(lambda e: e.kind == "intervention", "intervention")
+        assert ev.vessel == 7 and "changed the action" in ev.detail
         action_sub.undeclare()
         pub.undeclare()
     finally:
