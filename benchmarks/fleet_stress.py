@@ -33,7 +33,7 @@ import numpy as np
 QUERIER = r"""
 import json, sys, threading, time
 from asvnav.fleet import Fleet
-from asvnav.runtime.zenoh_config import build_config, open_session
+from asvnav.zenoh_session import build_config, open_session
 ep, run, n, status_every, reload_every, models = (sys.argv[1], sys.argv[2], int(sys.argv[3]),
     float(sys.argv[4]), float(sys.argv[5]), sys.argv[6].split(","))
 s = open_session(build_config(mode="client", connect=[ep], multicast_scouting=False), 60)
@@ -73,13 +73,13 @@ def run_stress(scenario: str, period: float, steps: int, status_every: float,
                reload_every: float, workdir: Path) -> dict[str, object]:
     """Run the stress once; returns the figures (see the module doc)."""
     from asvnav.policies.learned import DEFAULT_MODELS
-    from asvnav.runtime.zenoh_config import build_config, open_session
     from asvnav.sim.files import load_scenario
     from asvnav.sim_bridge.engine import run_episode
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.recorder import RunRecorder
     from asvnav.sim_bridge.replay import model_timeline, read_run
     from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
+    from asvnav.zenoh_session import build_config, open_session
 
     sc = load_scenario(scenario)
     n = sc.n_vessels

@@ -27,10 +27,10 @@ from test_vessel_runtime import build_model, model_id_of  # noqa: E402
 from asvnav import protocol as P  # noqa: E402
 from asvnav.fleet import Fleet, FleetEvent, _decode_reply  # noqa: E402
 from asvnav.fleet.commands import status_row  # noqa: E402
-from asvnav.zenoh_session import build_config  # noqa: E402
-from asvnav.zenoh_session import open_session as zenoh_open  # noqa: E402
 from asvnav.sim.layout import OBS_DIM  # noqa: E402
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command  # noqa: E402
+from asvnav.zenoh_session import build_config  # noqa: E402
+from asvnav.zenoh_session import open_session as zenoh_open  # noqa: E402
 
 ROUTER_SRC = """
 import json, signal, sys, time, zenoh
