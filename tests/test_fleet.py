@@ -155,31 +155,36 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
     def reload(ids: str, name: str) -> tuple[int, dict]:
         r = asvnav("fleet", "reload", "--run", run, "--id", ids, "--model",
                    str(models / name), "--json", *zargs)
-        return r.returncode, json.loads(r.stdout)
+        assert r.stdout.strip(), r.stderr
+        out = json.loads(r.stdout)
+        out["stderr"] = r.stderr  # shown by a failing assertion below
+        return r.returncode, out
 
     rc, out = reload(str(DQN_ID), "broken.onnx")
-    assert rc == 1
+    assert rc == 1, out
     (res,) = out["vessels"]
     assert not res["accepted"] and res["error"] and res["model_id"] == fleet_env["model_id"]
     rc, out = reload(str(DQN_ID), "iqn.onnx")
-    assert rc == 1 and "cannot replace" in out["vessels"][0]["error"]
+    assert rc == 1 and "cannot replace" in out["vessels"][0]["error"], out
     rc, out = reload("all", "dqn-v2.onnx")
-    assert rc == 1  # the apf vessels have no model to reload
+    assert rc == 1, out  # the apf vessels have no model to reload
     by = {r["vessel"]: r for r in out["vessels"]}
     assert sorted(by) == list(range(N_APF + 1))
-    assert by[DQN_ID]["accepted"] and by[DQN_ID]["swapped"]
+    assert by[DQN_ID]["accepted"] and by[DQN_ID]["swapped"], out
     assert by[DQN_ID]["model_id"] == model_id_of(new)
-    assert all(not by[i]["accepted"] and "no model" in by[i]["error"] for i in range(N_APF))
+    assert all(not by[i]["accepted"] and "no model" in by[i]["error"]
+               for i in range(N_APF)), out
     r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1), *zargs)
     row = {v["vessel"]: v for v in json.loads(r.stdout)["vessels"]}[DQN_ID]
-    assert row["model_id"] == model_id_of(new) and row["swaps"] == 1
+    assert row["model_id"] == model_id_of(new) and row["swaps"] == 1, (row, r.stderr)
     # the swap is in the vessel's log at the default log level (no -v)
     log = fleet_env["procs"].log_tail(f"vessel{DQN_ID}", 200)
-    assert f"now deciding with model {model_id_of(new)}" in log
+    assert f"now deciding with model {model_id_of(new)}" in log, log
     # a vessel that is not there
     r = asvnav("fleet", "reload", "--run", run, "--id", "9", "--model", str(models / "x"),
                "--wait", "1", *zargs)
-    assert r.returncode == 1 and "vessel 9: refused: no liveliness token" in r.stdout
+    assert r.returncode == 1 and "vessel 9: refused: no liveliness token" in r.stdout, \
+        (r.stdout, r.stderr)
 
 
 def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
