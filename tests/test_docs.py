@@ -142,21 +142,23 @@ def run_block(block: Block, clone: Path, port: int, timeout: float) -> None:
     script.write_text(text)
     argv = (["bash", "-e", "-o", "pipefail", str(script)] if RUN_LANGS[block.lang] == "bash"
             else [sys.executable, str(script)])
-    proc = subprocess.Popen(argv, cwd=clone, env=block_env(clone), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, start_new_session=True)
+    log = clone / ".doc-test-output"
+    with open(log, "wb") as fh:  # a file, not a pipe: background children may keep it open
+        proc = subprocess.Popen(argv, cwd=clone, env=block_env(clone), stdout=fh,
+                                stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        out, _ = proc.communicate(timeout=timeout)
-        rc = proc.returncode
+        rc: int | None = proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, _ = proc.communicate()
         rc = None
     finally:
         try:  # whatever the block left running (background vessels) goes too
             os.killpg(proc.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             pass
+        proc.wait()
         script.unlink(missing_ok=True)
+    out = log.read_bytes()
+    log.unlink()
     if rc != 0:
         why = f"timed out after {timeout:g} s" if rc is None else f"exit code {rc}"
         tail = "\n".join(out.decode(errors="replace").splitlines()[-40:])

@@ -147,6 +147,22 @@ class Fleet:
                 next_poll = time.monotonic() + 1.0
                 self._poll_tokens(min(0.5, max(0.05, deadline - time.monotonic())))
 
+    def discover_all(self, deadline: float) -> set[int]:
+        """Every vessel present, confirmed: a token query right after a session opens can
+        come back empty, so this returns once a second query agrees with a non-empty set
+        already seen, else at `deadline` with what is there."""
+        while True:
+            first = self._poll_tokens(min(1.0, max(0.05, deadline - time.monotonic())))
+            seen = self.present() | first
+            if seen:
+                confirm = self._poll_tokens(min(1.0, max(0.05, deadline - time.monotonic())))
+                if confirm and confirm <= self.present():
+                    return self.present()
+            if time.monotonic() >= deadline:
+                return self.present()
+            with self._cond:  # woken by a token; else ask again shortly
+                self._cond.wait(min(0.1, max(0.0, deadline - time.monotonic())))
+
     # ------------------------------------------------------------------ queries
     def _ask(self, keys: dict[int, str], payload: bytes | None, deadline: float,
              try_s: float, wanted: Callable[[], set[int]] | None = None,

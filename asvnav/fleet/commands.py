@@ -217,10 +217,10 @@ def _reload(args: argparse.Namespace) -> int:
         fleet = _fleet(session, args.run)
         try:
             if ids is None:
-                ids = sorted(fleet.discover(time.monotonic() + min(wait, 2.0)))
+                ids = sorted(fleet.discover_all(time.monotonic() + wait))
                 if not ids:
                     raise UserError(f"no vessel of run {args.run!r} found within "
-                                    f"{min(wait, 2.0):g} s (no liveliness token seen)")
+                                    f"{wait:g} s (no liveliness token seen)")
             answers = fleet.reload(ids, args.model, time.monotonic() + wait, timeout)
         finally:
             fleet.close()
