@@ -4,9 +4,10 @@ Blocks run in order (README.md first, then docs/*.md by name) in one temporary c
 clone, so that they cannot dirty it: a block may use what an earlier one wrote. Each block
 runs with the test's Python environment first on PATH and the copy first on PYTHONPATH,
 from the copy's root; ``127.0.0.1:7447`` is replaced by a free port. A block fails the test
-if it exits non-zero or takes longer than its time limit. At the end, the copy's git status
-may show new files under ``out/`` only: documented commands write there or where the user
-says, never over tracked files.
+if it exits non-zero or takes longer than its time limit, or if it changed a tracked file
+or wrote new files outside ``out/`` other than where it says (a path it names, such as
+``asvnav fleet keys init fleet``): documented commands write under ``out/`` or where the
+user says, never over tracked files.
 
 Fence languages: ``bash``/``sh`` blocks run in bash (``-e -o pipefail``), ``python`` blocks
 in Python, ``json`` blocks must parse, ``text`` blocks are displays (a tree, a signature
@@ -177,6 +178,30 @@ def check_block_kind(block: Block) -> str | None:
             "(runs), text (a display) or json, or mark it <!-- doc-test: skip (reason) -->")
 
 
+def git_status(clone: Path) -> set[str]:
+    """`git status --porcelain --ignored` lines of the copy."""
+    return set(subprocess.run(["git", "status", "--porcelain", "--ignored", "-uall"],
+                              cwd=clone, capture_output=True, text=True,
+                              check=True).stdout.splitlines())
+
+
+ALLOWED_NEW = re.compile(r"^(\?\?|!!) (out/|.*__pycache__/|\.hypothesis/|.*\.pyc$)")
+
+
+def changes_not_asked_for(block: Block, before: set[str], after: set[str]) -> list[str]:
+    """What `block` changed that it may not: any tracked file, and new files outside out/
+    except where the block names the place (its first path component is in its text)."""
+    bad = []
+    for line in sorted(after - before):
+        if ALLOWED_NEW.match(line):
+            continue
+        path = line[3:]
+        if line[:2] in ("??", "!!") and path.split("/")[0] in block.text:
+            continue  # where the user says, e.g. `asvnav fleet keys init fleet`
+        bad.append(line)
+    return bad
+
+
 def run_docs(clone: Path, include_slow: bool) -> list[str]:
     """Run every runnable block in order; returns the failures (empty: all ran)."""
     failures = []
@@ -196,18 +221,16 @@ def run_docs(clone: Path, include_slow: bool) -> list[str]:
             continue
         if block.lang == "text":
             continue
+        before = git_status(clone)
         try:
             run_block(block, clone, port,
                       SLOW_BLOCK_TIMEOUT if block.marker == "slow" else BLOCK_TIMEOUT)
         except AssertionError as exc:
             failures.append(str(exc))
-    status = subprocess.run(["git", "status", "--porcelain", "--ignored", "-uall"], cwd=clone,
-                            capture_output=True, text=True, check=True).stdout
-    allowed = re.compile(r"^(\?\?|!!) (out/|.*__pycache__/|\.hypothesis/|.*\.pyc$)")
-    dirty = [ln for ln in status.splitlines() if not allowed.match(ln)]
-    if dirty:
-        failures.append("documented commands changed the clone outside out/:\n"
-                        + "\n".join(dirty))
+        dirty = changes_not_asked_for(block, before, git_status(clone))
+        if dirty:
+            failures.append(f"{block.where()}: the block changed the clone outside out/ "
+                            "(and not where it says):\n" + "\n".join(dirty))
     return failures
 
 
@@ -243,3 +266,11 @@ def test_docs_run_with_the_slow_blocks(tmp_path):
     """The slow blocks too (long evaluations, the experiments, the benchmarks)."""
     failures = run_docs(copy_clone(tmp_path / "clone"), include_slow=True)
     assert not failures, "\n\n".join(failures)
+
+
+def test_changes_outside_out_are_caught():
+    b = Block("x.md", 1, "bash", "asvnav fleet keys init fleet\n")
+    before = {"?? out/a.json"}
+    assert changes_not_asked_for(b, before, before | {"?? out/b.json", "?? fleet/ca.pem"}) == []
+    assert changes_not_asked_for(b, before, before | {" M README.md", "?? results.json"}) == [
+        " M README.md", "?? results.json"]
