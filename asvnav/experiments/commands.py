@@ -42,8 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     from asvnav.policies.commands import add_ray_argument
 
     add_ray_argument(p)
-    p.add_argument("--out", default="results", type=output_dir,
-                   help="output directory (default results/)")
+    p.add_argument("--out", default="out/results", type=output_dir,
+                   help="output directory (default out/results/)")
     p.add_argument("--docs", default=None, metavar="MD", type=output_file(".md"),
                    help="also write this Markdown report (e.g. docs/results.md) and copy the "
                    "figures next to it, into figures/")

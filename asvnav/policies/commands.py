@@ -48,8 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-trajectories", action="store_true",
                    help="leave trajectories out of results.json (much smaller)")
     add_ray_argument(p)
-    p.add_argument("--out", default="results.json", type=output_file(".json"),
-                   help="output JSON (default results.json)")
+    p.add_argument("--out", default=None, type=output_file(".json"),
+                   help="output JSON (default out/results.json)")
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -189,6 +189,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         spec.build(seed=seeds[0])
     except (ValueError, TypeError, OSError) as exc:
         raise UserError(f"cannot create policy {name!r}: {exc}") from None
+    if args.out is None:  # the default, made once the arguments are known to be good
+        from asvnav.paths import check_output_file
+
+        args.out = check_output_file("out/results.json", (".json",))
     t0 = time.perf_counter()
     per_seed: dict[int, list[dict]] = {}
     with ray_executor(args.ray, args.workers) as executor, \

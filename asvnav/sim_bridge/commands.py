@@ -84,6 +84,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.replay import (
         RunLogError,
         episode_from_log,
+        model_timeline,
         read_run,
         render_gif,
         render_png,
@@ -146,8 +147,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         from asvnav.sim_bridge.replay import event_counts
 
-        # the evaluate-shaped record, plus the events per kind and vessel
-        print(json.dumps({**record, "events": event_counts(run)}))
+        # the evaluate-shaped record, plus the events per kind and vessel and each
+        # vessel's model timeline
+        timeline = {str(i): e for i, e in sorted(model_timeline(run).items())}
+        print(json.dumps({**record, "events": event_counts(run), "model_timeline": timeline}))
     return rc
 
 
