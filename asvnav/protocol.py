@@ -12,11 +12,16 @@ Key space (``<run>`` is a run id, ``<id>`` a decimal vessel id)::
     asvnav/<run>/vessel/<id>/control/<c>  queryables served by the vessel, e.g. control/reload
     asvnav/<run>/vessel/<id>/alive        liveliness token held by the vessel while it runs
     asvnav/<run>/episode                  end-of-episode message, simulator -> all (JSON)
+    asvnav/<run>/bridge                   liveliness token held by the bridge running the run
 
 Observation and action messages use a compact fixed-size little-endian binary layout
-(``struct``); status, control and episode messages are UTF-8 JSON objects with a ``"v"``
-version field. Every decoder raises `ProtocolError` (a `ValueError`) on bad input and nothing
-else.
+(``struct``, version `PROTOCOL_VERSION`); status, control and episode messages are UTF-8 JSON
+objects with a ``"v"`` version field (`JSON_VERSION`). Every decoder raises `ProtocolError`
+(a `ValueError`) on bad input and nothing else.
+
+Freshness: every observation carries the bridge's *epoch*, a random 64-bit nonce drawn for
+each episode, and an action is applied only if it echoes it (with the run, episode and step).
+`ObsOrder` is the vessel's acceptance rule (new epoch, duplicate, stale, implausible jump).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import secrets
 import struct
 import time
 from dataclasses import dataclass
@@ -33,8 +39,10 @@ import numpy as np
 
 from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 
-#: Version of the binary and JSON message formats described here.
-PROTOCOL_VERSION: Final = 1
+#: Version of the binary observation and action messages (2: the epoch nonce was added).
+PROTOCOL_VERSION: Final = 2
+#: Version of the JSON messages (status, control, episode); fields are only added within it.
+JSON_VERSION: Final = 1
 #: First chunk of every asvnav key expression.
 ROOT: Final = "asvnav"
 
@@ -51,6 +59,18 @@ MODEL_ID_MAX_BYTES: Final = 64
 
 #: Key kinds a vessel key can have (the last chunk(s) after ``vessel/<id>/``).
 VESSEL_KINDS: Final = ("obs", "action", "status", "control", "alive")
+#: Run-level key kinds (``asvnav/<run>/<kind>``).
+RUN_KINDS: Final = ("episode", "bridge")
+#: Largest JSON message a decoder accepts by default (bytes).
+JSON_MAX_BYTES: Final = 1 << 20
+#: Largest control query payload a vessel reads (bytes).
+CONTROL_MAX_BYTES: Final = 64 * 1024
+#: Longest model path a reload request may carry (UTF-8 bytes; Linux PATH_MAX).
+RELOAD_PATH_MAX_BYTES: Final = 4096
+#: Within one epoch, a step may run ahead of the last one answered by at most
+#: STEP_JUMP_SLACK + STEP_JUMP_RATE * (seconds since that one); more is implausible.
+STEP_JUMP_SLACK: Final = 64
+STEP_JUMP_RATE: Final = 1000.0
 
 # ---------------------------------------------------------------------------------------
 # Errors and validation
@@ -147,6 +167,11 @@ def episode_key(run: str) -> str:
     return f"{run_prefix(run)}/episode"
 
 
+def bridge_key(run: str) -> str:
+    """Key of the liveliness token held by the bridge that runs `run` (one per run)."""
+    return f"{run_prefix(run)}/bridge"
+
+
 def any_vessel_key(run: str, kind: str) -> str:
     """Wildcard over every vessel of a run for one kind, e.g. ``asvnav/r1/vessel/*/action``.
 
@@ -163,7 +188,7 @@ class KeyInfo:
     """A parsed asvnav key: which run, which vessel (None for run-level keys) and what kind."""
 
     run: str
-    kind: str  # "obs" | "action" | "status" | "control" | "alive" | "episode"
+    kind: str  # "obs" | "action" | "status" | "control" | "alive" | "episode" | "bridge"
     vessel: int | None = None
     command: str | None = None  # only for kind == "control"
 
@@ -176,8 +201,8 @@ def parse_key(key: str) -> KeyInfo:
     if len(parts) < 3 or parts[0] != ROOT:
         raise ProtocolError(f"not an asvnav key: {key!r}")
     run = validate_run_id(parts[1])
-    if len(parts) == 3 and parts[2] == "episode":
-        return KeyInfo(run=run, kind="episode")
+    if len(parts) == 3 and parts[2] in RUN_KINDS:
+        return KeyInfo(run=run, kind=parts[2])
     if len(parts) < 5 or parts[2] != "vessel":
         raise ProtocolError(f"not an asvnav key: {key!r}")
     vessel = validate_vessel_id(parts[3])
@@ -198,17 +223,18 @@ def parse_key(key: str) -> KeyInfo:
 OBS_MAGIC: Final = b"ASVO"
 ACTION_MAGIC: Final = b"ASVA"
 
-#: Observation header: magic, version, flags, reserved, vessel, episode, step, t_sent_ns, run.
-_OBS_HEADER: Final = struct.Struct("<4sBBHIIQq32s")
+#: Observation header: magic, version, flags, reserved, vessel, episode, step, epoch,
+#: t_sent_ns, run.
+_OBS_HEADER: Final = struct.Struct("<4sBBHIIQQq32s")
 #: The full observation message: header + 39 float64.
 OBS_STRUCT: Final = struct.Struct(_OBS_HEADER.format + f"{OBS_DIM}d")
-OBS_SIZE: Final = OBS_STRUCT.size  # 376
-OBS_HEADER_SIZE: Final = _OBS_HEADER.size  # 64
+OBS_SIZE: Final = OBS_STRUCT.size  # 384
+OBS_HEADER_SIZE: Final = _OBS_HEADER.size  # 72
 
-#: Action: magic, version, action, flags, vessel, episode, step, t_obs_sent_ns,
+#: Action: magic, version, action, flags, vessel, episode, step, epoch, t_obs_sent_ns,
 #: t_obs_recv_ns, t_sent_ns, decision_latency_s, run, model_id.
-ACTION_STRUCT: Final = struct.Struct("<4sBBHIIQqqqd32s64s")
-ACTION_SIZE: Final = ACTION_STRUCT.size  # 152
+ACTION_STRUCT: Final = struct.Struct("<4sBBHIIQQqqqd32s64s")
+ACTION_SIZE: Final = ACTION_STRUCT.size  # 160
 
 #: Action flag: the observation was not finite, so the vessel sent the safe HOLD action.
 ACTION_FLAG_NONFINITE_OBS: Final = 0x0001
@@ -220,7 +246,7 @@ ACTION_FLAG_SHIELD_CHANGED: Final = 0x0004
 ACTION_FLAG_SHIELD_NONE_SAFE: Final = 0x0008
 _ACTION_FLAGS_KNOWN: Final = (ACTION_FLAG_NONFINITE_OBS | ACTION_FLAG_POLICY_ERROR
                               | ACTION_FLAG_SHIELD_CHANGED | ACTION_FLAG_SHIELD_NONE_SAFE)
-#: Observation flags: none defined in version 1 (the byte must be 0).
+#: Observation flags: none defined (the byte must be 0).
 _OBS_FLAGS_KNOWN: Final = 0
 
 #: Largest observation magnitude; beyond it an observation counts as non-finite.
@@ -229,6 +255,20 @@ _U32_MAX: Final = 2**32 - 1
 _U64_MAX: Final = 2**64 - 1
 _I64_MIN: Final = -(2**63)
 _I64_MAX: Final = 2**63 - 1
+#: Epoch nonces are 64-bit; 0 is never drawn by a bridge (`new_epoch`).
+EPOCH_MAX: Final = _U64_MAX
+
+
+def new_epoch() -> int:
+    """A fresh random epoch nonce, 1..2**64-1 (from the OS's secure random source).
+
+    It makes messages of other episodes and blind forgeries not fit; it is never used as a
+    random seed (the quantile draws are keyed by episode, vessel and step).
+    """
+    while True:
+        epoch = secrets.randbits(64)
+        if epoch:
+            return epoch
 
 
 @dataclass(slots=True)
@@ -238,6 +278,7 @@ class ObsMessage:
     obs: float64 [39], a read-only view on the message bytes (see asvnav.sim.layout).
     finite: False when obs holds a NaN, an infinity, or a value beyond float32's range (the
     models' input type, where it would become an infinity); only possible with strict=False.
+    epoch: the bridge's nonce of this episode; the action must echo it.
     """
 
     run: str
@@ -247,6 +288,7 @@ class ObsMessage:
     t_sent_ns: int
     obs: np.ndarray
     finite: bool = True
+    epoch: int = 0
 
 
 @dataclass(slots=True)
@@ -264,6 +306,7 @@ class ActionMessage:
     t_sent_ns: int
     decision_latency_s: float
     flags: int = 0
+    epoch: int = 0
 
     @property
     def nonfinite_obs(self) -> bool:
@@ -271,12 +314,28 @@ class ActionMessage:
         return bool(self.flags & ACTION_FLAG_NONFINITE_OBS)
 
 
+def printable(text: object, limit: int = 200) -> str:
+    """`text` made safe to print: non-printable characters (terminal escapes, newlines, NUL,
+    lone surrogates) escaped as ``\\xNN``/``\\uNNNN``, cut to `limit` characters (with "...")."""
+    s = text if isinstance(text, str) else str(text)
+    if len(s) > 4 * limit:
+        s = s[: 4 * limit]
+    if not s.isprintable():
+        s = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in s)
+    return s if len(s) <= limit else s[: max(0, limit - 3)] + "..."
+
+
 def _pack_text(text: str, size: int, what: str) -> bytes:
-    raw = text.encode("utf-8")
+    if not isinstance(text, str):
+        raise ProtocolError(f"{what} must be a str, got {type(text).__name__}")
+    try:
+        raw = text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ProtocolError(f"{what} {printable(text, 80)!r} is not valid UTF-8") from None
     if len(raw) > size:
-        raise ProtocolError(f"{what} {text!r} is longer than {size} bytes")
+        raise ProtocolError(f"{what} {printable(text, 80)!r} is longer than {size} bytes")
     if b"\x00" in raw:
-        raise ProtocolError(f"{what} {text!r} contains a NUL character")
+        raise ProtocolError(f"{what} {printable(text, 80)!r} contains a NUL character")
     return raw
 
 
@@ -288,6 +347,12 @@ def _unpack_text(raw: bytes, what: str) -> str:
         return text.decode("utf-8")
     except UnicodeDecodeError:
         raise ProtocolError(f"{what} field is not valid UTF-8") from None
+
+
+def _check_model_id(model_id: str) -> str:
+    if not model_id.isprintable():
+        raise ProtocolError(f"model id {printable(model_id, 80)!r} has non-printable characters")
+    return model_id
 
 
 def _check_int(value: int, lo: int, hi: int, what: str) -> int:
@@ -314,12 +379,15 @@ def encode_obs(
     step: int,
     obs: np.ndarray,
     t_sent_ns: int | None = None,
+    *,
+    epoch: int = 0,
 ) -> bytes:
-    """Encode one observation message (376 bytes).
+    """Encode one observation message (384 bytes).
 
     obs: float [39] (a [1, 39] batch of one is accepted). Non-finite values are encoded as
     they are: the vessel answers them with the documented safe action. `t_sent_ns` defaults
-    to now (``time.time_ns()``, Unix epoch nanoseconds).
+    to now (``time.time_ns()``, Unix epoch nanoseconds). `epoch`: the episode's nonce
+    (`new_epoch`); a bridge always sends one, 0 is for tests and tools.
     """
     arr = np.asarray(obs, dtype="<f8").reshape(-1)
     if arr.shape != (OBS_DIM,):
@@ -332,6 +400,7 @@ def encode_obs(
         _check_int(validate_vessel_id(vessel), 0, _U32_MAX, "vessel"),
         _check_int(episode, 0, _U32_MAX, "episode"),
         _check_int(step, 0, _U64_MAX, "step"),
+        _check_int(epoch, 0, EPOCH_MAX, "epoch"),
         _check_int(time.time_ns() if t_sent_ns is None else t_sent_ns, _I64_MIN, _I64_MAX, "t"),
         _pack_text(validate_run_id(run), RUN_ID_MAX_LEN, "run id"),
     )
@@ -349,7 +418,7 @@ def decode_obs(buf: bytes | bytearray | memoryview, *, strict: bool = True) -> O
     data = _to_bytes(buf)
     if len(data) != OBS_SIZE:
         raise ProtocolError(f"observation message must be {OBS_SIZE} bytes, got {len(data)}")
-    magic, version, flags, reserved, vessel, episode, step, t_sent, run_raw = (
+    magic, version, flags, reserved, vessel, episode, step, epoch, t_sent, run_raw = (
         _OBS_HEADER.unpack_from(data)
     )
     if magic != OBS_MAGIC:
@@ -363,7 +432,7 @@ def decode_obs(buf: bytes | bytearray | memoryview, *, strict: bool = True) -> O
     finite = bool((np.abs(obs) <= FLOAT32_MAX).all())  # False for NaN too
     if strict and not finite:
         raise ProtocolError("observation holds non-finite values (or beyond float32 range)")
-    return ObsMessage(run, vessel, episode, step, t_sent, obs, finite)
+    return ObsMessage(run, vessel, episode, step, t_sent, obs, finite, epoch)
 
 
 def encode_action(
@@ -379,13 +448,15 @@ def encode_action(
     decision_latency_s: float,
     t_sent_ns: int | None = None,
     flags: int = 0,
+    epoch: int = 0,
 ) -> bytes:
-    """Encode one action message (152 bytes).
+    """Encode one action message (160 bytes).
 
     `action` is an index 0..8 (asvnav.sim.layout); `t_obs_sent_ns` echoes the observation's
     send time, `t_obs_recv_ns` is when the vessel received it and `t_sent_ns` (default now)
     when the action left, all Unix epoch nanoseconds. `decision_latency_s` is the time the
-    vessel spent from receipt to decision (finite, >= 0).
+    vessel spent from receipt to decision (finite, >= 0). `epoch` echoes the observation's.
+    `model_id` must be printable (no control characters).
     """
     latency = float(decision_latency_s)
     if not math.isfinite(latency) or latency < 0:
@@ -393,6 +464,8 @@ def encode_action(
     flags = _check_int(flags, 0, 0xFFFF, "flags")
     if flags & ~_ACTION_FLAGS_KNOWN:
         raise ProtocolError(f"unknown action flags 0x{flags:04x}")
+    model_raw = _pack_text(model_id, MODEL_ID_MAX_BYTES, "model id")
+    _check_model_id(model_id)
     return ACTION_STRUCT.pack(
         ACTION_MAGIC,
         PROTOCOL_VERSION,
@@ -401,12 +474,13 @@ def encode_action(
         _check_int(validate_vessel_id(vessel), 0, _U32_MAX, "vessel"),
         _check_int(episode, 0, _U32_MAX, "episode"),
         _check_int(step, 0, _U64_MAX, "step"),
+        _check_int(epoch, 0, EPOCH_MAX, "epoch"),
         _check_int(t_obs_sent_ns, _I64_MIN, _I64_MAX, "t_obs_sent_ns"),
         _check_int(t_obs_recv_ns, _I64_MIN, _I64_MAX, "t_obs_recv_ns"),
         _check_int(time.time_ns() if t_sent_ns is None else t_sent_ns, _I64_MIN, _I64_MAX, "t"),
         latency,
         _pack_text(validate_run_id(run), RUN_ID_MAX_LEN, "run id"),
-        _pack_text(model_id, MODEL_ID_MAX_BYTES, "model id"),
+        model_raw,
     )
 
 
@@ -423,6 +497,7 @@ def decode_action(buf: bytes | bytearray | memoryview) -> ActionMessage:
         vessel,
         episode,
         step,
+        epoch,
         t_obs_sent,
         t_obs_recv,
         t_sent,
@@ -441,11 +516,76 @@ def decode_action(buf: bytes | bytearray | memoryview) -> ActionMessage:
     if not math.isfinite(latency) or latency < 0:
         raise ProtocolError(f"decision latency must be finite and >= 0, got {latency!r}")
     run = validate_run_id(_unpack_text(run_raw, "run id"))
-    model_id = _unpack_text(model_raw, "model id")
+    model_id = _check_model_id(_unpack_text(model_raw, "model id"))
     return ActionMessage(
         run, vessel, episode, step, action, model_id, t_obs_sent, t_obs_recv, t_sent, latency,
-        flags,
+        flags, epoch,
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Observation order (the vessel's acceptance rule)
+# ---------------------------------------------------------------------------------------
+
+#: `ObsOrder.admit` verdicts. Accepted: NEXT (same epoch, a later step) and NEW_EPOCH.
+NEXT: Final = "next"
+NEW_EPOCH: Final = "new_epoch"
+DUPLICATE: Final = "duplicate"
+STALE: Final = "stale"
+JUMP: Final = "jump"
+EPISODE_CHANGED: Final = "episode_changed"
+ACCEPTED: Final = (NEXT, NEW_EPOCH)
+
+
+class ObsOrder:
+    """Which observations a vessel answers, by (epoch, episode, step) (docs/protocol.md).
+
+    - an epoch other than the current one starts a new episode: accepted whatever its step
+      (a bridge draws a fresh epoch per episode, and after a restart);
+    - within the epoch, the episode must stay the same and the step must grow: an equal step
+      is a duplicate, a smaller one stale; a step more than
+      ``STEP_JUMP_SLACK + STEP_JUMP_RATE * seconds since the last accepted one`` ahead is an
+      implausible jump (a forged step 2**64-1 cannot lock the vessel out).
+
+    Not thread-safe: the caller holds its own lock.
+    """
+
+    def __init__(self, slack: int = STEP_JUMP_SLACK, rate: float = STEP_JUMP_RATE) -> None:
+        self.slack = int(slack)
+        self.rate = float(rate)
+        self.epoch: int | None = None
+        self.episode = 0
+        self.step = 0
+        self._t = 0.0
+        self.epochs = 0
+
+    def reset(self) -> None:
+        """Forget the current epoch: the next observation is accepted as a new one."""
+        self.epoch = None
+
+    @property
+    def last(self) -> tuple[int, int] | None:
+        """(episode, step) last accepted, or None."""
+        return None if self.epoch is None else (self.episode, self.step)
+
+    def admit(self, epoch: int, episode: int, step: int, now: float) -> str:
+        """The verdict on one observation (now: `time.monotonic()`); updates the state if
+        accepted (NEXT or NEW_EPOCH). Never raises for integer inputs."""
+        if self.epoch is None or epoch != self.epoch:
+            self.epoch, self.episode, self.step, self._t = epoch, episode, step, now
+            self.epochs += 1
+            return NEW_EPOCH
+        if episode != self.episode:
+            return EPISODE_CHANGED
+        if step == self.step:
+            return DUPLICATE
+        if step < self.step:
+            return STALE
+        allowed = self.slack + self.rate * max(0.0, now - self._t)
+        if step - self.step > allowed:
+            return JUMP
+        self.step, self._t = step, now
+        return NEXT
 
 
 # ---------------------------------------------------------------------------------------
@@ -467,8 +607,8 @@ def _finite_json(value: Any) -> Any:
 
 
 def encode_json(message: dict[str, Any]) -> bytes:
-    """Encode a JSON message (adds ``"v": PROTOCOL_VERSION``); NaN/inf become null."""
-    body = {"v": PROTOCOL_VERSION, **_finite_json(message)}
+    """Encode a JSON message (adds ``"v": JSON_VERSION``); NaN/inf become null."""
+    body = {"v": JSON_VERSION, **_finite_json(message)}
     return json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
@@ -476,13 +616,32 @@ def _reject_constant(name: str) -> Any:
     raise ProtocolError(f"non-finite number {name} in JSON message")
 
 
-def decode_json(buf: bytes | bytearray | memoryview | str) -> dict[str, Any]:
-    """Decode a JSON message: an object with ``"v" == PROTOCOL_VERSION``; else ProtocolError."""
+def _brief(value: Any) -> str:
+    """A short printable description of a decoded JSON value for an error text."""
+    if isinstance(value, dict | list):
+        return f"a JSON {'object' if isinstance(value, dict) else 'array'}"
+    return printable(repr(value), 40)
+
+
+def _is_int(value: Any) -> bool:
+    """True for a JSON integer (not a bool, not a float)."""
+    return type(value) is int
+
+
+def decode_json(buf: bytes | bytearray | memoryview | str,
+                max_bytes: int = JSON_MAX_BYTES) -> dict[str, Any]:
+    """Decode a JSON message: an object with ``"v" == JSON_VERSION`` (an integer: true or
+    1.0 do not count), at most `max_bytes` long; else ProtocolError."""
     if isinstance(buf, str):
+        if len(buf) > max_bytes:
+            raise ProtocolError(f"JSON message longer than {max_bytes} bytes")
         text = buf
     else:
+        data = _to_bytes(buf)
+        if len(data) > max_bytes:
+            raise ProtocolError(f"JSON message longer than {max_bytes} bytes")
         try:
-            text = _to_bytes(buf).decode("utf-8")
+            text = data.decode("utf-8")
         except UnicodeDecodeError:
             raise ProtocolError("JSON message is not valid UTF-8") from None
     try:
@@ -490,23 +649,27 @@ def decode_json(buf: bytes | bytearray | memoryview | str) -> dict[str, Any]:
     except ProtocolError:
         raise
     except (ValueError, RecursionError) as exc:
-        raise ProtocolError(f"malformed JSON message: {exc}") from None
+        raise ProtocolError(f"malformed JSON message: {printable(exc, 120)}") from None
     if not isinstance(body, dict):
         raise ProtocolError("JSON message must be an object")
-    if body.get("v") != PROTOCOL_VERSION:
-        raise ProtocolError(f"unsupported JSON message version {body.get('v')!r}")
+    version = body.get("v")
+    if not _is_int(version) or version != JSON_VERSION:
+        raise ProtocolError(f"unsupported JSON message version {_brief(version)}")
     return body
 
 
 @dataclass(frozen=True, slots=True)
 class EpisodeMessage:
-    """End of an episode of a run: which episode, why it ended, optional per-run details."""
+    """End of an episode of a run: which episode, why it ended, optional per-run details.
+
+    epoch: the nonce of the episode that ended (None from senders that do not give it)."""
 
     run: str
     episode: int
     t_sent_ns: int
     reason: str = ""
     info: dict[str, Any] | None = None
+    epoch: int | None = None
 
 
 def encode_episode(
@@ -515,6 +678,8 @@ def encode_episode(
     reason: str = "",
     info: dict[str, Any] | None = None,
     t_sent_ns: int | None = None,
+    *,
+    epoch: int | None = None,
 ) -> bytes:
     """Encode an end-of-episode message (JSON) for ``asvnav/<run>/episode``."""
     body: dict[str, Any] = {
@@ -524,6 +689,8 @@ def encode_episode(
         "t_sent_ns": time.time_ns() if t_sent_ns is None else int(t_sent_ns),
         "reason": str(reason),
     }
+    if epoch is not None:
+        body["epoch"] = _check_int(epoch, 0, EPOCH_MAX, "epoch")
     if info is not None:
         body["info"] = info
     return encode_json(body)
@@ -533,7 +700,7 @@ def decode_episode(buf: bytes | bytearray | memoryview | str) -> EpisodeMessage:
     """Decode an end-of-episode message; raise ProtocolError if it is malformed."""
     body = decode_json(buf)
     if body.get("type") != "episode_end":
-        raise ProtocolError(f"not an episode message (type {body.get('type')!r})")
+        raise ProtocolError(f"not an episode message (type {_brief(body.get('type'))})")
     run = body.get("run")
     if not isinstance(run, str):
         raise ProtocolError("episode message without a run id")
@@ -542,15 +709,18 @@ def decode_episode(buf: bytes | bytearray | memoryview | str) -> EpisodeMessage:
     t_sent = body.get("t_sent_ns")
     reason = body.get("reason", "")
     info = body.get("info")
-    if isinstance(episode, bool) or not isinstance(episode, int) or not 0 <= episode <= _U32_MAX:
-        raise ProtocolError(f"bad episode number {episode!r}")
-    if isinstance(t_sent, bool) or not isinstance(t_sent, int):
-        raise ProtocolError(f"bad t_sent_ns {t_sent!r}")
+    epoch = body.get("epoch")
+    if not _is_int(episode) or not 0 <= episode <= _U32_MAX:
+        raise ProtocolError(f"bad episode number {_brief(episode)}")
+    if not _is_int(t_sent):
+        raise ProtocolError(f"bad t_sent_ns {_brief(t_sent)}")
     if not isinstance(reason, str):
-        raise ProtocolError(f"bad reason {reason!r}")
+        raise ProtocolError("bad reason: not a string")
     if info is not None and not isinstance(info, dict):
         raise ProtocolError("episode info must be an object")
-    return EpisodeMessage(run, episode, t_sent, reason, info)
+    if epoch is not None and (not _is_int(epoch) or not 0 <= epoch <= EPOCH_MAX):
+        raise ProtocolError(f"bad epoch {_brief(epoch)}")
+    return EpisodeMessage(run, episode, t_sent, reason, info, epoch)
 
 
 def encode_reload_request(path: str | None = None) -> bytes:
@@ -561,12 +731,25 @@ def encode_reload_request(path: str | None = None) -> bytes:
 def decode_reload_request(buf: bytes | bytearray | memoryview | str | None) -> str | None:
     """Model path asked for by a ``control/reload`` query (None: reload the current file).
 
-    An empty payload means "reload the current file".
+    An empty payload means "reload the current file". The payload is at most
+    CONTROL_MAX_BYTES; the path a non-empty string of at most RELOAD_PATH_MAX_BYTES UTF-8
+    bytes without NUL or other non-printable characters (a lone surrogate is refused too).
+    Error texts never repeat the path.
     """
     if buf is None or (not isinstance(buf, str) and len(buf) == 0):
         return None
-    body = decode_json(buf)
+    body = decode_json(buf, max_bytes=CONTROL_MAX_BYTES)
     path = body.get("path")
-    if path is not None and (not isinstance(path, str) or not path):
+    if path is None:
+        return None
+    if not isinstance(path, str) or not path:
         raise ProtocolError("reload 'path' must be a non-empty string")
+    try:
+        raw = path.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ProtocolError("reload 'path' is not valid UTF-8 (lone surrogate)") from None
+    if len(raw) > RELOAD_PATH_MAX_BYTES:
+        raise ProtocolError(f"reload 'path' is longer than {RELOAD_PATH_MAX_BYTES} bytes")
+    if not path.isprintable():
+        raise ProtocolError("reload 'path' holds NUL or other non-printable characters")
     return path

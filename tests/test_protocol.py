@@ -122,11 +122,11 @@ def test_valid_ids_pass():
 
 def test_obs_round_trip_is_exact_and_fixed_size():
     obs = _obs()
-    buf = P.encode_obs(RUN, 7, 3, 2**40, obs, t_sent_ns=123456789)
-    assert len(buf) == P.OBS_SIZE == 376
+    buf = P.encode_obs(RUN, 7, 3, 2**40, obs, t_sent_ns=123456789, epoch=2**64 - 1)
+    assert len(buf) == P.OBS_SIZE == 384
     msg = P.decode_obs(buf)
-    assert (msg.run, msg.vessel, msg.episode, msg.step, msg.t_sent_ns) == (
-        RUN, 7, 3, 2**40, 123456789,
+    assert (msg.run, msg.vessel, msg.episode, msg.step, msg.t_sent_ns, msg.epoch) == (
+        RUN, 7, 3, 2**40, 123456789, 2**64 - 1,
     )
     assert msg.finite
     assert msg.obs.dtype == np.float64 and msg.obs.shape == (OBS_DIM,)
@@ -135,12 +135,12 @@ def test_obs_round_trip_is_exact_and_fixed_size():
 
 def test_obs_layout_matches_the_documented_byte_table():
     obs = np.arange(OBS_DIM, dtype=np.float64)
-    buf = P.encode_obs("r", 258, 5, 6, obs, t_sent_ns=-7)
+    buf = P.encode_obs("r", 258, 5, 6, obs, t_sent_ns=-7, epoch=0x0102030405060708)
     assert buf[0:4] == b"ASVO"
-    assert buf[4] == 1 and buf[5] == 0 and buf[6:8] == b"\0\0"
-    assert struct.unpack_from("<IIQq", buf, 8) == (258, 5, 6, -7)
-    assert buf[32:64] == b"r" + b"\0" * 31
-    assert struct.unpack_from("<39d", buf, 64) == tuple(float(i) for i in range(OBS_DIM))
+    assert buf[4] == 2 and buf[5] == 0 and buf[6:8] == b"\0\0"
+    assert struct.unpack_from("<IIQQq", buf, 8) == (258, 5, 6, 0x0102030405060708, -7)
+    assert buf[40:72] == b"r" + b"\0" * 31
+    assert struct.unpack_from("<39d", buf, 72) == tuple(float(i) for i in range(OBS_DIM))
 
 
 def test_obs_defaults_time_to_now_and_accepts_a_batch_of_one(monkeypatch):
@@ -174,18 +174,19 @@ def _patched(buf: bytes, offset: int, raw: bytes) -> bytes:
 @pytest.mark.parametrize(
     "mutate, match",
     [
-        (lambda b: b[:-1], "376 bytes"),
-        (lambda b: b + b"\0", "376 bytes"),
-        (lambda b: b"", "376 bytes"),
+        (lambda b: b[:-1], "384 bytes"),
+        (lambda b: b + b"\0", "384 bytes"),
+        (lambda b: b"", "384 bytes"),
         (lambda b: _patched(b, 0, b"ASVA"), "magic"),
-        (lambda b: _patched(b, 4, b"\x02"), "version"),
+        (lambda b: _patched(b, 4, b"\x01"), "version"),  # version 1 had no epoch
+        (lambda b: _patched(b, 4, b"\x03"), "version"),
         (lambda b: _patched(b, 4, b"\x00"), "version"),
         (lambda b: _patched(b, 5, b"\x01"), "flags"),
         (lambda b: _patched(b, 6, b"\x00\x01"), "reserved"),
-        (lambda b: _patched(b, 32, b"\0" * 32), "run id"),
-        (lambda b: _patched(b, 32, b"a/b"), "run id"),
-        (lambda b: _patched(b, 32, b"ab\0c"), "NUL"),
-        (lambda b: _patched(b, 32, b"\xff\xfe"), "UTF-8"),
+        (lambda b: _patched(b, 40, b"\0" * 32), "run id"),
+        (lambda b: _patched(b, 40, b"a/b"), "run id"),
+        (lambda b: _patched(b, 40, b"ab\0c"), "NUL"),
+        (lambda b: _patched(b, 40, b"\xff\xfe"), "UTF-8"),
     ],
 )
 def test_malformed_obs_raise_protocol_error(mutate, match):
@@ -207,6 +208,9 @@ def test_malformed_obs_raise_protocol_error(mutate, match):
         dict(vessel=-1),
         dict(run="x/y"),
         dict(t_sent_ns=2**63),
+        dict(epoch=-1),
+        dict(epoch=2**64),
+        dict(epoch=True),
     ],
 )
 def test_encode_obs_rejects_bad_values(kwargs):
@@ -230,40 +234,45 @@ def test_decoders_accept_bytearray_and_memoryview_but_not_str():
 
 
 def test_action_round_trip():
-    buf = _action_bytes(flags=P.ACTION_FLAG_NONFINITE_OBS, action=HOLD_ACTION, step=2**63)
-    assert len(buf) == P.ACTION_SIZE == 152
+    buf = _action_bytes(flags=P.ACTION_FLAG_NONFINITE_OBS, action=HOLD_ACTION, step=2**63,
+                        epoch=12345)
+    assert len(buf) == P.ACTION_SIZE == 160
     msg = P.decode_action(buf)
     assert msg == P.ActionMessage(
         RUN, 3, 2, 2**63, HOLD_ACTION, "1889834ca97ac818", 1_000, 2_000, 3_000, 1.5e-4,
-        P.ACTION_FLAG_NONFINITE_OBS,
+        P.ACTION_FLAG_NONFINITE_OBS, 12345,
     )
     assert msg.nonfinite_obs
     assert not P.decode_action(_action_bytes()).nonfinite_obs
 
 
 def test_action_layout_matches_the_documented_byte_table():
-    buf = _action_bytes(model_id="m" * 64)
-    assert buf[0:4] == b"ASVA" and buf[4] == 1 and buf[5] == 7
-    assert struct.unpack_from("<HIIQqqqd", buf, 6) == (0, 3, 2, 17, 1000, 2000, 3000, 1.5e-4)
-    assert buf[56:88].rstrip(b"\0") == RUN.encode()
-    assert buf[88:152] == b"m" * 64
+    buf = _action_bytes(model_id="m" * 64, epoch=99)
+    assert buf[0:4] == b"ASVA" and buf[4] == 2 and buf[5] == 7
+    assert struct.unpack_from("<HIIQQqqqd", buf, 6) == (
+        0, 3, 2, 17, 99, 1000, 2000, 3000, 1.5e-4)
+    assert buf[64:96].rstrip(b"\0") == RUN.encode()
+    assert buf[96:160] == b"m" * 64
 
 
 @pytest.mark.parametrize(
     "mutate, match",
     [
-        (lambda b: b[:-1], "152 bytes"),
-        (lambda b: b + b"x", "152 bytes"),
+        (lambda b: b[:-1], "160 bytes"),
+        (lambda b: b + b"x", "160 bytes"),
         (lambda b: _patched(b, 0, b"ASVO"), "magic"),
         (lambda b: _patched(b, 4, b"\x09"), "version"),
         (lambda b: _patched(b, 5, b"\x09"), "action index"),
         (lambda b: _patched(b, 6, b"\x10\x00"), "flags"),
-        (lambda b: _patched(b, 48, struct.pack("<d", math.nan)), "latency"),
-        (lambda b: _patched(b, 48, struct.pack("<d", math.inf)), "latency"),
-        (lambda b: _patched(b, 48, struct.pack("<d", -1.0)), "latency"),
-        (lambda b: _patched(b, 56, b"*"), "run id"),
-        (lambda b: _patched(b, 88, b"\xc3("), "UTF-8"),
-        (lambda b: _patched(b, 88, b"a\0b"), "NUL"),
+        (lambda b: _patched(b, 4, b"\x01"), "version"),
+        (lambda b: _patched(b, 56, struct.pack("<d", math.nan)), "latency"),
+        (lambda b: _patched(b, 56, struct.pack("<d", math.inf)), "latency"),
+        (lambda b: _patched(b, 56, struct.pack("<d", -1.0)), "latency"),
+        (lambda b: _patched(b, 64, b"*"), "run id"),
+        (lambda b: _patched(b, 96, b"\xc3("), "UTF-8"),
+        (lambda b: _patched(b, 96, b"a\0b"), "NUL"),
+        (lambda b: _patched(b, 96, b"\x1b[2J"), "non-printable"),  # a terminal escape
+        (lambda b: _patched(b, 96, b"id\n"), "non-printable"),
     ],
 )
 def test_malformed_actions_raise_protocol_error(mutate, match):
@@ -278,6 +287,9 @@ def test_malformed_actions_raise_protocol_error(mutate, match):
         dict(action=-1),
         dict(model_id="x" * 65),
         dict(model_id="a\0b"),
+        dict(model_id="\x1b]0;owned\x07"),
+        dict(model_id="\ud800"),
+        dict(epoch=2**64),
         dict(decision_latency_s=math.nan),
         dict(decision_latency_s=-1e-3),
         dict(flags=0x100),
@@ -295,8 +307,10 @@ def test_encode_action_rejects_bad_values(kwargs):
 
 def test_episode_round_trip():
     buf = P.encode_episode(RUN, 4, reason="all_done", info={"success": [1, 0]}, t_sent_ns=9)
-    assert json.loads(buf)["v"] == P.PROTOCOL_VERSION
+    assert json.loads(buf)["v"] == P.JSON_VERSION == 1
     assert P.decode_episode(buf) == P.EpisodeMessage(RUN, 4, 9, "all_done", {"success": [1, 0]})
+    buf = P.encode_episode(RUN, 4, t_sent_ns=9, epoch=2**64 - 1)
+    assert P.decode_episode(buf).epoch == 2**64 - 1
 
 
 @pytest.mark.parametrize(
@@ -315,7 +329,14 @@ def test_episode_round_trip():
         b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1, "info": 3}',
         b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": NaN}',
         b'{"v": 1, "type": "episode_end", "run": 5, "episode": 1, "t_sent_ns": 1}',
+        b'{"v": true, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1}',
+        b'{"v": 1.0, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1, '
+        b'"epoch": -1}',
+        b'{"v": 1, "type": "episode_end", "run": "r", "episode": 1, "t_sent_ns": 1, '
+        b'"epoch": 18446744073709551616}',
         b"[" * 100_000,
+        b'{"v": 1, "x": "' + b"a" * (P.JSON_MAX_BYTES + 1) + b'"}',
     ],
 )
 def test_bad_episode_messages_raise_protocol_error(payload):
@@ -326,6 +347,101 @@ def test_bad_episode_messages_raise_protocol_error(payload):
 def test_encode_json_turns_non_finite_floats_into_null():
     body = json.loads(P.encode_json({"a": math.nan, "b": [math.inf, 1.0], "c": np.float32(2)}))
     assert body == {"v": 1, "a": None, "b": [None, 1.0], "c": 2.0}
+
+
+def test_json_version_must_be_the_integer_1():
+    assert P.decode_json(b'{"v": 1}') == {"v": 1}
+    for bad in (b'{"v": true}', b'{"v": 1.0}', b'{"v": "1"}', b'{"v": [1]}', b'{}'):
+        with pytest.raises(P.ProtocolError, match="version"):
+            P.decode_json(bad)
+    with pytest.raises(P.ProtocolError, match="longer than 10 bytes"):
+        P.decode_json(b'{"v": 1, "a": 2}', max_bytes=10)
+
+
+def test_reload_request_refuses_nul_surrogates_and_long_paths_without_echoing_them():
+    cases = {
+        '{"v":1,"path":"a\\u0000"}': "non-printable",
+        '{"v":1,"path":"\\ud800.onnx"}': "surrogate",
+        '{"v":1,"path":"a\\u001b[2J"}': "non-printable",
+        '{"v":true,"path":"m.onnx"}': "version",
+        '{"v":1,"path":["m.onnx"]}': "non-empty string",
+        '{"v":1,"path":{"x":1}}': "non-empty string",
+        '{"v":1,"path":' + json.dumps("x" * (P.RELOAD_PATH_MAX_BYTES + 1)) + "}": "longer",
+        '{"v":1,"path":"' + "y" * P.CONTROL_MAX_BYTES + '"}': "longer",
+    }
+    for payload, why in cases.items():
+        with pytest.raises(P.ProtocolError, match=why) as err:
+            P.decode_reload_request(payload.encode())
+        assert len(str(err.value)) < 120 and "xxxx" not in str(err.value)
+    assert P.decode_reload_request(b'{"v":1,"path":"' + b"p" * 4096 + b'"}') == "p" * 4096
+    assert P.decode_reload_request(b'{"v":1,"path":null}') is None
+
+
+def test_bridge_key_is_a_run_level_key():
+    assert P.bridge_key(RUN) == f"asvnav/{RUN}/bridge"
+    assert P.parse_key(P.bridge_key(RUN)) == P.KeyInfo(RUN, "bridge")
+    with pytest.raises(P.ProtocolError):
+        P.parse_key(f"asvnav/{RUN}/bridge/x")
+
+
+def test_printable_escapes_control_characters_and_bounds_the_length():
+    assert P.printable("ab c") == "ab c"
+    assert P.printable("\x1b[2Jx\n\x00") == "\\x1b[2Jx\\n\\x00"
+    assert P.printable("\ud800") == "\\ud800"
+    assert P.printable("z" * 10_000, 50) == "z" * 47 + "..."
+    assert P.printable(b"\x1b") == "b'\\x1b'"
+
+
+def test_new_epochs_are_random_nonzero_64_bit():
+    epochs = {P.new_epoch() for _ in range(1000)}
+    assert len(epochs) == 1000 and all(0 < e < 2**64 for e in epochs)
+    assert max(epochs) > 2**60  # the whole range is used
+
+
+def test_obs_order_new_epochs_duplicates_stale_and_implausible_jumps():
+    order = P.ObsOrder()
+    t = 100.0
+    assert order.admit(7, 3, 0, t) == P.NEW_EPOCH
+    assert order.admit(7, 3, 1, t) == P.NEXT
+    assert order.admit(7, 3, 1, t) == P.DUPLICATE
+    assert order.admit(7, 3, 0, t) == P.STALE
+    assert order.admit(7, 4, 2, t) == P.EPISODE_CHANGED
+    assert order.admit(7, 3, 2**64 - 1, t) == P.JUMP  # the poisoning: refused, no harm
+    assert order.admit(7, 3, 2, t) == P.NEXT
+    assert order.admit(7, 3, 2 + P.STEP_JUMP_SLACK + 1, t) == P.JUMP
+    assert order.admit(7, 3, 2 + P.STEP_JUMP_SLACK, t) == P.NEXT
+    # a vessel that was paused for 10 s may see 10,000 steps more
+    assert order.admit(7, 3, 66 + 10_000, t + 10.0) == P.NEXT
+    assert order.last == (3, 10_066)
+    # a restarted bridge (or the next episode) has a new epoch: step 0 is welcome again,
+    # and so is any episode number
+    assert order.admit(8, 0, 0, t) == P.NEW_EPOCH
+    assert order.last == (0, 0)
+    # a forged epoch is followed, and the real one is taken back at once
+    assert order.admit(666, 0, 2**64 - 1, t) == P.NEW_EPOCH
+    assert order.admit(8, 0, 1, t) == P.NEW_EPOCH
+    assert order.epochs == 4
+    order.reset()
+    assert order.last is None and order.admit(8, 0, 1, t) == P.NEW_EPOCH
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0, 1, 2**64 - 1]), st.integers(0, 2**32 - 1),
+                          st.one_of(st.integers(0, 200), st.integers(0, 2**64 - 1)),
+                          st.floats(0, 1e6)), max_size=40))
+def test_fuzz_obs_order_never_raises_and_never_goes_back(seq):
+    order = P.ObsOrder()
+    for epoch, episode, step, now in seq:
+        before = (order.epoch, order.last)
+        verdict = order.admit(epoch, episode, step, now)
+        assert verdict in (P.NEXT, P.NEW_EPOCH, P.DUPLICATE, P.STALE, P.JUMP,
+                           P.EPISODE_CHANGED)
+        if verdict == P.NEXT:
+            assert before[0] == epoch and before[1] is not None and step > before[1][1]
+        elif verdict == P.NEW_EPOCH:
+            assert order.epoch == epoch and order.last == (episode, step)
+        else:
+            assert (order.epoch, order.last) == before
 
 
 def test_reload_request_round_trip():
@@ -340,8 +456,8 @@ def test_reload_request_round_trip():
 
 # ---------------------------------------------------------------------------- fuzzing
 
-_valid_obs = P.encode_obs("fz", 1, 2, 3, np.linspace(-5, 5, OBS_DIM))
-_valid_action = _action_bytes()
+_valid_obs = P.encode_obs("fz", 1, 2, 3, np.linspace(-5, 5, OBS_DIM), epoch=2**63 + 5)
+_valid_action = _action_bytes(epoch=2**63 + 5)
 
 
 def _mutations(valid: bytes) -> st.SearchStrategy[bytes]:
@@ -372,7 +488,8 @@ def test_fuzz_decode_obs_raises_only_protocol_error(buf, strict):
         return
     assert len(buf) == P.OBS_SIZE and msg.obs.shape == (OBS_DIM,)
     assert msg.finite == bool((np.abs(msg.obs) <= P.FLOAT32_MAX).all())  # float32 range
-    assert P.encode_obs(msg.run, msg.vessel, msg.episode, msg.step, msg.obs, msg.t_sent_ns) == buf
+    assert P.encode_obs(msg.run, msg.vessel, msg.episode, msg.step, msg.obs, msg.t_sent_ns,
+                        epoch=msg.epoch) == buf
 
 
 @settings(max_examples=400, deadline=None)
@@ -387,18 +504,48 @@ def test_fuzz_decode_action_raises_only_protocol_error(buf):
         msg.run, msg.vessel, msg.episode, msg.step, msg.action, msg.model_id,
         t_obs_sent_ns=msg.t_obs_sent_ns, t_obs_recv_ns=msg.t_obs_recv_ns,
         decision_latency_s=msg.decision_latency_s, t_sent_ns=msg.t_sent_ns, flags=msg.flags,
+        epoch=msg.epoch,
     )
     assert again == buf
+    assert msg.model_id.isprintable()
+
+
+def _json_values() -> st.SearchStrategy:
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False),
+                        st.text(max_size=20))
+    return st.recursive(scalars, lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
+        max_leaves=12)
+
+
+_MESSAGE_KEYS = ("v", "type", "run", "episode", "t_sent_ns", "reason", "info", "epoch", "path")
+
+
+@st.composite
+def _json_messages(draw) -> bytes:
+    """JSON objects with the messages' own keys and any values (true, 1.0, nesting...)."""
+    body = draw(st.dictionaries(st.sampled_from(_MESSAGE_KEYS), _json_values(), max_size=8))
+    if draw(st.booleans()):
+        body["v"] = 1
+    if draw(st.booleans()):
+        body["type"] = "episode_end"
+    return json.dumps(body).encode()
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.one_of(st.binary(max_size=300), st.text(max_size=300).map(str.encode)))
+@given(st.one_of(st.binary(max_size=300), st.text(max_size=300).map(str.encode),
+                 _json_messages()))
 def test_fuzz_json_decoders_raise_only_protocol_error(buf):
     for decode in (P.decode_episode, P.decode_reload_request, P.decode_json):
         try:
-            decode(buf)
-        except P.ProtocolError:
-            pass
+            out = decode(buf)
+        except P.ProtocolError as exc:
+            assert len(str(exc)) < 400
+            continue
+        if decode is P.decode_reload_request and out is not None:
+            assert out.isprintable() and len(out.encode()) <= P.RELOAD_PATH_MAX_BYTES
+        if decode is P.decode_episode:
+            assert out.epoch is None or 0 <= out.epoch < 2**64
 
 
 @settings(max_examples=300, deadline=None)

@@ -207,8 +207,9 @@ class Sim:
         self._pubs[key].put(payload)
 
     def send(self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray,
-             t_sent_ns: int | None = None) -> None:
-        self.publish(run, vessel, P.encode_obs(run, vessel, episode, step, obs, t_sent_ns))
+             t_sent_ns: int | None = None, epoch: int = 0) -> None:
+        self.publish(run, vessel, P.encode_obs(run, vessel, episode, step, obs, t_sent_ns,
+                                               epoch=epoch))
 
     def count(self, run: str, vessel: int) -> int:
         with self._cv:
@@ -216,23 +217,23 @@ class Sim:
 
     def request(
         self, run: str, vessel: int, episode: int, step: int, obs: np.ndarray,
-        timeout: float = REPLY_TIMEOUT, t_sent_ns: int | None = None,
+        timeout: float = REPLY_TIMEOUT, t_sent_ns: int | None = None, epoch: int = 0,
     ) -> P.ActionMessage:
-        """Send one observation and wait for the action with the same episode and step."""
+        """Send one observation and wait for the action with the same epoch, episode and
+        step."""
         key = P.action_key(run, vessel)
         with self._cv:
             start = len(self.actions[key])
-        self.send(run, vessel, episode, step, obs, t_sent_ns)
+        self.send(run, vessel, episode, step, obs, t_sent_ns, epoch)
+        want = (epoch, episode, step)
 
         def answered() -> bool:
-            return any(
-                (m.episode, m.step) == (episode, step) for m in self.actions[key][start:]
-            )
+            return any((m.epoch, m.episode, m.step) == want for m in self.actions[key][start:])
 
         assert self.wait_for(answered, timeout), f"no action for {key} step {step}"
         with self._cv:
             return next(
-                m for m in self.actions[key][start:] if (m.episode, m.step) == (episode, step)
+                m for m in self.actions[key][start:] if (m.epoch, m.episode, m.step) == want
             )
 
     def query(self, key: str, payload: bytes | None = None) -> dict:
@@ -586,20 +587,24 @@ def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
     held = sim.request(run, 0, 0, 11, bad)
     assert held.action == HOLD_ACTION and held.nonfinite_obs
     assert not sim.request(run, 0, 0, 12, good).nonfinite_obs
-    assert sim.request(run, 0, 1, 0, good).episode == 1  # a new episode restarts the steps
-    sim.send(run, 0, 0, 500, good)  # an older episode: stale
+    # a new epoch (the next episode, or a restarted bridge) restarts the steps, whatever
+    # its episode number
+    assert sim.request(run, 0, 0, 0, good, epoch=1).epoch == 1
+    sim.send(run, 0, 1, 500, good, epoch=1)  # another episode under the same epoch: refused
+    sim.send(run, 0, 0, 0, good, epoch=1)  # a duplicate of the epoch's first step
     block = zenoh.CongestionControl.BLOCK
     sim.session.put(P.episode_key(run), P.encode_episode(run, 0, reason="done"),
                     congestion_control=block)
     sim.session.put(P.episode_key(run), b"{broken", congestion_control=block)
-    # observations and queries are served on different threads: let the stale one land
+    # observations and queries are served on different threads: let the duplicate land
     # before the reset, or it would count as the first step after it
-    assert sim.wait_status(run, 0, lambda s: s["stale"] == 2)["stale"] == 2
+    assert sim.wait_status(run, 0, lambda s: s["duplicates"] == 2)["duplicates"] == 2
     assert sim.query(P.control_key(run, 0, "reset"))["ok"] is True
-    assert sim.request(run, 0, 0, 0, good).step == 0  # accepted again after a reset
-    status = sim.wait_status(run, 0, lambda s: s["rejected"] >= 7 and s["episodes_ended"] >= 1)
-    assert status["rejected"] == 7, status
-    assert status["duplicates"] == 1 and status["stale"] == 2
+    assert sim.request(run, 0, 0, 0, good, epoch=1).step == 0  # accepted again after a reset
+    status = sim.wait_status(run, 0, lambda s: s["rejected"] >= 8 and s["episodes_ended"] >= 1)
+    assert status["rejected"] == 8, status
+    assert status["duplicates"] == 2 and status["stale"] == 1 and status["implausible"] == 1
+    assert status["epochs"] == 3  # 0, 1, and 1 again after the reset
     assert status["nonfinite_obs"] == 1 and status["decisions"] == 5
     assert status["episodes_ended"] == 1 and status["last_episode_ended"] == 0
     assert any("non-finite" in w and "step 11" in w for w in status["warnings"])

@@ -24,7 +24,7 @@ shipped <algo>.onnx: see `asvnav model list`). The model file is watched: replac
 atomically (write a temporary file next to it, then rename it over the old one) and the
 vessel validates the new model and swaps it in between two decisions; a bad file keeps the
 old model and shows up in the status. A query on .../control/reload with {"path": NEW}
-switches to another file.
+switches to another file under --models-dir.
 """
 
 _EPILOG = """\
@@ -74,6 +74,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k", type=int, metavar="K", help="IQN quantile samples per decision")
     p.add_argument("--seed", type=int, metavar="N", help="IQN random seed (default 0)")
     p.add_argument(
+        "--models-dir",
+        metavar="DIR",
+        help="the only directory control/reload may load models from (default: the "
+        "directory of --model); regular files up to 64 MiB",
+    )
+    p.add_argument(
         "--watch-interval",
         type=float,
         default=0.5,
@@ -115,4 +121,5 @@ def _run_vessel(args: argparse.Namespace) -> int:
         risk=args.risk,
         extra_params=extra,
         watch_interval=args.watch_interval,
+        models_dir=args.models_dir,
     )

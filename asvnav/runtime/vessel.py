@@ -25,6 +25,7 @@ import os
 import queue
 import signal
 import socket
+import stat
 import threading
 import time
 from collections import deque
@@ -54,6 +55,15 @@ LATENCY_WINDOW = 4096
 WARNINGS_KEPT = 20
 #: Default period (s) of the model file check.
 WATCH_INTERVAL = 0.5
+#: Largest model file a vessel loads (bytes); checked before anything is read.
+MODEL_MAX_BYTES = 64 * 1024 * 1024
+#: Longest error or warning text kept for a reply or the status (characters).
+ERROR_MAX_CHARS = 300
+#: Reload requests waiting for the main thread at most; more are answered "busy".
+PENDING_RELOADS_MAX = 8
+#: The one answer for any path that is not under the models directory: it never tells
+#: whether such a path exists, or what it is.
+OUTSIDE_MODELS_DIR = "not a model file under the vessel's models directory"
 
 
 class RateLimitedLog:
@@ -105,12 +115,59 @@ class LatencyRing:
 
 
 def file_signature(path: Path) -> tuple[int, int, int, int] | None:
-    """(device, inode, size, mtime_ns) of `path` (following symlinks), or None if missing."""
+    """(device, inode, size, mtime_ns) of `path` (following symlinks), or None if missing
+    or not statable (a NUL byte or a lone surrogate in the name too)."""
     try:
         st = os.stat(path)
-    except OSError:
+    except (OSError, ValueError):
         return None
     return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+class ModelPathError(ValueError):
+    """A reload path that the vessel refuses (outside its models directory, not a regular
+    file, too large). The message is short and never tells what lies outside the directory."""
+
+
+def resolve_model_path(requested: str | os.PathLike[str], models_dir: Path,
+                       max_bytes: int = MODEL_MAX_BYTES) -> tuple[Path, Path]:
+    """Check a model path before anything is read; returns (path, resolved path).
+
+    requested: absolute, or relative to `models_dir`. The resolved path (symlinks followed)
+    must lie under the resolved `models_dir`, and be a regular file of at most `max_bytes`
+    bytes; this is checked with ``os.open(O_NONBLOCK | O_NOFOLLOW)`` + ``fstat``, so a FIFO
+    or a device is refused without blocking or reading. Raises ModelPathError.
+    """
+    try:
+        raw = os.fspath(requested)
+        if not isinstance(raw, str) or not raw or "\x00" in raw:
+            raise ModelPathError("invalid model path")
+        raw.encode("utf-8")
+        root = os.path.realpath(models_dir)
+        path = Path(os.path.abspath(os.path.join(root if not os.path.isabs(raw) else "", raw)))
+        real = os.path.realpath(path)
+    except ModelPathError:
+        raise
+    except (ValueError, OSError, TypeError):  # NUL, surrogates, loops...
+        raise ModelPathError("invalid model path") from None
+    if os.path.commonpath([real, root]) != root or real == root:
+        raise ModelPathError(OUTSIDE_MODELS_DIR)
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(real, flags)
+    except FileNotFoundError:
+        raise ModelPathError("model file not found in the models directory") from None
+    except OSError as exc:
+        raise ModelPathError(f"cannot open the model file ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+    finally:
+        os.close(fd)
+    if not stat.S_ISREG(st.st_mode):
+        raise ModelPathError("not a regular file (a directory, FIFO, device or socket)")
+    if st.st_size > max_bytes:
+        raise ModelPathError(f"model file is larger than {max_bytes} bytes")
+    return path, Path(real)
 
 
 def policy_params(
@@ -159,6 +216,11 @@ class _Reload:
     query: Any  # zenoh.Query, replied to by the main thread
 
 
+def _bounded(text: object) -> str:
+    """An error or warning text made printable and cut to ERROR_MAX_CHARS."""
+    return P.printable(text, ERROR_MAX_CHARS)
+
+
 class VesselRuntime:
     """One vessel on an open zenoh session: decide, publish, serve status and control.
 
@@ -175,6 +237,7 @@ class VesselRuntime:
         policy: Policy,
         params: Mapping[str, Any] | None = None,
         watch_interval: float = WATCH_INTERVAL,
+        models_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         self.run_id = P.validate_run_id(run)
         self.vessel_id = P.validate_vessel_id(vessel_id)
@@ -187,13 +250,14 @@ class VesselRuntime:
         self.lock = threading.Lock()
         self._rlog = RateLimitedLog(log)
         self._t_start = time.monotonic()
-        self._requests: queue.Queue[_Reload | None] = queue.Queue()
+        self._requests: queue.Queue[_Reload | None] = queue.Queue(PENDING_RELOADS_MAX)
         # decision state (under lock)
-        self._last_seq: tuple[int, int] | None = None
+        self._order = P.ObsOrder()  # epoch / episode / step acceptance (docs/protocol.md)
         self._latency = LatencyRing()
         self.decisions = 0
         self.stale = 0
         self.duplicates = 0
+        self.jumps = 0
         self.rejected = 0
         self.nonfinite = 0
         self.policy_errors = 0
@@ -218,9 +282,25 @@ class VesselRuntime:
         self._model_sig = file_signature(self.model_path) if self.model_path else None
         self._failed_sig: tuple[int, int, int, int] | None = None
         self._missing_reported = False
+        #: reloads accept only regular files under this directory (resolved)
+        self.models_dir: Path | None = None
+        if self.model_path is not None:
+            self.models_dir = Path(os.path.realpath(
+                models_dir if models_dir is not None else os.path.dirname(
+                    os.path.realpath(self.model_path))))
+            if not self.models_dir.is_dir():
+                raise UserError(f"--models-dir {P.printable(self.models_dir)} is not a directory")
+            try:
+                resolve_model_path(self.model_path, self.models_dir)
+            except ModelPathError as exc:
+                raise UserError(f"--model {P.printable(self.model_path)}: {exc} "
+                                f"({P.printable(self.models_dir)}; see --models-dir)") from None
         self.model_id = self._current_model_id()
+        if not self.model_id.isprintable():
+            raise UserError(f"model id {P.printable(self.model_id)!r} has non-printable "
+                            "characters and cannot be sent")
         if len(self.model_id.encode("utf-8")) > P.MODEL_ID_MAX_BYTES:
-            raise UserError(f"model id {self.model_id!r} is longer than "
+            raise UserError(f"model id {P.printable(self.model_id)!r} is longer than "
                             f"{P.MODEL_ID_MAX_BYTES} bytes and cannot be sent")
         self._obs_key = P.obs_key(self.run_id, self.vessel_id)
         #: Keyed policies (IQN) draw their samples from (episode, vessel, step): the same
@@ -262,9 +342,8 @@ class VesselRuntime:
         )
         self._declared.append(self.session.declare_subscriber(P.episode_key(run), self._on_episode))
         self._token = self.session.liveliness().declare_token(P.alive_key(run, vid))
-        log.info(
-            "vessel %d of run %s up: policy %s, model %s", vid, run, self.policy_name, self.model_id
-        )
+        log.info("vessel %d of run %s up: policy %s, model %s", vid, run, self.policy_name,
+                 P.printable(self.model_id))
 
     def close(self) -> None:
         """Undeclare everything (the token first). Idempotent; leaves the session open."""
@@ -293,15 +372,20 @@ class VesselRuntime:
     # ------------------------------------------------------------------ hot path
 
     def _reject(self, reason: str) -> None:
+        reason = _bounded(reason)
         with self.lock:
-            self.rejected += 1
-            self.last_rejection = reason
+            self._count_rejection(reason)
         self._rlog.warning("reject", "vessel %d rejected a message: %s", self.vessel_id, reason)
+
+    def _count_rejection(self, reason: str) -> None:
+        """Count a rejected message (call with the lock held)."""
+        self.rejected += 1
+        self.last_rejection = reason
 
     def _warn(self, text: str) -> None:
         """Record a warning for the status reply (call with the lock held)."""
         self.warning_count += 1
-        self._warnings.append(text)
+        self._warnings.append(_bounded(text))
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         """Decide for one observation sample and publish the action (same episode and step)."""
@@ -317,18 +401,13 @@ class VesselRuntime:
                 f"observation for run {msg.run!r} vessel {msg.vessel} arrived on {self._obs_key}"
             )
             return
-        seq = (msg.episode, msg.step)
         with self.lock:
             if self._closed:
                 return
-            last = self._last_seq
-            if last is not None and seq <= last:
-                if seq == last:
-                    self.duplicates += 1
-                else:
-                    self.stale += 1
+            verdict = self._order.admit(msg.epoch, msg.episode, msg.step, time.monotonic())
+            if verdict not in P.ACCEPTED:
+                self._refuse_order(verdict, msg)
                 return
-            self._last_seq = seq
             flags = 0
             if not msg.finite:
                 action = HOLD_ACTION
@@ -378,6 +457,7 @@ class VesselRuntime:
                     t_obs_recv_ns=t_recv_ns,
                     decision_latency_s=latency,
                     flags=flags,
+                    epoch=msg.epoch,
                 )
                 self._pub.put(payload)
             except Exception as exc:  # e.g. the session closing under us: report, go on
@@ -407,6 +487,22 @@ class VesselRuntime:
             flags |= P.ACTION_FLAG_SHIELD_NONE_SAFE
         return flags
 
+    def _refuse_order(self, verdict: str, msg: P.ObsMessage) -> None:
+        """Count an observation that does not fit the order (call with the lock held)."""
+        if verdict == P.DUPLICATE:
+            self.duplicates += 1
+        elif verdict == P.STALE:
+            self.stale += 1
+        else:  # an implausible step jump, or another episode under the same epoch
+            self.jumps += 1
+            last = self._order.last
+            why = (f"step {msg.step} is an implausible jump from step {last[1] if last else '-'}"
+                   if verdict == P.JUMP else
+                   f"episode {msg.episode} under the epoch of episode {last[0] if last else '-'}")
+            self._count_rejection(f"observation refused: {why}")
+            self._rlog.warning("order", "vessel %d refused an observation: %s",
+                               self.vessel_id, why)
+
     # ------------------------------------------------------------------ status / control
 
     def status(self) -> dict[str, Any]:
@@ -422,10 +518,13 @@ class VesselRuntime:
                 "model_path": str(self.model_path) if self.model_path else None,
                 "model_metadata": dict(getattr(getattr(self.policy, "model", None),
                                                "metadata", None) or {}),
+                "models_dir": str(self.models_dir) if self.models_dir else None,
                 "decisions": self.decisions,
-                "last_step": list(self._last_seq) if self._last_seq else None,
+                "last_step": list(self._order.last) if self._order.last else None,
+                "epochs": self._order.epochs,
                 "stale": self.stale,
                 "duplicates": self.duplicates,
+                "implausible": self.jumps,
                 "rejected": self.rejected,
                 "last_rejection": self.last_rejection,
                 "nonfinite_obs": self.nonfinite,
@@ -468,27 +567,43 @@ class VesselRuntime:
                 log.debug("query.drop failed: %s", exc)
 
     def _on_status(self, query: zenoh.Query) -> None:
-        self._reply_json(query, self.status(), P.status_key(self.run_id, self.vessel_id))
+        try:
+            body = self.status()
+        except Exception as exc:  # never let a status query end the process
+            log.error("vessel %d: status failed: %s", self.vessel_id, _bounded(repr(exc)))
+            body = {"ok": False, "error": "status unavailable"}
+        self._reply_json(query, body, P.status_key(self.run_id, self.vessel_id))
 
     def _on_control(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
+        """Serve a control query. Any error gives ``{"ok": false, "error"}``; never raises."""
         try:
-            info = P.parse_key(key)
+            key = P.printable(query.key_expr, 120)
+            info = P.parse_key(str(query.key_expr))
             if info.command == "reload":
                 payload = query.payload
+                if payload is not None and len(payload) > P.CONTROL_MAX_BYTES:
+                    raise P.ProtocolError(f"control payload longer than {P.CONTROL_MAX_BYTES} "
+                                          "bytes")
                 path = P.decode_reload_request(None if payload is None else payload.to_bytes())
-                self._requests.put(_Reload(path, query))  # served by the main thread
+                try:  # served by the main thread
+                    self._requests.put_nowait(_Reload(path, query))
+                except queue.Full:
+                    self._reply_json(query, {"ok": False, "error": "busy: too many reload "
+                                             "requests waiting"})
                 return
             if info.command == "reset":
                 with self.lock:
-                    self._last_seq = None
+                    self._order.reset()
                 log.info("vessel %d: step tracking reset", self.vessel_id)
                 self._reply_json(query, {"ok": True})
                 return
             self._reply_json(query, {"ok": False, "error": f"unknown control command in {key}"})
         except P.ProtocolError as exc:
-            self._reject(f"control query {key}: {exc}")
-            self._reply_json(query, {"ok": False, "error": str(exc)})
+            self._reject(f"control query: {exc}")
+            self._reply_json(query, {"ok": False, "error": _bounded(exc)})
+        except Exception as exc:  # anything else: answer, count, go on
+            self._reject(f"control query failed: {exc!r}")
+            self._reply_json(query, {"ok": False, "error": "control query failed"})
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
         try:
@@ -496,13 +611,17 @@ class VesselRuntime:
         except P.ProtocolError as exc:
             self._reject(f"episode message: {exc}")
             return
+        except Exception as exc:  # never end the process for a message
+            self._reject(f"episode message failed: {exc!r}")
+            return
         if msg.run != self.run_id:
             self._reject(f"episode message for run {msg.run!r} on run {self.run_id!r}")
             return
         with self.lock:
             self.episodes_ended += 1
             self.last_episode = msg.episode
-        log.info("run %s: episode %d ended (%s)", msg.run, msg.episode, msg.reason or "-")
+        log.info("run %s: episode %d ended (%s)", msg.run, msg.episode,
+                 P.printable(msg.reason or "-", 80))
 
     # ------------------------------------------------------------------ model swap
 
@@ -513,19 +632,22 @@ class VesselRuntime:
         error the running model stays. A successful reload with a new path makes that path
         the watched one. Runs on the caller's thread; only the swap itself takes the lock.
         """
-        if self.model_path is None:
+        if self.model_path is None or self.models_dir is None:
             return {"ok": False, "error": f"policy {self.policy_name} has no model to reload"}
-        target = Path(os.path.abspath(path)) if path is not None else self.model_path
-        sig = file_signature(target)
+        target = self.model_path
+        sig = None
         try:
-            new, probe = self._load_candidate(target)
-        except Exception as exc:  # ModelError, ValueError, OSError, onnxruntime's own types
-            error = str(exc) or type(exc).__name__
+            target, real = resolve_model_path(path if path is not None else self.model_path,
+                                              self.models_dir)
+            sig = file_signature(target)
+            new, probe = self._load_candidate(real)
+        except Exception as exc:  # ModelPathError, ModelError, OSError, onnxruntime's own types
+            error = _bounded(str(exc) or type(exc).__name__)
             with self.lock:
-                self.last_error = f"model not swapped, kept {self.model_id}: {error}"
+                self.last_error = _bounded(f"model not swapped, kept {self.model_id}: {error}")
                 self._warn(self.last_error)
             if target == self.model_path:
-                self._failed_sig = sig
+                self._failed_sig = sig or file_signature(target)
             log.error("vessel %d: %s", self.vessel_id, self.last_error)
             return {"ok": False, "error": error, "model_id": self.model_id}
         del probe
@@ -541,7 +663,7 @@ class VesselRuntime:
             self._missing_reported = False
         if swapped:
             log.info("vessel %d: now deciding with model %s (%s)", self.vessel_id,
-                     self.model_id, target)
+                     P.printable(self.model_id), P.printable(target))
         return {"ok": True, "model_id": self.model_id, "path": str(target), "swapped": swapped}
 
     def _load_candidate(self, path: Path) -> tuple[Any, Policy]:
@@ -554,8 +676,10 @@ class VesselRuntime:
         from asvnav.policies.learned import ModelError, OnnxModel
 
         new = OnnxModel.load(path)
-        if len(new.model_id.encode("utf-8")) > P.MODEL_ID_MAX_BYTES:
-            raise ModelError(f"{path}: model id {new.model_id!r} is too long to be sent")
+        if (len(new.model_id.encode("utf-8")) > P.MODEL_ID_MAX_BYTES
+                or not new.model_id.isprintable()):
+            raise ModelError(f"{path}: model id {P.printable(new.model_id, 80)!r} cannot be sent "
+                             f"(at most {P.MODEL_ID_MAX_BYTES} bytes, printable)")
         current = getattr(self.policy, "model", None)
         if current is not None and new.algo != current.algo:
             raise ModelError(
@@ -575,7 +699,8 @@ class VesselRuntime:
                 self._missing_reported = True
                 with self.lock:
                     self._warn(f"model file {self.model_path} is missing; keeping {self.model_id}")
-                log.warning("vessel %d: model file %s is missing", self.vessel_id, self.model_path)
+                log.warning("vessel %d: model file %s is missing", self.vessel_id,
+                            P.printable(self.model_path))
             return
         self._missing_reported = False
         if sig == self._model_sig or sig == self._failed_sig:
@@ -583,7 +708,8 @@ class VesselRuntime:
         time.sleep(0.05)  # let an in-place writer finish; a rename is atomic anyway
         if file_signature(self.model_path) != sig:
             return  # still changing: next poll
-        log.info("vessel %d: model file %s changed, reloading", self.vessel_id, self.model_path)
+        log.info("vessel %d: model file %s changed, reloading", self.vessel_id,
+                 P.printable(self.model_path))
         self.reload(None)
 
     # ------------------------------------------------------------------ main loop
@@ -601,12 +727,24 @@ class VesselRuntime:
                 break
             if req is None:  # wake-up (shutdown)
                 return
-            self._reply_json(req.query, self.reload(req.path))
-        self.check_model_file()
+            try:
+                reply = self.reload(req.path)
+            except Exception as exc:  # reload catches its own errors; belt and braces
+                log.error("vessel %d: reload failed: %s", self.vessel_id, _bounded(repr(exc)))
+                reply = {"ok": False, "error": "reload failed", "model_id": self.model_id}
+            self._reply_json(req.query, reply)
+        try:
+            self.check_model_file()
+        except Exception as exc:  # the watch must go on, whatever the file system does
+            log.error("vessel %d: model file check failed: %s", self.vessel_id,
+                      _bounded(repr(exc)))
 
     def wake(self) -> None:
         """Wake a `poll` in progress (used on shutdown)."""
-        self._requests.put(None)
+        try:
+            self._requests.put_nowait(None)
+        except queue.Full:  # poll is busy with requests and sees `stop` after them
+            pass
 
     def run(self, stop: threading.Event) -> None:
         """Serve until `stop` is set: reload requests and the model file watch."""
@@ -626,11 +764,14 @@ def main(
     watch_interval: float = WATCH_INTERVAL,
     stop: threading.Event | None = None,
     on_ready: Callable[[VesselRuntime], None] | None = None,
+    models_dir: str | os.PathLike[str] | None = None,
 ) -> int:
     """Run one vessel until SIGINT/SIGTERM (or `stop` is set); returns the exit code 0.
 
     config: the zenoh.Config to open the session with (see asvnav.zenoh_session).
     extra_params: more make_policy parameters (e.g. {"taus": "grid", "K": 32, "seed": 1}).
+    models_dir: the only directory `control/reload` may load from (default: the directory of
+    the starting model).
     Raises UserError for bad ids, an unknown policy or an unusable model at startup.
     """
     try:
@@ -650,7 +791,7 @@ def main(
     session = open_session(config)
     try:
         runtime = VesselRuntime(
-            session, run, vessel_id, policy_name, policy, params, watch_interval
+            session, run, vessel_id, policy_name, policy, params, watch_interval, models_dir
         )
     except BaseException:
         session.close()

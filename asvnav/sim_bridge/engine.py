@@ -356,6 +356,9 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
         result.step_times.append(time.perf_counter() - t_step)
         result.step_vessels.append(len(ids))
     flush_pending()
+    for ev in source.events():  # what arrived during the last step (refused actions...)
+        if recorder is not None:
+            recorder.event(step, ev.type, ev.vessel, ev.detail)
     result.steps = step
     result.reason = "time_limit" if step >= time_limit else "all_done"
     result.record = episode_record(scenario, index, outcome, steps, energy, traj,

@@ -88,7 +88,7 @@ TOPIC_TF = "/tf"
 #: EVENT_KIND_RE may be logged too (e.g. "shield_intervention" from a safety layer).
 EVENT_TYPES = ("run_started", "collision", "goal", "timeout", "fallback", "vessel_lost",
                "vessel_joined", "model_swapped", "episode_end", "shield_intervention",
-               "interrupted", "non_finite", "invalid_event")
+               "interrupted", "non_finite", "invalid_event", "actions_refused")
 #: What an event kind may look like: short, lower case, no spaces or control characters.
 EVENT_KIND_RE = re.compile(r"[a-z][a-z0-9_.\-]{0,63}")
 #: Event kinds that draw a marker on their vessel in the 3D scene (`/scene/markers`).

@@ -32,6 +32,32 @@ from asvnav.paths import check_output_file
 log = logging.getLogger(__name__)
 
 ZENOH_MODES = ("peer", "client", "router")
+#: How long a starting bridge asks the network for another bridge of its run (s).
+CLAIM_TIMEOUT = 1.0
+
+
+class RunTaken(UserError):
+    """Another bridge holds the run id (its liveliness token is on the network)."""
+
+
+def claim_run(session: Any, run: str, timeout: float = CLAIM_TIMEOUT) -> Any:
+    """Hold the run: declare the liveliness token ``asvnav/<run>/bridge`` unless another
+    bridge already holds it (then raise RunTaken, a one-line UserError).
+
+    Returns the token (undeclare it at the end). Two bridges that start within the same
+    moment, or that cannot reach each other, cannot tell; any other second bridge can.
+    """
+    from asvnav import protocol as P
+
+    key = P.bridge_key(run)
+    held = False
+    for reply in session.liveliness().get(key, timeout=timeout):
+        if reply.ok is not None:
+            held = True
+    if held:
+        raise RunTaken(f"run {run} is already running on this network (another bridge holds "
+                       f"{key}); choose another --run")
+    return session.liveliness().declare_token(key)
 
 
 def add_bridge_zenoh_args(parser: argparse.ArgumentParser) -> None:
@@ -216,6 +242,7 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
                         "--overwrite, or another --out/--run)")
     source: Any
     vessels = None
+    token: Any = None
     vessel_meta: dict[int, dict[str, Any]] = {}
     if opts.policy is not None:
         from asvnav.policies.base import make_policy
@@ -233,13 +260,21 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
 
         if session is None:
             raise ValueError("external vessels need a zenoh session")
-        vessels = ZenohVessels(session, opts.run, scenario.n_vessels)
+        token = claim_run(session, opts.run)
+        try:
+            # the episode number is the scenario index: the vessels key their quantile
+            # draws by it, as PolicySource does in process
+            vessels = ZenohVessels(session, opts.run, scenario.n_vessels, episode=opts.index)
+        except BaseException:
+            token.undeclare()
+            raise
         source = vessels
         log.info("run %s: waiting for vessels 0..%d", opts.run, scenario.n_vessels - 1)
         try:
             vessels.wait_ready(opts.start_timeout, abort)
         except BaseException:
             vessels.close()
+            token.undeclare()
             raise
         status = vessels.query_status()
         for i in range(scenario.n_vessels):
@@ -279,6 +314,8 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
     finally:
         if vessels is not None:
             vessels.close()
+        if token is not None:
+            token.undeclare()
     return result
 
 

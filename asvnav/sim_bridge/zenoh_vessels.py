@@ -6,8 +6,14 @@ The bridge side of the asvnav protocol (`asvnav.protocol`, keys under ``asvnav/<
   to them (with history) and starts when every expected id is present and its observation
   publisher has a matching subscriber, or fails after the start timeout naming the missing
   ids (`StartTimeout`);
-- per step it publishes one observation per active vessel on ``vessel/<id>/obs`` and collects
-  the actions from ``vessel/*/action`` that carry this run, episode and step;
+- per step it publishes one observation per active vessel on ``vessel/<id>/obs`` and applies,
+  per vessel, the first action from ``vessel/*/action`` that fits (`check_action`): the
+  key's vessel is the payload's, and the run, episode, step and epoch are this step's. The
+  episode number is the scenario index (the key of keyed quantile draws, as in the
+  in-process source); the epoch is a fresh random nonce per episode (`new_episode`), for
+  freshness only. Every action that does not fit, and every later one for a vessel and step
+  already answered, is counted: one ``actions_refused`` event per vessel and reason per step
+  (detail ``reason: count``), and a warning at most once a second per reason;
 - a vessel whose token disappears mid-run is "lost": it gets the fallback action from then
   on (without waiting for it) and a ``vessel_lost`` event; a token that comes back gives
   ``vessel_joined``; a change of model id in a vessel's actions gives ``model_swapped``;
@@ -22,6 +28,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -29,11 +36,54 @@ import numpy as np
 import zenoh
 
 from asvnav import protocol as P
+from asvnav.runtime.vessel import RateLimitedLog
 from asvnav.sim_bridge.engine import FALLBACK_ACTION, Decision, SourceEvent, StartTimeout
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StartTimeout", "ZenohVessels"]
+__all__ = ["REFUSAL_REASONS", "StartTimeout", "ZenohVessels", "check_action"]
+
+#: Why an action was not applied (the ``reason`` of an ``actions_refused`` event).
+REFUSAL_REASONS = (
+    "bad_key",        # not an action key of this run
+    "malformed",      # the payload does not decode (asvnav.protocol.decode_action)
+    "key_mismatch",   # the payload's vessel or run is not the key's
+    "wrong_episode",  # another episode number
+    "wrong_epoch",    # not the nonce of this episode's observations
+    "wrong_step",     # a step that was not asked for (ahead, or never sent)
+    "late",           # for an earlier step of this episode, after its deadline
+    "unexpected",     # a vessel that was not asked this step (inactive, lost, unknown)
+    "duplicate",      # a second action for a vessel and step already answered
+)
+
+
+def check_action(key: str, payload: bytes, run: str, episode: int, epoch: int, step: int
+                 ) -> tuple[P.ActionMessage | None, int | None, str]:
+    """Does one action sample fit this step? Returns (message, vessel, reason).
+
+    reason is "" when it fits (message then set), else one of REFUSAL_REASONS; vessel is the
+    key's vessel id when the key parses (None otherwise). Never raises.
+    """
+    try:
+        info = P.parse_key(key)
+    except P.ProtocolError:
+        return None, None, "bad_key"
+    if info.kind != "action" or info.run != run or info.vessel is None:
+        return None, None, "bad_key"
+    vessel = info.vessel
+    try:
+        msg = P.decode_action(payload)
+    except P.ProtocolError:
+        return None, vessel, "malformed"
+    if msg.vessel != vessel or msg.run != run:
+        return None, vessel, "key_mismatch"
+    if msg.episode != episode:
+        return None, vessel, "wrong_episode"
+    if msg.epoch != epoch:
+        return None, vessel, "wrong_epoch"
+    if msg.step != step:
+        return msg, vessel, "wrong_step"
+    return msg, vessel, ""
 
 
 class ZenohVessels:
@@ -41,11 +91,22 @@ class ZenohVessels:
 
     def __init__(self, session: zenoh.Session, run: str, n_vessels: int,
                  episode: int = 0) -> None:
-        """Declare the subscribers and publishers of `run` for vessels 0..n_vessels-1."""
+        """Declare the subscribers and publishers of `run` for vessels 0..n_vessels-1.
+
+        episode: the episode number sent to the vessels, the scenario index (the key of
+        their quantile draws, as `PolicySource.episode_index`). A fresh epoch is drawn.
+        """
         self.session = session
         self.run = P.validate_run_id(run)
         self.n = int(n_vessels)
         self.episode = int(episode)
+        self.epoch = P.new_epoch()
+        self._rlog = RateLimitedLog(log)
+        #: refused actions since the last `events()`: (vessel or None, reason) -> count
+        self._refused: Counter[tuple[int | None, str]] = Counter()
+        #: refused actions over the whole life of this source, per reason
+        self.refused_total: Counter[str] = Counter()
+        self._last_step = -1
         self._cond = threading.Condition()
         self._present: set[int] = set()
         self._lost: set[int] = set()
@@ -83,8 +144,8 @@ class ZenohVessels:
         if vid is None or info.kind != "alive":
             return
         if not 0 <= vid < self.n:
-            log.warning("run %s: vessel %d is not in the scenario (0..%d); ignored",
-                        self.run, vid, self.n - 1)
+            self._rlog.warning("alive", "run %s: vessel %d is not in the scenario (0..%d); "
+                               "ignored", self.run, vid, self.n - 1)
             return
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -104,24 +165,50 @@ class ZenohVessels:
                 log.warning("run %s: vessel %d gone", self.run, vid)
             self._cond.notify_all()
 
+    def new_episode(self, episode: int) -> None:
+        """Start another episode on the same vessels: its number (the scenario index) and a
+        fresh epoch; actions of the previous one no longer fit."""
+        with self._cond:
+            self.episode = int(episode)
+            self.epoch = P.new_epoch()
+            self._last_step = -1
+
+    def _refuse(self, vessel: int | None, reason: str) -> None:
+        """Count one refused action (call with the condition held)."""
+        self.bad_messages += 1
+        book = vessel if vessel is not None and 0 <= vessel < self.n else None
+        self._refused[(book, reason)] += 1
+        self.refused_total[reason] += 1
+
     def _on_action(self, sample: zenoh.Sample) -> None:
         t_recv = time.time_ns()
         try:
-            msg = P.decode_action(sample.payload.to_bytes())
-        except P.ProtocolError as exc:
-            self.bad_messages += 1
-            log.warning("run %s: bad action message on %s: %s", self.run, sample.key_expr, exc)
-            return
-        if msg.run != self.run or msg.episode != self.episode:
-            return
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+        except Exception:  # a sample zenoh cannot hand over: nothing to check
+            key, payload = "", b""
         with self._cond:
-            if (msg.step != self._step or msg.vessel not in self._expected
-                    or msg.vessel in self._lost):
+            msg, vessel, reason = check_action(key, payload, self.run, self.episode,
+                                               self.epoch, self._step)
+            if reason == "wrong_step" and msg is not None and msg.step <= max(
+                    self._step - 1, self._last_step):
+                reason = "late"
+            if not reason and (msg is None or msg.vessel not in self._expected
+                               or msg.vessel in self._lost):
+                reason = "unexpected"
+            if not reason and msg is not None and msg.vessel in self._got:
+                reason = "duplicate"  # the first valid action of a vessel and step wins
+            if reason or msg is None:
+                self._refuse(vessel, reason or "unexpected")
+            else:
+                self._got[msg.vessel] = (msg, t_recv)
+                self._waiting.discard(msg.vessel)
+                if not self._waiting:
+                    self._cond.notify_all()
                 return
-            self._got[msg.vessel] = (msg, t_recv)
-            self._waiting.discard(msg.vessel)
-            if not self._waiting:
-                self._cond.notify_all()
+        if reason != "late":
+            self._rlog.warning(reason, "run %s: refused an action on %s: %s", self.run,
+                               P.printable(key, 120), reason)
 
     # ------------------------------------------------------------------ discovery
     def wait_ready(self, timeout: float, abort: Callable[[], str | None] | None = None) -> None:
@@ -187,7 +274,10 @@ class ZenohVessels:
                     info = P.parse_key(str(reply.ok.key_expr))
                     body = P.decode_json(reply.ok.payload.to_bytes())
                 except P.ProtocolError as exc:
-                    log.warning("run %s: bad status reply: %s", self.run, exc)
+                    self._rlog.warning("status", "run %s: bad status reply: %s", self.run,
+                                       P.printable(exc))
+                    continue
+                if info.kind != "status":
                     continue
                 if info.vessel is not None:
                     out[info.vessel] = body
@@ -210,7 +300,8 @@ class ZenohVessels:
         for k, i in enumerate(ids):
             if i in self._lost:
                 continue
-            self._pubs[i].put(P.encode_obs(self.run, i, self.episode, step, obs[k], t_sent))
+            self._pubs[i].put(P.encode_obs(self.run, i, self.episode, step, obs[k], t_sent,
+                                           epoch=self.epoch))
         if while_waiting is not None:
             while_waiting()
         with self._cond:
@@ -221,6 +312,7 @@ class ZenohVessels:
                 self._cond.wait(left)
             got = dict(self._got)
             lost = set(self._lost)
+            self._last_step = step
             self._step = -1
             self._waiting = set()
         out = []
@@ -249,14 +341,20 @@ class ZenohVessels:
         return out
 
     def events(self) -> list[SourceEvent]:
-        """Lost / joined / model-swapped events since the last call."""
+        """Lost / joined / model-swapped events since the last call, then one
+        ``actions_refused`` event per (vessel, reason) counted since then."""
         with self._cond:
             ev, self._events = self._events, []
+            refused, self._refused = self._refused, Counter()
+        for (vessel, reason), count in sorted(refused.items(),
+                                              key=lambda kv: (kv[0][0] is None, kv[0])):
+            ev.append(SourceEvent("actions_refused", vessel, f"{reason}: {count}"))
         return ev
 
     def end(self, reason: str, info: dict[str, Any]) -> None:
         """Publish the end-of-episode message."""
-        self._episode_pub.put(P.encode_episode(self.run, self.episode, reason, info))
+        self._episode_pub.put(P.encode_episode(self.run, self.episode, reason, info,
+                                               epoch=self.epoch))
 
     def model_ids(self) -> dict[int, str]:
         """Model id last seen in each vessel's actions."""
