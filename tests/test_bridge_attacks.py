@@ -1,0 +1,452 @@
+"""Issue 19, section 2, bridge side: forged, misaddressed, late and duplicate actions, step
+poisoning, a restarted bridge, a second bridge with the same run id, and floods of bad
+messages, over real Zenoh on loopback with `asvnav sim run` and `asvnav vessel` processes.
+
+Each attack is refused or survived: the episode equals the in-process one (nothing forged
+was applied), every refused action is counted in the MCAP log as an ``actions_refused``
+event, and the bridge's warnings stay few.
+"""
+
+from __future__ import annotations
+
+import queue
+import re
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from asvnav import protocol as P
+from asvnav.runtime.zenoh_config import build_config
+from asvnav.sim.files import load_scenario
+from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
+from asvnav.sim_bridge.replay import read_run
+from asvnav.sim_bridge.run import BridgeOptions, run_bridge
+from asvnav.sim_bridge.zenoh_vessels import REFUSAL_REASONS, check_action
+from tests import test_bridge_zenoh as _bz
+from tests.test_bridge_zenoh import (
+    bridge_command,
+    expected_record,
+    json_line,
+    start_external_run,
+    wait_exit,
+    wait_port,
+)
+
+iqn_model = _bz.iqn_model  # the fixture: the shipped IQN model
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def refused(log) -> Counter:
+    """{(vessel, reason): count} summed over the log's actions_refused events."""
+    out: Counter = Counter()
+    for e in log.events:
+        if e["type"] == "actions_refused":
+            reason, count = e["detail"].split(": ")
+            assert reason in REFUSAL_REASONS
+            out[(e["vessel"], reason)] += int(count)
+    return out
+
+
+def logged_model_ids(log) -> set[str]:
+    return {m for a in log.actions.values() for m in a["model_id"]}
+
+
+def forged(msg: P.ObsMessage, **change) -> bytes:
+    """An action answering `msg`, with some fields changed (model id "forger")."""
+    fields = dict(vessel=msg.vessel, episode=msg.episode, step=msg.step, epoch=msg.epoch,
+                  action=0, model_id="forger")
+    fields.update(change)
+    return P.encode_action(msg.run, fields["vessel"], fields["episode"], fields["step"],
+                           fields["action"], fields["model_id"], t_obs_sent_ns=msg.t_sent_ns,
+                           t_obs_recv_ns=msg.t_sent_ns, decision_latency_s=0.0,
+                           epoch=fields["epoch"])
+
+
+class Forger:
+    """An attacker's Zenoh session on the bridge's endpoint: it sees every observation and
+    action of the run and publishes forged actions from its own thread."""
+
+    def __init__(self, endpoint: str, run: str) -> None:
+        self.run = run
+        self.session = zenoh.open(build_config(mode="peer", connect=[endpoint],
+                                               multicast_scouting=False))
+        self.obs: queue.Queue = queue.Queue()
+        self.actions: queue.Queue = queue.Queue()
+        self._subs = [
+            self.session.declare_subscriber(P.any_vessel_key(run, "obs"), self._on_obs),
+            self.session.declare_subscriber(P.any_vessel_key(run, "action"), self._on_action),
+        ]
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        self.obs.put(P.decode_obs(sample.payload.to_bytes(), strict=False))
+
+    def _on_action(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = P.decode_action(sample.payload.to_bytes())
+        except P.ProtocolError:
+            return  # our own junk
+        if msg.model_id != "forger":
+            self.actions.put(msg)
+
+    def put(self, vessel: int, payload: bytes) -> None:
+        self.session.put(P.action_key(self.run, vessel), payload, congestion_control=BLOCK)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _wait_steps(out: Path, n: int, fleet: VesselFleet, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if out.exists() and out.stat().st_size > 0:
+            try:
+                if read_run(out).last_step >= n:
+                    return
+            except Exception:
+                pass
+        time.sleep(0.05)
+    raise AssertionError(fleet.log_tail("bridge", 30))
+
+
+def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
+    """Wrong epoch, wrong step, wrong episode, a vessel-0 payload on vessel 1's key, junk
+    with a terminal escape in the model id, and copies sent after the real action: none is
+    applied, each is counted once in the log."""
+    spec, run, forge_until = "paper:obstacles:1", "forge-ls", 150  # the episode has 303 steps
+    sent: Counter = Counter()
+    with VesselFleet(tmp_path / "logs") as fleet:
+        port = free_tcp_port()
+        out = tmp_path / f"{run}.mcap"
+        ep = f"tcp/127.0.0.1:{port}"
+        fleet.start("bridge", bridge_command(run, spec, out, ep))
+        wait_port(port)
+        forger = Forger(ep, run)
+        stop = threading.Event()
+        timers: list[threading.Timer] = []
+
+        def attack() -> None:
+            junk = bytearray(forged(P.ObsMessage(run, 0, 0, 0, 0, None)))  # type: ignore[arg-type]
+            junk[96:100] = b"\x1b[2J"
+            while not stop.is_set():
+                try:
+                    msg = forger.obs.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if msg.vessel != 0 or msg.step >= forge_until:
+                    continue
+                for reason, vessel, payload in (
+                    ("wrong_epoch", 0, forged(msg, epoch=msg.epoch ^ 1)),
+                    ("wrong_epoch", 0, forged(msg, epoch=0)),
+                    ("wrong_step", 0, forged(msg, step=msg.step + 10_000)),
+                    ("wrong_episode", 0, forged(msg, episode=msg.episode + 1)),
+                    ("key_mismatch", 1, forged(msg)),
+                    ("malformed", 0, bytes(junk)),
+                ):
+                    forger.put(vessel, payload)
+                    sent[(vessel, reason)] += 1
+                # and a copy of the real answer, 30 ms after it was seen: a duplicate,
+                # or a late action once the bridge has moved on (a copy sent at the very
+                # moment the real one is seen races it, and may win: telling them apart
+                # needs authentication, section 1 of issue 19)
+                end = time.monotonic() + 5
+                while time.monotonic() < end:
+                    try:
+                        real = forger.actions.get(timeout=0.5)
+                    except queue.Empty:
+                        continue
+                    if (real.vessel, real.step) == (0, msg.step):
+                        timer = threading.Timer(0.03, forger.put, (0, forged(
+                            msg, action=(real.action + 1) % 9)))
+                        timer.start()
+                        timers.append(timer)
+                        sent[(0, "duplicate")] += 1
+                        break
+
+        t = threading.Thread(target=attack, daemon=True)
+        t.start()
+        for i in range(load_scenario(spec).n_vessels):
+            fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+        try:
+            assert wait_exit(fleet, "bridge", 120) == 0, fleet.log_tail("bridge", 30)
+        finally:
+            stop.set()
+            t.join(5)
+            for timer in timers:
+                timer.join(5)
+            forger.close()
+        got = json_line(fleet, "bridge")
+        bridge_log = (fleet.log_dir / "bridge.log").read_text()
+    want = expected_record(spec, "apf")
+    assert got == want, "a forged action was applied"
+    log = read_run(out)
+    assert logged_model_ids(log) == {"apf"}
+    counts = refused(log)
+    assert sent[(0, "wrong_epoch")] == 2 * min(forge_until, want["vessels"][0]["steps"])
+    for key, n in sent.items():
+        if key[1] == "duplicate":
+            assert counts[key] + counts[(0, "late")] == n, counts
+        else:
+            assert counts[key] == n, (key, counts)
+    assert sum(counts.values()) == sum(sent.values())
+    # a warning at most once a second per reason, not one per message
+    assert len(re.findall("refused an action", bridge_log)) < 40
+    assert "\x1b" not in bridge_log
+
+
+def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
+    """The realtime attack of issue 19: a forged action 40 ms after each observation, with
+    the real model id, used to drive vessel 0. Now the first action that fits wins."""
+    spec, run = "paper:obstacles:2", "forge-rt"
+    real: dict[int, int] = {}
+    sent = Counter()
+    with VesselFleet(tmp_path / "logs") as fleet:
+        port = free_tcp_port()
+        out = tmp_path / f"{run}.mcap"
+        ep = f"tcp/127.0.0.1:{port}"
+        fleet.start("bridge", bridge_command(run, spec, out, ep, None, "--mode", "realtime",
+                                             "--period", "0.1", "--time-limit", "40"))
+        wait_port(port)
+        forger = Forger(ep, run)
+        stop = threading.Event()
+
+        def attack() -> None:
+            # 40 ms after each observation of vessel 0, and after its real answer (a
+            # forgery that comes first cannot be told apart without authentication: that
+            # is the access control's job, section 1 of issue 19)
+            pending: list[tuple[float, P.ObsMessage]] = []
+            while not stop.is_set():
+                try:
+                    msg = forger.obs.get(timeout=0.005)
+                    if msg.vessel == 0:
+                        pending.append((time.monotonic() + 0.04, msg))
+                except queue.Empty:
+                    pass
+                while True:
+                    try:
+                        a = forger.actions.get_nowait()
+                    except queue.Empty:
+                        break
+                    # the forgeries (decision latency exactly 0) are not the vessel's
+                    if a.vessel == 0 and a.decision_latency_s > 0:
+                        real.setdefault(a.step, a.action)
+                now = time.monotonic()
+                for due, msg in list(pending):
+                    if due > now:
+                        continue
+                    if msg.step in real:
+                        # the real model id, epoch and step: only "first wins" stops it
+                        forger.put(0, forged(msg, model_id="apf",
+                                             action=(real[msg.step] + 4) % 9))
+                        sent["copy"] += 1
+                    elif now - due < 0.5:
+                        continue
+                    pending.remove((due, msg))
+
+        t = threading.Thread(target=attack, daemon=True)
+        t.start()
+        for i in range(load_scenario(spec).n_vessels):
+            fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+        try:
+            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        finally:
+            stop.set()
+            t.join(5)
+            forger.close()
+    log = read_run(out)
+    applied = {s: a["action"][a["ids"].index(0)] for s, a in log.actions.items()
+               if 0 in a["ids"] and a["source"][a["ids"].index(0)] == "vessel"}
+    assert len(applied) >= 30 and sent["copy"] >= 30
+    assert {s: real.get(s) for s in applied} == applied, "a forged action was applied"
+    counts = refused(log)
+    assert counts[(0, "duplicate")] + counts[(0, "late")] >= sent["copy"] - 2
+    assert counts[(0, "duplicate")] >= len(applied) - 5
+
+
+def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
+    """Three bridges one after another with the same run id and the same vessel processes
+    (the same scenario twice, then one with a smaller index): no fallback anywhere, every
+    episode equals the in-process one. It used to be 2 s of fallback per step."""
+    run = "restart"
+    hub_port = free_tcp_port()
+    hub = f"tcp/127.0.0.1:{hub_port}"
+    specs = ["paper:obstacles:2", "paper:obstacles:2", "paper:obstacles:1"]
+    session = zenoh.open(build_config(mode="router", listen=[hub], multicast_scouting=False))
+    try:
+        wait_port(hub_port)
+        with VesselFleet(tmp_path / "logs") as fleet:
+            for i in range(3):
+                fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [hub]))
+            for k, spec in enumerate(specs):
+                name = f"bridge{k}"
+                t0 = time.monotonic()
+                fleet.start(name, bridge_command(run, spec, tmp_path / f"{k}.mcap", None, hub,
+                                                 "--action-timeout", "2"))
+                assert wait_exit(fleet, name, 120) == 0, fleet.log_tail(name, 30)
+                got = json_line(fleet, name)
+                assert got == expected_record(spec, "apf"), spec
+                log = read_run(tmp_path / f"{k}.mcap")
+                assert not [e for e in log.events if e["type"] == "fallback"], log.events
+                assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
+                assert time.monotonic() - t0 < 60
+            end = time.monotonic() + 20
+            while True:  # the last end-of-episode message may still be on its way
+                statuses = {}
+                for reply in session.get(P.any_vessel_key(run, "status"), timeout=5.0):
+                    if reply.ok is not None:
+                        body = P.decode_json(reply.ok.payload.to_bytes())
+                        statuses[body["vessel"]] = body
+                if (len(statuses) == 3 and all(s["episodes_ended"] == 3
+                                               for s in statuses.values())
+                        or time.monotonic() > end):
+                    break
+                time.sleep(0.1)
+    finally:
+        session.close()
+    assert sorted(statuses) == [0, 1, 2]
+    for status in statuses.values():
+        assert status["epochs"] == 3 and status["stale"] == 0
+        assert status["episodes_ended"] == 3
+    assert read_run(tmp_path / "0.mcap").episode is not None  # the first log is intact
+
+
+def test_a_second_bridge_with_the_same_run_id_refuses_to_start(tmp_path):
+    spec, run = "paper:obstacles:2", "twice"
+    with VesselFleet(tmp_path / "logs") as fleet:
+        port = free_tcp_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        first = tmp_path / "first.mcap"
+        fleet.start("bridge", bridge_command(run, spec, first, ep, None,
+                                             "--start-timeout", "90"))
+        wait_port(port)
+        # wait until the first bridge holds the run (its token is visible)
+        watcher = zenoh.open(build_config(mode="peer", connect=[ep], multicast_scouting=False))
+        try:
+            end = time.monotonic() + 30
+            while time.monotonic() < end:
+                if any(r.ok is not None for r in
+                       watcher.liveliness().get(P.bridge_key(run), timeout=1.0)):
+                    break
+            else:
+                raise AssertionError("the first bridge never held the run")
+        finally:
+            watcher.close()
+        second = tmp_path / "second.mcap"
+        fleet.start("second", bridge_command(run, spec, second, None, ep))
+        assert wait_exit(fleet, "second", 30) == 2
+        text = (fleet.log_dir / "second.log").read_text().strip()
+        last = text.splitlines()[-1]
+        assert last.startswith("asvnav: error: run twice is already running"), text
+        assert "Traceback" not in text
+        assert not second.exists()
+        # the first bridge was not disturbed: its vessels come, it runs and logs the episode
+        for i in range(load_scenario(spec).n_vessels):
+            fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert json_line(fleet, "bridge") == expected_record(spec, "apf")
+    log = read_run(first)
+    assert not log.truncated and log.episode is not None
+
+
+def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
+    """20,000 bad messages used to give 13,744 warning lines. Now every one is counted in
+    the log, and the warnings are rate-limited."""
+    spec, run, n = "paper:obstacles:1", "flood", 5000
+    with VesselFleet(tmp_path / "logs") as fleet:
+        out, port = start_external_run(fleet, tmp_path, run, spec, "apf", bridge_extra=(
+            "--mode", "realtime", "--period", "0.05", "--time-limit", "100"))
+        _wait_steps(out, 3, fleet)
+        forger = Forger(f"tcp/127.0.0.1:{port}", run)
+        try:  # open until the bridge is done: closing a session drops what is still queued
+            for k in range(n):
+                forger.put(0, b"junk %d" % k)
+                forger.put(77, b"\x1b[31m" * 30)  # not a vessel of the scenario
+            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        finally:
+            forger.close()
+        bridge_log = (fleet.log_dir / "bridge.log").read_text()
+    log = read_run(out)
+    counts = refused(log)
+    assert counts[(0, "malformed")] == n and counts[(None, "malformed")] == n, counts
+    # one reason, a flood shorter than a few seconds: a few lines, not 10,000
+    assert 1 <= len(re.findall("refused an action", bridge_log)) <= 5
+    assert "\x1b" not in bridge_log
+    assert not [e for e in log.events if e["type"] == "fallback" and e["vessel"] != 0][3:]
+
+
+def test_random_quantiles_over_zenoh_equal_the_in_process_source(tmp_path, iqn_model):
+    """The episode number the bridge sends is the scenario index, the key of the vessels'
+    quantile draws, as in the in-process source: IQN with random taus gives the same
+    episode both ways (and the key matters: index 0 would give another)."""
+    spec = "paper:obstacles:2"
+    sc = load_scenario(spec)
+    params = {"model": str(iqn_model)}
+    in_process = {idx: run_bridge(sc, BridgeOptions(run="x", out=None, policy="iqn",
+                                                    policy_params=params, index=idx)).record
+                  for idx in (0, 2)}
+    assert in_process[0]["vessels"] != in_process[2]["vessels"]
+    with VesselFleet(tmp_path / "logs") as fleet:
+        start_external_run(fleet, tmp_path, "keys-iqn", spec, "iqn", ("--taus", "random"),
+                           str(iqn_model))
+        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        got = json_line(fleet, "bridge")
+    assert got["vessels"] == in_process[2]["vessels"]
+
+
+# ------------------------------------------------------------------------- fuzzing
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_OBS = P.ObsMessage("fz", 1, 2, 3, 0, None, True, 99)  # type: ignore[arg-type]
+_GOOD = forged(_OBS)
+
+
+@st.composite
+def _action_samples(draw) -> tuple[str, bytes]:
+    key = draw(st.one_of(st.sampled_from([P.action_key("fz", 1), P.action_key("fz", 0),
+                                          P.obs_key("fz", 1), P.action_key("other", 1),
+                                          "asvnav/fz/vessel/1/action/x", "", "asvnav/fz"]),
+                         st.text(max_size=40)))
+    payload = draw(st.one_of(
+        st.just(_GOOD), st.binary(max_size=400),
+        st.lists(st.tuples(st.integers(0, P.ACTION_SIZE - 1), st.integers(0, 255)),
+                 min_size=1, max_size=6).map(
+            lambda ch: bytes(b if i not in dict(ch) else dict(ch)[i]
+                             for i, b in enumerate(_GOOD)))))
+    return key, payload
+
+
+@settings(max_examples=400, deadline=None)
+@given(_action_samples(), st.integers(-1, 5))
+def test_fuzz_check_action_never_raises_and_accepts_only_what_fits(sample, step):
+    key, payload = sample
+    msg, vessel, reason = check_action(key, payload, "fz", 2, 99, step)
+    assert reason == "" or reason in REFUSAL_REASONS
+    if not reason:
+        assert msg is not None and (msg.run, msg.vessel, msg.episode, msg.epoch, msg.step) == (
+            "fz", vessel, 2, 99, step)
+        assert key == P.action_key("fz", msg.vessel)
+
+
+def test_check_action_reasons():
+    key = P.action_key("fz", 1)
+    assert check_action(key, _GOOD, "fz", 2, 99, 3)[2] == ""
+    assert check_action(P.action_key("fz", 0), _GOOD, "fz", 2, 99, 3)[2] == "key_mismatch"
+    assert check_action(key, _GOOD, "fz", 2, 98, 3)[2] == "wrong_epoch"
+    assert check_action(key, _GOOD, "fz", 1, 99, 3)[2] == "wrong_episode"
+    assert check_action(key, _GOOD, "fz", 2, 99, 4)[2] == "wrong_step"
+    assert check_action(key, _GOOD[:-1], "fz", 2, 99, 3)[2] == "malformed"
+    assert check_action(P.obs_key("fz", 1), _GOOD, "fz", 2, 99, 3)[2] == "bad_key"
+
+
+@pytest.mark.parametrize("reason", REFUSAL_REASONS)
+def test_every_refusal_reason_is_documented(reason):
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    assert f"`{reason}`" in doc
