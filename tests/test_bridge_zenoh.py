@@ -196,7 +196,9 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
             sub.undeclare()
             session.close()
         got = {run: json_line(fleet, f"bridge-{run}") for run in runs}
-    assert sorted((e.run, e.episode) for e in ends) == [("iso-a", 0), ("iso-b", 0)]
+    # the episode number is the scenario index; each run has its own epoch
+    assert sorted((e.run, e.episode) for e in ends) == [("iso-a", 2), ("iso-b", 5)]
+    assert len({e.epoch for e in ends}) == 2 and None not in {e.epoch for e in ends}
     for e in ends:
         assert e.reason == "all_done"
         assert e.info["outcomes"] == [v["outcome"] for v in got[e.run]["vessels"]]

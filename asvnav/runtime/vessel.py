@@ -152,6 +152,13 @@ def resolve_model_path(requested: str | os.PathLike[str], models_dir: Path,
         raise ModelPathError("invalid model path") from None
     if os.path.commonpath([real, root]) != root or real == root:
         raise ModelPathError(OUTSIDE_MODELS_DIR)
+    try:  # the type first, without opening: opening some devices has side effects
+        if not stat.S_ISREG(os.stat(real, follow_symlinks=False).st_mode):
+            raise ModelPathError("not a regular file (a directory, FIFO, device or socket)")
+    except FileNotFoundError:
+        raise ModelPathError("model file not found in the models directory") from None
+    except OSError as exc:
+        raise ModelPathError(f"cannot open the model file ({exc.strerror})") from None
     flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
         fd = os.open(real, flags)

@@ -190,6 +190,13 @@ def load_run_scenario(args: argparse.Namespace) -> tuple[Any, int, str]:
     return sc, 0, spec
 
 
+def _text(value: Any) -> Any:
+    """A text from the network made printable and short; other values as they are."""
+    from asvnav import protocol as P
+
+    return P.printable(value, 300) if isinstance(value, str) else value
+
+
 @dataclass
 class BridgeOptions:
     """Everything a bridge run needs besides the scenario (CLI-independent)."""
@@ -279,9 +286,12 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
         status = vessels.query_status()
         for i in range(scenario.n_vessels):
             st = status.get(i, {})
-            vessel_meta[i] = {"model_id": st.get("model_id", ""), "policy": st.get("policy"),
-                              "host": st.get("host"), "pid": st.get("pid"),
-                              "model_path": st.get("model_path"),
+            # what the vessels say about themselves is logged, and printed by `replay`:
+            # texts are made printable and short (a model id cannot carry escapes)
+            vessel_meta[i] = {"model_id": _text(st.get("model_id", "")),
+                              "policy": _text(st.get("policy")),
+                              "host": _text(st.get("host")), "pid": st.get("pid"),
+                              "model_path": _text(st.get("model_path")),
                               "model_metadata": st.get("model_metadata", {}),
                               "status": st}
     recorder = None
