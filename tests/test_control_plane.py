@@ -274,3 +274,63 @@ def test_resolve_model_path_outside_answers_never_depend_on_existence(fuzz_dir):
         answers.add(str(err.value))
     assert answers == {OUTSIDE_MODELS_DIR}
 
+
+
+class FakeQuery:
+    """Stands in for a zenoh.Query in the unit fuzz of the control handler: records the
+    replies. (The handler runs against real queries in the tests above.)"""
+
+    def __init__(self, key: str, payload: bytes | None) -> None:
+        import zenoh
+
+        self.key_expr = key
+        self.payload = None if payload is None else zenoh.ZBytes(payload)
+        self.replies: list[dict] = []
+
+    def reply(self, key: str, payload: bytes, **kw) -> None:
+        self.replies.append(P.decode_json(payload))
+
+    def reply_err(self, payload: bytes, **kw) -> None:
+        self.replies.append(P.decode_json(payload))
+
+    def drop(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def unit_runtime(tmp_path_factory, models):
+    """A VesselRuntime on a tiny DQN model, not started (no Zenoh traffic needed)."""
+    from asvnav.policies.base import make_policy
+    from asvnav.runtime.vessel import VesselRuntime
+
+    mdir = tmp_path_factory.mktemp("unit") / "models"
+    mdir.mkdir()
+    (mdir / "m.onnx").write_bytes(models["dqn"])
+    policy = make_policy("dqn", model=mdir / "m.onnx")
+    return VesselRuntime(None, "fz", 0, "dqn", policy)  # type: ignore[arg-type]
+
+
+_COMMANDS = st.sampled_from(["reload", "reset", "status", "nope", "Reload", "a/b", "", "**"])
+_PAYLOADS = st.one_of(
+    st.none(), st.binary(max_size=200),
+    st.dictionaries(st.sampled_from(["v", "path"]), st.one_of(
+        st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=30),
+        st.lists(st.integers(), max_size=3), _PATH_PIECES), max_size=2).map(
+            lambda d: json.dumps(d).encode()))
+
+
+@settings(max_examples=300, deadline=None)
+@given(_COMMANDS, _PAYLOADS)
+def test_fuzz_control_handler_always_answers_and_never_raises(unit_runtime, command, payload):
+    rt = unit_runtime
+    q = FakeQuery(f"asvnav/fz/vessel/0/control/{command}", payload)
+    before = rt.model_id
+    rt._on_control(q)
+    rt.poll(0.001)  # the main thread's part: serve a queued reload
+    assert len(q.replies) == 1, (command, payload)
+    reply = q.replies[0]
+    assert isinstance(reply["ok"], bool)
+    if not reply["ok"]:
+        assert len(reply["error"]) <= ERROR_MAX_CHARS
+    assert rt.model_id == before  # nothing planted could be swapped in
+    assert len(json.dumps(rt.status())) < 20_000
