@@ -117,8 +117,9 @@ def _wait_steps(out: Path, n: int, fleet: VesselFleet, timeout: float = 30.0) ->
 
 def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
     """Wrong epoch, wrong step, wrong episode, a vessel-0 payload on vessel 1's key, junk
-    with a terminal escape in the model id, and copies sent after the real action: none is
-    applied, each is counted once in the log."""
+    with a terminal escape in the model id, copies sent after the real action, and forged
+    observations with step 2**64-1: nothing forged is applied, no step falls back, and each
+    refused action is counted once in the log."""
     spec, run, forge_until = "paper:obstacles:1", "forge-ls", 150  # the episode has 303 steps
     sent: Counter = Counter()
     with VesselFleet(tmp_path / "logs") as fleet:
@@ -141,6 +142,15 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                     continue
                 if msg.vessel != 0 or msg.step >= forge_until:
                     continue
+                if msg.step in (5, 50):
+                    # step poisoning: a forged observation with step 2**64-1, with the
+                    # real epoch (the vessel refuses it as an implausible jump) and with an
+                    # invented one (the vessel answers it, the bridge refuses the answer)
+                    for epoch in (msg.epoch, msg.epoch ^ 2):
+                        forger.session.put(P.obs_key(run, 0), P.encode_obs(
+                            run, 0, msg.episode, 2**64 - 1, msg.obs, epoch=epoch),
+                            congestion_control=BLOCK)
+                    sent[(0, "wrong_epoch")] += 1
                 for reason, vessel, payload in (
                     ("wrong_epoch", 0, forged(msg, epoch=msg.epoch ^ 1)),
                     ("wrong_epoch", 0, forged(msg, epoch=0)),
@@ -175,6 +185,8 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
         try:
             assert wait_exit(fleet, "bridge", 120) == 0, fleet.log_tail("bridge", 30)
+            replies = list(forger.session.get(P.status_key(run, 0), timeout=5.0))
+            status0 = P.decode_json(replies[0].ok.payload.to_bytes())
         finally:
             stop.set()
             t.join(5)
@@ -183,12 +195,15 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             forger.close()
         got = json_line(fleet, "bridge")
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
+    # both poisonings reached vessel 0: the real-epoch ones were refused there
+    assert status0["implausible"] == 2 and status0["epochs"] == 5, status0
     want = expected_record(spec, "apf")
     assert got == want, "a forged action was applied"
     log = read_run(out)
     assert logged_model_ids(log) == {"apf"}
     counts = refused(log)
-    assert sent[(0, "wrong_epoch")] == 2 * min(forge_until, want["vessels"][0]["steps"])
+    assert sent[(0, "wrong_epoch")] == 2 * min(forge_until, want["vessels"][0]["steps"]) + 2
+    assert not [e for e in log.events if e["type"] == "fallback"], "the poisoning cost steps"
     for key, n in sent.items():
         if key[1] == "duplicate":
             assert counts[key] + counts[(0, "late")] == n, counts
