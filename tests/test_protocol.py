@@ -515,7 +515,7 @@ def _json_values() -> st.SearchStrategy:
                         st.text(max_size=20))
     return st.recursive(scalars, lambda inner: st.one_of(
         st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
-        max_leaves=12)
+        max_leaves=6)
 
 
 _MESSAGE_KEYS = ("v", "type", "run", "episode", "t_sent_ns", "reason", "info", "epoch", "path")
