@@ -134,9 +134,10 @@ class SimSide:
         pub = self.session.declare_publisher(  # as the bridge publishes
             P.obs_key(run, 0), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         rtt, decision = [], []
+        epoch = P.new_epoch()  # one episode, as a bridge sends it
         try:
             for step, o in enumerate(obs):
-                payload = P.encode_obs(run, 0, 0, step, o)
+                payload = P.encode_obs(run, 0, 0, step, o, epoch=epoch)
                 self._event.clear()
                 t0 = time.perf_counter_ns()
                 pub.put(payload)
