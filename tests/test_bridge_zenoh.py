@@ -307,7 +307,9 @@ def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
         out, _ = start_external_run(fleet, tmp_path, "stuck", spec, "apf",
                                     bridge_extra=("--action-timeout", "0.5",
                                                   "--time-limit", "120", "--flush-every", "1"))
-        wait_in_log(out, fleet, "the log header", lambda log: True)
+        # the log exists a moment before the first step (the simulator loads its kernels):
+        # wait for steps, or the stall could fall before the episode
+        wait_in_log(out, fleet, "step 3", lambda log: log.last_step >= 3)
         fleet.kill("vessel2", signal.SIGSTOP)
         wait_in_log(out, fleet, "3 fallbacks of the stopped vessel 2",
                     lambda log: len(fallback_steps(log, 2)) >= 3)

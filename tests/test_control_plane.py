@@ -334,3 +334,39 @@ def test_fuzz_control_handler_always_answers_and_never_raises(unit_runtime, comm
         assert len(reply["error"]) <= ERROR_MAX_CHARS
     assert rt.model_id == before  # nothing planted could be swapped in
     assert len(json.dumps(rt.status())) < 20_000
+
+
+def test_sigterm_stops_the_vessel_while_it_serves_reloads(sim, tmp_path, models):
+    """The signal handler wakes the main thread through a queue that is safe to use from a
+    signal handler: with a Queue, a SIGTERM that landed while the main thread was inside
+    its `get` deadlocked the process (seen in the suite: SIGTERM never stopped it)."""
+    import threading
+
+    from tests.test_vessel_runtime import Vessel
+
+    path = tmp_path / "m.onnx"
+    path.write_bytes(models["dqn"])
+    for attempt in range(4):
+        run = new_run()
+        v = Vessel(sim, tmp_path, run, 0, "dqn", "--model", str(path)).wait_ready()
+        done = threading.Event()
+
+        def spam(run: str = run, done: threading.Event = done) -> None:
+            while not done.is_set():
+                try:
+                    list(sim.session.get(P.control_key(run, 0, "reload"), timeout=1.0))
+                except Exception:
+                    return
+
+        threads = [threading.Thread(target=spam, daemon=True) for _ in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(0.2 + 0.1 * attempt)  # the attacker's rhythm, not a synchronisation
+        try:
+            assert v.stop(signal.SIGTERM) == 0, v.log()
+        finally:
+            done.set()
+            if v.proc.poll() is None:
+                v.proc.kill()
+        for t in threads:
+            t.join(5)

@@ -257,7 +257,12 @@ class VesselRuntime:
         self.lock = threading.Lock()
         self._rlog = RateLimitedLog(log)
         self._t_start = time.monotonic()
-        self._requests: queue.Queue[_Reload | None] = queue.Queue(PENDING_RELOADS_MAX)
+        # a SimpleQueue: its put is reentrant, so the signal handler (`wake`) can use it
+        # even when the signal lands while the main thread is inside `get` (a Queue's lock
+        # deadlocked the process there, and SIGTERM never stopped it)
+        self._requests: queue.SimpleQueue[_Reload | None] = queue.SimpleQueue()
+        self._pending = 0  # reload requests queued, at most PENDING_RELOADS_MAX
+        self._pending_lock = threading.Lock()  # never taken by the signal handler
         # decision state (under lock)
         self._order = P.ObsOrder()  # epoch / episode / step acceptance (docs/protocol.md)
         self._latency = LatencyRing()
@@ -592,11 +597,15 @@ class VesselRuntime:
                     raise P.ProtocolError(f"control payload longer than {P.CONTROL_MAX_BYTES} "
                                           "bytes")
                 path = P.decode_reload_request(None if payload is None else payload.to_bytes())
-                try:  # served by the main thread
-                    self._requests.put_nowait(_Reload(path, query))
-                except queue.Full:
+                with self._pending_lock:
+                    busy = self._pending >= PENDING_RELOADS_MAX
+                    if not busy:
+                        self._pending += 1
+                if busy:
                     self._reply_json(query, {"ok": False, "error": "busy: too many reload "
                                              "requests waiting"})
+                else:
+                    self._requests.put(_Reload(path, query))  # served by the main thread
                 return
             if info.command == "reset":
                 with self.lock:
@@ -734,6 +743,8 @@ class VesselRuntime:
                 break
             if req is None:  # wake-up (shutdown)
                 return
+            with self._pending_lock:
+                self._pending -= 1
             try:
                 reply = self.reload(req.path)
             except Exception as exc:  # reload catches its own errors; belt and braces
@@ -747,11 +758,8 @@ class VesselRuntime:
                       _bounded(repr(exc)))
 
     def wake(self) -> None:
-        """Wake a `poll` in progress (used on shutdown)."""
-        try:
-            self._requests.put_nowait(None)
-        except queue.Full:  # poll is busy with requests and sees `stop` after them
-            pass
+        """Wake a `poll` in progress (used on shutdown; safe in a signal handler)."""
+        self._requests.put(None)
 
     def run(self, stop: threading.Event) -> None:
         """Serve until `stop` is set: reload requests and the model file watch."""
