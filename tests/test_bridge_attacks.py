@@ -20,12 +20,12 @@ import pytest
 import zenoh
 
 from asvnav import protocol as P
-from asvnav.runtime.zenoh_config import build_config
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
 from asvnav.sim_bridge.replay import read_run
 from asvnav.sim_bridge.run import BridgeOptions, run_bridge
 from asvnav.sim_bridge.zenoh_vessels import REFUSAL_REASONS, check_action
+from asvnav.zenoh_session import build_config
 from tests import test_bridge_zenoh as _bz
 from tests.test_bridge_zenoh import (
     bridge_command,
