@@ -142,7 +142,7 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                     continue
                 if msg.vessel != 0 or msg.step >= forge_until:
                     continue
-                if msg.step in (5, 50):
+                if msg.step in (5, 20):  # vessel 0 decides 62 steps
                     # step poisoning: a forged observation with step 2**64-1, with the
                     # real epoch (the vessel refuses it as an implausible jump) and with an
                     # invented one (the vessel answers it, the bridge refuses the answer)
@@ -195,8 +195,10 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             forger.close()
         got = json_line(fleet, "bridge")
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
-    # both poisonings reached vessel 0: the real-epoch ones were refused there
-    assert status0["implausible"] == 2 and status0["epochs"] == 5, status0
+    # both poisonings reached vessel 0: the real-epoch ones were refused there; each
+    # invented epoch was followed, and the real one taken back (the last switch back is not
+    # seen if the forger lagged past vessel 0's last step)
+    assert status0["implausible"] == 2 and 4 <= status0["epochs"] <= 5, status0
     want = expected_record(spec, "apf")
     assert got == want, "a forged action was applied"
     log = read_run(out)
