@@ -196,7 +196,9 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
             sub.undeclare()
             session.close()
         got = {run: json_line(fleet, f"bridge-{run}") for run in runs}
-    assert sorted((e.run, e.episode) for e in ends) == [("iso-a", 0), ("iso-b", 0)]
+    # the episode number is the scenario index; each run has its own epoch
+    assert sorted((e.run, e.episode) for e in ends) == [("iso-a", 2), ("iso-b", 5)]
+    assert len({e.epoch for e in ends}) == 2 and None not in {e.epoch for e in ends}
     for e in ends:
         assert e.reason == "all_done"
         assert e.info["outcomes"] == [v["outcome"] for v in got[e.run]["vessels"]]
@@ -305,7 +307,9 @@ def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
         out, _ = start_external_run(fleet, tmp_path, "stuck", spec, "apf",
                                     bridge_extra=("--action-timeout", "0.5",
                                                   "--time-limit", "120", "--flush-every", "1"))
-        wait_in_log(out, fleet, "the log header", lambda log: True)
+        # the log exists a moment before the first step (the simulator loads its kernels):
+        # wait for steps, or the stall could fall before the episode
+        wait_in_log(out, fleet, "step 3", lambda log: log.last_step >= 3)
         fleet.kill("vessel2", signal.SIGSTOP)
         wait_in_log(out, fleet, "3 fallbacks of the stopped vessel 2",
                     lambda log: len(fallback_steps(log, 2)) >= 3)
