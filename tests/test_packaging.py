@@ -1,9 +1,10 @@
-"""A wheel, installed into a fresh environment, carries the shipped models as the defaults:
-in a venv's own scheme and with `pip install --prefix` (where data files do not go under
-sys.prefix). The install is real: pip resolves the wheel's declared base dependencies from a
-wheelhouse of their wheels (`pip download` of the versions this environment runs, taken from
-pip's cache or the package index), offline (--no-index), into an empty venv that sees nothing
-of this environment."""
+"""A wheel, installed into a fresh environment, carries the shipped models as the defaults
+(package data in asvnav/_models): in a venv's own scheme and with `pip install --prefix`.
+The install is real: pip resolves the wheel's declared base dependencies from a wheelhouse of
+their wheels (`pip download` of the versions this environment runs, taken from pip's cache or
+the package index), offline (--no-index), into an empty venv that sees nothing of this
+environment. The wheel carries the LICENSE too, and pyproject's explicit package list names
+every subpackage."""
 
 from __future__ import annotations
 
@@ -68,7 +69,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"  # build from a copy, so that the build leaves nothing in the tree
     src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, src / name)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.nbi", "*.nbc")
     for name in ("asvnav", "models"):
@@ -118,7 +119,7 @@ def test_wheel_in_a_venv_finds_the_shipped_models(tmp_path: Path, wheel: Path,
     python = _fresh_env(tmp_path / "venv", wheel, wheelhouse)
     env = {"PATH": "/usr/bin:/bin"}
     _check(python, env, tmp_path, tmp_path / "venv" / SITE,
-           tmp_path / "venv" / "share" / "asvnav" / "models")
+           tmp_path / "venv" / SITE / "asvnav" / "_models")
 
 
 def test_wheel_installed_with_prefix_finds_the_shipped_models(tmp_path: Path, wheel: Path,
@@ -126,7 +127,37 @@ def test_wheel_installed_with_prefix_finds_the_shipped_models(tmp_path: Path, wh
     prefix = tmp_path / "pfx"
     python = _fresh_env(tmp_path / "venv", wheel, wheelhouse, prefix)
     env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(prefix / SITE)}
-    _check(python, env, tmp_path, prefix / SITE, prefix / "share" / "asvnav" / "models")
+    _check(python, env, tmp_path, prefix / SITE, prefix / SITE / "asvnav" / "_models")
+
+
+def test_wheel_carries_the_license_and_metadata(wheel: Path) -> None:
+    import zipfile
+    from email.parser import Parser
+
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+        lic = next(n for n in names if n.endswith(".dist-info/licenses/LICENSE"))
+        assert z.read(lic).decode() == (ROOT / "LICENSE").read_text()
+        meta_name = next(n for n in names if n.endswith(".dist-info/METADATA"))
+        meta = Parser().parsestr(z.read(meta_name).decode())
+    # no models travel as deprecated data files any more
+    assert not [n for n in names if ".data/data/" in n], names
+    assert meta["License-Expression"] == "MIT"
+    assert meta["License-File"] == "LICENSE"
+    assert meta.get_all("Classifier") and meta["Keywords"] and meta["Author-email"]
+    assert meta.get_all("Project-URL")
+
+
+def test_explicit_package_list_names_every_subpackage() -> None:
+    """pyproject.toml lists its packages (because asvnav._models is mapped onto models/): a
+    new subpackage left out of the list would be missing from the wheel."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {".".join(p.relative_to(ROOT).parent.parts)
+             for p in (ROOT / "asvnav").rglob("__init__.py")}
+    assert found | {"asvnav._models"} == listed
 
 
 def test_the_tests_left_this_environment_s_asvnav_in_place() -> None:

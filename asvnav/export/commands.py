@@ -236,8 +236,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="list the shipped models and where they are",
         description=(
             "List the models shipped with asvnav (the defaults of `asvnav vessel`, `demo` and "
-            "`evaluate`): models/ of a source tree, or share/asvnav/models in the data folder of "
-            "the environment a wheel was installed into. Any model can be passed on with "
+            "`evaluate`): models/ of a source tree, or asvnav/_models next to the code of an "
+            "installed wheel. Any model can be passed on with "
             "--model PATH."
         ),
     )

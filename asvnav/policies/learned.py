@@ -23,7 +23,6 @@ because cos(pi i tau') is even and a negative phi would act like |phi|.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import logging
@@ -85,21 +84,16 @@ CVAR_DISTANCE = 10.0
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-@functools.cache
-def _installed_models_dir() -> Path | None:
-    """The folder of the models an installed wheel brought (share/asvnav/models under the
-    install scheme's data path, whichever scheme: venv, --user, --prefix, distro), found
-    from the distribution's own file list (read once); None if there is none."""
-    from importlib import metadata
+#: Where an installed wheel puts the shipped models: package data of `asvnav._models`
+#: (pyproject.toml maps that package onto models/ of the source tree).
+_PACKAGED_MODELS = Path(__file__).resolve().parents[1] / "_models"
 
-    try:
-        files = metadata.distribution("asvnav").files or []
-    except metadata.PackageNotFoundError:
-        return None
-    for f in files:
-        if f.name.endswith(".onnx") and f.parent.parts[-3:] == ("share", "asvnav", "models"):
-            return Path(str(f.locate())).resolve().parent
-    return None
+
+def _installed_models_dir() -> Path | None:
+    """The folder of the models an installed wheel brought (asvnav/_models next to the
+    installed code, whatever the install scheme: venv, --user, --prefix, distro); None in a
+    source tree or an editable install, which have none."""
+    return _PACKAGED_MODELS if _PACKAGED_MODELS.is_dir() else None
 
 
 def _has_models(folder: Path) -> bool:
