@@ -78,11 +78,11 @@ def test_bad_files_name_file_and_field(tmp_path):
 def test_pettingzoo_parallel_api():
     from pettingzoo.test import parallel_api_test
 
-    from asvnav.sim.pettingzoo_env import MarineParallelEnv
+    from asvnav.pettingzoo_env import MarineParallelEnv
 
-    env = MarineParallelEnv(scenario=load_scenario("paper:obstacles:450"), time_limit=60)
+    env = MarineParallelEnv(scenario=load_scenario("paper:obstacles:450"), max_cycles=60)
     parallel_api_test(env, num_cycles=200)
-    env = MarineParallelEnv(time_limit=30)
+    env = MarineParallelEnv(max_cycles=30)
     obs, _ = env.reset(seed=3)
     assert set(obs) == {"vessel_0", "vessel_1", "vessel_2"}
     steps = 0
