@@ -2,7 +2,11 @@
 
 The keys and the model-id rule are defined next to their reader, in
 `asvnav.policies.learned` (`META`, `model_content_hash`); this module builds the values
-and stamps them into an `onnx.ModelProto`.
+and stamps them into an `onnx.ModelProto`, together with the ModelProto fields:
+producer_name "asvnav" and producer_version asvnav's version, model_version the training
+step (0 when unknown), and a doc string on every graph input and output. Those fields are
+part of the model id; the versions of torch and of the exporter go into metadata_props
+(`TORCH_VERSION_KEY`, `EXPORTER_KEY`), which is not.
 """
 
 from __future__ import annotations
@@ -26,6 +30,33 @@ from asvnav.policies.learned import (
 
 #: Default number of quantile samples K recorded in IQN models.
 DEFAULT_K = 32
+
+#: metadata_props key: the torch version that built the graph ("" if torch is absent).
+TORCH_VERSION_KEY = "asvnav.torch_version"
+#: metadata_props key: which torch exporter built the graph.
+EXPORTER_KEY = "asvnav.exporter"
+#: The exporter asvnav uses (see asvnav.export.onnx_export.to_onnx for why this one).
+EXPORTER = "torch.onnx.export(dynamo=False)"
+
+#: Doc strings of the graph inputs and outputs, per name (shapes: B decisions, K samples).
+GRAPH_DOCS: dict[str, str] = {
+    "obs": "float32 [B, 39]: observations in the layout of metadata asvnav.obs_layout "
+           "(ego frame, m and m/s)",
+    "taus": "float32 [B, K]: quantile fractions in (0, 1), scaled by cvar inside the graph",
+    "cvar": "float32 [B]: CVaR threshold phi in (0, 1]; 1 is risk-neutral",
+    "quantiles": "float32 [B, K, 9]: return quantiles per sampled fraction and action",
+    "q": "float32 [B, 9]: action values (IQN: mean of the quantiles over K); the greedy "
+         "action is the argmax, actions as in metadata asvnav.action_table",
+}
+
+
+def _torch_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        return ""
 
 
 def _json_value(value: Any) -> str:
@@ -74,6 +105,8 @@ def build_metadata(
         META["source"]: source,
         META["opset"]: str(int(opset)),
         META["precision"]: precision,
+        TORCH_VERSION_KEY: _torch_version(),
+        EXPORTER_KEY: EXPORTER,
     }
     for key, value in (extra or {}).items():
         if key in meta or key == META["model_id"]:
@@ -82,9 +115,22 @@ def build_metadata(
     return meta
 
 
+def describe(model: onnx.ModelProto, step: int | None = None) -> None:
+    """Set the ModelProto fields asvnav fills in (see the module docstring), in place."""
+    model.producer_name = "asvnav"
+    model.producer_version = __version__
+    model.model_version = max(0, int(step or 0))
+    for value in (*model.graph.input, *model.graph.output):
+        if value.name in GRAPH_DOCS:
+            value.doc_string = GRAPH_DOCS[value.name]
+
+
 def stamp(model: onnx.ModelProto, meta: dict[str, str]) -> tuple[bytes, str]:
-    """Replace the model's metadata_props with `meta` plus the model id; returns the
-    serialized model and its id. The id hashes everything but metadata_props."""
+    """Fill in the producer, model version and graph doc strings (`describe`), replace the
+    model's metadata_props with `meta` plus the model id; returns the serialized model and
+    its id. The id hashes everything but metadata_props."""
+    step = json.loads(meta.get(META["step"], "null"))
+    describe(model, step if isinstance(step, int) else None)
     del model.metadata_props[:]
     onnx.helper.set_model_props(model, meta)
     model_id = model_content_hash(model.SerializeToString())

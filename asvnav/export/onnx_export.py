@@ -5,6 +5,21 @@ Graphs (B and K dynamic, one self-contained file, opset `DEFAULT_OPSET`):
 - IQN: obs f32 [B, 39], taus f32 [B, K], cvar f32 [B] -> quantiles f32 [B, K, 9], q f32 [B, 9]
 - DQN: obs f32 [B, 39] -> q f32 [B, 9]
 
+Exporter: torch's TorchScript-based `torch.onnx.export(dynamo=False)`, whose deprecation
+warnings `_quiet_export` silences. The supported dynamo exporter was tried on the trained
+paper-scale IQN and DQN (torch 2.13, onnxscript 0.7.2): parity with torch is the same (max
+abs diff 3.81e-5 on quantiles, 1.14e-5 on q, 1.72e-5 on DQN's q; greedy actions identical
+on 1,000 observations) and B=1 latency within 5% (374 vs 359 us, IQN, best of 7). It is not
+used because: (1) it cannot write the IQN at opset 17 (it implements opset >= 18 only, and
+the conversion down to 17 fails in onnx's version converter: "axes_input_to_attribute ...
+No initializer or constant input to node found"), so the file would be opset 18 / IR 10,
+newer than the oldest onnxruntime the base install accepts (1.17, which implements ONNX
+1.15; IR 10 came with ONNX 1.16);
+(2) one export takes 8-12 s instead of 0.1-0.3 s, and the test suite exports dozens of
+models; (3) it adds onnxscript and onnx-ir to the train extra; (4) the int8 rewrite below
+(`quantize_int8`) matches the TorchScript graph's node patterns and would need re-checking.
+Revisit when the DEFAULT_OPSET and the onnxruntime floor move to 18+/1.18+.
+
 Verification, before anything is written under the final name: `onnx.checker`, loading
 through `asvnav.policies.learned.OnnxModel` (the same checks a vessel runs), then
 onnxruntime against torch on 1,000 observations. The parity rule is
@@ -53,7 +68,7 @@ import onnxruntime as ort
 import torch
 
 from asvnav.errors import UserError
-from asvnav.export.metadata import DEFAULT_K, build_metadata, stamp
+from asvnav.export.metadata import DEFAULT_K, build_metadata, describe, stamp
 from asvnav.paths import atomic_path
 from asvnav.policies.learned import (
     GRAPH_INPUTS,
@@ -235,8 +250,8 @@ def to_onnx(
             do_constant_folding=True,
         )
     model = onnx.load_model_from_string(buf.getvalue())
-    model.producer_name = "asvnav"
     model.doc_string = f"asvnav {algo.upper()} policy network"
+    describe(model)  # producer asvnav <version>; `stamp` sets them again with the step
     return model
 
 
