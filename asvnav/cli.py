@@ -35,6 +35,9 @@ COMMANDS: dict[str, str] = {
     "safety": "asvnav.experiments.safety",
 }
 COMMAND_MODULES: list[str] = list(dict.fromkeys(COMMANDS.values()))
+#: Command group -> modules that add subcommands to it with `extend_group(name, subparsers)`.
+#: `sim run` is the bridge's: the simulator core (asvnav.sim) must not depend on the bridge.
+GROUP_EXTENSIONS: dict[str, list[str]] = {"sim": ["asvnav.sim_bridge.commands"]}
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -52,7 +55,31 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         if importlib.util.find_spec(name) is None:  # not written yet
             continue
         importlib.import_module(name).register(sub)
+    for group, extenders in GROUP_EXTENSIONS.items():
+        group_sub = getattr(sub.choices.get(group), "asvnav_subparsers", None)
+        if group_sub is None:  # that group is not loaded for this command
+            continue
+        for name in extenders:
+            if importlib.util.find_spec(name) is not None:
+                importlib.import_module(name).extend_group(group, group_sub)
+    _add_verbose_everywhere(sub, set())
     return parser
+
+
+def _add_verbose_everywhere(sub: argparse._SubParsersAction, seen: set[int]) -> None:
+    """Let every (sub)command accept -v/--verbose after its name too (`asvnav sim run -v`):
+    counted apart from the top-level option (a subparser's defaults would reset it) and
+    added to it in `main`."""
+    for p in sub.choices.values():
+        if id(p) in seen:
+            continue
+        seen.add(id(p))
+        if not any("-v" in a.option_strings for a in p._actions):
+            p.add_argument("-v", "--verbose", action="count", dest="verbose_sub",
+                           default=argparse.SUPPRESS, help="more log output")
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                _add_verbose_everywhere(a, seen)
 
 
 #: Optional dependencies (top-level module -> the pyproject extra that installs it).
@@ -72,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         argv = sys.argv[1:]
     parser = build_parser(argv)
     args = parser.parse_args(argv)
+    verbosity = args.verbose + getattr(args, "verbose_sub", 0)
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
+        level=logging.WARNING - 10 * min(verbosity, 2),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     func = getattr(args, "func", None)
@@ -114,7 +142,9 @@ def add_group(sub: argparse._SubParsersAction, name: str, help: str) -> argparse
     """Add a command group (like `asvnav sim`) and return its own subparsers object."""
     p = sub.add_parser(name, help=help, description=help)
     p.set_defaults(func=None, _group_parser=p)
-    return p.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND")
+    group_sub = p.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND")
+    p.asvnav_subparsers = group_sub  # type: ignore[attr-defined]  # for GROUP_EXTENSIONS
+    return group_sub
 
 
 if __name__ == "__main__":

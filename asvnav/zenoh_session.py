@@ -1,7 +1,8 @@
 """Zenoh configuration from command-line options, shared by `asvnav vessel` and the bridge.
 
 The configuration is built in layers: a JSON5 file (``--zenoh-config FILE``, Zenoh's own
-format), then the command-line overrides ``--mode``, ``--connect``, ``--listen`` and
+format, else the file named by ``ZENOH_CONFIG``), then the command-line overrides
+``--zenoh-mode``, ``--connect``, ``--listen`` and
 ``--[no-]multicast-scouting`` on top, then asvnav's safe defaults for what neither set:
 
 - listen on loopback only (``tcp/127.0.0.1:0`` for a peer, ``tcp/127.0.0.1:7447`` for a
@@ -42,11 +43,12 @@ TLS_PATH_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificat
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES,
-                   mode_option: str = "--mode") -> None:
+                   mode_option: str = "--zenoh-mode", legacy_mode: bool = False) -> None:
     """Add the Zenoh connection options to `parser` (in their own argument group).
 
-    The session mode goes to ``args.zenoh_mode`` whatever `mode_option` is called (the
-    bridge says ``--zenoh-mode``, its ``--mode`` being the stepping mode).
+    The session mode is ``--zenoh-mode`` on every command (the bridge's ``--mode`` is its
+    stepping mode) and goes to ``args.zenoh_mode``; `legacy_mode` also accepts the old
+    ``--mode`` of `asvnav vessel`, hidden from the help.
     """
     group = parser.add_argument_group(
         "zenoh", "How to reach the Zenoh network: the file first, then these overrides, then "
@@ -55,7 +57,8 @@ def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES
         "--zenoh-config",
         metavar="FILE",
         help="Zenoh configuration file (JSON5, Zenoh's own format), e.g. one written by "
-        "`asvnav fleet keys issue` (TLS certificates and access control)",
+        "`asvnav fleet keys issue` (TLS certificates and access control); default: the file "
+        "named by $ZENOH_CONFIG, if set",
     )
     group.add_argument(
         mode_option,
@@ -65,6 +68,9 @@ def add_zenoh_args(parser: argparse.ArgumentParser, modes: Sequence[str] = MODES
         + ("; router makes this process the rendezvous point of the other hosts"
            if "router" in modes else ""),
     )
+    if legacy_mode:  # the old name, kept working but not shown
+        group.add_argument("--mode", dest="zenoh_mode", choices=list(modes),
+                           help=argparse.SUPPRESS)
     group.add_argument(
         "--connect",
         action="append",
@@ -235,10 +241,16 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise UserError(f"cannot open the Zenoh session: {zenoh_message(exc)}") from None
 
 
+def config_file_from_args(args: argparse.Namespace) -> str | None:
+    """--zenoh-config, else the ZENOH_CONFIG environment variable (as Zenoh's own tools and
+    `zenoh.Config.from_env` read it), else None."""
+    return getattr(args, "zenoh_config", None) or os.environ.get("ZENOH_CONFIG") or None
+
+
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """Build the zenoh.Config described by the options `add_zenoh_args` added."""
     return build_config(
-        config_file=getattr(args, "zenoh_config", None),
+        config_file=config_file_from_args(args),
         mode=getattr(args, "zenoh_mode", None),
         connect=getattr(args, "connect", None) or (),
         listen=getattr(args, "listen", None) or (),

@@ -47,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="do not evaluate: redraw the figures and rewrite --docs from "
                    "<out>/results.json")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
 
 
@@ -94,7 +95,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             models_dir=Path(args.models),
             reference_dir=Path(args.compare_reference) if args.compare_reference else None,
             runs=tuple(Path(r) for r in args.runs),
-            seed=args.seed, workers=args.workers, out=out)
+            seed=args.seed, workers=args.workers, out=out, progress=not args.no_progress)
         if config.reference_dir is not None and not config.reference_dir.is_dir():
             raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
         results = run_experiment(config)

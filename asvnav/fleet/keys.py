@@ -398,7 +398,7 @@ def issue(root: str | os.PathLike[str], role: str, node_id: str | int | None = N
     listen = [_check_tls_endpoint(e) for e in listen]
     connect = [_check_tls_endpoint(e) for e in connect]
     if mode == "client" and listen:
-        raise UserError("a client does not listen: drop --listen or choose --mode peer")
+        raise UserError("a client does not listen: drop --listen or choose --zenoh-mode peer")
     all_hosts = list(hosts)
     for e in listen:  # a listener must be reachable under the name it listens on
         host = endpoint_host(e)
@@ -506,8 +506,11 @@ def add_keys_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", action="append", default=[], metavar="H",
                    help="an address or DNS name the node is reached at (repeatable; "
                    "localhost and 127.0.0.1 are always in; a --listen host is added)")
-    p.add_argument("--mode", choices=("peer", "client", "router"), default=None,
-                   help="Zenoh mode written (default: bridge router, others client)")
+    p.add_argument("--zenoh-mode", dest="mode", choices=("peer", "client", "router"),
+                   default=None, help="Zenoh mode written (default: bridge router, others "
+                   "client)")
+    p.add_argument("--mode", dest="mode", choices=("peer", "client", "router"),
+                   help=argparse.SUPPRESS)  # the old name of --zenoh-mode
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="tls/HOST:PORT to listen on (default: bridge tls/127.0.0.1:7447, "
                    "others none)")

@@ -47,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="leave trajectories out of results.json (much smaller)")
     p.add_argument("--out", default="results.json", type=output_file(".json"),
                    help="output JSON (default results.json)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -159,7 +160,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise UserError(f"cannot create policy {name!r}: {exc}") from None
     t0 = time.perf_counter()
     per_seed: dict[int, list[dict]] = {}
-    with tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
+    with tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}",
+              disable=args.no_progress) as bar:
         for seed in seeds:
             per_seed[seed] = evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
                                       workers=args.workers,

@@ -30,7 +30,7 @@ switches to another file.
 _EPILOG = """\
 examples:
   asvnav vessel --id 0 --run trial1 --policy adaptive-iqn --model models/iqn.onnx
-  asvnav vessel --id 3 --run trial1 --policy apf --mode client --connect tcp/10.0.0.1:7447
+  asvnav vessel --id 3 --run trial1 --policy apf --zenoh-mode client --connect tcp/10.0.0.1:7447
   asvnav vessel --id 1 --run lab --policy iqn --risk 0.25 \\
       --no-multicast-scouting --connect tcp/127.0.0.1:7447
 
@@ -83,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from asvnav.policies.commands import add_shield_args
 
     add_shield_args(p)
-    add_zenoh_args(p, modes=("peer", "client"))
+    add_zenoh_args(p, modes=("peer", "client"), legacy_mode=True)
     p.set_defaults(func=_run_vessel)
 
 

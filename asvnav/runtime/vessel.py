@@ -251,7 +251,8 @@ class VesselRuntime:
 
         self._pub = self.session.declare_publisher(
             P.action_key(run, vid), express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK)
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("asvnav.action"))
         self._declared.append(self._pub)
         self._declared.append(self.session.declare_subscriber(self._obs_key, self._on_obs))
         self._declared.append(

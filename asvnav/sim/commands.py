@@ -1,10 +1,12 @@
-"""`asvnav sim ...`: verify-trace, render, convert, generate (and `sim run` from the bridge)."""
+"""`asvnav sim ...`: verify-trace, render, convert, generate.
+
+`sim run` belongs to the bridge: asvnav.sim_bridge.commands adds it to this group (see
+`asvnav.cli.GROUP_EXTENSIONS`), so that the simulator core imports nothing from the bridge.
+"""
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 
 from asvnav.argtypes import (
     non_negative_float,
@@ -69,11 +71,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=output_file(".json", ".json.gz"),
                    help="output file (.json or .json.gz)")
     p.set_defaults(func=cmd_generate)
-
-    if importlib.util.find_spec("asvnav.sim_bridge.run") is not None:
-        from asvnav.sim_bridge.run import register_sim_run
-
-        register_sim_run(g)
 
 
 def cmd_verify_trace(args: argparse.Namespace) -> int:
@@ -172,5 +169,5 @@ def cmd_generate(args: argparse.Namespace) -> int:
     except (GenerationError, ValueError) as exc:
         raise UserError(str(exc)) from None
     save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
-    print(f"wrote {len(scs)} scenario(s) to {args.out}", file=sys.stderr)
+    print(f"wrote {len(scs)} scenario(s) to {args.out}")
     return 0

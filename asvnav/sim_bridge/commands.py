@@ -1,4 +1,5 @@
-"""`asvnav demo` and `asvnav replay` (`asvnav sim run` lives in asvnav.sim_bridge.run)."""
+"""`asvnav demo` and `asvnav replay`, and `asvnav sim run` (asvnav.sim_bridge.run) added to the
+core's `sim` group through `extend_group`."""
 
 from __future__ import annotations
 
@@ -42,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run secured: mutual TLS and access control with the configs of a "
                    "fleet folder made by `asvnav fleet keys` (DIR/bridge and DIR/vessel-<i> "
                    "for every vessel; endpoints are replaced by a free loopback port)")
+    from asvnav.sim_bridge.run import add_exit_code_arg
+
+    add_exit_code_arg(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
@@ -62,6 +66,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--summary", action="store_true", help="print the summary")
     p.add_argument("--json", action="store_true", help="print the episode record as JSON")
     p.set_defaults(func=cmd_replay)
+
+
+def extend_group(group: str, sub: argparse._SubParsersAction) -> None:
+    """Add the bridge's subcommands to another module's command group: `sim run`."""
+    if group == "sim":
+        from asvnav.sim_bridge.run import register_sim_run
+
+        register_sim_run(sub)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -97,7 +109,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         out = Path(args.render)
         # --render is checked to end with .png or .gif
         path = render_gif(run, out) if out.suffix.lower() == ".gif" else render_png(run, out)
-        print(f"wrote {path}", file=sys.stderr)
+        print(f"wrote {path}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(record))
     return rc
@@ -182,10 +194,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                   listen=[endpoint], multicast_scouting=False)
             opts.zenoh = effective_settings(config)
             session = open_session(config)
+            # the demo is self-contained on loopback: the vessels ignore a ZENOH_CONFIG
+            child_env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
             for i in range(sc.n_vessels):
                 extra = ["--zenoh-config", vessel_files[i]] if vessel_files else []
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model,
-                                                         extra))
+                                                         extra), env=child_env)
 
             def abort() -> str | None:
                 dead = fleet.dead()
@@ -219,7 +233,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if why:
         print(why)
     print(f"wrote {mcap}" + (f" and {out}" if out is not None else ""))
-    return 0
+    return 1 if args.exit_code and not result.record["success"] else 0
 
 
 def _demo_fleet_configs(fleet: str | None, n_vessels: int) -> tuple[str | None, list[str]]:

@@ -41,7 +41,7 @@ def add_bridge_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """
     from asvnav.zenoh_session import add_zenoh_args
 
-    add_zenoh_args(parser, modes=ZENOH_MODES, mode_option="--zenoh-mode")
+    add_zenoh_args(parser, modes=ZENOH_MODES)
 
 
 def zenoh_config(args: argparse.Namespace) -> Any:
@@ -103,9 +103,18 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--flush-every", type=positive_int, default=10,
                    help="steps per MCAP chunk written to disk (default 10)")
     p.add_argument("--json", action="store_true",
-                   help="print the episode record as one JSON line on stdout")
+                   help="print the episode record as one JSON line on stdout (the summary "
+                   "then goes to stderr)")
+    add_exit_code_arg(p)
     add_bridge_zenoh_args(p)
     p.set_defaults(func=cmd_sim_run)
+
+
+def add_exit_code_arg(parser: argparse.ArgumentParser) -> None:
+    """--exit-code, shared by `sim run` and `demo`."""
+    parser.add_argument("--exit-code", action="store_true",
+                        help="exit with status 1 if the episode failed (not every vessel "
+                        "reached its goal), for scripts; 0 otherwise")
 
 
 def default_run_id() -> str:
@@ -278,6 +287,7 @@ def format_result(result: Any, scenario: Any) -> str:
 def cmd_sim_run(args: argparse.Namespace) -> int:
     """Entry point of `asvnav sim run`."""
     from asvnav import protocol as P
+    from asvnav.zenoh_session import config_file_from_args
 
     scenario, index, spec = load_run_scenario(args)
     run = args.run or default_run_id()
@@ -302,7 +312,8 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         from asvnav.zenoh_session import effective_settings
 
         config = zenoh_config(args)
-        opts.zenoh = {"config": args.zenoh_config, **effective_settings(config)}
+        opts.zenoh = {"config": config_file_from_args(args),
+                      **effective_settings(config)}
     session = None
     try:
         with sigterm_as_interrupt():
@@ -322,8 +333,9 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     finally:
         if session is not None:
             session.close()
-    print(format_result(result, scenario), file=sys.stderr)
-    print(f"wrote {out}", file=sys.stderr)
+    # the summary goes to stdout, unless stdout carries the JSON record
+    print(format_result(result, scenario), file=sys.stderr if args.json else sys.stdout)
+    print(f"wrote {out}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(result.record))
-    return 0
+    return 1 if args.exit_code and not result.record["success"] else 0

@@ -60,13 +60,17 @@ class ZenohVessels:
         # express: no batching delay. BLOCK: an observation must never be dropped (with the
         # default DROP, observations crossing a router got lost now and then under load, and
         # in lockstep a lost one costs the whole action deadline).
+        # Encodings: observations are asvnav's binary struct, the episode message is JSON.
+        obs_encoding = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("asvnav.obs")
         self._pubs = {
             i: session.declare_publisher(P.obs_key(run, i), express=True,
                                          congestion_control=zenoh.CongestionControl.BLOCK,
-                                         priority=zenoh.Priority.INTERACTIVE_HIGH)
+                                         priority=zenoh.Priority.INTERACTIVE_HIGH,
+                                         encoding=obs_encoding)
             for i in range(self.n)}
         self._episode_pub = session.declare_publisher(
-            P.episode_key(run), congestion_control=zenoh.CongestionControl.BLOCK)
+            P.episode_key(run), congestion_control=zenoh.CongestionControl.BLOCK,
+            encoding=zenoh.Encoding.APPLICATION_JSON)
         self._action_sub = session.declare_subscriber(
             P.any_vessel_key(run, "action"),
             zenoh.handlers.Callback(self._on_action, indirect=False))
