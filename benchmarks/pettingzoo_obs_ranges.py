@@ -9,6 +9,7 @@ prints, per slot group, the smallest and largest value seen and the env's bound.
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 from tqdm import tqdm
@@ -51,9 +52,17 @@ def main() -> None:
                 break
             obs, *_ = env.step({a: int(rng.integers(9)) for a in env.agents})
     bound = env.observation_space("vessel_0").high
-    print(f"{'slots':16} {'seen min':>10} {'seen max':>10} {'bound':>10}")
+    print(f"{'slots':16} {'seen min':>10} {'seen max':>10} {'bound':>10} {'max/bound':>10}")
+    figures = {}
     for name, idx in GROUPS.items():
-        print(f"{name:16} {lo[idx].min():10.2f} {hi[idx].max():10.2f} {bound[idx].max():10.2f}")
+        seen = max(-lo[idx].min(), hi[idx].max())
+        ratio = seen / bound[idx].max()
+        print(f"{name:16} {lo[idx].min():10.2f} {hi[idx].max():10.2f} {bound[idx].max():10.2f} "
+              f"{ratio:10.4f}")
+        figures[name] = {"seen_min": float(lo[idx].min()), "seen_max": float(hi[idx].max()),
+                         "bound": float(bound[idx].max()), "ratio": float(ratio)}
+    print(json.dumps({"benchmark": "pettingzoo_obs_ranges", "episodes": args.episodes,
+                      "max_cycles": args.max_cycles, "slots": figures}))
 
 
 if __name__ == "__main__":
