@@ -129,8 +129,12 @@ def stamp(model: onnx.ModelProto, meta: dict[str, str]) -> tuple[bytes, str]:
     """Fill in the producer, model version and graph doc strings (`describe`), replace the
     model's metadata_props with `meta` plus the model id; returns the serialized model and
     its id. The id hashes everything but metadata_props."""
-    step = json.loads(meta.get(META["step"], "null"))
-    describe(model, step if isinstance(step, int) else None)
+    try:  # model_version: the recorded step if it is one (stamp also takes foreign metadata)
+        step = json.loads(meta.get(META["step"], "null"))
+    except ValueError:
+        step = None
+    ok = isinstance(step, int) and not isinstance(step, bool) and 0 <= step < 2**63
+    describe(model, step if ok else None)
     del model.metadata_props[:]
     onnx.helper.set_model_props(model, meta)
     model_id = model_content_hash(model.SerializeToString())
