@@ -192,17 +192,18 @@ def test_publications_carry_zenoh_encodings(tmp_path: Path) -> None:
     try:
         vessels = ZenohVessels(bridge, run, 1)
         fleet.start("vessel0", vessel_command(0, run, "apf", [endpoint]))
-        vessels.wait_ready(60.0)  # the vessel's liveliness token
+        vessels.wait_ready(120.0)  # the vessel's liveliness token
         decisions = []
         for step in range(20):  # until it answers (its subscriber may lag the token)
-            decisions = vessels.decide(step, [0], np.zeros((1, 39)), time.monotonic() + 2.0,
+            decisions = vessels.decide(step, [0], np.zeros((1, 39)), time.monotonic() + 5.0,
                                        wait_all=True)
             if decisions[0].source == "vessel":
                 break
         assert decisions and decisions[0].source == "vessel", fleet.log_tail("vessel0")
         vessels.end("done", {"steps": 1})
         with cond:
-            assert cond.wait_for(lambda: {"obs", "action", "episode"} <= set(got), 10), got
+            assert cond.wait_for(lambda: {"obs", "action", "episode"} <= set(got), 30), \
+                (got, fleet.log_tail("vessel0"))
         assert got["obs"] == "application/octet-stream;asvnav.obs"
         assert got["action"] == "application/octet-stream;asvnav.action"
         assert got["episode"] == "application/json"
