@@ -50,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_ray_argument(p)
     p.add_argument("--out", default=None, type=output_file(".json"),
                    help="output JSON (default out/results.json)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -196,7 +197,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     per_seed: dict[int, list[dict]] = {}
     with ray_executor(args.ray, args.workers) as executor, \
-            tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}") as bar:
+            tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}",
+                 disable=args.no_progress) as bar:
 
         def one(seed: int) -> list[dict]:
             return evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
