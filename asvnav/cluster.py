@@ -92,7 +92,10 @@ def connect(address: str, num_cpus: int | None = None) -> Iterator[ClusterInfo]:
         # makes it use 127.0.0.1.
         restore = os.environ.get(_SINGLE_HOST_ENV)
         os.environ[_SINGLE_HOST_ENV] = "0"
-        kwargs.update(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False)
+        # address="local": always a new instance, never the latest `ray start` cluster of
+        # this machine, which a bare ray.init() would connect to
+        kwargs.update(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
+                      include_dashboard=False)
     else:
         kwargs["address"] = address
     ray = import_ray()

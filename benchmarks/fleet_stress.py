@@ -96,7 +96,7 @@ def run_stress(scenario: str, period: float, steps: int, status_every: float,
     with VesselFleet(workdir / "logs") as fleet:
         for i in range(n):
             fleet.start(f"vessel{i}", vessel_command(
-                i, run, "adaptive-iqn", [ep], model=str(fp32), extra=("--mode", "client")))
+                i, run, "adaptive-iqn", [ep], model=str(fp32), extra=("--zenoh-mode", "client")))
         vessels = ZenohVessels(session, run, n)
         vessels.wait_ready(120)
         q = subprocess.Popen([sys.executable, "-c", QUERIER, ep, run, str(n), str(status_every),

@@ -77,7 +77,7 @@ def fleet_env(tmp_path_factory):
             policy, extra = ("apf", ()) if i < N_APF else (
                 "dqn", ("--model", str(models / "dqn.onnx")))
             procs.start(f"vessel{i}", vessel_command(i, run, policy, [ep],
-                                                     extra=("--mode", "client", *extra)))
+                                                     extra=("--zenoh-mode", "client", *extra)))
         env = {"run": run, "ep": ep, "procs": procs, "models": models, "tmp": tmp,
                "zargs": ["--connect", ep, "--no-multicast-scouting"],
                "model_id": model_id_of(data)}
@@ -281,7 +281,7 @@ def test_watch_cli_runs_for_its_duration(fleet_env):
 ])
 def test_bad_arguments_are_one_line_errors(argv, msg):
     r = asvnav("fleet", *argv, "--no-multicast-scouting", "--connect",
-               f"tcp/127.0.0.1:{free_tcp_port()}", "--mode", "peer")
+               f"tcp/127.0.0.1:{free_tcp_port()}", "--zenoh-mode", "peer")
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
 
 
@@ -322,12 +322,12 @@ def test_status_row_of_odd_bodies(body):
 
 def test_client_without_router_retries_then_gives_up_clearly():
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    r = asvnav("vessel", "--id", "0", "--run", "noroute", "--policy", "apf", "--mode", "client",
+    r = asvnav("vessel", "--id", "0", "--run", "noroute", "--policy", "apf", "--zenoh-mode", "client",
                "--connect", ep, "--no-multicast-scouting", "--connect-timeout", "1.5")
     assert r.returncode == 2, r.stderr
     assert "cannot reach the Zenoh router yet" in r.stderr  # the retry's log line
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("asvnav: error: cannot open the Zenoh session") and "gave up" in last
-    r = asvnav("fleet", "status", "--run", "x", "--mode", "client", "--connect", ep,
+    r = asvnav("fleet", "status", "--run", "x", "--zenoh-mode", "client", "--connect", ep,
                "--no-multicast-scouting", "--connect-timeout", "0")
     assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
