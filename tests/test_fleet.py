@@ -322,8 +322,8 @@ def test_status_row_of_odd_bodies(body):
 
 def test_client_without_router_retries_then_gives_up_clearly():
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    r = asvnav("vessel", "--id", "0", "--run", "noroute", "--policy", "apf", "--zenoh-mode", "client",
-               "--connect", ep, "--no-multicast-scouting", "--connect-timeout", "1.5")
+    r = asvnav("vessel", "--id", "0", "--run", "noroute", "--policy", "apf", "--zenoh-mode",
+               "client", "--connect", ep, "--no-multicast-scouting", "--connect-timeout", "1.5")
     assert r.returncode == 2, r.stderr
     assert "cannot reach the Zenoh router yet" in r.stderr  # the retry's log line
     last = r.stderr.strip().splitlines()[-1]
