@@ -33,7 +33,7 @@ import secrets
 import struct
 import time
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, TypeGuard
 
 import numpy as np
 
@@ -623,7 +623,7 @@ def _brief(value: Any) -> str:
     return printable(repr(value), 40)
 
 
-def _is_int(value: Any) -> bool:
+def _is_int(value: Any) -> TypeGuard[int]:
     """True for a JSON integer (not a bool, not a float)."""
     return type(value) is int
 

@@ -200,7 +200,8 @@ class Fleet:
                     if q is None:
                         q = queriers[vid] = self.session.declare_querier(
                             keys[vid], timeout=max(0.1, min(try_s, deadline - now)))
-                    if not q.matching_status.matching:
+                    # zenoh's stub says bool; the property is a MatchingStatus
+                    if not q.matching_status.matching:  # type: ignore[union-attr]
                         continue
                     pending[vid] = (q.get(payload=payload), now)
                     sent.add(vid)

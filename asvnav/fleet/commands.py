@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 import time
-from typing import Any
+from typing import Any, cast
 
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
@@ -127,7 +127,7 @@ def status_row(vid: int, body: dict[str, Any]) -> dict[str, Any]:
     if fallbacks is None:  # the vessel's own HOLDs
         counts = [body.get(k) for k in ("nonfinite_obs", "policy_errors")]
         if all(isinstance(c, int) and not isinstance(c, bool) for c in counts):
-            fallbacks = sum(counts)
+            fallbacks = sum(cast(list[int], counts))
     return {"vessel": vid, "model_id": body.get("model_id"), "swaps": body.get("swaps"),
             "memory_resets": body.get("memory_resets"), "decisions": body.get("decisions"),
             "interventions": body.get("interventions"),

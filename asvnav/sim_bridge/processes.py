@@ -19,6 +19,7 @@ import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import IO
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +65,8 @@ def _signals_deferred() -> Iterator[None]:
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
-        for sig in pending:
-            signal.raise_signal(sig)
+        for signum in pending:
+            signal.raise_signal(signum)
 
 
 class VesselFleet:
@@ -80,7 +81,7 @@ class VesselFleet:
     def start(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None
               ) -> subprocess.Popen[bytes]:
         """Start `argv` as child `name` in a new process group."""
-        out: int | object = subprocess.DEVNULL
+        out: int | IO[bytes] = subprocess.DEVNULL
         fh = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)

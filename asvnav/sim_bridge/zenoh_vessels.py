@@ -229,8 +229,10 @@ class ZenohVessels:
                 if why:
                     raise RuntimeError(why)
                 no_token = [i for i in range(self.n) if i not in self._present]
+                # zenoh's stub says bool; the property is a MatchingStatus
+                pubs = self._pubs
                 no_sub = [i for i in range(self.n)
-                          if not self._pubs[i].matching_status.matching]
+                          if not pubs[i].matching_status.matching]  # type: ignore[attr-defined]
                 missing = sorted(set(no_token) | set(no_sub))
                 if not missing:
                     self._started = True
@@ -366,7 +368,9 @@ class ZenohVessels:
 
     def close(self) -> None:
         """Undeclare everything (the session stays open)."""
-        for ent in (self._action_sub, self._alive_sub, self._episode_pub, *self._pubs.values()):
+        ents: list[zenoh.Subscriber[Any] | zenoh.Publisher] = [
+            self._action_sub, self._alive_sub, self._episode_pub, *self._pubs.values()]
+        for ent in ents:
             try:
                 ent.undeclare()
             except zenoh.ZError:
