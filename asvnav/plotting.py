@@ -5,6 +5,7 @@ matplotlib is an optional extra (`asvnav[viz]`); it is imported only when drawin
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -92,7 +93,8 @@ def draw_trajectories(ax: Any, trajectories: Sequence[np.ndarray],
             ax.plot(*traj[-1], "s", color="red", ms=7, zorder=6, mfc="none", mew=2)
 
 
-def render_scenario_png(sc: Scenario, out: str | Path, trajectories: Sequence[np.ndarray] = (),
+def render_scenario_png(sc: Scenario, out: str | os.PathLike[str],
+                        trajectories: Sequence[np.ndarray] = (),
                         outcomes: Sequence[str] | None = None, title: str | None = None) -> Path:
     """Write a PNG of a scenario (and optional trajectories); returns the path."""
     plt = pyplot()

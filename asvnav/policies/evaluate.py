@@ -19,7 +19,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -87,6 +87,14 @@ def collision_kinds(sim: BatchSim, live: np.ndarray, collided: np.ndarray
     return out
 
 
+class _KeyedPolicy(Protocol):
+    """A policy that also decides by keys (see `rollout`)."""
+
+    def act_keyed(self, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """obs float [B, 39], keys int64 [B, 3] -> int64 [B] actions."""
+        ...
+
+
 def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVAL_TIME_LIMIT,
             keep_trajectories: bool = True, decimals: int = 3,
             first_index: int = 0) -> list[dict[str, Any]]:
@@ -124,7 +132,7 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
             # use too, so that a distributed run reproduces this one exactly
             keys = np.column_stack([episode_keys[idx[:, 0]], idx[:, 1],
                                     np.full(len(idx), t)]).astype(np.int64)
-            acts = policy.act_keyed(obs, keys)
+            acts = cast(_KeyedPolicy, policy).act_keyed(obs, keys)
             changed = getattr(policy, "last_changed", None)  # a safety layer's changes
             if changed is not None and len(changed) == len(acts):
                 interventions[live] += changed

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import cast
 
 import numpy as np
 
@@ -256,7 +257,7 @@ class RVOPolicy:
         v_pref = self.preferred_velocity(arr)
         if exact:
             cand, _ = self._candidates(v_pref)
-            return self._contains_exact(cand, cones).any(axis=1)
+            return cast(np.ndarray, self._contains_exact(cand, cones).any(axis=1))
         return self._blocked_fast(v_pref, cones)
 
     def _contains_exact(self, cand: np.ndarray, cones: dict[str, np.ndarray]) -> np.ndarray:

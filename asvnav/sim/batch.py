@@ -233,7 +233,9 @@ class BatchSim:
         if kern is K.step_batch_parallel:
             import numba
 
-            numba.set_num_threads(min(self.threads, numba.config.NUMBA_NUM_THREADS))
+            # numba.config sets its attributes at import time, invisible to a type checker
+            max_threads = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]
+            numba.set_num_threads(min(self.threads, max_threads))
         obs = self.obs
         kern(mask, acts, self.pos, self.theta, self.speed, self.vel, self.goal, self.active,
              self.n_vessels, self.vessel_params, self.env_params, self.core_pos, self.core_cw,

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+from typing import Any
 
 import numpy as np
 
@@ -38,7 +39,7 @@ try:  # numba is an optional extra: `asvnav[fast]`
         """Like `jit`, with `prange` loops spread over threads."""
         return numba.njit(cache=True, fastmath=False, nogil=True, parallel=True)(func)
 
-    prange = numba.prange
+    prange: Any = numba.prange  # the fallback below binds the builtin range
 except ImportError:  # pragma: no cover - exercised by the pure-Python parity test
     HAVE_NUMBA = False
 

@@ -7,6 +7,7 @@ import numpy as np
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import PAPER_SCHEDULE, generate_for_stage
 from asvnav.sim.layout import OBS_DIM
+from asvnav.sim.scenario import Scenario
 
 
 def _steer(obs: np.ndarray) -> np.ndarray:
@@ -30,7 +31,7 @@ def sample_observations(n: int, seed: int = 0, n_envs: int = 16,
     sim = BatchSim(n_envs, max_vessels=7, max_cores=8, max_obstacles=8, time_limit=200)
     k = 0
 
-    def fresh() -> object:
+    def fresh() -> Scenario:
         nonlocal k
         st = PAPER_SCHEDULE[k % len(PAPER_SCHEDULE)]
         k += 1
