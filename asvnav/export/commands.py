@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from asvnav.argtypes import non_negative_int, output_file, positive_int
 from asvnav.cli import add_group
@@ -104,7 +104,7 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
         looked = ", ".join(str(d) for d in models_search_path())
         raise UserError(f"no shipped models found (looked in: {looked}); pass a model file "
                         "with --model, or reinstall asvnav from a wheel that carries them")
-    rows = []
+    rows: list[dict[str, Any]] = []
     for path in sorted(folder.glob("*.onnx")):
         try:
             model = OnnxModel.load(path)

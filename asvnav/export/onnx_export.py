@@ -241,7 +241,7 @@ def to_onnx(
         torch.onnx.export(
             wrapper,
             args,
-            buf,
+            buf,  # type: ignore[arg-type]  # torch's stub omits the file-like objects it takes
             dynamo=False,
             input_names=list(GRAPH_INPUTS[algo]),
             output_names=list(GRAPH_OUTPUTS[algo]),

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -28,6 +28,9 @@ from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_scenario
 from asvnav.sim.layout import action_energy
 from asvnav.sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from asvnav.training.networks import IQN
 
 #: Vessels per forward pass in `greedy_actions` (x K rows): keeps activations in L2 cache.
 ACT_CHUNK = 32
@@ -45,11 +48,12 @@ def greedy_actions(net: nn.Module, obs: torch.Tensor, n_quantiles: int = 32, cva
     if getattr(net, "algo", "dqn") != "iqn":
         return net(obs).argmax(dim=-1)
     taus = torch.rand(1, n_quantiles, generator=generator).to(obs.device) * cvar
-    embedding = net.quantile_embedding(taus)  # [1, K, 312]
+    iqn = cast("IQN", net)  # algo "iqn"
+    embedding = iqn.quantile_embedding(taus)  # [1, K, 312]
     out = []
     for i in range(0, obs.shape[0], ACT_CHUNK):
-        features = net.encode(obs[i:i + ACT_CHUNK]).unsqueeze(1)  # [b, 1, 312]
-        q = net.head(features * embedding).mean(dim=1)  # [b, 9]
+        features = iqn.encode(obs[i:i + ACT_CHUNK]).unsqueeze(1)  # [b, 1, 312]
+        q = iqn.head(features * embedding).mean(dim=1)  # [b, 9]
         out.append(q.argmax(dim=-1))
     return out[0] if len(out) == 1 else torch.cat(out)
 

@@ -18,7 +18,7 @@ a reference `state_dict` loads with `load_state_dict` directly, no key mapping n
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -102,10 +102,15 @@ class _Encoders(nn.Module):
             dim=-1,
         )
 
+    def encoder_linears(self) -> tuple[nn.Linear, nn.Linear, nn.Linear]:
+        """The Linear layers of the self, static and dynamic encoders (not copies)."""
+        return (cast(nn.Linear, self.self_encoder[0]), cast(nn.Linear, self.static_encoder[0]),
+                cast(nn.Linear, self.dynamic_encoder[0]))
+
     def fused_encoder(self) -> nn.Linear:
         """The three encoders as one block-diagonal Linear 39 -> 312 (a copy of the current
         weights; ReLU not included). Same function, fewer graph nodes for export."""
-        encoders = (self.self_encoder[0], self.static_encoder[0], self.dynamic_encoder[0])
+        encoders = self.encoder_linears()
         fused = nn.Linear(sum(e.in_features for e in encoders), self.feature_dimension)
         with torch.no_grad():
             fused.weight.zero_()
@@ -138,6 +143,7 @@ class IQN(_Encoders):
     """Implicit quantile network: (obs [B, 39], taus [B, K]) -> quantiles [B, K, 9]."""
 
     algo = "iqn"
+    cos_basis: torch.Tensor  # a buffer: pi * i, i = 0..63, float32 [64]
 
     def __init__(self, **params: int) -> None:
         super().__init__(**params)
@@ -212,7 +218,7 @@ def detect_algo(state_dict: dict[str, Any]) -> str:
     return "iqn" if any(k.startswith("cos_embedding.") for k in state_dict) else "dqn"
 
 
-def export_wrapper(net: IQN | DQN) -> nn.Module:
+def export_wrapper(net: IQN | DQN) -> IQNExportWrapper | DQNExportWrapper:
     """The module that `asvnav export` traces for `net`."""
     if isinstance(net, IQN):
         return IQNExportWrapper(net)

@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -62,7 +62,7 @@ from asvnav.training.config import (
     to_dict,
 )
 from asvnav.training.evaluation import eval_scenarios, evaluate_network, greedy_actions
-from asvnav.training.networks import build_network
+from asvnav.training.networks import IQN, build_network
 from asvnav.training.replay import ReplayBuffer
 
 log = logging.getLogger(__name__)
@@ -178,8 +178,9 @@ LEARNING_RULES: dict[str, tuple[Callable[..., torch.Tensor],
 def fused_parameters(net: nn.Module) -> list[torch.Tensor]:
     """The IQN parameters in `FusedIQNLoss` order: self/static/dynamic encoder, cos
     embedding, hidden, hidden_2, output (weight, bias each)."""
-    layers = (net.self_encoder[0], net.static_encoder[0], net.dynamic_encoder[0],
-              net.cos_embedding, net.hidden_layer, net.hidden_layer_2, net.output_layer)
+    iqn = cast(IQN, net)
+    layers = (*iqn.encoder_linears(),
+              iqn.cos_embedding, iqn.hidden_layer, iqn.hidden_layer_2, iqn.output_layer)
     return [t for layer in layers for t in (layer.weight, layer.bias)]
 
 
