@@ -185,3 +185,39 @@ def test_vortex_fit_recovers_a_single_vortex(clockwise):
         w = complex(kre, kim) / complex(dx, dy)
         assert (w.real, -w.imag) == pytest.approx(tuple(current_at(sc, np.array([q]))[0]),
                                                    abs=1e-4)
+
+
+def test_filter_shields_outside_decisions_like_the_wrapped_policy():
+    # a level-4-like random scene: the layer over steer-to-goal, called as a wrapper and as
+    # a filter of the same proposals, decides the same and keeps the same memories
+    from asvnav.sim.generate import generate_scenario
+
+    rng = np.random.default_rng(3)
+    scs = [generate_scenario(rng, 7, 8, 8, 40.0) for _ in range(3)]
+    sim = BatchSim(3, max_vessels=7, max_cores=8, max_obstacles=8, time_limit=200)
+    sim.reset(scs)
+    steer = SteerToGoalPolicy()
+    wrapped, outside = ShieldedPolicy(SteerToGoalPolicy()), ShieldedPolicy(None)
+    changed = 0
+    for _ in range(60):
+        live = sim.active & sim.running[:, None]
+        if not live.any():
+            break
+        obs = sim.obs[live]
+        e, r = np.nonzero(live)
+        keys = np.stack([e, r, sim.steps[e]], axis=1)
+        a = wrapped.act_keyed(obs, keys)
+        base = steer.act(obs)
+        b = outside.filter(obs, keys, base, outside._near[base])
+        np.testing.assert_array_equal(a, b)
+        changed += int(outside.last_changed.sum())
+        acts = np.zeros((3, sim.R), dtype=np.int64)
+        acts[live] = a
+        sim.step(acts)
+    assert changed > 0 and outside.interventions == wrapped.interventions == changed
+    with pytest.raises(TypeError, match="filter"):
+        outside.act(obs)
+    with pytest.raises(ValueError, match="base actions"):
+        outside.filter(obs[:1], keys[:1], np.array([9]), np.zeros((1, 9)))
+    with pytest.raises(ValueError, match="keys"):
+        outside.filter(obs[:1], keys[:1, :2], base[:1], np.zeros((1, 9)))

@@ -528,3 +528,38 @@ def test_plot_learning_curves(tmp_path: Path, capsys: pytest.CaptureFixture) -> 
     (tmp_path / "noeval/metrics.jsonl").write_text("")
     rc, text = _cli(capsys, "plot", str(tmp_path / "noeval"), "--out", str(out))
     assert rc == 2 and "no evaluation lines" in text
+
+
+# ------------------------------------------------------------ the safety layer in the loop
+
+
+def test_shielded_evaluation_keeps_the_steering_net_off_the_obstacle() -> None:
+    from asvnav.policies.shield import ShieldedPolicy
+    from tests.test_shield import HEAD_ON
+
+    plain = evaluate_network(_SteerNet(), [HEAD_ON], [0], time_limit=300)
+    assert plain["collision_rate"] == 1.0  # head on, both steer straight at their goals
+    shield = ShieldedPolicy(None)
+    safe = evaluate_network(_SteerNet(), [HEAD_ON], [0], time_limit=300, shield=shield)
+    assert safe["collision_rate"] == 0.0 and safe["success_rate"] == 1.0
+    assert shield.interventions > 0 and shield.memory_starts == 2
+
+
+def test_shield_fields_keep_old_run_hashes_and_validate() -> None:
+    plain = C.learning_dict(C.TrainConfig())
+    assert not {"shield", "shield_penalty", "shield_horizon", "init_from"} & set(plain)
+    shielded = C.learning_dict(C.TrainConfig(shield=True, shield_penalty=-5.0))
+    assert shielded["shield"] is True and shielded["shield_penalty"] == -5.0
+    for bad in ({"shield_penalty": 1.0}, {"shield_horizon": 0.0}, {"shield_margin": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            C.validate(C.TrainConfig(**bad))  # type: ignore[arg-type]
+
+
+def test_shielded_training_run_logs_interventions(tmp_path: Path) -> None:
+    cfg = tiny(schedule="4x2x3", shield=True, shield_penalty=-5.0, save_replay=False)
+    summary = train(cfg, tmp_path / "run", progress=False)
+    assert summary["finished"]
+    rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").open()]
+    changed = [r["charts/shield_changed"] for r in rows if "charts/shield_changed" in r]
+    assert changed and all(0.0 <= x <= 1.0 for x in changed) and max(changed) > 0.0
+    assert C.from_dict(json.loads((tmp_path / "run/config.json").read_text())) == cfg

@@ -384,13 +384,14 @@ class ShieldedPolicy:
     step)) use and update each vessel's memory; `act(obs)` without keys treats every row
     as a vessel seen for the first time (no memory). Not thread-safe.
 
-    Parameters: base policy; horizon (s) of the prediction; margin (m), the clearance an
+    Parameters: base policy (None: a layer that only `filter`s decisions taken
+    elsewhere); horizon (s) of the prediction; margin (m), the clearance an
     action must keep, plus margin_per_current (s) times the measured current speed (m/s);
     current model ("constant", "linear" or "vortex"); the vessel's own constants
     (`VesselParams`, the paper's by default) and the radius assumed for other vessels.
     """
 
-    def __init__(self, base: Policy, horizon: float = 3.0, margin: float = 1.0,
+    def __init__(self, base: Policy | None, horizon: float = 3.0, margin: float = 1.0,
                  current: str = "linear", margin_per_current: float = 0.0,
                  vessel: VesselParams | None = None, other_radius: float = 0.8) -> None:
         vp = vessel if vessel is not None else VesselParams()
@@ -408,7 +409,7 @@ class ShieldedPolicy:
             raise ValueError(f"shield current model must be one of "
                              f"{', '.join(CURRENT_MODELS)}, got {current!r}")
         self.base = base
-        self.name = f"{base.name}+shield"
+        self.name = f"{base.name}+shield" if base is not None else "shield"
         self.horizon = float(horizon)
         self.margin = float(margin)
         self.margin_per_current = float(margin_per_current)
@@ -510,6 +511,8 @@ class ShieldedPolicy:
               ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """(base actions int [B], preference scores [B, 9], base info)."""
         base = self.base
+        if base is None:
+            raise TypeError("this safety layer has no base policy: use filter()")
         info: dict[str, np.ndarray] = {}
         scores = None
         if self._has_scores:
@@ -536,6 +539,22 @@ class ShieldedPolicy:
         else:
             slots, fresh = np.full(B, -1, dtype=np.int64), np.ones(B, dtype=bool)
         base_act, scores, info = self._base(obs, keys)
+        acts, changed, clear, none_safe, margin = self._apply(obs, keys, slots, fresh,
+                                                              base_act, scores)
+        if want_info:
+            info = dict(info)
+            info.update(shield_safe=clear >= margin[:, None], shield_clearance=clear,
+                        shield_margin=margin,
+                        shield_none_safe=none_safe, shield_changed=changed,
+                        base_action=base_act)
+        return acts, info
+
+    def _apply(self, obs: np.ndarray, keys: np.ndarray | None, slots: np.ndarray,
+               fresh: np.ndarray, base_act: np.ndarray, scores: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Run the kernel on checked rows; update memories and counters. Returns (actions
+        [B], changed [B], clearance [B, 9], none_safe [B], margin [B])."""
+        B = len(obs)
         acts = np.empty(B, dtype=np.int64)
         clear = np.empty((B, N_ACTIONS))
         tviol = np.empty((B, N_ACTIONS))
@@ -563,13 +582,27 @@ class ShieldedPolicy:
         self.memory_starts += int(np.count_nonzero(fresh & (slots >= 0)))
         self.decisions += B
         self.interventions += int(changed.sum())
-        if want_info:
-            info = dict(info)
-            info.update(shield_safe=clear >= margin[:, None], shield_clearance=clear,
-                        shield_margin=margin,
-                        shield_none_safe=none_safe, shield_changed=changed,
-                        base_action=base_act)
-        return acts, info
+        return acts, changed, clear, none_safe, margin
+
+    def filter(self, obs: np.ndarray, keys: np.ndarray, base_act: np.ndarray,
+               scores: np.ndarray) -> np.ndarray:
+        """Shield decisions taken elsewhere (e.g. by a network in training): obs float
+        [B, 39], keys int [B, 3] (episode, vessel id, step), the proposed actions int [B]
+        and the proposer's preference scores float [B, 9] (higher is preferred). Returns
+        the actions int64 [B]; `last_changed` and `last_none_safe` tell what happened. The
+        base policy is not called."""
+        obs = check_obs(obs)
+        B = len(obs)
+        keys = np.asarray(keys, dtype=np.int64)
+        base_act = np.asarray(base_act, dtype=np.int64)
+        scores = np.ascontiguousarray(scores, dtype=np.float64)
+        if keys.shape != (B, 3) or base_act.shape != (B,) or scores.shape != (B, N_ACTIONS):
+            raise ValueError(f"filter needs keys [B, 3], base_act [B], scores [B, 9] for "
+                             f"B = {B}, got {keys.shape}, {base_act.shape}, {scores.shape}")
+        if B and not ((base_act >= 0) & (base_act < N_ACTIONS)).all():
+            raise ValueError("filter: base actions must be in [0, 9)")
+        slots, fresh = self._slots_for(keys)
+        return self._apply(obs, keys, slots, fresh, base_act, scores)[0]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (no memory: every row is a new vessel)."""
@@ -617,10 +650,14 @@ class ShieldedPolicy:
     @property
     def model_id(self) -> str:
         """The base policy's model id (or its name)."""
+        if self.base is None:
+            return self.name
         return str(getattr(self.base, "model_id", "") or self.base.name)
 
     def swap_model(self, new: Any) -> None:
         """Swap the base policy's model; the memories are kept."""
+        if self.base is None:
+            raise TypeError("this safety layer has no base policy to swap")
         self.base.swap_model(new)  # type: ignore[attr-defined]
 
     def __getattr__(self, name: str) -> Any:

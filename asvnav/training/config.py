@@ -110,6 +110,16 @@ class TrainConfig:
     """Save the replay buffer with the latest checkpoint (float32 npz) for exact resumes."""
     init_from: str = ""
     """Checkpoint whose online network starts the run (fine-tuning); empty: a fresh init."""
+    shield: bool = False
+    """Run the safety layer in the loop: the executed (and stored) action is the shielded
+    one, and the in-training evaluation is shielded too."""
+    shield_penalty: float = 0.0
+    """With `shield`: added to the reward of each decision the layer changed or found no
+    safe action for, so that the network learns to keep out of such states (0: none)."""
+    shield_horizon: float = 3.0
+    """With `shield`: the layer's prediction horizon (s)."""
+    shield_margin: float = 1.0
+    """With `shield`: the clearance (m) a safe action keeps."""
 
 
 #: Fields that do not change what is learned: not hashed, may change on resume.
@@ -184,6 +194,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ValueError(f"{name} must be in [0, 1], got {getattr(cfg, name)}")
     if not 0.0 < cfg.cvar <= 1.0:
         raise ValueError(f"cvar must be in (0, 1], got {cfg.cvar}")
+    if not -1000.0 <= cfg.shield_penalty <= 0.0:
+        raise ValueError(f"shield_penalty must be in [-1000, 0], got {cfg.shield_penalty}")
+    if not 0.0 < cfg.shield_horizon <= 10.0:
+        raise ValueError(f"shield_horizon must be in (0, 10] s, got {cfg.shield_horizon}")
+    if not 0.0 <= cfg.shield_margin <= 10.0:
+        raise ValueError(f"shield_margin must be in [0, 10] m, got {cfg.shield_margin}")
     resolve_schedule(cfg.schedule, cfg.total_steps)
     return cfg
 
@@ -211,10 +227,18 @@ def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
     return validate(TrainConfig(**values))
 
 
+#: Fields added after runs were made: hashed only when they differ from these defaults,
+#: so that the earlier runs keep their hash and resume.
+LATER_FIELDS: dict[str, Any] = {"init_from": "", "shield": False, "shield_penalty": 0.0,
+                                "shield_horizon": 3.0, "shield_margin": 1.0}
+
+
 def learning_dict(cfg: TrainConfig | dict[str, Any]) -> dict[str, Any]:
-    """The fields that change what is learned (everything but `RUNTIME_FIELDS`)."""
+    """The fields that change what is learned (everything but `RUNTIME_FIELDS`, and the
+    `LATER_FIELDS` at their defaults)."""
     d = to_dict(cfg) if isinstance(cfg, TrainConfig) else dict(cfg)
-    return {k: v for k, v in d.items() if k not in RUNTIME_FIELDS}
+    return {k: v for k, v in d.items() if k not in RUNTIME_FIELDS
+            and not (k in LATER_FIELDS and v == LATER_FIELDS[k])}
 
 
 def save_json(cfg: TrainConfig, path: Any) -> None:

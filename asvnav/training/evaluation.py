@@ -24,9 +24,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_scenario
-from asvnav.sim.layout import action_energy
+from asvnav.sim.layout import N_ACTIONS, action_energy
 from asvnav.sim.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -37,25 +38,48 @@ ACT_CHUNK = 32
 
 
 @torch.no_grad()
-def greedy_actions(net: nn.Module, obs: torch.Tensor, n_quantiles: int = 32, cvar: float = 1.0,
-                   generator: torch.Generator | None = None) -> torch.Tensor:
-    """Greedy actions int64 [B] for obs float32 [B, 39].
+def greedy_values(net: nn.Module, obs: torch.Tensor, n_quantiles: int = 32, cvar: float = 1.0,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """Action values float [B, 9] for obs float32 [B, 39].
 
-    IQN: argmax over actions of the mean of K = n_quantiles quantiles at taus phi * U(0,1)
-    (one draw of K taus shared by the batch, from `generator`). DQN: argmax of Q."""
+    IQN: the mean of K = n_quantiles quantiles at taus phi * U(0,1) (one draw of K taus
+    shared by the batch, from `generator`), i.e. the CVaR_phi estimate. DQN: Q."""
     if obs.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.int64, device=obs.device)
+        return torch.zeros(0, N_ACTIONS, device=obs.device)
     if getattr(net, "algo", "dqn") != "iqn":
-        return net(obs).argmax(dim=-1)
+        return cast(torch.Tensor, net(obs))
     taus = torch.rand(1, n_quantiles, generator=generator).to(obs.device) * cvar
     iqn = cast("IQN", net)  # algo "iqn"
     embedding = iqn.quantile_embedding(taus)  # [1, K, 312]
     out = []
     for i in range(0, obs.shape[0], ACT_CHUNK):
         features = iqn.encode(obs[i:i + ACT_CHUNK]).unsqueeze(1)  # [b, 1, 312]
-        q = iqn.head(features * embedding).mean(dim=1)  # [b, 9]
-        out.append(q.argmax(dim=-1))
+        out.append(iqn.head(features * embedding).mean(dim=1))  # [b, 9]
     return out[0] if len(out) == 1 else torch.cat(out)
+
+
+def greedy_actions(net: nn.Module, obs: torch.Tensor, n_quantiles: int = 32, cvar: float = 1.0,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """Greedy actions int64 [B] for obs float32 [B, 39]: the argmax of `greedy_values`."""
+    if obs.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64, device=obs.device)
+    return greedy_values(net, obs, n_quantiles, cvar, generator).argmax(dim=-1)
+
+
+def shielded_actions(shield: ShieldedPolicy, q: np.ndarray, obs: np.ndarray,
+                     keys: np.ndarray, proposed: np.ndarray | None = None) -> np.ndarray:
+    """Actions int64 [B] of the safety layer over a network's values q [B, 9] for obs
+    [B, 39] with decision keys [B, 3]. `proposed` int [B]: the actions put forward (e.g.
+    exploratory ones; default the argmax of q); a proposal that is not the argmax is
+    preferred by its nearness in the action table."""
+    greedy = q.argmax(axis=1)
+    if proposed is None:
+        proposed = greedy
+    scores = np.array(q, dtype=np.float64)
+    other = proposed != greedy
+    if other.any():
+        scores[other] = shield._near[proposed[other]]
+    return shield.filter(obs, keys, proposed, scores)
 
 
 def eval_scenarios(stages: Sequence[Stage], per_stage: int, min_start_goal: float,
@@ -78,8 +102,10 @@ def eval_scenarios(stages: Sequence[Stage], per_stage: int, min_start_goal: floa
 @torch.no_grad()
 def evaluate_network(net: nn.Module, scenarios: Sequence[Scenario], stage_of: Sequence[int],
                      *, n_quantiles: int = 32, cvar: float = 1.0, time_limit: int = 1000,
-                     seed: int = 0, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """Run every scenario greedily (one batched simulation) and summarize.
+                     seed: int = 0, device: torch.device | str = "cpu",
+                     shield: ShieldedPolicy | None = None) -> dict[str, Any]:
+    """Run every scenario greedily (one batched simulation), behind `shield` if given
+    (decision keys: scenario index, vessel slot, step), and summarize.
 
     Returns {"success_rate", "mean_return", "time", "energy", "collision_rate",
     "timeout_rate", "episodes", "seconds", "stage<k>/success_rate" (k from 1)}."""
@@ -104,7 +130,13 @@ def evaluate_network(net: nn.Module, scenarios: Sequence[Scenario], stage_of: Se
     while alive.any():
         live = sim.active & alive[:, None]
         obs = torch.from_numpy(sim.obs[live].astype(np.float32)).to(device)
-        acts = greedy_actions(net, obs, n_quantiles, cvar, gen).cpu().numpy()
+        if shield is None:
+            acts = greedy_actions(net, obs, n_quantiles, cvar, gen).cpu().numpy()
+        else:
+            q = greedy_values(net, obs, n_quantiles, cvar, gen).cpu().numpy()
+            e_idx, r_idx = np.nonzero(live)
+            keys = np.stack([e_idx, r_idx, steps[live]], axis=1)
+            acts = shielded_actions(shield, q, obs.cpu().numpy(), keys)
         actions[:] = 0
         actions[live] = acts
         energy[live] += action_energy(acts)

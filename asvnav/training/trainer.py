@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError
+from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
 from asvnav.sim.layout import N_ACTIONS
@@ -61,7 +62,13 @@ from asvnav.training.config import (
     save_json,
     to_dict,
 )
-from asvnav.training.evaluation import eval_scenarios, evaluate_network, greedy_actions
+from asvnav.training.evaluation import (
+    eval_scenarios,
+    evaluate_network,
+    greedy_actions,
+    greedy_values,
+    shielded_actions,
+)
 from asvnav.training.networks import IQN, build_network
 from asvnav.training.replay import ReplayBuffer
 
@@ -251,6 +258,13 @@ class FusedIQNLoss(torch.autograd.Function):
             col += W.shape[0]
         grads += [dWe, dbe, dW1, db1, dW2, db2, dW3, db3]
         return (None, None, None, None, None, None, *grads)
+
+
+def make_shield(cfg: TrainConfig) -> ShieldedPolicy | None:
+    """The safety layer of a run with `cfg.shield` (None without)."""
+    if not cfg.shield:
+        return None
+    return ShieldedPolicy(None, horizon=cfg.shield_horizon, margin=cfg.shield_margin)
 
 
 def linear_schedule(start: float, end: float, duration: float, t: int) -> float:
@@ -486,6 +500,11 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     # ---- one batched environment step: act for every active vessel, step, store, reset
     actions = np.zeros((E, sim.R), dtype=np.int64)
+    # the safety layer in the loop (cfg.shield): its memories are keyed by a per-env
+    # episode id (unique within this process; a resume starts fresh memories)
+    shield = make_shield(cfg)
+    episode_id = np.arange(E, dtype=np.int64)
+    next_episode_id = [E]
 
     def env_step(eps: float) -> None:
         live = sim.active & sim.running[:, None]  # every env runs (finished ones reset)
@@ -493,16 +512,32 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         n = len(obs)
         explore = act_rng.random(n) < eps
         acts = act_rng.integers(0, N_ACTIONS, size=n)
-        if not explore.all():  # one forward pass for the vessels that act greedily
-            greedy = ~explore
-            acts[greedy] = greedy_actions(q_net, torch.from_numpy(obs[greedy]).to(device),
-                                          cfg.n_action_quantiles, cfg.cvar, act_gen).cpu().numpy()
+        if shield is None:
+            if not explore.all():  # one forward pass for the vessels that act greedily
+                greedy = ~explore
+                acts[greedy] = greedy_actions(q_net, torch.from_numpy(obs[greedy]).to(device),
+                                              cfg.n_action_quantiles, cfg.cvar,
+                                              act_gen).cpu().numpy()
+        else:
+            q = greedy_values(q_net, torch.from_numpy(obs).to(device), cfg.n_action_quantiles,
+                              cfg.cvar, act_gen).cpu().numpy()
+            proposed = np.where(explore, acts, q.argmax(axis=1))
+            e_idx, r_idx = np.nonzero(live)
+            keys = np.stack([episode_id[e_idx], r_idx, sim.steps[e_idx]], axis=1)
+            acts = shielded_actions(shield, q, obs, keys, proposed)
+            replaced = shield.last_changed
+            for k, v in (("shield_changed", replaced.sum()), ("shield_decisions", n),
+                         ("shield_none_safe", shield.last_none_safe.sum())):
+                c.acc[k] = c.acc.get(k, 0.0) + float(v)
+            flagged = replaced | shield.last_none_safe
         actions[:] = 0
         actions[live] = acts
         res = sim.step(actions)
+        reward = res.reward[live].astype(np.float32)
+        if shield is not None and cfg.shield_penalty:  # states the layer had to act in
+            reward[flagged] += np.float32(cfg.shield_penalty)
         # every active vessel's transition; terminal = collision or goal (not the time limit)
-        rb.add(obs, acts, res.reward[live].astype(np.float32),
-               res.obs[live].astype(np.float32), res.terminated[live])
+        rb.add(obs, acts, reward, res.obs[live].astype(np.float32), res.terminated[live])
         ep_return[...] += res.reward
         ep_reached[...] |= res.reached & ~res.collision
         for e in np.flatnonzero(res.done):  # episode over: log it, start the next one
@@ -514,6 +549,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             c.acc["ep_success"] += float(ep_reached[e, :n_v].all())
             ep_return[e] = 0.0
             ep_reached[e] = False
+            episode_id[e] = next_episode_id[0]
+            next_episode_id[0] += 1
             sim.reset_at(int(e), generate_for_stage(scen_rng, stage_at(stages,
                                                                         c.global_step)[1]))
 
@@ -564,7 +601,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         res = evaluate_network(q_net, eval_set, eval_stage_of,
                                n_quantiles=cfg.n_action_quantiles, cvar=1.0,
                                time_limit=cfg.eval_time_limit, seed=cfg.eval_seed,
-                               device=device)
+                               device=device, shield=make_shield(cfg))
         c.last_eval_step = c.global_step
         c.eval_success_rate = res["success_rate"]
         write_metrics({f"eval/{k}": v for k, v in res.items()})
@@ -668,6 +705,9 @@ def _log_row(c: Counters, stages: tuple[Stage, ...], eps: float, sps: float,
         row["charts/episodic_return"] = a["ep_return"] / a["episodes"]
         row["charts/episodic_length"] = a["ep_length"] / a["episodes"]
         row["charts/episode_success"] = a["ep_success"] / a["episodes"]
+    if a.get("shield_decisions"):
+        row["charts/shield_changed"] = a["shield_changed"] / a["shield_decisions"]
+        row["charts/shield_none_safe"] = a["shield_none_safe"] / a["shield_decisions"]
     for k in a:
         a[k] = 0.0
     return row
