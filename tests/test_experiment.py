@@ -354,17 +354,277 @@ def test_paired_comparison_counts_episodes_one_by_one(run):
     for level, row in cmp.items():
         pairs = [(a["success"], b["success"]) for a, b in zip(ours, theirs, strict=True)
                  if str(a["level"]) == level]
-        assert row["n"] == len(pairs) == PER_LEVEL
+        assert row["pairs"] == len(pairs) == PER_LEVEL
         assert row["only_left"] == sum(a and not b for a, b in pairs)
         assert row["only_right"] == sum(b and not a for a, b in pairs)
-        assert row["both"] + row["only_left"] + row["only_right"] + row["neither"] == row["n"]
+        assert row["both"] + row["only_left"] + row["only_right"] + row["neither"] == \
+            row["pairs"]
     text = render(res, {}, "asvnav experiment ...")
     assert "| obstacles | 0 | 2 |" in text and "McNemar" in text
     # the real pair (asvnav's adaptive IQN and the reference's) is compared too
     real = paired(results, "obstacles", "adaptive-iqn", "ref-adaptive-iqn")
-    assert real is not None and all(row["n"] == PER_LEVEL for row in real.values())
+    assert real is not None and all(row["pairs"] == PER_LEVEL for row in real.values())
     without = copy.deepcopy(results)
     for s in without["sets"].values():
         del s["methods"]["adaptive-iqn"]
     assert paired(without, "obstacles", "adaptive-iqn", "ref-adaptive-iqn") is None
     assert "McNemar" not in render(without, {}, "asvnav experiment ...")
+
+
+# ------------------------------------------------------------------ over seeds
+
+SEEDS = [0, 1, 2]
+_V2_KEYS = ("stochastic", "seeds", "per_seed", "over_seeds", "seed_episodes", "note")
+
+
+@pytest.fixture(scope="module")
+def seeded(tmp_path_factory):
+    """A small experiment over seeds 0 1 2 (obstacle set, adaptive IQN and APF) through the
+    CLI, counting the evaluations per method and seed: (results, out, docs, calls)."""
+    from asvnav.experiments import protocol
+
+    tmp = tmp_path_factory.mktemp("seeded")
+    out, docs = tmp / "results", tmp / "docs" / "results.md"
+    calls: list[tuple[str, int]] = []
+    real = protocol.evaluate
+
+    def counting(scenarios, spec, seed=0, **kw):
+        calls.append((spec.name, seed))
+        return real(scenarios, spec, seed=seed, **kw)
+
+    argv = ["experiment", "--set", "obstacles", "--episodes-per-level", str(PER_LEVEL),
+            "--methods", "adaptive-iqn,apf", "--models", str(MODELS),
+            "--seeds", *map(str, SEEDS), "--out", str(out), "--docs", str(docs),
+            "--workers", "2", "--no-progress"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(protocol, "evaluate", counting)
+        assert main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    return results, out, docs, calls
+
+
+def _runs_of(res):
+    """Episode records per seed of one method's results, trajectories stripped."""
+    runs = {int(k): v for k, v in res["seed_episodes"].items()}
+    runs[res["seeds"][0]] = res["episodes"]
+    return {k: _strip(v) for k, v in sorted(runs.items())}
+
+
+def test_stochastic_methods_run_per_seed_deterministic_once(seeded):
+    from asvnav.policies.evaluate import summarize_seeds
+
+    results, _, _, calls = seeded
+    assert results["format_version"] == 2 and results["seeds"] == SEEDS
+    assert results["seed"] == SEEDS[0]
+    assert "--seeds 0 1 2" in results["command"]
+    assert sorted(calls) == [("adaptive-iqn", s) for s in SEEDS] + [("apf", 0)]
+    info = {m["name"]: m for m in results["methods"]}
+    assert info["adaptive-iqn"]["stochastic"] is True and info["apf"]["stochastic"] is False
+    per_method = results["sets"]["obstacles"]["methods"]
+    iqn, apf = per_method["adaptive-iqn"], per_method["apf"]
+    assert iqn["stochastic"] and iqn["seeds"] == SEEDS and set(iqn["seed_episodes"]) == {"1", "2"}
+    assert not apf["stochastic"] and apf["seeds"] == [0] and apf["seed_episodes"] == {}
+    assert "deterministic" in apf["note"] and "stands for every seed" in apf["note"]
+    for res in (iqn, apf):
+        runs = _runs_of(res)
+        assert list(res["per_seed"]) == [str(s) for s in runs]
+        for seed, recs in runs.items():
+            assert res["per_seed"][str(seed)] == summarize(recs)
+            assert [e["level"] for e in recs] == [lv for lv in range(5) for _ in range(PER_LEVEL)]
+        assert res["summary"] == res["per_seed"]["0"]
+        assert res["over_seeds"] == summarize_seeds([summarize(r) for r in runs.values()])
+    assert iqn["over_seeds"]["all"]["seeds"] == 3 and apf["over_seeds"]["all"]["seeds"] == 1
+
+
+def test_iqn_seeds_differ_and_the_same_seed_repeats(seeded, run):
+    results, _, _, _ = seeded
+    runs = _runs_of(results["sets"]["obstacles"]["methods"]["adaptive-iqn"])
+
+    def trace(recs):
+        return [[(v["outcome"], v["steps"], v["energy"]) for v in e["vessels"]] for e in recs]
+
+    assert trace(runs[0]) != trace(runs[1]) and trace(runs[1]) != trace(runs[2])
+    # seed 0 here is the single-seed run's seed 0 (another experiment, other methods)
+    single = run[0]["sets"]["obstacles"]["methods"]["adaptive-iqn"]["episodes"]
+    assert _strip(runs[0]) == _strip(single)
+
+
+def test_apf_does_not_depend_on_the_seed(tmp_path):
+    """What lets one APF run stand for every seed: another seed gives the same records."""
+    def once(seed: int) -> dict:
+        cfg = ExperimentConfig(sets=("no-obstacles",), episodes_per_level=1, methods=("apf",),
+                               models_dir=tmp_path, seed=seed, workers=1,
+                               out=tmp_path / "out", progress=False)
+        return run_experiment(cfg, note=lambda msg: None)["sets"]["no-obstacles"]["methods"]
+
+    a, b = once(0), once(7)
+    assert a["apf"]["episodes"] == b["apf"]["episodes"] and a["apf"]["stochastic"] is False
+
+
+def test_report_over_seeds(seeded):
+    from asvnav.experiments.report import basis, compare
+
+    results, out, docs, _ = seeded
+    text = docs.read_text()
+    assert "Judged on the mean success rate over seeds 0 1 2" in text
+    assert "that run stands for every seed" in text
+    over = results["sets"]["obstacles"]["methods"]["adaptive-iqn"]["over_seeds"]["4"]
+    row = (f"| Adaptive IQN | 3 seeds | {100 * over['success_mean']:.1f}% ± "
+           f"{100 * over['success_std']:.1f} [{100 * over['success_min']:.0f}, "
+           f"{100 * over['success_max']:.0f}] | {PER_LEVEL} | "
+           f"{over['collisions_obstacle_mean']:.1f} | {over['collisions_vessel_mean']:.1f} | "
+           f"{over['timeouts_mean']:.1f} |")
+    assert row in text
+    apf = results["sets"]["obstacles"]["methods"]["apf"]["summary"]["4"]
+    assert f"| APF | 1 (deterministic) | {100 * apf['success_rate']:.1f}% (one run) |" in text
+    # targets compare the means; with two seeds, the first seed alone
+    status, check = compare(results, "obstacles", "4", "adaptive-iqn", "apf", strict=False)
+    assert f"{100 * over['success_mean']:.1f}% vs {100 * apf['success_rate']:.1f}%" in check
+    assert status == (HOLDS if over["success_mean"] >= apf["success_rate"] else FAILS)
+    two = dict(results, seeds=[0, 1])
+    assert "seed 0 alone" in basis(two)
+    first = results["sets"]["obstacles"]["methods"]["adaptive-iqn"]["summary"]["4"]
+    _, check = compare(two, "obstacles", "4", "adaptive-iqn", "apf", strict=False)
+    assert f"{_pct0(first['success_rate'])} vs {_pct0(apf['success_rate'])}" in check
+    # --report-only rewrites the same report from results.json
+    before = docs.read_text()
+    docs.write_text("stale")
+    assert main(["experiment", "--report-only", "--out", str(out), "--docs", str(docs)]) == 0
+    assert docs.read_text() == before
+
+
+def _pct0(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def test_paired_test_pairs_every_seed(seeded):
+    from asvnav.experiments.report import paired, render
+
+    results, _, _, _ = seeded
+    res = copy.deepcopy(results)
+    methods = res["sets"]["obstacles"]["methods"]
+    methods["ref-adaptive-iqn"] = methods["apf"]  # stand-in: deterministic, one run
+    cmp = paired(res, "obstacles", "adaptive-iqn", "ref-adaptive-iqn")
+    ours = _runs_of(methods["adaptive-iqn"])
+    theirs = methods["apf"]["episodes"]
+    for level, row in cmp.items():
+        pairs = [(a["success"], b["success"]) for s in SEEDS
+                 for a, b in zip(ours[s], theirs, strict=True) if str(a["level"]) == level]
+        assert row["pairs"] == len(pairs) == len(SEEDS) * PER_LEVEL
+        assert row["only_left"] == sum(a and not b for a, b in pairs)
+        assert row["only_right"] == sum(b and not a for a, b in pairs)
+    text = render(res, {}, "asvnav experiment ...")
+    assert f"| obstacles | 0 | {len(SEEDS) * PER_LEVEL} |" in text
+    assert "3 pairs per scenario" in text
+    # a stochastic method whose other seeds' records are missing cannot be paired
+    del methods["adaptive-iqn"]["seed_episodes"]["2"]
+    with pytest.raises(ValueError, match="seed"):
+        paired(res, "obstacles", "adaptive-iqn", "ref-adaptive-iqn")
+
+
+def _as_format_1(results: dict) -> dict:
+    """A results dict as the format-1 writer (one seed, no seed keys) wrote it."""
+    old = copy.deepcopy(results)
+    old["format_version"] = 1
+    for key in ("seeds", "seeds_rule"):
+        old.pop(key)
+    for info in old["methods"]:
+        info.pop("stochastic")
+    for s in old["sets"].values():
+        for res in s["methods"].values():
+            for key in _V2_KEYS:
+                res.pop(key, None)
+    return old
+
+
+def test_report_only_reads_format_1_and_keeps_the_safety_block(run, tmp_path):
+    from asvnav.experiments.report import render
+
+    results, out, _ = run
+    assert results["seeds"] == [0] and "--seed 0" in results["command"]
+    old = _as_format_1(results)
+    old_out = tmp_path / "old"
+    (old_out / "figures").mkdir(parents=True)
+    (old_out / "results.json").write_text(json.dumps(old))
+    docs = tmp_path / "docs" / "results.md"
+    docs.parent.mkdir()
+    block = "<!-- safety:begin -->\n\n## Safe navigation\n\nkept\n<!-- safety:end -->"
+    docs.write_text("stale report\n\n" + block + "\n")
+    assert main(["experiment", "--report-only", "--out", str(old_out), "--docs",
+                 str(docs)]) == 0
+    text = docs.read_text()
+    assert "stale report" not in text and text.rstrip().endswith(block)
+    assert text.count("safety:begin") == 1
+    assert "Judged on the success rate with seed 0 alone" in text
+    # the format-1 report is the single-seed report without the randomness column's words
+    new = render(results, results["figures"], results["command"])
+    for words in ("stochastic: one run per seed", "deterministic: one run for every seed"):
+        new = new.replace(words, "-")
+    assert render(old, results["figures"], results["command"]) == new
+    for fig in ("fig4", "fig5", "fig6"):
+        assert (old_out / "figures" / F.FIGURE_FILES[fig]).is_file()
+
+
+def test_bad_seeds_are_one_line_errors(tmp_path, capsys):
+    from asvnav.experiments.protocol import check_seeds
+
+    base = ["experiment", "--out", str(tmp_path / "o"), "--episodes-per-level", "1",
+            "--methods", "apf", "--set", "no-obstacles"]
+    for bad in (["--seeds", "1", "-1"], ["--seeds", "x"], ["--seed", "1", "--seeds", "2"],
+                ["--seeds"]):
+        with pytest.raises(SystemExit) as exc:
+            main([*base, *bad])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert "Traceback" not in "\n".join(err) and "error:" in err[-1]
+        assert "--seed" in err[-1]
+    assert main([*base, "--seeds", "0", "1", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["asvnav: error: --seeds repeats a seed: 0 1 0"]
+    assert not (tmp_path / "o" / "results.json").exists()
+    for seeds in ((), (-1,), (1, 1), (True,)):
+        with pytest.raises(UserError, match="--seeds"):
+            check_seeds(seeds)
+    with pytest.raises(UserError, match="--seeds"):
+        run_experiment(ExperimentConfig(seeds=(2, 2), out=tmp_path), note=print)
+    # --report-only on a file that is not an experiment's results: one line
+    (tmp_path / "o").mkdir(exist_ok=True)
+    for content in ("[1, 2]", json.dumps({"format": "asvnav-experiment", "format_version": 99}),
+                    "{"):
+        (tmp_path / "o" / "results.json").write_text(content)
+        assert main(["experiment", "--report-only", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("asvnav: error:")
+
+
+def test_command_reproduces_the_seeds():
+    import shlex
+
+    from asvnav.cli import build_parser
+
+    for cfg, want in ((ExperimentConfig(seeds=(3, 1, 4)), [3, 1, 4]),
+                      (ExperimentConfig(seed=5), [5]), (ExperimentConfig(), [0])):
+        assert cfg.seeds == tuple(want) and cfg.seed == want[0]
+        argv = shlex.split(cfg.command())[1:]
+        args = build_parser(argv).parse_args(argv)
+        assert (args.seeds if args.seeds is not None else [args.seed]) == want
+
+
+def test_paired_over_seeds_counts_hand_built_pairs():
+    from asvnav.experiments.stats import paired_over_seeds, sign_test_p
+
+    def eps(successes, level=4):
+        return [{"scenario": f"s:{i}", "level": level, "success": ok}
+                for i, ok in enumerate(successes)]
+
+    left = {0: eps([True, True, False]), 1: eps([True, False, False])}
+    right = {0: eps([True, False, False]), 1: eps([False, False, True])}
+    row = paired_over_seeds(left, right)["4"]
+    assert row == {"pairs": 6, "both": 1, "only_left": 2, "only_right": 1, "neither": 2,
+                   "p": sign_test_p(2, 1)}
+    with pytest.raises(ValueError, match="same seeds"):
+        paired_over_seeds(left, {0: right[0]})
+    with pytest.raises(ValueError, match="scenario"):
+        paired_over_seeds({0: left[0]}, {0: list(reversed(right[0]))})
+    with pytest.raises(ValueError, match="episodes"):
+        paired_over_seeds({0: left[0]}, {0: right[0][:2]})

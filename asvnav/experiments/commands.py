@@ -35,8 +35,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "ref-adaptive-iqn, ref-iqn, ref-dqn")
     p.add_argument("--runs", nargs="+", default=[], metavar="RUN_DIR",
                    help="training run directories for the Fig. 3 learning curves")
-    p.add_argument("--seed", type=non_negative_int, default=0,
-                   help="seed of the policies' randomness")
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=non_negative_int, default=None,
+                       help="seed of the policies' randomness (default 0; the same as "
+                       "--seeds with one seed)")
+    seeds.add_argument("--seeds", type=non_negative_int, nargs="+", default=None,
+                       metavar="S", help="evaluate every stochastic method (the IQN ones) "
+                       "once per seed, the deterministic ones (DQN, APF, RVO) once; report "
+                       "the mean and spread over seeds, judge the targets on the means "
+                       "(with 3 or more seeds); figures from the first seed")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
     from asvnav.policies.commands import add_ray_argument
@@ -56,16 +63,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _print_rates(results: dict[str, Any]) -> None:
     from asvnav.experiments.figures import level_keys, ordered_methods
+    from asvnav.experiments.protocol import over_seeds, results_seeds
 
+    seeds = results_seeds(results)
+    several = len(seeds) > 1
     for set_name, set_result in results["sets"].items():
         methods = ordered_methods(results, set_name)
         levels = level_keys(set_result["methods"][methods[0]]["summary"])
+        what = (f"mean over seeds {' '.join(map(str, seeds))}, deterministic methods: one run"
+                if several else f"seed {seeds[0]}")
         print(f"\nsuccess rate, {set_result['scenarios']} "
-              f"({set_result['episodes']} episodes per method)")
+              f"({set_result['episodes']} episodes per method and seed; {what})")
         print(f"{'method':>18} " + " ".join(f"{'L' + lv:>6}" for lv in levels) + f" {'all':>6}")
         for m in methods:
-            s = set_result["methods"][m]["summary"]
-            print(f"{m:>18} " + " ".join(f"{100 * s[lv]['success_rate']:>5.1f}%"
+            s = over_seeds(set_result["methods"][m])
+            print(f"{m:>18} " + " ".join(f"{100 * s[lv]['success_mean']:>5.1f}%"
                                           for lv in [*levels, "all"]))
 
 
@@ -75,7 +87,14 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from asvnav.experiments.figures import draw_figures
-    from asvnav.experiments.protocol import SETS, ExperimentConfig, run_experiment
+    from asvnav.experiments.protocol import (
+        RESULTS_FORMAT,
+        RESULTS_FORMAT_VERSION,
+        SETS,
+        ExperimentConfig,
+        check_seeds,
+        run_experiment,
+    )
     from asvnav.experiments.report import write_report
     from asvnav.plotting import pyplot
 
@@ -88,9 +107,17 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             results = json.loads(results_path.read_text())
         except (OSError, ValueError) as exc:
             raise UserError(f"{results_path}: cannot read results ({exc})") from None
+        version = results.get("format_version") if isinstance(results, dict) else None
+        if (not isinstance(results, dict) or results.get("format") != RESULTS_FORMAT
+                or not isinstance(version, int) or not 1 <= version <= RESULTS_FORMAT_VERSION):
+            raise UserError(f"{results_path}: not an asvnav experiment's results (format "
+                            f"{RESULTS_FORMAT} version 1 to {RESULTS_FORMAT_VERSION})")
     else:
         if args.workers is not None and args.workers < 1:
             raise UserError("--workers must be at least 1")
+        seeds = tuple(args.seeds) if args.seeds is not None else (
+            args.seed if args.seed is not None else 0,)
+        check_seeds(seeds)
         config = ExperimentConfig(
             sets=tuple(SETS) if args.set == "both" else (args.set,),
             episodes_per_level=args.episodes_per_level,
@@ -98,7 +125,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             models_dir=Path(args.models),
             reference_dir=Path(args.compare_reference) if args.compare_reference else None,
             runs=tuple(Path(r) for r in args.runs),
-            seed=args.seed, workers=args.workers, out=out, progress=not args.no_progress)
+            seeds=seeds, workers=args.workers, out=out, progress=not args.no_progress)
         if config.reference_dir is not None and not config.reference_dir.is_dir():
             raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
         from asvnav.policies.commands import ray_executor

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from asvnav.experiments.protocol import LABELS, METHOD_ORDER, SETS
+from asvnav.experiments.protocol import LABELS, METHOD_ORDER, SETS, over_seeds
 from asvnav.plotting import draw_scenario, draw_trajectories, pyplot
 from asvnav.sim.layout import action_table
 
@@ -74,8 +74,9 @@ def vessel_counts(episodes: Sequence[dict[str, Any]]) -> dict[str, int]:
 
 
 def fig4(results: dict[str, Any], path: Path) -> dict[str, Any]:
-    """Success rate per vessel count (grouped bars), and box plots of travel time and
-    energy of the vessels that reached their goal; one row per set.
+    """Success rate per vessel count (grouped bars: the mean over seeds, min-max whiskers
+    for a method run with several seeds), and box plots of travel time and energy of the
+    vessels that reached their goal in the first seed's run; one row per set.
 
     Returns {"success_rate"|"time_median"|"energy_median": {set: {method: [per level]}}},
     read from the drawn bars and box medians (NaN where no vessel reached its goal)."""
@@ -99,9 +100,15 @@ def fig4(results: dict[str, Any], path: Path) -> dict[str, Any]:
         ax = axes[row, 0]
         drawn["success_rate"][set_name] = {}
         for j, m in enumerate(methods):
-            rates = [per_method[m]["summary"][lv]["success_rate"] for lv in levels]
+            over = over_seeds(per_method[m])
+            rates = np.array([over[lv]["success_mean"] for lv in levels])
+            spread = None
+            if len(per_method[m].get("seeds") or [None]) > 1:  # min-max over seeds
+                spread = np.array([rates - [over[lv]["success_min"] for lv in levels],
+                                   [over[lv]["success_max"] for lv in levels] - rates])
             bars = ax.bar(x + offsets[j], rates, width, color=COLORS[m], hatch=_hatch(m),
-                          edgecolor="black", linewidth=0.4)
+                          edgecolor="black", linewidth=0.4, yerr=spread, capsize=2,
+                          error_kw={"linewidth": 0.8})
             drawn["success_rate"][set_name][m] = [float(b.get_height()) for b in bars]
         ax.set_xticks(x, [str(counts[lv]) for lv in levels])
         ax.set_ylim(0, 1.05)

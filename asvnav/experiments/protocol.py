@@ -11,6 +11,16 @@ reference directory, `ref-adaptive-iqn`, `ref-iqn`, `ref-dqn` on the reference c
 converted by `asvnav.export.reference.import_reference`. A method that cannot run (model
 missing or unusable, import failed) is skipped with its reason, which results.json keeps.
 
+Seeds (`--seeds S ...`): a stochastic method (its policy's decisions depend on the seed:
+the IQN methods, which sample their quantiles at random) is evaluated once per seed; a
+deterministic one (DQN, APF, RVO) once, with the first seed, and that run stands for every
+seed. Per set and method, results.json keeps the first seed's episode records and summary
+where a single-seed run has them (`episodes`, `summary`: Fig. 4 to 6 use them), and adds
+`per_seed` (the summary of each seed evaluated), `over_seeds` (`summarize_seeds` of those),
+`seed_episodes` (the other seeds' episode records, for the paired tests over seeds),
+`stochastic` and `seeds` (the seeds evaluated). Format version 2; version 1 (one seed, none
+of these keys) is read as a run with the one seed `seed`.
+
 Fig. 6 episode (deterministic rule, `FIG6_RULE`): among the level-4 episodes of the obstacle
 set (7 vessels, 8 vortices, 8 obstacles), those that the primary method (the first
 evaluated method in `METHOD_ORDER`, adaptive IQN when it exists) solves; of those, the one
@@ -41,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from asvnav.errors import UserError
-from asvnav.policies.base import Policy, register_policy
+from asvnav.policies.base import Policy, is_stochastic, register_policy
 from asvnav.policies.evaluate import (
     CHUNK,
     PolicySpec,
@@ -50,6 +60,7 @@ from asvnav.policies.evaluate import (
     rollout,
     scenario_key,
     summarize,
+    summarize_seeds,
 )
 from asvnav.sim.batch import EVAL_TIME_LIMIT
 from asvnav.sim.scenario import Scenario
@@ -83,7 +94,13 @@ FIG6_LEVEL = 4
 #: Quantile samples per distribution in Fig. 5 (fixed grid).
 FIG5_K = 32
 RESULTS_FORMAT = "asvnav-experiment"
-RESULTS_FORMAT_VERSION = 1
+#: 2: seeds (`seeds`; per method `stochastic`, `seeds`, `per_seed`, `over_seeds`,
+#: `seed_episodes`). A reader takes 1 (one seed) and 2.
+RESULTS_FORMAT_VERSION = 2
+#: How a results.json's seeds were used (also in the report).
+SEEDS_RULE = ("stochastic methods (random quantile samples: the IQN methods) ran once per "
+              "seed; deterministic ones (DQN, APF, RVO) ran once, with seed {first}, and that "
+              "run stands for every seed")
 
 FIG6_RULE = (
     "among the level-4 episodes of the obstacle set (7 vessels, 8 vortices, 8 obstacles) "
@@ -128,6 +145,8 @@ class Method:
     model_id: str | None = None
     origin: str | None = None
     """Where the model came from (models dir file, or the reference checkpoint dir)."""
+    stochastic: bool = False
+    """Whether its decisions depend on the seed (`is_stochastic` of its built policy)."""
 
     @property
     def kind(self) -> str:
@@ -142,7 +161,8 @@ class Method:
         """JSON description for results.json."""
         return {"name": self.name, "label": LABELS.get(self.name, self.name),
                 "policy": self.policy, "params": dict(self.params), "source": self.source,
-                "model": self.model, "model_id": self.model_id, "origin": self.origin}
+                "model": self.model, "model_id": self.model_id, "origin": self.origin,
+                "stochastic": self.stochastic}
 
 
 @dataclass
@@ -156,6 +176,9 @@ class ExperimentConfig:
     reference_dir: Path | None = None
     runs: tuple[Path, ...] = ()
     seed: int = 0
+    """The seed of a single-seed run (the first of `seeds` when they are given)."""
+    seeds: tuple[int, ...] = ()
+    """Seeds of the stochastic methods' randomness; empty: (`seed`,)."""
     workers: int | None = None
     out: Path = Path("results")
     time_limit: int = EVAL_TIME_LIMIT
@@ -165,6 +188,10 @@ class ExperimentConfig:
     executor: Any = None
     """Runs the evaluation chunks (`asvnav.policies.evaluate.Executor`, e.g. Ray's); None:
     local processes. The results do not depend on it."""
+
+    def __post_init__(self) -> None:
+        self.seeds = tuple(int(s) for s in self.seeds) or (int(self.seed),)
+        self.seed = self.seeds[0]
 
     def command(self, docs: str | None = None) -> str:
         """The `asvnav experiment` command line that reproduces this configuration."""
@@ -176,7 +203,9 @@ class ExperimentConfig:
             parts.append(f"--compare-reference {self.reference_dir}")
         if self.runs:
             parts.append("--runs " + " ".join(str(r) for r in self.runs))
-        parts += [f"--seed {self.seed}", f"--out {self.out}"]
+        parts.append(f"--seed {self.seed}" if len(self.seeds) == 1
+                     else "--seeds " + " ".join(map(str, self.seeds)))
+        parts.append(f"--out {self.out}")
         if docs:
             parts.append(f"--docs {docs}")
         return " ".join(parts)
@@ -278,6 +307,43 @@ def resolve_methods(names: Sequence[str], models_dir: Path, reference_dir: Path 
             params["risk"] = "greedy"
         methods.append(Method(name, policy, params, source, path, model_id, origin))
     return methods, skipped
+
+
+def check_seeds(seeds: Sequence[int]) -> None:
+    """Raise UserError unless seeds are one or more distinct integers >= 0."""
+    if not seeds:
+        raise UserError("--seeds needs at least one seed")
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int | np.integer)
+           or s < 0]
+    if bad:
+        raise UserError(f"--seeds must be integers >= 0, got {' '.join(map(str, bad))}")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds repeats a seed: {' '.join(map(str, seeds))}")
+
+
+def results_seeds(results: dict[str, Any]) -> list[int]:
+    """The seeds of a results dict (format 1: its one `seed`)."""
+    return [int(s) for s in results.get("seeds") or [results.get("seed", 0)]]
+
+
+def seed_runs(method_result: dict[str, Any], seeds: Sequence[int]
+              ) -> dict[int, list[dict[str, Any]]]:
+    """A method's episode records per seed of `seeds`: the first seed's are its
+    `episodes`, the others' its `seed_episodes`; a method evaluated once (deterministic,
+    or a format-1 results dict) has its one run stand for every seed."""
+    first = method_result["episodes"]
+    if len(method_result.get("seeds") or [None]) <= 1:
+        return {s: first for s in seeds}
+    stored = {int(k): v for k, v in method_result.get("seed_episodes", {}).items()}
+    missing = [s for s in seeds[1:] if s not in stored]
+    if missing:
+        raise ValueError(f"no episode records of seed(s) {' '.join(map(str, missing))}")
+    return {s: first if i == 0 else stored[s] for i, s in enumerate(seeds)}
+
+
+def over_seeds(method_result: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """A method's `summarize_seeds` summary (format 1: that of its one summary)."""
+    return method_result.get("over_seeds") or summarize_seeds([method_result["summary"]])
 
 
 # ---------------------------------------------------------------------- scenarios
@@ -434,6 +500,8 @@ def run_experiment(config: ExperimentConfig,
     t_start = time.perf_counter()
     if config.episodes_per_level < 1:
         raise UserError("--episodes-per-level must be at least 1")
+    check_seeds(config.seeds)
+    seeds = list(config.seeds)
     unknown = [s for s in config.sets if s not in SETS]
     if unknown:
         raise UserError(f"unknown set(s) {unknown}; choose from {', '.join(SETS)}")
@@ -443,7 +511,7 @@ def run_experiment(config: ExperimentConfig,
     runnable: list[Method] = []
     for m in methods:  # fail fast, in this process
         try:
-            m.spec().build(seed=config.seed)
+            m.stochastic = is_stochastic(m.spec().build(seed=config.seed))
         except (ValueError, TypeError, OSError) as exc:
             skipped[m.name] = f"cannot create policy: {exc}"
             note(f"skipping {m.name}: {skipped[m.name]}")
@@ -454,23 +522,25 @@ def run_experiment(config: ExperimentConfig,
     workers = config.workers or os.cpu_count() or 1
     selected = {name: select_scenarios(SETS[name], config.episodes_per_level)
                 for name in config.sets}
-    total = sum(len(sc) for sc, _ in selected.values()) * len(runnable)
+    runs_per_set = sum(len(seeds) if m.stochastic else 1 for m in runnable)
+    total = sum(len(sc) for sc, _ in selected.values()) * runs_per_set
     sets: dict[str, Any] = {}
     with tqdm(total=total, unit="ep", desc="experiment", disable=not config.progress) as bar:
         for set_name, (scenarios, file_index) in selected.items():
             per_method: dict[str, Any] = {}
             for m in runnable:
-                bar.set_description(f"{set_name}: {m.name}")
                 t0 = time.perf_counter()
-                records = evaluate(scenarios, m.spec(), seed=config.seed,
-                                   time_limit=config.time_limit, workers=workers,
-                                   keep_trajectories=False, progress=bar.update,
-                                   executor=config.executor)
-                for rec in records:
-                    rec["file_index"] = file_index[rec["index"]]
-                per_method[m.name] = {"summary": summarize(records),
-                                      "wall_time_s": time.perf_counter() - t0,
-                                      "episodes": records}
+                runs: dict[int, list[dict[str, Any]]] = {}
+                for seed in seeds if m.stochastic else seeds[:1]:
+                    bar.set_description(f"{set_name}: {m.name} seed {seed}")
+                    runs[seed] = evaluate(scenarios, m.spec(), seed=seed,
+                                          time_limit=config.time_limit, workers=workers,
+                                          keep_trajectories=False, progress=bar.update,
+                                          executor=config.executor)
+                    for rec in runs[seed]:
+                        rec["file_index"] = file_index[rec["index"]]
+                per_method[m.name] = _method_result(m, runs, seeds)
+                per_method[m.name]["wall_time_s"] = time.perf_counter() - t0
             sets[set_name] = {"scenarios": SETS[set_name], "episodes": len(scenarios),
                               "methods": per_method}
     eval_wall = time.perf_counter() - t_start
@@ -491,6 +561,8 @@ def run_experiment(config: ExperimentConfig,
         "asvnav_version": __version__,
         "command": config.command(),
         "seed": config.seed,
+        "seeds": seeds,
+        "seeds_rule": SEEDS_RULE.format(first=config.seed),
         "episodes_per_level": config.episodes_per_level,
         "time_limit": config.time_limit,
         "workers": workers,
@@ -504,6 +576,25 @@ def run_experiment(config: ExperimentConfig,
         "fig5": fig5,
         "runs": [str(r) for r in config.runs],
     }
+
+
+def _method_result(method: Method, runs: dict[int, list[dict[str, Any]]],
+                   seeds: list[int]) -> dict[str, Any]:
+    """One method's entry in a set's results (see the module docstring); runs: episode
+    records per evaluated seed, the first seed first."""
+    summaries = {seed: summarize(records) for seed, records in runs.items()}
+    first = seeds[0]
+    out: dict[str, Any] = {
+        "summary": summaries[first], "episodes": runs[first],
+        "stochastic": method.stochastic, "seeds": list(runs),
+        "per_seed": {str(seed): sm for seed, sm in summaries.items()},
+        "over_seeds": summarize_seeds(list(summaries.values())),
+        "seed_episodes": {str(seed): recs for seed, recs in runs.items() if seed != first},
+    }
+    if not method.stochastic and len(seeds) > 1:
+        out["note"] = (f"deterministic: evaluated once, with seed {first}; that run stands "
+                       f"for every seed ({' '.join(map(str, seeds))})")
+    return out
 
 
 def _episode_figures_data(set_result: dict[str, Any],

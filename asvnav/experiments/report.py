@@ -6,6 +6,13 @@ The Targets section checks, from the numbers:
 (b) in the congested levels (3, 4) of both sets, adaptive IQN >= greedy IQN, and greedy IQN
     > DQN, APF and RVO (strictly);
 and says for each whether it holds, does not hold, or was not evaluated (and why).
+
+With 3 or more seeds every check compares the mean success rates over the seeds (a
+deterministic method's one run stands for every seed); with fewer, the first seed's rates.
+The report says which. The paired tests pair every seed's episodes.
+
+An existing `asvnav safety` block (`<!-- safety:begin -->` ... `<!-- safety:end -->`) in
+the Markdown file is kept.
 """
 
 from __future__ import annotations
@@ -16,14 +23,46 @@ from pathlib import Path
 from typing import Any
 
 from asvnav.experiments.figures import FIGURE_FILES, level_keys, vessel_counts
-from asvnav.experiments.protocol import CONGESTED_LEVELS, LABELS, METHOD_ORDER, SETS
+from asvnav.experiments.protocol import (
+    CONGESTED_LEVELS,
+    LABELS,
+    METHOD_ORDER,
+    SEEDS_RULE,
+    SETS,
+    over_seeds,
+    results_seeds,
+    seed_runs,
+)
+from asvnav.experiments.stats import paired_over_seeds, sign_test_p
+
+__all__ = ["compare", "paired", "render", "sign_test_p", "targets", "write_report"]
 
 HOLDS, FAILS, NOT_EVALUATED = "holds", "does not hold", "not evaluated"
+#: Seeds from which the targets are judged on the means over seeds.
+MIN_SEEDS_FOR_MEANS = 3
+
+
+def judged_on_means(results: dict[str, Any]) -> bool:
+    """Whether the targets compare means over seeds (3 or more seeds) or first-seed rates."""
+    return len(results_seeds(results)) >= MIN_SEEDS_FOR_MEANS
+
+
+def basis(results: dict[str, Any]) -> str:
+    """What the targets compare, in words."""
+    seeds = results_seeds(results)
+    if judged_on_means(results):
+        return (f"the mean success rate over seeds {' '.join(map(str, seeds))} (a "
+                "deterministic method's one run stands for every seed)")
+    return (f"the success rate with seed {seeds[0]} alone (fewer than "
+            f"{MIN_SEEDS_FOR_MEANS} seeds; run with `--seeds 0 1 2` to judge on means)")
 
 
 def _rate(results: dict[str, Any], set_name: str, method: str, level: str) -> float | None:
     try:
-        return results["sets"][set_name]["methods"][method]["summary"][level]["success_rate"]
+        res = results["sets"][set_name]["methods"][method]
+        if judged_on_means(results):
+            return float(over_seeds(res)[level]["success_mean"])
+        return float(res["summary"][level]["success_rate"])
     except KeyError:
         return None
 
@@ -41,8 +80,10 @@ def _why_missing(results: dict[str, Any], set_name: str, method: str) -> str:
     return f"{method} was not asked for"
 
 
-def _pct(x: float | None) -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f}%"
+def _pct(x: float | None, digits: int = 0) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{100 * x:.{digits}f}%"
 
 
 def compare(results: dict[str, Any], set_name: str, level: str, left: str, right: str,
@@ -56,7 +97,9 @@ def compare(results: dict[str, Any], set_name: str, level: str, left: str, right
         missing = left if a is None else right
         return NOT_EVALUATED, _why_missing(results, set_name, missing)
     ok = a > b if strict else a >= b
-    return (HOLDS if ok else FAILS), f"{what}: {_pct(a)} vs {_pct(b)}, {'yes' if ok else 'NO'}"
+    digits = 1 if judged_on_means(results) else 0
+    return (HOLDS if ok else FAILS), (f"{what}: {_pct(a, digits)} vs {_pct(b, digits)}, "
+                                      f"{'yes' if ok else 'NO'}")
 
 
 def _verdict(statuses: list[str]) -> str:
@@ -107,41 +150,16 @@ def targets(results: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def sign_test_p(b: int, c: int) -> float:
-    """Two-sided exact McNemar (sign) test p-value for b vs c discordant pairs."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2.0**n
-    return min(1.0, 2.0 * tail)
-
-
 def paired(results: dict[str, Any], set_name: str, left: str,
            right: str) -> dict[str, dict[str, Any]] | None:
-    """Episode-by-episode comparison of two methods on the same scenarios, per level:
-    {level: {"n", "both", "only_left", "only_right", "neither", "p"}} (p: `sign_test_p` of
-    the discordant pairs), or None if either method was not run on the set."""
+    """Episode-by-episode comparison of two methods on the same scenarios, per level, over
+    every seed's pairs (`paired_over_seeds`): {level: {"pairs", "both", "only_left",
+    "only_right", "neither", "p"}}, or None if either method was not run on the set."""
     methods = results["sets"].get(set_name, {}).get("methods", {})
     if left not in methods or right not in methods:
         return None
-
-    def key(ep: dict[str, Any]) -> Any:
-        return ep.get("file_index", ep.get("index"))
-
-    right_by = {key(ep): ep for ep in methods[right]["episodes"]}
-    out: dict[str, dict[str, Any]] = {}
-    for ep in methods[left]["episodes"]:
-        other = right_by.get(key(ep))
-        if other is None:
-            continue
-        row = out.setdefault(str(ep["level"]), {"n": 0, "both": 0, "only_left": 0,
-                                                "only_right": 0, "neither": 0})
-        row["n"] += 1
-        a, b = bool(ep["success"]), bool(other["success"])
-        row["both" if a and b else "only_left" if a else "only_right" if b else "neither"] += 1
-    for row in out.values():
-        row["p"] = sign_test_p(row["only_left"], row["only_right"])
-    return dict(sorted(out.items()))
+    seeds = results_seeds(results)
+    return paired_over_seeds(seed_runs(methods[left], seeds), seed_runs(methods[right], seeds))
 
 
 def _paired_table(results: dict[str, Any]) -> list[str]:
@@ -150,15 +168,20 @@ def _paired_table(results: dict[str, Any]) -> list[str]:
     for set_name in SETS:
         cmp = paired(results, set_name, "adaptive-iqn", "ref-adaptive-iqn")
         for level, r in (cmp or {}).items():
-            rows.append(f"| {set_name} | {level} | {r['n']} | {r['both']} | {r['only_left']} | "
-                        f"{r['only_right']} | {r['neither']} | {r['p']:.2g} |")
+            rows.append(f"| {set_name} | {level} | {r['pairs']} | {r['both']} | "
+                        f"{r['only_left']} | {r['only_right']} | {r['neither']} | "
+                        f"{r['p']:.2g} |")
     if not rows:
         return []
+    seeds = results_seeds(results)
+    over = (f" Every seed's episodes are paired with the same seed's of the other method "
+            f"(seeds {' '.join(map(str, seeds))}: {len(seeds)} pairs per scenario)."
+            if len(seeds) > 1 else "")
     return ["Target (a) scenario by scenario: both adaptive IQNs run the same episodes, so "
             "the difference per level is in the episodes only one of them solves. p is the "
             "two-sided exact McNemar (sign) test on those; a small p (< 0.05) means the "
-            "difference is unlikely to be noise.", "",
-            "| set | level | episodes | both succeed | only asvnav | only reference | "
+            f"difference is unlikely to be noise.{over}", "",
+            "| set | level | pairs | both succeed | only asvnav | only reference | "
             "neither | p |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             *rows, ""]
 
@@ -169,9 +192,20 @@ def _stat(s: dict[str, Any], digits: int = 1) -> str:
     return f"{s['median']:.{digits}f} [{s['q1']:.{digits}f}, {s['q3']:.{digits}f}]"
 
 
+def _collisions(s: dict[str, Any]) -> str:
+    """All collisions, then (with obstacles / between vessels) where the summary has them."""
+    if "collisions_obstacle" not in s:
+        return str(s["collisions"])
+    return f"{s['collisions']} ({s['collisions_obstacle']} / {s['collisions_vessel']})"
+
+
 def _level_table(results: dict[str, Any], set_name: str, level: str) -> list[str]:
-    lines = ["| method | success | episodes | collisions | timeouts | vessels reached | "
-             "time (s): median [q1, q3] | energy: median [q1, q3] |",
+    """One seed: the first seed's summary. Several: the means and spread over seeds."""
+    if len(results_seeds(results)) > 1:
+        return _level_table_seeds(results, set_name, level)
+    lines = ["| method | success | episodes | collisions (with obstacles / between vessels) | "
+             "timeouts | vessels reached | time (s): median [q1, q3] | "
+             "energy: median [q1, q3] |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     per_method = results["sets"][set_name]["methods"]
     for m in METHOD_ORDER:
@@ -179,12 +213,52 @@ def _level_table(results: dict[str, Any], set_name: str, level: str) -> list[str
         if m in per_method:
             s = per_method[m]["summary"][level]
             lines.append(f"| {label} | {100 * s['success_rate']:.1f}% | {s['episodes']} | "
-                         f"{s['collisions']} | {s['timeouts']} | "
+                         f"{_collisions(s)} | {s['timeouts']} | "
                          f"{s['vessels_reached']}/{s['vessels']} | {_stat(s['time'])} | "
                          f"{_stat(s['energy'])} |")
         elif m in results.get("skipped", {}):
             lines.append(f"| {label} | not evaluated: "
                          f"{short_reason(results['skipped'][m])} | | | | | | |")
+    return lines
+
+
+def _runs(res: dict[str, Any]) -> str:
+    n = len(res.get("seeds") or [None])
+    return f"{n} seeds" if n > 1 else "1 (deterministic)" if res.get("stochastic") is False \
+        else "1"
+
+
+def _level_table_seeds(results: dict[str, Any], set_name: str, level: str) -> list[str]:
+    """Per method: runs, success mean +- sd [min, max] over seeds, and the means per seed
+    of the collisions with obstacles, between vessels, the timeouts, the median time and
+    energy."""
+    lines = ["| method | runs | success: mean ± sd [min, max] | episodes per run | "
+             "vessel-obstacle collisions | vessel-vessel collisions | timeouts | "
+             "time (s): median | energy: median |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    per_method = results["sets"][set_name]["methods"]
+    for m in METHOD_ORDER:
+        label = LABELS.get(m, m)
+        if m in per_method:
+            s = over_seeds(per_method[m])[level]
+
+            def num(x: float | None) -> str:
+                return "-" if x is None else f"{x:.1f}"
+
+            rate = f"{100 * s['success_mean']:.1f}%"
+            if s["seeds"] > 1:
+                rate += (f" ± {100 * s['success_std']:.1f} [{100 * s['success_min']:.0f}, "
+                         f"{100 * s['success_max']:.0f}]")
+            else:
+                rate += " (one run)"
+            lines.append(
+                f"| {label} | {_runs(per_method[m])} | {rate} | {s['episodes']} | "
+                f"{s['collisions_obstacle_mean']:.1f} | {s['collisions_vessel_mean']:.1f} | "
+                f"{s['timeouts_mean']:.1f} | {num(s['time_median_mean'])} | "
+                f"{num(s['energy_median_mean'])} |")
+        elif m in results.get("skipped", {}):
+            lines.append(f"| {label} | not evaluated: "
+                         f"{short_reason(results['skipped'][m])} | | | | | | | |")
     return lines
 
 
@@ -206,26 +280,39 @@ def render(results: dict[str, Any], figures: dict[str, Any], command: str) -> st
              f"evaluation {_minutes(results['evaluation_wall_time_s'])}, the rest is model "
              "import, the Fig. 5/6 reruns and drawing).")
     n = results["episodes_per_level"]
-    L += ["", f"asvnav {results['asvnav_version']}, seed {results['seed']}, the first "
+    seeds = results_seeds(results)
+    if len(seeds) > 1:
+        seed_text = (f"seeds {' '.join(map(str, seeds))}: "
+                     f"{SEEDS_RULE.format(first=seeds[0])}. The per-level tables give the "
+                     "mean and spread over the seeds, and the collisions and timeouts per "
+                     f"run of {n} episodes on average; Fig. 4 to 6 show the seed-{seeds[0]} "
+                     "runs (Fig. 4's success bars: means over seeds, min-max whiskers)")
+    else:
+        seed_text = f"seed {seeds[0]}"
+    L += ["", f"asvnav {results['asvnav_version']}, {seed_text}. The first "
           f"{results['episodes_per_level']} scenarios of each level of each set, time limit "
           f"{results['time_limit']} actions of 0.5 s. An episode succeeds only if every "
           "vessel reaches its goal in time; time and energy are over the vessels that "
           f"reached their goal. With n = {n} episodes per level a success rate has a standard "
           f"error of up to {50 / math.sqrt(n):.0f} percentage points, so differences of that "
           "size are within noise.", ""]
-    L += ["## Methods", "", "| method | source | model | model id |", "| --- | --- | --- | --- |"]
+    L += ["## Methods", "", "| method | source | model | model id | randomness |",
+          "| --- | --- | --- | --- | --- |"]
     for info in sorted(results["methods"], key=lambda i: METHOD_ORDER.index(i["name"])):
         model = f"`{info['origin']}`" if info["origin"] else "-"
+        randomness = {True: "stochastic: one run per seed",
+                      False: "deterministic: one run for every seed"}.get(
+                          info.get("stochastic"), "-")
         L.append(f"| {info['label']} (`{info['name']}`) | {info['source']} | {model} | "
-                 f"{info['model_id'] or '-'} |")
+                 f"{info['model_id'] or '-'} | {randomness} |")
     for name in sorted(results.get("skipped", {}), key=METHOD_ORDER.index):
         L.append(f"| {LABELS.get(name, name)} (`{name}`) | not evaluated | "
-                 f"{results['skipped'][name]} | - |")
+                 f"{results['skipped'][name]} | - | - |")
     L += ["", "Reference models are the authors' published checkpoints converted with "
           "`asvnav import-reference`; they are not asvnav's models. Greedy IQN uses phi = 1, "
           "adaptive IQN phi = min(1, d_min / 10); both sample K = 32 quantiles at random "
           "(seeded) per decision.", ""]
-    L += ["## Targets", ""]
+    L += ["## Targets", "", f"Judged on {basis(results)}.", ""]
     for t in targets(results).values():
         L.append(f"- **{t['title']}: {t['verdict']}.**")
         reasons: dict[str, int] = {}
@@ -258,6 +345,10 @@ def render(results: dict[str, Any], figures: dict[str, Any], command: str) -> st
                 "episode; gold: chosen action, diamonds: means.",
         "fig6": "Fig. 6: trajectories in one congested episode, one panel per method.",
     }
+    if len(seeds) > 1:
+        captions["fig4"] = captions["fig4"].replace(
+            "Hatched:", f"Success: mean over seeds, whiskers min-max; boxes: seed {seeds[0]}. "
+            "Hatched:")
     rules = {"fig5": results.get("fig5", {}).get("rule"),
              "fig6": results.get("fig6", {}).get("rule")}
     for name in ("fig4", "fig6", "fig5", "fig3"):
@@ -282,7 +373,8 @@ def render(results: dict[str, Any], figures: dict[str, Any], command: str) -> st
 
 def write_report(results: dict[str, Any], figures: dict[str, Any], figures_dir: Path,
                  md_path: Path, command: str) -> Path:
-    """Write md_path and copy the drawn PNGs from figures_dir to <md dir>/figures/."""
+    """Write md_path and copy the drawn PNGs from figures_dir to <md dir>/figures/; the
+    `asvnav safety` block of an existing md_path is kept, at the end."""
     md_path.parent.mkdir(parents=True, exist_ok=True)
     dest = md_path.parent / "figures"
     dest.mkdir(parents=True, exist_ok=True)
@@ -291,5 +383,12 @@ def write_report(results: dict[str, Any], figures: dict[str, Any], figures_dir: 
             shutil.copyfile(figures_dir / file, dest / file)
         else:
             (dest / file).unlink(missing_ok=True)
-    md_path.write_text(render(results, figures, command) + "\n")
+    text = render(results, figures, command) + "\n"
+    from asvnav.experiments.safety import BEGIN, END
+
+    old = md_path.read_text() if md_path.is_file() else ""
+    if BEGIN in old and END in old.split(BEGIN, 1)[1]:  # keep `asvnav safety`'s block
+        block = BEGIN + old.split(BEGIN, 1)[1].split(END, 1)[0] + END
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    md_path.write_text(text)
     return md_path

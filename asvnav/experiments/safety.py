@@ -26,6 +26,7 @@ import numpy as np
 
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
+from asvnav.experiments.stats import paired_over_seeds
 from asvnav.paths import write_bytes_atomic
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
@@ -87,24 +88,6 @@ def _method_params(name: str, args: argparse.Namespace) -> dict[str, Any]:
         if value is not None:
             params[f"shield_{key}"] = value
     return params
-
-
-def paired_over_seeds(left: dict[int, list[dict[str, Any]]],
-                      right: dict[int, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
-    """Per level: episodes only `left` solved, only `right` solved, over every seed's pairs
-    of the same scenario, and the two-sided sign-test p of those discordant pairs."""
-    from asvnav.experiments.report import sign_test_p
-
-    out: dict[str, dict[str, Any]] = {}
-    for seed, eps in left.items():
-        for a, b in zip(eps, right[seed], strict=True):
-            row = out.setdefault(str(a["level"]), {"pairs": 0, "only_left": 0, "only_right": 0})
-            row["pairs"] += 1
-            row["only_left"] += bool(a["success"]) and not b["success"]
-            row["only_right"] += bool(b["success"]) and not a["success"]
-    for row in out.values():
-        row["p"] = sign_test_p(row["only_left"], row["only_right"])
-    return dict(sorted(out.items()))
 
 
 def run_safety(sets: dict[str, str], methods: dict[str, dict[str, Any]], seeds: list[int],

@@ -41,6 +41,13 @@ class Policy(Protocol):
         ...
 
 
+def is_stochastic(policy: Policy) -> bool:
+    """Whether the policy's decisions depend on its seed: its `stochastic` attribute (the
+    IQN policies with random quantile samples, also behind the safety layer), False for a
+    policy without one (DQN, APF, RVO, steer-to-goal decide deterministically)."""
+    return bool(getattr(policy, "stochastic", False))
+
+
 def check_obs(obs: np.ndarray) -> np.ndarray:
     """Validate and return obs as a float64 [B, 39] array (a single [39] vector becomes B=1)."""
     arr = np.asarray(obs, dtype=np.float64)

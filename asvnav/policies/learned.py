@@ -676,6 +676,11 @@ class IQNPolicy:
         """Number of quantile samples per decision."""
         return self._runner.k
 
+    @property
+    def stochastic(self) -> bool:
+        """Whether decisions depend on the seed (random quantile samples)."""
+        return self.taus_mode == "random"
+
     def swap_model(self, new: OnnxModel) -> None:
         """Replace the model between decisions (same algorithm required)."""
         self._check_algo(new)
