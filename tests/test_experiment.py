@@ -628,3 +628,19 @@ def test_paired_over_seeds_counts_hand_built_pairs():
         paired_over_seeds({0: left[0]}, {0: list(reversed(right[0]))})
     with pytest.raises(ValueError, match="episodes"):
         paired_over_seeds({0: left[0]}, {0: right[0][:2]})
+
+
+def test_fig4_over_seeds_draws_means_and_min_max(seeded, tmp_path):
+    results, _, _, _ = seeded
+    drawn = F.fig4(results, tmp_path / "fig4.png")
+    per_method = results["sets"]["obstacles"]["methods"]
+    for m, res in per_method.items():
+        over = res["over_seeds"]
+        assert drawn["success_rate"]["obstacles"][m] == pytest.approx(
+            [over[str(lv)]["success_mean"] for lv in range(5)], abs=1e-12)
+    ranges = drawn["success_range"]["obstacles"]
+    assert set(ranges) == {"adaptive-iqn"}  # APF ran once: no whiskers
+    over = per_method["adaptive-iqn"]["over_seeds"]
+    want = [[over[str(lv)]["success_min"], over[str(lv)]["success_max"]] for lv in range(5)]
+    assert np.allclose(ranges["adaptive-iqn"], want, atol=1e-12)
+    assert _png_pixels(tmp_path / "fig4.png").std() > 20

@@ -79,14 +79,17 @@ def fig4(results: dict[str, Any], path: Path) -> dict[str, Any]:
     vessels that reached their goal in the first seed's run; one row per set.
 
     Returns {"success_rate"|"time_median"|"energy_median": {set: {method: [per level]}}},
-    read from the drawn bars and box medians (NaN where no vessel reached its goal)."""
+    read from the drawn bars and box medians (NaN where no vessel reached its goal), and
+    "success_range": {set: {method: [[min, max] per level]}} from the whiskers (only the
+    methods run with several seeds)."""
     plt = pyplot()
     from matplotlib.patches import Patch
 
     set_names = list(results["sets"])
     if not set_names:
         raise FigureSkipped("no set was evaluated")
-    drawn: dict[str, Any] = {"success_rate": {}, "time_median": {}, "energy_median": {}}
+    drawn: dict[str, Any] = {"success_rate": {}, "success_range": {}, "time_median": {},
+                             "energy_median": {}}
     fig, axes = plt.subplots(len(set_names), 3, figsize=(17, 4.4 * len(set_names)),
                              squeeze=False, dpi=DPI)
     methods = ordered_methods(results)
@@ -99,6 +102,7 @@ def fig4(results: dict[str, Any], path: Path) -> dict[str, Any]:
         offsets = (np.arange(len(methods)) - (len(methods) - 1) / 2) * width
         ax = axes[row, 0]
         drawn["success_rate"][set_name] = {}
+        drawn["success_range"][set_name] = {}
         for j, m in enumerate(methods):
             over = over_seeds(per_method[m])
             rates = np.array([over[lv]["success_mean"] for lv in levels])
@@ -110,6 +114,10 @@ def fig4(results: dict[str, Any], path: Path) -> dict[str, Any]:
                           edgecolor="black", linewidth=0.4, yerr=spread, capsize=2,
                           error_kw={"linewidth": 0.8})
             drawn["success_rate"][set_name][m] = [float(b.get_height()) for b in bars]
+            if bars.errorbar is not None:  # the whiskers as drawn: [[low, high] per level]
+                segments = bars.errorbar.lines[2][0].get_segments()
+                drawn["success_range"][set_name][m] = [
+                    [float(seg[:, 1].min()), float(seg[:, 1].max())] for seg in segments]
         ax.set_xticks(x, [str(counts[lv]) for lv in levels])
         ax.set_ylim(0, 1.05)
         ax.set_ylabel("success rate")
