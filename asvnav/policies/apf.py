@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import logging
 import math
+import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -54,6 +56,25 @@ _ANG = np.asarray(ANGULAR_VELOCITIES, dtype=np.float64)
 _ACC_UP = int(np.argmax(_ACC))
 #: Smallest clearance used in the 1/d terms, so that an overlap (d <= 0) still pushes away.
 MIN_CLEARANCE = 1e-6
+
+
+_ACC_LIST = tuple(_ACC.tolist())
+_ANG_LIST = tuple(_ANG.tolist())
+#: Where the pairs (x, y) whose norms APF takes sit in an observation: goal, velocity,
+#: the 5 static obstacles, the 5 vessels.
+_HYPOT_X = np.array([0, 2] + [STATIC_SLICE.start + STATIC_DIM * j for j in range(N_STATIC)]
+                    + [DYNAMIC_SLICE.start + DYNAMIC_DIM * j for j in range(N_DYNAMIC)])
+_HYPOT_Y = _HYPOT_X + 1
+
+
+def _nearest(values: tuple[float, ...], x: float) -> int:
+    """Index of the value nearest to x, the first one on a tie (numpy's argmin of |v - x|)."""
+    best, gap = 0, abs(values[0] - x)
+    for i in range(1, len(values)):
+        d = abs(values[i] - x)
+        if d < gap:
+            best, gap = i, d
+    return best
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -182,6 +203,99 @@ class APFPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs: float [B, 39] -> int64 [B] action indices in 0..8."""
         return self.act_with_info(obs)[0]
+
+    #: The stages of `decide_one`, in order (one mark each when marks are taken).
+    ONE_STAGES = ("policy",)
+
+    def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
+                   marks: list[int] | None = None) -> int:
+        """One decision on plain floats: the action `act(obs[None])[0]` gives, bit for bit.
+
+        obs: float64 [39], finite; row: the same 39 values as Python floats; key is not
+        used. The arithmetic is `act`'s, operation by operation and in the same order
+        (numpy's sums over slots start from +0.0 and add in slot order); the square roots
+        and angles come from numpy's own hypot and arctan2, so that they are the batched
+        path's. If `marks` is a list, `time.perf_counter_ns()` is appended at the end.
+        """
+        if self.n != 2.0:  # the batched path's gn ** n is gn * gn only for n = 2
+            action = int(self.act(obs[None, :])[0])
+        else:
+            action = self._decide_one(obs, row)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        return action
+
+    def _decide_one(self, obs: np.ndarray, row: Sequence[float]) -> int:
+        _, _, accel, dtheta, speed = self.one_terms(obs, row)
+        w_idx = _nearest(_ANG_LIST, dtheta)
+        a_idx = _ACC_UP if speed < self.min_speed else _nearest(_ACC_LIST, accel)
+        return a_idx * len(_ANG_LIST) + w_idx
+
+    def one_terms(self, obs: np.ndarray, row: Sequence[float]
+                  ) -> tuple[float, float, float, float, float]:
+        """(force x, force y, accel target, heading change, speed) of one observation, as
+        `act_with_info` computes them (force, accel_target, heading_change), for n = 2.
+        obs float64 [39] finite, row its values as Python floats."""
+        norms = np.hypot(obs[_HYPOT_X], obs[_HYPOT_Y]).tolist()  # goal, vel, 5 + 5 objects
+        g0, g1, v0, v1 = row[0], row[1], row[2], row[3]
+        gn, speed = norms[0], norms[1]
+        gden = gn if gn > 0.0 else 1.0
+        gu0, gu1 = g0 / gden, g1 / gden
+        k_rep, d0, rr = self.k_rep, self.d0, self.robot_radius
+        inv_d0 = 1.0 / d0
+        gn_n = gn * gn  # gn ** n, n = 2 (numpy squares)
+        gn_n1 = gn  # gn ** (n - 1) = gn ** 1.0
+        c_along = 0.5 * self.n * k_rep
+
+        def terms(k: int, x: float, y: float, radius: float, active: bool
+                  ) -> tuple[float, float, float, float, float, float, bool]:
+            """`_position_terms` of one object (norm k): (away * unit_x, away * unit_y,
+            along, unit_x, unit_y, clearance, in range)."""
+            dist = norms[k]
+            safe = dist if dist > 0.0 else 1.0
+            ux, uy = x / safe, y / safe
+            c = dist - radius - rr
+            clear = MIN_CLEARANCE if c < MIN_CLEARANCE else c  # np.maximum keeps a NaN
+            in_range = active and clear < d0
+            inv = 1.0 / clear - inv_d0
+            away = k_rep * inv * gn_n / (clear * clear) if in_range else 0.0
+            along = c_along * (inv * inv) * gn_n1 if in_range else 0.0
+            return away * ux, away * uy, along, ux, uy, clear, in_range
+
+        fx, fy = self.k_att * g0, self.k_att * g1
+        sx = sy = sa = 0.0
+        for j in range(N_STATIC):
+            i = 4 + STATIC_DIM * j
+            x, y = row[i], row[i + 1]
+            active = abs(x) >= PAD_EPS or abs(y) >= PAD_EPS
+            ax, ay, al = terms(2 + j, x, y, row[i + 2], active)[:3]
+            sx += ax
+            sy += ay
+            sa += al
+        fx, fy = fx + (-sx - sa * gu0), fy + (-sy - sa * gu1)
+        sx = sy = sa = dx = dy = 0.0
+        vr = self.vessel_radius
+        for j in range(N_DYNAMIC):
+            i = 4 + STATIC_DIM * N_STATIC + DYNAMIC_DIM * j
+            x, y = row[i], row[i + 1]
+            dist = norms[7 + j]
+            safe = dist if dist > 0.0 else 1.0
+            v_ao = 0.0 + (v0 - row[i + 2]) * (x / safe) + (v1 - row[i + 3]) * (y / safe)
+            active = (abs(x) >= PAD_EPS or abs(y) >= PAD_EPS) and v_ao >= 0.0
+            ax, ay, al, ux, uy, clear, in_range = terms(7 + j, x, y, vr, active)
+            sx += ax
+            sy += ay
+            sa += al
+            damp = self.k_v * v_ao / clear if in_range else 0.0
+            dx += damp * ux
+            dy += damp * uy
+        fx = fx + (-sx - sa * gu0) - dx
+        fy = fy + (-sy - sa * gu1) - dy
+        sden = speed if speed > 0.0 else 1.0
+        accel = (0.0 + fx * (v0 / sden) + fy * (v1 / sden)) / self.mass
+        ang = np.arctan2(np.array((fy, v1)), np.array((fx, v0))).tolist()
+        dtheta = (ang[0] - ang[1] + math.pi) % (2.0 * math.pi) - math.pi
+        return fx, fy, accel, dtheta, speed
 
     def act_with_info(self, obs: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """obs [B, 39] -> (actions int64 [B], info).

@@ -27,7 +27,8 @@ import hashlib
 import json
 import logging
 import math
-from collections.abc import Mapping
+import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -409,7 +410,7 @@ _VESSEL_CLEARANCE = 2.0 * VESSEL_RADIUS
 _SCALAR_ROWS = 2
 
 
-def _adaptive_cvar_row(row: list[float]) -> float:
+def _adaptive_cvar_row(row: Sequence[float]) -> float:
     """phi of one observation row (plain floats); same operations as the vectorized path."""
     d = math.inf
     for i in _SX:
@@ -491,6 +492,14 @@ class _Runner:
         self.grid = grid
         self.run = model.session.run_with_iobinding
         self._buffers: dict[int, _Buffers] = {}
+        self._one: _One | None = None
+
+    def one(self) -> _One:
+        """The single-decision (B = 1) views and scratch arrays, made on first use."""
+        one = self._one
+        if one is None:
+            one = self._one = _One(self.buffers(1), self.k)
+        return one
 
     def buffers(self, b: int) -> _Buffers:
         buf = self._buffers.get(b)
@@ -501,6 +510,47 @@ class _Runner:
                 self.model.session, self.model.algo, b, self.k, self.grid
             )
         return buf
+
+
+class _One:
+    """Views of the B = 1 buffers and scratch arrays for `decide_one`: no allocation, no
+    per-call reshaping. The buffers stay bound to the session (the same as `buffers(1)`)."""
+
+    __slots__ = ("buf", "obs", "taus", "q", "cvar", "z", "t", "consts", "half", "scale")
+
+    def __init__(self, buf: _Buffers, k: int) -> None:
+        self.buf = buf
+        self.obs = buf.obs[0]  # float32 [39]
+        self.q = buf.q[0]  # float32 [9]
+        if hasattr(buf, "taus"):
+            self.taus = buf.taus[0]  # float32 [K]
+            self.cvar = buf.cvar
+        self.z = np.zeros(k, np.uint64)  # the K counters being hashed
+        self.t = np.zeros(k, np.uint64)  # scratch of the shifts
+        jm = np.array([(j * _J_MULT) & _M64 for j in range(k)], dtype=np.uint64)
+        self.consts = [jm] + [np.full(k, c, np.uint64) for c in _SPLITMIX]
+        self.half = np.full(k, 0.5, np.float32)
+        self.scale = np.full(k, 1.0 / (1 << 24), np.float32)
+
+
+def _choose_one(policy: Any, one: _One) -> int:
+    """The greedy action of one decision from one.q (float32 [9]): the first maximum, as
+    numpy's argmax; HOLD_ACTION (counted in `policy.nonfinite_q`) if a Q-value is not
+    finite. The observation is finite (`decide_one`'s contract), so only q is checked."""
+    q = one.q.tolist()
+    if not math.isfinite(sum(q)):  # a NaN or an inf makes the sum so; check exactly
+        if not all(map(math.isfinite, q)):
+            n = policy.nonfinite_q = policy.nonfinite_q + 1
+            if n & (n - 1) == 0:  # passing 1, 2, 4, 8, ...: as `_decide` logs
+                log.warning("%s: 1 decision(s) held (action %d): the model gave non-finite "
+                            "Q-values; %d so far", policy.name, HOLD_ACTION, n)
+            return HOLD_ACTION
+    best = 0
+    top = q[0]
+    for i in range(1, N_ACTIONS):
+        if q[i] > top:
+            best, top = i, q[i]
+    return best
 
 
 def _fast_check_obs(obs: Any) -> np.ndarray:
@@ -616,6 +666,35 @@ def keyed_uniform(seed: int, keys: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+#: splitmix64's constants and shifts, and the float32 steps of `keyed_uniform`.
+_SPLITMIX = (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB, 30, 27, 31, 40)
+
+
+def keyed_uniform_one(seed: int, key: tuple[int, int, int], one: _One) -> None:
+    """`keyed_uniform(seed, [key], K)[0]` written into one.taus (float32 [K]) in place:
+    the same integer and float32 operations in the same order, on preallocated arrays
+    (array operands: a ufunc with a numpy scalar operand costs more than with an array)."""
+    h = _splitmix64_int(seed & _M64)
+    for v in key:
+        h = _splitmix64_int(h ^ (v & _M64))
+    z, t, c = one.z, one.t, one.consts
+    np.bitwise_xor(c[0], h, out=z)  # c[0]: j * _J_MULT (mod 2**64), j = 0..K-1
+    np.add(z, c[1], out=z)  # uint64 array arithmetic wraps, without a warning
+    np.right_shift(z, c[4], out=t)
+    np.bitwise_xor(z, t, out=z)
+    np.multiply(z, c[2], out=z)
+    np.right_shift(z, c[5], out=t)
+    np.bitwise_xor(z, t, out=z)
+    np.multiply(z, c[3], out=z)
+    np.right_shift(z, c[6], out=t)
+    np.bitwise_xor(z, t, out=z)
+    np.right_shift(z, c[7], out=t)
+    taus = one.taus
+    np.copyto(taus, t, casting="unsafe")  # < 2**24: exact in float32
+    np.add(taus, one.half, out=taus)
+    np.multiply(taus, one.scale, out=taus)
+
+
 class IQNPolicy:
     """IQN policy on an ONNX model: greedy (phi = 1), fixed CVaR phi, or adaptive CVaR.
 
@@ -718,6 +797,47 @@ class IQNPolicy:
         """Like `act`, with samples keyed by `keys` int [B, 3] (episode, vessel id, step)."""
         return _decide(self, self._run(obs, keys))
 
+    #: The stages of `decide_one`, in order (one mark each when marks are taken).
+    ONE_STAGES = ("obs", "taus", "phi", "onnx", "choice")
+
+    def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
+                   marks: list[int] | None = None) -> int:
+        """One keyed decision: the action `act_keyed(obs[None], [key])[0]` would give.
+
+        obs: float64 [39], finite and within float32's range (a vessel checks that first);
+        row: the same 39 values as Python floats; key: (episode, vessel id, step). If
+        `marks` is a list, `time.perf_counter_ns()` is appended after each of
+        `ONE_STAGES`. Q-values that are not finite give HOLD_ACTION (counted in
+        `nonfinite_q`), as in `act_keyed`.
+        """
+        runner = self._runner
+        one = runner.one()
+        np.copyto(one.obs, obs, casting="same_kind")
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        if not runner.grid:
+            keyed_uniform_one(self.seed, key, one)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        if self._phi is None:
+            one.cvar[0] = _adaptive_cvar_row(row)
+        else:
+            one.cvar[0] = self._phi
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        runner.run(one.buf.binding)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        action = _choose_one(self, one)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        return action
+
+    @property
+    def q_one(self) -> np.ndarray:
+        """float32 [9]: the (CVaR) values of the latest `decide_one` (a reused buffer)."""
+        return self._runner.one().q
+
     def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
         """(actions int64 [B], q float32 [B, 9]): `act` (or `act_keyed`) with the
@@ -786,6 +906,31 @@ class DQNPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (argmax of Q)."""
         return _decide(self, self._run(obs))
+
+    #: The stages of `decide_one`, in order.
+    ONE_STAGES = ("obs", "onnx", "choice")
+
+    def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
+                   marks: list[int] | None = None) -> int:
+        """One decision: the action `act(obs[None])[0]` would give (see
+        `IQNPolicy.decide_one`; row and key are not used)."""
+        runner = self._runner
+        one = runner.one()
+        np.copyto(one.obs, obs, casting="same_kind")
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        runner.run(one.buf.binding)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        action = _choose_one(self, one)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        return action
+
+    @property
+    def q_one(self) -> np.ndarray:
+        """float32 [9]: the Q-values of the latest `decide_one` (a reused buffer)."""
+        return self._runner.one().q
 
     def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:

@@ -44,7 +44,8 @@ same function runs as Python (identical results, much slower).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import time
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -377,6 +378,23 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
         out_act[b] = best
 
 
+class _OneShield:
+    """Preallocated B = 1 arguments and outputs of the kernel, of the types it was compiled
+    for (float64 C arrays, int64, bool), for `ShieldedPolicy.decide_one`."""
+
+    def __init__(self) -> None:
+        self.obs = np.zeros((1, 39))
+        self.slots = np.zeros(1, dtype=np.int64)
+        self.fresh = np.zeros(1, dtype=np.bool_)
+        self.scores = np.zeros((1, N_ACTIONS))
+        self.base = np.zeros(1, dtype=np.int64)
+        self.acts = np.zeros(1, dtype=np.int64)
+        self.clear = np.zeros((1, N_ACTIONS))
+        self.tviol = np.zeros((1, N_ACTIONS))
+        self.none_safe = np.zeros(1, dtype=np.bool_)
+        self.margin = np.zeros(1)
+
+
 class ShieldedPolicy:
     """A base policy behind the safety layer (see the module docstring).
 
@@ -426,6 +444,13 @@ class ShieldedPolicy:
         d = np.abs(self._table[:, None, :] - self._table[None, :, :]) / span
         self._near = -(d.sum(-1)) - 1e-3 * np.arange(N_ACTIONS)[None, :]  # [9, 9]
         self._has_scores = hasattr(base, "act_scores")
+        #: The kernel's constant arguments (between base_act and the outputs).
+        self._kernel_args = (
+            float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
+            float(vp.r), self.other_radius, self.n_steps, self.margin,
+            self.margin_per_current, MAX_CURRENT, CURRENT_MODELS.index(self.current), RIDGE,
+            MAX_GRADIENT)
+        self._one = _OneShield()
         self._slots: dict[tuple[int, int], int] = {}
         self._alloc(64)
         self._warm_up()
@@ -607,6 +632,66 @@ class ShieldedPolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """obs float [B, 39] -> int64 [B] actions (no memory: every row is a new vessel)."""
         return self._decide(obs, None)[0]
+
+    @property
+    def ONE_STAGES(self) -> tuple[str, ...]:  # noqa: N802 (the policies' class constant)
+        """The stages of `decide_one`: the base policy's, then "shield"."""
+        return tuple(getattr(self.base, "ONE_STAGES", ("policy",))) + ("shield",)
+
+    def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
+                   marks: list[int] | None = None) -> int:
+        """One keyed decision, with the memory of key (episode, vessel id, step): the action
+        `act_keyed(obs[None], [key])[0]` gives, with the same memory, counters,
+        `last_changed` and `last_none_safe`. obs float64 [39] finite, row its values as
+        Python floats, 0 <= step < 2**63. Uses the base policy's `decide_one` when it has
+        one. If `marks` is a list, the base policy's marks are followed by one at the end.
+        """
+        base = self.base
+        if not hasattr(base, "decide_one"):
+            act = int(self.act_keyed(obs[None, :], np.array([key], dtype=np.int64))[0])
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+            return act
+        ep, vid, step = key
+        if len(self._slots) > MAX_MEMORIES:  # as `_slots_for`: keep only this vessel's
+            for k in [k for k in self._slots if k != (ep, vid)]:
+                self._free.append(self._slots.pop(k))
+        slot = self._slots.get((ep, vid))
+        if slot is None:
+            if not self._free:
+                self._grow()
+            slot = self._free.pop()
+            self._slots[(ep, vid)] = slot
+            self._last_step[slot] = -2
+        fresh = int(self._last_step[slot]) != step - 1
+        base_act = int(base.decide_one(obs, row, key, marks))
+        one = self._one
+        if self._has_scores:
+            scores = one.scores
+            scores[0] = base.q_one  # type: ignore[attr-defined]
+            finite = math.isfinite(sum(scores[0].tolist())) or bool(np.isfinite(scores).all())
+        else:
+            one.scores[0] = self._near[base_act]
+            finite = True
+        one.obs[0] = obs
+        one.slots[0] = slot
+        one.fresh[0] = fresh
+        one.base[0] = base_act
+        _shield_rows(one.obs, one.slots, one.fresh, self._mem, one.scores, one.base,
+                     *self._kernel_args, one.acts, one.clear, one.tviol, one.none_safe,
+                     one.margin)
+        act = int(one.acts[0]) if finite else base_act  # a hold on non-finite values stands
+        self._mem[slot, M_ACTION] = act
+        self._last_step[slot] = step
+        changed = act != base_act
+        self.last_changed = np.array([changed])
+        self.last_none_safe = one.none_safe.copy()
+        self.memory_starts += fresh
+        self.decisions += 1
+        self.interventions += changed
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        return act
 
     def act_keyed(self, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Like `act`, with the memories of keys int [B, 3] (episode, vessel id, step)."""
