@@ -413,6 +413,54 @@ def test_a_shielded_vessel_decides_like_the_in_process_policy(sim, vessels, tmp_
     assert status["policy"] == "adaptive-iqn+shield"
 
 
+def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_path, models):
+    """The single-decision fast path and the generic (batched) path of the vessel give the
+    same action messages (but for the times), for observations that take the fast path
+    and for those that fall back to the generic one (non-finite, a step beyond int64);
+    --profile-stages reports each path's stages in the status. The two vessels of a pair
+    have the same id (the decision keys), in two runs."""
+    run_fast, run_generic = new_run(), new_run()
+    iqn_path = tmp_path / "iqn.onnx"
+    iqn_path.write_bytes(models["iqn_a"])
+    policies = {0: ("adaptive-iqn+shield", "--model", str(iqn_path), "--seed", "3"),
+                1: ("apf",)}
+    for vid, (policy, *args) in policies.items():
+        vessels(run_fast, vid, policy, *args, "--profile-stages").wait_ready()
+        vessels(run_generic, vid, policy, *args, "--profile-stages",
+                "--generic-path").wait_ready()
+    obs = make_observations(80, seed=13)
+    obs[:, 4:7] = np.column_stack([np.full(80, 3.0), np.linspace(-2, 2, 80), np.ones(80)])
+    obs[40, 7] = np.nan  # the generic path answers these on both vessels
+    for vid in policies:
+        got: dict[str, list[tuple]] = {run_fast: [], run_generic: []}
+        for step, o in enumerate(obs):
+            for run in got:
+                msg = sim.request(run, vid, 2, step, o, epoch=77)
+                got[run].append((msg.action, msg.flags, msg.episode, msg.step, msg.epoch,
+                                 msg.model_id))
+        for run in got:  # a step beyond int64: the generic path on both
+            msg = sim.request(run, vid, 2, 2**63, obs[0], epoch=78)
+            got[run].append((msg.action, msg.flags))
+        assert got[run_fast] == got[run_generic]
+        assert got[run_fast][40][1] == P.ACTION_FLAG_NONFINITE_OBS
+        if vid == 0:  # keyed: (episode, vessel, step) must fit int64 keys
+            assert got[run_fast][-1] == (HOLD_ACTION, P.ACTION_FLAG_POLICY_ERROR)
+            assert sum(f & P.ACTION_FLAG_SHIELD_CHANGED > 0 for _, f, *_ in got[run_fast]) > 0
+        fast, generic = sim.status(run_fast, vid), sim.status(run_generic, vid)
+        assert fast["decisions"] == generic["decisions"] == 81
+        assert fast["interventions"] == generic["interventions"]
+        assert set(fast["stage_us"]) == {"fast", "generic"}  # the NaN one: generic
+        assert set(generic["stage_us"]) == {"generic"}
+        assert fast["stage_us"]["fast"]["n"] == 79
+        for name, figures in fast["stage_us"]["fast"]["stages"]:
+            assert 0 <= figures["p50"] <= figures["p99"], name
+    policy_stages = {0: ["obs", "taus", "phi", "onnx", "choice", "shield"], 1: ["policy"]}
+    for vid, inner in policy_stages.items():
+        stages = [n for n, _ in sim.status(run_fast, vid)["stage_us"]["fast"]["stages"]]
+        assert stages == ["receive", "decode", "order", *inner, "checks", "encode", "put",
+                          "count"]
+
+
 REFERENCE = Path(__file__).parent / "data" / "reference_pretrained"
 
 

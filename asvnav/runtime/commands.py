@@ -86,6 +86,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="SEC",
         help="how often the model file is checked for a new version (default 0.5)",
     )
+    p.add_argument(
+        "--profile-stages",
+        action="store_true",
+        help="time each stage of every decision and report the figures in the status "
+        "reply (stage_us; see docs/runtime.md); costs about 1 us per decision",
+    )
+    p.add_argument(
+        "--generic-path",
+        action="store_true",
+        help="decide every observation on the generic (batched) path instead of the fast "
+        "single-decision one; same actions, slower (for comparisons)",
+    )
     from asvnav.policies.commands import add_shield_args
 
     add_shield_args(p)
@@ -130,4 +142,6 @@ def _run_vessel(args: argparse.Namespace) -> int:
         watch_interval=args.watch_interval,
         connect_timeout=args.connect_timeout,
         models_dir=args.models_dir,
+        fast_path=not args.generic_path,
+        profile_stages=args.profile_stages,
     )

@@ -26,6 +26,7 @@ import queue
 import signal
 import socket
 import stat
+import struct
 import threading
 import time
 from collections import deque
@@ -65,6 +66,15 @@ PENDING_RELOADS_MAX = 8
 #: whether such a path exists, or what it is.
 OUTSIDE_MODELS_DIR = "not a model file under the vessel's models directory"
 
+#: The first 12 bytes of an observation (magic, version, flags, reserved, vessel) and the
+#: fields after them (episode, step, epoch, t_sent_ns), then the 39 values: the same
+#: layout as `asvnav.protocol`'s observation struct, read in pieces by the fast path.
+_OBS_PREFIX = struct.Struct("<4sBBHI")
+_OBS_FIELDS = struct.Struct("<IQQq")
+_OBS_VALUES = struct.Struct(f"<{OBS_DIM}d")
+_RUN_AT = _OBS_PREFIX.size + _OBS_FIELDS.size  # 40: the run id field, 32 bytes
+_I64_MAX = 2**63 - 1
+
 
 class RateLimitedLog:
     """Log a repeated hot-path problem at most once per `period` seconds per key."""
@@ -92,17 +102,18 @@ class LatencyRing:
     """Bounded ring buffer of the last `size` latencies (seconds), for percentiles."""
 
     def __init__(self, size: int = LATENCY_WINDOW) -> None:
-        self._buf = np.zeros(size, dtype=np.float64)
+        self._buf = [0.0] * size  # a list: storing a float is cheaper than into an array
+        self._size = size
         self._n = 0
 
     def add(self, value: float) -> None:
         """Record one latency (s)."""
-        self._buf[self._n % self._buf.size] = value
+        self._buf[self._n % self._size] = value
         self._n += 1
 
     def snapshot(self) -> np.ndarray:
         """Copy of the recorded latencies: float64 [min(n, size)] (order not meaningful)."""
-        return self._buf[: min(self._n, self._buf.size)].copy()
+        return np.array(self._buf[: min(self._n, self._size)], dtype=np.float64)
 
     @staticmethod
     def summary_ms(values: np.ndarray) -> dict[str, float | int | None]:
@@ -112,6 +123,54 @@ class LatencyRing:
         p50, p99 = np.percentile(values, [50.0, 99.0]) * 1e3
         return {"n": int(values.size), "p50": float(p50), "p99": float(p99),
                 "max": float(values.max() * 1e3)}
+
+
+class StageProfile:
+    """Per-stage times of the latest decisions (`--profile-stages`), for the status reply.
+
+    A decision records its path ("fast" or "generic"), the names of its stages, and its
+    `time.perf_counter_ns()` marks: the callback's entry, then one at the end of each stage.
+    """
+
+    def __init__(self, size: int = LATENCY_WINDOW) -> None:
+        self._rows: deque[tuple[str, tuple[str, ...], list[int]]] = deque(maxlen=size)
+
+    def add(self, path: str, stages: tuple[str, ...], marks: list[int]) -> None:
+        """Record one decision's marks [len(stages) + 1] (ns); a decision that ended early
+        (with fewer marks) is not recorded."""
+        if len(marks) == len(stages) + 1:
+            self._rows.append((path, stages, marks[:]))
+
+    def snapshot(self) -> list[tuple[str, tuple[str, ...], list[int]]]:
+        """The recorded decisions (path, stages, marks), oldest first."""
+        return list(self._rows)
+
+    @staticmethod
+    def summary_us(rows: list[tuple[str, tuple[str, ...], list[int]]]) -> dict[str, Any]:
+        """{path: {"n", "stages": [[name, {"p50", "p99", "mean"}], ...], "total": {...}}}
+        in µs of `snapshot()` rows, stages in their order (a path whose stages changed
+        keeps the latest)."""
+        groups: dict[str, tuple[tuple[str, ...], list[list[int]]]] = {}
+        for path, stages, marks in rows:
+            if path not in groups or groups[path][0] != stages:
+                groups[path] = (stages, [])
+            groups[path][1].append(marks)
+        out: dict[str, Any] = {}
+        for path, (stages, marks_rows) in groups.items():
+            t = np.diff(np.array(marks_rows, dtype=np.int64), axis=1) / 1e3  # [N, S] µs
+            out[path] = {
+                "n": len(marks_rows),
+                "stages": [[name, _percentiles(t[:, i])] for i, name in enumerate(stages)],
+                "total": _percentiles(t.sum(axis=1)),
+            }
+        return out
+
+
+def _percentiles(values: np.ndarray) -> dict[str, float]:
+    """{"p50", "p99", "mean"} of values [N] (N >= 1)."""
+    p50, p99 = np.percentile(values, [50.0, 99.0])
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3),
+            "mean": round(float(values.mean()), 3)}
 
 
 def file_signature(path: Path) -> tuple[int, int, int, int] | None:
@@ -245,6 +304,9 @@ class VesselRuntime:
         params: Mapping[str, Any] | None = None,
         watch_interval: float = WATCH_INTERVAL,
         models_dir: str | os.PathLike[str] | None = None,
+        *,
+        fast_path: bool = True,
+        profile_stages: bool = False,
     ) -> None:
         self.run_id = P.validate_run_id(run)
         self.vessel_id = P.validate_vessel_id(vessel_id)
@@ -321,6 +383,22 @@ class VesselRuntime:
             policy, "act_keyed", None
         )
         self._keys = np.array([[0, self.vessel_id, 0]], dtype=np.int64)  # [1, 3]
+        #: The B = 1 decision of the policy (None: the generic, batched path for all).
+        self._decide_one: Callable[..., int] | None = (
+            getattr(policy, "decide_one", None) if fast_path else None)
+        self._fast_stages = ("receive", "decode", "order",
+                             *getattr(policy, "ONE_STAGES", ("policy",)),
+                             "checks", "encode", "put", "count")
+        self._shielded = hasattr(policy, "last_changed")
+        # what a well-formed observation for this vessel starts with, and its run field
+        self._obs_prefix = _OBS_PREFIX.pack(P.OBS_MAGIC, P.PROTOCOL_VERSION, 0, 0,
+                                            self.vessel_id)
+        self._run_raw = self.run_id.encode("utf-8").ljust(P.RUN_ID_MAX_LEN, b"\x00")
+        self._model_raw = self.model_id.encode("utf-8")
+        #: Stage times of the decisions (None unless profiling: then one list of marks,
+        #: reused by every decision).
+        self.stage_profile: StageProfile | None = StageProfile() if profile_stages else None
+        self._marks: list[int] | None = [] if profile_stages else None
         self._declared: list[Any] = []
         self._token: Any = None
         self._pub: Any = None
@@ -401,11 +479,96 @@ class VesselRuntime:
         self._warnings.append(_bounded(text))
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
-        """Decide for one observation sample and publish the action (same episode and step)."""
+        """Decide for one observation sample and publish the action (same episode and step).
+
+        The fast path takes a well-formed, finite observation for this vessel and run
+        (compared as raw bytes with what such a message must hold) to a policy with
+        `decide_one`; everything else (and every policy without one) takes the generic
+        path, which decodes with `asvnav.protocol` and reports what is wrong. Both give the
+        same action and the same action message.
+        """
         t_recv_ns = time.time_ns()
-        t0 = time.perf_counter()
+        t0 = time.perf_counter_ns()
+        marks = self._marks
+        if marks is not None:
+            marks.clear()
+            marks.append(t0)
+        data = sample.payload.to_bytes()
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        if (self._decide_one is not None and len(data) == P.OBS_SIZE
+                and data[:12] == self._obs_prefix and data[_RUN_AT:P.OBS_HEADER_SIZE]
+                == self._run_raw):
+            row = _OBS_VALUES.unpack_from(data, P.OBS_HEADER_SIZE)
+            if sum(map(abs, row)) <= P.FLOAT32_MAX:  # finite, within float32 (NaN: False)
+                episode, step, epoch, t_sent = _OBS_FIELDS.unpack_from(data, 12)
+                if step <= _I64_MAX:  # the keys are int64 (the generic path refuses more)
+                    self._decide_fast(data, row, episode, step, epoch, t_sent, t_recv_ns, t0,
+                                      marks)
+                    return
+        self._decide_generic(data, t_recv_ns, t0, marks)
+
+    def _decide_fast(self, data: bytes, row: tuple[float, ...], episode: int, step: int,
+                     epoch: int, t_sent: int, t_recv_ns: int, t0: int,
+                     marks: list[int] | None) -> None:
+        """The fast path's decision: obs [39] is a view on `data`, row its values."""
+        obs = np.frombuffer(data, dtype="<f8", count=OBS_DIM, offset=P.OBS_HEADER_SIZE)
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        with self.lock:
+            if self._closed:
+                return
+            verdict = self._order.admit(epoch, episode, step, time.monotonic())
+            if verdict not in P.ACCEPTED:
+                self._refuse_order(verdict, episode, step)
+                return
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+            policy = self.policy
+            decide_one = self._decide_one
+            assert decide_one is not None  # the fast path is only taken with one
+            held_q = getattr(policy, "nonfinite_q", 0)
+            try:
+                action = decide_one(obs, row, (episode, self.vessel_id, step), marks)
+                flags = self._shield_flags() if self._shielded else 0
+                if not 0 <= action < N_ACTIONS:
+                    raise ValueError(f"policy returned action {action}")
+                if getattr(policy, "nonfinite_q", 0) != held_q:
+                    raise ValueError("the model gave non-finite Q-values")
+            except Exception as exc:  # the loop must go on: hold and report
+                action, flags = self._policy_failed(exc, step, held_q)
+            now = time.perf_counter_ns()
+            if marks is not None:
+                marks.append(now)
+            latency = (now - t0) / 1e9
+            try:  # the fields are in range by construction (decoded, checked above)
+                payload = P.ACTION_STRUCT.pack(
+                    P.ACTION_MAGIC, P.PROTOCOL_VERSION, action, flags, self.vessel_id,
+                    episode, step, epoch, t_sent, t_recv_ns, time.time_ns(), latency,
+                    self._run_raw, self._model_raw)
+                if marks is not None:
+                    marks.append(time.perf_counter_ns())
+                self._pub.put(payload)
+            except Exception as exc:  # e.g. the session closing under us: report, go on
+                self._publish_failed(exc, step)
+                return
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+            self._latency.add(latency)
+            self.decisions += 1
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+                self._record("fast", self._fast_stages, marks)
+
+    #: The stages of the generic path.
+    GENERIC_STAGES = ("receive", "decode", "order", "policy", "checks", "encode", "put",
+                      "count")
+
+    def _decide_generic(self, data: bytes, t_recv_ns: int, t0: int,
+                        marks: list[int] | None) -> None:
+        """The generic path: `asvnav.protocol`'s decoding and the batched policy call."""
         try:
-            msg = P.decode_obs(sample.payload.to_bytes(), strict=False)
+            msg = P.decode_obs(data, strict=False)
         except P.ProtocolError as exc:
             self._reject(str(exc))
             return
@@ -414,13 +577,17 @@ class VesselRuntime:
                 f"observation for run {msg.run!r} vessel {msg.vessel} arrived on {self._obs_key}"
             )
             return
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
         with self.lock:
             if self._closed:
                 return
             verdict = self._order.admit(msg.epoch, msg.episode, msg.step, time.monotonic())
             if verdict not in P.ACCEPTED:
-                self._refuse_order(verdict, msg)
+                self._refuse_order(verdict, msg.episode, msg.step)
                 return
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
             flags = 0
             if not msg.finite:
                 action = HOLD_ACTION
@@ -435,6 +602,8 @@ class VesselRuntime:
                     "nonfinite", "vessel %d: non-finite observation at step %d, holding",
                     self.vessel_id, msg.step,
                 )
+                if marks is not None:
+                    marks.append(time.perf_counter_ns())
             else:
                 held_q = getattr(self.policy, "nonfinite_q", 0)
                 try:
@@ -444,20 +613,19 @@ class VesselRuntime:
                         action = int(self._act_keyed(msg.obs[None, :], keys)[0])
                     else:
                         action = int(self.policy.act(msg.obs[None, :])[0])
-                    flags = self._shield_flags()
+                    if marks is not None:
+                        marks.append(time.perf_counter_ns())
+                    flags = self._shield_flags() if self._shielded else 0
                     if not 0 <= action < N_ACTIONS:
                         raise ValueError(f"policy returned action {action}")
                     if getattr(self.policy, "nonfinite_q", 0) != held_q:
                         raise ValueError("the model gave non-finite Q-values")
                 except Exception as exc:  # the loop must go on: hold and report
-                    action = HOLD_ACTION
-                    flags = P.ACTION_FLAG_POLICY_ERROR
-                    self.policy_errors += 1
-                    self.nonfinite_q += getattr(self.policy, "nonfinite_q", 0) != held_q
-                    self.last_error = f"policy failed at step {msg.step}: {exc!r}"
-                    self._warn(self.last_error)
-                    self._rlog.warning("policy", "vessel %d: %s", self.vessel_id, self.last_error)
-            latency = time.perf_counter() - t0
+                    action, flags = self._policy_failed(exc, msg.step, held_q)
+            now = time.perf_counter_ns()
+            if marks is not None:
+                marks.append(now)
+            latency = (now - t0) / 1e9
             try:
                 payload = P.encode_action(
                     self.run_id,
@@ -472,14 +640,39 @@ class VesselRuntime:
                     flags=flags,
                     epoch=msg.epoch,
                 )
+                if marks is not None:
+                    marks.append(time.perf_counter_ns())
                 self._pub.put(payload)
             except Exception as exc:  # e.g. the session closing under us: report, go on
-                self.last_error = f"could not publish the action of step {msg.step}: {exc!r}"
-                self._warn(self.last_error)
-                self._rlog.warning("publish", "vessel %d: %s", self.vessel_id, self.last_error)
+                self._publish_failed(exc, msg.step)
                 return
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
             self._latency.add(latency)
             self.decisions += 1
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+                self._record("generic", self.GENERIC_STAGES, marks)
+
+    def _record(self, path: str, stages: tuple[str, ...], marks: list[int]) -> None:
+        """Keep a profiled decision's marks (lock held)."""
+        if self.stage_profile is not None:
+            self.stage_profile.add(path, stages, marks)
+
+    def _policy_failed(self, exc: Exception, step: int, held_q: int) -> tuple[int, int]:
+        """Count and report a failed decision (lock held); returns (HOLD_ACTION, flags)."""
+        self.policy_errors += 1
+        self.nonfinite_q += getattr(self.policy, "nonfinite_q", 0) != held_q
+        self.last_error = f"policy failed at step {step}: {exc!r}"
+        self._warn(self.last_error)
+        self._rlog.warning("policy", "vessel %d: %s", self.vessel_id, self.last_error)
+        return HOLD_ACTION, P.ACTION_FLAG_POLICY_ERROR
+
+    def _publish_failed(self, exc: Exception, step: int) -> None:
+        """Report an action that could not be published (lock held)."""
+        self.last_error = f"could not publish the action of step {step}: {exc!r}"
+        self._warn(self.last_error)
+        self._rlog.warning("publish", "vessel %d: %s", self.vessel_id, self.last_error)
 
     def _shield_flags(self) -> int:
         """Action flags of a safety layer's last decision (0 without one); counts its
@@ -500,7 +693,7 @@ class VesselRuntime:
             flags |= P.ACTION_FLAG_SHIELD_NONE_SAFE
         return flags
 
-    def _refuse_order(self, verdict: str, msg: P.ObsMessage) -> None:
+    def _refuse_order(self, verdict: str, episode: int, step: int) -> None:
         """Count an observation that does not fit the order (call with the lock held)."""
         if verdict == P.DUPLICATE:
             self.duplicates += 1
@@ -509,9 +702,9 @@ class VesselRuntime:
         else:  # an implausible step jump, or another episode under the same epoch
             self.jumps += 1
             last = self._order.last
-            why = (f"step {msg.step} is an implausible jump from step {last[1] if last else '-'}"
+            why = (f"step {step} is an implausible jump from step {last[1] if last else '-'}"
                    if verdict == P.JUMP else
-                   f"episode {msg.episode} under the epoch of episode {last[0] if last else '-'}")
+                   f"episode {episode} under the epoch of episode {last[0] if last else '-'}")
             self._count_rejection(f"observation refused: {why}")
             self._rlog.warning("order", "vessel %d refused an observation: %s",
                                self.vessel_id, why)
@@ -556,6 +749,10 @@ class VesselRuntime:
                 "host": socket.gethostname(),
             }
         body["decision_latency_ms"] = LatencyRing.summary_ms(lat)
+        if self.stage_profile is not None:
+            with self.lock:
+                rows = self.stage_profile.snapshot()
+            body["stage_us"] = StageProfile.summary_us(rows)
         return body
 
     @staticmethod
@@ -673,6 +870,7 @@ class VesselRuntime:
             if swapped:
                 self.policy.swap_model(new)  # type: ignore[attr-defined]
                 self.model_id = self._current_model_id()
+                self._model_raw = self.model_id.encode("utf-8")
                 self.swaps += 1
             self.model_path = target
             self._model_sig = sig
@@ -782,6 +980,8 @@ def main(
     on_ready: Callable[[VesselRuntime], None] | None = None,
     connect_timeout: float | None = None,
     models_dir: str | os.PathLike[str] | None = None,
+    fast_path: bool = True,
+    profile_stages: bool = False,
 ) -> int:
     """Run one vessel until SIGINT/SIGTERM (or `stop` is set); returns the exit code 0.
 
@@ -791,6 +991,9 @@ def main(
     the default of `open_session`).
     models_dir: the only directory `control/reload` may load from (default: the directory of
     the starting model).
+    fast_path: False sends every decision down the generic (batched) path, for comparisons.
+    profile_stages: record the time of each stage of the decisions; the status reply
+    reports them ("stage_us", see docs/runtime.md).
     Raises UserError for bad ids, an unknown policy or an unusable model at startup.
     """
     try:
@@ -810,7 +1013,8 @@ def main(
     session = open_session(config, connect_timeout)
     try:
         runtime = VesselRuntime(
-            session, run, vessel_id, policy_name, policy, params, watch_interval, models_dir
+            session, run, vessel_id, policy_name, policy, params, watch_interval, models_dir,
+            fast_path=fast_path, profile_stages=profile_stages,
         )
     except BaseException:
         session.close()
