@@ -1,26 +1,44 @@
-"""Observation -> action round trip of `asvnav vessel` processes over loopback Zenoh.
+"""Observation -> action round trip of `asvnav vessel` processes over loopback Zenoh, and
+where the vessel's decision time goes.
 
-    python benchmarks/vessel_roundtrip.py [--policies iqn dqn apf] [-n 3000] \\
-        [--iqn-model models/iqn.onnx] [--dqn-model models/dqn.onnx]
+    python benchmarks/vessel_roundtrip.py [--policies iqn dqn apf iqn+shield] [-n 3000] \\
+        [--before-tree /path/to/other/checkout] [--fleet 7]
 
 This process plays the simulator: a zenoh peer listening on tcp/127.0.0.1:<free port>
-(multicast scouting off). Each policy gets its own `asvnav vessel` subprocess connected to
-it. Observations are sent one at a time; the round trip is the time from `put` of the
+(multicast scouting off). Each vessel is an `asvnav vessel` subprocess connected to it.
+Observations are sent one at a time; the round trip is the time from `put` of the
 observation to the arrival of the action with the same step in this process (perf_counter).
-The vessel's own decision latency (from the action message) is reported next to it.
+The vessel's own decision time (from the action message: entry of the zenoh callback to
+just before the action is encoded) is reported next to it, and the round trip is split
+into "in" (observation encoded -> vessel callback) and "out" (action encoded -> here) by the
+wall-clock stamps the messages carry (same host, same clock).
 
-A lockstep run has 7 vessels, not one on an idle host: the fleet case (--fleet 7, the
-default; 0 to leave it out) starts 7 `asvnav vessel` processes of --fleet-policy (default
-iqn) at once, and each step sends all 7 observations, then waits for all 7 actions. It
-reports the step round trip (first put to last action, what the bridge waits for) and the
-per-vessel round trips of those steps, p50 and p99.
+Variants per policy, run back to back so that they share the machine's load:
+- "fast": this tree's vessel (the single-decision path);
+- "generic": this tree's vessel with --generic-path (every decision on the batched path,
+  the decision path as it was before the fast one);
+- "before": the vessel of another source tree (--before-tree, e.g. a checkout of main),
+  started with that tree first on PYTHONPATH.
+The stage breakdown (µs per stage, p50) comes from extra runs of "fast" and "generic" with
+--profile-stages, read from the vessels' status replies. Floors measured in the same run: the
+model alone (onnxruntime's run_with_iobinding on bound buffers, B = 1, one thread, as
+benchmarks/policy_latency.py measures it), the policy call in this process (batched `act`
+at B = 1 and `decide_one`), and a bare Python Zenoh round trip (an echo process that puts
+back each payload it gets, with the vessel's publisher settings).
 
-"iqn" is the adaptive-CVaR IQN vessel (the paper's method, `--policy adaptive-iqn`). Models
-default to models/{iqn,dqn}.onnx, or are imported from tests/data/reference_pretrained with
-`asvnav import-reference` (needs torch) into a temporary directory when those are missing.
-Targets for IQN (one vessel): p50 <= 0.5 ms, p99 <= 3 ms. The last line of output is one
-JSON object: {"iqn_rtt_p50_ms": ..., "iqn_rtt_p99_ms": ..., "iqn_decision_p50_ms": ...,
-"fleet7_iqn_step_rtt_p50_ms": ..., ...}.
+Fleet case (--fleet 7, the default; 0 to leave it out): 7 `asvnav vessel` processes of
+--fleet-policy (default iqn) at once, each step sends all 7 observations, then waits for all
+7 actions (what a lockstep bridge waits for): step round trip and per-vessel round trips,
+p50 and p99, for "fast" (profiled too) and "before" (or "generic" without --before-tree).
+
+"iqn" is the adaptive-CVaR IQN vessel (the paper's method, `--policy adaptive-iqn`);
+"+shield" puts a policy behind the safety layer. Models default to models/{iqn,dqn}.onnx, or
+are imported from tests/data/reference_pretrained with `asvnav import-reference` (needs
+torch) into a temporary directory when those are missing. Targets (one vessel, "fast"):
+IQN decision p50 <= 0.12 ms, APF and DQN decision p50 <= 0.06 ms, IQN round trip p50 <=
+0.35 ms and p99 <= 1.5 ms. The last line of output is one JSON object: {"iqn_rtt_p50_ms":
+..., "iqn_decision_p50_ms": ..., "iqn_generic_rtt_p50_ms": ..., "iqn_fast_stage_us":
+{...}, "floor_echo_rtt_p50_ms": ..., "fleet7_iqn_step_rtt_p50_ms": ..., ...}.
 """
 
 from __future__ import annotations
@@ -46,6 +64,9 @@ from asvnav.zenoh_session import build_config
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "tests" / "data" / "reference_pretrained"
 VESSEL_POLICY = {"iqn": "adaptive-iqn", "dqn": "dqn", "apf": "apf", "rvo": "rvo"}
+VESSEL_POLICY.update({f"{k}+shield": f"{v}+shield" for k, v in list(VESSEL_POLICY.items())})
+#: Echo topics of the bare Zenoh round trip.
+ECHO_PING, ECHO_PONG = "asvnav-bench/echo/ping", "asvnav-bench/echo/pong"
 
 
 def free_port() -> int:
@@ -110,8 +131,10 @@ class SimSide:
 
     def _on_action(self, sample: zenoh.Sample) -> None:
         t = time.perf_counter_ns()
+        wall = time.time_ns()
         msg = P.decode_action(sample.payload.to_bytes())
         self._last = (t, msg)
+        self._last_wall = wall
         self._event.set()
         with self._fleet_cv:
             self._arrivals[(msg.vessel, msg.step)] = (t, msg)
@@ -131,9 +154,16 @@ class SimSide:
 
     def measure(self, run: str, obs: np.ndarray, warmup: int) -> tuple[np.ndarray, np.ndarray]:
         """Round trips (ms) [N] and vessel decision latencies (ms) [N] after `warmup` steps."""
+        rtt, decision, _, _ = self.measure_detail(run, obs, warmup)
+        return rtt, decision
+
+    def measure_detail(self, run: str, obs: np.ndarray, warmup: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`measure`, plus the "in" and "out" legs (ms) [N]: observation stamped -> vessel
+        callback, action stamped -> here (wall clock, same host)."""
         pub = self.session.declare_publisher(  # as the bridge publishes
             P.obs_key(run, 0), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        rtt, decision = [], []
+        rtt, decision, leg_in, leg_out = [], [], [], []
         epoch = P.new_epoch()  # one episode, as a bridge sends it
         try:
             for step, o in enumerate(obs):
@@ -150,9 +180,11 @@ class SimSide:
                 if step >= warmup:
                     rtt.append((t1 - t0) / 1e6)
                     decision.append(msg.decision_latency_s * 1e3)
+                    leg_in.append((msg.t_obs_recv_ns - msg.t_obs_sent_ns) / 1e6)
+                    leg_out.append((self._last_wall - msg.t_sent_ns) / 1e6)
         finally:
             pub.undeclare()
-        return np.asarray(rtt), np.asarray(decision)
+        return np.asarray(rtt), np.asarray(decision), np.asarray(leg_in), np.asarray(leg_out)
 
 
     def measure_fleet(self, run: str, n_vessels: int, obs: np.ndarray, warmup: int
@@ -193,95 +225,322 @@ class SimSide:
         return np.asarray(steps), np.asarray(per_vessel)
 
 
-def vessel_cmd(name: str, run: str, vid: int, sim: SimSide, model: str | None) -> list[str]:
+def vessel_cmd(name: str, run: str, vid: int, sim: SimSide, model: str | None,
+               flags: tuple[str, ...] = ()) -> list[str]:
     """The `asvnav vessel` command line of policy `name` as vessel `vid`."""
     cmd = [sys.executable, "-m", "asvnav", "vessel", "--id", str(vid), "--run", run,
            "--policy", VESSEL_POLICY[name], "--no-multicast-scouting",
-           "--connect", sim.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"]
+           "--connect", sim.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}", *flags]
     return cmd + (["--model", model] if model else [])
 
 
+#: Variant -> the vessel's extra flags (and whether it runs from --before-tree).
+VARIANTS: dict[str, tuple[str, ...]] = {"fast": (), "generic": ("--generic-path",),
+                                        "before": ()}
+
+
+def start_vessels(name: str, variant: str, run: str, sim: SimSide, model: str | None,
+                  n_vessels: int, profile: bool, before_tree: Path | None
+                  ) -> list[subprocess.Popen[bytes]]:
+    """Start `n_vessels` vessels of one variant and wait until they are alive."""
+    import os
+
+    env = dict(os.environ)
+    flags = VARIANTS[variant] + (("--profile-stages",) if profile else ())
+    if variant == "before":
+        assert before_tree is not None
+        env["PYTHONPATH"] = str(before_tree) + os.pathsep + env.get("PYTHONPATH", "")
+    procs = [subprocess.Popen(vessel_cmd(name, run, v, sim, model, flags), env=env,
+                              cwd=before_tree if variant == "before" else None,
+                              stderr=subprocess.DEVNULL)
+             for v in range(n_vessels)]
+    try:
+        for v in range(n_vessels):
+            if not sim.wait_alive(P.alive_key(run, v), 120.0):
+                raise RuntimeError(f"{name} {variant} vessel {v} did not come up")
+    except BaseException:
+        stop_vessels(procs)
+        raise
+    return procs
+
+
+def stop_vessels(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Terminate the vessels and wait for them."""
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.wait(10)
+
+
+def query_stages(sim: SimSide, run: str, vid: int) -> dict:
+    """The "stage_us" of vessel `vid`'s status reply ({} if it has none)."""
+    for reply in sim.session.get(P.status_key(run, vid), timeout=5.0):
+        if reply.ok is not None:
+            return dict(P.decode_json(reply.ok.payload.to_bytes()).get("stage_us") or {})
+    return {}
+
+
+def echo_main(endpoint: str) -> int:
+    """The echo process of the bare round trip: put back every ping as a pong."""
+    session = zenoh.open(build_config(mode="peer", connect=[endpoint], multicast_scouting=False,
+                                      listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    pub = session.declare_publisher(ECHO_PONG, express=True,
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    session.declare_subscriber(ECHO_PING, lambda sample: pub.put(sample.payload.to_bytes()))
+    token = session.liveliness().declare_token("asvnav-bench/echo/alive")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        token.undeclare()
+        session.close()
+    return 0
+
+
+def echo_floor(sim: SimSide, n: int, warmup: int) -> np.ndarray:
+    """Round trips (ms) [n] of a 384-byte payload through a bare Python echo process."""
+    got = threading.Event()
+    sub = sim.session.declare_subscriber(ECHO_PONG, lambda sample: got.set())
+    alive = threading.Event()
+    live = sim.session.liveliness().declare_subscriber(
+        "asvnav-bench/echo/alive", lambda sample: alive.set(), history=True)
+    proc = subprocess.Popen([sys.executable, __file__, "--echo", sim.endpoint])
+    pub = sim.session.declare_publisher(ECHO_PING, express=True,
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        if not alive.wait(60.0):
+            raise RuntimeError("the echo process did not come up")
+        deadline = time.monotonic() + 30.0
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the echo subscriber never matched")
+            time.sleep(0.01)
+        payload = bytes(P.OBS_SIZE)
+        out = []
+        for i in range(n + warmup):
+            got.clear()
+            t0 = time.perf_counter_ns()
+            pub.put(payload)
+            if not got.wait(5.0):
+                raise RuntimeError("no echo within 5 s")
+            if i >= warmup:
+                out.append((time.perf_counter_ns() - t0) / 1e6)
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+        live.undeclare()
+        proc.send_signal(2)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return np.asarray(out)
+
+
+def policy_floors(models: dict[str, str], obs: np.ndarray, n: int) -> dict[str, float]:
+    """In-process floors, p50 µs: the model alone (run_with_iobinding, B = 1) and each
+    policy's B = 1 call, batched `act` and `decide_one`."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from policy_latency import percentiles, raw_calls
+
+    from asvnav.policies.base import make_policy
+    from asvnav.policies.learned import OnnxModel
+
+    out: dict[str, float] = {}
+    fns = {}
+    for algo, path in models.items():
+        fns[f"{algo}_model"] = raw_calls(OnnxModel.load(path), obs, 32)["run_with_iobinding"]
+    rows = [o for o in obs[:1000]]
+    keys = np.zeros((1, 3), dtype=np.int64)
+    for name in ("iqn", "dqn", "apf"):
+        if name in ("iqn", "dqn") and name not in models:
+            continue
+        kw = {"model": models[name]} if name in models else {}
+        pol = make_policy(VESSEL_POLICY[name], **kw)
+        keyed = getattr(pol, "act_keyed", None)
+
+        def act(i: int, pol=pol, keyed=keyed) -> object:
+            o = rows[i % len(rows)][None, :]
+            if keyed is not None:
+                keys[0, 2] = i
+                return keyed(o, keys)
+            return pol.act(o)
+
+        def one(i: int, pol=pol) -> object:
+            o = rows[i % len(rows)]
+            return pol.decide_one(o, o.tolist(), (0, 0, i))
+
+        fns[f"{name}_act_b1"] = act
+        fns[f"{name}_decide_one"] = one
+    for label, (p50, _) in percentiles(fns, n, warmup=200).items():
+        out[label] = round(p50, 2)
+    return out
+
+
+def pct(values: np.ndarray) -> tuple[float, float]:
+    """(p50, p99) of values [N]."""
+    p50, p99 = np.percentile(values, [50, 99])
+    return float(p50), float(p99)
+
+
+def print_stage_table(name: str, stages: dict[str, dict]) -> None:
+    """One table per policy: stage | generic p50 µs | fast p50 µs."""
+    cols = [v for v in ("generic", "fast") if v in stages]
+    if not cols:
+        return
+    order: list[str] = []
+    for v in cols:
+        for stage, _ in stages[v]["stages"]:
+            if stage not in order:
+                order.append(stage)
+    print(f"  {name} stages (p50 us){''.join(f'{c:>10}' for c in cols)}")
+    for stage in order:
+        cells = []
+        for c in cols:
+            got = dict((k, v) for k, v in stages[c]["stages"]).get(stage)
+            cells.append(f"{got['p50']:>10.1f}" if got else f"{'-':>10}")
+        print(f"    {stage:<22}{''.join(cells)}")
+    totals = "".join(f"{stages[c]['total']['p50']:>10.1f}" for c in cols)
+    print(f"    {'total (sum of stages)':<22}{totals}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark; prints a table and a final JSON line."""
+    """Run the benchmark; prints tables and a final JSON line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--policies", nargs="+", default=["iqn", "dqn", "apf"],
+    parser.add_argument("--policies", nargs="+", default=["iqn", "dqn", "apf", "iqn+shield"],
                         choices=sorted(VESSEL_POLICY))
-    parser.add_argument("-n", type=int, default=3000, help="measured round trips per policy")
+    parser.add_argument("-n", type=int, default=3000, help="measured round trips per variant")
     parser.add_argument("--warmup", type=int, default=300, help="round trips not measured")
     parser.add_argument("--iqn-model")
     parser.add_argument("--dqn-model")
+    parser.add_argument("--before-tree", type=Path,
+                        help="another source tree (e.g. a checkout of main) whose vessel is "
+                        "measured as the 'before' variant")
+    parser.add_argument("--variants", nargs="+", default=["fast", "generic", "before"],
+                        choices=list(VARIANTS))
+    parser.add_argument("--no-profile", action="store_true",
+                        help="leave out the profiled runs (the stage breakdown)")
     parser.add_argument("--fleet", type=int, default=7,
                         help="vessels of the concurrent (lockstep) case; 0: leave it out")
     parser.add_argument("--fleet-policy", default="iqn", choices=sorted(VESSEL_POLICY))
     parser.add_argument("--fleet-steps", type=int, default=1000,
                         help="measured lockstep steps of the fleet case")
+    parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.echo:
+        return echo_main(args.echo)
+    variants = [v for v in args.variants if v != "before" or args.before_tree]
+    import os
 
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+          "(a shared machine: compare the variants of one run, not runs)")
     sim = SimSide()
     obs = observations(args.n + args.warmup)
-    result: dict[str, float | int] = {"n": args.n}
+    result: dict[str, object] = {"n": args.n, "load_average": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
+        models = {}
+        for algo in ("iqn", "dqn"):
+            if any(p.removesuffix("+shield") == algo for p in args.policies + [args.fleet_policy]):
+                models[algo] = resolve_model(algo, getattr(args, f"{algo}_model"), tmp)
+        echo = echo_floor(sim, min(args.n, 2000), args.warmup)
+        e50, e99 = pct(echo)
+        floors = policy_floors(models, obs, 2000)
+        print(f"floors: bare Python Zenoh round trip p50 {e50:.3f} ms  p99 {e99:.3f} ms; "
+              "in-process p50 us: " + ", ".join(f"{k} {v:.1f}" for k, v in floors.items()))
+        result.update(floor_echo_rtt_p50_ms=round(e50, 4), floor_echo_rtt_p99_ms=round(e99, 4))
+        result.update({f"floor_{k}_p50_us": v for k, v in floors.items()})
+        print(f"{'policy':<12}{'variant':<9}{'decision p50':>13}{'p99':>8}{'rtt p50':>9}"
+              f"{'p99':>8}{'in p50':>8}{'out p50':>8}  (ms)")
         for name in args.policies:
-            run = f"bench-{name}-{time.time_ns() % 10**9}"
-            model = None
-            if name in ("iqn", "dqn"):
-                given = args.iqn_model if name == "iqn" else args.dqn_model
-                model = resolve_model(name, given, tmp)
-            proc = subprocess.Popen(vessel_cmd(name, run, 0, sim, model))
-            try:
-                if not sim.wait_alive(P.alive_key(run, 0), 60.0):
-                    raise RuntimeError(f"{name} vessel did not come up")
-                rtt, decision = sim.measure(run, obs, args.warmup)
-            finally:
-                proc.terminate()
-                proc.wait(10)
-            p50, p99 = np.percentile(rtt, [50, 99])
-            d50, d99 = np.percentile(decision, [50, 99])
-            print(f"{name:4s} round trip p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {rtt.max():.3f}"
-                  f" ms | vessel decision p50 {d50:.3f} ms  p99 {d99:.3f} ms")
-            result.update({
-                f"{name}_rtt_p50_ms": round(float(p50), 4),
-                f"{name}_rtt_p99_ms": round(float(p99), 4),
-                f"{name}_decision_p50_ms": round(float(d50), 4),
-                f"{name}_decision_p99_ms": round(float(d99), 4),
-            })
+            model = models.get(name.removesuffix("+shield"))
+            stages: dict[str, dict] = {}
+            runs = [(v, False) for v in variants]
+            if not args.no_profile:
+                runs += [(v, True) for v in ("generic", "fast") if v in variants]
+            for variant, profile in runs:
+                run = f"bench-{variant}-{time.time_ns() % 10**9}"
+                procs = start_vessels(name, variant, run, sim, model, 1, profile,
+                                      args.before_tree)
+                try:
+                    count = args.n // 2 if profile else args.n
+                    rtt, dec, leg_in, leg_out = sim.measure_detail(
+                        run, obs[: count + args.warmup], args.warmup)
+                    if profile:
+                        got = query_stages(sim, run, 0)
+                        path = "fast" if variant == "fast" else "generic"
+                        if path in got:
+                            stages[variant] = got[path]
+                finally:
+                    stop_vessels(procs)
+                if profile:
+                    continue
+                (r50, r99), (d50, d99) = pct(rtt), pct(dec)
+                print(f"{name:<12}{variant:<9}{d50:>13.3f}{d99:>8.3f}{r50:>9.3f}{r99:>8.3f}"
+                      f"{np.median(leg_in):>8.3f}{np.median(leg_out):>8.3f}")
+                tag = name if variant == "fast" else f"{name}_{variant}"
+                result.update({
+                    f"{tag}_rtt_p50_ms": round(r50, 4), f"{tag}_rtt_p99_ms": round(r99, 4),
+                    f"{tag}_decision_p50_ms": round(d50, 4),
+                    f"{tag}_decision_p99_ms": round(d99, 4),
+                    f"{tag}_in_p50_ms": round(float(np.median(leg_in)), 4),
+                    f"{tag}_out_p50_ms": round(float(np.median(leg_out)), 4),
+                })
+            print_stage_table(name, stages)
+            for variant, got in stages.items():
+                result[f"{name}_{variant}_stage_us"] = {
+                    stage: v["p50"] for stage, v in got["stages"]}
         if args.fleet > 0:
             name, n_v = args.fleet_policy, args.fleet
-            run = f"bench-fleet-{time.time_ns() % 10**9}"
-            model = None
-            if name in ("iqn", "dqn"):
-                given = args.iqn_model if name == "iqn" else args.dqn_model
-                model = resolve_model(name, given, tmp)
-            procs = [subprocess.Popen(vessel_cmd(name, run, v, sim, model)) for v in range(n_v)]
-            try:
-                for v in range(n_v):
-                    if not sim.wait_alive(P.alive_key(run, v), 120.0):
-                        raise RuntimeError(f"fleet vessel {v} did not come up")
-                fleet_obs = observations(args.fleet_steps + args.warmup, seed=1)
-                step_rtt, each = sim.measure_fleet(run, n_v, fleet_obs, args.warmup)
-            finally:
-                for proc in procs:
-                    proc.terminate()
-                for proc in procs:
-                    proc.wait(10)
-            s50, s99 = np.percentile(step_rtt, [50, 99])
-            e50, e99 = np.percentile(each, [50, 99])
-            print(f"{n_v} concurrent {name} vessels (lockstep, {len(step_rtt)} steps): step "
-                  f"round trip p50 {s50:.3f} ms  p99 {s99:.3f} ms  max {step_rtt.max():.3f} "
-                  f"ms | per vessel p50 {e50:.3f} ms  p99 {e99:.3f} ms")
-            tag = f"fleet{n_v}_{name}"
-            result.update({
-                f"{tag}_step_rtt_p50_ms": round(float(s50), 4),
-                f"{tag}_step_rtt_p99_ms": round(float(s99), 4),
-                f"{tag}_vessel_rtt_p50_ms": round(float(e50), 4),
-                f"{tag}_vessel_rtt_p99_ms": round(float(e99), 4),
-            })
+            model = models.get(name.removesuffix("+shield"))
+            fleet_obs = observations(args.fleet_steps + args.warmup, seed=1)
+            other = "before" if "before" in variants else "generic"
+            for variant, profile in (("fast", True), (other, False)):
+                run = f"bench-fleet-{variant}-{time.time_ns() % 10**9}"
+                procs = start_vessels(name, variant, run, sim, model, n_v, profile,
+                                      args.before_tree)
+                try:
+                    step_rtt, each = sim.measure_fleet(run, n_v, fleet_obs, args.warmup)
+                    per_vessel = [query_stages(sim, run, v).get("fast") for v in range(n_v)]
+                finally:
+                    stop_vessels(procs)
+                (s50, s99), (e50, e99) = pct(step_rtt), pct(each)
+                note = " (profiled)" if profile else ""
+                print(f"{n_v} concurrent {name} vessels, {variant}{note} (lockstep, "
+                      f"{len(step_rtt)} steps): step round trip p50 {s50:.3f} ms  p99 "
+                      f"{s99:.3f} ms | per vessel p50 {e50:.3f} ms  p99 {e99:.3f} ms")
+                tag = f"fleet{n_v}_{name}" + ("" if variant == "fast" else f"_{variant}")
+                result.update({
+                    f"{tag}_step_rtt_p50_ms": round(s50, 4),
+                    f"{tag}_step_rtt_p99_ms": round(s99, 4),
+                    f"{tag}_vessel_rtt_p50_ms": round(e50, 4),
+                    f"{tag}_vessel_rtt_p99_ms": round(e99, 4),
+                })
+                got = [g for g in per_vessel if g]
+                if got:  # the median over the vessels of each stage's p50
+                    names = [stage for stage, _ in got[0]["stages"]]
+                    med = {stage: round(float(np.median(
+                        [dict((k, v) for k, v in g["stages"])[stage]["p50"] for g in got])), 2)
+                        for stage in names}
+                    total = round(float(np.median([g["total"]["p50"] for g in got])), 2)
+                    print(f"  per-vessel stages (p50 us, median of {len(got)} vessels): "
+                          + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
+                          + f"; total {total:.1f}")
+                    result[f"{tag}_stage_us"] = med
     sim.session.close()
     if "iqn_rtt_p50_ms" in result:
-        ok = result["iqn_rtt_p50_ms"] <= 0.5 and result["iqn_rtt_p99_ms"] <= 3.0
-        print(f"IQN targets, one vessel (p50 <= 0.5 ms, p99 <= 3 ms): "
-              f"{'met' if ok else 'NOT met'}")
+        checks = [("IQN decision p50 <= 0.12 ms", result["iqn_decision_p50_ms"], 0.12),
+                  ("IQN round trip p50 <= 0.35 ms", result["iqn_rtt_p50_ms"], 0.35),
+                  ("IQN round trip p99 <= 1.5 ms", result["iqn_rtt_p99_ms"], 1.5)]
+        for name, limit in (("apf", 0.06), ("dqn", 0.06)):
+            if f"{name}_decision_p50_ms" in result:
+                checks.append((f"{name.upper()} decision p50 <= {limit} ms",
+                               result[f"{name}_decision_p50_ms"], limit))
+        for label, value, limit in checks:
+            print(f"target {label}: {value:.3f} [{'met' if value <= limit else 'NOT met'}]")
     print(json.dumps(result))
     return 0
 
