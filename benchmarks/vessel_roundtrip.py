@@ -20,11 +20,12 @@ Variants per policy, run back to back so that they share the machine's load:
 - "before": the vessel of another source tree (--before-tree, e.g. a checkout of main),
   started with that tree first on PYTHONPATH.
 The stage breakdown (µs per stage, p50) comes from extra runs of "fast" and "generic" with
---profile-stages, read from the vessels' status replies. Floors measured in the same run: the
-model alone (onnxruntime's run_with_iobinding on bound buffers, B = 1, one thread, as
-benchmarks/policy_latency.py measures it), the policy call in this process (batched `act`
-at B = 1 and `decide_one`), and a bare Python Zenoh round trip (an echo process that puts
-back each payload it gets, with the vessel's publisher settings).
+--profile-stages, read from the vessels' status replies ("prepare", the IQN samples of the
+next step drawn ahead, comes after the put: it is not in the round trip). Floors measured
+in the same run: the model alone (onnxruntime's run_with_iobinding on bound buffers, B = 1,
+one thread, as benchmarks/policy_latency.py measures it), the policy call in this process
+(batched `act` at B = 1 and `decide_one`), and a bare Python Zenoh round trip (an echo
+process that puts back each payload it gets, with the vessel's publisher settings).
 
 Fleet case (--fleet 7, the default; 0 to leave it out): 7 `asvnav vessel` processes of
 --fleet-policy (default iqn) at once, each step sends all 7 observations, then waits for all
@@ -403,8 +404,13 @@ def print_stage_table(name: str, stages: dict[str, dict]) -> None:
             got = dict((k, v) for k, v in stages[c]["stages"]).get(stage)
             cells.append(f"{got['p50']:>10.1f}" if got else f"{'-':>10}")
         print(f"    {stage:<22}{''.join(cells)}")
-    totals = "".join(f"{stages[c]['total']['p50']:>10.1f}" for c in cols)
-    print(f"    {'total (sum of stages)':<22}{totals}")
+    totals = "".join(f"{stage_total(stages[c]):>10.1f}" for c in cols)
+    print(f"    {'total (p50s, to count)':<22}{totals}")
+
+
+def stage_total(got: dict) -> float:
+    """The sum of the stages' p50s (µs) up to "count": "prepare" comes after the put."""
+    return sum(v["p50"] for stage, v in got["stages"] if stage != "prepare")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -525,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
                     med = {stage: round(float(np.median(
                         [dict((k, v) for k, v in g["stages"])[stage]["p50"] for g in got])), 2)
                         for stage in names}
-                    total = round(float(np.median([g["total"]["p50"] for g in got])), 2)
+                    total = round(float(np.median([stage_total(g) for g in got])), 2)
                     print(f"  per-vessel stages (p50 us, median of {len(got)} vessels): "
                           + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
                           + f"; total {total:.1f}")

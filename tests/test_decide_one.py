@@ -121,6 +121,8 @@ def test_learned_single_decision_is_the_keyed_batched_one(name, kw):
         else:
             want.append(int(batched.act(o[None])[0]))
         assert np.array_equal(fast.q_one, batched._runner.buffers(1).q[0])
+        if hasattr(fast, "prepare_next"):  # drawn ahead: right for every other decision
+            fast.prepare_next((i % 3, 4, 1001 + i) if i % 2 else ((i + 1) % 3, 4, 1001 + i))
     assert got == want
     assert len(set(got)) > 3
 

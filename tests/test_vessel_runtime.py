@@ -458,7 +458,7 @@ def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_p
     for vid, inner in policy_stages.items():
         stages = [n for n, _ in sim.status(run_fast, vid)["stage_us"]["fast"]["stages"]]
         assert stages == ["receive", "decode", "order", *inner, "checks", "encode", "put",
-                          "count"]
+                          "count", "prepare"]
 
 
 REFERENCE = Path(__file__).parent / "data" / "reference_pretrained"

@@ -516,7 +516,8 @@ class _One:
     """Views of the B = 1 buffers and scratch arrays for `decide_one`: no allocation, no
     per-call reshaping. The buffers stay bound to the session (the same as `buffers(1)`)."""
 
-    __slots__ = ("buf", "obs", "taus", "q", "cvar", "z", "t", "consts", "half", "scale")
+    __slots__ = ("buf", "obs", "taus", "q", "cvar", "z", "t", "consts", "half", "scale",
+                 "next_key", "next_taus")
 
     def __init__(self, buf: _Buffers, k: int) -> None:
         self.buf = buf
@@ -531,6 +532,9 @@ class _One:
         self.consts = [jm] + [np.full(k, c, np.uint64) for c in _SPLITMIX]
         self.half = np.full(k, 0.5, np.float32)
         self.scale = np.full(k, 1.0 / (1 << 24), np.float32)
+        #: (seed, key) of the samples drawn ahead by `IQNPolicy.prepare_next`, and them
+        self.next_key: tuple[int, tuple[int, int, int]] | None = None
+        self.next_taus = np.zeros(k, np.float32)
 
 
 def _choose_one(policy: Any, one: _One) -> int:
@@ -670,10 +674,12 @@ def keyed_uniform(seed: int, keys: np.ndarray, k: int) -> np.ndarray:
 _SPLITMIX = (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB, 30, 27, 31, 40)
 
 
-def keyed_uniform_one(seed: int, key: tuple[int, int, int], one: _One) -> None:
-    """`keyed_uniform(seed, [key], K)[0]` written into one.taus (float32 [K]) in place:
-    the same integer and float32 operations in the same order, on preallocated arrays
-    (array operands: a ufunc with a numpy scalar operand costs more than with an array)."""
+def keyed_uniform_one(seed: int, key: tuple[int, int, int], one: _One,
+                      out: np.ndarray | None = None) -> None:
+    """`keyed_uniform(seed, [key], K)[0]` written into `out` (float32 [K], default
+    one.taus) in place: the same integer and float32 operations in the same order, on
+    preallocated arrays (a ufunc with a numpy scalar operand costs more than with an
+    array)."""
     h = _splitmix64_int(seed & _M64)
     for v in key:
         h = _splitmix64_int(h ^ (v & _M64))
@@ -689,7 +695,7 @@ def keyed_uniform_one(seed: int, key: tuple[int, int, int], one: _One) -> None:
     np.right_shift(z, c[6], out=t)
     np.bitwise_xor(z, t, out=z)
     np.right_shift(z, c[7], out=t)
-    taus = one.taus
+    taus = one.taus if out is None else out
     np.copyto(taus, t, casting="unsafe")  # < 2**24: exact in float32
     np.add(taus, one.half, out=taus)
     np.multiply(taus, one.scale, out=taus)
@@ -816,7 +822,11 @@ class IQNPolicy:
         if marks is not None:
             marks.append(time.perf_counter_ns())
         if not runner.grid:
-            keyed_uniform_one(self.seed, key, one)
+            if one.next_key is not None and one.next_key == (self.seed, key):
+                np.copyto(one.taus, one.next_taus)  # drawn ahead, between two decisions
+            else:
+                keyed_uniform_one(self.seed, key, one)
+            one.next_key = None
         if marks is not None:
             marks.append(time.perf_counter_ns())
         if self._phi is None:
@@ -837,6 +847,18 @@ class IQNPolicy:
     def q_one(self) -> np.ndarray:
         """float32 [9]: the (CVaR) values of the latest `decide_one` (a reused buffer)."""
         return self._runner.one().q
+
+    def prepare_next(self, key: tuple[int, int, int]) -> None:
+        """Draw the quantile samples of a likely next `decide_one` (key: episode, vessel
+        id, step) now, between decisions: a `decide_one` with this key (and the same seed)
+        then takes them instead of drawing them; any other key draws its own. A vessel
+        calls it after sending an action, with the next step."""
+        runner = self._runner
+        if runner.grid:
+            return
+        one = runner.one()
+        keyed_uniform_one(self.seed, key, one, one.next_taus)
+        one.next_key = (self.seed, key)
 
     def act_scores(self, obs: np.ndarray, keys: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:

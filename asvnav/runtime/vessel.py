@@ -386,9 +386,13 @@ class VesselRuntime:
         #: The B = 1 decision of the policy (None: the generic, batched path for all).
         self._decide_one: Callable[..., int] | None = (
             getattr(policy, "decide_one", None) if fast_path else None)
+        #: Called with the next step's key after an action is sent (IQN: draws the next
+        #: decision's quantile samples ahead, off the round trip).
+        self._prepare_next: Callable[[tuple[int, int, int]], None] | None = (
+            getattr(policy, "prepare_next", None) if self._decide_one is not None else None)
         self._fast_stages = ("receive", "decode", "order",
                              *getattr(policy, "ONE_STAGES", ("policy",)),
-                             "checks", "encode", "put", "count")
+                             "checks", "encode", "put", "count", "prepare")
         self._shielded = hasattr(policy, "last_changed")
         # what a well-formed observation for this vessel starts with, and its run field
         self._obs_prefix = _OBS_PREFIX.pack(P.OBS_MAGIC, P.PROTOCOL_VERSION, 0, 0,
@@ -556,6 +560,14 @@ class VesselRuntime:
                 marks.append(time.perf_counter_ns())
             self._latency.add(latency)
             self.decisions += 1
+            if marks is not None:
+                marks.append(time.perf_counter_ns())
+            if self._prepare_next is not None:  # the action is out: off the round trip
+                try:
+                    self._prepare_next((episode, self.vessel_id, step + 1))
+                except Exception as exc:  # only an optimization: the next decision draws
+                    self._rlog.warning("prepare", "vessel %d: prepare_next failed: %r",
+                                       self.vessel_id, exc)
             if marks is not None:
                 marks.append(time.perf_counter_ns())
                 self._record("fast", self._fast_stages, marks)
