@@ -20,6 +20,7 @@ and layout modules; onnxruntime comes in with a learned policy. Never torch or m
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -1043,6 +1044,11 @@ def main(
             previous[sig] = signal.signal(sig, on_signal)
     try:
         runtime.start()
+        # everything alive now (modules, onnxruntime, the model) lives as long as the
+        # process: out of the collector's sight, a full collection scans what the process
+        # allocates from now on, not ~100,000 objects (about 100 ms on a loaded machine,
+        # in whatever decision it lands)
+        gc.freeze()
         if on_ready is not None:
             on_ready(runtime)
         runtime.run(stop)
