@@ -67,13 +67,16 @@ PENDING_RELOADS_MAX = 8
 #: whether such a path exists, or what it is.
 OUTSIDE_MODELS_DIR = "not a model file under the vessel's models directory"
 
-#: The first 12 bytes of an observation (magic, version, flags, reserved, vessel) and the
-#: fields after them (episode, step, epoch, t_sent_ns), then the 39 values: the same
-#: layout as `asvnav.protocol`'s observation struct, read in pieces by the fast path.
+#: The first 12 bytes of an observation (magic, version, flags, reserved, vessel), compared
+#: as bytes by the fast path, and the rest (episode, step, epoch, t_sent_ns, run, the 39
+#: values), unpacked at once: together `asvnav.protocol`'s observation struct.
 _OBS_PREFIX = struct.Struct("<4sBBHI")
-_OBS_FIELDS = struct.Struct("<IQQq")
-_OBS_VALUES = struct.Struct(f"<{OBS_DIM}d")
-_RUN_AT = _OBS_PREFIX.size + _OBS_FIELDS.size  # 40: the run id field, 32 bytes
+_OBS_REST = struct.Struct(f"<IQQq{P.RUN_ID_MAX_LEN}s{OBS_DIM}d")
+if _OBS_PREFIX.format + _OBS_REST.format[1:] != P.OBS_STRUCT.format:  # pragma: no cover
+    raise ImportError("the vessel's fast decoding does not match asvnav.protocol")
+_F8 = np.dtype("<f8")
+#: A safety layer's "no safe action" before it has decided (never read in practice).
+_NONE_SAFE_DEFAULT = np.zeros(1, dtype=bool)
 _I64_MAX = 2**63 - 1
 
 
@@ -502,22 +505,23 @@ class VesselRuntime:
         if marks is not None:
             marks.append(time.perf_counter_ns())
         if (self._decide_one is not None and len(data) == P.OBS_SIZE
-                and data[:12] == self._obs_prefix and data[_RUN_AT:P.OBS_HEADER_SIZE]
-                == self._run_raw):
-            row = _OBS_VALUES.unpack_from(data, P.OBS_HEADER_SIZE)
-            if sum(map(abs, row)) <= P.FLOAT32_MAX:  # finite, within float32 (NaN: False)
-                episode, step, epoch, t_sent = _OBS_FIELDS.unpack_from(data, 12)
-                if step <= _I64_MAX:  # the keys are int64 (the generic path refuses more)
-                    self._decide_fast(data, row, episode, step, epoch, t_sent, t_recv_ns, t0,
-                                      marks)
-                    return
+                and data.startswith(self._obs_prefix)):
+            fields = _OBS_REST.unpack_from(data, _OBS_PREFIX.size)
+            row = fields[5:]
+            # this run; finite and within float32's range (a NaN makes the sum fail the
+            # test); a step that fits the int64 keys (the generic path refuses others)
+            if (fields[4] == self._run_raw and sum(map(abs, row)) <= P.FLOAT32_MAX
+                    and fields[1] <= _I64_MAX):
+                self._decide_fast(data, row, fields[0], fields[1], fields[2], fields[3],
+                                  t_recv_ns, t0, marks)
+                return
         self._decide_generic(data, t_recv_ns, t0, marks)
 
     def _decide_fast(self, data: bytes, row: tuple[float, ...], episode: int, step: int,
                      epoch: int, t_sent: int, t_recv_ns: int, t0: int,
                      marks: list[int] | None) -> None:
         """The fast path's decision: obs [39] is a view on `data`, row its values."""
-        obs = np.frombuffer(data, dtype="<f8", count=OBS_DIM, offset=P.OBS_HEADER_SIZE)
+        obs = np.frombuffer(data, dtype=_F8, count=OBS_DIM, offset=P.OBS_HEADER_SIZE)
         if marks is not None:
             marks.append(time.perf_counter_ns())
         with self.lock:
@@ -702,7 +706,7 @@ class VesselRuntime:
         if len(changed) and bool(changed[0]):
             flags |= P.ACTION_FLAG_SHIELD_CHANGED
             self.interventions += 1
-        if bool(getattr(self.policy, "last_none_safe", np.zeros(1, bool))[0]):
+        if bool(getattr(self.policy, "last_none_safe", _NONE_SAFE_DEFAULT)[0]):
             flags |= P.ACTION_FLAG_SHIELD_NONE_SAFE
         return flags
 
