@@ -646,8 +646,8 @@ class ShieldedPolicy:
         Python floats, 0 <= step < 2**63. Uses the base policy's `decide_one` when it has
         one. If `marks` is a list, the base policy's marks are followed by one at the end.
         """
-        base = self.base
-        if not hasattr(base, "decide_one"):
+        base: Any = self.base
+        if base is None or not hasattr(base, "decide_one"):  # (no base: act_keyed raises)
             act = int(self.act_keyed(obs[None, :], np.array([key], dtype=np.int64))[0])
             if marks is not None:
                 marks.append(time.perf_counter_ns())
@@ -668,7 +668,7 @@ class ShieldedPolicy:
         one = self._one
         if self._has_scores:
             scores = one.scores
-            scores[0] = base.q_one  # type: ignore[attr-defined]
+            scores[0] = base.q_one
             finite = math.isfinite(sum(scores[0].tolist())) or bool(np.isfinite(scores).all())
         else:
             one.scores[0] = self._near[base_act]
