@@ -168,3 +168,15 @@ def test_shielded_single_decision_keeps_the_same_memory(name):
     assert fast._slots == batched._slots
     assert (fast.memory_starts, fast.interventions, fast.decisions) == (
         batched.memory_starts, batched.interventions, batched.decisions)
+
+
+def test_a_shield_over_a_base_without_a_single_decision_takes_the_batched_call():
+    fast, batched = make_policy("rvo+shield"), make_policy("rvo+shield")
+    assert fast.ONE_STAGES == ("policy",)
+    marks: list[int] = []
+    for i, o in enumerate(random_observations(60, seed=10, scale=0.3)):
+        marks.clear()
+        assert fast.decide_one(o, o.tolist(), (0, 1, i), marks) == int(
+            batched.act_keyed(o[None], np.array([[0, 1, i]]))[0])
+        assert len(marks) == len(fast.ONE_STAGES)
+    assert np.array_equal(fast._mem, batched._mem)

@@ -635,7 +635,10 @@ class ShieldedPolicy:
 
     @property
     def ONE_STAGES(self) -> tuple[str, ...]:  # noqa: N802 (the policies' class constant)
-        """The stages of `decide_one`: the base policy's, then "shield"."""
+        """The stages of `decide_one`: the base policy's, then "shield" (one "policy" stage
+        when the base policy has no `decide_one`: the batched call does it all)."""
+        if not hasattr(self.base, "decide_one"):
+            return ("policy",)
         return tuple(getattr(self.base, "ONE_STAGES", ("policy",))) + ("shield",)
 
     def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
