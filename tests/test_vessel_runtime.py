@@ -835,3 +835,15 @@ def test_zenoh_config_file_then_overrides(tmp_path):
         build_config(tmp_path / "bad.json5")
     with pytest.raises(UserError, match="mode"):
         build_config(mode="satellite")
+
+
+def test_vessel_default_policy_is_the_safe_one() -> None:
+    from asvnav.cli import build_parser
+    from asvnav.policies.base import make_policy
+    from asvnav.policies.shield import ShieldedPolicy
+
+    args = build_parser(["vessel", "--id", "0", "--run", "r"]).parse_args(
+        ["vessel", "--id", "0", "--run", "r"])
+    assert args.policy == "adaptive-iqn+shield"
+    policy = make_policy(args.policy)
+    assert isinstance(policy, ShieldedPolicy) and policy.base.name == "adaptive-iqn"

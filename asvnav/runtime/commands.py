@@ -51,9 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--run", required=True, metavar="RUN", help="run id ([A-Za-z0-9_.-], up to 32 chars)"
     )
-    p.add_argument("--policy", required=True, choices=POLICIES, metavar="POLICY",
+    p.add_argument("--policy", default="adaptive-iqn+shield", choices=POLICIES,
+                   metavar="POLICY",
                    help="decision policy: adaptive-iqn, iqn, dqn, apf or rvo; with "
-                   "'+shield' (e.g. adaptive-iqn+shield) behind the safety layer")
+                   "'+shield' behind the safety layer (default adaptive-iqn+shield, the "
+                   "safe policy of docs/safety.md)")
     p.add_argument(
         "--model",
         metavar="PATH",
