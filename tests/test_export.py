@@ -216,7 +216,7 @@ def test_gptq_rows_beats_plain_rounding_on_the_same_grid() -> None:
     x = np.maximum(x + 0.1 * rng.normal(size=x.shape), 0.0)
     w = rng.normal(size=(40, 12))
     scale = np.abs(w).max(axis=0) / 127.0
-    q = onnx_export.gptq_rows(w, scale, x)
+    q = onnx_export.gptq_rows(w, scale, x, pair_limit=None)
     assert q.dtype == np.int8 and q.shape == w.shape
     assert np.abs(q.astype(int)).max() <= 127
     rtn = np.clip(np.round(w / scale), -127, 127)
@@ -225,6 +225,39 @@ def test_gptq_rows_beats_plain_rounding_on_the_same_grid() -> None:
     assert err_gptq < 0.8 * err_rtn
     # it only moves weights by a few grid steps
     assert np.abs(q - rtn).max() <= 8
+    # unconstrained, these weights have pairs that a non-VNNI x86 kernel would saturate
+    assert onnx_export.pair_overflow(rtn.astype(np.int8)) > 0
+    # on the pair-safe grid, plain rounding is safe, and GPTQ stays safe and still wins
+    safe = onnx_export.pair_scale(w, scale.astype(np.float32)).astype(np.float64)
+    assert np.all(safe >= scale.astype(np.float32))
+    rtn_safe = np.clip(np.round(w / safe), -127, 127)
+    assert onnx_export.pair_overflow(rtn_safe.astype(np.int8)) == 0
+    q_safe = onnx_export.gptq_rows(w, safe, x)
+    assert onnx_export.pair_overflow(q_safe) == 0
+    err_safe = np.linalg.norm(x @ w - x @ (q_safe * safe))
+    assert err_safe < 0.8 * np.linalg.norm(x @ w - x @ (rtn_safe * safe))
+
+
+def test_pair_overflow_counts_same_sign_pairs_past_the_limit() -> None:
+    q = np.array([[100, 100, -100, 127, 0], [28, 29, -29, -127, 0], [1, 0, 0, 0, 0]], np.int8)
+    # rows (0, 1) pair up; row 2 pairs with a zero row. Columns: 128 ok, 129 over,
+    # -129 over, opposite signs ok, zeros ok
+    assert onnx_export.pair_overflow(q) == 2
+    assert onnx_export.pair_overflow(q, limit=129) == 0
+
+
+def test_pair_order_keeps_outlier_rows_apart() -> None:
+    rng = np.random.default_rng(6)
+    w = 0.1 * rng.normal(size=(20, 5))
+    w[[4, 5, 12], 1] = 1.0  # three large same-sign weights in one column; 4 and 5 neighbours
+    order = onnx_export.pair_order(w)
+    assert sorted(order.tolist()) == list(range(20))
+    pairs = [set(order[j : j + 2].tolist()) for j in range(0, 20, 2)]
+    assert not any(len(p & {4, 5, 12}) > 1 for p in pairs)
+    # after reordering, the widest pair of each column is within ~its largest weight
+    ordered = w[order]
+    scale = onnx_export.pair_scale(ordered, np.ones(5, np.float32))
+    assert np.all(scale <= 1.15 * np.abs(w).max(axis=0) / 127)
 
 
 def test_weight_splits_go_to_the_rows_of_outlier_weights() -> None:
@@ -358,6 +391,7 @@ def test_int8_graph_keeps_per_channel_scales(tmp_path: Path, algo: str) -> None:
         q = inits[mm.input[1]]
         scale = inits[mm.input[1].removesuffix("_quantized") + "_scale"]
         assert q.dtype == np.int8 and scale.shape == (q.shape[1],)
+        assert onnx_export.pair_overflow(q) == 0  # exact int32 sums on every CPU
 
 
 # -------------------------------------------------------------- reference import

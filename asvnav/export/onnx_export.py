@@ -35,6 +35,13 @@ int8 weights lose less, at the same int8 arithmetic:
   exact rewrite of the fp32 network that shrinks the per-column int8 steps;
 - error-compensating rounding on the same grid (GPTQ, `gptq_rows`), calibrated on 4,000
   simulator observations other than the check's.
+The int8 weights are also made safe for the int16 step of onnxruntime's x86 kernels on CPUs
+without VNNI (`INT8_PAIR_LIMIT`), so that their int32 sums are exact on every CPU and the
+agreement measured on one CPU holds on another: the input channels are reordered
+(`pair_order`, exact) so that large weights do not pair up, the few columns whose pairs
+still would overflow get a wider grid (`pair_scale`), and GPTQ keeps every pair within the
+limit (on the shipped IQN, 99.34% instead of 99.44% on a VNNI CPU, where the unconstrained
+weights gave 85.56% on an AVX2-only one).
 On the check set of the paper-scale IQNs, plain rounding agrees with fp32 on ~97% of greedy
 actions, GPTQ alone on 98.8-98.9%, and both on 99.3-99.5%, for ~6% more int8 time.
 Also tried, and no better on held-out observations: bias correction, clipped scales,
@@ -255,12 +262,32 @@ def to_onnx(
     return model
 
 
-def gptq_rows(w: np.ndarray, scale: np.ndarray, x: np.ndarray, damp: float = 0.01) -> np.ndarray:
+#: Largest |q[2j] + q[2j+1]| of two same-sign int8 weights that feed one output (`gptq_rows`).
+#: onnxruntime's U8S8 MatMulInteger kernels for x86 CPUs without VNNI (AVX2, AVX-512BW: the
+#: `vpmaddubsw` instruction) add the products of consecutive pairs along the input axis in
+#: int16 with saturation, before summing in int32. A uint8 activation reaches 255, so a pair
+#: is exact only while 255 * |q[2j] + q[2j+1]| <= 32767, i.e. the sum is at most 128; on VNNI
+#: or ARM CPUs there is no such step. Seen on an AVX2-only AMD EPYC: the shipped IQN's
+#: unconstrained int8 weights saturated there, and its greedy-action agreement with fp32 fell
+#: from 99.44% to 85.56%.
+INT8_PAIR_LIMIT = 128
+
+
+def gptq_rows(
+    w: np.ndarray,
+    scale: np.ndarray,
+    x: np.ndarray,
+    damp: float = 0.01,
+    pair_limit: int | None = INT8_PAIR_LIMIT,
+) -> np.ndarray:
     """Error-compensating rounding of w [in, out] to the int8 grid `scale` [out] (GPTQ,
     Frantar et al. 2023): rows (input channels) are rounded one at a time, those with the
     most input energy first, and each rounding error is pushed onto the rows not yet
     rounded, weighted by the inverse Hessian of the calibration inputs x [n, in], so that
-    x @ w changes as little as possible. Returns int8 [in, out]."""
+    x @ w changes as little as possible. With `pair_limit`, each row of a pair (2j, 2j+1)
+    rounded after its partner is clipped so that same-sign pairs sum to at most
+    `pair_limit` in magnitude (`INT8_PAIR_LIMIT`: exact int32 results on every CPU); the
+    clipping error is compensated like any rounding error. Returns int8 [in, out]."""
     x = x.astype(np.float64)
     h = x.T @ x
     order = np.argsort(-np.diag(h), kind="stable")
@@ -273,13 +300,55 @@ def gptq_rows(w: np.ndarray, scale: np.ndarray, x: np.ndarray, damp: float = 0.0
     # upper Cholesky factor of H^-1: row i holds the update weights for rows > i
     u = np.linalg.cholesky(np.linalg.inv(h)).T
     s = scale.astype(np.float64)
-    out = np.empty(w.shape, np.int8)
-    for i in range(w.shape[0]):
+    n_rows = w.shape[0]
+    out = np.empty(w.shape, np.int8)  # in rounding order
+    done = np.zeros(n_rows, bool)  # by original row
+    position = np.argsort(order)  # original row -> rounding order
+    for i in range(n_rows):
         q = np.clip(np.round(w[i] / s), -127, 127)
+        row = int(order[i])
+        partner = row ^ 1
+        if pair_limit is not None and partner < n_rows and done[partner]:
+            other = out[position[partner]].astype(np.float64)
+            q = np.clip(q, -pair_limit - np.minimum(other, 0), pair_limit - np.maximum(other, 0))
         out[i] = q
+        done[row] = True
         err = (w[i] - q * s) / u[i, i]
         w[i + 1 :] -= np.outer(u[i, i + 1 :], err)
-    return out[np.argsort(order)]
+    return out[position]
+
+
+def pair_scale(w: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Per-column int8 scales float32 [out] for w [in, out] under which plain rounding
+    keeps every same-sign pair of rows (2j, 2j+1) within `INT8_PAIR_LIMIT` (the larger of
+    the pair's magnitude sums / 127, and max |w| / 127); `scale` [out] is kept where a column
+    is all zero. Columns without a large same-sign pair keep their max |w| / 127 grid."""
+    v = np.abs(w.astype(np.float64))
+    if len(v) % 2:
+        v = np.concatenate([v, np.zeros((1, v.shape[1]))])
+    signed = w.astype(np.float64)
+    if len(signed) % 2:
+        signed = np.concatenate([signed, np.zeros((1, signed.shape[1]))])
+    a, b = signed[0::2], signed[1::2]
+    pos = np.maximum(a, 0) + np.maximum(b, 0)
+    neg = -(np.minimum(a, 0) + np.minimum(b, 0))
+    top = np.maximum(np.maximum(pos, neg).max(axis=0), v.max(axis=0))
+    # round(a / s) + round(b / s) <= (a + b) / s + 1 <= INT8_PAIR_LIMIT
+    out = (top / (INT8_PAIR_LIMIT - 1)).astype(np.float32)
+    return np.where(top > 0, out, scale).astype(np.float32)
+
+
+def pair_overflow(q: np.ndarray, limit: int = INT8_PAIR_LIMIT) -> int:
+    """How many (pair, output) sums of int8 weights q [in, out] over rows (2j, 2j+1) exceed
+    `limit` in magnitude with both weights of one sign, i.e. can saturate a non-VNNI x86
+    kernel (`INT8_PAIR_LIMIT`); 0 for weights that are exact on every CPU."""
+    v = q.astype(np.int64)
+    if len(v) % 2:
+        v = np.concatenate([v, np.zeros((1, v.shape[1]), np.int64)])
+    a, b = v[0::2], v[1::2]
+    pos = np.maximum(a, 0) + np.maximum(b, 0)
+    neg = np.minimum(a, 0) + np.minimum(b, 0)
+    return int(np.count_nonzero(pos > limit) + np.count_nonzero(neg < -limit))
 
 
 def weight_splits(w: np.ndarray, n: int) -> np.ndarray:
@@ -299,6 +368,29 @@ def weight_splits(w: np.ndarray, n: int) -> np.ndarray:
     return copies
 
 
+def pair_order(w: np.ndarray) -> np.ndarray:
+    """A permutation int64 [in] of the rows (input channels) of w [in, out] that puts rows
+    with large weights next to rows with small or opposite-sign ones, so that the pairs
+    (2j, 2j+1) that non-VNNI x86 kernels add in int16 (`INT8_PAIR_LIMIT`) stay within
+    their columns' max |w|. Greedy: the row with the largest weight relative to its
+    column's max takes the partner whose worst same-sign column sum is smallest."""
+    v = w.astype(np.float64)
+    v = v / (np.abs(v).max(axis=0) + 1e-30)
+    pos, neg = np.maximum(v, 0), -np.minimum(v, 0)
+    left = list(np.argsort(-np.abs(v).max(axis=1), kind="stable"))
+    order: list[int] = []
+    while left:
+        row, rest = left[0], np.array(left[1:], np.int64)
+        order.append(int(row))
+        if len(rest) == 0:
+            break
+        cost = np.maximum(pos[row] + pos[rest], neg[row] + neg[rest]).max(axis=1)
+        pick = int(np.argmin(cost))
+        order.append(int(rest[pick]))
+        left = [int(r) for k, r in enumerate(rest) if k != pick]
+    return np.array(order, np.int64)
+
+
 def split_channels(net: IQN | DQN, splits: dict[str, int]) -> torch.nn.Module:
     """An export wrapper of `net` that computes the same function with more input channels
     into its hidden layers and smaller weights on them (outlier channel splitting, Zhao et
@@ -310,7 +402,10 @@ def split_channels(net: IQN | DQN, splits: dict[str, int]) -> torch.nn.Module:
     cosine embedding, whose elementwise product feeds "hidden_layer"; "hidden_layer" feeds
     "hidden_layer_2"), and each copy carries weight / copies. Returns an eval-mode module
     for `to_onnx(net, wrapper=...)`; only its own forward is meant to be used (its `net`
-    keeps the 312-channel attributes of the original). `net` itself is not changed."""
+    keeps the 312-channel attributes of the original). `net` itself is not changed.
+    The input channels of the int8 layers (and, for IQN, the cosine basis functions) are
+    put in `pair_order`, also an exact rewrite, so that `pair_scale` rarely has to widen
+    an int8 grid."""
     unknown = set(splits) - {"hidden_layer", "hidden_layer_2"}
     if unknown or any(int(n) != n or n < 0 for n in splits.values()):
         raise ValueError(f"splits: expected counts >= 0 for hidden_layer and hidden_layer_2, "
@@ -334,11 +429,17 @@ def split_channels(net: IQN | DQN, splits: dict[str, int]) -> torch.nn.Module:
     copies2 = weight_splits(w2.T, splits.get("hidden_layer_2", 0))
     i1 = np.repeat(np.arange(len(copies1)), copies1)  # source channel of each copy
     i2 = np.repeat(np.arange(len(copies2)), copies2)
+    # the input channels of each layer in `pair_order` (copies of a split channel, whose
+    # weights are equal, would otherwise be neighbours and pair up)
+    i1 = i1[pair_order((w1[:, i1] / copies1[i1]).T)]
+    i2 = i2[pair_order((w2[:, i2] / copies2[i2]).T)]
     enc_w, enc_b = params(wrapper.encoder)
     wrapper.encoder = linear(enc_w[i1], enc_b[i1])
     if isinstance(inner, IQN):
         emb_w, emb_b = params(inner.cos_embedding)
-        inner.cos_embedding = linear(emb_w[i1], emb_b[i1])
+        i0 = pair_order(emb_w[i1].T)  # the cosine basis functions, reordered alike
+        inner.cos_embedding = linear(emb_w[i1][:, i0], emb_b[i1])
+        inner.cos_basis = inner.cos_basis[torch.from_numpy(i0)].clone()
     inner.hidden_layer = linear((w1[:, i1] / copies1[i1])[i2], b1[i2])
     inner.hidden_layer_2 = linear(w2[:, i2] / copies2[i2], b2)
     return wrapper
@@ -391,6 +492,7 @@ def quantize_int8(
     session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
     feeds = {i.name: calibration[i.name] for i in session.get_inputs()}
     xs = session.run(x_names, feeds)
+    weights = _fp32_weights(model, nodes)
     for mm, x in zip(matmuls, xs, strict=True):
         q_name = mm.input[1]
         base = q_name.removesuffix("_quantized")
@@ -399,25 +501,42 @@ def quantize_int8(
         q_rtn = numpy_helper.to_array(inits[q_name])
         if np.any(zero != 0) or scale.shape != (q_rtn.shape[1],):
             raise ExportError(f"int8: {mm.name} is not symmetric per-channel as expected")
-        w = _fp32_weight(model, base, q_rtn.shape)
-        q = gptq_rows(w, scale, x.reshape(-1, x.shape[-1]))
+        w = weights.get(mm.name.removesuffix("_quant"), np.empty(0))
+        if w.shape != q_rtn.shape:
+            raise ExportError(f"int8: {mm.name}: float weight {w.shape}, int8 {q_rtn.shape}")
+        scale32 = pair_scale(w, scale.astype(np.float32))
+        q = gptq_rows(w, scale32.astype(np.float64), x.reshape(-1, x.shape[-1]))
+        if pair_overflow(q):
+            raise ExportError(f"int8: {mm.name}: weight pairs that can saturate remain")
         inits[q_name].CopyFrom(numpy_helper.from_array(q, q_name))
+        inits[f"{base}_scale"].CopyFrom(numpy_helper.from_array(scale32, f"{base}_scale"))
     return quantized
 
 
-def _fp32_weight(model: onnx.ModelProto, name: str, shape: tuple[int, ...]) -> np.ndarray:
-    """The float weight [in, out] behind the quantizer's `name` in the fp32 model: a
-    MatMul's own initializer, or a Gemm's [out, in] one (the quantizer names its transpose
-    "<name>_Transposed"). Raises ExportError if there is none."""
+def _fp32_weights(model: onnx.ModelProto, nodes: list[str]) -> dict[str, np.ndarray]:
+    """The float weight [in, out] of each MatMul or Gemm node named in `nodes`, keyed by the
+    name the quantizer gives its matmul: the node's own name for a MatMul, "<name>_MatMul"
+    for a Gemm (which the quantizer splits, storing its transposed weight under a name that
+    depends on the onnxruntime version: "<weight>_Transposed" from 1.32, the weight's own
+    name before). Taken from the fp32 graph, so no quantizer naming is relied on."""
     from onnx import numpy_helper
 
-    for t in model.graph.initializer:
-        if t.name == name or t.name + "_Transposed" == name:
-            w = numpy_helper.to_array(t)
-            w = w if t.name == name else w.T
-            if w.shape == shape:
-                return w
-    raise ExportError(f"int8: no float weight {name} of shape {shape} in the fp32 graph")
+    inits = {t.name: t for t in model.graph.initializer}
+    out: dict[str, np.ndarray] = {}
+    for node in model.graph.node:
+        if node.name not in nodes:
+            continue
+        if node.input[1] not in inits:
+            raise ExportError(f"int8: {node.name} has no constant weight")
+        w = numpy_helper.to_array(inits[node.input[1]])
+        if node.op_type == "Gemm":
+            attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+            if attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0:
+                raise ExportError(f"int8: unexpected Gemm attributes on {node.name}: {attrs}")
+            out[f"{node.name}_MatMul"] = w.T if attrs.get("transB", 0) else w
+        else:
+            out[node.name] = w
+    return out
 
 
 def _torch_outputs(net: IQN | DQN, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
