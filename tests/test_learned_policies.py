@@ -329,9 +329,11 @@ def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
     """models/iqn-int8.onnx: same run and checkpoint as models/iqn.onnx, and nearly the same
     greedy actions on single decisions. The >= 99% target (MIN_INT8_AGREEMENT) is stated on
     the export's own check set of 10,000 deployed decisions (model_checks.CHECK_SEED); there
-    the shipped pair measures 99.44%. On a held-out set (seed 21) it measures 98.97%: the
+    the shipped pair measures 99.34%. On a held-out set (seed 21) it measures 98.90%: the
     target does not carry over to every other set, so the held-out bound is what is
-    achieved (98.9%), still far above plain rounding's ~97%."""
+    achieved (98.9%), still far above plain rounding's ~97%. Its int8 sums are exact on
+    every CPU (test_shipped_int8_iqn_sums_exactly_on_this_cpu), so these figures do not
+    depend on whether the CPU has VNNI."""
     from asvnav.export.onnx_export import MIN_INT8_AGREEMENT
     from asvnav.policies.model_checks import (
         CHECK_SEED,
@@ -359,3 +361,33 @@ def test_shipped_int8_iqn_is_the_shipped_iqn_quantized() -> None:
     q_fp32, q_int8 = single_decision_q(fp32, inputs), single_decision_q(int8, inputs)
     agreement, _ = greedy_agreement(q_fp32, q_int8)
     assert agreement >= 0.989, agreement
+
+
+def test_shipped_int8_iqn_sums_exactly_on_this_cpu() -> None:
+    """onnxruntime's MatMulInteger on this CPU gives the exact integer products of the
+    shipped int8 IQN's layers: its weights have no same-sign pair that the int16 step of
+    non-VNNI x86 kernels can saturate (onnx_export.INT8_PAIR_LIMIT). The previous file did
+    not hold this: on an AVX2-only CPU its agreement with fp32 was 85.56%."""
+    from onnx import numpy_helper
+
+    from asvnav.export.onnx_export import pair_overflow
+    from asvnav.policies.model_checks import CHECK_SEED, deployed_inputs
+
+    model = onnx.load(SHIPPED / "iqn-int8.onnx")
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    matmuls = [n for n in model.graph.node if n.op_type == "MatMulInteger"]
+    assert len(matmuls) == 3
+    for mm in matmuls:
+        assert pair_overflow(inits[mm.input[1]]) == 0, mm.name
+    wanted = [x for mm in matmuls for x in (mm.input[0], mm.input[2], mm.output[0])]
+    del model.graph.output[:]
+    model.graph.output.extend(onnx.ValueInfoProto(name=x) for x in wanted)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    check = deployed_inputs(200, 32, CHECK_SEED)
+    for i in range(len(check["obs"])):
+        got = dict(zip(wanted, session.run(wanted, {k: v[i : i + 1] for k, v in check.items()}),
+                       strict=True))
+        for mm in matmuls:
+            a = got[mm.input[0]].astype(np.int64) - got[mm.input[2]].astype(np.int64)
+            b = inits[mm.input[1]].astype(np.int64) - inits[mm.input[3]].astype(np.int64)
+            np.testing.assert_array_equal(got[mm.output[0]], a @ b, err_msg=mm.name)
