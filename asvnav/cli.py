@@ -95,6 +95,21 @@ OPTIONAL_MODULES = {
 }
 
 
+def settle_interrupt() -> None:
+    """Clear CPython's record of an unhandled KeyboardInterrupt once it has been handled.
+
+    CPython (3.11 to 3.13 at least) notes "a KeyboardInterrupt left the program" whenever one
+    leaves code run by `exec`/`eval` of a string, even when an outer `except` catches it;
+    `dataclasses` and `namedtuple` build their methods that way, so a Ctrl-C that lands
+    while a module defining them is imported sets the note. Under `python -m asvnav` the
+    interpreter reads it after finalizing and kills itself with SIGINT (exit status -2)
+    instead of exiting with the code `main` returned (130: "interrupted"). Every `exec` of a
+    string clears the note before it runs, so an empty one clears it; a script entry point
+    (the `asvnav` console script) never reads it.
+    """
+    exec("")  # noqa: S102 - a constant empty string: only its side effect on the note
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `asvnav` console script. Returns the process exit code."""
     if argv is None:

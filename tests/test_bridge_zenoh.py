@@ -363,12 +363,10 @@ def test_demo_runs_and_leaves_no_process(tmp_path):
     assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
 
 
-# Known bug, not yet understood: in 2 runs of the whole suite on a loaded machine (of about
-# 8), the demo printed "interrupted" and then died of SIGINT (returncode -2) or had not
-# exited 30 s after it, instead of exiting 130. Until the cause is found this test runs with
-# the slow ones (python -m pytest -m slow), so that CI does not depend on the race.
-@pytest.mark.slow
 def test_demo_ctrl_c_stops_every_process(tmp_path):
+    """Ctrl-C (SIGINT) soon after the vessels start: exit 130, every process gone. The
+    interrupt often lands while the bridge imports its modules; a KeyboardInterrupt inside a
+    dataclass's exec() once made `python -m` die of SIGINT instead (asvnav.cli.settle_interrupt)."""
     import subprocess
 
     # realtime: the episode lasts minutes, so the interrupt surely lands mid-run

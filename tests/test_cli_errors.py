@@ -268,3 +268,39 @@ def test_experiment_without_matplotlib_fails_before_evaluating(tmp_path, monkeyp
     rc, err = run(["experiment", "--methods", "apf", "--episodes-per-level", "1",
                    "--out", str(tmp_path / "ex")], capsys)
     assert rc == 2 and "needs matplotlib" in err and "asvnav[viz]" in err, err
+
+
+_SHIM = '''
+import argparse, runpy, sys
+import asvnav.cli
+
+def build_parser(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    # a Ctrl-C landing while exec() of a string runs, as when a module defining dataclasses
+    # is imported mid-command
+    p.set_defaults(func=lambda args: exec("raise KeyboardInterrupt"))
+    return p
+
+asvnav.cli.build_parser = build_parser
+sys.argv = ["asvnav"]
+runpy.run_module("asvnav", run_name="__main__", alter_sys=True)
+'''
+
+
+def test_python_m_exits_130_after_an_interrupt_inside_exec(tmp_path):
+    """`python -m asvnav` interrupted while exec() of a string runs: exit code 130 and
+    "interrupted", not death by SIGINT (CPython's stale unhandled-interrupt note; the race
+    of the demo's Ctrl-C test)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "interrupt_shim.py").write_text(_SHIM)
+    repo = str(Path(__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [repo, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    r = subprocess.run([sys.executable, "-m", "interrupt_shim"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 130, (r.returncode, r.stderr)
+    assert r.stderr.strip() == "interrupted"
