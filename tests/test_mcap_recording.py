@@ -532,3 +532,29 @@ def test_safety_layer_interventions_reach_the_log_replay_and_scene(tmp_path):
     _, msgs, _, _ = read_all(out)
     markers = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_SCENE_MARKERS]
     assert len(markers) == result.record["interventions"]
+
+
+def test_direct_message_path_writes_the_mcap_writers_bytes(tmp_path, monkeypatch):
+    """The recorder writes message records into the chunk itself (`_add_message`): the file
+    is byte for byte the one mcap's own Writer.add_message produces (clock fixed)."""
+    from asvnav.policies.base import make_policy
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+
+    sc = load_scenario(SPEC)
+    ticks = iter(())
+    monkeypatch.setattr(R.time, "time_ns", lambda: next(ticks))
+    # the in-process policy's decision latency is measured with perf_counter: fixed too
+    monkeypatch.setattr(R.time, "perf_counter", lambda: 1.0)
+    files = []
+    for direct in (True, False):
+        path = tmp_path / f"direct-{direct}.mcap"
+        ticks = iter(range(10**6, 10**9, 1000))
+        rec = R.RunRecorder(path, sc, {"direct": "same"}, flush_every=7)
+        assert rec._chunk is not None  # the direct path applies to this mcap version
+        if not direct:
+            rec._stats = rec._chunk = None
+        rec.start({})
+        run_episode(sc, PolicySource(make_policy("apf")), rec, time_limit=40)
+        files.append(path.read_bytes())
+    diff = next((i for i, (a, b) in enumerate(zip(*files, strict=False)) if a != b), None)
+    assert len(files[0]) > 10_000 and len(files[0]) == len(files[1]) and diff is None, diff

@@ -46,6 +46,7 @@ import platform
 import re
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -55,6 +56,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from mcap.data_stream import RecordBuilder
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from asvnav import __version__
@@ -99,6 +102,61 @@ MARKER_LIFETIME_NS = 3_000_000_000
 MAX_DETAIL = 1000
 #: Points per vessel in one `/scene/trails` message (longer tracks are thinned).
 TRAIL_MAX_POINTS = 400
+
+
+#: An MCAP Message record up to its data: opcode, record length (22 + data), channel id,
+#: sequence, log time, publish time (the bytes `mcap.records.Message.write` produces).
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+
+
+class _MessageIndex(MessageIndex):
+    """A chunk's message index of one channel, written in one piece (same bytes as
+    `MessageIndex.write`: opcode, length, channel id, records length, (time, offset)
+    pairs)."""
+
+    def write(self, stream: Any) -> None:
+        """Append the record to a RecordBuilder."""
+        n = len(self.records)
+        stream.write(_INDEX_HEAD.pack(_MESSAGE_INDEX_OPCODE, 6 + 16 * n, self.channel_id,
+                                      16 * n))
+        if n:
+            stream.write(np.asarray(self.records, dtype="<u8").tobytes())
+
+
+_INDEX_HEAD = struct.Struct("<BQHI")
+_MESSAGE_INDEX_OPCODE = 0x07
+
+
+class _CachedRecord:
+    """A summary record serialized once: `write` puts the same bytes again.
+
+    The summary section (schemas, channels, chunk, metadata and attachment indexes) is
+    written again at every commit; all of it but the statistics is immutable once made, so
+    each record is encoded once instead of field by field at each commit (the chunk indexes
+    alone grow with the run). Other attributes are the record's.
+    """
+
+    __slots__ = ("_bytes", "_record")
+
+    def __init__(self, record: Any) -> None:
+        b = RecordBuilder()
+        record.write(b)
+        self._bytes = b.end()
+        self._record = record
+
+    def write(self, stream: Any) -> None:
+        """Append the record's bytes to a RecordBuilder."""
+        stream.write(self._bytes)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._record, name)
+
+
+#: The Writer's summary containers whose records `_CachedRecord` may replace.
+_SUMMARY_LISTS = ("_Writer__chunk_indices", "_Writer__metadata_indexes",
+                  "_Writer__attachment_indexes")
+_SUMMARY_DICTS = ("_Writer__schemas", "_Writer__channels")
 
 
 class RecorderError(ValueError):
@@ -206,7 +264,19 @@ def _bools(values: np.ndarray) -> str:
 
 
 def _strs(values: Sequence[str]) -> str:
-    return json.dumps([str(v) for v in values], separators=(",", ":"))
+    """Strings as a JSON list; the last few lists are remembered (a step's sources and
+    model ids are mostly those of the step before)."""
+    key = tuple(values)
+    text = _STRS_SEEN.get(key)
+    if text is None:
+        text = json.dumps([str(v) for v in values], separators=(",", ":"))
+        if len(_STRS_SEEN) >= 64:
+            _STRS_SEEN.clear()
+        _STRS_SEEN[key] = text
+    return text
+
+
+_STRS_SEEN: dict[tuple[Any, ...], str] = {}
 
 
 def _floats(values: Sequence[float | None]) -> str:
@@ -377,8 +447,24 @@ class RunRecorder:
         except OSError as exc:
             raise RecorderError(f"{self.path}: cannot create: {exc.strerror or exc}") from None
         self._sink = _CommitSink(self._fd)
-        self._writer = Writer(self._sink, chunk_size=64 * 1024 * 1024,  # type: ignore[arg-type]
+        self._chunk_size = 64 * 1024 * 1024
+        self._writer = Writer(self._sink, chunk_size=self._chunk_size,  # type: ignore[arg-type]
                               compression=comp)
+        state = vars(self._writer)
+        #: the writer's statistics and chunk builder, for `_add_message`'s direct path (None
+        #: with an mcap version laid out otherwise: then Writer.add_message is used)
+        self._stats = state.get("_Writer__statistics")
+        self._chunk = state.get("_Writer__chunk_builder")
+        if not all(hasattr(self._chunk, a) for a in (
+                "message_indices", "record_writer", "num_messages", "message_start_time",
+                "message_end_time")) or not hasattr(
+                    getattr(self._chunk, "record_writer", None), "_buffer") or not all(
+                hasattr(self._stats, a) for a in (
+                    "message_count", "message_start_time", "message_end_time",
+                    "channel_message_counts")) or not all(
+                isinstance(state.get(k), list) for k in _SUMMARY_LISTS) or not all(
+                isinstance(state.get(k), dict) for k in _SUMMARY_DICTS):
+            self._stats = self._chunk = None
         self._live = live
         self.marker_events = tuple(marker_events)
         self.trail_max_points = None if trail_max_points is None else \
@@ -411,11 +497,48 @@ class RunRecorder:
         """Log time (ns) of `step`: start wall clock + step * step_seconds."""
         return self._t0_ns + int(step) * self.step_ns
 
+    def _add_message(self, channel: int, lt: int, payload: bytes) -> None:
+        """`Writer.add_message` with its bookkeeping, the record written in one piece.
+
+        The same bytes, statistics and message index entries as the mcap writer's own path
+        (checked by tests/test_mcap_recording.py), at a fraction of its cost: it writes each
+        field through a struct.pack and a stream write of its own.
+        """
+        st, cb = self._stats, self._chunk
+        if st is None or cb is None:
+            self._writer.add_message(channel, log_time=lt, data=payload,
+                                     publish_time=time.time_ns(), sequence=self._seq)
+            return
+        if st.message_count == 0:
+            st.message_start_time = lt
+        elif lt < st.message_start_time:
+            st.message_start_time = lt
+        if lt > st.message_end_time:
+            st.message_end_time = lt
+        st.channel_message_counts[channel] += 1
+        st.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = lt
+        elif lt < cb.message_start_time:
+            cb.message_start_time = lt
+        if lt > cb.message_end_time:
+            cb.message_end_time = lt
+        buf = cb.record_writer._buffer
+        index = cb.message_indices.get(channel)
+        if not index:
+            index = cb.message_indices[channel] = _MessageIndex(channel_id=channel, records=[])
+        index.records.append((lt, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, 22 + len(payload), channel, self._seq,
+                                     lt, time.time_ns()))
+        buf.write(payload)
+        if buf.tell() > self._chunk_size:
+            self._writer.flush()
+
     def _put(self, topic: str, step: int, payload: bytes) -> None:
         self._seq += 1
         lt = self.log_time(step)
-        self._writer.add_message(self._channels[topic], log_time=lt,
-                                 data=payload, publish_time=time.time_ns(), sequence=self._seq)
+        self._add_message(self._channels[topic], lt, payload)
         if self._live is not None:
             try:
                 self._live.log(topic, payload, lt)
@@ -433,8 +556,26 @@ class RunRecorder:
         with _signals_held():
             self._commit_held()
 
+    def _cache_summary(self) -> None:
+        """Serialize the summary records made since the last commit once (_CachedRecord)."""
+        if self._chunk is None:  # another mcap layout: its own path
+            return
+        state = vars(self._writer)
+        for key in _SUMMARY_LISTS:
+            records = state[key]
+            for j in range(len(records) - 1, -1, -1):  # new records are at the end
+                if isinstance(records[j], _CachedRecord):
+                    break
+                records[j] = _CachedRecord(records[j])
+        for key in _SUMMARY_DICTS:
+            table = state[key]
+            for k, rec in table.items():
+                if not isinstance(rec, _CachedRecord):
+                    table[k] = _CachedRecord(rec)
+
     def _commit_held(self) -> None:
         self._writer.flush()
+        self._cache_summary()
         scratch = _OffsetBuffer(self._sink.tell())
         shadow = copy.copy(self._writer)
         state = vars(shadow)
