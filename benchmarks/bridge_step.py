@@ -18,6 +18,16 @@ flushes vanish) is printed beside them. The recorder's own time per recorded ste
 max: the flush steps are the tail) and its start and finish times are printed too. Logged and
 unlogged episodes alternate, so that both see the same load of a shared machine.
 
+Where a step goes (issue 18): after the measured episodes, `--profile-episodes` more (logged
+and not in turn) run with `StepProfile`, which prints the bridge's wall and main-thread CPU
+time per step and phase (observe, publish, record, wait, decode, events, simulate,
+bookkeep) in µs. Over the measured episodes, the CPU time per step of every process is
+read (the bridge from getrusage, all its threads; each vessel from /proc/<pid>/stat), and
+from it the step time on a host with a core per process is projected: the bridge's CPU
+outside the recorder and the wait, plus the longer of the recorder and the slowest vessel's
+CPU per step with a loopback round trip (ROUND_TRIP_FLOOR_MS). IQN runs with 7 vessels and,
+with `--small-scenario`, with 3.
+
 Ends with one JSON line of the figures.
 """
 
@@ -35,14 +45,32 @@ from typing import Any
 
 import numpy as np
 
+#: A Python Zenoh round trip on loopback, p50 (ms), measured on this machine class (issue 18).
+ROUND_TRIP_FLOOR_MS = 0.17
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of process `pid` (s), all threads, from /proc (clock ticks)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _self_cpu_s() -> float:
+    """This process's user + system CPU time (s), all threads."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
 
 def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, ...],
-               workdir: Path, scenario: str) -> dict[str, float]:
-    """Figures for one vessel policy: step times (ms) with and without logging, overheads."""
+               workdir: Path, scenario: str, profile_episodes: int = 2) -> dict[str, Any]:
+    """Figures for one vessel policy: step times (ms) with and without logging, overheads,
+    the step profile and the CPU per step of every process."""
     import zenoh
 
     from asvnav.sim.files import load_scenario
-    from asvnav.sim_bridge.engine import run_episode
+    from asvnav.sim_bridge.engine import StepProfile, run_episode
     from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
     from asvnav.sim_bridge.recorder import RunRecorder
     from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
@@ -82,28 +110,43 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     rec_step: list[float] = []
     rec_start: list[float] = []
     rec_finish: list[float] = []
+    profiles = {"off": StepProfile(), "on": StepProfile()}
+    cpu_bridge = {"off": 0.0, "on": 0.0}
+    cpu_vessels = {"off": np.zeros(sc.n_vessels), "on": np.zeros(sc.n_vessels)}
     session = zenoh.open(build_config(mode="peer", listen=[ep], multicast_scouting=False))
     try:
-        with VesselFleet(workdir / f"logs-{policy}") as fleet:
+        with VesselFleet(workdir / f"logs-{policy}-{sc.n_vessels}") as fleet:
             for i in range(sc.n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [ep], model, extra))
-            for k in range(episodes + 1):  # episode 0 warms up
+            pids = [fleet.procs[f"vessel{i}"].pid for i in range(sc.n_vessels)]
+            for k in range(episodes + 1 + profile_episodes):  # episode 0 warms up
                 kind = ("on", "off")[k % 2]
+                profiled = k > episodes
                 vessels = ZenohVessels(session, run, sc.n_vessels, episode=k)
                 vessels.wait_ready(60.0)
+                c_bridge = _self_cpu_s()
+                c_vessels = np.array([_proc_cpu_s(p) for p in pids])
                 t0 = time.perf_counter()
                 rec = None
                 if kind == "on":
-                    rec = TimedRecorder(workdir / f"{policy}-{k}.mcap", sc, {"bench": True})
+                    rec = TimedRecorder(workdir / f"{policy}-{sc.n_vessels}-{k}.mcap", sc, {"bench": True})
                     rec.start({})
-                res = run_episode(sc, vessels, rec, action_timeout=5.0)
+                prof = StepProfile() if profiled else None
+                res = run_episode(sc, vessels, rec, action_timeout=5.0, profile=prof)
                 elapsed = time.perf_counter() - t0
+                c_bridge = _self_cpu_s() - c_bridge
+                c_vessels = np.array([_proc_cpu_s(p) for p in pids]) - c_vessels
                 vessels.close()
                 if res.fallbacks:
                     print(f"  warning: {res.fallbacks} fallback actions in episode {k}",
                           file=sys.stderr)
                 if k == 0:
                     continue
+                if prof is not None:
+                    profiles[kind].add(prof)
+                    continue
+                cpu_bridge[kind] += c_bridge
+                cpu_vessels[kind] += c_vessels
                 wall[kind] += elapsed
                 n_steps[kind] += len(res.step_times)
                 every[kind] += list(res.step_times)
@@ -136,7 +179,44 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
     out["recorder_step_max_ms"] = float(r.max())
     out["recorder_start_ms"] = 1e3 * float(np.mean(rec_start))
     out["recorder_finish_ms"] = 1e3 * float(np.mean(rec_finish))
+    out["n_vessels"] = sc.n_vessels
+    for kind, tag in (("off", "nolog"), ("on", "mcap")):
+        p = profiles[kind]
+        steps = max(1, p.steps)
+        out[f"{tag}_profile_wall_us"] = {ph: float(v) / steps / 1e3
+                                         for ph, v in zip(p.PHASES, p.wall_ns, strict=True)}
+        out[f"{tag}_profile_cpu_us"] = {ph: float(v) / steps / 1e3
+                                        for ph, v in zip(p.PHASES, p.cpu_ns, strict=True)}
+        ns = max(1, n_steps[kind])
+        out[f"{tag}_cpu_bridge_us"] = 1e6 * cpu_bridge[kind] / ns
+        out[f"{tag}_cpu_vessel_mean_us"] = float(1e6 * cpu_vessels[kind].mean() / ns)
+        out[f"{tag}_cpu_vessel_max_us"] = float(1e6 * cpu_vessels[kind].max() / ns)
+        cpu = out[f"{tag}_profile_cpu_us"]
+        serial = sum(v for ph, v in cpu.items() if ph not in ("record", "wait"))
+        out[f"{tag}_projected_step_ms"] = (serial + max(
+            cpu["record"], out[f"{tag}_cpu_vessel_max_us"] + 1e3 * ROUND_TRIP_FLOOR_MS)) / 1e3
     return out
+
+
+def print_profile(name: str, r: dict[str, Any]) -> None:
+    """The step profile table and the CPU per step per process."""
+    from asvnav.sim_bridge.engine import StepProfile
+
+    print(f"  {name}, {r['n_vessels']} vessels: where a step goes (µs per step, profiled "
+          "episodes; wall / bridge main-thread CPU)")
+    print("  " + " " * 12 + "".join(f"{ph:>17}" for ph in (*StepProfile.PHASES, "total")))
+    for tag in ("nolog", "mcap"):
+        w, c = r[f"{tag}_profile_wall_us"], r[f"{tag}_profile_cpu_us"]
+        cells = [f"{w[ph]:8.0f} /{c[ph]:6.0f}" for ph in StepProfile.PHASES]
+        cells.append(f"{sum(w.values()):8.0f} /{sum(c.values()):6.0f}")
+        print(f"  {tag:<12}" + "".join(f"{x:>17}" for x in cells))
+    for tag in ("nolog", "mcap"):
+        print(f"  CPU per step ({tag}): bridge {r[f'{tag}_cpu_bridge_us']:.0f} µs (all "
+              f"threads), vessels mean {r[f'{tag}_cpu_vessel_mean_us']:.0f} µs, max "
+              f"{r[f'{tag}_cpu_vessel_max_us']:.0f} µs; total "
+              f"{r[f'{tag}_cpu_bridge_us'] + r['n_vessels'] * r[f'{tag}_cpu_vessel_mean_us']:.0f}"
+              f" µs; projected step with a core per process "
+              f"{r[f'{tag}_projected_step_ms']:.2f} ms")
 
 
 def main() -> None:
@@ -147,28 +227,40 @@ def main() -> None:
                     "(default 18)")
     ap.add_argument("--scenario", default="paper:obstacles:478",
                     help="a 7-vessel scenario (default paper:obstacles:478)")
+    ap.add_argument("--small-scenario", default="paper:obstacles:33",
+                    help="a 3-vessel scenario for IQN's second run (default "
+                    "paper:obstacles:33; '' to skip)")
+    ap.add_argument("--profile-episodes", type=int, default=4,
+                    help="profiled episodes after the measured ones (default 4)")
     ap.add_argument("--iqn-model", default=None,
                     help="IQN ONNX model (default models/iqn.onnx; skipped if missing)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from asvnav.policies.learned import DEFAULT_MODELS
 
-    figures: dict[str, float | None] = {}
+    figures: dict[str, Any] = {}
     model = Path(args.iqn_model) if args.iqn_model else DEFAULT_MODELS["iqn"]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        plan = [("apf", None, ())]
+        plan = [("apf", None, (), args.scenario)]
         if model.is_file():
-            plan.insert(0, ("iqn", str(model), ("--risk", "adaptive")))
+            iqn = ("iqn", str(model), ("--risk", "adaptive"))
+            plan.insert(0, (*iqn, args.scenario))
+            if args.small_scenario:
+                plan.insert(1, (*iqn, args.small_scenario))
         else:
             print(f"IQN skipped: no model at {model} (pass --iqn-model, or create it with "
                   "`asvnav import-reference <reference>/pretrained/IQN --out models/iqn.onnx`)")
             figures["iqn_step_p50_ms"] = figures["iqn_step_p99_ms"] = None
-        for name, mdl, extra in plan:
+        for name, mdl, extra, scenario in plan:
             t0 = time.perf_counter()
-            r = run_policy(name, mdl, args.episodes, extra, work, args.scenario)
+            r = run_policy(name, mdl, args.episodes, extra, work, scenario,
+                           args.profile_episodes)
+            if scenario != args.scenario:
+                name = f"{name}{r['n_vessels']}"
             print(f"{name}: step p50 {r['nolog_p50_ms']:.2f} ms, p99 {r['nolog_p99_ms']:.2f} ms "
-                  f"without logging ({r['nolog_steps']} steps, all 7 active); with MCAP p50 "
+                  f"without logging ({r['nolog_steps']} steps, all {r['n_vessels']} active); "
+                  f"with MCAP p50 "
                   f"{r['mcap_p50_ms']:.2f} ms, p99 {r['mcap_p99_ms']:.2f} ms")
             print(f"  MCAP overhead over every step ({r['mcap_overhead_steps']} steps): mean "
                   f"{r['mcap_overhead_mean'] * 100:+.1f} % ({r['nolog_episode_ms_per_step']:.2f}"
@@ -180,12 +272,15 @@ def main() -> None:
                   f"{r['recorder_step_p99_ms']:.3f} ms, max {r['recorder_step_max_ms']:.3f} ms;"
                   f" start {r['recorder_start_ms']:.2f} ms, finish "
                   f"{r['recorder_finish_ms']:.2f} ms [{time.perf_counter() - t0:.0f} s]")
+            print_profile(name, r)
             figures[f"{name}_step_p50_ms"] = r["nolog_p50_ms"]
             figures[f"{name}_step_p99_ms"] = r["nolog_p99_ms"]
             figures[f"{name}_mcap_step_p50_ms"] = r["mcap_p50_ms"]
             figures[f"{name}_mcap_step_p99_ms"] = r["mcap_p99_ms"]
             for key in ("mcap_overhead_mean", "mcap_overhead_p99", "mcap_overhead_median",
-                        "recorder_step_mean_ms", "recorder_step_p99_ms"):
+                        "recorder_step_mean_ms", "recorder_step_p99_ms",
+                        "nolog_cpu_bridge_us", "mcap_cpu_bridge_us", "mcap_cpu_vessel_max_us",
+                        "mcap_projected_step_ms", "mcap_profile_cpu_us", "nolog_profile_cpu_us"):
                 figures[f"{name}_{key}"] = r[key]
     key = "iqn" if figures.get("iqn_mcap_overhead_mean") is not None else "apf"
     figures["mcap_overhead_mean"] = figures[f"{key}_mcap_overhead_mean"]

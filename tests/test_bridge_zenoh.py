@@ -126,6 +126,25 @@ def start_external_run(fleet: VesselFleet, tmp: Path, run: str, spec: str, polic
     return out, port
 
 
+def test_bridge_obs_encoder_writes_encode_obs_bytes():
+    """The bridge's per-episode observation encoder: the bytes of protocol.encode_obs, for
+    every vessel, large steps and times, non-finite values and strided input rows."""
+    from asvnav.sim_bridge.zenoh_vessels import ObsEncoder
+
+    rng = np.random.default_rng(5)
+    obs = rng.normal(size=(7, 2 * P.OBS_DIM))[:, ::2]  # not contiguous
+    obs[3, 4], obs[5, 0] = np.nan, -np.inf
+    enc = ObsEncoder("run-x.1", 12, P.new_epoch())
+    rows = enc.rows(obs)
+    assert rows is not None and ObsEncoder.rows(obs[:, :5]) is None
+    for vessel in range(7):
+        for step, t in ((0, 0), (123, time.time_ns()), (2**40, -5)):
+            assert enc.encode(vessel, step, rows[vessel], t) == P.encode_obs(
+                "run-x.1", vessel, 12, step, obs[vessel], t, epoch=enc.epoch)
+    with pytest.raises(P.ProtocolError):
+        ObsEncoder("bad run id!", 0, 0)
+
+
 def test_lockstep_external_apf_matches_in_process_rollout(tmp_path):
     """7 APF vessel processes in lockstep give exactly the in-process rollout's episode."""
     spec = "paper:obstacles:450"

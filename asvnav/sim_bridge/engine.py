@@ -30,7 +30,7 @@ import numpy as np
 from asvnav.policies.base import Policy
 from asvnav.policies.evaluate import collision_kinds
 from asvnav.sim.batch import EVAL_TIME_LIMIT, BatchSim
-from asvnav.sim.layout import HOLD_ACTION, action_energy
+from asvnav.sim.layout import HOLD_ACTION, N_ACTIONS, action_energy
 from asvnav.sim.scenario import Scenario
 from asvnav.sim_bridge.recorder import RunRecorder
 
@@ -38,8 +38,57 @@ log = logging.getLogger(__name__)
 
 MODES = ("lockstep", "realtime")
 FALLBACK_ACTION = HOLD_ACTION
+#: `action_energy` of every action index, [N_ACTIONS] (the same values, without building the
+#: action table on every step).
+ACTION_ENERGY = action_energy(np.arange(N_ACTIONS))
 #: GIL switch interval (s) while an episode runs (Python's default is 0.005).
 SWITCH_INTERVAL = 1e-4
+
+
+class StepProfile:
+    """Where a bridge step's time goes: wall and main-thread CPU time per phase (ns).
+
+    Phases, in step order: observe (the active vessels' observations), publish (encode and
+    put them), record (the recorder, while the vessels think), wait (for the actions),
+    decode (the actions into decisions), events (source events, fallbacks, safety-layer
+    interventions), simulate (`BatchSim.step`), bookkeep (outcomes, trails, the deferred
+    recording). `mark(phase)` closes the phase that ran since the previous mark. Opt in:
+    `run_episode(profile=...)` (the marks cost two clock reads each).
+    """
+
+    PHASES = ("observe", "publish", "record", "wait", "decode", "events", "simulate",
+              "bookkeep")
+
+    def __init__(self) -> None:
+        self.wall_ns = np.zeros(len(self.PHASES), dtype=np.int64)
+        """Wall time per phase (ns), summed over the profiled steps."""
+        self.cpu_ns = np.zeros(len(self.PHASES), dtype=np.int64)
+        """Main-thread CPU time per phase (ns), summed over the profiled steps."""
+        self.steps = 0
+        self._wall = 0
+        self._cpu = 0
+
+    def begin(self) -> None:
+        """A step starts."""
+        self.steps += 1
+        self._wall = time.perf_counter_ns()
+        self._cpu = time.thread_time_ns()
+
+    def mark(self, phase: int) -> None:
+        """The phase with index `phase` (of PHASES) ends now."""
+        w, c = time.perf_counter_ns(), time.thread_time_ns()
+        self.wall_ns[phase] += w - self._wall
+        self.cpu_ns[phase] += c - self._cpu
+        self._wall, self._cpu = w, c
+
+    def add(self, other: StepProfile) -> None:
+        """Add another profile's sums to this one."""
+        self.wall_ns += other.wall_ns
+        self.cpu_ns += other.cpu_ns
+        self.steps += other.steps
+
+
+OBSERVE, PUBLISH, RECORD, WAIT, DECODE, EVENTS, SIMULATE, BOOKKEEP = range(8)
 
 
 class StartTimeout(RuntimeError):
@@ -245,11 +294,12 @@ def _recording(recorder: RunRecorder, step: int, ids: list[int], obs: np.ndarray
 def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder | None = None,
                 *, mode: str = "lockstep", time_limit: int = EVAL_TIME_LIMIT,
                 action_timeout: float = 2.0, period: float = 0.5,
-                index: int = 0) -> EpisodeResult:
+                index: int = 0, profile: StepProfile | None = None) -> EpisodeResult:
     """Run one episode of `scenario` with decisions from `source`; log it to `recorder`.
 
     mode: "lockstep" or "realtime"; action_timeout: lockstep deadline per step (s); period:
-    realtime step period (s); index: the record's "index".
+    realtime step period (s); index: the record's "index"; profile: sums each step's phase
+    times there (a source with a `profile` attribute marks its own phases).
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -259,14 +309,16 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
     sys.setswitchinterval(SWITCH_INTERVAL)
     try:
         return _run_episode(scenario, source, recorder, mode, time_limit, action_timeout,
-                            period, index)
+                            period, index, profile)
     finally:
         sys.setswitchinterval(old_switch)
+        if hasattr(source, "profile"):
+            source.profile = None
 
 
 def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder | None,
                  mode: str, time_limit: int, action_timeout: float, period: float,
-                 index: int) -> EpisodeResult:
+                 index: int, prof: StepProfile | None) -> EpisodeResult:
     n = scenario.n_vessels
     sim = BatchSim(1, max_vessels=n, max_cores=max(1, scenario.n_cores),
                    max_obstacles=max(1, scenario.n_obstacles), time_limit=time_limit)
@@ -291,12 +343,21 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
     def flush_pending() -> None:
         while pending:
             pending.pop(0)()
+        if prof is not None:
+            prof.mark(RECORD)
 
+    source_profiles = hasattr(source, "profile")
+    if source_profiles:
+        source.profile = prof  # type: ignore[attr-defined]
     while sim.running[0]:
         t_step = time.perf_counter()
+        if prof is not None:
+            prof.begin()
         live = np.flatnonzero(sim.active[0, :n])
         ids = live.tolist()
         obs = sim.obs[0, live]
+        if prof is not None:
+            prof.mark(OBSERVE)
         if realtime:
             next_tick += period
             deadline = next_tick
@@ -304,6 +365,8 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
             deadline = time.monotonic() + action_timeout
         decisions = source.decide(step, ids, obs, deadline, wait_all=not realtime,
                                   while_waiting=flush_pending)
+        if prof is not None and not source_profiles:
+            prof.mark(DECODE)  # a source without phases: its whole decide counts as decode
         flush_pending()
         if realtime:  # a source that answered early still keeps the period
             left = deadline - time.monotonic()
@@ -326,10 +389,14 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
                                    json.dumps({"action": d.action, **d.shield}))
         actions[:] = 0
         actions[0, live] = acts
-        energy[live] += action_energy(acts)
+        energy[live] += ACTION_ENERGY[acts]
         steps[live] += 1
         live_before = sim.active.copy()
+        if prof is not None:
+            prof.mark(EVENTS)
         res = sim.step(actions)
+        if prof is not None:
+            prof.mark(SIMULATE)
         step += 1
         if res.collision.any():
             for _, r, kind in collision_kinds(sim, live_before, res.collision):
@@ -353,6 +420,8 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
                 res.collision[0, :n].copy(), res.reached[0, :n].copy(),
                 res.truncated[0, :n].copy(), sim.states(0), sim.active[0, :n].copy(),
                 [(i, outcome[i], int(steps[i])) for i in ended]))
+        if prof is not None:
+            prof.mark(BOOKKEEP)
         result.step_times.append(time.perf_counter() - t_step)
         result.step_vessels.append(len(ids))
     flush_pending()

@@ -37,7 +37,16 @@ import zenoh
 
 from asvnav import protocol as P
 from asvnav.runtime.vessel import RateLimitedLog
-from asvnav.sim_bridge.engine import FALLBACK_ACTION, Decision, SourceEvent, StartTimeout
+from asvnav.sim_bridge.engine import (
+    DECODE,
+    FALLBACK_ACTION,
+    PUBLISH,
+    WAIT,
+    Decision,
+    SourceEvent,
+    StartTimeout,
+    StepProfile,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +79,12 @@ def check_action(key: str, payload: bytes, run: str, episode: int, epoch: int, s
         return None, None, "bad_key"
     if info.kind != "action" or info.run != run or info.vessel is None:
         return None, None, "bad_key"
-    vessel = info.vessel
+    return check_payload(info.vessel, payload, run, episode, epoch, step)
+
+
+def check_payload(vessel: int, payload: bytes, run: str, episode: int, epoch: int, step: int
+                  ) -> tuple[P.ActionMessage | None, int | None, str]:
+    """`check_action` after the key: `vessel` is the id of a valid action key of `run`."""
     try:
         msg = P.decode_action(payload)
     except P.ProtocolError:
@@ -84,6 +98,31 @@ def check_action(key: str, payload: bytes, run: str, episode: int, epoch: int, s
     if msg.step != step:
         return msg, vessel, "wrong_step"
     return msg, vessel, ""
+
+
+class ObsEncoder:
+    """Observation messages of one run, episode and epoch, with their header fields checked
+    once instead of per message: the bytes of `P.encode_obs` (the wire format is
+    protocol.py's; tests/test_bridge_zenoh.py compares the two)."""
+
+    def __init__(self, run: str, episode: int, epoch: int) -> None:
+        P.encode_obs(run, 0, episode, 0, np.zeros(P.OBS_DIM), 0, epoch=epoch)  # checks them
+        self.run, self.episode, self.epoch = run, int(episode), int(epoch)
+        self._run = run.encode("utf-8")
+        self._pack = P._OBS_HEADER.pack
+
+    def encode(self, vessel: int, step: int, obs: np.ndarray, t_sent_ns: int) -> bytes:
+        """One message. obs: float64 [39], little-endian and contiguous (`rows` makes them);
+        vessel: a valid id (0 <= vessel < the run's count)."""
+        return self._pack(P.OBS_MAGIC, P.PROTOCOL_VERSION, 0, 0, vessel, self.episode, step,
+                          self.epoch, t_sent_ns, self._run) + obs.tobytes()
+
+    @staticmethod
+    def rows(obs: np.ndarray) -> np.ndarray | None:
+        """obs [k, 39] as little-endian contiguous float64, or None if it is not [k, 39]."""
+        if obs.ndim != 2 or obs.shape[1] != P.OBS_DIM:
+            return None
+        return np.ascontiguousarray(obs, dtype="<f8")
 
 
 class ZenohVessels:
@@ -118,6 +157,12 @@ class ZenohVessels:
         self._got: dict[int, tuple[P.ActionMessage, int]] = {}
         self._model: dict[int, str] = {}
         self.bad_messages = 0
+        self._encoder: ObsEncoder | None = None
+        #: action key -> its vessel id, for keys that parsed as this run's action keys
+        #: (bounded: a peer sending many keys only makes the others parse each time)
+        self._action_keys: dict[str, int] = {}
+        self.profile: StepProfile | None = None
+        """Set by `run_episode(profile=...)`: decide marks its publish, wait, decode phases."""
         # express: no batching delay. BLOCK: an observation must never be dropped (with the
         # default DROP, observations crossing a router got lost now and then under load, and
         # in lockstep a lost one costs the whole action deadline).
@@ -191,9 +236,22 @@ class ZenohVessels:
             payload = sample.payload.to_bytes()
         except Exception:  # a sample zenoh cannot hand over: nothing to check
             key, payload = "", b""
+        known = self._action_keys.get(key)  # the key parsed before as this run's action key
+        if known is None:
+            try:
+                info = P.parse_key(key)
+            except P.ProtocolError:
+                info = None
+            if info is not None and info.kind == "action" and info.run == self.run and \
+                    info.vessel is not None and len(self._action_keys) < 4 * self.n + 8:
+                known = self._action_keys[key] = info.vessel
         with self._cond:
-            msg, vessel, reason = check_action(key, payload, self.run, self.episode,
-                                               self.epoch, self._step)
+            if known is not None:
+                msg, vessel, reason = check_payload(known, payload, self.run, self.episode,
+                                                    self.epoch, self._step)
+            else:
+                msg, vessel, reason = check_action(key, payload, self.run, self.episode,
+                                                   self.epoch, self._step)
             if reason == "wrong_step" and msg is not None and msg.step <= max(
                     self._step - 1, self._last_step):
                 reason = "late"
@@ -303,13 +361,24 @@ class ZenohVessels:
             self._got = {}
             self._waiting = {i for i in ids if i not in self._lost}
         t_sent = time.time_ns()
+        enc = self._encoder
+        if enc is None or enc.episode != self.episode or enc.epoch != self.epoch:
+            enc = self._encoder = ObsEncoder(self.run, self.episode, self.epoch)
+        rows = enc.rows(obs)
+        lost = self._lost
         for k, i in enumerate(ids):
-            if i in self._lost:
+            if i in lost:
                 continue
-            self._pubs[i].put(P.encode_obs(self.run, i, self.episode, step, obs[k], t_sent,
-                                           epoch=self.epoch))
+            if rows is not None and 0 <= i < self.n:
+                self._pubs[i].put(enc.encode(i, step, rows[k], t_sent))
+            else:  # not the usual shapes: the checking encoder says what is wrong
+                self._pubs[i].put(P.encode_obs(self.run, i, self.episode, step, obs[k],
+                                               t_sent, epoch=self.epoch))
+        prof = self.profile
+        if prof is not None:
+            prof.mark(PUBLISH)
         if while_waiting is not None:
-            while_waiting()
+            while_waiting()  # marks RECORD itself when profiled
         with self._cond:
             while True:
                 left = deadline - time.monotonic()
@@ -321,6 +390,8 @@ class ZenohVessels:
             self._last_step = step
             self._step = -1
             self._waiting = set()
+        if prof is not None:
+            prof.mark(WAIT)
         out = []
         for i in ids:
             if i in got:
@@ -344,6 +415,8 @@ class ZenohVessels:
                        else "no action before the deadline")
                 out.append(Decision(FALLBACK_ACTION, "fallback", self._model.get(i, ""),
                                     reason=why))
+        if prof is not None:
+            prof.mark(DECODE)
         return out
 
     def events(self) -> list[SourceEvent]:
