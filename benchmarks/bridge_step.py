@@ -285,7 +285,9 @@ def main() -> None:
     key = "iqn" if figures.get("iqn_mcap_overhead_mean") is not None else "apf"
     figures["mcap_overhead_mean"] = figures[f"{key}_mcap_overhead_mean"]
     figures["mcap_overhead_p99"] = figures[f"{key}_mcap_overhead_p99"]
-    print("targets: p50 <= 3 ms, p99 <= 15 ms, MCAP overhead (mean) <= 10 %; load average "
+    print("targets: p50 <= 3 ms, p99 <= 15 ms; IQN with 7 vessels and MCAP p50 <= 1.8 ms, p99 "
+          "<= 6 ms (issue 18: on 2 cores, see the projection); MCAP overhead (mean) <= 10 %; "
+          "load average "
           f"{os.getloadavg()[0]:.2f} (a shared machine: the figures vary from run to run)")
     print(json.dumps(figures))
 
