@@ -129,7 +129,8 @@ def run_policy(policy: str, model: str | None, episodes: int, extra: tuple[str, 
                 t0 = time.perf_counter()
                 rec = None
                 if kind == "on":
-                    rec = TimedRecorder(workdir / f"{policy}-{sc.n_vessels}-{k}.mcap", sc, {"bench": True})
+                    rec = TimedRecorder(workdir / f"{policy}-{sc.n_vessels}-{k}.mcap", sc,
+                                        {"bench": True})
                     rec.start({})
                 prof = StepProfile() if profiled else None
                 res = run_episode(sc, vessels, rec, action_timeout=5.0, profile=prof)
