@@ -537,6 +537,19 @@ class _One:
         self.next_taus = np.zeros(k, np.float32)
 
 
+def _run_and_choose_one(policy: Any, runner: Any, one: _One, marks: list[int] | None
+                        ) -> int:
+    """Run the model on `one`'s bound inputs and choose (`_choose_one`), with a time mark
+    after each of the two when `marks` is given."""
+    runner.run(one.buf.binding)
+    if marks is not None:
+        marks.append(time.perf_counter_ns())
+    action = _choose_one(policy, one)
+    if marks is not None:
+        marks.append(time.perf_counter_ns())
+    return action
+
+
 def _choose_one(policy: Any, one: _One) -> int:
     """The greedy action of one decision from one.q (float32 [9]): the first maximum, as
     numpy's argmax; HOLD_ACTION (counted in `policy.nonfinite_q`) if a Q-value is not
@@ -835,13 +848,7 @@ class IQNPolicy:
             one.cvar[0] = self._phi
         if marks is not None:
             marks.append(time.perf_counter_ns())
-        runner.run(one.buf.binding)
-        if marks is not None:
-            marks.append(time.perf_counter_ns())
-        action = _choose_one(self, one)
-        if marks is not None:
-            marks.append(time.perf_counter_ns())
-        return action
+        return _run_and_choose_one(self, runner, one, marks)
 
     @property
     def q_one(self) -> np.ndarray:
@@ -941,13 +948,7 @@ class DQNPolicy:
         np.copyto(one.obs, obs, casting="same_kind")
         if marks is not None:
             marks.append(time.perf_counter_ns())
-        runner.run(one.buf.binding)
-        if marks is not None:
-            marks.append(time.perf_counter_ns())
-        action = _choose_one(self, one)
-        if marks is not None:
-            marks.append(time.perf_counter_ns())
-        return action
+        return _run_and_choose_one(self, runner, one, marks)
 
     @property
     def q_one(self) -> np.ndarray:

@@ -509,6 +509,17 @@ class ShieldedPolicy:
         """Vessels (episode, id) with a memory."""
         return len(self._slots)
 
+    def _slot_of(self, ep: int, vid: int) -> int:
+        """The memory row of vessel (episode, id); a new one (no step yet) if it has none."""
+        slot = self._slots.get((ep, vid))
+        if slot is None:
+            if not self._free:
+                self._grow()
+            slot = self._free.pop()
+            self._slots[(ep, vid)] = slot
+            self._last_step[slot] = -2
+        return slot
+
     def _slots_for(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(slot [B], fresh bool [B]) for key rows [B, 3]; a memory (re)starts when it is
         new or its step does not follow the previous one."""
@@ -519,14 +530,7 @@ class ShieldedPolicy:
             for k in [k for k in self._slots if k not in keep]:
                 self._free.append(self._slots.pop(k))
         for i, (ep, vid, _step) in enumerate(rows):
-            slot = self._slots.get((ep, vid))
-            if slot is None:
-                if not self._free:
-                    self._grow()
-                slot = self._free.pop()
-                self._slots[(ep, vid)] = slot
-                self._last_step[slot] = -2
-            slots[i] = slot
+            slots[i] = self._slot_of(ep, vid)
         fresh = self._last_step[slots] != keys[:, 2] - 1
         return slots, fresh
 
@@ -659,13 +663,7 @@ class ShieldedPolicy:
         if len(self._slots) > MAX_MEMORIES:  # as `_slots_for`: keep only this vessel's
             for k in [k for k in self._slots if k != (ep, vid)]:
                 self._free.append(self._slots.pop(k))
-        slot = self._slots.get((ep, vid))
-        if slot is None:
-            if not self._free:
-                self._grow()
-            slot = self._free.pop()
-            self._slots[(ep, vid)] = slot
-            self._last_step[slot] = -2
+        slot = self._slot_of(ep, vid)
         fresh = int(self._last_step[slot]) != step - 1
         base_act = int(base.decide_one(obs, row, key, marks))
         one = self._one
