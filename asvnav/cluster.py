@@ -245,16 +245,30 @@ class RayExecutor:
         self.max_retries = max_retries
         self.tasks_per_node: dict[str, int] = {}
         """Node id -> tasks it ran (over every map call)."""
+        self.batches: list[int] = []
+        """Tasks submitted by each map call, in call order (all of a call's at once)."""
+        self.shared_puts = 0
+        """Objects that several jobs hold and that were sent to the cluster once."""
+        self._remote: Any = None
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any],
             on_done: Callable[[int], None] | None = None) -> list[Any]:
-        """[fn(job) for job in jobs], one Ray task per job; on_done(k) as job k finishes."""
+        """[fn(job) for job in jobs], one Ray task per job; on_done(k) as job k finishes.
+
+        fn goes to the cluster once per call; so does each list, dict or array that
+        several tuple jobs hold (the same object, e.g. the scenario chunk that every seed
+        and method of an experiment runs): the tasks get a reference to it."""
         ray = import_ray()
-        remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
-                            retry_exceptions=False)(_on_node)
+        if self._remote is None:  # one remote function per executor: exported once
+            self._remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
+                                      retry_exceptions=False)(_on_node)
         fn_ref = ray.put(fn)
         cwd = os.getcwd()
-        pending = {remote.remote(fn_ref, job, cwd): k for k, job in enumerate(jobs)}
+        parts = _share(ray, jobs)
+        self.shared_puts += parts.puts
+        pending = {self._remote.remote(fn_ref, cwd, *parts.args(job)): k
+                   for k, job in enumerate(jobs)}
+        self.batches.append(len(pending))
         results: list[Any] = [None] * len(jobs)
         try:
             while pending:
@@ -281,12 +295,45 @@ class RayExecutor:
         return results
 
 
-def _on_node(fn: Callable[[Any], Any], job: Any, cwd: str) -> tuple[str, Any]:
+class _Shared:
+    """Task arguments of the jobs of one map call, with shared objects put once."""
+
+    def __init__(self, refs: dict[int, Any]) -> None:
+        self.refs = refs
+        self.puts = len(refs)
+
+    def args(self, job: Any) -> tuple[Any, ...]:
+        """The task's arguments after (fn, cwd): True and a tuple job's items (ObjectRefs
+        for the shared ones, which Ray resolves before the task runs), or False and the
+        job itself."""
+        if not isinstance(job, tuple):
+            return (False, job)
+        return (True, *(self.refs.get(id(x), x) for x in job))
+
+
+def _share(ray: Any, jobs: Sequence[Any]) -> _Shared:
+    """Put every list, dict or ndarray that two or more tuple jobs hold (by identity)."""
+    import numpy as np
+
+    seen: dict[int, int] = {}
+    objects: dict[int, Any] = {}
+    for job in jobs:
+        if isinstance(job, tuple):
+            for x in job:
+                if isinstance(x, list | dict | np.ndarray):
+                    seen[id(x)] = seen.get(id(x), 0) + 1
+                    objects[id(x)] = x
+    return _Shared({i: ray.put(objects[i]) for i, n in seen.items() if n > 1})
+
+
+def _on_node(fn: Callable[[Any], Any], cwd: str, is_tuple: bool, *items: Any
+             ) -> tuple[str, Any]:
     """The Ray task: (id of the node that ran it, fn(job)), run in the driver's working
     directory where this node has it (so relative paths, e.g. a model file, mean the same
-    as on the driver; a worker runs one task at a time)."""
+    as on the driver; a worker runs one task at a time). See `_Shared.args`."""
     import ray
 
+    job = tuple(items) if is_tuple else items[0]
     enter_directory(cwd)
     return str(ray.get_runtime_context().get_node_id()), fn(job)
 

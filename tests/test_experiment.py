@@ -380,25 +380,29 @@ _V2_KEYS = ("stochastic", "seeds", "per_seed", "over_seeds", "seed_episodes", "n
 @pytest.fixture(scope="module")
 def seeded(tmp_path_factory):
     """A small experiment over seeds 0 1 2 (obstacle set, adaptive IQN and APF) through the
-    CLI, counting the evaluations per method and seed: (results, out, docs, calls)."""
+    CLI, counting the evaluations per method and seed (all of them in one batch of work
+    units): (results, out, docs, calls)."""
     from asvnav.experiments import protocol
 
     tmp = tmp_path_factory.mktemp("seeded")
     out, docs = tmp / "results", tmp / "docs" / "results.md"
     calls: list[tuple[str, int]] = []
-    real = protocol.evaluate
+    batches: list[int] = []
+    real = protocol.evaluate_runs
 
-    def counting(scenarios, spec, seed=0, **kw):
-        calls.append((spec.name, seed))
-        return real(scenarios, spec, seed=seed, **kw)
+    def counting(runs, **kw):
+        batches.append(len(runs))
+        calls.extend((run.spec.name, run.seed) for run in runs)
+        return real(runs, **kw)
 
     argv = ["experiment", "--set", "obstacles", "--episodes-per-level", str(PER_LEVEL),
             "--methods", "adaptive-iqn,apf", "--models", str(MODELS),
             "--seeds", *map(str, SEEDS), "--out", str(out), "--docs", str(docs),
             "--workers", "2", "--no-progress"]
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(protocol, "evaluate", counting)
+        mp.setattr(protocol, "evaluate_runs", counting)
         assert main(argv) == 0
+    assert batches == [len(SEEDS) + 1]
     results = json.loads((out / "results.json").read_text())
     return results, out, docs, calls
 

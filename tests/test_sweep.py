@@ -360,28 +360,46 @@ def test_check_address() -> None:
 
 
 def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # noqa: ANN001
-    """Methods x sets x chunks as Ray tasks: the same results as local processes."""
+    """Seeds x methods x sets x chunks as Ray tasks of one batch: the same results as local
+    processes, and each seed's records the same as that seed evaluated alone."""
     from asvnav.cluster import RayExecutor
-    from asvnav.experiments.protocol import ExperimentConfig, run_experiment
+    from asvnav.experiments.protocol import (
+        SETS,
+        ExperimentConfig,
+        run_experiment,
+        select_scenarios,
+    )
 
     models = Path(__file__).resolve().parents[1] / "models"  # the committed models
 
     def once(executor) -> dict:  # noqa: ANN001
         cfg = ExperimentConfig(sets=("obstacles", "no-obstacles"), episodes_per_level=4,
-                               methods=("adaptive-iqn", "apf"), models_dir=models, seed=2,
-                               workers=1, out=tmp_path / "out", progress=False,
-                               executor=executor)
+                               methods=("adaptive-iqn", "apf"), models_dir=models,
+                               seeds=(2, 0, 5), workers=1, out=tmp_path / "out",
+                               progress=False, executor=executor)
         return run_experiment(cfg, note=lambda msg: None)
 
     ex = RayExecutor()
     a, b = once(None), once(ex.map)
-    assert sum(ex.tasks_per_node.values()) == 2 * 2  # 2 sets x 2 methods, 1 chunk each
+    # 2 sets x (3 seeds of adaptive-iqn + 1 run of the deterministic apf), 1 chunk each,
+    # submitted together; each set's chunk sent to the cluster once for its 4 runs
+    assert ex.batches == [2 * (3 + 1)] and sum(ex.tasks_per_node.values()) == 8
+    assert ex.shared_puts == 2
+    for d in (a, b):
+        for s in d["sets"].values():
+            for m in s["methods"].values():
+                assert m.pop("chunk_time_s") > 0
     for key in ("sets", "fig6", "fig5"):
-        for d in (a, b):
-            for s in d["sets"].values():
-                for m in s["methods"].values():
-                    m.pop("wall_time_s", None)
         assert json.dumps(a[key], sort_keys=True) == json.dumps(b[key], sort_keys=True), key
+    got = b["sets"]["no-obstacles"]["methods"]["adaptive-iqn"]
+    assert got["seeds"] == [2, 0, 5] and set(got["seed_episodes"]) == {"0", "5"}
+    scenarios, _ = select_scenarios(SETS["no-obstacles"], 4)
+    spec = PolicySpec("adaptive-iqn", {"model": str(models / "iqn.onnx")})
+    for seed in (2, 0, 5):  # the old way: one seed at a time, one evaluate call each
+        alone = evaluate(scenarios, spec, seed=seed, workers=1, keep_trajectories=False)
+        recs = got["episodes"] if seed == 2 else got["seed_episodes"][str(seed)]
+        assert [{k: v for k, v in r.items() if k != "file_index"} for r in recs] == alone
+    assert got["seed_episodes"]["0"] != got["seed_episodes"]["5"]  # the seeds do differ
 
 
 def test_evaluate_command_with_seeds_on_ray_equals_local(local_ray, tmp_path: Path,  # noqa: ANN001

@@ -54,9 +54,10 @@ from asvnav.errors import UserError
 from asvnav.policies.base import Policy, is_stochastic, register_policy
 from asvnav.policies.evaluate import (
     CHUNK,
+    EvalRun,
     PolicySpec,
     chunk_policy,
-    evaluate,
+    evaluate_runs,
     rollout,
     scenario_key,
     summarize,
@@ -524,25 +525,36 @@ def run_experiment(config: ExperimentConfig,
                 for name in config.sets}
     runs_per_set = sum(len(seeds) if m.stochastic else 1 for m in runnable)
     total = sum(len(sc) for sc, _ in selected.values()) * runs_per_set
+    # every (set, method, seed) evaluation's chunks are the work units of one executor
+    # call, so that they fill the local processes or the Ray cluster together; each chunk
+    # is seeded by its own (seed, chunk), so the results equal a run one by one
+    plan: list[tuple[str, Method, int]] = [
+        (set_name, m, seed) for set_name in selected for m in runnable
+        for seed in (seeds if m.stochastic else seeds[:1])]
+    eval_runs = [EvalRun(selected[set_name][0], m.spec(), seed) for set_name, m, seed in plan]
+    with tqdm(total=total, unit="ep", disable=not config.progress,
+              desc=f"experiment: {len(plan)} runs of {len(selected)} set"
+                   f"{'s' * (len(selected) != 1)} x {len(runnable)} methods") as bar:
+        records = evaluate_runs(eval_runs, time_limit=config.time_limit, workers=workers,
+                                keep_trajectories=False, progress=bar.update,
+                                executor=config.executor)
+    by_run: dict[tuple[str, str], dict[int, list[dict[str, Any]]]] = {}
+    seconds: dict[tuple[str, str], float] = {}
+    for (set_name, m, seed), run, recs in zip(plan, eval_runs, records, strict=True):
+        file_index = selected[set_name][1]
+        for rec in recs:
+            rec["file_index"] = file_index[rec["index"]]
+        by_run.setdefault((set_name, m.name), {})[seed] = recs
+        seconds[set_name, m.name] = seconds.get((set_name, m.name), 0.0) + run.chunk_seconds
     sets: dict[str, Any] = {}
-    with tqdm(total=total, unit="ep", desc="experiment", disable=not config.progress) as bar:
-        for set_name, (scenarios, file_index) in selected.items():
-            per_method: dict[str, Any] = {}
-            for m in runnable:
-                t0 = time.perf_counter()
-                runs: dict[int, list[dict[str, Any]]] = {}
-                for seed in seeds if m.stochastic else seeds[:1]:
-                    bar.set_description(f"{set_name}: {m.name} seed {seed}")
-                    runs[seed] = evaluate(scenarios, m.spec(), seed=seed,
-                                          time_limit=config.time_limit, workers=workers,
-                                          keep_trajectories=False, progress=bar.update,
-                                          executor=config.executor)
-                    for rec in runs[seed]:
-                        rec["file_index"] = file_index[rec["index"]]
-                per_method[m.name] = _method_result(m, runs, seeds)
-                per_method[m.name]["wall_time_s"] = time.perf_counter() - t0
-            sets[set_name] = {"scenarios": SETS[set_name], "episodes": len(scenarios),
-                              "methods": per_method}
+    for set_name, (scenarios, _) in selected.items():
+        per_method: dict[str, Any] = {}
+        for m in runnable:
+            per_method[m.name] = _method_result(m, by_run[set_name, m.name], seeds)
+            # the work of its chunks (summed; they ran in parallel with the others')
+            per_method[m.name]["chunk_time_s"] = seconds[set_name, m.name]
+        sets[set_name] = {"scenarios": SETS[set_name], "episodes": len(scenarios),
+                          "methods": per_method}
     eval_wall = time.perf_counter() - t_start
 
     fig6: dict[str, Any]

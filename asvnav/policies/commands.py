@@ -158,8 +158,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from asvnav import __version__
     from asvnav.policies.base import policy_names
     from asvnav.policies.evaluate import (
+        EvalRun,
         PolicySpec,
-        evaluate,
+        evaluate_runs,
         format_seeds_table,
         format_table,
         summarize,
@@ -195,24 +196,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         args.out = check_output_file("out/results.json", (".json",))
     t0 = time.perf_counter()
-    per_seed: dict[int, list[dict]] = {}
     with ray_executor(args.ray, args.workers) as executor, \
             tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}",
                  disable=args.no_progress) as bar:
-
-        def one(seed: int) -> list[dict]:
-            return evaluate(scenarios, spec, seed=seed, time_limit=args.time_limit,
-                            workers=args.workers, keep_trajectories=not args.no_trajectories,
-                            progress=bar.update, executor=executor)
-
-        if executor is not None and len(seeds) > 1:  # every seed's chunks at once on Ray
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(len(seeds)) as threads:
-                per_seed = dict(zip(seeds, threads.map(one, seeds), strict=True))
-        else:
-            for seed in seeds:
-                per_seed[seed] = one(seed)
+        # every seed's chunks are work units of one executor call (processes or Ray)
+        runs = [EvalRun(scenarios, spec, seed) for seed in seeds]
+        per_seed = dict(zip(seeds, evaluate_runs(
+            runs, time_limit=args.time_limit, workers=args.workers,
+            keep_trajectories=not args.no_trajectories, progress=bar.update,
+            executor=executor), strict=True))
     wall = time.perf_counter() - t0
     summaries = {seed: summarize(recs) for seed, recs in per_seed.items()}
     out: dict = {

@@ -16,6 +16,7 @@ from __future__ import annotations
 import inspect
 import math
 import os
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -207,6 +208,14 @@ def _run_chunk(args: tuple[list[Scenario], PolicySpec, int, int, int, bool]) -> 
                    first_index=chunk_id * CHUNK)
 
 
+def _run_chunk_timed(args: tuple[list[Scenario], PolicySpec, int, int, int, bool]
+                     ) -> tuple[list[dict], float]:
+    """(`_run_chunk(args)`, the seconds it took)."""
+    t0 = time.perf_counter()
+    records = _run_chunk(args)
+    return records, time.perf_counter() - t0
+
+
 #: A "map over work units": executor(fn, jobs, on_done) -> [fn(job) for job in jobs], in job
 #: order, calling on_done(k) as job k finishes. `process_map` is the local one; a Ray
 #: executor (`asvnav.cluster.RayExecutor.map`) runs each job as a Ray task. The jobs and
@@ -251,18 +260,59 @@ def evaluate(scenarios: Sequence[Scenario], spec: PolicySpec, seed: int = 0,
     workers: processes (default: every core). progress(n) is called with episodes done.
     executor: runs the chunk jobs (default: `process_map` with `workers`); the results do
     not depend on it."""
-    chunks = [list(scenarios[i:i + CHUNK]) for i in range(0, len(scenarios), CHUNK)]
-    jobs = [(c, spec, seed, k, time_limit, keep_trajectories) for k, c in enumerate(chunks)]
+    return evaluate_runs([EvalRun(scenarios, spec, seed)], time_limit, workers,
+                         keep_trajectories, progress, executor)[0]
+
+
+@dataclass
+class EvalRun:
+    """One evaluation of `evaluate_runs`: a policy on scenarios, with a seed."""
+
+    scenarios: Sequence[Scenario]
+    spec: PolicySpec
+    seed: int = 0
+    chunk_seconds: float = 0.0
+    """Filled in by `evaluate_runs`: the time its chunks took, summed (inside the work
+    units, wherever they ran)."""
+
+
+def evaluate_runs(runs: Sequence[EvalRun], time_limit: int = EVAL_TIME_LIMIT,
+                  workers: int | None = None, keep_trajectories: bool = True,
+                  progress: Callable[[int], None] | None = None,
+                  executor: Executor | None = None) -> list[list[dict[str, Any]]]:
+    """Several evaluations at once: every run's chunks are work units of one executor
+    call, so that seeds x methods x chunks fill a process pool or a Ray cluster together.
+    Returns each run's episode records, as `evaluate` of that run alone returns them.
+
+    Runs that share a scenarios object share its chunk lists (an executor that sends each
+    distinct object once, like Ray's, then sends each chunk once)."""
+    chunked: dict[int, list[list[Scenario]]] = {}
+    jobs: list[tuple[list[Scenario], PolicySpec, int, int, int, bool]] = []
+    owner: list[int] = []
+    for r, run in enumerate(runs):
+        chunks = chunked.get(id(run.scenarios))
+        if chunks is None:
+            sc = run.scenarios
+            chunks = chunked[id(sc)] = [list(sc[i:i + CHUNK]) for i in range(0, len(sc), CHUNK)]
+        jobs += [(c, run.spec, run.seed, k, time_limit, keep_trajectories)
+                 for k, c in enumerate(chunks)]
+        owner += [r] * len(chunks)
 
     def on_done(k: int) -> None:
         if progress:
             progress(len(jobs[k][0]))
 
     if executor is None:
-        results = process_map(_run_chunk, jobs, on_done, workers=workers)
+        results = process_map(_run_chunk_timed, jobs, on_done, workers=workers)
     else:
-        results = executor(_run_chunk, jobs, on_done)
-    return [rec for chunk in results for rec in chunk]
+        results = executor(_run_chunk_timed, jobs, on_done)
+    out: list[list[dict[str, Any]]] = [[] for _ in runs]
+    for run in runs:
+        run.chunk_seconds = 0.0
+    for r, (records, seconds) in zip(owner, results, strict=True):
+        out[r] += records
+        runs[r].chunk_seconds += seconds
+    return out
 
 
 def _stats(values: list[float]) -> dict[str, float | None]:
