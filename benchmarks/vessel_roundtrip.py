@@ -356,7 +356,7 @@ def policy_floors(models: dict[str, str], obs: np.ndarray, n: int) -> dict[str, 
         fns[f"{algo}_model"] = raw_calls(OnnxModel.load(path), obs, 32)["run_with_iobinding"]
     rows = [o for o in obs[:1000]]
     keys = np.zeros((1, 3), dtype=np.int64)
-    for name in ("iqn", "dqn", "apf"):
+    for name in ("iqn", "dqn", "apf", "rvo"):
         if name in ("iqn", "dqn") and name not in models:
             continue
         kw = {"model": models[name]} if name in models else {}

@@ -17,6 +17,7 @@ import pytest
 from asvnav.policies import learned as L
 from asvnav.policies.apf import APFPolicy
 from asvnav.policies.base import make_policy
+from asvnav.policies.rvo import RVOPolicy
 from asvnav.sim.layout import HOLD_ACTION, OBS_DIM
 
 MODELS = L.DEFAULT_MODELS
@@ -86,6 +87,57 @@ def test_apf_with_other_parameters_and_a_general_exponent():
         assert one == apf.act(obs).tolist()
 
 
+def level4_observations(n_scenarios: int = 6) -> np.ndarray:
+    """float64 [N, 39]: every observation of RVO's own level-4 episodes (7 vessels, 8
+    vortices, 8 obstacles) of the paper's obstacle set, as the simulator makes them."""
+    from asvnav.sim.batch import BatchSim
+    from asvnav.sim.files import load_scenarios
+
+    sc = [s for s in load_scenarios("paper:obstacles") if s.level == 4][:n_scenarios]
+    sim = BatchSim(len(sc), max_vessels=max(s.n_vessels for s in sc),
+                   max_cores=max(s.n_cores for s in sc),
+                   max_obstacles=max(s.n_obstacles for s in sc), time_limit=360)
+    sim.reset(sc)
+    rvo, out = RVOPolicy(), []
+    while sim.running.any():
+        live = sim.active & sim.running[:, None]
+        out.append(sim.obs[live].copy())
+        actions = np.zeros(live.shape, dtype=np.int64)
+        actions[live] = rvo.act(out[-1])
+        sim.step(actions)
+    return np.concatenate(out)
+
+
+def test_rvo_single_decision_is_the_batched_one():
+    rvo = RVOPolicy()
+    obs = np.concatenate([observations()[::2], level4_observations()])
+    # every path of the single decision is taken: v_pref free, the grid search, and the
+    # batched fallback where no candidate is admissible
+    v_pref = rvo.preferred_velocity(obs)
+    pref_blocked = rvo._pref_blocked(v_pref, rvo._pairs(rvo.cones(obs)))
+    actions, info = rvo.act_with_info(obs)
+    assert 0.2 < pref_blocked.mean() < 0.9 and (~info["admissible"]).sum() > 50
+    marks: list[int] = []
+    one = [rvo.decide_one(o, o.tolist(), (0, 0, i), marks) for i, o in enumerate(obs)]
+    assert one == actions.tolist()
+    assert len(marks) == len(obs) * len(rvo.ONE_STAGES)
+    assert len(set(one)) == 9
+    for o in obs[pref_blocked & info["admissible"]][:300]:  # the grid's velocity itself
+        got = rvo._velocity_one(o, o.tolist())
+        assert got is not None
+        want = rvo.velocities(o[None])[0][0]
+        assert np.array_equal(np.array(got), want)
+
+
+def test_rvo_with_other_parameters():
+    obs = np.concatenate([observations()[::9], level4_observations(2)[::3]])
+    for params in ({"heading_step": 0.25, "n_speeds": 3, "v_max": 1.5},
+                   {"combined_radius": 5.0, "obstacle_margin": 0.5, "min_speed": 0.3}):
+        rvo = RVOPolicy(**params)
+        one = [rvo.decide_one(o, o.tolist(), (0, 0, 0)) for o in obs]
+        assert one == rvo.act(obs).tolist()
+
+
 def test_keyed_uniform_one_is_keyed_uniform():
     policy = L.IQNPolicy(MODELS["iqn"], K=32)
     one = policy._runner.one()
@@ -144,9 +196,10 @@ def test_the_single_choice_is_numpys_argmax_and_holds_on_non_finite_values():
     assert policy.nonfinite_q == 3
 
 
-@pytest.mark.parametrize("name", ["apf+shield", "dqn+shield", "adaptive-iqn+shield"])
+@pytest.mark.parametrize("name", ["apf+shield", "rvo+shield", "dqn+shield",
+                                  "adaptive-iqn+shield"])
 def test_shielded_single_decision_keeps_the_same_memory(name):
-    kw = {} if name.startswith("apf") else {
+    kw = {} if name.startswith(("apf", "rvo")) else {
         "model": MODELS["dqn" if name.startswith("dqn") else "iqn"]}
     fast, batched = make_policy(name, **kw), make_policy(name, **kw)
     obs = random_observations(900, seed=8, scale=0.25)  # crowded: the layer acts
@@ -171,7 +224,8 @@ def test_shielded_single_decision_keeps_the_same_memory(name):
 
 
 def test_a_shield_over_a_base_without_a_single_decision_takes_the_batched_call():
-    fast, batched = make_policy("rvo+shield"), make_policy("rvo+shield")
+    fast, batched = make_policy("steer+shield"), make_policy("steer+shield")
+    assert not hasattr(fast.base, "decide_one")
     assert fast.ONE_STAGES == ("policy",)
     marks: list[int] = []
     for i, o in enumerate(random_observations(60, seed=10, scale=0.3)):

@@ -423,7 +423,7 @@ def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_p
     iqn_path = tmp_path / "iqn.onnx"
     iqn_path.write_bytes(models["iqn_a"])
     policies = {0: ("adaptive-iqn+shield", "--model", str(iqn_path), "--seed", "3"),
-                1: ("apf",)}
+                1: ("apf",), 2: ("rvo",)}
     for vid, (policy, *args) in policies.items():
         vessels(run_fast, vid, policy, *args, "--profile-stages").wait_ready()
         vessels(run_generic, vid, policy, *args, "--profile-stages",
@@ -454,7 +454,8 @@ def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_p
         assert fast["stage_us"]["fast"]["n"] == 79
         for name, figures in fast["stage_us"]["fast"]["stages"]:
             assert 0 <= figures["p50"] <= figures["p99"], name
-    policy_stages = {0: ["obs", "taus", "phi", "onnx", "choice", "shield"], 1: ["policy"]}
+    policy_stages = {0: ["obs", "taus", "phi", "onnx", "choice", "shield"], 1: ["policy"],
+                     2: ["policy"]}
     for vid, inner in policy_stages.items():
         stages = [n for n, _ in sim.status(run_fast, vid)["stage_us"]["fast"]["stages"]]
         assert stages == ["receive", "decode", "order", *inner, "checks", "encode", "put",

@@ -32,23 +32,30 @@ v_pref itself is blocked; the angle form is used for the rare no-admissible fall
 The chosen velocity becomes an action with `asvnav.policies.apf.discretize`: w closest to
 the heading change, a closest to ``(v_new . v_A / |v_A| - |v_A|) / action_dt`` (plain
 norms here), acceleration mandated below `min_speed`.
+
+`RVOPolicy.decide_one` is the vessel runtime's single decision (B = 1): the same
+arithmetic on plain floats, with numpy left only for the angles and the grid search, and
+the same actions as `act` bit for bit (tests/test_decide_one.py).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
+from collections.abc import Sequence
 from typing import cast
 
 import numpy as np
 
-from asvnav.policies.apf import discretize, observed
+from asvnav.policies.apf import _ACC_LIST, _ACC_UP, _ANG_LIST, _nearest, discretize, observed
 from asvnav.policies.base import check_obs
 from asvnav.sim.layout import (
     DYNAMIC_DIM,
     DYNAMIC_SLICE,
     N_DYNAMIC,
     N_STATIC,
+    PAD_EPS,
     STATIC_DIM,
     STATIC_SLICE,
 )
@@ -96,6 +103,18 @@ def _exact_wide_cones(
         half = math.asin(min(radius[b, c] / dist[b, c], 1.0))
         left[b, c] = math.atan2(math.sin(theta + half), math.cos(theta + half))
         right[b, c] = math.atan2(math.sin(theta - half), math.cos(theta - half))
+
+
+#: Where the cone slots' positions (x, y) sit in an observation, in `cones`' slot order:
+#: the 5 vessels, then the 5 static obstacles. int [10, 2].
+_POS_INDEX = np.array(
+    [[DYNAMIC_SLICE.start + DYNAMIC_DIM * j + c for c in (0, 1)] for j in range(N_DYNAMIC)]
+    + [[STATIC_SLICE.start + STATIC_DIM * j + c for c in (0, 1)] for j in range(N_STATIC)]
+)
+#: Per vessel slot: where its velocity (vx, vy) sits in an observation.
+_VEL_AT = tuple(DYNAMIC_SLICE.start + DYNAMIC_DIM * j + 2 for j in range(N_DYNAMIC))
+#: Per static slot: where its radius sits in an observation.
+_RADIUS_AT = tuple(STATIC_SLICE.start + STATIC_DIM * j + 2 for j in range(N_STATIC))
 
 
 def _norm(x: np.ndarray, y: np.ndarray, eps: float) -> np.ndarray:
@@ -436,3 +455,167 @@ class RVOPolicy:
             "n_cones": extra["n_cones"],
         }
         return actions, info
+
+    # ------------------------------------------------------- one decision (B = 1)
+    #: The stages of `decide_one`, in order (one mark each when marks are taken).
+    ONE_STAGES = ("policy",)
+
+    def decide_one(self, obs: np.ndarray, row: Sequence[float], key: tuple[int, int, int],
+                   marks: list[int] | None = None) -> int:
+        """One decision: the action `act(obs[None])[0]` gives, bit for bit, without most of
+        the batched path's numpy calls (the vessel runtime's fast path).
+
+        obs: float64 [39], finite; row: the same 39 values as Python floats; key is not
+        used. The arithmetic is `act`'s, operation by operation: plain float operations in
+        Python, the angles (atan2, asin, sin, cos) and hypot from numpy's own ufuncs on
+        arrays laid out as in the batched path, so that they are its bits. A blocked v_pref
+        searches the grid with numpy as `act` does, on the one row; the rare observation
+        with no admissible velocity takes the batched call. If `marks` is a list,
+        `time.perf_counter_ns()` is appended at the end."""
+        chosen = self._velocity_one(obs, row)
+        if chosen is None:  # no admissible candidate: the batched fallback
+            action = int(self.act(obs[None, :])[0])
+        else:
+            action = self._action_one(obs, row, chosen[0], chosen[1])
+        if marks is not None:
+            marks.append(time.perf_counter_ns())
+        return action
+
+    def _action_one(self, obs: np.ndarray, row: Sequence[float], c0: float, c1: float) -> int:
+        """`act_with_info`'s action for the chosen velocity (c0, c1) of one observation."""
+        v0, v1 = row[2], row[3]
+        speed = float(np.hypot(obs[2:3], obs[3:4])[0])
+        sden = speed if speed > 0.0 else 1.0
+        accel = ((0.0 + c0 * (v0 / sden) + c1 * (v1 / sden)) - speed) / self.action_dt
+        ang = np.arctan2(np.array((c1, v1)), np.array((c0, v0))).tolist()
+        dtheta = (ang[0] - ang[1] + math.pi) % (2.0 * math.pi) - math.pi
+        w_idx = _nearest(_ANG_LIST, dtheta)
+        a_idx = _ACC_UP if speed < self.min_speed else _nearest(_ACC_LIST, accel)
+        return a_idx * len(_ANG_LIST) + w_idx
+
+    def _velocity_one(self, obs: np.ndarray, row: Sequence[float]
+                      ) -> tuple[float, float] | None:
+        """`_decide`'s chosen velocity of one observation, or None where no candidate is
+        admissible. obs float64 [39], row its values as Python floats."""
+        eps = self.norm_eps
+        g0, g1, v0, v1 = row[0], row[1], row[2], row[3]
+        n = math.sqrt(g0 * g0 + g1 * g1) + eps
+        vp0, vp1 = g0 * self.v_max / n, g1 * self.v_max / n
+        # ---- the cones (`cones`): the slots in its order, 5 vessels then 5 obstacles
+        pos = obs[_POS_INDEX]  # [10, 2], as the batched path's pos[b]
+        xs, ys = pos[:, 0].tolist(), pos[:, 1].tolist()
+        radius = [self.combined_radius] * N_DYNAMIC + [
+            row[i] * self.obstacle_scale + self.obstacle_margin for i in _RADIUS_AT]
+        dist = []
+        ratio = []
+        for x, y, r in zip(xs, ys, radius, strict=True):
+            d = math.sqrt(x * x + y * y) + eps
+            d = r if r > d else d
+            dist.append(d)
+            q = r / d
+            ratio.append(q if q < 1.0 else 1.0)  # np.minimum(radius / dist, 1.0)
+        theta = np.arctan2(pos[:, 1], pos[:, 0]).tolist()
+        half = np.arcsin(np.array(ratio)).tolist()
+        # theta + half for the left edges, theta - half for the right ones: one array
+        both = np.array([t + h for t, h in zip(theta, half, strict=True)]
+                        + [t - h for t, h in zip(theta, half, strict=True)])
+        edge = np.arctan2(np.sin(both), np.cos(both)).tolist()
+        left, right = edge[:10], edge[10:]
+        # ---- the active arcs (`_arcs`, `_pairs`) and their apexes
+        starts: list[float] = []
+        ends: list[float] = []
+        apex: list[tuple[float, float]] = []
+        for c in range(N_DYNAMIC + N_STATIC):
+            x, y = xs[c], ys[c]
+            if not (abs(x) >= PAD_EPS or abs(y) >= PAD_EPS):
+                continue
+            tl, tr = left[c], right[c]
+            if abs(abs(tr - tl) - math.pi) < _WIDE_TOL:  # `_exact_wide_cones`
+                th = math.atan2(y, x)
+                hf = math.asin(min(radius[c] / dist[c], 1.0))
+                tl = math.atan2(math.sin(th + hf), math.cos(th + hf))
+                tr = math.atan2(math.sin(th - hf), math.cos(th - hf))
+            if abs(tr - tl) <= math.pi:
+                if not tr <= tl:
+                    continue
+                starts.append(tr)
+                ends.append(tl)
+            elif tl < 0.0 and tr > 0.0:
+                starts.append(tr)
+                ends.append(tl)
+            elif tl > 0.0 and tr < 0.0:
+                starts.append(tl)
+                ends.append(tr)
+            else:
+                continue
+            if c < N_DYNAMIC:
+                i = _VEL_AT[c]
+                apex.append((0.5 * (row[i] + v0), 0.5 * (row[i + 1] + v1)))
+            else:
+                apex.append((0.0, 0.0))
+        if not apex:
+            return vp0, vp1
+        edges = np.array(starts + ends)
+        cos_e, sin_e = np.cos(edges).tolist(), np.sin(edges).tolist()
+        m = len(apex)
+        # ---- v_pref itself (`_pref_blocked`)
+        blocked = False
+        for j in range(m):
+            px, py = apex[j]
+            dx, dy = vp0 - px, vp1 - py
+            if dx == 0.0 and dy == 0.0:
+                dx = 1.0
+            if (cos_e[j] * dy - sin_e[j] * dx >= 0.0
+                    and dx * sin_e[m + j] - dy * cos_e[m + j] >= 0.0):
+                blocked = True
+                break
+        if not blocked:
+            return vp0, vp1
+        return self._grid_one(vp0, vp1, apex, cos_e, sin_e)
+
+    def _grid_one(self, vp0: float, vp1: float, apex: list[tuple[float, float]],
+                  cos_e: list[float], sin_e: list[float]) -> tuple[float, float] | None:
+        """The admissible grid candidate nearest to v_pref (`_decide` on one row), or None.
+
+        apex: the M active cones' apexes; cos_e, sin_e [2M]: their start edges, then their
+        end edges."""
+        eps = self.norm_eps
+        # `_speeds` of one row
+        nv = math.sqrt(vp0 * vp0 + vp1 * vp1) + eps
+        step = nv / self.n_speeds
+        start = self.speed_offset
+        count = math.ceil(((nv + start) - start) / step)
+        k_max = max(count, 1)
+        second = start + step
+        delta = second - start
+        speeds = [start + float(k) * delta for k in range(k_max)]
+        if k_max > 1:
+            speeds[1] = second
+        s = np.array(speeds)  # [K]
+        m = len(apex)
+        # `_grid_blocked`: inside an arc when cross(e_s, c - p) >= 0 and cross(c - p, e_e)
+        # >= 0, for c = s u_t, i.e. s a_s >= k_s and s a_e >= k_e with a_s = sx sin_t -
+        # sy cos_t, k_s = sx py - sy px. For the end edge a_e = -(ex sin_t - ey cos_t) and
+        # k_e = -(ex py - ey px) exactly (IEEE negation), so one product for both edges
+        # and s a_e >= k_e is s (ex sin_t - ey cos_t) <= ex py - ey px.
+        e_c, e_s = np.array(cos_e)[:, None], np.array(sin_e)[:, None]  # [2M, 1]
+        cos_t, sin_t = self._cos, self._sin
+        a = e_c * sin_t[None, :] - e_s * cos_t[None, :]  # [2M, T]
+        k = np.array([c * py - si * px for c, si, (px, py)
+                      in zip(cos_e, sin_e, apex + apex, strict=True)])  # [2M]
+        # speed-major here ([K, ..., T]: numpy's inner loops run over the long axis); the
+        # candidates' order, heading-major, is restored by the transposes below
+        prod = s[:, None, None] * a[None, :, :]  # [K, 2M, T]
+        inside = (prod[:, :m] >= k[None, :m, None]) & (prod[:, m:] <= k[None, m:, None])
+        ok = ~np.logical_or.reduce(inside, axis=1)  # [K, T]
+        if count < k_max:
+            ok[count:] = False
+        if not ok.any():
+            return None
+        cx = s[:, None] * cos_t[None, :]  # [K, T]
+        cy = s[:, None] * sin_t[None, :]
+        gx, gy = cx - vp0, cy - vp1
+        gap = np.sqrt(gx * gx + gy * gy) + eps
+        idx = int(np.where(ok, gap, np.inf).T.argmin())  # first minimum, heading-major
+        cx, cy = cx.T, cy.T
+        return float(cx.flat[idx]), float(cy.flat[idx])
