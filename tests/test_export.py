@@ -17,7 +17,7 @@ from asvnav.cli import main
 from asvnav.errors import UserError
 from asvnav.export import onnx_export
 from asvnav.export.metadata import stamp
-from asvnav.export.onnx_export import ExportError, export_checkpoint, export_model
+from asvnav.export.onnx_export import ExportError, ExportReport, export_checkpoint, export_model
 from asvnav.export.reference import find_reference_files, import_reference, load_forward
 from asvnav.policies.learned import META, ModelError, OnnxModel, model_content_hash
 from asvnav.sim.layout import action_table, obs_slot_names
@@ -190,12 +190,23 @@ def test_export_rejects_mismatched_algo(tmp_path: Path) -> None:
     assert not (tmp_path / "m.onnx").exists()
 
 
-def test_int8_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture(scope="module")
+def int8_iqn(tmp_path_factory: pytest.TempPathFactory) -> tuple[torch.nn.Module, ExportReport,
+                                                                Path]:
+    """One int8 export of a fresh IQN network, shared by the int8 tests that only read it
+    (an int8 export takes about 8 s, most of it GPTQ): (network, report, path)."""
     net = build_network("iqn")
-    report = export_model(net, "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=500)
-    model = OnnxModel.load(tmp_path / "q.onnx")
+    path = tmp_path_factory.mktemp("int8") / "q.onnx"
+    report = export_model(net, "iqn", path, int8=True, n_int8_agreement=500)
+    return net, report, path
+
+
+def test_int8_export(int8_iqn: tuple[torch.nn.Module, ExportReport, Path], tmp_path: Path,
+                     monkeypatch: pytest.MonkeyPatch) -> None:
+    net, report, path = int8_iqn
+    model = OnnxModel.load(path)
     assert model.precision == "int8" and report.precision == "int8"
-    ops = {n.op_type for n in onnx.load(tmp_path / "q.onnx").graph.node}
+    ops = {n.op_type for n in onnx.load(path).graph.node}
     assert "MatMulInteger" in ops
     assert report.n_int8_agreement == 500
     assert 0.85 <= report.int8_agreement <= 1.0
@@ -307,11 +318,12 @@ def test_split_channels_computes_the_same_function(algo: str) -> None:
         assert torch.allclose(a, b, rtol=0, atol=1e-5 * max(1.0, float(b.abs().max())))
 
 
-def test_int8_iqn_graph_has_the_split_channels(tmp_path: Path) -> None:
+def test_int8_iqn_graph_has_the_split_channels(
+    int8_iqn: tuple[torch.nn.Module, ExportReport, Path],
+) -> None:
     from onnx import numpy_helper
 
-    export_model(build_network("iqn"), "iqn", tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
-    graph = onnx.load(tmp_path / "q.onnx").graph
+    graph = onnx.load(int8_iqn[2]).graph
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     shapes = sorted(inits[n.input[1]].shape for n in graph.node if n.op_type == "MatMulInteger")
     n1, n2 = (onnx_export.INT8_SPLITS["iqn"][k] for k in ("hidden_layer", "hidden_layer_2"))
@@ -378,12 +390,17 @@ def test_shipped_iqn_int8_export_meets_the_target_and_model_compare_agrees(
 
 
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
-def test_int8_graph_keeps_per_channel_scales(tmp_path: Path, algo: str) -> None:
+def test_int8_graph_keeps_per_channel_scales(tmp_path: Path, algo: str,
+                                             request: pytest.FixtureRequest) -> None:
     """Also for the DQN, whose Gemm weights the quantizer stores transposed."""
     from onnx import numpy_helper
 
-    export_model(build_network(algo), algo, tmp_path / "q.onnx", int8=True, n_int8_agreement=50)
-    graph = onnx.load(tmp_path / "q.onnx").graph
+    if algo == "iqn":
+        path = request.getfixturevalue("int8_iqn")[2]
+    else:
+        path = tmp_path / "q.onnx"
+        export_model(build_network(algo), algo, path, int8=True, n_int8_agreement=50)
+    graph = onnx.load(path).graph
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     matmuls = [n for n in graph.node if n.op_type == "MatMulInteger"]
     assert len(matmuls) == len(onnx_export.INT8_LAYERS[algo])
