@@ -34,8 +34,9 @@ MODELS = _HERE.parent / "models"  # the shipped models: asvnav's own adaptive IQ
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """One small experiment through the CLI: (results, out dir, docs path)."""
+def run_and_drawn(tmp_path_factory):
+    """One small experiment through the CLI: (results, out dir, docs path, drawn), drawn
+    holding what the CLI's fig4, fig5 and fig6 returned (what they drew) as it drew them."""
     tmp = tmp_path_factory.mktemp("experiment")
     out, docs = tmp / "results", tmp / "docs" / "results.md"
     assert (MODELS / "iqn.onnx").is_file() and (REFERENCE / "IQN").is_dir()
@@ -43,9 +44,33 @@ def run(tmp_path_factory):
             "--methods", "adaptive-iqn,apf,rvo", "--models", str(MODELS),
             "--out", str(out), "--docs", str(docs), "--workers", "2",
             "--compare-reference", str(REFERENCE)]
-    assert main(argv) == 0
+    drawn: dict[str, object] = {}
+
+    def keep(name, real):
+        def draw(*args, **kw):
+            drawn[name] = real(*args, **kw)
+            return drawn[name]
+        return draw
+
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ("fig4", "fig5", "fig6"):
+            mp.setattr(F, name, keep(name, getattr(F, name)))
+        assert main(argv) == 0
+    assert sorted(drawn) == ["fig4", "fig5", "fig6"]
     results = json.loads((out / "results.json").read_text())
-    return results, out, docs
+    return results, out, docs, drawn
+
+
+@pytest.fixture(scope="module")
+def run(run_and_drawn):
+    """(results, out dir, docs path) of the small experiment."""
+    return run_and_drawn[:3]
+
+
+@pytest.fixture(scope="module")
+def drawn(run_and_drawn):
+    """{fig4|fig5|fig6: what the experiment's own drawing of that figure returned}."""
+    return run_and_drawn[3]
 
 
 def _strip(records):
@@ -138,13 +163,15 @@ def test_every_figure_is_a_real_image(run):
             px = _png_pixels(path)
             assert px.shape[0] >= 400 and px.shape[1] >= 600, (name, px.shape)
             assert px.std() > 20, f"{name} looks blank"
-            # many distinct colours: a drawing, not a flat fill
-            assert len(np.unique(px.reshape(-1, 3), axis=0)) > 20
+            # many distinct colours: a drawing, not a flat fill (colours counted as 24-bit
+            # codes: np.unique over rows of 3 sorts far slower)
+            rgb = px.astype(np.uint32)
+            assert len(np.unique((rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2])) > 20
 
 
-def test_fig4_draws_the_numbers_of_results_json(run, tmp_path):
+def test_fig4_draws_the_numbers_of_results_json(run, drawn):
     results, _, _ = run
-    drawn = F.fig4(results, tmp_path / "fig4.png")
+    drawn = drawn["fig4"]  # as the experiment drew figures/fig4
     for set_name, s in results["sets"].items():
         for m, res in s["methods"].items():
             summary = res["summary"]
@@ -160,7 +187,7 @@ def test_fig4_draws_the_numbers_of_results_json(run, tmp_path):
                         assert g == pytest.approx(w, rel=1e-12)
 
 
-def test_fig6_episode_follows_the_rule(run, tmp_path):
+def test_fig6_episode_follows_the_rule(run, drawn):
     results, _, _ = run
     f6 = results["fig6"]
     assert (f6["set"], f6["level"], f6["n_vessels"], f6["n_cores"], f6["n_obstacles"]) == \
@@ -192,12 +219,12 @@ def test_fig6_episode_follows_the_rule(run, tmp_path):
             assert np.allclose(traj[0], sc.start[r], atol=1e-3)
             if v["outcome"] == "goal":
                 assert np.hypot(*(traj[-1] - sc.goal[r])) <= 2.0 + 1e-3
-    drawn = F.fig6(results, tmp_path / "fig6.png")
-    assert drawn == {m: [v["outcome"] for v in r["episodes"][pos]["vessels"]]
-                     for m, r in per_method.items()}
+    # what the experiment's fig6 drew: each method's outcomes on that episode
+    assert drawn["fig6"] == {m: [v["outcome"] for v in r["episodes"][pos]["vessels"]]
+                             for m, r in per_method.items()}
 
 
-def test_fig5_distributions(run, tmp_path):
+def test_fig5_distributions(run, drawn):
     results, _, _ = run
     f5 = results["fig5"]
     assert f5["logged_run"] == "adaptive-iqn" and len(f5["instants"]) == 2
@@ -216,7 +243,7 @@ def test_fig5_distributions(run, tmp_path):
     assert first["phi"] > 0 and (first["phi"] <= second["phi"] or second["phi"] == 0)
     if "differ" in second["why"]:
         assert second["distributions"][0]["action"] != second["distributions"][1]["action"]
-    drawn = F.fig5(results, tmp_path / "fig5.png")
+    drawn = drawn["fig5"]  # as the experiment drew figures/fig5
     for i, inst in enumerate(f5["instants"]):
         for j, d in enumerate(inst["distributions"]):
             assert drawn["chosen"][i][j] == d["action"]
