@@ -20,6 +20,9 @@ from foxglove_ws import collect, connect_when_up  # noqa: E402  (tests/ helper)
 
 PY = sys.executable
 SPEC = "paper:obstacles:250"  # level 2: 5 vessels
+# APF on SPEC: goals at steps 57-75, vessel 4 runs to the time limit (default 360 steps, 14 s
+# at the live test's period); 200 steps keep a goal and ~5 s of run after it
+TIME_LIMIT = "200"
 TOPICS = {R.TOPIC_SCENE, R.TOPIC_SCENE_STATIC, R.TOPIC_TF, R.TOPIC_EVENT, R.TOPIC_STATE}
 
 
@@ -59,8 +62,8 @@ def test_sim_run_serves_the_run_live(tmp_path):
     out = tmp_path / "live.mcap"
     proc = subprocess.Popen(
         [PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy", "apf", "--mode",
-         "realtime", "--period", "0.04", "--run", "live-test", "--out", str(out),
-         "--foxglove", f"127.0.0.1:{port}"],
+         "realtime", "--period", "0.04", "--time-limit", TIME_LIMIT, "--run", "live-test",
+         "--out", str(out), "--foxglove", f"127.0.0.1:{port}"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
@@ -86,7 +89,8 @@ def test_sim_run_serves_the_run_live(tmp_path):
 def test_replay_serves_a_recorded_run(tmp_path):
     out = tmp_path / "rec.mcap"
     res = subprocess.run([PY, "-m", "asvnav", "sim", "run", "--scenario", SPEC, "--policy",
-                          "apf", "--run", "rec", "--out", str(out)],
+                          "apf", "--time-limit", TIME_LIMIT, "--run", "rec", "--out",
+                          str(out)],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     port = free_tcp_port()
