@@ -1,7 +1,8 @@
 """The documentation is tested: every code block of README.md and docs/*.md runs.
 
 Blocks run in order (README.md first, then docs/*.md by name) in one temporary copy of the
-clone, so that they cannot dirty it: a block may use what an earlier one wrote. Each block
+clone (with numba's cache of the compiled kernels), so that they cannot dirty it: a block may
+use what an earlier one wrote. Each block
 runs with the test's Python environment first on PATH and the copy first on PYTHONPATH,
 from the copy's root; ``127.0.0.1:7447`` is replaced by a free port. A block fails the test
 if it exits non-zero or takes longer than its time limit, or if it changed a tracked file
@@ -120,11 +121,30 @@ def copy_clone(dest: Path) -> Path:
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, dst, follow_symlinks=False)
     shutil.copy2(ROOT / ".gitignore", dest / ".gitignore")
+    copy_jit_cache(dest)
     git = ["git", "-c", "user.name=doc-test", "-c", "user.email=doc-test@localhost"]
     subprocess.run([*git, "init", "-q"], cwd=dest, check=True)
     subprocess.run([*git, "add", "-A"], cwd=dest, check=True)
     subprocess.run([*git, "commit", "-q", "-m", "snapshot"], cwd=dest, check=True)
     return dest
+
+
+def copy_jit_cache(dest: Path) -> int:
+    """Copy numba's on-disk cache of the clone's kernels (asvnav/**/__pycache__/*.nbi|nbc,
+    ignored build products like .pyc) to `dest`; returns how many files. Valid there because
+    copy2 keeps the sources' mtimes, which numba's index checks: the blocks run the same
+    code without compiling it again in every process (cold, `asvnav demo` compiles the
+    kernels in each of its 8 processes at once: about 30 s more on 2 cores). The suite's
+    other tests compile them cold first; with none cached yet, the blocks compile."""
+    n = 0
+    for src in (ROOT / "asvnav").glob("**/__pycache__/*.nb[ic]"):
+        dst = dest / src.relative_to(ROOT)
+        if not (dst.parent.parent / (src.name.split(".")[0] + ".py")).is_file():
+            continue  # a cache of a module the clone does not have
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+        n += 1
+    return n
 
 
 def block_env(clone: Path) -> dict[str, str]:
