@@ -234,7 +234,8 @@ def _write(tmp_path: Path, name: str, data: bytes) -> Path:
 
 def test_a_gzip_bomb_is_not_inflated(tmp_path: Path) -> None:
     """1 MB of gzip that would inflate to 1 GiB: refused after at most the limit."""
-    comp = zlib.compressobj(9, zlib.DEFLATED, 31)
+    # run-length deflate: the same ~1 MB as level 9, compressed about 3 times as fast
+    comp = zlib.compressobj(1, zlib.DEFLATED, 31, 9, zlib.Z_RLE)
     block = b" " * (1 << 20)
     parts = [comp.compress(b"[")] + [comp.compress(block) for _ in range(1024)]
     parts += [comp.compress(b"]"), comp.flush()]
