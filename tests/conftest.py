@@ -20,6 +20,19 @@ def load_data(name: str):
     return json.loads(raw)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def numba_kernels_cached() -> None:
+    """Compile the simulator's and the safety layer's numba kernels once, here, into numba's
+    on-disk cache (asvnav/**/__pycache__) before any test starts processes. On a fresh
+    clone, the first test that starts shielded vessels (`asvnav demo`: 7 of them and the
+    bridge) would otherwise compile the same kernels in every process at once: about 20 s
+    more on 2 cores. From the cache this takes about a second; without numba, nothing."""
+    from asvnav.policies.evaluate import PolicySpec, evaluate
+    from asvnav.sim.files import load_scenario
+
+    evaluate([load_scenario("paper:obstacles:450")], PolicySpec("apf+shield", {}), workers=1)
+
+
 @pytest.fixture(scope="session")
 def traces() -> list:
     return load_data("traces_seed101.json.gz")
