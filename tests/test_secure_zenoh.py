@@ -457,6 +457,8 @@ def test_secure_bridge_and_vessel_processes_log_and_replay_bit_for_bit(fleet_dir
 
 
 def test_secure_demo_runs_and_replays_bit_for_bit(tmp_path):
+    """The commands of docs/security.md's "Try it on one machine" (its block runs in the
+    slow doc test only), with the fleet and the demo's files under tmp_path."""
     root = tmp_path / "fleet"
     assert main(["fleet", "keys", "init", str(root), "--vessels", "3"]) == 0
     assert main(["fleet", "keys", "issue", str(root), "--role", "bridge"]) == 0
@@ -465,8 +467,8 @@ def test_secure_demo_runs_and_replays_bit_for_bit(tmp_path):
                      str(i)]) == 0
     png = tmp_path / "demo.png"
     demo = subprocess.run([PY, "-m", "asvnav", "demo", "--fleet", str(root), "--scenario",
-                           "paper:obstacles:0", "--policy", "apf", "--time-limit", "80",
-                           "--out", str(png)], capture_output=True, text=True, timeout=180)
+                           "paper:obstacles:0", "--policy", "apf", "--out", str(png)],
+                          capture_output=True, text=True, timeout=180)
     assert demo.returncode == 0, demo.stdout + demo.stderr
     assert "on tls/127.0.0.1:" in demo.stdout
     verify = subprocess.run([PY, "-m", "asvnav", "replay", str(png.with_suffix(".mcap")),
