@@ -56,7 +56,14 @@ def test_the_draws_matter():
     assert a["vessels"] != b["vessels"]
 
 
-@pytest.mark.parametrize("policy", ["adaptive-iqn", "adaptive-iqn+shield"])
+# The shielded run over Zenoh is slow only (-m slow): its parts run by default, the same
+# external run unshielded (above: adaptive-iqn), the shielded in-process bridge equal to
+# evaluate (test_evaluate_equals_the_bridge_in_process[paper:obstacles:450-adaptive-iqn+
+# shield]) and a shielded vessel process deciding exactly as the in-process shielded
+# policy, interventions included (test_vessel_runtime.py::
+# test_a_shielded_vessel_decides_like_the_in_process_policy).
+@pytest.mark.parametrize("policy", [
+    "adaptive-iqn", pytest.param("adaptive-iqn+shield", marks=pytest.mark.slow)])
 def test_external_vessels_equal_evaluate(policy, tmp_path):
     spec = SPECS[0]
     port = free_tcp_port()
