@@ -27,6 +27,10 @@ def numba_kernels_cached() -> None:
     clone, the first test that starts shielded vessels (`asvnav demo`: 7 of them and the
     bridge) would otherwise compile the same kernels in every process at once: about 20 s
     more on 2 cores. From the cache this takes about a second; without numba, nothing."""
+    import importlib.util
+
+    if importlib.util.find_spec("numba") is None:
+        return  # plain Python kernels: nothing to compile
     from asvnav.policies.evaluate import PolicySpec, evaluate
     from asvnav.sim.files import load_scenario
 
