@@ -101,6 +101,10 @@ def main() -> None:
         "adaptive-iqn": (make_policy("adaptive-iqn"),
                          make_policy("adaptive-iqn+shield", shield_horizon=3.0)),
         "apf": (make_policy("apf"), make_policy("apf+shield", shield_horizon=3.0)),
+        # the learned current predictor, checked with the linear fit, over 4 s
+        "iqn-learned-4s": (make_policy("adaptive-iqn"),
+                           make_policy("adaptive-iqn+shield", shield_horizon=4.0,
+                                       shield_current="linear+learned")),
     }
     near = crowded(obs, reach=3.0 * (2.0 + 4.0) + 1.0 + 2.0)
     b1: dict[str, dict[str, list[np.ndarray]]] = {k: {"base": [], "shield": []} for k in cases}

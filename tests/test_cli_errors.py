@@ -304,3 +304,14 @@ def test_python_m_exits_130_after_an_interrupt_inside_exec(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 130, (r.returncode, r.stderr)
     assert r.stderr.strip() == "interrupted"
+
+
+def test_a_bad_current_predictor_file_is_one_line(tmp_path, scenario, capsys):
+    bad = tmp_path / "c.npz"
+    bad.write_bytes(b"PK\x03\x04 not a zip")
+    rc, err = run(["evaluate", "--scenarios", str(scenario), "--policy", "apf+shield",
+                   "--shield-current-model", str(bad), "--out", str(tmp_path / "r.json")],
+                  capsys)
+    assert rc == 2 or rc == 1
+    assert "not a current-predictor file" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r.json").exists()

@@ -197,10 +197,13 @@ def test_the_single_choice_is_numpys_argmax_and_holds_on_non_finite_values():
 
 
 @pytest.mark.parametrize("name", ["apf+shield", "rvo+shield", "dqn+shield",
-                                  "adaptive-iqn+shield"])
+                                  "adaptive-iqn+shield", "adaptive-iqn+shield:learned"])
 def test_shielded_single_decision_keeps_the_same_memory(name):
-    kw = {} if name.startswith(("apf", "rvo")) else {
+    name, _, current = name.partition(":")
+    kw: dict = {} if name.startswith(("apf", "rvo")) else {
         "model": MODELS["dqn" if name.startswith("dqn") else "iqn"]}
+    if current:  # the learned current predictor between the layer's two kernels
+        kw["shield_current"] = "linear+learned"
     fast, batched = make_policy(name, **kw), make_policy(name, **kw)
     obs = random_observations(900, seed=8, scale=0.25)  # crowded: the layer acts
     changed = 0

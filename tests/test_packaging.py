@@ -28,8 +28,10 @@ SITE = f"lib/python{sys.version_info.major}.{sys.version_info.minor}/site-packag
 # the assertions below list what the probe prints
 PROBE = (
     "import json, asvnav.policies.learned as L; from asvnav.policies.base import make_policy;"
+    "import asvnav.policies.current_model as CM;"
     "print(json.dumps({'module': L.__file__, 'iqn': str(L.DEFAULT_MODELS['iqn']),"
-    "'id': make_policy('adaptive-iqn').model_id}))"
+    "'id': make_policy('adaptive-iqn').model_id, 'current': str(CM.DEFAULT_PATH),"
+    "'shielded': make_policy('adaptive-iqn+shield').name}))"
 )
 
 
@@ -106,6 +108,8 @@ def _check(python: Path, env: dict[str, str], cwd: Path, site: Path, models: Pat
     assert Path(got["iqn"]) == models / "iqn.onnx"
     assert got["id"] == OnnxModel.load(ROOT / "models" / "iqn.onnx").model_id
     assert (models / "README.md").is_file()
+    assert Path(got["current"]) == models / "current-grid.npz"  # the layer's predictor
+    assert got["shielded"] == "adaptive-iqn+shield"
     shipped = json.loads(_run([str(python), "-m", "asvnav", "model", "list", "--json"],
                               env=env, cwd=cwd))
     assert Path(shipped["directory"]) == models

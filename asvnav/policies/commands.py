@@ -61,11 +61,17 @@ def add_shield_args(p: argparse.ArgumentParser) -> None:
                    help="put the policy behind the safety layer (same as the policy name "
                    "with '+shield')")
     g.add_argument("--shield-horizon", type=float, default=None, metavar="S",
-                   help="prediction horizon in seconds (default 3.0)")
+                   help="prediction horizon in seconds (default 4.0)")
     g.add_argument("--shield-margin", type=float, default=None, metavar="M",
                    help="clearance in metres a safe action must keep (default 1.0)")
-    g.add_argument("--shield-current", choices=["constant", "linear", "vortex"], default=None,
-                   help="current model of the prediction (default linear)")
+    g.add_argument("--shield-current", default=None,
+                   choices=["constant", "linear", "vortex", "learned", "linear+learned"],
+                   help="current model of the prediction (default linear+learned: an action "
+                   "is safe only if it is under both the fitted gradient and the learned "
+                   "predictor's field)")
+    g.add_argument("--shield-current-model", default=None, metavar="FILE",
+                   help="the learned current predictor (.npz, from `asvnav train current`; "
+                   "default: the shipped models/current-grid.npz)")
 
 
 def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tuple[str, dict]:
@@ -73,7 +79,7 @@ def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tupl
     from asvnav.policies.base import SHIELD_SUFFIX
 
     extra = {f"shield_{k}": getattr(args, f"shield_{k}", None)
-             for k in ("horizon", "margin", "current")}
+             for k in ("horizon", "margin", "current", "current_model")}
     extra = {k: v for k, v in extra.items() if v is not None}
     if getattr(args, "shield", False) and not policy.endswith(SHIELD_SUFFIX):
         policy += SHIELD_SUFFIX

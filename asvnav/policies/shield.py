@@ -51,14 +51,19 @@ from typing import Any
 import numpy as np
 
 from asvnav.policies.base import Policy, check_obs
+from asvnav.policies.current_model import CurrentPredictor, load_current_model
 from asvnav.sim.kernels import jit
 from asvnav.sim.layout import N_ACTIONS, PAD_EPS
 from asvnav.sim.scenario import VesselParams
 
 #: Current models of the prediction.
-CURRENT_MODELS = ("constant", "linear", "vortex")
-#: Decision samples kept per vessel for the gradient fit.
-HISTORY = 4
+CURRENT_MODELS = ("constant", "linear", "vortex", "learned", "linear+learned")
+#: Models that need the learned current predictor.
+LEARNED_MODELS = ("learned", "linear+learned")
+#: Decision samples kept per vessel (the learned current predictor's input).
+HISTORY = 8
+#: The newest of them used by the gradient fit.
+FIT_HISTORY = 4
 #: Ridge term of the gradient fit (m^2): keeps it small until the samples spread out.
 RIDGE = 0.5
 #: Predicted currents are clipped to this speed (m/s): the linear model must not run away.
@@ -76,6 +81,11 @@ MAX_MEMORIES = 20_000
 M_SP, M_THETA, M_ACTION, M_N, M_Q = 0, 1, 2, 3, 4
 M_C = M_Q + 2 * HISTORY
 MEM_COLS = M_C + 2 * HISTORY
+#: No given current field (see `ShieldedPolicy.oracle_field`).
+_NO_FIELD = np.zeros((1, 1, 4))
+_NO_GRID = np.zeros((1, 2, 2, 2))
+_NO_FEAT = np.zeros((0, HISTORY, 4))
+_NO_MASK = np.zeros((0, HISTORY))
 
 
 @jit
@@ -90,29 +100,73 @@ def vortex_fit(u0, v0, a, b, sx, sy):
     return k.real, k.imag, z0.real, z0.imag
 
 
+#: Current sources of one prediction pass (`_advance`'s `mode`).
+SRC_LINEAR, SRC_VORTEX, SRC_GRID, SRC_FIELD = 0, 1, 2, 3
+
+
 @jit
-def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag, cx0, cy0,
-             j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv,
-             margin, never, vortex, kre, kim, z0x, z0y):
+def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag, st, max_c,
+             ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never, mode, grd, g0, gs,
+             fld, nf):
     """Integrate one action (nsub sub-steps) from position (x, y), heading (cos ch, sin sh),
     speed s at time t; the heading turns by (cos cw, sin sw) per sub-step. Tracks the
-    smallest clearance cmin and the first time tv it falls below margin."""
+    smallest clearance cmin and the first time tv it falls below margin. The current comes
+    from `mode`: SRC_LINEAR c0 + J (p - ps) (st: the row's state, see `_shield_prepare`),
+    SRC_VORTEX the fitted point vortex, SRC_GRID the predicted grid grd [G, G, 2]
+    (bilinear, held at its border), SRC_FIELD nf Rankine vortices fld [nf, 4]."""
     max_c2 = max_c * max_c
+    cx0 = st[ST_CX]
+    cy0 = st[ST_CY]
+    sx = st[ST_SX]
+    sy = st[ST_SY]
+    j00 = st[ST_JA]
+    j01 = st[ST_JB]
+    ng = grd.shape[0]
     for _ in range(nsub):
-        if vortex:
+        if mode == SRC_FIELD:
+            # Rankine vortices (fld rows: centre x, y, signed circulation / 2 pi, core
+            # radius), as the simulator computes them
+            cu = 0.0
+            cv = 0.0
+            for q in range(nf):
+                dx = fld[q, 0] - x
+                dy = fld[q, 1] - y
+                d2 = dx * dx + dy * dy
+                r2 = fld[q, 3] * fld[q, 3]
+                if d2 == 0.0:
+                    continue
+                g = fld[q, 2] / (d2 if d2 > r2 else r2)
+                cu -= g * dy
+                cv += g * dx
+        elif mode == SRC_GRID:
+            fx = min(max((x - g0) / gs, 0.0), ng - 1.000001)
+            fy = min(max((y - g0) / gs, 0.0), ng - 1.000001)
+            i = int(fx)
+            j = int(fy)
+            tx = fx - i
+            ty = fy - j
+            w00 = (1.0 - tx) * (1.0 - ty)
+            w10 = tx * (1.0 - ty)
+            w01 = (1.0 - tx) * ty
+            w11 = tx * ty
+            cu = (w00 * grd[i, j, 0] + w10 * grd[i + 1, j, 0] + w01 * grd[i, j + 1, 0] +
+                  w11 * grd[i + 1, j + 1, 0])
+            cv = (w00 * grd[i, j, 1] + w10 * grd[i + 1, j, 1] + w01 * grd[i, j + 1, 1] +
+                  w11 * grd[i + 1, j + 1, 1])
+        elif mode == SRC_VORTEX:
             # w = u - i v = k / (z - z0), the single vortex that fits c0 and J
-            dx = x - z0x
-            dy = y - z0y
+            dx = x - st[ST_Z0X]
+            dy = y - st[ST_Z0Y]
             den = dx * dx + dy * dy
             if den < 1e-12:
                 den = 1e-12
-            cu = (kre * dx + kim * dy) / den
-            cv = -(kim * dx - kre * dy) / den
+            cu = (st[ST_KRE] * dx + st[ST_KIM] * dy) / den
+            cv = -(st[ST_KIM] * dx - st[ST_KRE] * dy) / den
         else:
             du = x - sx
             dv = y - sy
             cu = cx0 + j00 * du + j01 * dv
-            cv = cy0 + j10 * du + j11 * dv
+            cv = cy0 + j01 * du - j00 * dv
         cm2 = cu * cu + cv * cv
         if cm2 > max_c2:
             f = max_c / math.sqrt(cm2)
@@ -147,47 +201,29 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
     return x, y, ch, sh, s, t, cmin, tv
 
 
+#: Columns of a row's state (`_shield_prepare`): own speed, current c0 (ego frame) where the
+#: last sub-step started, that point (sx, sy), the gradient (a, b) of J = [[a, b], [b, -a]]
+#: (ego frame), and the fitted vortex (Re k, Im k, Re z0, Im z0), if any (ST_VORTEX = 1).
+ST_SP, ST_CX, ST_CY, ST_SX, ST_SY, ST_JA, ST_JB, ST_VORTEX = 0, 1, 2, 3, 4, 5, 6, 7
+ST_KRE, ST_KIM, ST_Z0X, ST_Z0Y = 8, 9, 10, 11
+ST_COLS = 12
+
+
 @jit
-def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
-                 r_other, n_steps, margin0, margin_per_current, max_c, model, ridge, max_grad,
-                 out_act, out_clear, out_tviol, out_none, out_margin):
-    """The safety layer for B decisions.
+def _shield_prepare(obs, slots, fresh, mem, dt, nsub, vmax, acc, ang, model, ridge, max_grad,
+                    state, feat, fmask):
+    """Each decision's own state, from its observation and memory (updated in place).
 
     obs [B, 39]; slots int [B] memory row per decision (-1: no memory); fresh bool [B]
-    (the memory starts now); mem float [S, MEM_COLS], updated in place; scores [B, 9]
-    (higher is preferred); base_act int [B]. Writes out_act int [B] (the decision),
-    out_clear [B, 9] (predicted clearance of each first action: of the first follow-up
-    that keeps the margin, else the best over all follow-ups; 1e9 when nothing is in
-    reach), out_tviol [B, 9] (latest first violation over the
-    follow-ups, n_steps * nsub * dt + 1 if some follow-up never violates), out_none bool
-    [B] (no action is safe), out_margin [B] (the margin applied: margin0 plus
-    margin_per_current (s) times the measured current speed)."""
+    (the memory starts now); mem float [S, MEM_COLS]. Writes state [B, ST_COLS] and, when
+    feat has HISTORY rows per decision (feat [B, HISTORY, 4], fmask [B, HISTORY]), the
+    learned predictor's input: the samples held, newest first, (x, y) relative to the
+    vessel and (u, v), in the ego frame, with a 1 in fmask."""
     B = obs.shape[0]
     H = HISTORY
     k_drag = max(acc[0], max(acc[1], acc[2])) / vmax
-    never = n_steps * nsub * dt + 1.0
     t_action = nsub * dt
-    horizon = n_steps * t_action
-    reach0 = horizon * (vmax + max_c)
-    ox = np.empty(5)
-    oy = np.empty(5)
-    orad = np.empty(5)
-    px0 = np.empty(5)
-    py0 = np.empty(5)
-    pvx = np.empty(5)
-    pvy = np.empty(5)
-    rv = r_self + r_other
-    order = np.empty((9, 9), dtype=np.int64)
-    for a1 in range(9):
-        order[a1, 0] = a1
-        i = 1
-        if a1 != 4:
-            order[a1, 1] = 4
-            i = 2
-        for f in range(9):
-            if f != a1 and f != 4:
-                order[a1, i] = f
-                i += 1
+    want_feat = feat.shape[0] == B and B > 0
     for b in range(B):
         vx = obs[b, 2]
         vy = obs[b, 3]
@@ -219,6 +255,7 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
         sy = -vy * dt
         j00 = 0.0
         j01 = 0.0
+        n = 1
         if slot >= 0:
             ct = math.cos(theta)
             st = math.sin(theta)
@@ -241,13 +278,14 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
             mem[slot, M_N] = n
             mem[slot, M_SP] = sp
             mem[slot, M_THETA] = theta
-            if model >= 1 and n > 1:
+            nfit = min(n, FIT_HISTORY)
+            if model >= 1 and nfit > 1:
                 # potential-flow gradient J = [[a, b], [b, -a]], least squares over the
                 # differences to the newest sample (a closed form), with a ridge term
                 num_a = 0.0
                 num_b = 0.0
                 den = ridge
-                for h in range(1, n):
+                for h in range(1, nfit):
                     dqx = mem[slot, M_Q + 2 * h] - qx
                     dqy = mem[slot, M_Q + 2 * h + 1] - qy
                     dcx = mem[slot, M_C + 2 * h] - cwx
@@ -262,17 +300,105 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
                 s2 = math.sin(2.0 * theta)
                 j00 = ga * c2 + gb * s2
                 j01 = -ga * s2 + gb * c2
-        j10 = j01
-        j11 = -j00
+            if want_feat:
+                # the vessel now, goal-anchored; each sample relative to it, ego frame
+                pgx = -(ct * obs[b, 0] - st * obs[b, 1])
+                pgy = -(st * obs[b, 0] + ct * obs[b, 1])
+                for h in range(H):
+                    if h < n:
+                        dx = mem[slot, M_Q + 2 * h] - pgx
+                        dy = mem[slot, M_Q + 2 * h + 1] - pgy
+                        cu = mem[slot, M_C + 2 * h]
+                        cv = mem[slot, M_C + 2 * h + 1]
+                        feat[b, h, 0] = ct * dx + st * dy
+                        feat[b, h, 1] = -st * dx + ct * dy
+                        feat[b, h, 2] = ct * cu + st * cv
+                        feat[b, h, 3] = -st * cu + ct * cv
+                        fmask[b, h] = 1.0
+                    else:
+                        for c in range(4):
+                            feat[b, h, c] = 0.0
+                        fmask[b, h] = 0.0
+        elif want_feat:
+            feat[b, 0, 0] = sx
+            feat[b, 0, 1] = sy
+            feat[b, 0, 2] = cx0
+            feat[b, 0, 3] = cy0
+            fmask[b, 0] = 1.0
+            for h in range(1, H):
+                for c in range(4):
+                    feat[b, h, c] = 0.0
+                fmask[b, h] = 0.0
+        state[b, ST_SP] = sp
+        state[b, ST_CX] = cx0
+        state[b, ST_CY] = cy0
+        state[b, ST_SX] = sx
+        state[b, ST_SY] = sy
+        state[b, ST_JA] = j00
+        state[b, ST_JB] = j01
         # model 2: the single vortex w = k / (z - z0) with the measured w0 = c0 and
         # dw/dz = a - i b at the sample point: z0 = zs + w0 / w', k = -w0^2 / w'
-        vortex = model == 2 and j00 * j00 + j01 * j01 > 1e-8
-        kre = 0.0
-        kim = 0.0
-        z0x = 0.0
-        z0y = 0.0
-        if vortex:
+        state[b, ST_VORTEX] = 0.0
+        if model == 2 and j00 * j00 + j01 * j01 > 1e-8:
             kre, kim, z0x, z0y = vortex_fit(cx0, cy0, j00, j01, sx, sy)
+            state[b, ST_VORTEX] = 1.0
+            state[b, ST_KRE] = kre
+            state[b, ST_KIM] = kim
+            state[b, ST_Z0X] = z0x
+            state[b, ST_Z0Y] = z0y
+
+
+@jit
+def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self, r_other,
+                 n_steps, margin0, margin_per_current, max_c, model, grid, g0, gs, field,
+                 nfield, out_act, out_clear, out_tviol, out_none, out_margin):
+    """The safety layer's prediction and choice for B decisions.
+
+    obs [B, 39]; state [B, ST_COLS] from `_shield_prepare`; scores [B, 9] (higher is
+    preferred); base_act int [B]; grid [B, G, G, 2] the predicted currents (models 3 and
+    4; else [1, 2, 2, 2], unused); field [B, V, 4] and nfield int [B]: a given Rankine
+    field that replaces the model where nfield > 0 (diagnostics). Model 4 checks every
+    action under both the linear fit and the grid: an action is safe only if it is under
+    both. Writes out_act int [B] (the decision), out_clear [B, 9] (predicted clearance of
+    each first action: of the first follow-up that keeps the margin, else the best over
+    all follow-ups, the smaller over the models; 1e9 when nothing is in reach),
+    out_tviol [B, 9] (latest first violation over the follow-ups, n_steps * nsub * dt +
+    1 if some follow-up never violates; the earlier over the models), out_none bool [B]
+    (no action is safe), out_margin [B] (the margin applied: margin0 plus
+    margin_per_current (s) times the measured current speed)."""
+    B = obs.shape[0]
+    k_drag = max(acc[0], max(acc[1], acc[2])) / vmax
+    never = n_steps * nsub * dt + 1.0
+    t_action = nsub * dt
+    horizon = n_steps * t_action
+    reach0 = horizon * (vmax + max_c)
+    ox = np.empty(5)
+    oy = np.empty(5)
+    orad = np.empty(5)
+    px0 = np.empty(5)
+    py0 = np.empty(5)
+    pvx = np.empty(5)
+    pvy = np.empty(5)
+    srcs = np.empty(2, dtype=np.int64)
+    lc = np.empty(9)
+    lt = np.empty(9)
+    rv = r_self + r_other
+    order = np.empty((9, 9), dtype=np.int64)
+    for a1 in range(9):
+        order[a1, 0] = a1
+        i = 1
+        if a1 != 4:
+            order[a1, 1] = 4
+            i = 2
+        for f in range(9):
+            if f != a1 and f != 4:
+                order[a1, i] = f
+                i += 1
+    for b in range(B):
+        st = state[b]
+        sp = st[ST_SP]
+        cx0 = st[ST_CX]
+        cy0 = st[ST_CY]
         margin = margin0 + margin_per_current * math.sqrt(cx0 * cx0 + cy0 * cy0)
         out_margin[b] = margin
         reach = reach0 + margin
@@ -312,46 +438,73 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
             out_act[b] = base_act[b]
             out_none[b] = False
             continue
-        # ---- 9 first actions x 9 follow-ups
+        # ---- the current models to check against
+        n_src = 1
+        if nfield[b] > 0:
+            srcs[0] = SRC_FIELD
+        elif model == 3:
+            srcs[0] = SRC_GRID
+        elif model == 4:
+            srcs[0] = SRC_LINEAR
+            srcs[1] = SRC_GRID
+            n_src = 2
+        elif model == 2 and st[ST_VORTEX] > 0.0:
+            srcs[0] = SRC_VORTEX
+        else:
+            srcs[0] = SRC_LINEAR
+        fb = b if nfield[b] > 0 else 0
+        gb = b if model >= 3 else 0
+        grd = grid[gb]
+        fld = field[fb]
+        nf = nfield[b]
+        # ---- 9 first actions x 9 follow-ups, under each model
         for a1 in range(9):
-            cw = math.cos(ang[a1 % 3] * dt)
-            sw = math.sin(ang[a1 % 3] * dt)
-            x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
-                0.0, 0.0, 1.0, 0.0, sp, 0.0, 1e9, never, acc[a1 // 3], cw, sw, nsub, dt,
-                vmax, k_drag, cx0, cy0, j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad, no,
-                px0, py0, pvx, pvy, nv, rv, margin, never, vortex, kre, kim, z0x, z0y)
-            best_c = -1e9
-            best_t = 0.0
-            for i in range(9):
-                # follow-ups in the order: keep the first action, hold, the others; the
-                # first one that stays safe settles the first action
-                f = order[a1, i]
-                x = x1
-                y = y1
-                ch = ch1
-                sh = sh1
-                s = s1
-                t = t1
-                cmin = cmin1
-                tv = tv1
-                cw = math.cos(ang[f % 3] * dt)
-                sw = math.sin(ang[f % 3] * dt)
-                for _ in range(1, n_steps):
-                    if cmin < best_c and tv < never and tv <= best_t:
-                        break  # this follow-up can no longer improve either figure
-                    x, y, ch, sh, s, t, cmin, tv = _advance(
-                        x, y, ch, sh, s, t, cmin, tv, acc[f // 3], cw, sw, nsub, dt, vmax,
-                        k_drag, cx0, cy0, j00, j01, j10, j11, sx, sy, max_c, ox, oy, orad,
-                        no, px0, py0, pvx, pvy, nv, rv, margin, never, vortex, kre, kim,
-                        z0x, z0y)
-                if cmin > best_c:
-                    best_c = cmin
-                if tv > best_t:
-                    best_t = tv
-                if n_steps == 1 or cmin >= margin:
-                    break
-            out_clear[b, a1] = best_c
-            out_tviol[b, a1] = best_t
+            out_clear[b, a1] = 1e9
+            out_tviol[b, a1] = never
+        for m in range(n_src):
+            mode = srcs[m]
+            for a1 in range(9):
+                cw = math.cos(ang[a1 % 3] * dt)
+                sw = math.sin(ang[a1 % 3] * dt)
+                x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
+                    0.0, 0.0, 1.0, 0.0, sp, 0.0, 1e9, never, acc[a1 // 3], cw, sw, nsub,
+                    dt, vmax, k_drag, st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv,
+                    rv, margin, never, mode, grd, g0, gs, fld, nf)
+                best_c = -1e9
+                best_t = 0.0
+                for i in range(9):
+                    # follow-ups in the order: keep the first action, hold, the others;
+                    # the first one that stays safe settles the first action
+                    f = order[a1, i]
+                    x = x1
+                    y = y1
+                    ch = ch1
+                    sh = sh1
+                    s = s1
+                    t = t1
+                    cmin = cmin1
+                    tv = tv1
+                    cw = math.cos(ang[f % 3] * dt)
+                    sw = math.sin(ang[f % 3] * dt)
+                    for _ in range(1, n_steps):
+                        if cmin < best_c and tv < never and tv <= best_t:
+                            break  # this follow-up can no longer improve either figure
+                        x, y, ch, sh, s, t, cmin, tv = _advance(
+                            x, y, ch, sh, s, t, cmin, tv, acc[f // 3], cw, sw, nsub, dt,
+                            vmax, k_drag, st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy,
+                            nv, rv, margin, never, mode, grd, g0, gs, fld, nf)
+                    if cmin > best_c:
+                        best_c = cmin
+                    if tv > best_t:
+                        best_t = tv
+                    if n_steps == 1 or cmin >= margin:
+                        break
+                if best_c < out_clear[b, a1]:
+                    out_clear[b, a1] = best_c
+                if best_t < out_tviol[b, a1]:
+                    out_tviol[b, a1] = best_t
+                lc[a1] = best_c  # the last model's own figures
+                lt[a1] = best_t
         # ---- the choice
         ba = base_act[b]
         if out_clear[b, ba] >= margin:
@@ -367,15 +520,40 @@ def _shield_rows(obs, slots, fresh, mem, scores, base_act, dt, nsub, vmax, acc, 
             out_none[b] = False
             continue
         out_none[b] = True
+        if n_src > 1:
+            # safe under no model together: the last model (the learned field) decides
+            # alone, as a one-model layer would
+            if lc[ba] >= margin:
+                out_act[b] = ba
+                continue
+            for a1 in range(9):
+                if lc[a1] >= margin and (best < 0 or scores[b, a1] > scores[b, best]):
+                    best = a1
+            if best >= 0:
+                out_act[b] = best
+                continue
         best = 0
         for a1 in range(1, 9):
-            tb = out_tviol[b, best]
-            ta = out_tviol[b, a1]
-            if ta > tb or (ta == tb and (out_clear[b, a1] > out_clear[b, best] or (
-                    out_clear[b, a1] == out_clear[b, best] and
-                    scores[b, a1] > scores[b, best]))):
+            tb = lt[best]
+            ta = lt[a1]
+            if ta > tb or (ta == tb and (lc[a1] > lc[best] or (
+                    lc[a1] == lc[best] and scores[b, a1] > scores[b, best]))):
                 best = a1
         out_act[b] = best
+
+
+class _Outputs:
+    """The kernels' per-row outputs and scratch for B rows."""
+
+    def __init__(self, B: int) -> None:
+        self.acts = np.empty(B, dtype=np.int64)
+        self.clear = np.empty((B, N_ACTIONS))
+        self.tviol = np.empty((B, N_ACTIONS))
+        self.none_safe = np.empty(B, dtype=np.bool_)
+        self.margin = np.empty(B)
+        self.state = np.empty((B, ST_COLS))
+        self.feat = np.zeros((B, HISTORY, 4))
+        self.fmask = np.zeros((B, HISTORY))
 
 
 class _OneShield:
@@ -393,6 +571,9 @@ class _OneShield:
         self.tviol = np.zeros((1, N_ACTIONS))
         self.none_safe = np.zeros(1, dtype=np.bool_)
         self.margin = np.zeros(1)
+        self.state = np.zeros((1, ST_COLS))
+        self.feat = np.zeros((1, HISTORY, 4))
+        self.fmask = np.zeros((1, HISTORY))
 
 
 class ShieldedPolicy:
@@ -405,13 +586,17 @@ class ShieldedPolicy:
     Parameters: base policy (None: a layer that only `filter`s decisions taken
     elsewhere); horizon (s) of the prediction; margin (m), the clearance an
     action must keep, plus margin_per_current (s) times the measured current speed (m/s);
-    current model ("constant", "linear" or "vortex"); the vessel's own constants
-    (`VesselParams`, the paper's by default) and the radius assumed for other vessels.
+    current model ("constant", "linear", "vortex", "learned": the learned predictor's
+    field, or "linear+learned": an action is safe only if it is under both the linear fit
+    and the learned field); the vessel's own constants (`VesselParams`, the paper's by
+    default); the radius assumed for other vessels; the learned predictor's file
+    (`current_model`, default: the shipped models/current-grid.npz).
     """
 
-    def __init__(self, base: Policy | None, horizon: float = 3.0, margin: float = 1.0,
-                 current: str = "linear", margin_per_current: float = 0.0,
-                 vessel: VesselParams | None = None, other_radius: float = 0.8) -> None:
+    def __init__(self, base: Policy | None, horizon: float = 4.0, margin: float = 1.0,
+                 current: str = "linear+learned", margin_per_current: float = 0.0,
+                 vessel: VesselParams | None = None, other_radius: float = 0.8,
+                 current_model: Any = None) -> None:
         vp = vessel if vessel is not None else VesselParams()
         if not (isinstance(horizon, int | float) and math.isfinite(horizon) and
                 0 < horizon <= 10):
@@ -444,13 +629,33 @@ class ShieldedPolicy:
         d = np.abs(self._table[:, None, :] - self._table[None, :, :]) / span
         self._near = -(d.sum(-1)) - 1e-3 * np.arange(N_ACTIONS)[None, :]  # [9, 9]
         self._has_scores = hasattr(base, "act_scores")
-        #: The kernel's constant arguments (between base_act and the outputs).
+        self.predictor: CurrentPredictor | None = None
+        if current in LEARNED_MODELS:
+            self.predictor = (current_model if isinstance(current_model, CurrentPredictor)
+                              else load_current_model(current_model))
+        elif current_model is not None:
+            raise ValueError(f"shield current_model needs current {' or '.join(LEARNED_MODELS)}")
+        self._model = CURRENT_MODELS.index(self.current)
+        spec = self.predictor.spec if self.predictor is not None else None
+        if spec is not None and spec.history > HISTORY:
+            raise ValueError(f"the current predictor wants {spec.history} samples; the "
+                             f"layer keeps {HISTORY}")
+        self._g0 = spec.g0 if spec is not None else 0.0
+        self._gs = spec.spacing if spec is not None else 1.0
+        #: The constant arguments of the two kernels.
+        self._prep_args = (float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc,
+                           self._ang, self._model, RIDGE, MAX_GRADIENT)
         self._kernel_args = (
             float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
             float(vp.r), self.other_radius, self.n_steps, self.margin,
-            self.margin_per_current, MAX_CURRENT, CURRENT_MODELS.index(self.current), RIDGE,
-            MAX_GRADIENT)
+            self.margin_per_current, MAX_CURRENT, self._model)
+        self.oracle_field: tuple[np.ndarray, np.ndarray] | None = None
+        """Diagnostics only (no vessel has it): the true current field for the next batched
+        call, (float [B, V, 4] vortex rows of (x, y, signed circulation / 2 pi, core radius)
+        in each row's ego frame, int [B] vortices per row); it replaces the current model
+        and is cleared by that call."""
         self._one = _OneShield()
+        self._nf1 = np.zeros(1, dtype=np.int64)
         self._slots: dict[tuple[int, int], int] = {}
         self._alloc(64)
         self._warm_up()
@@ -466,17 +671,33 @@ class ShieldedPolicy:
         """Memories started afresh (a new episode, a vessel that joins, a gap in steps)."""
 
     def _warm_up(self) -> None:
-        """Compile (or load from numba's cache) the kernel now, not at the first decision."""
-        obs = np.zeros((1, 39))
-        obs[0, 0], obs[0, 4:7] = 10.0, (3.0, 0.0, 1.0)
-        _shield_rows(obs, np.full(1, -1, dtype=np.int64), np.ones(1, dtype=np.bool_),
-                     self._mem, np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.int64),
-                     float(self.vp.dt), int(self.vp.n_sub), float(self.vp.max_speed),
-                     self._acc, self._ang, float(self.vp.r), self.other_radius, self.n_steps,
-                     self.margin, self.margin_per_current, MAX_CURRENT,
-                     CURRENT_MODELS.index(self.current), RIDGE, MAX_GRADIENT,
-                     np.zeros(1, dtype=np.int64), np.zeros((1, N_ACTIONS)),
-                     np.zeros((1, N_ACTIONS)), np.zeros(1, dtype=np.bool_), np.zeros(1))
+        """Compile (or load from numba's cache) the kernels now, not at the first decision."""
+        one = _OneShield()
+        one.obs[0, 0], one.obs[0, 4:7] = 10.0, (3.0, 0.0, 1.0)
+        one.slots[0] = -1
+        one.fresh[0] = True
+        self._run(one.obs, one.slots, one.fresh, one.scores, one.base, one)
+
+    def _run(self, obs: np.ndarray, slots: np.ndarray, fresh: np.ndarray, scores: np.ndarray,
+             base_act: np.ndarray, out: Any, field: np.ndarray = _NO_FIELD,
+             nfield: np.ndarray | None = None) -> None:
+        """Both kernels and, between them, the learned predictor (if any) on B rows; the
+        results go to out's acts, clear, tviol, none_safe and margin (each [B, ...])."""
+        B = len(obs)
+        state = out.state
+        pred = self.predictor
+        if pred is not None:
+            feat, fmask = out.feat, out.fmask
+        else:
+            feat, fmask = _NO_FEAT, _NO_MASK
+        _shield_prepare(obs, slots, fresh, self._mem, *self._prep_args, state, feat, fmask)
+        grid = pred.predict(feat[:, :pred.spec.history], fmask[:, :pred.spec.history]
+                            ) if pred is not None else _NO_GRID
+        if nfield is None:
+            nfield = out.nfield if hasattr(out, "nfield") else np.zeros(B, dtype=np.int64)
+        _shield_rows(obs, state, scores, base_act, *self._kernel_args, grid, self._g0,
+                     self._gs, field, nfield, out.acts, out.clear, out.tviol,
+                     out.none_safe, out.margin)
 
     # ----------------------------------------------------------------- memory
 
@@ -584,21 +805,21 @@ class ShieldedPolicy:
         """Run the kernel on checked rows; update memories and counters. Returns (actions
         [B], changed [B], clearance [B, 9], none_safe [B], margin [B])."""
         B = len(obs)
-        acts = np.empty(B, dtype=np.int64)
-        clear = np.empty((B, N_ACTIONS))
-        tviol = np.empty((B, N_ACTIONS))
-        none_safe = np.empty(B, dtype=np.bool_)
-        margin = np.empty(B)
-        vp = self.vp
+        out = _Outputs(B)
         # a writeable float64 C array: the type the kernel was compiled for (a read-only
         # one, e.g. decoded from a message, would make numba compile another version)
         obs = np.array(obs, dtype=np.float64, order="C")
-        _shield_rows(obs, slots, fresh, self._mem, scores, base_act,
-                     float(vp.dt), int(vp.n_sub), float(vp.max_speed), self._acc, self._ang,
-                     float(vp.r), self.other_radius, self.n_steps, self.margin,
-                     self.margin_per_current, MAX_CURRENT,
-                     CURRENT_MODELS.index(self.current), RIDGE,
-                     MAX_GRADIENT, acts, clear, tviol, none_safe, margin)
+        field, nfield = _NO_FIELD, np.zeros(B, dtype=np.int64)
+        if self.oracle_field is not None:
+            field, nfield = self.oracle_field
+            self.oracle_field = None
+            field = np.ascontiguousarray(field, dtype=np.float64)
+            nfield = np.ascontiguousarray(nfield, dtype=np.int64)
+            if field.ndim != 3 or field.shape[0] != B or field.shape[2] != 4 or \
+                    nfield.shape != (B,) or (nfield > field.shape[1]).any():
+                raise ValueError("oracle_field must be ([B, V, 4], [B] <= V)")
+        self._run(obs, slots, fresh, scores, base_act, out, field, nfield)
+        acts, clear, none_safe, margin = out.acts, out.clear, out.none_safe, out.margin
         held = ~np.isfinite(scores).all(axis=1)
         if held.any():  # the base policy held on a non-finite value: the hold stands
             acts[held] = base_act[held]
@@ -678,9 +899,8 @@ class ShieldedPolicy:
         one.slots[0] = slot
         one.fresh[0] = fresh
         one.base[0] = base_act
-        _shield_rows(one.obs, one.slots, one.fresh, self._mem, one.scores, one.base,
-                     *self._kernel_args, one.acts, one.clear, one.tviol, one.none_safe,
-                     one.margin)
+        self._run(one.obs, one.slots, one.fresh, one.scores, one.base, one, _NO_FIELD,
+                  self._nf1)
         act = int(one.acts[0]) if finite else base_act  # a hold on non-finite values stands
         self._mem[slot, M_ACTION] = act
         self._last_step[slot] = step
@@ -755,7 +975,7 @@ class ShieldedPolicy:
 
 #: make_policy parameters that configure the shield (prefix "shield_").
 SHIELD_PARAMS = ("shield_horizon", "shield_margin", "shield_current",
-                 "shield_margin_per_current")
+                 "shield_margin_per_current", "shield_current_model")
 
 
 def split_shield_params(params: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -63,6 +63,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--out", required=True, type=output_file(".png"), help="output PNG")
     pp.add_argument("--title", default=None, help="figure title")
     pp.set_defaults(func=cmd_plot)
+    pc = tsub.add_parser(
+        "current", help="train the safety layer's learned current predictor",
+        description="Run generated level-3 and level-4 episodes with a policy, record what "
+        "each vessel measures of the current and the true field around it, and train the "
+        "predictor that the safety layer's 'learned' and 'linear+learned' current models "
+        "use (see docs/safety.md). The default settings make models/current-grid.npz.")
+    pc.add_argument("--out", required=True, type=output_file(".npz"),
+                    help="predictor file to write (.npz)")
+    pc.add_argument("--epochs", type=_positive_int, default=12, help="training epochs")
+    pc.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
+                    help="episodes per generated set (default: 300 per obstacle set, 100 "
+                    "per obstacle-free set)")
+    pc.add_argument("--seed", type=_non_negative_int, default=0,
+                    help="seed of the training and of the policy's quantile draws")
+    pc.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    pc.add_argument("--no-progress", action="store_true", help="no progress lines")
+    pc.set_defaults(func=cmd_current)
 
 
 # --------------------------------------------------------------------------- train
@@ -222,6 +239,39 @@ def _report(results: list[dict[str, Any]]) -> None:
 
 
 # --------------------------------------------------------------------------- plot
+
+
+def _positive_int(text: str) -> int:
+    from asvnav.argtypes import positive_int
+
+    return positive_int(text)
+
+
+def _non_negative_int(text: str) -> int:
+    from asvnav.argtypes import non_negative_int
+
+    return non_negative_int(text)
+
+
+def cmd_current(args: argparse.Namespace) -> int:
+    from asvnav.training.current_model import CurrentTrainConfig, train_current_model
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UserError(f"{out} exists: use --overwrite to replace it")
+    cfg = CurrentTrainConfig(epochs=args.epochs, seed=args.seed)
+    if args.episodes is not None:
+        cfg = dataclasses.replace(cfg, sets=tuple((lv, ob, args.episodes, sd)
+                                                  for lv, ob, _n, sd in cfg.sets),
+                                  chunk=min(cfg.chunk, args.episodes))
+    say = None if args.no_progress else (lambda msg: print(msg, flush=True))
+    predictor, report = train_current_model(cfg, progress=say)
+    predictor.save(out)
+    print(f"wrote {out}: {report['decisions']:,} decisions, validation error "
+          f"{report['validation_error']:.4f} (m/s)^2 against {report['constant_error']:.4f} "
+          f"for a constant current ({report['data_s']:.0f} s data, {report['train_s']:.0f} s "
+          "training)")
+    return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

@@ -264,7 +264,10 @@ def make_shield(cfg: TrainConfig) -> ShieldedPolicy | None:
     """The safety layer of a run with `cfg.shield` (None without)."""
     if not cfg.shield:
         return None
-    return ShieldedPolicy(None, horizon=cfg.shield_horizon, margin=cfg.shield_margin)
+    # the current model the in-loop runs were made with (the layer's default is now
+    # "linear+learned")
+    return ShieldedPolicy(None, horizon=cfg.shield_horizon, margin=cfg.shield_margin,
+                          current="linear")
 
 
 def linear_schedule(start: float, end: float, duration: float, t: int) -> float:
