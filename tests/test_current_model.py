@@ -210,3 +210,23 @@ def test_learned_current_models_decide_and_report(current):
 def test_a_current_model_file_without_a_learned_model_is_refused():
     with pytest.raises(ValueError, match="current_model needs"):
         make_policy("apf+shield", shield_current="linear", shield_current_model=DEFAULT_PATH)
+
+
+def test_the_oracle_field_is_used_once_and_checked():
+    """The diagnostic hook of tools/shield_oracle.py: a given field replaces the model for
+    one call; a field that pushes the vessel onto an obstacle makes its action unsafe."""
+    pol = make_policy("apf+shield", shield_current="linear")
+    obs = np.zeros((1, 39))
+    obs[0, 0] = 30.0  # goal ahead
+    obs[0, 4:7] = (0.0, 4.0, 1.0)  # an obstacle 4 m to port, radius 1
+    calm = pol.act_with_info(obs)[1]["shield_safe"][0]
+    assert calm.all()
+    # a strong vortex 2 m ahead whose flow runs towards port (+y, 4 m/s) at the vessel
+    field = np.array([[[2.0, 0.0, 8.0, 0.5]]])
+    pol.oracle_field = (field, np.array([1]))
+    pushed = pol.act_with_info(obs)[1]["shield_safe"][0]
+    assert pol.oracle_field is None and not pushed.all()
+    assert pol.act_with_info(obs)[1]["shield_safe"][0].all()  # the next call: no field
+    pol.oracle_field = (np.zeros((2, 1, 4)), np.array([1]))
+    with pytest.raises(ValueError, match="oracle_field"):
+        pol.act(obs)

@@ -98,17 +98,22 @@ class _KeyedPolicy(Protocol):
 
 def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVAL_TIME_LIMIT,
             keep_trajectories: bool = True, decimals: int = 3,
-            first_index: int = 0) -> list[dict[str, Any]]:
+            first_index: int = 0, on_sim: Callable[[BatchSim], None] | None = None
+            ) -> list[dict[str, Any]]:
     """Run every scenario to its end with one batched simulation; one record per episode.
 
     Keyed policies (`act_keyed`) decide with keys (episode, vessel id, step), the episode
-    being `scenario_key(scenario, first_index + e)`; a policy with `reset` is reset first."""
+    being `scenario_key(scenario, first_index + e)`; a policy with `reset` is reset first.
+    `on_sim(sim)` is called once, after the reset (diagnostics that read the true state,
+    such as tools/shield_oracle.py)."""
     E = len(scenarios)
     sim = BatchSim(E, max_vessels=max(s.n_vessels for s in scenarios),
                    max_cores=max(1, max(s.n_cores for s in scenarios)),
                    max_obstacles=max(1, max(s.n_obstacles for s in scenarios)),
                    time_limit=time_limit)
     sim.reset(list(scenarios))
+    if on_sim is not None:
+        on_sim(sim)
     R = sim.R
     steps = np.zeros((E, R), dtype=np.int64)
     energy = np.zeros((E, R))
