@@ -180,10 +180,10 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
     # the swap is in the vessel's log at the default log level (no -v)
     log = fleet_env["procs"].log_tail(f"vessel{DQN_ID}", 200)
     assert f"now deciding with model {model_id_of(new)}" in log, log
-    # a vessel that is not there (--timeout: reload waits --wait + --timeout for the answer
-    # of a vessel without a liveliness token, 31 s with the default --timeout)
+    # a vessel that is not there is not asked: reload gives up after --wait, never waits
+    # the --timeout of an answer (600 s here; the call itself may take 60 s)
     r = asvnav("fleet", "reload", "--run", run, "--id", "9", "--model", str(models / "x"),
-               "--wait", "1", "--timeout", "2", *zargs)
+               "--wait", "1", "--timeout", "600", *zargs)
     assert r.returncode == 1 and "vessel 9: refused: no liveliness token" in r.stdout, \
         (r.stdout, r.stderr)
 

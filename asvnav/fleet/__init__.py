@@ -265,9 +265,12 @@ class Fleet:
         """Send ``control/reload`` with `path` once to each vessel; their answers."""
         ids = sorted(set(ids))
         self.discover(deadline, ids)
-        keys = {v: P.control_key(self.run, v, "reload") for v in ids}
+        # a vessel without a liveliness token by the deadline is not asked: no wait of
+        # `reply_timeout` for a vessel that is not there
+        present = self.present()
+        keys = {v: P.control_key(self.run, v, "reload") for v in ids if v in present}
         answers = self._ask(keys, P.encode_reload_request(path), deadline + reply_timeout,
-                            reply_timeout, resend=False)
+                            reply_timeout, resend=False) if keys else {}
         for v in ids:
             if v not in answers:
                 why = ("no liveliness token" if v not in self.present()
