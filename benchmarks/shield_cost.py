@@ -63,14 +63,23 @@ def decide(policy, obs: np.ndarray, keys: np.ndarray) -> np.ndarray:
 
 
 def time_b1(policy, obs: np.ndarray) -> np.ndarray:
-    """Seconds per decision [N], one observation at a time."""
+    """Seconds per decision [N], one observation at a time, as a vessel decides: its
+    single-decision path (`decide_one`, given the observation as an array and as floats,
+    which the vessel decodes once) where the policy has one, else a keyed batch of 1."""
     out = np.empty(len(obs))
     keys = np.zeros((1, 3), dtype=np.int64)
+    one = hasattr(policy, "decide_one")
     for i, o in enumerate(obs):
         keys[0, 1], keys[0, 2] = i % 7, i
-        row = o[None, :]
-        t = time.perf_counter()
-        decide(policy, row, keys)
+        if one:
+            floats = o.tolist()
+            key = (0, i % 7, i)
+            t = time.perf_counter()
+            policy.decide_one(o, floats, key)
+        else:
+            row = o[None, :]
+            t = time.perf_counter()
+            decide(policy, row, keys)
         out[i] = time.perf_counter() - t
     return out
 
@@ -98,15 +107,15 @@ def main() -> None:
     args = ap.parse_args()
     obs = observations(20, args.steps, args.seed)
     cases = {
-        "adaptive-iqn": (make_policy("adaptive-iqn"),
-                         make_policy("adaptive-iqn+shield", shield_horizon=3.0)),
-        "apf": (make_policy("apf"), make_policy("apf+shield", shield_horizon=3.0)),
-        # the learned current predictor, checked with the linear fit, over 4 s
-        "iqn-learned-4s": (make_policy("adaptive-iqn"),
-                           make_policy("adaptive-iqn+shield", shield_horizon=4.0,
-                                       shield_current="linear+learned")),
+        # the layer as chosen before the learned predictor: linear current, 3 s
+        "iqn-linear-3s": (make_policy("adaptive-iqn"),
+                          make_policy("adaptive-iqn+shield", shield_horizon=3.0,
+                                      shield_current="linear")),
+        # the default: the learned predictor checked with the linear fit, over 4 s
+        "adaptive-iqn": (make_policy("adaptive-iqn"), make_policy("adaptive-iqn+shield")),
+        "apf": (make_policy("apf"), make_policy("apf+shield")),
     }
-    near = crowded(obs, reach=3.0 * (2.0 + 4.0) + 1.0 + 2.0)
+    near = crowded(obs, reach=4.0 * (2.0 + 4.0) + 1.0 + 2.0)
     b1: dict[str, dict[str, list[np.ndarray]]] = {k: {"base": [], "shield": []} for k in cases}
     bat: dict[str, dict[str, list[float]]] = {k: {"base": [], "shield": []} for k in cases}
     for _ in range(args.rounds):  # the cases take turns

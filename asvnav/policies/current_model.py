@@ -80,7 +80,7 @@ class GridSpec:
 class CurrentPredictor:
     """history features -> current grid. `predict(x)`: x float [B, history, 4] (newest
     first, (x, y, u, v) in the ego frame), mask float [B, history] -> float64 [B, size,
-    size, 2] (m/s)."""
+    size, 2] (m/s), computed in float32."""
 
     def __init__(self, spec: GridSpec, weights: dict[str, np.ndarray],
                  meta: dict[str, Any] | None = None) -> None:
@@ -98,19 +98,35 @@ class CurrentPredictor:
             if not np.isfinite(w[k]).all():
                 raise ValueError(f"array {k} has non-finite values")
         self._w = w
-        self._scale = np.array([spec.pos_scale, spec.pos_scale, spec.cur_scale,
-                                spec.cur_scale])
+        scale = np.tile([spec.pos_scale, spec.pos_scale, spec.cur_scale, spec.cur_scale],
+                        spec.history)
+        f32 = np.float32
+        self._w0x = np.ascontiguousarray(w["w0"][:4 * spec.history] / scale[:, None], f32)
+        self._w0m = np.ascontiguousarray(w["w0"][4 * spec.history:], f32)
+        self._b0 = w["b0"].astype(f32)
+        self._w1 = np.ascontiguousarray(w["w1"], f32)
+        self._b1 = w["b1"].astype(f32)
+        self._w2 = np.ascontiguousarray(w["w2"] * spec.cur_scale, f32)
+        self._b2 = (w["b2"] * spec.cur_scale).astype(f32)
 
     def predict(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """x [B, history, 4], mask [B, history] -> grid [B, size, size, 2] (m/s)."""
         B = len(x)
         s = self.spec
-        z = np.concatenate([(x / self._scale).reshape(B, -1), mask], axis=1)
-        w = self._w
-        z = np.maximum(z @ w["w0"] + w["b0"], 0.0)
-        z = np.maximum(z @ w["w1"] + w["b1"], 0.0)
-        z = (z @ w["w2"] + w["b2"]) * s.cur_scale
-        return np.ascontiguousarray(z.reshape(B, s.size, s.size, 2))
+        # the first layer split into its history and mask parts (no concatenation), the
+        # input scales folded into its weights
+        # in float32, the weights' own precision: at B = 1 the products are bound by
+        # reading the weights, so half the bytes is about half the time
+        z = x.reshape(B, -1).astype(np.float32) @ self._w0x
+        z += mask.astype(np.float32) @ self._w0m
+        z += self._b0
+        np.maximum(z, 0.0, out=z)
+        z = z @ self._w1
+        z += self._b1
+        np.maximum(z, 0.0, out=z)
+        out = z @ self._w2
+        out += self._b2
+        return out.astype(np.float64).reshape(B, s.size, s.size, 2)
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the predictor file (see the module docstring)."""

@@ -22,10 +22,15 @@ Per decision and vessel:
    - ``"vortex"``: the single Rankine-free (point) vortex that has the measured current
      and the fitted gradient below, w = u - i v = k / (z - z0), which grows towards its
      centre as a real vortex does (clipped at `MAX_CURRENT`);
-   - ``"linear"`` (default): the measured current plus a gradient fitted to the history.
+   - ``"linear"``: the measured current plus a gradient fitted to the history.
      Outside vortex cores the current field is a potential flow, so its Jacobian is
      symmetric and traceless, J = [[a, b], [b, -a]]: two unknowns, which even a straight
-     track identifies. It is fitted by least squares over the history (a closed form).
+     track identifies. It is fitted by least squares over the newest 4 samples (a closed
+     form);
+   - ``"learned"``: the field a small network (asvnav.policies.current_model) predicts on
+     a grid around the vessel from the newest 8 samples;
+   - ``"linear+learned"`` (default): both; an action is safe only if it is safe under
+     both, and where none is, the learned field decides alone.
 4. **Prediction.** Each of the 9 first actions, followed by each of the 9 actions held
    constant (81 short trajectories, `horizon` seconds), is integrated with the vessel's
    own kinematics, sub-step by sub-step. Other vessels keep their observed ground
@@ -358,10 +363,11 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
     preferred); base_act int [B]; grid [B, G, G, 2] the predicted currents (models 3 and
     4; else [1, 2, 2, 2], unused); field [B, V, 4] and nfield int [B]: a given Rankine
     field that replaces the model where nfield > 0 (diagnostics). Model 4 checks every
-    action under both the linear fit and the grid: an action is safe only if it is under
+    action under both the grid and the linear fit: an action is safe only if it is under
     both. Writes out_act int [B] (the decision), out_clear [B, 9] (predicted clearance of
     each first action: of the first follow-up that keeps the margin, else the best over
-    all follow-ups, the smaller over the models; 1e9 when nothing is in reach),
+    all follow-ups; under model 4 the smaller over the two models for the actions the grid
+    finds safe, the grid's for the others; 1e9 when nothing is in reach),
     out_tviol [B, 9] (latest first violation over the follow-ups, n_steps * nsub * dt +
     1 if some follow-up never violates; the earlier over the models), out_none bool [B]
     (no action is safe), out_margin [B] (the margin applied: margin0 plus
@@ -445,8 +451,10 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
         elif model == 3:
             srcs[0] = SRC_GRID
         elif model == 4:
-            srcs[0] = SRC_LINEAR
-            srcs[1] = SRC_GRID
+            # the learned field first: its own figures decide where no action is safe
+            # under both; the linear model is then run only for the actions it finds safe
+            srcs[0] = SRC_GRID
+            srcs[1] = SRC_LINEAR
             n_src = 2
         elif model == 2 and st[ST_VORTEX] > 0.0:
             srcs[0] = SRC_VORTEX
@@ -464,6 +472,8 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
         for m in range(n_src):
             mode = srcs[m]
             for a1 in range(9):
+                if m > 0 and lc[a1] < margin:
+                    continue  # unsafe under the first model: unsafe under both
                 cw = math.cos(ang[a1 % 3] * dt)
                 sw = math.sin(ang[a1 % 3] * dt)
                 x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
@@ -503,8 +513,9 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
                     out_clear[b, a1] = best_c
                 if best_t < out_tviol[b, a1]:
                     out_tviol[b, a1] = best_t
-                lc[a1] = best_c  # the last model's own figures
-                lt[a1] = best_t
+                if m == 0:
+                    lc[a1] = best_c  # the first model's own figures
+                    lt[a1] = best_t
         # ---- the choice
         ba = base_act[b]
         if out_clear[b, ba] >= margin:
@@ -521,7 +532,7 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
             continue
         out_none[b] = True
         if n_src > 1:
-            # safe under no model together: the last model (the learned field) decides
+            # safe under no model together: the first model (the learned field) decides
             # alone, as a one-model layer would
             if lc[ba] >= margin:
                 out_act[b] = ba
