@@ -558,3 +558,46 @@ def test_direct_message_path_writes_the_mcap_writers_bytes(tmp_path, monkeypatch
         files.append(path.read_bytes())
     diff = next((i for i, (a, b) in enumerate(zip(*files, strict=False)) if a != b), None)
     assert len(files[0]) > 10_000 and len(files[0]) == len(files[1]) and diff is None, diff
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_swallowed_interrupt_still_stops_the_run_and_finishes_its_file(tmp_path):
+    """A SIGINT whose KeyboardInterrupt was raised where Python swallows exceptions (a
+    `__del__`) is remembered: the run stops at its next step and logs "interrupted"."""
+    import gc
+    import os
+
+    from asvnav.policies.base import make_policy
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+    from asvnav.sim_bridge.interrupt import INTERRUPTED
+    from asvnav.sim_bridge.run import sigterm_as_interrupt
+
+    class SignalsInDel:
+        def __del__(self) -> None:
+            os.kill(os.getpid(), signal.SIGINT)  # its KeyboardInterrupt is "ignored"
+
+    sc = load_scenario(SPEC)
+    out = tmp_path / "swallowed.mcap"
+    rec = R.RunRecorder(out, sc, {"run": "swallowed"})
+    rec.start({})
+    steps = []
+
+    class Source(PolicySource):
+        def decide(self, step, *args, **kw):  # type: ignore[override]
+            steps.append(step)
+            if step == 3:
+                obj = SignalsInDel()
+                del obj
+                gc.collect()
+            return super().decide(step, *args, **kw)
+
+    with sigterm_as_interrupt():
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                run_episode(sc, Source(make_policy("apf")), rec)
+            assert INTERRUPTED.is_set()
+        finally:
+            rec.close("interrupted (signal)")
+    assert steps == [0, 1, 2, 3]  # stopped at the step after the swallowed interrupt
+    run = read_run(out)
+    assert run.interrupted and run.episode is None

@@ -32,6 +32,7 @@ from asvnav.policies.evaluate import collision_kinds
 from asvnav.sim.batch import EVAL_TIME_LIMIT, BatchSim
 from asvnav.sim.layout import HOLD_ACTION, N_ACTIONS, action_energy
 from asvnav.sim.scenario import Scenario
+from asvnav.sim_bridge.interrupt import raise_if_interrupted
 from asvnav.sim_bridge.recorder import RunRecorder
 
 log = logging.getLogger(__name__)
@@ -350,6 +351,7 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
     if source_profiles:
         source.profile = prof  # type: ignore[attr-defined]
     while sim.running[0]:
+        raise_if_interrupted()
         t_step = time.perf_counter()
         if prof is not None:
             prof.begin()

@@ -28,6 +28,7 @@ from typing import Any
 from asvnav.argtypes import non_negative_int, output_file, positive_float, positive_int
 from asvnav.errors import UserError
 from asvnav.paths import check_output_file
+from asvnav.sim_bridge.interrupt import INTERRUPTED, raise_if_interrupted
 
 log = logging.getLogger(__name__)
 
@@ -287,7 +288,11 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
         source = vessels
         log.info("run %s: waiting for vessels 0..%d", opts.run, scenario.n_vessels - 1)
         try:
-            vessels.wait_ready(opts.start_timeout, abort)
+            def checked_abort() -> str | None:
+                raise_if_interrupted()
+                return abort() if abort is not None else None
+
+            vessels.wait_ready(opts.start_timeout, checked_abort)
         except BaseException:
             vessels.close()
             token.undeclare()
@@ -340,9 +345,13 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
 
 @contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM and SIGHUP into KeyboardInterrupt while inside (main thread only), so
-    that `finally` clauses (closing the log, stopping child processes) run for them too."""
+    """Turn SIGINT, SIGTERM and SIGHUP into KeyboardInterrupt while inside (main thread
+    only), so that `finally` clauses (closing the log, stopping child processes) run for
+    them too. The interrupt is also remembered (asvnav.sim_bridge.interrupt): one raised
+    where Python swallows exceptions (a `__del__`, a weakref callback) still stops the run
+    at its next step."""
     def handler(signum: int, frame: FrameType | None) -> None:
+        INTERRUPTED.set()
         raise KeyboardInterrupt
 
     import threading
@@ -350,7 +359,9 @@ def sigterm_as_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    INTERRUPTED.clear()
+    old = {sig: signal.signal(sig, handler)
+           for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:
