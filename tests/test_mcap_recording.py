@@ -599,5 +599,8 @@ def test_a_swallowed_interrupt_still_stops_the_run_and_finishes_its_file(tmp_pat
         finally:
             rec.close("interrupted (signal)")
     assert steps == [0, 1, 2, 3]  # stopped at the step after the swallowed interrupt
+    assert not INTERRUPTED.is_set()  # forgotten on leaving: a later run is not stopped
     run = read_run(out)
     assert run.interrupted and run.episode is None
+    res = run_episode(sc, PolicySource(make_policy("apf")), None)
+    assert res.steps > 3

@@ -367,6 +367,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
+        INTERRUPTED.clear()  # remembered only inside: later runs in this process start clean
 
 
 def format_result(result: Any, scenario: Any) -> str:
