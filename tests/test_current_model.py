@@ -178,7 +178,8 @@ def test_the_layer_feeds_the_predictor_what_the_training_data_holds():
     pol = make_policy("adaptive-iqn+shield", seed=0, shield_current="linear+learned",
                       shield_current_model=rec)
     rec.inputs.clear()  # the layer's warm-up call
-    x, m, _y, step = collect(scs, GridSpec(8, 2, 2.0, 5.0, 2.0), pol)
+    d = collect(scs, GridSpec(8, 2, 2.0, 5.0, 2.0), pol)
+    x, m, step = d.x, d.mask, d.keys[:, 2]
     xs = np.concatenate([a for a, _ in rec.inputs])
     ms = np.concatenate([b for _, b in rec.inputs])
     assert xs.shape == x.shape and len(x) > 1000
@@ -230,3 +231,15 @@ def test_the_oracle_field_is_used_once_and_checked():
     pol.oracle_field = (np.zeros((2, 1, 4)), np.array([1]))
     with pytest.raises(ValueError, match="oracle_field"):
         pol.act(obs)
+
+
+def test_train_current_writes_a_predictor_that_beats_a_constant_current(tmp_path):
+    from asvnav.cli import main
+
+    out = tmp_path / "c.npz"
+    assert main(["train", "current", "--out", str(out), "--episodes", "3", "--epochs", "2",
+                 "--no-progress"]) == 0
+    q = load_current_model(out)
+    assert q.meta["trained_by"] == "asvnav train current" and q.meta["epochs"] == 2
+    assert q.meta["validation_error"] < q.meta["constant_error"]
+    assert main(["train", "current", "--out", str(out), "--episodes", "3"]) != 0  # exists

@@ -1,6 +1,7 @@
 """How well each current model predicts the current along a vessel's real path.
 
-Runs a scenario file with the shielded adaptive IQN and, at each decision of each vessel,
+Runs a scenario file with the shielded adaptive IQN (asvnav.training.current_model's
+`collect`, so torch must be installed) and, at each decision of each vessel,
 compares the current each model predicts for where the vessel really is 1, 2 and 3 s
 later with the simulator's true current there (root mean square error, m/s): the measured
 current held, the layer's linear fit (newest 4 samples) and the learned predictor (newest
@@ -17,10 +18,10 @@ import math
 import numpy as np
 
 from asvnav.policies.base import make_policy
-from asvnav.policies.current_model import load_current_model
+from asvnav.policies.current_model import GridSpec, load_current_model
 from asvnav.policies.shield import FIT_HISTORY, MAX_CURRENT, MAX_GRADIENT, RIDGE
-from asvnav.sim.batch import BatchSim
 from asvnav.sim.files import load_scenarios
+from asvnav.training.current_model import collect
 
 AHEAD = (2, 4, 6)  # decisions ahead: 1, 2 and 3 s
 
@@ -29,48 +30,19 @@ def record(scs: list, seed: int, history: int) -> tuple[np.ndarray, ...]:
     """Per decision: samples x [N, history, 4] (ego frame, newest first), mask [N, history],
     future positions and true currents [N, 3, 4] in the ego frame of the decision (NaN where
     the vessel's run ended)."""
-    E = len(scs)
-    sim = BatchSim(E, max_vessels=7, max_cores=8, max_obstacles=8, time_limit=1000)
-    sim.reset(scs)
-    pol = make_policy("adaptive-iqn+shield", seed=seed)
-    pol.reset()
-    dt = scs[0].vessel_params(0).dt
-    hist: dict[tuple[int, int], list] = {}
-    X, M, rows = [], [], []
-    t = 0
-    while sim.running.any():
-        live = sim.active & sim.running[:, None]
-        idx = np.argwhere(live)
-        for e, r in idx:
-            ps = sim.pos[e, r] - sim.vel[e, r] * dt
-            h = hist.setdefault((e, r), [])
-            h.insert(0, (ps, sim.current_at(e, ps[None])[0]))
-            del h[history:]
-            th = sim.theta[e, r]
-            rot = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])
-            x = np.zeros((history, 4))
-            m = np.zeros(history)
-            for k, (p, c) in enumerate(h):
-                x[k, :2], x[k, 2:], m[k] = rot @ (p - sim.pos[e, r]), rot @ c, 1.0
-            X.append(x)
-            M.append(m)
-            here = sim.current_at(e, sim.pos[e, r][None])[0]
-            rows.append((e, r, t, *sim.pos[e, r], th, *here))
-        keys = np.column_stack([idx, np.full(len(idx), t)]).astype(np.int64)
-        acts = np.zeros(sim.active.shape, dtype=np.int64)
-        acts[live] = pol.act_keyed(sim.obs[live], keys)
-        sim.step(acts)
-        t += 1
-    rec = np.array(rows)
-    at = {(int(a[0]), int(a[1]), int(a[2])): a for a in rec}
-    F = np.full((len(rec), len(AHEAD), 4), np.nan)
-    for i, a in enumerate(rec):
-        rot = np.array([[math.cos(a[5]), math.sin(a[5])], [-math.sin(a[5]), math.cos(a[5])]])
+    d = collect(scs, GridSpec(history, 2, 1.0, 5.0, 2.0),
+                make_policy("adaptive-iqn+shield", seed=seed))
+    row = {tuple(k): i for i, k in enumerate(d.keys.tolist())}
+    F = np.full((len(d.keys), len(AHEAD), 4), np.nan)
+    for i, (e, r, t) in enumerate(d.keys.tolist()):
+        x, y, th = d.pose[i, :3]
+        rot = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])
         for j, k in enumerate(AHEAD):
-            b = at.get((int(a[0]), int(a[1]), int(a[2]) + k))
+            b = row.get((e, r, t + k))
             if b is not None:
-                F[i, j, :2], F[i, j, 2:] = rot @ (b[3:5] - a[3:5]), rot @ b[6:8]
-    return np.array(X), np.array(M), F
+                F[i, j, :2] = rot @ (d.pose[b, :2] - (x, y))
+                F[i, j, 2:] = rot @ d.pose[b, 3:5]
+    return d.x.astype(np.float64), d.mask.astype(np.float64), F
 
 
 def clip(c: np.ndarray) -> np.ndarray:

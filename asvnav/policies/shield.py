@@ -687,14 +687,15 @@ class ShieldedPolicy:
         one.obs[0, 0], one.obs[0, 4:7] = 10.0, (3.0, 0.0, 1.0)
         one.slots[0] = -1
         one.fresh[0] = True
-        self._run(one.obs, one.slots, one.fresh, one.scores, one.base, one)
+        self._run(one.obs, one.slots, one.fresh, one.scores, one.base, one, _NO_FIELD,
+                  np.zeros(1, dtype=np.int64))
 
     def _run(self, obs: np.ndarray, slots: np.ndarray, fresh: np.ndarray, scores: np.ndarray,
-             base_act: np.ndarray, out: Any, field: np.ndarray = _NO_FIELD,
-             nfield: np.ndarray | None = None) -> None:
-        """Both kernels and, between them, the learned predictor (if any) on B rows; the
-        results go to out's acts, clear, tviol, none_safe and margin (each [B, ...])."""
-        B = len(obs)
+             base_act: np.ndarray, out: Any, field: np.ndarray, nfield: np.ndarray
+             ) -> None:
+        """Both kernels and, between them, the learned predictor (if any) on B rows, with
+        the given Rankine field where nfield [B] > 0 (`oracle_field`); the results go to
+        out's acts, clear, tviol, none_safe and margin (each [B, ...])."""
         state = out.state
         pred = self.predictor
         if pred is not None:
@@ -704,8 +705,6 @@ class ShieldedPolicy:
         _shield_prepare(obs, slots, fresh, self._mem, *self._prep_args, state, feat, fmask)
         grid = pred.predict(feat[:, :pred.spec.history], fmask[:, :pred.spec.history]
                             ) if pred is not None else _NO_GRID
-        if nfield is None:
-            nfield = out.nfield if hasattr(out, "nfield") else np.zeros(B, dtype=np.int64)
         _shield_rows(obs, state, scores, base_act, *self._kernel_args, grid, self._g0,
                      self._gs, field, nfield, out.acts, out.clear, out.tviol,
                      out.none_safe, out.margin)

@@ -54,11 +54,25 @@ def _rotations(theta: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)
 
 
-def collect(scenarios: Sequence[Scenario], spec: GridSpec, policy: Any
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Run `scenarios` with `policy` (keyed); returns (x float32 [N, history, 4], mask
-    float32 [N, history], target float32 [N, size * size, 2], step int [N]) over every
-    decision."""
+@dataclass
+class Decisions:
+    """What `collect` records at every decision (N of them, in the order taken)."""
+
+    x: np.ndarray
+    """float32 [N, history, 4]: the samples, newest first, (x, y, u, v) in the ego frame."""
+    mask: np.ndarray
+    """float32 [N, history]: 1 for the samples held."""
+    target: np.ndarray
+    """float32 [N, size * size, 2]: the true field on the ego grid, clipped."""
+    keys: np.ndarray
+    """int [N, 3]: (episode index, vessel, step)."""
+    pose: np.ndarray
+    """float [N, 5]: the vessel's world position (x, y), heading and the true current
+    (u, v) where it is."""
+
+
+def collect(scenarios: Sequence[Scenario], spec: GridSpec, policy: Any) -> Decisions:
+    """Run `scenarios` with `policy` (keyed) and record every decision."""
     E = len(scenarios)
     sim = BatchSim(E, max_vessels=max(s.n_vessels for s in scenarios),
                    max_cores=max(1, max(s.n_cores for s in scenarios)),
@@ -72,7 +86,7 @@ def collect(scenarios: Sequence[Scenario], spec: GridSpec, policy: Any
     held = np.zeros((E, sim.R), dtype=np.int64)
     dts = np.array([[s.vessel_params(min(r, s.n_vessels - 1)).dt for r in range(sim.R)]
                     for s in scenarios])
-    xs, ms, ys, ts = [], [], [], []
+    xs, ms, ys, ks, ps_ = [], [], [], [], []
     t = 0
     while sim.running.any():
         live = sim.active & sim.running[:, None]
@@ -83,10 +97,12 @@ def collect(scenarios: Sequence[Scenario], spec: GridSpec, policy: Any
         rot = _rotations(sim.theta[e_i, r_i])
         world = pos[:, None, :] + np.einsum("gk,nkj->ngj", grid, rot)  # R(th) g
         cur = np.empty_like(ps)
+        here = np.empty_like(ps)
         field = np.empty_like(world)
         for e in np.unique(e_i):
             rows = np.nonzero(e_i == e)[0]
             cur[rows] = sim.current_at(e, ps[rows])
+            here[rows] = sim.current_at(e, pos[rows])
             field[rows] = sim.current_at(e, world[rows].reshape(-1, 2)).reshape(
                 len(rows), -1, 2)
         h = hist[e_i, r_i]
@@ -105,14 +121,16 @@ def collect(scenarios: Sequence[Scenario], spec: GridSpec, policy: Any
         xs.append(x.astype(np.float32))
         ms.append(mask.astype(np.float32))
         ys.append(y.astype(np.float32))
-        ts.append(np.full(len(idx), t))
         keys = np.column_stack([e_i, r_i, np.full(len(idx), t)]).astype(np.int64)
+        ks.append(keys)
+        ps_.append(np.column_stack([pos, sim.theta[e_i, r_i], here]))
         acts = policy.act_keyed(sim.obs[live], keys)
         actions = np.zeros((E, sim.R), dtype=np.int64)
         actions[live] = acts
         sim.step(actions)
         t += 1
-    return np.concatenate(xs), np.concatenate(ms), np.concatenate(ys), np.concatenate(ts)
+    return Decisions(np.concatenate(xs), np.concatenate(ms), np.concatenate(ys),
+                     np.concatenate(ks), np.concatenate(ps_))
 
 
 def train_current_model(cfg: CurrentTrainConfig,
@@ -133,12 +151,12 @@ def train_current_model(cfg: CurrentTrainConfig,
         scs = [generate_for_stage(rng, stage, level=level) for _ in range(count)]
         for i in range(0, len(scs), cfg.chunk):
             policy = make_policy(cfg.policy, seed=cfg.seed + i)
-            x, m, y, _t = collect(scs[i:i + cfg.chunk], spec, policy)
-            xs.append(x)
-            ms.append(m)
-            ys.append(y)
+            d = collect(scs[i:i + cfg.chunk], spec, policy)
+            xs.append(d.x)
+            ms.append(d.mask)
+            ys.append(d.target)
             say(f"data: level {level}{' obstacles' if obstacles else ''} episodes "
-                f"{i + len(scs[i:i + cfg.chunk])}/{count}: {len(x):,} decisions")
+                f"{i + len(scs[i:i + cfg.chunk])}/{count}: {len(d.x):,} decisions")
     X, M, Y = np.concatenate(xs), np.concatenate(ms), np.concatenate(ys)
     t_data = time.perf_counter() - t0
     N = len(X)
