@@ -155,15 +155,15 @@ def test_fuzzed_predictor_files_raise_only_the_projects_error(tmp_path_factory, 
 
 
 class _Recorder(CurrentPredictor):
-    """A predictor that records the layer's input and predicts no current."""
+    """A predictor that records the layer's input."""
 
     def __init__(self) -> None:
         super().__init__(_small(size=2).spec, _small(size=2)._w)
         self.inputs: list[tuple[np.ndarray, np.ndarray]] = []
 
-    def predict(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    def hidden(self, x: np.ndarray, mask: np.ndarray, scratch=None) -> np.ndarray:
         self.inputs.append((x.copy(), mask.copy()))
-        return np.zeros((len(x), 2, 2, 2))
+        return super().hidden(x, mask, scratch)
 
 
 def test_the_layer_feeds_the_predictor_what_the_training_data_holds():
@@ -243,3 +243,32 @@ def test_train_current_writes_a_predictor_that_beats_a_constant_current(tmp_path
     assert q.meta["trained_by"] == "asvnav train current" and q.meta["epochs"] == 2
     assert q.meta["validation_error"] < q.meta["constant_error"]
     assert main(["train", "current", "--out", str(out), "--episodes", "3"]) != 0  # exists
+
+
+def test_the_layers_grid_points_are_the_predictors_grid():
+    """The layer computes only the grid points its prediction reads (`_grid_point`, from
+    the last hidden layer): each equals `predict`'s, and `hidden` with reused buffers
+    equals a fresh call."""
+    from asvnav.policies.shield import _grid_point
+
+    p = load_current_model(None)
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(3, p.spec.history, 4))
+    m = (rng.random((3, p.spec.history)) < 0.8).astype(float)
+    grid = p.predict(x, m)
+    assert np.abs(grid).max() > 0.05  # a field, not zeros
+    buf = p.scratch(3)
+    hid = p.hidden(x, m, buf)
+    assert np.array_equal(hid, p.hidden(x, m)) and hid is buf[2]
+    w2g, b2g = p.out_weights()
+    G = p.spec.size
+    for b in range(3):
+        got = np.full((G, G, 2), np.nan)
+        done = np.zeros((G, G), dtype=np.bool_)
+        for i, j in rng.permutation([(i, j) for i in range(G) for j in range(G)]):
+            _grid_point(got, done, hid[b], w2g, b2g, int(i), int(j))
+        assert done.all()
+        assert np.abs(got - grid[b]).max() < 1e-5
+        got[0, 0, :] = 99.0  # a point already done is left as it is
+        _grid_point(got, done, hid[b], w2g, b2g, 0, 0)
+        assert (got[0, 0] == 99.0).all()

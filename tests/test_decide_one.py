@@ -205,6 +205,9 @@ def test_shielded_single_decision_keeps_the_same_memory(name):
     if current:  # the learned current predictor between the layer's two kernels
         kw["shield_current"] = "linear+learned"
     fast, batched = make_policy(name, **kw), make_policy(name, **kw)
+    # with info, every action's figures are computed (the others check the base action
+    # first and stop when it is safe): the decisions must not change
+    full = make_policy(name, **kw)
     obs = random_observations(900, seed=8, scale=0.25)  # crowded: the layer acts
     changed = 0
     for i, o in enumerate(obs):
@@ -214,12 +217,14 @@ def test_shielded_single_decision_keeps_the_same_memory(name):
         key = (i // 450, vessel, step)
         a = fast.decide_one(o, o.tolist(), key)
         b = int(batched.act_keyed(o[None], np.array([key]))[0])
-        assert a == b
+        c, info = full.act_with_info(o[None], np.array([key]))
+        assert a == b == int(c[0])
+        assert np.isfinite(info["shield_clearance"]).all()
         assert fast.last_changed.tolist() == batched.last_changed.tolist()
         assert fast.last_none_safe.tolist() == batched.last_none_safe.tolist()
         changed += bool(batched.last_changed[0])
     assert changed > 50
-    assert np.array_equal(fast._mem, batched._mem)
+    assert np.array_equal(fast._mem, batched._mem) and np.array_equal(fast._mem, full._mem)
     assert np.array_equal(fast._last_step, batched._last_step)
     assert fast._slots == batched._slots
     assert (fast.memory_starts, fast.interventions, fast.decisions) == (

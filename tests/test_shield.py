@@ -221,3 +221,26 @@ def test_filter_shields_outside_decisions_like_the_wrapped_policy():
         outside.filter(obs[:1], keys[:1], np.array([9]), np.zeros((1, 9)))
     with pytest.raises(ValueError, match="keys"):
         outside.filter(obs[:1], keys[:1, :2], base[:1], np.zeros((1, 9)))
+
+
+def test_the_safety_commands_help_states_the_layers_defaults():
+    """`asvnav safety --help` names the layer's defaults without importing the layer: they
+    must be the layer's own."""
+    import inspect
+
+    from asvnav.experiments.safety import LAYER_DEFAULTS
+    from asvnav.policies.shield import CURRENT_MODELS
+
+    d = inspect.signature(ShieldedPolicy.__init__).parameters
+    assert LAYER_DEFAULTS == (
+        f"horizon {d['horizon'].default:g} s, margin {d['margin'].default:g} m, margin "
+        f"per current {d['margin_per_current'].default:g} s, current {d['current'].default}")
+    import argparse
+
+    from asvnav.experiments import safety
+
+    parser = argparse.ArgumentParser()
+    safety.register(parser.add_subparsers())
+    choices = next(a.choices for a in parser._subparsers._group_actions[0].choices[  # type: ignore[union-attr]
+        "safety"]._actions if a.dest == "shield_current")
+    assert tuple(choices) == CURRENT_MODELS

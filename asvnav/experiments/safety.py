@@ -33,6 +33,9 @@ BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
 #: Settings of the safety layer beyond its defaults (which were chosen on the validation
 #: sets, docs/safety.md): none.
 SHIELD_DEFAULTS: dict[str, Any] = {}
+#: The layer's own defaults, for the help text (a test checks them against
+#: `ShieldedPolicy`; not imported here, which would load numba for every command).
+LAYER_DEFAULTS = "horizon 4 s, margin 1 m, margin per current 0 s, current linear+learned"
 DEFAULT_METHODS = ("adaptive-iqn", "adaptive-iqn+shield")
 TEST_SETS = {"obstacles": "paper:obstacles", "no-obstacles": "paper:no-obstacles"}
 #: Targets: (set, level or "all", minimum mean success rate).
@@ -53,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "check the targets; write results.json, a figure and optionally the safety block "
         "of docs/results.md.")
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), metavar="POLICY",
-                   help="policy names; '+shield' ones use the chosen layer settings "
-                   f"{SHIELD_DEFAULTS} unless --shield-* are given (default: "
+                   help="policy names; '+shield' ones use the layer's defaults "
+                   f"({LAYER_DEFAULTS}) unless --shield-* are given (default: "
                    f"{' '.join(DEFAULT_METHODS)})")
     p.add_argument("--seeds", type=non_negative_int, nargs="+", default=[0, 1, 2],
                    metavar="S", help="seeds (default 0 1 2)")
@@ -62,9 +65,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scenario files to run instead of the paper's sets (validation)")
     p.add_argument("--levels", type=non_negative_int, nargs="+", default=None, metavar="L",
                    help="only these levels")
-    p.add_argument("--shield-horizon", type=float, default=None, metavar="S")
-    p.add_argument("--shield-margin", type=float, default=None, metavar="M")
-    p.add_argument("--shield-margin-per-current", type=float, default=None, metavar="T")
+    p.add_argument("--shield-horizon", type=float, default=None, metavar="S",
+                   help="the layer's prediction horizon (s)")
+    p.add_argument("--shield-margin", type=float, default=None, metavar="M",
+                   help="the clearance an action must keep (m)")
+    p.add_argument("--shield-margin-per-current", type=float, default=None, metavar="T",
+                   help="extra clearance per m/s of measured current (s)")
+    p.add_argument("--shield-current", default=None, metavar="MODEL",
+                   choices=("constant", "linear", "vortex", "learned", "linear+learned"),
+                   help="the layer's current model: constant, linear, vortex, learned or "
+                   "linear+learned")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -83,7 +93,7 @@ def _method_params(name: str, args: argparse.Namespace) -> dict[str, Any]:
     if not name.endswith("+shield"):
         return {}
     params = dict(SHIELD_DEFAULTS)
-    for key in ("horizon", "margin", "margin_per_current"):
+    for key in ("horizon", "margin", "margin_per_current", "current"):
         value = getattr(args, f"shield_{key}", None)
         if value is not None:
             params[f"shield_{key}"] = value

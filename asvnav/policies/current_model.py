@@ -101,32 +101,59 @@ class CurrentPredictor:
         scale = np.tile([spec.pos_scale, spec.pos_scale, spec.cur_scale, spec.cur_scale],
                         spec.history)
         f32 = np.float32
-        self._w0x = np.ascontiguousarray(w["w0"][:4 * spec.history] / scale[:, None], f32)
-        self._w0m = np.ascontiguousarray(w["w0"][4 * spec.history:], f32)
-        self._b0 = w["b0"].astype(f32)
-        self._w1 = np.ascontiguousarray(w["w1"], f32)
-        self._b1 = w["b1"].astype(f32)
+        # [n_in + 1, H0] and [H0 + 1, H1]: the input scales folded in, the bias last
+        self._w0e = np.concatenate([w["w0"][:4 * spec.history] / scale[:, None],
+                                    w["w0"][4 * spec.history:], w["b0"][None]]).astype(f32)
+        self._w1e = np.concatenate([w["w1"], w["b1"][None]]).astype(f32)
         self._w2 = np.ascontiguousarray(w["w2"] * spec.cur_scale, f32)
         self._b2 = (w["b2"] * spec.cur_scale).astype(f32)
+        self._w2g: tuple[np.ndarray, np.ndarray] | None = None
+
+    def hidden(self, x: np.ndarray, mask: np.ndarray,
+               scratch: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+               ) -> np.ndarray:
+        """x [B, history, 4], mask [B, history] -> the last hidden layer, float32 [B, H]
+        (after its ReLU): `predict` is hidden @ w2 + b2, and the safety layer computes
+        only the grid points it reads from it (`out_weights`). With `scratch` (from
+        `scratch(B)`) the buffers are reused and the result is its last array."""
+        B = len(x)
+        n = 4 * self.spec.history
+        inp, z0, z1 = scratch if scratch is not None else self.scratch(B)
+        # in float32, the weights' own precision: at B = 1 the products are bound by
+        # reading the weights, so half the bytes is about half the time. The input scales
+        # are folded into the first layer's weights, and each layer's bias is the row of
+        # a constant 1 input, so that a layer is one product and one ReLU
+        inp[:, :n] = x.reshape(B, n)
+        inp[:, n:-1] = mask
+        np.matmul(inp, self._w0e, out=z0[:, :-1])
+        np.maximum(z0, 0.0, out=z0)
+        np.matmul(z0, self._w1e, out=z1)
+        np.maximum(z1, 0.0, out=z1)
+        return z1
+
+    def scratch(self, B: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Buffers for `hidden` of B rows: float32 input [B, 5 * history + 1], first
+        hidden layer [B, H0 + 1] (the last columns a constant 1) and second [B, H1]."""
+        inp = np.ones((B, self._w0e.shape[0]), dtype=np.float32)
+        z0 = np.ones((B, self._w1e.shape[0]), dtype=np.float32)
+        return inp, z0, np.empty((B, self._w1e.shape[1]), dtype=np.float32)
+
+    def out_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The output layer per grid point: (float32 [size, size, 2, H] weights, float64
+        [size, size, 2] biases), so that grid[i, j, c] = w[i, j, c] . hidden + b[i, j, c]
+        (m/s)."""
+        if self._w2g is None:
+            G = self.spec.size
+            H = self._w2.shape[0]
+            self._w2g = (np.ascontiguousarray(self._w2.T.reshape(G, G, 2, H)),
+                         self._b2.astype(np.float64).reshape(G, G, 2))
+        return self._w2g
 
     def predict(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """x [B, history, 4], mask [B, history] -> grid [B, size, size, 2] (m/s)."""
-        B = len(x)
-        s = self.spec
-        # the first layer split into its history and mask parts (no concatenation), the
-        # input scales folded into its weights
-        # in float32, the weights' own precision: at B = 1 the products are bound by
-        # reading the weights, so half the bytes is about half the time
-        z = x.reshape(B, -1).astype(np.float32) @ self._w0x
-        z += mask.astype(np.float32) @ self._w0m
-        z += self._b0
-        np.maximum(z, 0.0, out=z)
-        z = z @ self._w1
-        z += self._b1
-        np.maximum(z, 0.0, out=z)
-        out = z @ self._w2
+        out = self.hidden(x, mask) @ self._w2
         out += self._b2
-        return out.astype(np.float64).reshape(B, s.size, s.size, 2)
+        return out.astype(np.float64).reshape(len(x), self.spec.size, self.spec.size, 2)
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the predictor file (see the module docstring)."""

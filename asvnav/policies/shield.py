@@ -89,6 +89,10 @@ MEM_COLS = M_C + 2 * HISTORY
 #: No given current field (see `ShieldedPolicy.oracle_field`).
 _NO_FIELD = np.zeros((1, 1, 4))
 _NO_GRID = np.zeros((1, 2, 2, 2))
+_NO_DONE = np.zeros((1, 2, 2), dtype=np.bool_)
+_NO_HID = np.zeros((1, 8), dtype=np.float32)
+_NO_W2G = np.zeros((2, 2, 2, 8), dtype=np.float32)
+_NO_B2G = np.zeros((2, 2, 2))
 _NO_FEAT = np.zeros((0, HISTORY, 4))
 _NO_MASK = np.zeros((0, HISTORY))
 
@@ -110,15 +114,46 @@ SRC_LINEAR, SRC_VORTEX, SRC_GRID, SRC_FIELD = 0, 1, 2, 3
 
 
 @jit
+def _grid_point(grd, done, hid, w2g, b2g, i, j):
+    """Fill grid point (i, j) of grd [G, G, 2] from the predictor's last hidden layer
+    hid float32 [H] and its output weights w2g float32 [G, G, 2, H], biases b2g [G, G, 2],
+    unless done [G, G] says it is filled. Eight partial sums in float64 (the same in
+    Python and compiled)."""
+    if done[i, j]:
+        return
+    H = hid.shape[0]
+    for c in range(2):
+        w = w2g[i, j, c]
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+        k = 0
+        while k + 8 <= H:
+            a0 += float(hid[k]) * float(w[k])
+            a1 += float(hid[k + 1]) * float(w[k + 1])
+            a2 += float(hid[k + 2]) * float(w[k + 2])
+            a3 += float(hid[k + 3]) * float(w[k + 3])
+            a4 += float(hid[k + 4]) * float(w[k + 4])
+            a5 += float(hid[k + 5]) * float(w[k + 5])
+            a6 += float(hid[k + 6]) * float(w[k + 6])
+            a7 += float(hid[k + 7]) * float(w[k + 7])
+            k += 8
+        while k < H:
+            a0 += float(hid[k]) * float(w[k])
+            k += 1
+        grd[i, j, c] = b2g[i, j, c] + (((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)))
+    done[i, j] = True
+
+
+@jit
 def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag, st, max_c,
-             ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never, mode, grd, g0, gs,
-             fld, nf):
+             ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never, mode, grd, done, hid,
+             w2g, b2g, g0, gs, fld, nf):
     """Integrate one action (nsub sub-steps) from position (x, y), heading (cos ch, sin sh),
     speed s at time t; the heading turns by (cos cw, sin sw) per sub-step. Tracks the
     smallest clearance cmin and the first time tv it falls below margin. The current comes
     from `mode`: SRC_LINEAR c0 + J (p - ps) (st: the row's state, see `_shield_prepare`),
     SRC_VORTEX the fitted point vortex, SRC_GRID the predicted grid grd [G, G, 2]
-    (bilinear, held at its border), SRC_FIELD nf Rankine vortices fld [nf, 4]."""
+    (bilinear, held at its border; its points are computed when first read, see
+    `_grid_point`), SRC_FIELD nf Rankine vortices fld [nf, 4]."""
     max_c2 = max_c * max_c
     cx0 = st[ST_CX]
     cy0 = st[ST_CY]
@@ -150,6 +185,12 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
             j = int(fy)
             tx = fx - i
             ty = fy - j
+            if not (done[i, j] and done[i + 1, j] and done[i, j + 1] and
+                    done[i + 1, j + 1]):
+                _grid_point(grd, done, hid, w2g, b2g, i, j)
+                _grid_point(grd, done, hid, w2g, b2g, i + 1, j)
+                _grid_point(grd, done, hid, w2g, b2g, i, j + 1)
+                _grid_point(grd, done, hid, w2g, b2g, i + 1, j + 1)
             w00 = (1.0 - tx) * (1.0 - ty)
             w10 = tx * (1.0 - ty)
             w01 = (1.0 - tx) * ty
@@ -204,6 +245,50 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
         if c < margin and tv == never:
             tv = t
     return x, y, ch, sh, s, t, cmin, tv
+
+
+@jit
+def _first_action(a1, order, sp, st, mode, dt, nsub, n_steps, vmax, acc, ang, k_drag, max_c,
+                  ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never, grd, done, hid,
+                  w2g, b2g, g0, gs, fld, nf):
+    """First action a1 then its follow-ups (order [9, 9]: keep it, hold, the others) under
+    one current model, until one keeps the margin. Returns (clearance: of that follow-up,
+    else the best over all; latest first violation over the follow-ups tried)."""
+    cw = math.cos(ang[a1 % 3] * dt)
+    sw = math.sin(ang[a1 % 3] * dt)
+    x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
+        0.0, 0.0, 1.0, 0.0, sp, 0.0, 1e9, never, acc[a1 // 3], cw, sw, nsub, dt, vmax,
+        k_drag, st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never,
+        mode, grd, done, hid, w2g, b2g, g0, gs, fld, nf)
+    best_c = -1e9
+    best_t = 0.0
+    for i in range(9):
+        # the first follow-up that stays safe settles the first action
+        f = order[a1, i]
+        x = x1
+        y = y1
+        ch = ch1
+        sh = sh1
+        s = s1
+        t = t1
+        cmin = cmin1
+        tv = tv1
+        cw = math.cos(ang[f % 3] * dt)
+        sw = math.sin(ang[f % 3] * dt)
+        for _ in range(1, n_steps):
+            if cmin < best_c and tv < never and tv <= best_t:
+                break  # this follow-up can no longer improve either figure
+            x, y, ch, sh, s, t, cmin, tv = _advance(
+                x, y, ch, sh, s, t, cmin, tv, acc[f // 3], cw, sw, nsub, dt, vmax, k_drag,
+                st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never,
+                mode, grd, done, hid, w2g, b2g, g0, gs, fld, nf)
+        if cmin > best_c:
+            best_c = cmin
+        if tv > best_t:
+            best_t = tv
+        if n_steps == 1 or cmin >= margin:
+            break
+    return best_c, best_t
 
 
 #: Columns of a row's state (`_shield_prepare`): own speed, current c0 (ego frame) where the
@@ -355,13 +440,17 @@ def _shield_prepare(obs, slots, fresh, mem, dt, nsub, vmax, acc, ang, model, rid
 
 @jit
 def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self, r_other,
-                 n_steps, margin0, margin_per_current, max_c, model, grid, g0, gs, field,
-                 nfield, out_act, out_clear, out_tviol, out_none, out_margin):
+                 n_steps, margin0, margin_per_current, max_c, model, grid, done, hid, w2g,
+                 b2g, g0, gs, field, nfield, full, out_act, out_clear, out_tviol, out_none,
+                 out_margin):
     """The safety layer's prediction and choice for B decisions.
 
     obs [B, 39]; state [B, ST_COLS] from `_shield_prepare`; scores [B, 9] (higher is
-    preferred); base_act int [B]; grid [B, G, G, 2] the predicted currents (models 3 and
-    4; else [1, 2, 2, 2], unused); field [B, V, 4] and nfield int [B]: a given Rankine
+    preferred); base_act int [B]; models 3 and 4: the predicted current grid, computed
+    point by point where the prediction reads it, from hid float32 [B, H] (the
+    predictor's last hidden layer) and its output layer w2g float32 [G, G, 2, H], b2g
+    [G, G, 2], into the scratch grid [B, G, G, 2] and done bool [B, G, G] (else unused
+    arrays of any size); field [B, V, 4] and nfield int [B]: a given Rankine
     field that replaces the model where nfield > 0 (diagnostics). Model 4 checks every
     action under both the grid and the linear fit: an action is safe only if it is under
     both. Writes out_act int [B] (the decision), out_clear [B, 9] (predicted clearance of
@@ -371,7 +460,10 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
     out_tviol [B, 9] (latest first violation over the follow-ups, n_steps * nsub * dt +
     1 if some follow-up never violates; the earlier over the models), out_none bool [B]
     (no action is safe), out_margin [B] (the margin applied: margin0 plus
-    margin_per_current (s) times the measured current speed)."""
+    margin_per_current (s) times the measured current speed). full (bool): figures for
+    every first action; else the base action is checked first and, when it is safe under
+    every model, it is the decision and the other actions' figures are NaN (the
+    decisions are the same either way)."""
     B = obs.shape[0]
     k_drag = max(acc[0], max(acc[1], acc[2])) / vmax
     never = n_steps * nsub * dt + 1.0
@@ -463,52 +555,48 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
         fb = b if nfield[b] > 0 else 0
         gb = b if model >= 3 else 0
         grd = grid[gb]
+        dn = done[gb]
+        hd = hid[gb]
+        if model >= 3:
+            dn[:, :] = False
         fld = field[fb]
         nf = nfield[b]
+        ba = base_act[b]
+        if not full:
+            # the base action alone first: if it is safe under every model, it is the
+            # decision (as the full pass would find), and the other actions are not needed
+            c_ba = 1e9
+            t_ba = never
+            for m in range(n_src):
+                c, t = _first_action(ba, order, sp, st, srcs[m], dt, nsub, n_steps, vmax,
+                                     acc, ang, k_drag, max_c, ox, oy, orad, no, px0, py0,
+                                     pvx, pvy, nv, rv, margin, never, grd, dn, hd, w2g, b2g, g0,
+                                     gs, fld, nf)
+                c_ba = min(c_ba, c)
+                t_ba = min(t_ba, t)
+                if c < margin:
+                    break
+            if c_ba >= margin:
+                for a1 in range(9):
+                    out_clear[b, a1] = math.nan
+                    out_tviol[b, a1] = math.nan
+                out_clear[b, ba] = c_ba
+                out_tviol[b, ba] = t_ba
+                out_act[b] = ba
+                out_none[b] = False
+                continue
         # ---- 9 first actions x 9 follow-ups, under each model
         for a1 in range(9):
             out_clear[b, a1] = 1e9
             out_tviol[b, a1] = never
         for m in range(n_src):
-            mode = srcs[m]
             for a1 in range(9):
                 if m > 0 and lc[a1] < margin:
                     continue  # unsafe under the first model: unsafe under both
-                cw = math.cos(ang[a1 % 3] * dt)
-                sw = math.sin(ang[a1 % 3] * dt)
-                x1, y1, ch1, sh1, s1, t1, cmin1, tv1 = _advance(
-                    0.0, 0.0, 1.0, 0.0, sp, 0.0, 1e9, never, acc[a1 // 3], cw, sw, nsub,
-                    dt, vmax, k_drag, st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv,
-                    rv, margin, never, mode, grd, g0, gs, fld, nf)
-                best_c = -1e9
-                best_t = 0.0
-                for i in range(9):
-                    # follow-ups in the order: keep the first action, hold, the others;
-                    # the first one that stays safe settles the first action
-                    f = order[a1, i]
-                    x = x1
-                    y = y1
-                    ch = ch1
-                    sh = sh1
-                    s = s1
-                    t = t1
-                    cmin = cmin1
-                    tv = tv1
-                    cw = math.cos(ang[f % 3] * dt)
-                    sw = math.sin(ang[f % 3] * dt)
-                    for _ in range(1, n_steps):
-                        if cmin < best_c and tv < never and tv <= best_t:
-                            break  # this follow-up can no longer improve either figure
-                        x, y, ch, sh, s, t, cmin, tv = _advance(
-                            x, y, ch, sh, s, t, cmin, tv, acc[f // 3], cw, sw, nsub, dt,
-                            vmax, k_drag, st, max_c, ox, oy, orad, no, px0, py0, pvx, pvy,
-                            nv, rv, margin, never, mode, grd, g0, gs, fld, nf)
-                    if cmin > best_c:
-                        best_c = cmin
-                    if tv > best_t:
-                        best_t = tv
-                    if n_steps == 1 or cmin >= margin:
-                        break
+                best_c, best_t = _first_action(
+                    a1, order, sp, st, srcs[m], dt, nsub, n_steps, vmax, acc, ang, k_drag,
+                    max_c, ox, oy, orad, no, px0, py0, pvx, pvy, nv, rv, margin, never, grd,
+                    dn, hd, w2g, b2g, g0, gs, fld, nf)
                 if best_c < out_clear[b, a1]:
                     out_clear[b, a1] = best_c
                 if best_t < out_tviol[b, a1]:
@@ -517,7 +605,6 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
                     lc[a1] = best_c  # the first model's own figures
                     lt[a1] = best_t
         # ---- the choice
-        ba = base_act[b]
         if out_clear[b, ba] >= margin:
             out_act[b] = ba
             out_none[b] = False
@@ -565,26 +652,36 @@ class _Outputs:
         self.state = np.empty((B, ST_COLS))
         self.feat = np.zeros((B, HISTORY, 4))
         self.fmask = np.zeros((B, HISTORY))
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+        self._scratch: tuple[Any, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+
+    def scratch(self, pred: CurrentPredictor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The predictor's `hidden` buffers for B rows, made once per predictor."""
+        if self._scratch is None or self._scratch[0] is not pred:
+            self._scratch = (pred, pred.scratch(len(self.acts)))
+        return self._scratch[1]
+
+    def grid(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scratch for the predicted grids: (float [B, size, size, 2], bool [B, size,
+        size]), made once."""
+        if self._grid is None or self._grid[0].shape[1] != size:
+            B = len(self.acts)
+            self._grid = (np.zeros((B, size, size, 2)),
+                          np.zeros((B, size, size), dtype=np.bool_))
+        return self._grid
 
 
-class _OneShield:
+class _OneShield(_Outputs):
     """Preallocated B = 1 arguments and outputs of the kernel, of the types it was compiled
     for (float64 C arrays, int64, bool), for `ShieldedPolicy.decide_one`."""
 
     def __init__(self) -> None:
+        super().__init__(1)
         self.obs = np.zeros((1, 39))
         self.slots = np.zeros(1, dtype=np.int64)
         self.fresh = np.zeros(1, dtype=np.bool_)
         self.scores = np.zeros((1, N_ACTIONS))
         self.base = np.zeros(1, dtype=np.int64)
-        self.acts = np.zeros(1, dtype=np.int64)
-        self.clear = np.zeros((1, N_ACTIONS))
-        self.tviol = np.zeros((1, N_ACTIONS))
-        self.none_safe = np.zeros(1, dtype=np.bool_)
-        self.margin = np.zeros(1)
-        self.state = np.zeros((1, ST_COLS))
-        self.feat = np.zeros((1, HISTORY, 4))
-        self.fmask = np.zeros((1, HISTORY))
 
 
 class ShieldedPolicy:
@@ -691,11 +788,12 @@ class ShieldedPolicy:
                   np.zeros(1, dtype=np.int64))
 
     def _run(self, obs: np.ndarray, slots: np.ndarray, fresh: np.ndarray, scores: np.ndarray,
-             base_act: np.ndarray, out: Any, field: np.ndarray, nfield: np.ndarray
-             ) -> None:
+             base_act: np.ndarray, out: Any, field: np.ndarray, nfield: np.ndarray,
+             full: bool = False) -> None:
         """Both kernels and, between them, the learned predictor (if any) on B rows, with
         the given Rankine field where nfield [B] > 0 (`oracle_field`); the results go to
-        out's acts, clear, tviol, none_safe and margin (each [B, ...])."""
+        out's acts, clear, tviol, none_safe and margin (each [B, ...]; clear and tviol of
+        every action only if `full`, see `_shield_rows`)."""
         state = out.state
         pred = self.predictor
         if pred is not None:
@@ -703,11 +801,16 @@ class ShieldedPolicy:
         else:
             feat, fmask = _NO_FEAT, _NO_MASK
         _shield_prepare(obs, slots, fresh, self._mem, *self._prep_args, state, feat, fmask)
-        grid = pred.predict(feat[:, :pred.spec.history], fmask[:, :pred.spec.history]
-                            ) if pred is not None else _NO_GRID
-        _shield_rows(obs, state, scores, base_act, *self._kernel_args, grid, self._g0,
-                     self._gs, field, nfield, out.acts, out.clear, out.tviol,
-                     out.none_safe, out.margin)
+        if pred is not None:
+            h = pred.spec.history
+            hid = pred.hidden(feat[:, :h], fmask[:, :h], out.scratch(pred))
+            w2g, b2g = pred.out_weights()
+            grid, done = out.grid(pred.spec.size)
+        else:
+            hid, w2g, b2g, grid, done = _NO_HID, _NO_W2G, _NO_B2G, _NO_GRID, _NO_DONE
+        _shield_rows(obs, state, scores, base_act, *self._kernel_args, grid, done, hid, w2g,
+                     b2g, self._g0, self._gs, field, nfield, full, out.acts, out.clear,
+                     out.tviol, out.none_safe, out.margin)
 
     # ----------------------------------------------------------------- memory
 
@@ -800,7 +903,7 @@ class ShieldedPolicy:
             slots, fresh = np.full(B, -1, dtype=np.int64), np.ones(B, dtype=bool)
         base_act, scores, info = self._base(obs, keys)
         acts, changed, clear, none_safe, margin = self._apply(obs, keys, slots, fresh,
-                                                              base_act, scores)
+                                                              base_act, scores, want_info)
         if want_info:
             info = dict(info)
             info.update(shield_safe=clear >= margin[:, None], shield_clearance=clear,
@@ -810,10 +913,12 @@ class ShieldedPolicy:
         return acts, info
 
     def _apply(self, obs: np.ndarray, keys: np.ndarray | None, slots: np.ndarray,
-               fresh: np.ndarray, base_act: np.ndarray, scores: np.ndarray
+               fresh: np.ndarray, base_act: np.ndarray, scores: np.ndarray,
+               full: bool = False
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run the kernel on checked rows; update memories and counters. Returns (actions
-        [B], changed [B], clearance [B, 9], none_safe [B], margin [B])."""
+        [B], changed [B], clearance [B, 9] (of every action only if `full`), none_safe
+        [B], margin [B])."""
         B = len(obs)
         out = _Outputs(B)
         # a writeable float64 C array: the type the kernel was compiled for (a read-only
@@ -828,7 +933,7 @@ class ShieldedPolicy:
             if field.ndim != 3 or field.shape[0] != B or field.shape[2] != 4 or \
                     nfield.shape != (B,) or (nfield > field.shape[1]).any():
                 raise ValueError("oracle_field must be ([B, V, 4], [B] <= V)")
-        self._run(obs, slots, fresh, scores, base_act, out, field, nfield)
+        self._run(obs, slots, fresh, scores, base_act, out, field, nfield, full)
         acts, clear, none_safe, margin = out.acts, out.clear, out.none_safe, out.margin
         held = ~np.isfinite(scores).all(axis=1)
         if held.any():  # the base policy held on a non-finite value: the hold stands

@@ -9,6 +9,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -72,9 +73,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     pc.add_argument("--out", required=True, type=output_file(".npz"),
                     help="predictor file to write (.npz)")
     pc.add_argument("--epochs", type=_positive_int, default=12, help="training epochs")
+    pc.add_argument("--hidden", type=_positive_int, default=256,
+                    help="units in each of the two hidden layers (default: 256)")
     pc.add_argument("--episodes", type=_positive_int, default=None, metavar="N",
                     help="episodes per generated set (default: 300 per obstacle set, 100 "
                     "per obstacle-free set)")
+    pc.add_argument("--data-scale", type=float, default=1.0, metavar="X",
+                    help="episodes per generated set times X (default 1; ignored with "
+                    "--episodes)")
     pc.add_argument("--seed", type=_non_negative_int, default=0,
                     help="seed of the training and of the policy's quantile draws")
     pc.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -259,11 +265,18 @@ def cmd_current(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise UserError(f"{out} exists: use --overwrite to replace it")
-    cfg = CurrentTrainConfig(epochs=args.epochs, seed=args.seed)
+    if args.hidden > 4096:
+        raise UserError(f"--hidden {args.hidden}: at most 4096 units")
+    cfg = CurrentTrainConfig(epochs=args.epochs, seed=args.seed, hidden=args.hidden)
+    if not (math.isfinite(args.data_scale) and 0 < args.data_scale <= 20):
+        raise UserError(f"--data-scale {args.data_scale}: must be in (0, 20]")
     if args.episodes is not None:
         cfg = dataclasses.replace(cfg, sets=tuple((lv, ob, args.episodes, sd)
                                                   for lv, ob, _n, sd in cfg.sets),
                                   chunk=min(cfg.chunk, args.episodes))
+    elif args.data_scale != 1.0:
+        cfg = dataclasses.replace(cfg, sets=tuple(
+            (lv, ob, max(1, round(n * args.data_scale)), sd) for lv, ob, n, sd in cfg.sets))
     say = None if args.no_progress else (lambda msg: print(msg, flush=True))
     predictor, report = train_current_model(cfg, progress=say)
     predictor.save(out)

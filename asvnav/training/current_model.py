@@ -42,6 +42,10 @@ class CurrentTrainConfig:
     weight_length: float = 5.0
     seed: int = 0
     policy: str = "adaptive-iqn+shield"
+    #: The policy's parameters: the layer as it was before the learned predictor (linear
+    #: current, 3 s), so that the data do not depend on a predictor file already shipped.
+    policy_params: tuple[tuple[str, Any], ...] = (("shield_current", "linear"),
+                                                  ("shield_horizon", 3.0))
     #: (level, obstacles, episodes, scenario seed) of each generated set.
     sets: tuple[tuple[int, bool, int, int], ...] = (
         (4, True, 300, 704), (3, True, 300, 703), (4, False, 100, 714), (3, False, 100, 713))
@@ -150,7 +154,7 @@ def train_current_model(cfg: CurrentTrainConfig,
         stage = eval_level_stage(level, obstacles)
         scs = [generate_for_stage(rng, stage, level=level) for _ in range(count)]
         for i in range(0, len(scs), cfg.chunk):
-            policy = make_policy(cfg.policy, seed=cfg.seed + i)
+            policy = make_policy(cfg.policy, seed=cfg.seed + i, **dict(cfg.policy_params))
             d = collect(scs[i:i + cfg.chunk], spec, policy)
             xs.append(d.x)
             ms.append(d.mask)
@@ -208,6 +212,7 @@ def train_current_model(cfg: CurrentTrainConfig,
               "curve": curve, "data_s": round(t_data, 1),
               "train_s": round(time.perf_counter() - t0 - t_data, 1)}
     meta = {"trained_by": "asvnav train current", "policy": cfg.policy,
+            "policy_params": dict(cfg.policy_params),
             "sets": [list(s) for s in cfg.sets], "seed": cfg.seed, "epochs": cfg.epochs,
             "hidden": cfg.hidden, "weight_length": cfg.weight_length,
             "validation_error": round(curve[-1], 6), "constant_error": round(base, 6)}
