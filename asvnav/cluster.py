@@ -15,6 +15,12 @@ this module: a vessel host and a plain training run never load ray.
 `RayExecutor.map(fn, jobs, on_done)` runs `fn(job)` as one Ray task per job and returns the
 results in job order, exactly as the local process pool does: it is the executor that
 `asvnav.policies.evaluate.evaluate` takes (see `Executor` there).
+
+Attempts: every start of a task is a *task line* (`task_line`: node, pid, time), numbered
+by `number_attempt` against the earlier starts of the same task in this invocation (2+ is
+a retry). A training seed keeps its lines in its metrics.jsonl (`asvnav.training.sweep`);
+the executor's tasks, which have no run directory, keep theirs in a `TaskLedger` actor on
+the driver's node, and the executor lists the retried tasks (`RayExecutor.retries`).
 """
 
 from __future__ import annotations
@@ -208,6 +214,65 @@ HEAD_LOST_MESSAGE = ("work already written (finished seeds, checkpoints) is kept
                      "cluster again and run the same command to resume the rest")
 
 
+def node_id() -> str:
+    """The Ray node id of this process inside a Ray task, else the host name (a label)."""
+    import socket
+    import sys
+
+    ray = sys.modules.get("ray")  # never imported here: a local run does not load ray
+    try:
+        if ray is not None and ray.is_initialized():
+            return str(ray.get_runtime_context().get_node_id())
+    except Exception:  # noqa: BLE001 (only a label)
+        pass
+    return socket.gethostname()
+
+
+def task_line(run_id: str, executor: str, **extra: Any) -> dict[str, Any]:
+    """The record of one start of a task, made where it runs (not yet numbered)."""
+    import time
+
+    return {"time": time.time(), "event": "task", "sweep_id": run_id, "executor": executor,
+            "node": node_id(), "pid": os.getpid(), **extra}
+
+
+def number_attempt(earlier: Sequence[dict[str, Any]], line: dict[str, Any]
+                   ) -> dict[str, Any]:
+    """`line` with its attempt (1 + the earlier starts of this invocation, `sweep_id`) and
+    retry (attempt > 1) set; earlier: the task's lines on record (any invocation)."""
+    attempt = 1 + sum(1 for r in earlier if r.get("event") == "task"
+                      and r.get("sweep_id") == line.get("sweep_id"))
+    return {**line, "attempt": attempt, "retry": attempt > 1}
+
+
+class TaskLedger:
+    """Ray actor (on the driver's node): the task lines of every task, by key."""
+
+    def __init__(self) -> None:
+        self.lines: dict[Any, list[dict[str, Any]]] = {}
+
+    def start(self, key: Any, line: dict[str, Any]) -> dict[str, Any]:
+        """Number and keep a start of task `key`; returns the numbered line."""
+        done = self.lines.setdefault(key, [])
+        line = number_attempt(done, line)
+        done.append(line)
+        return line
+
+    def starts(self, key: Any) -> list[dict[str, Any]]:
+        """Every start of task `key`, in order."""
+        return self.lines.get(key, [])
+
+
+def driver_actor(ray: Any, cls: type) -> Any:
+    """A 0-CPU actor of class cls placed on the driver's node where it can be (it lives
+    as long as the driver, not as a worker node)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    here = ray.get_runtime_context().get_node_id()
+    return ray.remote(num_cpus=0)(cls).options(
+        scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=True)).remote()
+
+
 def _info(ray: Any, address: str) -> ClusterInfo:
     nodes = [n for n in ray.nodes() if n.get("Alive")]
     return ClusterInfo(address, len(nodes), float(ray.cluster_resources().get("CPU", 0.0)))
@@ -238,11 +303,22 @@ class RayExecutor:
 
     A unit whose worker dies (its process or its whole node) is retried by Ray up to
     `max_retries` times; an exception raised by the unit itself is not retried (it would
-    fail again) and is raised in the driver."""
+    fail again) and is raised in the driver. Each start of a unit is numbered in a
+    `TaskLedger`; a unit whose result came from attempt 2 or later is listed in `retries`
+    and passed to `on_retry(job, retry)` when it finishes."""
 
-    def __init__(self, num_cpus: float = 1.0, max_retries: int = 3) -> None:
+    def __init__(self, num_cpus: float = 1.0, max_retries: int = 3,
+                 on_retry: Callable[[Any, dict[str, Any]], None] | None = None) -> None:
         self.num_cpus = num_cpus
         self.max_retries = max_retries
+        self.on_retry = on_retry
+        self.run_id = _new_id()
+        """Id of this executor's tasks in their task lines."""
+        self.retries: list[dict[str, Any]] = []
+        """One entry per retried unit, in the order they finished: batch (map call
+        number), task (job index), attempts (the number of starts) and starts (the task
+        lines of every start, the one that gave the result last)."""
+        self._ledger: Any = None
         self.tasks_per_node: dict[str, int] = {}
         """Node id -> tasks it ran (over every map call)."""
         self.batches: list[int] = []
@@ -262,11 +338,15 @@ class RayExecutor:
         if self._remote is None:  # one remote function per executor: exported once
             self._remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
                                       retry_exceptions=False)(_on_node)
+        if self._ledger is None:
+            self._ledger = driver_actor(ray, TaskLedger)
         fn_ref = ray.put(fn)
         cwd = os.getcwd()
         parts = _share(ray, jobs)
         self.shared_puts += parts.puts
-        pending = {self._remote.remote(fn_ref, cwd, *parts.args(job)): k
+        batch = len(self.batches)
+        start = (self._ledger, self.run_id, batch)
+        pending = {self._remote.remote(fn_ref, cwd, start, k, *parts.args(job)): k
                    for k, job in enumerate(jobs)}
         self.batches.append(len(pending))
         results: list[Any] = [None] * len(jobs)
@@ -275,8 +355,11 @@ class RayExecutor:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in ready:
                     k = pending.pop(ref)
-                    node, results[k] = ray.get(ref)
+                    line, results[k] = ray.get(ref)
+                    node = line["node"]
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
+                    if line.get("retry"):
+                        self._retried(ray, batch, k, jobs[k], line)
                     if on_done:
                         on_done(k)
         except UserError:
@@ -293,6 +376,28 @@ class RayExecutor:
                 raise
             raise err from None
         return results
+
+    def _retried(self, ray: Any, batch: int, k: int, job: Any, line: dict[str, Any]) -> None:
+        try:
+            starts = list(ray.get(self._ledger.starts.remote((batch, k)), timeout=10))
+        except Exception:  # noqa: BLE001 (the record is what the task itself said)
+            starts = [line]
+        retry = {"batch": batch, "task": k, "attempts": line["attempt"], "starts": starts}
+        self.retries.append(retry)
+        if self.on_retry is not None:
+            self.on_retry(job, retry)
+
+    def report(self) -> dict[str, Any]:
+        """What ran where, for a results file: tasks, tasks per node, retries."""
+        return {"tasks": sum(self.tasks_per_node.values()),
+                "tasks_per_node": dict(self.tasks_per_node),
+                "retries": list(self.retries)}
+
+
+def _new_id() -> str:
+    import uuid
+
+    return uuid.uuid4().hex[:12]
 
 
 class _Shared:
@@ -326,16 +431,23 @@ def _share(ray: Any, jobs: Sequence[Any]) -> _Shared:
     return _Shared({i: ray.put(objects[i]) for i, n in seen.items() if n > 1})
 
 
-def _on_node(fn: Callable[[Any], Any], cwd: str, is_tuple: bool, *items: Any
-             ) -> tuple[str, Any]:
-    """The Ray task: (id of the node that ran it, fn(job)), run in the driver's working
+def _on_node(fn: Callable[[Any], Any], cwd: str, start: tuple[Any, str, int], k: int,
+             is_tuple: bool, *items: Any) -> tuple[dict[str, Any], Any]:
+    """The Ray task: (its numbered task line, fn(job)), run in the driver's working
     directory where this node has it (so relative paths, e.g. a model file, mean the same
-    as on the driver; a worker runs one task at a time). See `_Shared.args`."""
+    as on the driver; a worker runs one task at a time). start: (ledger, run id, batch);
+    the task notes its start in the ledger first. See `_Shared.args`."""
     import ray
 
+    ledger, run_id, batch = start
+    line = task_line(run_id, "ray", task=k, batch=batch)
+    try:
+        line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
+    except Exception:  # noqa: BLE001 (unnumbered: the result still counts)
+        line = {**line, "attempt": None, "retry": False}
     job = tuple(items) if is_tuple else items[0]
     enter_directory(cwd)
-    return str(ray.get_runtime_context().get_node_id()), fn(job)
+    return line, fn(job)
 
 
 def enter_directory(cwd: str) -> None:

@@ -411,7 +411,56 @@ def test_evaluate_command_with_seeds_on_ray_equals_local(local_ray, tmp_path: Pa
             "--seeds", "1", "2"]
     assert cli_main([*args, "--workers", "1", "--out", str(tmp_path / "a.json")]) == 0
     assert cli_main([*args, "--ray", "local", "--out", str(tmp_path / "b.json")]) == 0
-    assert "Ray: 4 tasks on 1 node" in capsys.readouterr().out
+    assert "Ray: 4 tasks on 1 node (4)\n" in capsys.readouterr().out
     a = json.loads((tmp_path / "a.json").read_text())
     b = json.loads((tmp_path / "b.json").read_text())
+    ray = b.pop("ray")  # how it ran; everything else equals the local run
+    assert ray["address"] == "local" and ray["tasks"] == 4 and ray["retries"] == []
     assert a == b
+
+
+def _die_once(marker_dir: str, fn, job):  # noqa: ANN001, ANN202 (a test work unit)
+    """fn(job), except that the first attempt at chunk 1 of seed 7 ends its worker process
+    (as a killed worker would) after leaving a mark; its retry then runs normally."""
+    _, _, seed, chunk, _, _ = job
+    mark = Path(marker_dir) / f"{seed}-{chunk}"
+    if seed == 7 and chunk == 1 and not mark.exists():
+        mark.write_text(str(os.getpid()))
+        os._exit(1)
+    return fn(job)
+
+
+def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: Path,  # noqa: ANN001
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    """A chunk whose worker process dies: Ray runs it again, the results equal the local
+    run (nothing lost or counted twice), and the executor records the retry and says so."""
+    import functools
+
+    from asvnav.policies.commands import ray_executor
+    from asvnav.policies.evaluate import EvalRun, evaluate_runs
+
+    scenarios = load_scenarios("paper:obstacles")[:50]
+    runs = [EvalRun(scenarios, PolicySpec("apf"), seed) for seed in (3, 7)]
+    base = evaluate_runs(runs, workers=1, keep_trajectories=False)
+    with ray_executor("local") as ex:
+        assert ex is not None
+
+        def dying_map(fn, jobs, on_done=None):  # noqa: ANN001, ANN202
+            return ex.map(functools.partial(_die_once, str(tmp_path), fn), jobs, on_done)
+
+        on_ray = evaluate_runs(runs, keep_trajectories=False, executor=dying_map)
+    text = capsys.readouterr().out
+    assert json.dumps(on_ray) == json.dumps(base)
+    report = ex.report()
+    assert report["tasks"] == 6  # 2 seeds x 3 chunks, each result once
+    (retry,) = report["retries"]
+    assert retry["task"] == 4 and retry["attempts"] == 2
+    assert retry["chunk"] == {"policy": "apf", "seed": 7, "chunk": 1, "first_index": 20,
+                              "episodes": 20, "first_scenario": scenarios[20].name}
+    first, second = retry["starts"]
+    assert (first["attempt"], second["attempt"]) == (1, 2) and second["retry"]
+    assert first["pid"] == int((tmp_path / "7-1").read_text()) != second["pid"]
+    assert ("Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: attempt 1 on node "
+            f"{first['node'][:8]} was lost") in text
+    assert "Ray: 6 tasks on 1 node (6), 1 retried" in text

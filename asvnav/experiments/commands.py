@@ -130,9 +130,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
         from asvnav.policies.commands import ray_executor
 
-        with ray_executor(args.ray, args.workers) as executor:
-            config.executor = executor
+        with ray_executor(args.ray, args.workers) as ray_ex:
+            config.executor = None if ray_ex is None else ray_ex.map
             results = run_experiment(config)
+        if ray_ex is not None:  # how it ran (the results do not depend on it)
+            results["ray"] = {"address": args.ray, **ray_ex.report()}
         results["command"] = config.command(docs=args.docs)
     figures, _ = draw_figures(results, out / "figures")
     results["figures"] = figures

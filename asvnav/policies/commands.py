@@ -6,12 +6,16 @@ import argparse
 import contextlib
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from asvnav.argtypes import non_negative_int, output_file, positive_int
 from asvnav.errors import UserError
 from asvnav.paths import write_bytes_atomic
+
+if TYPE_CHECKING:
+    from asvnav.cluster import RayExecutor
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -141,21 +145,44 @@ def policy_params(args: argparse.Namespace, policy: str | None = None) -> dict:
 
 @contextlib.contextmanager
 def ray_executor(address: str | None, workers: int | None = None
-                 ) -> Iterator[Callable[..., list] | None]:
-    """None without --ray; else connected to Ray, the Ray executor's map (ray is imported
-    only here)."""
+                 ) -> Iterator[RayExecutor | None]:
+    """None without --ray; else connected to Ray, a RayExecutor for `evaluate_runs`'s
+    chunk jobs (ray is imported only here). A chunk whose first attempt was lost (its
+    worker or node died) prints a one-line notice when its retry finishes; its retry
+    record (`RayExecutor.retries`) gets the chunk's `chunk_info`."""
     if address is None:
         yield None
         return
-    from asvnav.cluster import RayExecutor, connect
+    from tqdm import tqdm
 
-    with connect(address, num_cpus=workers) as info:
-        print(info.describe())
-        executor = RayExecutor()
-        yield executor.map
+    from asvnav.cluster import RayExecutor, connect
+    from asvnav.policies.evaluate import chunk_info
+
+    def on_retry(job: Any, retry: dict[str, Any]) -> None:
+        retry["chunk"] = info = chunk_info(job)
+        tqdm.write(f"Ray: {retry_text(info, retry)}")
+
+    with connect(address, num_cpus=workers) as cluster:
+        print(cluster.describe())
+        executor = RayExecutor(on_retry=on_retry)
+        yield executor
         used = executor.tasks_per_node
+        n = len(executor.retries)
         print(f"Ray: {sum(used.values())} tasks on {len(used)} node"
-              f"{'s' * (len(used) != 1)} ({', '.join(str(n) for n in sorted(used.values()))})")
+              f"{'s' * (len(used) != 1)} ({', '.join(str(n) for n in sorted(used.values()))})"
+              f"{f', {n} retried' if n else ''}")
+
+
+def retry_text(info: dict[str, Any], retry: dict[str, Any]) -> str:
+    """One line about a retried chunk (see `ray_executor`)."""
+    starts = retry["starts"]
+    lost = ", ".join(f"attempt {s.get('attempt')} on node {str(s.get('node'))[:8]}"
+                     for s in starts[:-1])
+    last = starts[-1] if starts else {}
+    return (f"chunk {info['chunk']} of {info['policy']} seed {info['seed']} (episodes "
+            f"{info['first_index']}-{info['first_index'] + info['episodes'] - 1}) was retried:"
+            f" {lost or 'an earlier attempt'} was lost (its worker or node died); attempt "
+            f"{retry['attempts']} on node {str(last.get('node'))[:8]} gave its result")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -202,7 +229,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         args.out = check_output_file("out/results.json", (".json",))
     t0 = time.perf_counter()
-    with ray_executor(args.ray, args.workers) as executor, \
+    with ray_executor(args.ray, args.workers) as ray_ex, \
             tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}",
                  disable=args.no_progress) as bar:
         # every seed's chunks are work units of one executor call (processes or Ray)
@@ -210,7 +237,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         per_seed = dict(zip(seeds, evaluate_runs(
             runs, time_limit=args.time_limit, workers=args.workers,
             keep_trajectories=not args.no_trajectories, progress=bar.update,
-            executor=executor), strict=True))
+            executor=None if ray_ex is None else ray_ex.map), strict=True))
     wall = time.perf_counter() - t0
     summaries = {seed: summarize(recs) for seed, recs in per_seed.items()}
     out: dict = {
@@ -233,6 +260,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                              for k, v in summaries.items()})
         table = format_seeds_table(over, title=f"{title} (seeds {' '.join(map(str, seeds))}, "
                                                f"{len(scenarios)} episodes each, {wall:.1f} s)")
+    if ray_ex is not None:  # how it ran (the results above do not depend on it)
+        out["ray"] = {"address": args.ray, **ray_ex.report()}
     path = Path(args.out)
     write_bytes_atomic(path, json.dumps(out).encode())
     print(table)

@@ -221,6 +221,15 @@ def _run_chunk_timed(args: tuple[list[Scenario], PolicySpec, int, int, int, bool
     return records, time.perf_counter() - t0
 
 
+def chunk_info(job: tuple[list[Scenario], PolicySpec, int, int, int, bool]) -> dict[str, Any]:
+    """What a chunk job of `evaluate_runs` evaluates (for a retry's record): policy, seed,
+    chunk number, its first episode index and episode count, its first scenario's name."""
+    scenarios, spec, seed, chunk_id, _, _ = job
+    return {"policy": spec.name, "seed": seed, "chunk": chunk_id,
+            "first_index": chunk_id * CHUNK, "episodes": len(scenarios),
+            "first_scenario": scenarios[0].name if scenarios else None}
+
+
 #: A "map over work units": executor(fn, jobs, on_done) -> [fn(job) for job in jobs], in job
 #: order, calling on_done(k) as job k finishes. `process_map` is the local one; a Ray
 #: executor (`asvnav.cluster.RayExecutor.map`) runs each job as a Ray task. The jobs and

@@ -47,8 +47,6 @@ import json
 import math
 import os
 import re
-import socket
-import sys
 import threading
 import time
 import tomllib
@@ -58,6 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from asvnav.cluster import number_attempt, task_line
 from asvnav.errors import UserError
 from asvnav.training import config as C
 
@@ -167,16 +166,6 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _node_id() -> str:
-    ray = sys.modules.get("ray")  # never imported here: a local sweep does not load ray
-    try:
-        if ray is not None and ray.is_initialized():
-            return str(ray.get_runtime_context().get_node_id())
-    except Exception:  # noqa: BLE001 (only a label)
-        pass
-    return socket.gethostname()
-
-
 def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     """Decide how the seed starts: (resume, from step). A run that died before its first
     checkpoint starts over (its task lines are kept). Raises UserError if the directory
@@ -204,17 +193,14 @@ def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
 
 
 def _record_task(job: SeedJob, step: int, resume: bool) -> int:
-    """Append this start's task line to metrics.jsonl; returns the attempt number within
-    this sweep invocation (2+ is a retry)."""
+    """Append this start's task line (`asvnav.cluster.task_line`) to metrics.jsonl;
+    returns the attempt number within this sweep invocation (2+ is a retry)."""
     path = Path(job.run_dir) / METRICS
-    attempt = 1 + sum(1 for r in _read_lines(path) if r.get("event") == "task"
-                      and r.get("sweep_id") == job.sweep_id)
-    row = {"step": step, "time": time.time(), "event": "task", "sweep_id": job.sweep_id,
-           "executor": job.executor, "attempt": attempt, "retry": attempt > 1,
-           "node": _node_id(), "pid": os.getpid(), "resume_from": step if resume else None}
+    row = number_attempt(_read_lines(path), task_line(
+        job.sweep_id, job.executor, step=step, resume_from=step if resume else None))
     with open(path, "a") as fh:
         fh.write(json.dumps(row) + "\n")
-    return attempt
+    return int(row["attempt"])
 
 
 def _reporter(job: SeedJob, total: int, stop: threading.Event) -> None:
@@ -391,16 +377,13 @@ class _Board:
 
 def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
              note: Callable[[str], None]) -> list[dict[str, Any]]:
-    from asvnav.cluster import HeadLostError, _task_error, connect, head_lost
+    from asvnav.cluster import HeadLostError, _task_error, connect, driver_actor, head_lost
 
     with connect(address) as info:
         import ray
-        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         note(info.describe())
-        here = ray.get_runtime_context().get_node_id()
-        board = ray.remote(num_cpus=0)(_Board).options(
-            scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=True)).remote()
+        board = driver_actor(ray, _Board)
         remote = ray.remote(run_seed)
         pending: dict[Any, int] = {}
         for k, job in enumerate(jobs):
