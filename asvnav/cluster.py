@@ -20,7 +20,7 @@ Attempts: every start of a task is a *task line* (`task_line`: node, pid, time),
 by `number_attempt` against the earlier starts of the same task in this invocation (2+ is
 a retry). A training seed keeps its lines in its metrics.jsonl (`asvnav.training.sweep`);
 the executor's tasks, which have no run directory, keep theirs in a `TaskLedger` actor on
-the driver's node, and the executor lists the retried tasks (`RayExecutor.retries`).
+the head node, and the executor lists the retried tasks (`RayExecutor.retries`).
 """
 
 from __future__ import annotations
@@ -246,7 +246,7 @@ def number_attempt(earlier: Sequence[dict[str, Any]], line: dict[str, Any]
 
 
 class TaskLedger:
-    """Ray actor (on the driver's node): the task lines of every task, by key."""
+    """Ray actor (on the head node, `head_actor`): the task lines of every task, by key."""
 
     def __init__(self) -> None:
         self.lines: dict[Any, list[dict[str, Any]]] = {}
@@ -263,14 +263,19 @@ class TaskLedger:
         return self.lines.get(key, [])
 
 
-def driver_actor(ray: Any, cls: type) -> Any:
-    """A 0-CPU actor of class cls placed on the driver's node where it can be (it lives
-    as long as the driver, not as a worker node)."""
+def head_actor(ray: Any, cls: type) -> Any:
+    """A 0-CPU actor of class cls on the head node (where the GCS runs: if it goes, the
+    command ends anyway, see `HeadWatchdog`), else on the driver's node.
+
+    Not simply the driver's node: on one host every node has the same address, and the
+    driver may be attached to a worker node's raylet, which a fault test kills."""
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    here = ray.get_runtime_context().get_node_id()
+    head = next((n["NodeID"] for n in ray.nodes() if n.get("Alive")
+                 and "node:__internal_head__" in n.get("Resources", {})),
+                ray.get_runtime_context().get_node_id())
     return ray.remote(num_cpus=0)(cls).options(
-        scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=True)).remote()
+        scheduling_strategy=NodeAffinitySchedulingStrategy(head, soft=True)).remote()
 
 
 def _info(ray: Any, address: str) -> ClusterInfo:
@@ -339,7 +344,7 @@ class RayExecutor:
             self._remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
                                       retry_exceptions=False)(_on_node)
         if self._ledger is None:
-            self._ledger = driver_actor(ray, TaskLedger)
+            self._ledger = head_actor(ray, TaskLedger)
         fn_ref = ray.put(fn)
         cwd = os.getcwd()
         parts = _share(ray, jobs)

@@ -7,7 +7,10 @@ worker nodes of 1 CPU, separate processes, in a loopback-only network namespace)
   completes, nothing is counted twice or lost, and the result still equals the local run
   (the runs save their replay buffers, so a resume continues bit for bit);
 - the head is killed mid-sweep: the command says so and exits 3; a re-run on a new
-  cluster keeps the finished seeds, resumes the rest, and the result equals the local run.
+  cluster keeps the finished seeds, resumes the rest, and the result equals the local run;
+- one worker node is killed while it evaluates a chunk (`asvnav evaluate --ray`): the
+  chunk is retried on the other node, the command completes, its results equal the local
+  run, and the retry is in its output (JSON and a notice line).
 
 Slow (each starts a cluster: ~20 s, and trains); needs root and `ip netns` (skips
 otherwise, fails with ASVNAV_TEST_NETNS=require). The figures are printed (run with -s to see them).
@@ -301,3 +304,75 @@ def test_sweep_without_a_shared_file_system(local_sweep: Path, tmp_path: Path) -
         assert _evals(run) == _evals(ref)
         assert _same_weights(_weights(run), _weights(ref))
     assert "| base | 2 (2) |" in (out / "results.md").read_text()
+
+
+def _running_task(node: object) -> list[int]:
+    """The node's worker processes that are running an executor task (Ray titles a
+    worker by what it runs: `ray::_on_node` during a task, `ray::IDLE` between tasks)."""
+    busy = []
+    for pid in node.pids():  # type: ignore[attr-defined]
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                title = fh.read().split(b"\0")[0]
+        except OSError:
+            continue
+        if title.startswith(b"ray::_on_node"):
+            busy.append(pid)
+    return busy
+
+
+def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> None:
+    local_json, ray_json = tmp_path / "local.json", tmp_path / "ray.json"
+    args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "500", "--policy",
+            "iqn", "--model", "models/iqn.onnx", "--no-trajectories", "--seed", "5",
+            "--no-progress"]
+    t0 = time.perf_counter()
+    r = subprocess.run([ASVNAV, *args, "--workers", "1", "--out", str(local_json)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    t_local = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-2000:]
+    log = open(tmp_path / "driver.log", "w")  # noqa: SIM115
+    t0 = time.perf_counter()
+    driver = cluster.popen(ASVNAV, *args, "--ray", cluster.address, "--out", str(ray_json),
+                           stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    victim = cluster.nodes[1]
+    try:
+        _wait_for(lambda: _running_task(victim), 300, "the worker node never ran a chunk")
+        t_first = time.perf_counter()
+        # later, once it has also finished chunks (whose results must not be run again)
+        busy = _wait_for(lambda: time.perf_counter() - t_first > 4 and _running_task(victim),
+                         300, "the worker node stopped running chunks")
+        t_kill = time.perf_counter() - t0
+        assert driver.poll() is None, "the evaluation ended before the kill"
+        killed = victim.kill()  # every process of the node, SIGKILL, mid-chunk
+        rc = driver.wait(timeout=600)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        log.close()
+    t_ray = time.perf_counter() - t0
+    text = (tmp_path / "driver.log").read_text()
+    assert rc == 0, text[-3000:]
+    a, b = json.loads(local_json.read_text()), json.loads(ray_json.read_text())
+    # nothing lost, nothing counted twice: every episode once, as in the local run
+    assert [e["index"] for e in b["episodes"]] == list(range(500))
+    assert a["episodes"] == b["episodes"] and a["summary"] == b["summary"]
+    ray = b["ray"]
+    assert ray["address"] == cluster.address and ray["tasks"] == 25  # one result per chunk
+    assert ray["retries"], text[-3000:]
+    for retry in ray["retries"]:
+        first, last = retry["starts"][0], retry["starts"][-1]
+        assert first["attempt"] == 1 and last["attempt"] == retry["attempts"] >= 2
+        assert first["pid"] in killed and last["pid"] not in killed
+        assert last["node"] != first["node"] and retry["chunk"]["seed"] == 5
+    assert any(rt["starts"][0]["pid"] in busy for rt in ray["retries"])
+    chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
+    dead = ray["retries"][0]["starts"][0]["node"]  # its results before the kill are kept
+    before = ray["tasks_per_node"].get(dead, 0)
+    assert text.count("was retried:") == len(chunks)
+    assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text
+    print(f"\nevaluation, 500 episodes (25 chunks): local 1 process {t_local:.1f} s; on 2 "
+          f"one-CPU nodes, node {victim.name} killed ({len(killed)} processes) at "
+          f"{t_kill:.1f} s while it ran a chunk, after {before} chunks of its own; chunk(s) "
+          f"{chunks} retried on the other node; complete after {t_ray:.1f} s, equal to the "
+          "local run")

@@ -377,13 +377,13 @@ class _Board:
 
 def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
              note: Callable[[str], None]) -> list[dict[str, Any]]:
-    from asvnav.cluster import HeadLostError, _task_error, connect, driver_actor, head_lost
+    from asvnav.cluster import HeadLostError, _task_error, connect, head_actor, head_lost
 
     with connect(address) as info:
         import ray
 
         note(info.describe())
-        board = driver_actor(ray, _Board)
+        board = head_actor(ray, _Board)
         remote = ray.remote(run_seed)
         pending: dict[Any, int] = {}
         for k, job in enumerate(jobs):
