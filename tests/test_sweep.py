@@ -239,7 +239,16 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "out"
     f = _write_sweep(tmp_path / "s.toml", out, seeds="1")
-    assert cli_main(["sweep", str(f), "--no-progress", "--until", "600"]) == 0
+    # two processes: this one shows a bar per seed (steps, eval, time left) and overall
+    assert cli_main(["sweep", str(f), "--procs", "2", "--until", "600"]) == 0
+    got = capsys.readouterr()
+    for name in ("algo=iqn", "algo=dqn"):
+        assert f"{name}/seed-1: step 600, stopped, last eval success 0." in got.out
+        bars = [x for x in got.err.replace("\r", "\n").splitlines()
+                if x.startswith(f"{name}/seed-1:")]
+        assert any("600/600" in x and "eval=0." in x for x in bars), bars[-3:]
+    assert any("2 seeds:" in x and "1.20k/1.20k" in x and "done=2/2" in x
+               for x in got.err.replace("\r", "\n").splitlines()), got.err[-500:]
     # stopped at 600 of 1200 steps: a second run resumes both seeds and finishes them
     assert cli_main(["sweep", str(f), "--no-progress"]) == 0
     text = capsys.readouterr().out

@@ -203,37 +203,54 @@ def _record_task(job: SeedJob, step: int, resume: bool) -> int:
     return int(row["attempt"])
 
 
-def _reporter(job: SeedJob, total: int, stop: threading.Event) -> None:
-    """Send the run's progress (from its metrics.jsonl) to the board every second."""
-    path = Path(job.run_dir) / METRICS
-    info: dict[str, Any] = {"step": 0, "total": total, "eval": None, "sps": None}
-    offset = 0
-    while not stop.wait(1.0):
+class _Tail:
+    """Follows a run's metrics.jsonl: its progress (step, total, last eval success,
+    steps/s) from the lines added since the last poll."""
+
+    def __init__(self, path: Path, total: int) -> None:
+        self.path = path
+        self.info: dict[str, Any] = {"step": 0, "total": total, "eval": None, "sps": None}
+        self.offset = 0
+
+    def poll(self) -> dict[str, Any] | None:
+        """The progress if new complete lines were written, else None."""
         try:
-            with open(path) as fh:
-                fh.seek(offset)
+            if self.path.stat().st_size < self.offset:  # rewritten (a run started over)
+                self.offset = 0
+            with open(self.path, "rb") as fh:
+                fh.seek(self.offset)
                 chunk = fh.read()
         except OSError:
-            continue
-        last_nl = chunk.rfind("\n")
+            return None
+        last_nl = chunk.rfind(b"\n")
         if last_nl < 0:
-            continue
-        offset += len(chunk[:last_nl + 1].encode())
+            return None
+        self.offset += last_nl + 1
         for line in chunk[:last_nl + 1].splitlines():
             try:
                 row = json.loads(line)
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 continue
             if not isinstance(row, dict):
                 continue
             if isinstance(row.get("step"), int):
-                info["step"] = row["step"]
+                self.info["step"] = row["step"]
             if "eval/success_rate" in row:
-                info["eval"] = row["eval/success_rate"]
+                self.info["eval"] = row["eval/success_rate"]
             if "charts/steps_per_s" in row:
-                info["sps"] = row["charts/steps_per_s"]
+                self.info["sps"] = row["charts/steps_per_s"]
+        return dict(self.info)
+
+
+def _reporter(job: SeedJob, total: int, stop: threading.Event) -> None:
+    """Send the run's progress (from its metrics.jsonl) to the board every second."""
+    tail = _Tail(Path(job.run_dir) / METRICS, total)
+    while not stop.wait(1.0):
+        info = tail.poll()
+        if info is None:
+            continue
         try:
-            job.board.update.remote(job.label, dict(info))
+            job.board.update.remote(job.label, info)
         except Exception:  # noqa: BLE001 (progress is best effort)
             return
 
@@ -341,7 +358,7 @@ def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1
     if todo:
         sub = [jobs[k] for k in todo]
         if ray_address is None:
-            out = _run_local(sub, procs)
+            out = _run_local(sub, procs, progress)
         else:
             out = _run_ray(sub, ray_address, progress, note)
         for k, res in zip(todo, out, strict=True):
@@ -350,16 +367,34 @@ def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1
     return [r for r in results if r is not None]
 
 
-def _run_local(jobs: list[SeedJob], procs: int) -> list[dict[str, Any]]:
+def _run_local(jobs: list[SeedJob], procs: int, progress: bool) -> list[dict[str, Any]]:
+    """In this process (the trainer's own progress bar), or in `procs` processes: then
+    this process shows the same bars as a Ray sweep, from the runs' metrics.jsonl."""
     for job in jobs:
         job.executor = "local"
         Path(job.run_dir).mkdir(parents=True, exist_ok=True)
-    if procs > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+    if procs <= 1 or len(jobs) <= 1:
+        return [run_seed(job) for job in jobs]
+    import multiprocessing as mp
 
+    view = _Progress(jobs, enabled=progress)
+    tails = {j.label: _Tail(Path(j.run_dir) / METRICS, int(j.config["total_steps"]))
+             for j in jobs}
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    try:
         with mp.get_context("spawn").Pool(min(procs, len(jobs))) as pool:
-            return pool.map(run_seed, jobs, chunksize=1)
-    return [run_seed(job) for job in jobs]
+            pending = {k: pool.apply_async(run_seed, (dataclasses.replace(j, progress=False),))
+                       for k, j in enumerate(jobs)}
+            while pending:
+                next(iter(pending.values())).wait(1.0)
+                for k in [k for k, r in pending.items() if r.ready()]:
+                    results[k] = pending.pop(k).get()  # the seed's own error, if any
+                    view.finished(jobs[k], results[k])  # type: ignore[arg-type]
+                view.update({label: info for label, tail in tails.items()
+                             if (info := tail.poll()) is not None})
+    finally:
+        view.close()
+    return [r for r in results if r is not None]
 
 
 class _Board:
