@@ -473,3 +473,16 @@ def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: 
     assert ("Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: attempt 1 on node "
             f"{first['node'][:8]} was lost") in text
     assert "Ray: 6 tasks on 1 node (6), 1 retried" in text
+
+
+def test_experiment_command_on_ray_says_how_it_ran(local_ray, tmp_path: Path,  # noqa: ANN001
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """`asvnav experiment --ray`: results.json says how it ran under "ray" (tasks, nodes,
+    retries: none here)."""
+    assert cli_main(["experiment", "--set", "obstacles", "--episodes-per-level", "4",
+                     "--methods", "apf", "--ray", "local", "--out", str(tmp_path / "e"),
+                     "--no-progress"]) == 0
+    assert "Ray: 1 tasks on 1 node (1)\n" in capsys.readouterr().out
+    ray = json.loads((tmp_path / "e" / "results.json").read_text())["ray"]
+    assert ray["address"] == "local" and ray["tasks"] == 1 and ray["retries"] == []
+    assert list(ray["tasks_per_node"].values()) == [1]
