@@ -239,7 +239,16 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "out"
     f = _write_sweep(tmp_path / "s.toml", out, seeds="1")
-    assert cli_main(["sweep", str(f), "--no-progress", "--until", "600"]) == 0
+    # two processes: this one shows a bar per seed (steps, eval, time left) and overall
+    assert cli_main(["sweep", str(f), "--procs", "2", "--until", "600"]) == 0
+    got = capsys.readouterr()
+    for name in ("algo=iqn", "algo=dqn"):
+        assert f"{name}/seed-1: step 600, stopped, last eval success 0." in got.out
+        bars = [x for x in got.err.replace("\r", "\n").splitlines()
+                if x.startswith(f"{name}/seed-1:")]
+        assert any("600/600" in x and "eval=0." in x for x in bars), bars[-3:]
+    assert any("2 seeds:" in x and "1.20k/1.20k" in x and "done=2/2" in x
+               for x in got.err.replace("\r", "\n").splitlines()), got.err[-500:]
     # stopped at 600 of 1200 steps: a second run resumes both seeds and finishes them
     assert cli_main(["sweep", str(f), "--no-progress"]) == 0
     text = capsys.readouterr().out
@@ -411,7 +420,69 @@ def test_evaluate_command_with_seeds_on_ray_equals_local(local_ray, tmp_path: Pa
             "--seeds", "1", "2"]
     assert cli_main([*args, "--workers", "1", "--out", str(tmp_path / "a.json")]) == 0
     assert cli_main([*args, "--ray", "local", "--out", str(tmp_path / "b.json")]) == 0
-    assert "Ray: 4 tasks on 1 node" in capsys.readouterr().out
+    assert "Ray: 4 tasks on 1 node (4)\n" in capsys.readouterr().out
     a = json.loads((tmp_path / "a.json").read_text())
     b = json.loads((tmp_path / "b.json").read_text())
+    ray = b.pop("ray")  # how it ran; everything else equals the local run
+    assert ray["address"] == "local" and ray["tasks"] == 4 and ray["retries"] == []
     assert a == b
+
+
+def _die_once(marker_dir: str, fn, job):  # noqa: ANN001, ANN202 (a test work unit)
+    """fn(job), except that the first attempt at chunk 1 of seed 7 ends its worker process
+    (as a killed worker would) after leaving a mark; its retry then runs normally."""
+    _, _, seed, chunk, _, _ = job
+    mark = Path(marker_dir) / f"{seed}-{chunk}"
+    if seed == 7 and chunk == 1 and not mark.exists():
+        mark.write_text(str(os.getpid()))
+        os._exit(1)
+    return fn(job)
+
+
+def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: Path,  # noqa: ANN001
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    """A chunk whose worker process dies: Ray runs it again, the results equal the local
+    run (nothing lost or counted twice), and the executor records the retry and says so."""
+    import functools
+
+    from asvnav.policies.commands import ray_executor
+    from asvnav.policies.evaluate import EvalRun, evaluate_runs
+
+    scenarios = load_scenarios("paper:obstacles")[:50]
+    runs = [EvalRun(scenarios, PolicySpec("apf"), seed) for seed in (3, 7)]
+    base = evaluate_runs(runs, workers=1, keep_trajectories=False)
+    with ray_executor("local") as ex:
+        assert ex is not None
+
+        def dying_map(fn, jobs, on_done=None):  # noqa: ANN001, ANN202
+            return ex.map(functools.partial(_die_once, str(tmp_path), fn), jobs, on_done)
+
+        on_ray = evaluate_runs(runs, keep_trajectories=False, executor=dying_map)
+    text = capsys.readouterr().out
+    assert json.dumps(on_ray) == json.dumps(base)
+    report = ex.report()
+    assert report["tasks"] == 6  # 2 seeds x 3 chunks, each result once
+    (retry,) = report["retries"]
+    assert retry["task"] == 4 and retry["attempts"] == 2
+    assert retry["chunk"] == {"policy": "apf", "seed": 7, "chunk": 1, "first_index": 20,
+                              "episodes": 20, "first_scenario": scenarios[20].name}
+    first, second = retry["starts"]
+    assert (first["attempt"], second["attempt"]) == (1, 2) and second["retry"]
+    assert first["pid"] == int((tmp_path / "7-1").read_text()) != second["pid"]
+    assert ("Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: attempt 1 on node "
+            f"{first['node'][:8]} was lost") in text
+    assert "Ray: 6 tasks on 1 node (6), 1 retried" in text
+
+
+def test_experiment_command_on_ray_says_how_it_ran(local_ray, tmp_path: Path,  # noqa: ANN001
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """`asvnav experiment --ray`: results.json says how it ran under "ray" (tasks, nodes,
+    retries: none here)."""
+    assert cli_main(["experiment", "--set", "obstacles", "--episodes-per-level", "4",
+                     "--methods", "apf", "--ray", "local", "--out", str(tmp_path / "e"),
+                     "--no-progress"]) == 0
+    assert "Ray: 1 tasks on 1 node (1)\n" in capsys.readouterr().out
+    ray = json.loads((tmp_path / "e" / "results.json").read_text())["ray"]
+    assert ray["address"] == "local" and ray["tasks"] == 1 and ray["retries"] == []
+    assert list(ray["tasks_per_node"].values()) == [1]
