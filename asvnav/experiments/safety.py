@@ -75,6 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    choices=("constant", "linear", "vortex", "learned", "linear+learned"),
                    help="the layer's current model: constant, linear, vortex, learned or "
                    "linear+learned")
+    p.add_argument("--shield-current-model", default=None, metavar="FILE",
+                   help="the learned current predictor's file (default: the shipped "
+                   "models/current-grid.npz)")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -93,7 +96,7 @@ def _method_params(name: str, args: argparse.Namespace) -> dict[str, Any]:
     if not name.endswith("+shield"):
         return {}
     params = dict(SHIELD_DEFAULTS)
-    for key in ("horizon", "margin", "margin_per_current", "current"):
+    for key in ("horizon", "margin", "margin_per_current", "current", "current_model"):
         value = getattr(args, f"shield_{key}", None)
         if value is not None:
             params[f"shield_{key}"] = value
