@@ -247,8 +247,8 @@ def test_train_current_writes_a_predictor_that_beats_a_constant_current(tmp_path
 
 def test_the_layers_grid_points_are_the_predictors_grid():
     """The layer computes only the grid points its prediction reads (`_grid_point`, from
-    the last hidden layer): each equals `predict`'s, and `hidden` with reused buffers
-    equals a fresh call."""
+    the last hidden layer): each agrees with `predict`'s to float32 precision (it sums
+    exact float64 products), and `hidden` with reused buffers equals a fresh call."""
     from asvnav.policies.shield import _grid_point
 
     p = load_current_model(None)
@@ -272,3 +272,14 @@ def test_the_layers_grid_points_are_the_predictors_grid():
         got[0, 0, :] = 99.0  # a point already done is left as it is
         _grid_point(got, done, hid[b], w2g, b2g, 0, 0)
         assert (got[0, 0] == 99.0).all()
+
+
+def test_weights_beyond_the_bound_are_refused(tmp_path):
+    """Finite but huge weights could overflow the float32 network: refused."""
+    from asvnav.policies.current_model import MAX_WEIGHT
+
+    p = _small()
+    w = {k: v.copy() for k, v in p._w.items()}
+    w["w1"][0, 0] = 2 * MAX_WEIGHT
+    with pytest.raises(ValueError, match="beyond"):
+        CurrentPredictor(p.spec, w)

@@ -244,3 +244,83 @@ def test_the_safety_commands_help_states_the_layers_defaults():
     choices = next(a.choices for a in parser._subparsers._group_actions[0].choices[  # type: ignore[union-attr]
         "safety"]._actions if a.dest == "shield_current")
     assert tuple(choices) == CURRENT_MODELS
+
+
+def test_values_the_protocol_accepts_never_break_the_layer():
+    """Every observation value at float32's limits (what `decode_obs` lets through), in a
+    vessel's memory and in its newest sample: the default layer neither crashes nor reads
+    outside its grid, its single and batched decisions agree, and a sample that makes the
+    prediction meaningless (NaN) never counts as safe."""
+    from asvnav.protocol import FLOAT32_MAX
+
+    o = np.zeros(39)
+    o[0:4] = (20.0, 0.0, 1.5, 0.0)
+    o[4:7] = (2.5, 0.0, 1.0)  # an obstacle dead ahead
+    o[19:23] = (6.0, 3.0, -1.0, 0.0)  # a vessel ahead, to port
+    one, batched = make_policy("apf+shield"), make_policy("apf+shield")
+    ep = 0
+    for i in range(39):
+        for v in (FLOAT32_MAX, -FLOAT32_MAX, 1e30):
+            ep += 1
+            for step in range(4):
+                q = o.copy()
+                if step == 1:
+                    q[i] = v
+                key = (ep, 0, step)
+                a = one.decide_one(q, q.tolist(), key)
+                b = int(batched.act_keyed(q[None], np.array([key]))[0])
+                assert a == b and 0 <= a < 9
+                assert one.last_none_safe.tolist() == batched.last_none_safe.tolist()
+    # a current of 3e38 m/s: the predicted paths are NaN, so no action is safe
+    sh = ShieldedPolicy(None)
+    q = o.copy()
+    q[3] = 3e38
+    sh.filter(q[None], np.array([[0, 0, 0]]), np.array([8]), np.eye(9)[[8]])
+    assert sh.last_none_safe.tolist() == [True]
+
+
+_PARITY = """
+import json, sys
+import numpy as np
+from asvnav.policies.base import make_policy
+from asvnav.sim import kernels
+rng = np.random.default_rng(4)
+obs = np.zeros((16, 39))
+obs[:, 0:4] = rng.normal(size=(16, 4)) * (10.0, 10.0, 1.0, 1.0)
+obs[:, 4:7] = (3.0, 0.5, 1.0)
+obs[:, 19:23] = rng.normal(size=(16, 4)) * (4.0, 4.0, 1.0, 1.0)
+obs[7, 3] = 3e38  # a hostile current (NaN paths)
+p = make_policy("apf+shield")
+out = []
+for i, o in enumerate(obs):
+    a = p.decide_one(o, o.tolist(), (0, 0, i))
+    b, info = p.act_with_info(o[None], np.array([[1, 0, i]]))
+    out.append([a, int(b[0]), info["shield_clearance"][0].tolist()])
+print(json.dumps([kernels.HAVE_NUMBA, out]))
+"""
+
+
+def test_the_pure_python_layer_decides_as_the_compiled_one():
+    """Without numba (ASVNAV_NO_JIT=1) the layer's kernels run as Python: the same
+    decisions and clearances, also for a hostile sample."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    def run(no_jit: bool) -> list:
+        env = dict(os.environ)
+        env.pop("ASVNAV_NO_JIT", None)
+        if no_jit:
+            env["ASVNAV_NO_JIT"] = "1"
+        res = subprocess.run([sys.executable, "-c", _PARITY], env=env, capture_output=True,
+                             text=True, check=True, timeout=600)
+        jit, out = json.loads(res.stdout.strip().splitlines()[-1])
+        assert jit is not no_jit
+        return out
+
+    compiled, python = run(False), run(True)
+    assert [r[:2] for r in compiled] == [r[:2] for r in python]
+    assert any(r[0] != 4 for r in compiled)  # not one action throughout
+    np.testing.assert_allclose(np.array([r[2] for r in compiled]),
+                               np.array([r[2] for r in python]), rtol=1e-12, atol=1e-12)

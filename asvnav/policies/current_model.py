@@ -34,6 +34,9 @@ from asvnav.paths import FileRefused, read_regular_file
 FORMAT = 1
 #: Largest predictor file (bytes), and largest uncompressed size of its members.
 MAX_BYTES = 16_000_000
+#: Largest magnitude of a weight or bias: trained ones are of order 1; with the layer's
+#: bounded inputs this keeps every float32 product finite.
+MAX_WEIGHT = 1e4
 #: Layer arrays of the file.
 LAYERS = ("w0", "b0", "w1", "b1", "w2", "b2")
 #: File name of the shipped predictor.
@@ -97,6 +100,8 @@ class CurrentPredictor:
                 raise ValueError(f"array {k} has shape {w[k].shape}, expected {shape}")
             if not np.isfinite(w[k]).all():
                 raise ValueError(f"array {k} has non-finite values")
+            if w[k].size and np.abs(w[k]).max() > MAX_WEIGHT:
+                raise ValueError(f"array {k} has values beyond +-{MAX_WEIGHT:g}")
         self._w = w
         scale = np.tile([spec.pos_scale, spec.pos_scale, spec.cur_scale, spec.cur_scale],
                         spec.history)

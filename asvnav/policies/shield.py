@@ -113,12 +113,26 @@ def vortex_fit(u0, v0, a, b, sx, sy):
 SRC_LINEAR, SRC_VORTEX, SRC_GRID, SRC_FIELD = 0, 1, 2, 3
 
 
+#: Bound of the predictor's input values (m, m/s): far beyond any real one, it keeps a
+#: hostile observation's values from overflowing the network's float32.
+FEATURE_BOUND = 1e4
+
+
+@jit
+def _bound(v):
+    """v clipped to [-FEATURE_BOUND, FEATURE_BOUND] (a NaN gives -FEATURE_BOUND)."""
+    if v < FEATURE_BOUND:
+        return v if v > -FEATURE_BOUND else -FEATURE_BOUND
+    return FEATURE_BOUND
+
+
 @jit
 def _grid_point(grd, done, hid, w2g, b2g, i, j):
     """Fill grid point (i, j) of grd [G, G, 2] from the predictor's last hidden layer
     hid float32 [H] and its output weights w2g float32 [G, G, 2, H], biases b2g [G, G, 2],
-    unless done [G, G] says it is filled. Eight partial sums in float64 (the same in
-    Python and compiled)."""
+    unless done [G, G] says it is filled. Eight partial sums of exact float64 products
+    (np.float64, not float(), which numba leaves float32), the same in Python and
+    compiled."""
     if done[i, j]:
         return
     H = hid.shape[0]
@@ -127,17 +141,17 @@ def _grid_point(grd, done, hid, w2g, b2g, i, j):
         a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
         k = 0
         while k + 8 <= H:
-            a0 += float(hid[k]) * float(w[k])
-            a1 += float(hid[k + 1]) * float(w[k + 1])
-            a2 += float(hid[k + 2]) * float(w[k + 2])
-            a3 += float(hid[k + 3]) * float(w[k + 3])
-            a4 += float(hid[k + 4]) * float(w[k + 4])
-            a5 += float(hid[k + 5]) * float(w[k + 5])
-            a6 += float(hid[k + 6]) * float(w[k + 6])
-            a7 += float(hid[k + 7]) * float(w[k + 7])
+            a0 += np.float64(hid[k]) * np.float64(w[k])
+            a1 += np.float64(hid[k + 1]) * np.float64(w[k + 1])
+            a2 += np.float64(hid[k + 2]) * np.float64(w[k + 2])
+            a3 += np.float64(hid[k + 3]) * np.float64(w[k + 3])
+            a4 += np.float64(hid[k + 4]) * np.float64(w[k + 4])
+            a5 += np.float64(hid[k + 5]) * np.float64(w[k + 5])
+            a6 += np.float64(hid[k + 6]) * np.float64(w[k + 6])
+            a7 += np.float64(hid[k + 7]) * np.float64(w[k + 7])
             k += 8
         while k < H:
-            a0 += float(hid[k]) * float(w[k])
+            a0 += np.float64(hid[k]) * np.float64(w[k])
             k += 1
         grd[i, j, c] = b2g[i, j, c] + (((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)))
     done[i, j] = True
@@ -179,8 +193,12 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
                 cu -= g * dy
                 cv += g * dx
         elif mode == SRC_GRID:
-            fx = min(max((x - g0) / gs, 0.0), ng - 1.000001)
-            fy = min(max((y - g0) / gs, 0.0), ng - 1.000001)
+            # held at the border; a non-finite position (from hostile inputs) reads the
+            # first point, never outside the grid
+            fx = (x - g0) / gs
+            fy = (y - g0) / gs
+            fx = min(fx, ng - 1.000001) if fx > 0.0 else 0.0
+            fy = min(fy, ng - 1.000001) if fy > 0.0 else 0.0
             i = int(fx)
             j = int(fy)
             tx = fx - i
@@ -240,9 +258,9 @@ def _advance(x, y, ch, sh, s, t, cmin, tv, a_cmd, cw, sw, nsub, dt, vmax, k_drag
             d = math.sqrt((x - qx) ** 2 + (y - qy) ** 2) - rv
             if d < c:
                 c = d
-        if c < cmin:
-            cmin = c
-        if c < margin and tv == never:
+        if c < cmin or c != c:
+            cmin = c  # a NaN (from hostile inputs) sticks: unsafe
+        if (c < margin or c != c) and tv == never:
             tv = t
     return x, y, ch, sh, s, t, cmin, tv
 
@@ -400,20 +418,20 @@ def _shield_prepare(obs, slots, fresh, mem, dt, nsub, vmax, acc, ang, model, rid
                         dy = mem[slot, M_Q + 2 * h + 1] - pgy
                         cu = mem[slot, M_C + 2 * h]
                         cv = mem[slot, M_C + 2 * h + 1]
-                        feat[b, h, 0] = ct * dx + st * dy
-                        feat[b, h, 1] = -st * dx + ct * dy
-                        feat[b, h, 2] = ct * cu + st * cv
-                        feat[b, h, 3] = -st * cu + ct * cv
+                        feat[b, h, 0] = _bound(ct * dx + st * dy)
+                        feat[b, h, 1] = _bound(-st * dx + ct * dy)
+                        feat[b, h, 2] = _bound(ct * cu + st * cv)
+                        feat[b, h, 3] = _bound(-st * cu + ct * cv)
                         fmask[b, h] = 1.0
                     else:
                         for c in range(4):
                             feat[b, h, c] = 0.0
                         fmask[b, h] = 0.0
         elif want_feat:
-            feat[b, 0, 0] = sx
-            feat[b, 0, 1] = sy
-            feat[b, 0, 2] = cx0
-            feat[b, 0, 3] = cy0
+            feat[b, 0, 0] = _bound(sx)
+            feat[b, 0, 1] = _bound(sy)
+            feat[b, 0, 2] = _bound(cx0)
+            feat[b, 0, 3] = _bound(cy0)
             fmask[b, 0] = 1.0
             for h in range(1, H):
                 for c in range(4):
@@ -567,16 +585,20 @@ def _shield_rows(obs, state, scores, base_act, dt, nsub, vmax, acc, ang, r_self,
             # decision (as the full pass would find), and the other actions are not needed
             c_ba = 1e9
             t_ba = never
+            safe = True
             for m in range(n_src):
                 c, t = _first_action(ba, order, sp, st, srcs[m], dt, nsub, n_steps, vmax,
                                      acc, ang, k_drag, max_c, ox, oy, orad, no, px0, py0,
-                                     pvx, pvy, nv, rv, margin, never, grd, dn, hd, w2g, b2g, g0,
-                                     gs, fld, nf)
-                c_ba = min(c_ba, c)
-                t_ba = min(t_ba, t)
-                if c < margin:
+                                     pvx, pvy, nv, rv, margin, never, grd, dn, hd, w2g, b2g,
+                                     g0, gs, fld, nf)
+                if c < c_ba:
+                    c_ba = c
+                if t < t_ba:
+                    t_ba = t
+                if not c >= margin:
+                    safe = False
                     break
-            if c_ba >= margin:
+            if safe:
                 for a1 in range(9):
                     out_clear[b, a1] = math.nan
                     out_tviol[b, a1] = math.nan
