@@ -68,6 +68,9 @@ def add_shield_args(p: argparse.ArgumentParser) -> None:
                    help="prediction horizon in seconds (default 4.0)")
     g.add_argument("--shield-margin", type=float, default=None, metavar="M",
                    help="clearance in metres a safe action must keep (default 1.0)")
+    g.add_argument("--shield-margin-per-current", type=float, default=None, metavar="T",
+                   help="the margin grows by T seconds times the measured current speed "
+                   "(default 0.0)")
     g.add_argument("--shield-current", default=None,
                    choices=["constant", "linear", "vortex", "learned", "linear+learned"],
                    help="current model of the prediction (default linear+learned: an action "
@@ -83,7 +86,8 @@ def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tupl
     from asvnav.policies.base import SHIELD_SUFFIX
 
     extra = {f"shield_{k}": getattr(args, f"shield_{k}", None)
-             for k in ("horizon", "margin", "current", "current_model")}
+             for k in ("horizon", "margin", "margin_per_current", "current",
+                       "current_model")}
     extra = {k: v for k, v in extra.items() if v is not None}
     if getattr(args, "shield", False) and not policy.endswith(SHIELD_SUFFIX):
         policy += SHIELD_SUFFIX

@@ -44,8 +44,9 @@ class CurrentTrainConfig:
     policy: str = "adaptive-iqn+shield"
     #: The policy's parameters: the layer as it was before the learned predictor (linear
     #: current, 3 s), so that the data do not depend on a predictor file already shipped.
-    policy_params: tuple[tuple[str, Any], ...] = (("shield_current", "linear"),
-                                                  ("shield_horizon", 3.0))
+    policy_params: tuple[tuple[str, Any], ...] = (
+        ("shield_current", "linear"), ("shield_horizon", 3.0), ("shield_margin", 1.0),
+        ("shield_margin_per_current", 0.0))
     #: (level, obstacles, episodes, scenario seed) of each generated set.
     sets: tuple[tuple[int, bool, int, int], ...] = (
         (4, True, 300, 704), (3, True, 300, 703), (4, False, 100, 714), (3, False, 100, 713))

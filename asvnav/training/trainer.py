@@ -264,10 +264,10 @@ def make_shield(cfg: TrainConfig) -> ShieldedPolicy | None:
     """The safety layer of a run with `cfg.shield` (None without)."""
     if not cfg.shield:
         return None
-    # the current model the in-loop runs were made with (the layer's default is now
-    # "linear+learned")
+    # the current model and margin the in-loop runs were made with (the layer's defaults
+    # are now "linear+learned" and a margin that grows with the current)
     return ShieldedPolicy(None, horizon=cfg.shield_horizon, margin=cfg.shield_margin,
-                          current="linear")
+                          current="linear", margin_per_current=0.0)
 
 
 def linear_schedule(start: float, end: float, duration: float, t: int) -> float:
