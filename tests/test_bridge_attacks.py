@@ -9,17 +9,21 @@ event, and the bridge's warnings stay few.
 
 from __future__ import annotations
 
+import functools
 import queue
 import re
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
 from asvnav import protocol as P
+from asvnav.policies.base import make_policy
 from asvnav.sim.files import load_scenario
 from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
 from asvnav.sim_bridge.replay import read_run
@@ -115,13 +119,76 @@ def _wait_steps(out: Path, n: int, fleet: VesselFleet, timeout: float = 30.0) ->
     raise AssertionError(fleet.log_tail("bridge", 30))
 
 
+class GateVessel:
+    """Vessel `vessel` of the run, played in this process by `policy` (the same code the
+    vessel process runs): it answers each observation only once `ready(step)` holds, so the
+    lockstep bridge cannot move past a step before the attacker has finished it."""
+
+    def __init__(self, endpoint: str, run: str, vessel: int, policy: str,
+                 ready: Callable[[int], bool], cond: threading.Condition) -> None:
+        self.run, self.vessel, self.ready, self.cond = run, vessel, ready, cond
+        self.policy = make_policy(policy)
+        self.model_id = policy
+        self.inbox: queue.Queue = queue.Queue()
+        self.stalled: list[int] = []  # steps answered without the attacker being done
+        self.session = zenoh.open(build_config(mode="peer", connect=[endpoint],
+                                               multicast_scouting=False))
+        self._sub = self.session.declare_subscriber(
+            P.obs_key(run, vessel), lambda s: self.inbox.put(s.payload.to_bytes()))
+        self._token = self.session.liveliness().declare_token(P.alive_key(run, vessel))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                raw = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            msg = P.decode_obs(raw)
+            t_recv = time.time_ns()
+            step = msg.step
+            with self.cond:  # an event, not a sleep: the attacker notifies as it goes
+                if not self.cond.wait_for(functools.partial(self.ready, step), timeout=4.0):
+                    self.stalled.append(step)  # answered anyway, before the deadline
+            action = int(np.asarray(self.policy.act(msg.obs[None, :]))[0])
+            self.session.put(P.action_key(self.run, self.vessel), P.encode_action(
+                self.run, self.vessel, msg.episode, msg.step, action, self.model_id,
+                t_obs_sent_ns=msg.t_sent_ns, t_obs_recv_ns=t_recv,
+                decision_latency_s=(time.time_ns() - t_recv) / 1e9, epoch=msg.epoch),
+                congestion_control=BLOCK)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._sub.undeclare()
+        self._token.undeclare()
+        self.session.close()
+
+
 def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
     """Wrong epoch, wrong step, wrong episode, a vessel-0 payload on vessel 1's key, junk
     with a terminal escape in the model id, copies sent after the real action, and forged
     observations with step 2**64-1: nothing forged is applied, no step falls back, and each
-    refused action is counted once in the log."""
+    refused action is counted once in the log.
+
+    The attacker is a Python thread, and on a loaded machine it falls behind a fast APF
+    bridge; so the longest-lived other vessel is played in this process and answers each
+    step only once the attacker has sent everything it sends before that step."""
     spec, run, forge_until = "paper:obstacles:1", "forge-ls", 150  # the episode has 303 steps
+    want = expected_record(spec, "apf")
+    steps = [v["steps"] for v in want["vessels"]]
+    gate = max(range(1, len(steps)), key=lambda i: steps[i])
+    last = min(forge_until, steps[0]) - 1  # the last step forged
+    assert steps[gate] > last + 1  # the gate outlives the forging
     sent: Counter = Counter()
+    cond = threading.Condition()
+    done = [-1]  # the attacker has sent all it sends up to this step
+
+    def ready(step: int) -> bool:
+        return done[0] >= min(step, last + 1)
+
     with VesselFleet(tmp_path / "logs") as fleet:
         port = free_tcp_port()
         out = tmp_path / f"{run}.mcap"
@@ -130,59 +197,70 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
         wait_port(port)
         forger = Forger(ep, run)
         stop = threading.Event()
-        timers: list[threading.Timer] = []
+        real: dict[tuple[int, int, int], P.ActionMessage] = {}
+
+        def real_action(step: int, epoch: int) -> P.ActionMessage:
+            """Vessel 0's own answer to (step, epoch), as seen on the wire."""
+            end = time.monotonic() + 5
+            while (0, step, epoch) not in real and time.monotonic() < end:
+                try:
+                    a = forger.actions.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                real[(a.vessel, a.step, a.epoch)] = a
+            return real[(0, step, epoch)]
 
         def attack() -> None:
             junk = bytearray(forged(P.ObsMessage(run, 0, 0, 0, 0, None)))  # type: ignore[arg-type]
             junk[96:100] = b"\x1b[2J"
+            copy_of: P.ObsMessage | None = None  # the step whose copy is still to send
             while not stop.is_set():
                 try:
                     msg = forger.obs.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                if msg.vessel != 0 or msg.step >= forge_until:
-                    continue
-                if msg.step in (5, 20):  # vessel 0 decides 62 steps
-                    # step poisoning: a forged observation with step 2**64-1, with the
-                    # real epoch (the vessel refuses it as an implausible jump) and with an
-                    # invented one (the vessel answers it, the bridge refuses the answer)
-                    for epoch in (msg.epoch, msg.epoch ^ 2):
-                        forger.session.put(P.obs_key(run, 0), P.encode_obs(
-                            run, 0, msg.episode, 2**64 - 1, msg.obs, epoch=epoch),
-                            congestion_control=BLOCK)
-                    sent[(0, "wrong_epoch")] += 1
-                for reason, vessel, payload in (
-                    ("wrong_epoch", 0, forged(msg, epoch=msg.epoch ^ 1)),
-                    ("wrong_epoch", 0, forged(msg, epoch=0)),
-                    ("wrong_step", 0, forged(msg, step=msg.step + 10_000)),
-                    ("wrong_episode", 0, forged(msg, episode=msg.episode + 1)),
-                    ("key_mismatch", 1, forged(msg)),
-                    ("malformed", 0, bytes(junk)),
-                ):
-                    forger.put(vessel, payload)
-                    sent[(vessel, reason)] += 1
-                # and a copy of the real answer, 30 ms after it was seen: a duplicate,
-                # or a late action once the bridge has moved on (a copy sent at the very
-                # moment the real one is seen races it, and may win: telling them apart
-                # needs authentication, section 1 of issue 19)
-                end = time.monotonic() + 5
-                while time.monotonic() < end:
-                    try:
-                        real = forger.actions.get(timeout=0.5)
-                    except queue.Empty:
-                        continue
-                    if (real.vessel, real.step) == (0, msg.step):
-                        timer = threading.Timer(0.03, forger.put, (0, forged(
-                            msg, action=(real.action + 1) % 9)))
-                        timer.start()
-                        timers.append(timer)
-                        sent[(0, "duplicate")] += 1
-                        break
+                if copy_of is not None and msg.step > copy_of.step:
+                    # a copy of the real answer, once the bridge has moved on: a duplicate
+                    # or a late action (a copy sent when the real one is seen races it on
+                    # another path, and may win: telling them apart needs authentication,
+                    # section 1 of issue 19)
+                    answer = real_action(copy_of.step, copy_of.epoch)
+                    forger.put(0, forged(copy_of, action=(answer.action + 1) % 9))
+                    sent[(0, "duplicate")] += 1
+                    copy_of = None
+                if msg.vessel == 0 and msg.step < forge_until:
+                    if msg.step in (5, 20):  # vessel 0 decides 62 steps
+                        # step poisoning: a forged observation with step 2**64-1, with the
+                        # real epoch (the vessel refuses it as an implausible jump) and
+                        # with an invented one (the vessel answers it, the bridge refuses)
+                        for epoch in (msg.epoch, msg.epoch ^ 2):
+                            forger.session.put(P.obs_key(run, 0), P.encode_obs(
+                                run, 0, msg.episode, 2**64 - 1, msg.obs, epoch=epoch),
+                                congestion_control=BLOCK)
+                        real_action(2**64 - 1, msg.epoch ^ 2)  # vessel 0 answered it
+                        sent[(0, "wrong_epoch")] += 1
+                    for reason, vessel, payload in (
+                        ("wrong_epoch", 0, forged(msg, epoch=msg.epoch ^ 1)),
+                        ("wrong_epoch", 0, forged(msg, epoch=0)),
+                        ("wrong_step", 0, forged(msg, step=msg.step + 10_000)),
+                        ("wrong_episode", 0, forged(msg, episode=msg.episode + 1)),
+                        ("key_mismatch", 1, forged(msg)),
+                        ("malformed", 0, bytes(junk)),
+                    ):
+                        forger.put(vessel, payload)
+                        sent[(vessel, reason)] += 1
+                    copy_of = msg
+                if msg.vessel == 0 or msg.step > last:
+                    with cond:
+                        done[0] = max(done[0], msg.step)
+                        cond.notify_all()
 
         t = threading.Thread(target=attack, daemon=True)
         t.start()
-        for i in range(load_scenario(spec).n_vessels):
-            fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+        gate_vessel = GateVessel(ep, run, gate, "apf", ready, cond)
+        for i in range(len(steps)):
+            if i != gate:
+                fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
         try:
             assert wait_exit(fleet, "bridge", 120) == 0, fleet.log_tail("bridge", 30)
             replies = list(forger.session.get(P.status_key(run, 0), timeout=5.0))
@@ -190,21 +268,20 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
         finally:
             stop.set()
             t.join(5)
-            for timer in timers:
-                timer.join(5)
+            gate_vessel.close()
             forger.close()
         got = json_line(fleet, "bridge")
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
+    assert not gate_vessel.stalled, gate_vessel.stalled
     # both poisonings reached vessel 0: the real-epoch ones were refused there; each
-    # invented epoch was followed, and the real one taken back (the last switch back is not
-    # seen if the forger lagged past vessel 0's last step)
-    assert status0["implausible"] == 2 and 4 <= status0["epochs"] <= 5, status0
-    want = expected_record(spec, "apf")
+    # invented epoch was followed, and the real one taken back
+    assert status0["implausible"] == 2 and status0["epochs"] == 5, status0
     assert got == want, "a forged action was applied"
     log = read_run(out)
     assert logged_model_ids(log) == {"apf"}
     counts = refused(log)
-    assert sent[(0, "wrong_epoch")] == 2 * min(forge_until, want["vessels"][0]["steps"]) + 2
+    assert sent[(0, "wrong_epoch")] == 2 * (last + 1) + 2
+    assert sent[(0, "duplicate")] == last + 1
     assert not [e for e in log.events if e["type"] == "fallback"], "the poisoning cost steps"
     for key, n in sent.items():
         if key[1] == "duplicate":
