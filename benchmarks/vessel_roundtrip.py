@@ -53,6 +53,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -341,9 +342,27 @@ def echo_floor(sim: SimSide, n: int, warmup: int) -> np.ndarray:
     return np.asarray(out)
 
 
-def policy_floors(models: dict[str, str], obs: np.ndarray, n: int) -> dict[str, float]:
-    """In-process floors, p50 µs: the model alone (run_with_iobinding, B = 1) and each
-    policy's B = 1 call, batched `act` and `decide_one`."""
+def paused_p50(fn: Callable[[int], object], pause_s: float, n: int) -> float:
+    """p50 µs of `fn` called after a sleep of `pause_s` each time: what a vessel pays, whose
+    process sleeps between decisions. On the shared VMs this was measured on, caches and
+    clocks cool in that sleep: the DQN model took 10.6 µs back to back and 85 µs after 1 ms
+    of sleep, and a numpy MLP of the same size the same (so it is the machine, not
+    onnxruntime)."""
+    out = []
+    for i in range(n):
+        time.sleep(pause_s)
+        t0 = time.perf_counter_ns()
+        fn(i)
+        out.append(time.perf_counter_ns() - t0)
+    return float(np.percentile(out, 50)) / 1e3
+
+
+def policy_floors(models: dict[str, str], obs: np.ndarray, n: int,
+                  pause_s: float) -> dict[str, float]:
+    """In-process floors, p50 µs: the model alone (run_with_iobinding, B = 1), back to back
+    and after a sleep of `pause_s` (the echo round trip: a vessel's idle time between
+    decisions in this benchmark), and each policy's B = 1 call, batched `act` and
+    `decide_one`."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from policy_latency import percentiles, raw_calls
 
@@ -378,6 +397,9 @@ def policy_floors(models: dict[str, str], obs: np.ndarray, n: int) -> dict[str, 
         fns[f"{name}_decide_one"] = one
     for label, (p50, _) in percentiles(fns, n, warmup=200).items():
         out[label] = round(p50, 2)
+    for algo in models:
+        out[f"{algo}_model_paused"] = round(paused_p50(fns[f"{algo}_model"], pause_s,
+                                                       min(n, 1000)), 2)
     return out
 
 
@@ -454,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
                 models[algo] = resolve_model(algo, getattr(args, f"{algo}_model"), tmp)
         echo = echo_floor(sim, min(args.n, 2000), args.warmup)
         e50, e99 = pct(echo)
-        floors = policy_floors(models, obs, 2000)
+        floors = policy_floors(models, obs, 2000, e50 / 1e3)
         print(f"floors: bare Python Zenoh round trip p50 {e50:.3f} ms  p99 {e99:.3f} ms; "
               "in-process p50 us: " + ", ".join(f"{k} {v:.1f}" for k, v in floors.items()))
         result.update(floor_echo_rtt_p50_ms=round(e50, 4), floor_echo_rtt_p99_ms=round(e99, 4))
@@ -547,6 +569,13 @@ def main(argv: list[str] | None = None) -> int:
                                result[f"{name}_decision_p50_ms"], limit))
         for label, value, limit in checks:
             print(f"target {label}: {value:.3f} [{'met' if value <= limit else 'NOT met'}]")
+        for algo in ("iqn", "dqn"):  # the target's own measure: "about twice the model"
+            model, paused = (result.get(f"floor_{algo}_model{s}_p50_us") for s in ("", "_paused"))
+            if model and paused and f"{algo}_decision_p50_ms" in result:
+                dec = 1e3 * float(result[f"{algo}_decision_p50_ms"])  # type: ignore[arg-type]
+                print(f"{algo.upper()} decision / its model: {dec / float(model):.2f}x the model "
+                      f"back to back ({model:.1f} us), {dec / float(paused):.2f}x the model "
+                      f"after a sleep of one echo round trip ({paused:.1f} us)")
     print(json.dumps(result))
     return 0
 

@@ -10,6 +10,7 @@ event, and the bridge's warnings stay few.
 from __future__ import annotations
 
 import functools
+import math
 import queue
 import re
 import threading
@@ -37,6 +38,7 @@ from tests.test_bridge_zenoh import (
     json_line,
     start_external_run,
     wait_exit,
+    wait_in_log,
     wait_port,
 )
 
@@ -107,16 +109,9 @@ class Forger:
 
 
 def _wait_steps(out: Path, n: int, fleet: VesselFleet, timeout: float = 30.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if out.exists() and out.stat().st_size > 0:
-            try:
-                if read_run(out).last_step >= n:
-                    return
-            except Exception:
-                pass
-        time.sleep(0.05)
-    raise AssertionError(fleet.log_tail("bridge", 30))
+    """Wait until the bridge's log `out` holds step `n` (wait_in_log: the bridge's exit or
+    a reader crash fails at once, with the bridge's output)."""
+    wait_in_log(out, fleet, f"step {n}", lambda log: log.last_step >= n, timeout)
 
 
 class GateVessel:
@@ -458,18 +453,21 @@ def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
         _wait_steps(out, 3, fleet)
         forger = Forger(f"tcp/127.0.0.1:{port}", run)
         try:  # open until the bridge is done: closing a session drops what is still queued
+            t_flood = time.monotonic()
             for k in range(n):
                 forger.put(0, b"junk %d" % k)
                 forger.put(77, b"\x1b[31m" * 30)  # not a vessel of the scenario
             assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+            seconds = time.monotonic() - t_flood  # every refusal happened within these
         finally:
             forger.close()
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
     log = read_run(out)
     counts = refused(log)
     assert counts[(0, "malformed")] == n and counts[(None, "malformed")] == n, counts
-    # one reason, a flood shorter than a few seconds: a few lines, not 10,000
-    assert 1 <= len(re.findall("refused an action", bridge_log)) <= 5
+    # at most one line a second per reason (two here: malformed, and not a vessel of the
+    # scenario): a few lines, not 10,000, however long a loaded machine takes
+    assert 1 <= len(re.findall("refused an action", bridge_log)) <= 2 * (math.ceil(seconds) + 1)
     assert "\x1b" not in bridge_log
     # the run went on through the flood: the vessel's own actions kept arriving (a flood
     # that starved it would make nearly every step a fallback; a loaded machine makes a
