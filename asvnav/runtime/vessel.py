@@ -42,6 +42,7 @@ import numpy as np
 from asvnav import protocol as P
 from asvnav.errors import UserError
 from asvnav.policies.base import Policy, make_policy
+from asvnav.ratelog import RateLimitedLog
 from asvnav.sim.layout import HOLD_ACTION, N_ACTIONS, OBS_DIM
 
 if TYPE_CHECKING:
@@ -78,28 +79,6 @@ _F8 = np.dtype("<f8")
 #: A safety layer's "no safe action" before it has decided (never read in practice).
 _NONE_SAFE_DEFAULT = np.zeros(1, dtype=bool)
 _I64_MAX = 2**63 - 1
-
-
-class RateLimitedLog:
-    """Log a repeated hot-path problem at most once per `period` seconds per key."""
-
-    def __init__(self, logger: logging.Logger, period: float = 1.0) -> None:
-        self._log = logger
-        self._period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def warning(self, key: str, msg: str, *args: Any) -> None:
-        """Log `msg % args` at WARNING unless `key` was logged less than `period` s ago."""
-        now = time.monotonic()
-        if now - self._last.get(key, -1e18) < self._period:
-            self._suppressed[key] = self._suppressed.get(key, 0) + 1
-            return
-        self._last[key] = now
-        n = self._suppressed.pop(key, 0)
-        if n:
-            msg += f" ({n} similar suppressed)"
-        self._log.warning(msg, *args)
 
 
 class LatencyRing:

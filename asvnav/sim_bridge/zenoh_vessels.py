@@ -36,7 +36,7 @@ import numpy as np
 import zenoh
 
 from asvnav import protocol as P
-from asvnav.runtime.vessel import RateLimitedLog
+from asvnav.ratelog import RateLimitedLog
 from asvnav.sim_bridge.engine import (
     DECODE,
     FALLBACK_ACTION,
