@@ -250,7 +250,18 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                         done[0] = max(done[0], msg.step)
                         cond.notify_all()
 
-        t = threading.Thread(target=attack, daemon=True)
+        failed: list[BaseException] = []
+
+        def attack_or_release() -> None:
+            try:
+                attack()
+            except BaseException as exc:  # fail the test, and do not hold the gate shut
+                failed.append(exc)
+                with cond:
+                    done[0] = 2**64
+                    cond.notify_all()
+
+        t = threading.Thread(target=attack_or_release, daemon=True)
         t.start()
         gate_vessel = GateVessel(ep, run, gate, "apf", ready, cond)
         for i in range(len(steps)):
@@ -267,6 +278,7 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             forger.close()
         got = json_line(fleet, "bridge")
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
+    assert not failed, f"the attacker failed: {failed[0]!r}"
     assert not gate_vessel.stalled, gate_vessel.stalled
     # both poisonings reached vessel 0: the real-epoch ones were refused there; each
     # invented epoch was followed, and the real one taken back
