@@ -1,0 +1,39 @@
+"""The `asvnav` command runs numpy's OpenBLAS on one thread unless the user says otherwise
+(asvnav.cli.BLAS_THREADS_DEFAULT): its spinning threads took 3x the CPU of an evaluation."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+#: Run in a fresh interpreter: import the command's module first, as the console script
+#: does, then numpy, and print the thread count numpy's OpenBLAS itself reports.
+PROBE = """
+import ctypes, os
+import asvnav.cli
+import numpy
+libs = sorted({l.split()[-1] for l in open('/proc/self/maps') if 'openblas' in l.lower()})
+assert libs, 'numpy has no OpenBLAS loaded'
+lib = ctypes.CDLL(libs[0])
+names = ('scipy_openblas_get_num_threads64_', 'scipy_openblas_get_num_threads',
+         'openblas_get_num_threads64_', 'openblas_get_num_threads')
+get = next(getattr(lib, n) for n in names if hasattr(lib, n))
+print(get(), os.environ['OPENBLAS_NUM_THREADS'])
+"""
+
+
+def _probe(**env: str) -> tuple[int, str]:
+    base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, check=True,
+                         capture_output=True, text=True, timeout=120).stdout.split()
+    return int(out[0]), out[1]
+
+
+def test_the_command_runs_blas_on_one_thread():
+    assert _probe() == (1, "1")
+
+
+def test_a_user_setting_is_kept():
+    threads, env = _probe(OPENBLAS_NUM_THREADS="2")
+    assert env == "2" and threads == min(2, os.cpu_count() or 1)
