@@ -17,6 +17,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,10 @@ def refused(log) -> Counter:
 
 def logged_model_ids(log) -> set[str]:
     return {m for a in log.actions.values() for m in a["model_id"]}
+
+
+#: The step of the forged observations (step poisoning): the largest a message can carry.
+POISON_STEP = 2**64 - 1
 
 
 def forged(msg: P.ObsMessage, **change) -> bytes:
@@ -110,22 +115,28 @@ class Forger:
 
 def _wait_steps(out: Path, n: int, fleet: VesselFleet, timeout: float = 30.0) -> None:
     """Wait until the bridge's log `out` holds step `n` (wait_in_log: the bridge's exit or
-    a reader crash fails at once, with the bridge's output)."""
+    a reader crash fails at once, with the bridge's output). Without --flush-every 1 the
+    steps reach the disk a commit at a time, every 10 steps."""
     wait_in_log(out, fleet, f"step {n}", lambda log: log.last_step >= n, timeout)
 
 
 class GateVessel:
     """Vessel `vessel` of the run, played in this process by `policy` (the same code the
     vessel process runs): it answers each observation only once `ready(step)` holds, so the
-    lockstep bridge cannot move past a step before the attacker has finished it."""
+    lockstep bridge cannot move past a step before the attacker has finished it.
+
+    `hold`: the longest wait for the attacker (s), below the bridge's action timeout, so
+    that a lagging attacker shows as a stalled step and never as a fallback."""
 
     def __init__(self, endpoint: str, run: str, vessel: int, policy: str,
-                 ready: Callable[[int], bool], cond: threading.Condition) -> None:
-        self.run, self.vessel, self.ready, self.cond = run, vessel, ready, cond
+                 ready: Callable[[int], bool], cond: threading.Condition,
+                 hold: float) -> None:
+        self.run, self.vessel, self.ready, self.cond, self.hold = run, vessel, ready, cond, hold
         self.policy = make_policy(policy)
         self.model_id = policy
         self.inbox: queue.Queue = queue.Queue()
         self.stalled: list[int] = []  # steps answered without the attacker being done
+        self.failed: list[BaseException] = []  # what stopped the serving thread
         self.session = zenoh.open(build_config(mode="peer", connect=[endpoint],
                                                multicast_scouting=False))
         self._sub = self.session.declare_subscriber(
@@ -136,6 +147,12 @@ class GateVessel:
         self._thread.start()
 
     def _serve(self) -> None:
+        try:
+            self._serve_until_stopped()
+        except BaseException as exc:  # fail the test with it, not with a hung bridge
+            self.failed.append(exc)
+
+    def _serve_until_stopped(self) -> None:
         while not self._stop.is_set():
             try:
                 raw = self.inbox.get(timeout=0.1)
@@ -145,7 +162,8 @@ class GateVessel:
             t_recv = time.time_ns()
             step = msg.step
             with self.cond:  # an event, not a sleep: the attacker notifies as it goes
-                if not self.cond.wait_for(functools.partial(self.ready, step), timeout=4.0):
+                if not self.cond.wait_for(functools.partial(self.ready, step),
+                                          timeout=self.hold):
                     self.stalled.append(step)  # answered anyway, before the deadline
             action = int(np.asarray(self.policy.act(msg.obs[None, :]))[0])
             self.session.put(P.action_key(self.run, self.vessel), P.encode_action(
@@ -172,6 +190,7 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
     bridge; so the longest-lived other vessel is played in this process and answers each
     step only once the attacker has sent everything it sends before that step."""
     spec, run, forge_until = "paper:obstacles:1", "forge-ls", 150  # the episode has 303 steps
+    action_timeout, hold = 20.0, 10.0  # the gate's hold: a stall, never a fallback
     want = expected_record(spec, "apf")
     steps = [v["steps"] for v in want["vessels"]]
     gate = max(range(1, len(steps)), key=lambda i: steps[i])
@@ -188,14 +207,16 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
         port = free_tcp_port()
         out = tmp_path / f"{run}.mcap"
         ep = f"tcp/127.0.0.1:{port}"
-        fleet.start("bridge", bridge_command(run, spec, out, ep))
+        fleet.start("bridge", bridge_command(run, spec, out, ep, None, "--action-timeout",
+                                             str(action_timeout)))
         wait_port(port)
         forger = Forger(ep, run)
         stop = threading.Event()
         real: dict[tuple[int, int, int], P.ActionMessage] = {}
 
         def real_action(step: int, epoch: int) -> P.ActionMessage:
-            """Vessel 0's own answer to (step, epoch), as seen on the wire."""
+            """Vessel 0's own answer to (step, epoch), as seen on the wire; taken out, so
+            that a second answer with the same key is waited for."""
             end = time.monotonic() + 5
             while (0, step, epoch) not in real and time.monotonic() < end:
                 try:
@@ -203,7 +224,7 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                 except queue.Empty:
                     continue
                 real[(a.vessel, a.step, a.epoch)] = a
-            return real[(0, step, epoch)]
+            return real.pop((0, step, epoch))
 
         def attack() -> None:
             junk = bytearray(forged(P.ObsMessage(run, 0, 0, 0, 0, None)))  # type: ignore[arg-type]
@@ -214,6 +235,8 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                     msg = forger.obs.get(timeout=0.1)
                 except queue.Empty:
                     continue
+                if msg.step == POISON_STEP:
+                    continue  # our own forged observation: a session sees its own puts
                 if copy_of is not None and msg.step > copy_of.step:
                     # a copy of the real answer, once the bridge has moved on: a duplicate
                     # or a late action (a copy sent when the real one is seen races it on
@@ -230,9 +253,9 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                         # with an invented one (the vessel answers it, the bridge refuses)
                         for epoch in (msg.epoch, msg.epoch ^ 2):
                             forger.session.put(P.obs_key(run, 0), P.encode_obs(
-                                run, 0, msg.episode, 2**64 - 1, msg.obs, epoch=epoch),
+                                run, 0, msg.episode, POISON_STEP, msg.obs, epoch=epoch),
                                 congestion_control=BLOCK)
-                        real_action(2**64 - 1, msg.epoch ^ 2)  # vessel 0 answered it
+                        real_action(POISON_STEP, msg.epoch ^ 2)  # vessel 0 answered it
                         sent[(0, "wrong_epoch")] += 1
                     for reason, vessel, payload in (
                         ("wrong_epoch", 0, forged(msg, epoch=msg.epoch ^ 1)),
@@ -263,23 +286,27 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
 
         t = threading.Thread(target=attack_or_release, daemon=True)
         t.start()
-        gate_vessel = GateVessel(ep, run, gate, "apf", ready, cond)
-        for i in range(len(steps)):
-            if i != gate:
-                fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+        gate_vessel: GateVessel | None = None
         try:
-            assert wait_exit(fleet, "bridge", 120) == 0, fleet.log_tail("bridge", 30)
+            gate_vessel = GateVessel(ep, run, gate, "apf", ready, cond, hold)
+            for i in range(len(steps)):
+                if i != gate:
+                    fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
+            assert wait_exit(fleet, "bridge", 300) == 0, fleet.log_tail("bridge", 30)
             replies = list(forger.session.get(P.status_key(run, 0), timeout=5.0))
             status0 = P.decode_json(replies[0].ok.payload.to_bytes())
         finally:
             stop.set()
             t.join(5)
-            gate_vessel.close()
+            if gate_vessel is not None:
+                gate_vessel.close()
             forger.close()
         got = json_line(fleet, "bridge")
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
     assert not failed, f"the attacker failed: {failed[0]!r}"
+    assert not gate_vessel.failed, f"the gate vessel failed: {gate_vessel.failed[0]!r}"
     assert not gate_vessel.stalled, gate_vessel.stalled
+    assert done[0] <= max(steps), done  # the gate followed the steps, and never jumped
     # both poisonings reached vessel 0: the real-epoch ones were refused there; each
     # invented epoch was followed, and the real one taken back
     assert status0["implausible"] == 2 and status0["epochs"] == 5, status0
@@ -465,21 +492,25 @@ def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
         _wait_steps(out, 3, fleet)
         forger = Forger(f"tcp/127.0.0.1:{port}", run)
         try:  # open until the bridge is done: closing a session drops what is still queued
-            t_flood = time.monotonic()
             for k in range(n):
                 forger.put(0, b"junk %d" % k)
                 forger.put(77, b"\x1b[31m" * 30)  # not a vessel of the scenario
             assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
-            seconds = time.monotonic() - t_flood  # every refusal happened within these
         finally:
             forger.close()
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
     log = read_run(out)
     counts = refused(log)
     assert counts[(0, "malformed")] == n and counts[(None, "malformed")] == n, counts
-    # at most one line a second per reason (two here: malformed, and not a vessel of the
-    # scenario): a few lines, not 10,000, however long a loaded machine takes
-    assert 1 <= len(re.findall("refused an action", bridge_log)) <= 2 * (math.ceil(seconds) + 1)
+    # at most one line a second per reason (one here: both kinds of junk are malformed),
+    # however long a loaded machine takes: no more lines than whole seconds between the
+    # first and the last, plus one
+    stamps = [datetime.strptime(m, "%Y-%m-%d %H:%M:%S,%f") for m in re.findall(
+        r"^(\S+ \S+) WARNING \S+: run flood: refused an action", bridge_log, re.M)]
+    assert stamps, bridge_log[-2000:]
+    span = (stamps[-1] - stamps[0]).total_seconds()
+    assert len(stamps) <= math.floor(span) + 1, (len(stamps), span)
+    assert len(re.findall("refused an action", bridge_log)) == len(stamps)
     assert "\x1b" not in bridge_log
     # the run went on through the flood: the vessel's own actions kept arriving (a flood
     # that starved it would make nearly every step a fallback; a loaded machine makes a
