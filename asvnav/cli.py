@@ -20,8 +20,8 @@ from asvnav.errors import UserError
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
 #: current predictor, a few hundred rows at most) are faster on one BLAS thread, and an
 #: evaluation already runs one process per core, where OpenBLAS's spinning threads take the
-#: cores the other workers need (measured: 3x the CPU time for the same evaluation). torch
-#: does not use it. A value set in the environment is kept.
+#: cores the other workers need (measured: twice the CPU time for the same evaluation,
+#: docs/safety.md). torch does not use it. A value set in the environment is kept.
 BLAS_THREADS_DEFAULT = "1"
 os.environ.setdefault("OPENBLAS_NUM_THREADS", BLAS_THREADS_DEFAULT)
 

@@ -5,21 +5,25 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 
 class RateLimitedLog:
     """Log a repeated hot-path problem at most once per `period` seconds per key."""
 
-    def __init__(self, logger: logging.Logger, period: float = 1.0) -> None:
+    def __init__(self, logger: logging.Logger, period: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """clock: seconds, monotonic (a test gives its own)."""
         self._log = logger
         self._period = period
+        self._clock = clock
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
     def warning(self, key: str, msg: str, *args: Any) -> None:
         """Log `msg % args` at WARNING unless `key` was logged less than `period` s ago."""
-        now = time.monotonic()
+        now = self._clock()
         if now - self._last.get(key, -1e18) < self._period:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
             return

@@ -36,4 +36,4 @@ def test_the_command_runs_blas_on_one_thread():
 
 def test_a_user_setting_is_kept():
     threads, env = _probe(OPENBLAS_NUM_THREADS="2")
-    assert env == "2" and threads == min(2, os.cpu_count() or 1)
+    assert env == "2" and threads == min(2, len(os.sched_getaffinity(0)))
