@@ -398,8 +398,7 @@ def policy_floors(models: dict[str, str], obs: np.ndarray, n: int,
     for label, (p50, _) in percentiles(fns, n, warmup=200).items():
         out[label] = round(p50, 2)
     for algo in models:
-        out[f"{algo}_model_paused"] = round(paused_p50(fns[f"{algo}_model"], pause_s,
-                                                       min(n, 1000)), 2)
+        out[f"{algo}_model_paused"] = round(paused_p50(fns[f"{algo}_model"], pause_s, n), 2)
     return out
 
 
@@ -570,12 +569,15 @@ def main(argv: list[str] | None = None) -> int:
         for label, value, limit in checks:
             print(f"target {label}: {value:.3f} [{'met' if value <= limit else 'NOT met'}]")
         for algo in ("iqn", "dqn"):  # the target's own measure: "about twice the model"
-            model, paused = (result.get(f"floor_{algo}_model{s}_p50_us") for s in ("", "_paused"))
-            if model and paused and f"{algo}_decision_p50_ms" in result:
-                dec = 1e3 * float(result[f"{algo}_decision_p50_ms"])  # type: ignore[arg-type]
-                print(f"{algo.upper()} decision / its model: {dec / float(model):.2f}x the model "
-                      f"back to back ({model:.1f} us), {dec / float(paused):.2f}x the model "
-                      f"after a sleep of one echo round trip ({paused:.1f} us)")
+            warm = result.get(f"floor_{algo}_model_p50_us")
+            cool = result.get(f"floor_{algo}_model_paused_p50_us")
+            decided = result.get(f"{algo}_decision_p50_ms")
+            if isinstance(warm, float) and isinstance(cool, float) and \
+                    isinstance(decided, float):
+                us = 1e3 * decided
+                print(f"{algo.upper()} decision / its model: {us / warm:.2f}x the model back "
+                      f"to back ({warm:.1f} us), {us / cool:.2f}x the model after a sleep of "
+                      f"one echo round trip ({cool:.1f} us)")
     print(json.dumps(result))
     return 0
 
