@@ -73,9 +73,11 @@ class Fleet:
         self._present: set[int] = set()
         self._ever: set[int] = set()
         self._listeners: list[Callable[[FleetEvent], None]] = []
+        self._zenoh = zenoh
+        # last: with history, Zenoh calls _on_alive from its own thread before this returns,
+        # so everything the callback reads is set before (a loaded machine showed it)
         self._alive_sub = session.liveliness().declare_subscriber(
             P.any_vessel_key(self.run, "alive"), self._on_alive, history=True)
-        self._zenoh = zenoh
 
     # ------------------------------------------------------------------ liveliness
     def _on_alive(self, sample: zenoh.Sample) -> None:
