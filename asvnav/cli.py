@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from asvnav import __version__
+from asvnav import __version__, lifeline
 from asvnav.errors import UserError
 
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
@@ -122,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `asvnav` console script. Returns the process exit code."""
     if argv is None:
         argv = sys.argv[1:]
+    try:  # started by a VesselFleet: end with it, even if it is killed
+        lifeline.arm()
+    except lifeline.ParentGone as exc:
+        print(f"asvnav: error: {exc}", file=sys.stderr)
+        return 1
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     verbosity = args.verbose + getattr(args, "verbose_sub", 0)

@@ -285,9 +285,9 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
                     cond.notify_all()
 
         t = threading.Thread(target=attack_or_release, daemon=True)
-        t.start()
         gate_vessel: GateVessel | None = None
-        try:
+        try:  # everything started is stopped: an open session keeps the interpreter alive
+            t.start()
             gate_vessel = GateVessel(ep, run, gate, "apf", ready, cond, hold)
             for i in range(len(steps)):
                 if i != gate:
@@ -297,7 +297,8 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             status0 = P.decode_json(replies[0].ok.payload.to_bytes())
         finally:
             stop.set()
-            t.join(5)
+            if t.ident is not None:  # started
+                t.join(5)
             if gate_vessel is not None:
                 gate_vessel.close()
             forger.close()
@@ -378,14 +379,15 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
                     pending.remove((due, msg))
 
         t = threading.Thread(target=attack, daemon=True)
-        t.start()
-        for i in range(load_scenario(spec).n_vessels):
-            fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
-        try:
+        try:  # everything started is stopped: an open session keeps the interpreter alive
+            t.start()
+            for i in range(load_scenario(spec).n_vessels):
+                fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
             assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
         finally:
             stop.set()
-            t.join(5)
+            if t.ident is not None:  # started
+                t.join(5)
             forger.close()
     log = read_run(out)
     applied = {s: a["action"][a["ids"].index(0)] for s, a in log.actions.items()

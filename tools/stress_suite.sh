@@ -24,13 +24,19 @@ mkdir -p "$logs"
 echo "stress: $n runs of the default suite, $loaders busy loops; logs in $logs"
 
 pids=()
+suite=""
 stop_loaders() {
     for pid in "${pids[@]}"; do kill "$pid" 2>/dev/null; done
     wait "${pids[@]}" 2>/dev/null
     pids=()
 }
+# Stopping the loop stops the running suite at once: pytest gets SIGTERM, and the vessel and
+# bridge processes of its test end with it (asvnav.lifeline), instead of running on.
+stop_suite() {
+    if [ -n "$suite" ]; then kill -TERM "$suite" 2>/dev/null; wait "$suite" 2>/dev/null; fi
+}
 trap stop_loaders EXIT
-trap 'stop_loaders; exit 130' INT TERM
+trap 'stop_suite; stop_loaders; exit 130' INT TERM
 for _ in $(seq "$loaders"); do
     bash -c 'while :; do :; done' &
     pids+=("$!")
@@ -39,7 +45,13 @@ done
 passed=0
 for i in $(seq "$n"); do
     start=$(date +%s)
-    if "$python" -m pytest -q -p no:cacheprovider "$@" > "$logs/run-$i.txt" 2>&1; then
+    # in the background, so that a signal to this script is handled while the suite runs
+    "$python" -m pytest -q -p no:cacheprovider "$@" > "$logs/run-$i.txt" 2>&1 &
+    suite=$!
+    wait "$suite"
+    rc=$?
+    suite=""
+    if [ "$rc" -eq 0 ]; then
         passed=$((passed + 1))
         verdict=pass
     else

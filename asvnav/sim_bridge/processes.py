@@ -2,7 +2,9 @@
 
 Each vessel runs in its own process group (``start_new_session``), so that stopping it
 reaches whatever it started too; `VesselFleet.stop` sends SIGTERM to every group, waits, and
-SIGKILLs what is left. Use the fleet as a context manager: it stops even on Ctrl-C.
+SIGKILLs what is left. Use the fleet as a context manager: it stops even on Ctrl-C. If this
+process dies without stopping them (SIGKILL), each `asvnav` child gets SIGTERM from the
+kernel (`asvnav.lifeline`), when the fleet was started from the main thread.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO
+
+from asvnav import lifeline
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +84,8 @@ class VesselFleet:
 
     def start(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None
               ) -> subprocess.Popen[bytes]:
-        """Start `argv` as child `name` in a new process group."""
+        """Start `argv` as child `name` in a new process group; an `asvnav` child ends
+        with this process (`asvnav.lifeline`)."""
         out: int | IO[bytes] = subprocess.DEVNULL
         fh = None
         if self.log_dir is not None:
@@ -93,7 +98,7 @@ class VesselFleet:
             try:
                 proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=out,
                                         stderr=subprocess.STDOUT, start_new_session=True,
-                                        env=env)
+                                        env=lifeline.child_env(env))
             finally:
                 if fh is not None:
                     fh.close()
