@@ -347,14 +347,11 @@ def paused_p50(fn: Callable[[int], object], pause_s: float, n: int) -> float:
     process sleeps between decisions. On the shared VMs this was measured on, caches and
     clocks cool in that sleep: the DQN model took 10.6 µs back to back and 85 µs after 1 ms
     of sleep, and a numpy MLP of the same size the same (so it is the machine, not
-    onnxruntime)."""
-    out = []
-    for i in range(n):
-        time.sleep(pause_s)
-        t0 = time.perf_counter_ns()
-        fn(i)
-        out.append(time.perf_counter_ns() - t0)
-    return float(np.percentile(out, 50)) / 1e3
+    onnxruntime). Timed as benchmarks/pause_cost.py times its sleeps."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from pause_cost import p50_after
+
+    return p50_after(lambda: fn(0), lambda: time.sleep(pause_s), n)
 
 
 def policy_floors(models: dict[str, str], obs: np.ndarray, n: int,
