@@ -7,24 +7,37 @@ import os
 import subprocess
 import sys
 
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def openblas_threads() -> int:
+    """The thread count numpy's OpenBLAS reports in this process (imports numpy)."""
+    import ctypes
+
+    import numpy  # noqa: F401 - loads OpenBLAS
+
+    with open("/proc/self/maps") as fh:
+        libs = sorted({line.split()[-1] for line in fh if "openblas" in line.lower()})
+    assert libs, "numpy has no OpenBLAS loaded"
+    lib = ctypes.CDLL(libs[0])
+    names = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+             "openblas_get_num_threads64_", "openblas_get_num_threads")
+    return int(next(getattr(lib, n) for n in names if hasattr(lib, n))())
+
+
 #: Run in a fresh interpreter: import the command's module first, as the console script
 #: does, then numpy, and print the thread count numpy's OpenBLAS itself reports.
 PROBE = """
-import ctypes, os
+import os
 import asvnav.cli
-import numpy
-libs = sorted({l.split()[-1] for l in open('/proc/self/maps') if 'openblas' in l.lower()})
-assert libs, 'numpy has no OpenBLAS loaded'
-lib = ctypes.CDLL(libs[0])
-names = ('scipy_openblas_get_num_threads64_', 'scipy_openblas_get_num_threads',
-         'openblas_get_num_threads64_', 'openblas_get_num_threads')
-get = next(getattr(lib, n) for n in names if hasattr(lib, n))
-print(get(), os.environ['OPENBLAS_NUM_THREADS'])
+from test_blas_threads import openblas_threads
+print(openblas_threads(), os.environ['OPENBLAS_NUM_THREADS'])
 """
 
 
 def _probe(**env: str) -> tuple[int, str]:
     base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    base["PYTHONPATH"] = HERE
     out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, check=True,
                          capture_output=True, text=True, timeout=120).stdout.split()
     return int(out[0]), out[1]

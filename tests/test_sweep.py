@@ -335,6 +335,27 @@ def _fail_on_three(x: int) -> int:
     return x * 10
 
 
+TESTS = str(Path(__file__).resolve().parent)
+
+
+def _blas_in_task(_: int) -> tuple[int, str | None]:
+    """In a Ray task: OpenBLAS's thread count, and the OMP_NUM_THREADS Ray set."""
+    sys.path.insert(0, TESTS)  # the task is sent by value; its helper is imported there
+    from test_blas_threads import openblas_threads
+
+    return openblas_threads(), os.environ.get("OMP_NUM_THREADS")
+
+
+def test_ray_tasks_run_blas_on_one_thread(local_ray) -> None:  # noqa: ANN001
+    """A remote node's workers do not inherit the `asvnav` command's BLAS setting
+    (asvnav.cli.BLAS_THREADS_DEFAULT), but Ray sets OMP_NUM_THREADS to a task's CPUs (1 for
+    asvnav's evaluation tasks), and OpenBLAS reads it when its own variable is unset."""
+    from asvnav.cluster import RayExecutor
+
+    assert "OMP_NUM_THREADS" not in os.environ  # what the task sees is Ray's
+    assert RayExecutor().map(_blas_in_task, [0]) == [(1, "1")]
+
+
 def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  # noqa: ANN001
     import ray
 
