@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import functools
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -201,3 +202,25 @@ def test_the_scan_itself(tmp_path):
     loaded = loads(graph, "pkg.sub.a")
     assert {"zenoh", "mcap", "json", "pkg.sub.b"} <= loaded  # b's, third's and sub's own
     assert "ray" not in loaded  # other imports it lazily
+
+
+# ------------------------------------------------------------------ the suite's own skips
+
+#: The only places a test may skip itself: conditions a user may really lack (root and
+#: `ip netns`), which CI turns into failures (ASVNAV_TEST_NETNS=require, .ci/run).
+SKIP_ALLOWED = {"test_bridge_netns.py", "test_cluster_ray.py"}
+SKIP_CALLS = re.compile(r"\bpytest\.(importorskip|skip)\s*\(|\bpytest\.mark\.skip(if)?\b")
+
+
+def test_tests_skip_only_where_a_user_may_lack_the_condition():
+    """A test of a declared dependency imports it plainly: an importorskip made a broken
+    install pass quietly wherever ASVNAV_TEST_NO_SKIPS was not set (issue 20, section 1),
+    and 17 such skips had come back in files written after the first clean-up."""
+    here = Path(__file__).resolve().parent
+    found = sorted(f"{p.name}:{i}" for p in here.glob("*.py") if p.name not in SKIP_ALLOWED
+                   for i, line in enumerate(p.read_text().splitlines(), 1)
+                   if SKIP_CALLS.search(line) and p.name != Path(__file__).name)
+    assert not found, found
+    assert SKIP_CALLS.search('x = pytest.importorskip("zenoh")')
+    assert SKIP_CALLS.search("@pytest.mark.skipif(True, reason='')")
+    assert not SKIP_CALLS.search("def test_fig3_skips_with_a_reason(tmp_path):")

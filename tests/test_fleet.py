@@ -16,21 +16,17 @@ import uuid
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_vessel_runtime import build_model, model_id_of
 
-pytest.importorskip("zenoh")
-pytest.importorskip("onnx")
-
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from test_vessel_runtime import build_model, model_id_of  # noqa: E402
-
-from asvnav import protocol as P  # noqa: E402
-from asvnav.fleet import Fleet, FleetEvent, _decode_reply  # noqa: E402
-from asvnav.fleet.commands import status_row  # noqa: E402
-from asvnav.sim.layout import OBS_DIM  # noqa: E402
-from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command  # noqa: E402
-from asvnav.zenoh_session import build_config  # noqa: E402
-from asvnav.zenoh_session import open_session as zenoh_open  # noqa: E402
+from asvnav import protocol as P
+from asvnav.fleet import Fleet, FleetEvent, _decode_reply
+from asvnav.fleet.commands import status_row
+from asvnav.sim.layout import OBS_DIM
+from asvnav.sim_bridge.processes import VesselFleet, free_tcp_port, vessel_command
+from asvnav.zenoh_session import build_config
+from asvnav.zenoh_session import open_session as zenoh_open
 
 ROUTER_SRC = """
 import json, signal, sys, time, zenoh

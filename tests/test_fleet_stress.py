@@ -7,10 +7,6 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-import pytest
-
-pytest.importorskip("zenoh")
-
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "fleet_stress.py"
 
 

@@ -8,15 +8,12 @@ import sys
 import time
 
 import pytest
+from foxglove_ws import collect, connect_when_up  # tests/ helper
 
 from asvnav.sim_bridge import recorder as R
 from asvnav.sim_bridge.foxglove import LiveError, parse_host_port
 from asvnav.sim_bridge.processes import free_tcp_port
 from asvnav.sim_bridge.replay import read_run
-
-pytest.importorskip("foxglove")
-pytest.importorskip("websockets")
-from foxglove_ws import collect, connect_when_up  # noqa: E402  (tests/ helper)
 
 PY = sys.executable
 SPEC = "paper:obstacles:250"  # level 2: 5 vessels

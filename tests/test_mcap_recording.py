@@ -348,7 +348,8 @@ def test_every_message_validates_against_foxglove_json_schemas_and_its_own(apf_r
     """Every Foxglove message of a real run against Foxglove's official JSON schemas (from
     @foxglove/schemas, tests/data/foxglove_jsonschema), and every message against the
     JSON schema its channel declares in the file."""
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema
+
     data = Path(__file__).parent / "data" / "foxglove_jsonschema"
     official = {name: jsonschema.Draft202012Validator(
         json.loads((data / f"{name.split('.')[1]}.json").read_text()))
@@ -495,9 +496,10 @@ def test_any_event_kind_is_recorded_counted_and_marked(tmp_path):
     assert ent["id"] == "marker2" and ent["frame_id"] == "vessel2" and ent["frame_locked"]
     assert ent["lifetime"]["sec"] > 0 and ent["texts"][0]["text"] == "shield_intervention"
     # markers are strict Foxglove messages too (official JSON schema and protobuf)
-    jsonschema = pytest.importorskip("jsonschema")
-    json_format = pytest.importorskip("google.protobuf.json_format")
-    fg_scene = pytest.importorskip("foxglove_schemas_protobuf.SceneUpdate_pb2")
+    import foxglove_schemas_protobuf.SceneUpdate_pb2 as fg_scene
+    import jsonschema
+    from google.protobuf import json_format
+
     official = jsonschema.Draft202012Validator(json.loads(
         (Path(__file__).parent / "data" / "foxglove_jsonschema" / "SceneUpdate.json")
         .read_text()))

@@ -10,17 +10,15 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from onnx import TensorProto, helper, numpy_helper
 
-onnx = pytest.importorskip("onnx")
-
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
-
-from asvnav import protocol as P  # noqa: E402
-from asvnav.policies import learned, model_checks  # noqa: E402
-from asvnav.policies.learned import (  # noqa: E402
+from asvnav import protocol as P
+from asvnav.policies import learned, model_checks
+from asvnav.policies.learned import (
     MAX_K,
     MAX_MODEL_BYTES,
     META,
@@ -32,7 +30,7 @@ from asvnav.policies.learned import (  # noqa: E402
     layout_json,
     model_content_hash,
 )
-from asvnav.sim.layout import HOLD_ACTION, OBS_DIM  # noqa: E402
+from asvnav.sim.layout import HOLD_ACTION, OBS_DIM
 
 SHIPPED = learned.DEFAULT_MODELS
 

@@ -45,7 +45,6 @@ def test_unknown_step_gives_model_version_0(tmp_path: Path) -> None:
     assert onnx.load(str(out)).model_version == 0
 
 
-@pytest.mark.skipif(not (ROOT / "models" / "iqn.onnx").exists(), reason="no shipped models")
 def test_shipped_models_still_load_with_their_ids() -> None:
     """The shipped files were not re-exported (their ids would change): they keep torch's
     version as producer_version until the next export."""

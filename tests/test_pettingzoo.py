@@ -9,9 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("pettingzoo")
-
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pettingzoo.test import (
@@ -64,13 +61,11 @@ def test_state_test() -> None:
 
 
 def test_render_test_with_both_modes() -> None:
-    pytest.importorskip("matplotlib")
     render_test(lambda render_mode=None: env(render_mode=render_mode, max_cycles=20))
 
 
 def test_rgb_frame_shows_the_vessels_moving() -> None:
     """Frames differ as the vessels move (the trail and hull are drawn), and are RGB."""
-    pytest.importorskip("matplotlib")
     e = parallel_env(render_mode="rgb_array", max_cycles=50)
     e.reset(seed=2)
     first = e.render()
@@ -86,7 +81,8 @@ def test_rgb_frame_shows_the_vessels_moving() -> None:
 def test_supersuit_pipeline_runs_1000_steps() -> None:
     """normalize_obs_v0 -> black_death_v3 -> pettingzoo_env_to_vec_env_v1 ->
     concat_vec_envs_v1: the usual route into SB3/CleanRL-style training."""
-    ss = pytest.importorskip("supersuit")
+    import supersuit as ss
+
     penv = ss.normalize_obs_v0(parallel_env(max_cycles=100))
     penv = ss.black_death_v3(penv)
     venv = ss.pettingzoo_env_to_vec_env_v1(penv)

@@ -5,15 +5,11 @@ gives HOLD with the policy-error flag and a counted event."""
 from __future__ import annotations
 
 import pytest
+from test_model_files import tiny_model
+from test_vessel_runtime import make_observations, new_run, sim, vessels  # noqa: F401
 
-pytest.importorskip("zenoh")
-pytest.importorskip("onnx")
-
-from test_model_files import tiny_model  # noqa: E402
-from test_vessel_runtime import make_observations, new_run, sim, vessels  # noqa: E402, F401
-
-from asvnav import protocol as P  # noqa: E402
-from asvnav.sim.layout import HOLD_ACTION  # noqa: E402
+from asvnav import protocol as P
+from asvnav.sim.layout import HOLD_ACTION
 
 
 @pytest.mark.parametrize("policy", ["dqn", "dqn+shield"])
