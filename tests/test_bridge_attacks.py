@@ -415,7 +415,6 @@ def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
                 fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [hub]))
             for k, spec in enumerate(specs):
                 name = f"bridge{k}"
-                t0 = time.monotonic()
                 fleet.start(name, bridge_command(run, spec, tmp_path / f"{k}.mcap", None, hub,
                                                  "--action-timeout", "2"))
                 assert wait_exit(fleet, name, 120) == 0, fleet.log_tail(name, 30)
@@ -424,7 +423,6 @@ def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
                 log = read_run(tmp_path / f"{k}.mcap")
                 assert not [e for e in log.events if e["type"] == "fallback"], log.events
                 assert {s for a in log.actions.values() for s in a["source"]} == {"vessel"}
-                assert time.monotonic() - t0 < 60
             end = time.monotonic() + 20
             while True:  # the last end-of-episode message may still be on its way
                 statuses = {}

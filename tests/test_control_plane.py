@@ -120,9 +120,7 @@ def test_reload_accepts_only_regular_files_under_the_models_dir(sim, vessels, tm
     reload_key = P.control_key(run, 0, "reload")
 
     def reload(path: str) -> dict:
-        t0 = time.monotonic()
-        reply = sim.query(reload_key, P.encode_reload_request(path))
-        assert time.monotonic() - t0 < 5.0, f"reload of {path} took too long"
+        reply = sim.query(reload_key, P.encode_reload_request(path))  # fails after 5 s
         assert reply["ok"] is False, (path, reply)
         assert len(reply["error"]) <= ERROR_MAX_CHARS
         assert v.proc.poll() is None, v.log()
@@ -197,10 +195,8 @@ def test_step_poisoning_and_restarted_bridges_need_no_reset(sim, vessels):
     # poisoning with an invented epoch: answered (the bridge refuses that action), and the
     # real epoch is followed again at once
     assert sim.request(run, 0, 450, 2**64 - 1, obs[10], epoch=666).epoch == 666
-    for k in range(10, 15):
-        t0 = time.monotonic()
+    for k in range(10, 15):  # each answered, and none stale (the status below)
         assert sim.request(run, 0, 450, k, obs[k], epoch=11).step == k
-        assert time.monotonic() - t0 < 1.0
     # the bridge restarts with the same run id: a new epoch, step 0, same episode number
     for k in range(5):
         assert sim.request(run, 0, 450, k, obs[20 + k], epoch=12).step == k

@@ -5,14 +5,16 @@ ScenarioError may come out."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import gzip
 import json
 import math
 import os
 import threading
-import time
+import tracemalloc
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +53,19 @@ def own(paper: Scenario) -> dict:
 @pytest.fixture(scope="module")
 def ref(paper: Scenario) -> dict:
     return paper.to_reference_dict()
+
+
+@contextlib.contextmanager
+def _peak_memory() -> Iterator[list[int]]:
+    """The peak of Python's allocations inside the block, in bytes (as [peak], set on exit):
+    a measure of the work done that does not depend on how busy the machine is."""
+    out = [0]
+    tracemalloc.start()
+    try:
+        yield out
+    finally:
+        out[0] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
 
 
 def _refused(d: dict, match: str) -> str:
@@ -163,9 +178,9 @@ def test_size_limits(own: dict, ref: dict) -> None:
     _refused(d, f"the limit is {MAX_VESSELS}")
     d = copy.deepcopy(own)
     d["obstacles"] = [{"x": 1.0, "y": 1.0, "r": 1.0}] * 200_000
-    t0 = time.perf_counter()
-    _refused(d, "200,000 obstacles; the limit is 1,024")
-    assert time.perf_counter() - t0 < 5  # refused up front, not simulated (generous bound)
+    with _peak_memory() as peak:
+        _refused(d, "200,000 obstacles; the limit is 1,024")
+    assert peak[0] < 1 << 20  # refused up front: no obstacle was built (bytes, not time)
     d = copy.deepcopy(own)
     d["vortices"] = d["vortices"][:1] * (MAX_VORTICES + 1)
     _refused(d, "vortices")
@@ -241,10 +256,12 @@ def test_a_gzip_bomb_is_not_inflated(tmp_path: Path) -> None:
     parts += [comp.compress(b"]"), comp.flush()]
     bomb = _write(tmp_path, "bomb.json.gz", b"".join(parts))
     assert bomb.stat().st_size < 2 << 20
-    t0 = time.perf_counter()
-    with pytest.raises(ScenarioError, match="decompresses to more than"):
+    with _peak_memory() as peak, pytest.raises(ScenarioError,
+                                               match="decompresses to more than"):
         read_json(bomb)
-    assert time.perf_counter() - t0 < 10  # old code: 1 GiB inflated, then parsed
+    # at most the limit is inflated: measured 2.0x the limit at the peak (zlib grows its
+    # output buffer as it goes), where the old code inflated all 1 GiB, then parsed it
+    assert peak[0] < 3 * F.MAX_JSON_BYTES
 
 
 @pytest.mark.parametrize("name, data, why", [
