@@ -389,6 +389,10 @@ def test_check_address() -> None:
             check_address(bad)
 
 
+# slow: 212 s on a loaded 2-core machine (the whole experiment twice, then each seed alone);
+# the default suite keeps test_experiment_command_on_ray_says_how_it_ran and the evaluation
+# equalities on the same local Ray instance
+@pytest.mark.slow
 def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # noqa: ANN001
     """Seeds x methods x sets x chunks as Ray tasks of one batch: the same results as local
     processes, and each seed's records the same as that seed evaluated alone."""
@@ -460,6 +464,9 @@ def _die_once(marker_dir: str, fn, job):  # noqa: ANN001, ANN202 (a test work un
     return fn(job)
 
 
+# slow: 175 s on a loaded 2-core machine (Ray's detection of the dead worker); the
+# multi-node fault tests of test_cluster_ray.py are slow too
+@pytest.mark.slow
 def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: Path,  # noqa: ANN001
                                                           capsys: pytest.CaptureFixture[str]
                                                           ) -> None:
