@@ -335,6 +335,27 @@ def _fail_on_three(x: int) -> int:
     return x * 10
 
 
+TESTS = str(Path(__file__).resolve().parent)
+
+
+def _blas_in_task(_: int) -> tuple[int, str | None]:
+    """In a Ray task: OpenBLAS's thread count, and the OMP_NUM_THREADS Ray set."""
+    sys.path.insert(0, TESTS)  # the task is sent by value; its helper is imported there
+    from test_blas_threads import openblas_threads
+
+    return openblas_threads(), os.environ.get("OMP_NUM_THREADS")
+
+
+def test_ray_tasks_run_blas_on_one_thread(local_ray) -> None:  # noqa: ANN001
+    """A remote node's workers do not inherit the `asvnav` command's BLAS setting
+    (asvnav.cli.BLAS_THREADS_DEFAULT), but Ray sets OMP_NUM_THREADS to a task's CPUs (1 for
+    asvnav's evaluation tasks), and OpenBLAS reads it when its own variable is unset."""
+    from asvnav.cluster import RayExecutor
+
+    assert "OMP_NUM_THREADS" not in os.environ  # what the task sees is Ray's
+    assert RayExecutor().map(_blas_in_task, [0]) == [(1, "1")]
+
+
 def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  # noqa: ANN001
     import ray
 
@@ -368,6 +389,10 @@ def test_check_address() -> None:
             check_address(bad)
 
 
+# slow: 212 s on a loaded 2-core machine (the whole experiment twice, then each seed alone);
+# the default suite keeps test_experiment_command_on_ray_says_how_it_ran and the evaluation
+# equalities on the same local Ray instance
+@pytest.mark.slow
 def test_experiment_on_ray_equals_local(local_ray, tmp_path: Path) -> None:  # noqa: ANN001
     """Seeds x methods x sets x chunks as Ray tasks of one batch: the same results as local
     processes, and each seed's records the same as that seed evaluated alone."""
@@ -439,6 +464,9 @@ def _die_once(marker_dir: str, fn, job):  # noqa: ANN001, ANN202 (a test work un
     return fn(job)
 
 
+# slow: 175 s on a loaded 2-core machine (Ray's detection of the dead worker); the
+# multi-node fault tests of test_cluster_ray.py are slow too
+@pytest.mark.slow
 def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: Path,  # noqa: ANN001
                                                           capsys: pytest.CaptureFixture[str]
                                                           ) -> None:
