@@ -33,10 +33,15 @@ class ParentGone(Exception):
 def child_env(env: Mapping[str, str] | None = None) -> dict[str, str] | None:
     """The environment for a child that must end with this process: `env` (None: this
     process's) plus ``ASVNAV_EXIT_WITH_PARENT=<our pid>``. Returns `env` unchanged (None
-    stays None) when called off the main thread or off Linux (see the module docstring)."""
+    stays None) when called off the main thread or off Linux (see the module docstring),
+    less any such variable passed down to this process."""
     if not sys.platform.startswith("linux") or (
             threading.current_thread() is not threading.main_thread()):
-        return dict(env) if env is not None else None
+        if env is None and ENV not in os.environ:
+            return None
+        out = dict(os.environ if env is None else env)
+        out.pop(ENV, None)  # a value passed down to us names another process
+        return out
     out = dict(os.environ if env is None else env)
     out[ENV] = str(os.getpid())
     return out
@@ -47,7 +52,9 @@ def arm(environ: MutableMapping[str, str] | None = None) -> bool:
 
     The variable is removed, so that it does not reach our own children with a pid that is
     not theirs. Returns whether the signal was armed. Raises ParentGone if the named parent
-    had exited before the signal was armed (the kernel would never send it).
+    had exited before the signal was armed (the kernel would never send it). A parent that
+    is alive but is not ours (a wrapper such as `timeout` or `strace -f` forked in between)
+    disarms it: that wrapper's death says nothing about the fleet.
     """
     environ = os.environ if environ is None else environ
     raw = environ.pop(ENV, None)
@@ -62,6 +69,14 @@ def arm(environ: MutableMapping[str, str] | None = None) -> bool:
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
         return False
-    if os.getppid() != parent:  # after arming: no window in which a death goes unseen
-        raise ParentGone(f"the process that started this one (pid {parent}) has exited")
-    return True
+    if os.getppid() == parent:  # after arming: no window in which a death goes unseen
+        return True
+    libc.prctl(_PR_SET_PDEATHSIG, 0, 0, 0, 0)
+    try:
+        os.kill(parent, 0)
+    except ProcessLookupError:
+        raise ParentGone(f"the process that started this one (pid {parent}) has exited"
+                         ) from None
+    except PermissionError:  # alive, someone else's
+        pass
+    return False

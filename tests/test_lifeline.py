@@ -103,7 +103,20 @@ def test_a_parent_already_gone_is_a_one_line_error():
     assert len(got.stderr.splitlines()) == 1
 
 
-def test_child_env_names_this_process_only_from_the_main_thread():
+def test_a_wrapper_in_between_disarms_instead_of_failing():
+    """`timeout` (or strace -f, sudo...) forks between the fleet and asvnav: the named
+    parent is alive but not ours. asvnav runs, unarmed: the wrapper's death says nothing."""
+    got = subprocess.run(["timeout", "60", PY, "-c", textwrap.dedent("""
+        import os
+        from asvnav import lifeline
+        print(lifeline.arm(), os.environ.get(lifeline.ENV))
+        """)], env={**os.environ, lifeline.ENV: str(os.getpid())}, capture_output=True,
+        text=True, timeout=90)
+    assert got.returncode == 0, got.stderr
+    assert got.stdout.split() == ["False", "None"]
+
+
+def test_child_env_names_this_process_only_from_the_main_thread(monkeypatch):
     env = lifeline.child_env({"A": "1"})
     assert env == {"A": "1", lifeline.ENV: str(os.getpid())}
     assert lifeline.ENV in (lifeline.child_env() or {})
@@ -116,3 +129,10 @@ def test_child_env_names_this_process_only_from_the_main_thread():
     t.start()
     t.join()
     assert seen[1] is None
+    # off the main thread, a value passed down to this process is not passed on
+    monkeypatch.setenv(lifeline.ENV, "12345")
+    for env in (None, {"A": "1", lifeline.ENV: "12345"}):
+        t = threading.Thread(target=lambda env=env: seen.append(lifeline.child_env(env)))
+        t.start()
+        t.join()
+        assert seen[-1] is not None and lifeline.ENV not in seen[-1]
