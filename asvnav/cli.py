@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from asvnav import __version__, lifeline
+from asvnav import BLAS_THREADS_DEFAULT, __version__, lifeline
 from asvnav.errors import UserError
 
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
@@ -22,7 +22,6 @@ from asvnav.errors import UserError
 #: evaluation already runs one process per core, where OpenBLAS's spinning threads take the
 #: cores the other workers need (measured: twice the CPU time for the same evaluation,
 #: docs/safety.md). torch does not use it. A value set in the environment is kept.
-BLAS_THREADS_DEFAULT = "1"
 os.environ.setdefault("OPENBLAS_NUM_THREADS", BLAS_THREADS_DEFAULT)
 
 #: Top-level command -> the module that registers it, in the order of `asvnav --help`.

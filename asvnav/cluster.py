@@ -32,6 +32,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
+from asvnav import BLAS_THREADS_DEFAULT
 from asvnav.errors import UserError
 
 INSTALL_HINT = "pip install 'asvnav[cluster]'"
@@ -89,7 +90,12 @@ def connect(address: str, num_cpus: int | None = None) -> Iterator[ClusterInfo]:
     num_cpus: only for `local` (default: every core). Raises UserError when Ray is missing
     or the cluster cannot be reached."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    # every worker, on every node, starts with the driver's BLAS setting (one thread unless
+    # the user said otherwise): a node's workers do not inherit the driver's environment,
+    # and Ray's per-task OMP_NUM_THREADS is read by OpenBLAS only in a worker's first task
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", BLAS_THREADS_DEFAULT)
+    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False,
+                              "runtime_env": {"env_vars": {"OPENBLAS_NUM_THREADS": blas}}}
     restore = None
     if address == "local":
         # A single-machine instance: loopback only. On Linux Ray binds its services to the

@@ -1,5 +1,5 @@
 """The `asvnav` command runs numpy's OpenBLAS on one thread unless the user says otherwise
-(asvnav.cli.BLAS_THREADS_DEFAULT): its spinning threads took 3x the CPU of an evaluation."""
+(asvnav.BLAS_THREADS_DEFAULT): its spinning threads took 3x the CPU of an evaluation."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ print(openblas_threads(), os.environ['OPENBLAS_NUM_THREADS'])
 
 def _probe(**env: str) -> tuple[int, str]:
     base = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
-    base["PYTHONPATH"] = HERE
+    base["PYTHONPATH"] = os.pathsep.join(p for p in (HERE, base.get("PYTHONPATH")) if p)
     out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, check=True,
                          capture_output=True, text=True, timeout=120).stdout.split()
     return int(out[0]), out[1]

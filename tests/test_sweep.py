@@ -335,25 +335,39 @@ def _fail_on_three(x: int) -> int:
     return x * 10
 
 
-TESTS = str(Path(__file__).resolve().parent)
+#: A driver whose environment has no BLAS setting (it does not import asvnav.cli): its own
+#: local Ray instance starts from that environment, so a worker has OPENBLAS_NUM_THREADS
+#: only if the connection gave it.
+BLAS_DRIVER = """
+import os, sys
+assert "OPENBLAS_NUM_THREADS" not in os.environ and "OMP_NUM_THREADS" not in os.environ
+from asvnav.cluster import RayExecutor, connect
 
-
-def _blas_in_task(_: int) -> tuple[int, str | None]:
-    """In a Ray task: OpenBLAS's thread count, and the OMP_NUM_THREADS Ray set."""
-    sys.path.insert(0, TESTS)  # the task is sent by value; its helper is imported there
+def task(_):
+    sys.path.insert(0, TESTS)  # sent by value; its helper is imported on the worker
     from test_blas_threads import openblas_threads
+    return openblas_threads(), os.environ.get("OPENBLAS_NUM_THREADS")
 
-    return openblas_threads(), os.environ.get("OMP_NUM_THREADS")
+with connect("local", num_cpus=1):
+    print(RayExecutor().map(task, [0, 1, 2]))
+"""
 
 
-def test_ray_tasks_run_blas_on_one_thread(local_ray) -> None:  # noqa: ANN001
-    """A remote node's workers do not inherit the `asvnav` command's BLAS setting
-    (asvnav.cli.BLAS_THREADS_DEFAULT), but Ray sets OMP_NUM_THREADS to a task's CPUs (1 for
-    asvnav's evaluation tasks), and OpenBLAS reads it when its own variable is unset."""
-    from asvnav.cluster import RayExecutor
-
-    assert "OMP_NUM_THREADS" not in os.environ  # what the task sees is Ray's
-    assert RayExecutor().map(_blas_in_task, [0]) == [(1, "1")]
+def test_ray_workers_run_blas_on_one_thread(tmp_path: Path) -> None:
+    """Every Ray worker gets the driver's BLAS setting from the connection (its runtime
+    env), not from the environment it happens to start in: a node's workers do not
+    inherit the driver's, and Ray's per-task OMP_NUM_THREADS reaches OpenBLAS only in a
+    worker's first task."""
+    token = tmp_path / "token"
+    token.write_text(os.urandom(16).hex())
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    env["RAY_AUTH_TOKEN_PATH"] = str(token)
+    code = BLAS_DRIVER.replace("TESTS", repr(str(Path(__file__).resolve().parent)))
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().splitlines()[-1] == str([(1, "1")] * 3)
 
 
 def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  # noqa: ANN001
