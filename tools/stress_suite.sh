@@ -30,10 +30,16 @@ stop_loaders() {
     wait "${pids[@]}" 2>/dev/null
     pids=()
 }
-# Stopping the loop stops the running suite at once: pytest gets SIGTERM, and the vessel and
-# bridge processes of its test end with it (asvnav.lifeline), instead of running on.
+# Stopping the loop stops the running suite at once, as Ctrl-C would: SIGINT to its process
+# group, so that pytest tears its fixtures down (and the vessel and bridge processes of its
+# test end with it, asvnav.lifeline); SIGTERM, then SIGKILL, if it has not ended in 60 s.
 stop_suite() {
-    if [ -n "$suite" ]; then kill -TERM "$suite" 2>/dev/null; wait "$suite" 2>/dev/null; fi
+    [ -n "$suite" ] || return 0
+    kill -INT -- "-$suite" 2>/dev/null
+    for _ in $(seq 60); do kill -0 "$suite" 2>/dev/null || break; sleep 1; done
+    kill -TERM -- "-$suite" 2>/dev/null && sleep 2
+    kill -KILL -- "-$suite" 2>/dev/null
+    wait "$suite" 2>/dev/null
 }
 trap stop_loaders EXIT
 trap 'stop_suite; stop_loaders; exit 130' INT TERM
@@ -42,12 +48,20 @@ for _ in $(seq "$loaders"); do
     pids+=("$!")
 done
 
+reset_sigint='import os, signal, sys
+signal.signal(signal.SIGINT, signal.SIG_DFL)
+os.execv(sys.executable, [sys.executable, "-m", "pytest", *sys.argv[1:]])'
 passed=0
 for i in $(seq "$n"); do
     start=$(date +%s)
-    # in the background, so that a signal to this script is handled while the suite runs
-    "$python" -m pytest -q -p no:cacheprovider "$@" > "$logs/run-$i.txt" 2>&1 &
+    # in the background, so that a signal to this script is handled while the suite runs,
+    # in a process group of its own (job control on: set -m), and with SIGINT handled:
+    # a background job of a script (or anything under nohup) starts with SIGINT ignored,
+    # and Python then never raises KeyboardInterrupt
+    set -m
+    "$python" -c "$reset_sigint" -q -p no:cacheprovider "$@" > "$logs/run-$i.txt" 2>&1 &
     suite=$!
+    set +m
     wait "$suite"
     rc=$?
     suite=""
