@@ -209,7 +209,8 @@ def test_the_scan_itself(tmp_path):
 #: The only places a test may skip itself: conditions a user may really lack (root and
 #: `ip netns`), which CI turns into failures (ASVNAV_TEST_NETNS=require, .ci/run).
 SKIP_ALLOWED = {"test_bridge_netns.py", "test_cluster_ray.py"}
-SKIP_CALLS = re.compile(r"\bpytest\.(importorskip|skip)\s*\(|\bpytest\.mark\.skip(if)?\b")
+SKIP_CALLS = re.compile(r"\b(importorskip|xfail|SkipTest)\b|\bskip(if)?\(|\bmark\.skip(if)?\b"
+                        r"|\bskip\.Exception\b|from\s+pytest\s+import\s+.*\bskip\b")
 
 
 def test_tests_skip_only_where_a_user_may_lack_the_condition():
@@ -219,8 +220,15 @@ def test_tests_skip_only_where_a_user_may_lack_the_condition():
     here = Path(__file__).resolve().parent
     found = sorted(f"{p.name}:{i}" for p in here.glob("*.py") if p.name not in SKIP_ALLOWED
                    for i, line in enumerate(p.read_text().splitlines(), 1)
-                   if SKIP_CALLS.search(line) and p.name != Path(__file__).name)
+                   if SKIP_CALLS.search(line.partition("#")[0])
+                   and p.name != Path(__file__).name)
     assert not found, found
-    assert SKIP_CALLS.search('x = pytest.importorskip("zenoh")')
-    assert SKIP_CALLS.search("@pytest.mark.skipif(True, reason='')")
-    assert not SKIP_CALLS.search("def test_fig3_skips_with_a_reason(tmp_path):")
+    for line in ('x = pytest.importorskip("zenoh")', "@pytest.mark.skipif(True, reason='')",
+                 "pytestmark = pytest.mark.skip", "from pytest import importorskip",
+                 "from pytest import skip", "pt.skip('why')", "pytest.xfail('why')",
+                 "@pytest.mark.xfail", "raise pytest.skip.Exception('why')",
+                 "raise unittest.SkipTest('why')"):
+        assert SKIP_CALLS.search(line), line
+    for line in ("def test_fig3_skips_with_a_reason(tmp_path):", "skipped = 0",
+                 "assert not reporter.stats.get('skipped')"):
+        assert not SKIP_CALLS.search(line), line

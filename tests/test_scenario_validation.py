@@ -60,12 +60,17 @@ def _peak_memory() -> Iterator[list[int]]:
     """The peak of Python's allocations inside the block, in bytes (as [peak], set on exit):
     a measure of the work done that does not depend on how busy the machine is."""
     out = [0]
-    tracemalloc.start()
+    tracing = tracemalloc.is_tracing()  # already on (-X tracemalloc): keep it on
+    if not tracing:
+        tracemalloc.start()
+    tracemalloc.reset_peak()
+    before = tracemalloc.get_traced_memory()[0]
     try:
         yield out
     finally:
-        out[0] = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
+        out[0] = tracemalloc.get_traced_memory()[1] - before
+        if not tracing:
+            tracemalloc.stop()
 
 
 def _refused(d: dict, match: str) -> str:
