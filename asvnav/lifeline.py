@@ -35,15 +35,15 @@ def child_env(env: Mapping[str, str] | None = None) -> dict[str, str] | None:
     process's) plus ``ASVNAV_EXIT_WITH_PARENT=<our pid>``. Returns `env` unchanged (None
     stays None) when called off the main thread or off Linux (see the module docstring),
     less any such variable passed down to this process."""
-    if not sys.platform.startswith("linux") or (
-            threading.current_thread() is not threading.main_thread()):
-        if env is None and ENV not in os.environ:
-            return None
-        out = dict(os.environ if env is None else env)
-        out.pop(ENV, None)  # a value passed down to us names another process
-        return out
+    arming = sys.platform.startswith("linux") and (
+        threading.current_thread() is threading.main_thread())
+    if env is None and not arming and ENV not in os.environ:
+        return None
     out = dict(os.environ if env is None else env)
-    out[ENV] = str(os.getpid())
+    if arming:
+        out[ENV] = str(os.getpid())
+    else:
+        out.pop(ENV, None)  # a value passed down to us names another process
     return out
 
 
