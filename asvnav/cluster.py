@@ -18,9 +18,11 @@ results in job order, exactly as the local process pool does: it is the executor
 
 Attempts: every start of a task is a *task line* (`task_line`: node, pid, time), numbered
 by `number_attempt` against the earlier starts of the same task in this invocation (2+ is
-a retry). A training seed keeps its lines in its metrics.jsonl (`asvnav.training.sweep`);
-the executor's tasks, which have no run directory, keep theirs in a `TaskLedger` actor on
-the head node, and the executor lists the retried tasks (`RayExecutor.retries`).
+a retry), or by Ray's own count of the task's attempts where that is higher (a start that
+died before it was noted). A training seed keeps its lines in its metrics.jsonl
+(`asvnav.training.sweep`); the executor's tasks, which have no run directory, keep theirs
+in a `TaskLedger` actor on the head node, and the executor lists the retried tasks
+(`RayExecutor.retries`).
 """
 
 from __future__ import annotations
@@ -234,20 +236,54 @@ def node_id() -> str:
     return socket.gethostname()
 
 
+def ray_attempt() -> int | None:
+    """Ray's count of the earlier attempts of the task this process runs (0 on its first),
+    or None outside a Ray task or where Ray has no such count.
+
+    The count is Ray's own, so it includes an attempt killed before it could note its
+    start anywhere. It is read through `CoreWorker.get_current_task_attempt_number`, a
+    private API of Ray 2.x (checked against the real thing by tests/test_sweep.py)."""
+    import sys
+
+    ray = sys.modules.get("ray")  # never imported here: a local run does not load ray
+    try:
+        if ray is None or not ray.is_initialized():
+            return None
+        worker = ray._private.worker.global_worker
+        if worker.mode != ray.WORKER_MODE:  # the driver runs no task
+            return None
+        n = worker.core_worker.get_current_task_attempt_number()
+    except Exception:  # noqa: BLE001 (another Ray: the task's own record still counts)
+        return None
+    return n if isinstance(n, int) and n >= 0 else None
+
+
 def task_line(run_id: str, executor: str, **extra: Any) -> dict[str, Any]:
-    """The record of one start of a task, made where it runs (not yet numbered)."""
+    """The record of one start of a task, made where it runs (not yet numbered); in a
+    Ray task it holds Ray's count of the earlier attempts too (`ray_attempt`)."""
     import time
 
-    return {"time": time.time(), "event": "task", "sweep_id": run_id, "executor": executor,
+    line = {"time": time.time(), "event": "task", "sweep_id": run_id, "executor": executor,
             "node": node_id(), "pid": os.getpid(), **extra}
+    earlier = ray_attempt()
+    if earlier is not None:
+        line["ray_attempt"] = earlier
+    return line
 
 
 def number_attempt(earlier: Sequence[dict[str, Any]], line: dict[str, Any]
                    ) -> dict[str, Any]:
-    """`line` with its attempt (1 + the earlier starts of this invocation, `sweep_id`) and
-    retry (attempt > 1) set; earlier: the task's lines on record (any invocation)."""
+    """`line` with its attempt and retry (attempt > 1) set; earlier: the task's lines on
+    record (any invocation).
+
+    The attempt is 1 + the earlier starts of this invocation (`sweep_id`) on record, or
+    1 + Ray's count (`ray_attempt`) where that is higher: a worker killed as its task began
+    leaves no line, but Ray counted it."""
     attempt = 1 + sum(1 for r in earlier if r.get("event") == "task"
                       and r.get("sweep_id") == line.get("sweep_id"))
+    counted = line.get("ray_attempt")
+    if isinstance(counted, int) and not isinstance(counted, bool) and counted >= 0:
+        attempt = max(attempt, 1 + counted)
     return {**line, "attempt": attempt, "retry": attempt > 1}
 
 
@@ -328,7 +364,8 @@ class RayExecutor:
         self.retries: list[dict[str, Any]] = []
         """One entry per retried unit, in the order they finished: batch (map call
         number), task (job index), attempts (the number of starts) and starts (the task
-        lines of every start, the one that gave the result last)."""
+        lines of every start on record, the one that gave the result last; fewer than
+        attempts where a worker died before it noted its start)."""
         self._ledger: Any = None
         self.tasks_per_node: dict[str, int] = {}
         """Node id -> tasks it ran (over every map call)."""
@@ -454,8 +491,8 @@ def _on_node(fn: Callable[[Any], Any], cwd: str, start: tuple[Any, str, int], k:
     line = task_line(run_id, "ray", task=k, batch=batch)
     try:
         line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
-    except Exception:  # noqa: BLE001 (unnumbered: the result still counts)
-        line = {**line, "attempt": None, "retry": False}
+    except Exception:  # noqa: BLE001 (not on record: numbered by Ray's count alone)
+        line = number_attempt([], line)
     job = tuple(items) if is_tuple else items[0]
     enter_directory(cwd)
     return line, fn(job)

@@ -360,19 +360,29 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     ray = b["ray"]
     assert ray["address"] == cluster.address and ray["tasks"] == 25  # one result per chunk
     assert ray["retries"], text[-3000:]
+    # a start is on record once its task line reached the ledger; a kill as the chunk
+    # began leaves none, and Ray's own count (ray_attempt) still makes it a retry
+    unnoted = 0
     for retry in ray["retries"]:
-        first, last = retry["starts"][0], retry["starts"][-1]
-        assert first["attempt"] == 1 and last["attempt"] == retry["attempts"] >= 2
-        assert first["pid"] in killed and last["pid"] not in killed
-        assert last["node"] != first["node"] and retry["chunk"]["seed"] == 5
-    assert any(rt["starts"][0]["pid"] in busy for rt in ray["retries"])
+        starts, last = retry["starts"], retry["starts"][-1]
+        assert last["attempt"] == retry["attempts"] >= 2 and last["retry"]
+        assert last["ray_attempt"] == retry["attempts"] - 1  # Ray counted every attempt
+        assert last["pid"] not in killed and retry["chunk"]["seed"] == 5
+        assert all(s["pid"] in killed and s["node"] != last["node"] for s in starts[:-1])
+        numbers = [s["attempt"] for s in starts]
+        assert numbers == sorted(set(numbers)) and numbers[0] >= 1  # each attempt once
+        unnoted += retry["attempts"] - len(starts)
+    # the chunk killed mid-run is among them: its start on record, or not on record
+    assert unnoted or any(s["pid"] in busy for rt in ray["retries"] for s in rt["starts"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    dead = ray["retries"][0]["starts"][0]["node"]  # its results before the kill are kept
-    before = ray["tasks_per_node"].get(dead, 0)
+    dead = next((s["node"] for rt in ray["retries"] for s in rt["starts"]
+                 if s["pid"] in killed), None)  # its results before the kill are kept
+    before = ray["tasks_per_node"].get(dead, 0) if dead else "?"
     assert text.count("was retried:") == len(chunks)
     assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text
     print(f"\nevaluation, 500 episodes (25 chunks): local 1 process {t_local:.1f} s; on 2 "
           f"one-CPU nodes, node {victim.name} killed ({len(killed)} processes) at "
           f"{t_kill:.1f} s while it ran a chunk, after {before} chunks of its own; chunk(s) "
-          f"{chunks} retried on the other node; complete after {t_ray:.1f} s, equal to the "
+          f"{chunks} retried on the other node ({unnoted} attempt(s) killed before noting "
+          f"their start); complete after {t_ray:.1f} s, equal to the "
           "local run")

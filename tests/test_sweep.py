@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from ray_units import LedgerThatKills, times_ten
 
 from asvnav.cli import main as cli_main
 from asvnav.errors import UserError
@@ -389,6 +390,49 @@ def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  
     assert ex.map(_fail_on_three, [1, 2]) == [10, 20]
     with pytest.raises(UserError, match="job 3 is bad"):
         ex.map(_fail_on_three, [1, 3, 2])
+
+
+def test_a_start_killed_before_it_was_noted_is_still_a_retry(
+        local_ray, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """Ray's own attempt count numbers a retry whose first start left no line: the unit is
+    listed as retried, with 2 attempts and the one start on record, and its notice says
+    that an attempt died before noting its node."""
+    import ray
+
+    import asvnav.cluster as cluster
+    from asvnav.policies.commands import retry_text
+
+    monkeypatch.setattr(cluster, "TaskLedger", LedgerThatKills)
+    ex = cluster.RayExecutor()
+    assert ex.map(times_ten, [0, 1, 2]) == [0, 10, 20]
+    (killed,) = ray.get(ex._ledger.killed_pids.remote())
+    (retry,) = ex.retries
+    assert retry["task"] == 1 and retry["attempts"] == 2
+    (only,) = retry["starts"]  # the killed start was never noted
+    assert only["attempt"] == 2 and only["retry"] and only["ray_attempt"] == 1
+    assert only["pid"] != killed
+    info = {"chunk": 1, "policy": "apf", "seed": 7, "first_index": 20, "episodes": 20}
+    assert retry_text(info, retry) == (
+        "chunk 1 of apf seed 7 (episodes 20-39) was retried: 1 attempt that died before "
+        f"noting its node was lost (its worker or node died); attempt 2 on node "
+        f"{only['node'][:8]} gave its result")
+    # the other units ran once, each numbered by the ledger and by Ray alike
+    ex2 = cluster.RayExecutor()
+    assert ex2.map(times_ten, [3]) == [30] and ex2.retries == []
+
+
+def test_number_attempt_takes_the_higher_count() -> None:
+    from asvnav.cluster import number_attempt
+
+    mine = {"event": "task", "sweep_id": "a"}
+    other = {"event": "task", "sweep_id": "b"}  # an earlier invocation: not this one's
+    assert number_attempt([], {"sweep_id": "a"})["attempt"] == 1
+    assert number_attempt([mine, other], {"sweep_id": "a"})["attempt"] == 2
+    got = number_attempt([], {"sweep_id": "a", "ray_attempt": 2})
+    assert (got["attempt"], got["retry"]) == (3, True)
+    assert number_attempt([mine, mine], {"sweep_id": "a", "ray_attempt": 0})["attempt"] == 3
+    for bad in (-1, True, "2", None, 2.5):  # a line from a file: only a count counts
+        assert number_attempt([], {"sweep_id": "a", "ray_attempt": bad})["attempt"] == 1
 
 
 def test_check_address() -> None:

@@ -180,13 +180,18 @@ def ray_executor(address: str | None, workers: int | None = None
 def retry_text(info: dict[str, Any], retry: dict[str, Any]) -> str:
     """One line about a retried chunk (see `ray_executor`)."""
     starts = retry["starts"]
-    lost = ", ".join(f"attempt {s.get('attempt')} on node {str(s.get('node'))[:8]}"
-                     for s in starts[:-1])
+    lost = [f"attempt {s.get('attempt')} on node {str(s.get('node'))[:8]}"
+            for s in starts[:-1]]
+    unnoted = int(retry["attempts"]) - len(starts)  # died before noting their start
+    if unnoted > 0:
+        lost.append(f"{unnoted} attempt{'s' * (unnoted != 1)} that died before noting "
+                    f"{'its node' if unnoted == 1 else 'their nodes'}")
     last = starts[-1] if starts else {}
     return (f"chunk {info['chunk']} of {info['policy']} seed {info['seed']} (episodes "
             f"{info['first_index']}-{info['first_index'] + info['episodes'] - 1}) was retried:"
-            f" {lost or 'an earlier attempt'} was lost (its worker or node died); attempt "
-            f"{retry['attempts']} on node {str(last.get('node'))[:8]} gave its result")
+            f" {', '.join(lost) or 'an earlier attempt'} was lost (its worker or node died);"
+            f" attempt {retry['attempts']} on node {str(last.get('node'))[:8]} gave its "
+            "result")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -1,0 +1,40 @@
+"""Work units and actors for tests that run on Ray (tests/test_sweep.py).
+
+A Ray worker imports the module of each function or class it runs, so these live in a
+module of their own that imports little: a test module would bring numba, hypothesis and
+the simulator into every worker process."""
+
+from __future__ import annotations
+
+import os
+import signal
+from typing import Any
+
+from asvnav.cluster import TaskLedger
+
+
+def times_ten(x: int) -> int:
+    """A work unit: x * 10."""
+    return x * 10
+
+
+class LedgerThatKills(TaskLedger):
+    """A TaskLedger that, instead of noting the first start of task 1 of the first map
+    call, kills the worker that sent it (SIGKILL): the kill lands where a node's death
+    may, after Ray began the task and before its start is on record."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.killed: list[int] = []
+
+    def start(self, key: Any, line: dict[str, Any]) -> dict[str, Any]:
+        """As TaskLedger.start, except for the one start it kills instead."""
+        if key == (0, 1) and not self.killed:
+            self.killed.append(int(line["pid"]))
+            os.kill(int(line["pid"]), signal.SIGKILL)
+            return line  # never received: its worker is gone
+        return super().start(key, line)
+
+    def killed_pids(self) -> list[int]:
+        """The pids of the workers it killed."""
+        return self.killed
