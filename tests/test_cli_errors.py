@@ -21,14 +21,21 @@ def scenario(tmp_path):
     return path
 
 
-def run(argv: list[str], capsys) -> tuple[int, str]:
-    """main(argv) -> (exit code, stderr); argparse errors (SystemExit) count as codes."""
+def run_out(argv: list[str], capsys) -> tuple[int, str, str]:
+    """main(argv) -> (exit code, stderr, stdout); argparse errors (SystemExit) count as
+    codes."""
     try:
         rc = main(argv)
     except SystemExit as exc:
         rc = exc.code
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert "Traceback" not in err
+    return rc, err, out
+
+
+def run(argv: list[str], capsys) -> tuple[int, str]:
+    """main(argv) -> (exit code, stderr)."""
+    rc, err, _ = run_out(argv, capsys)
     return rc, err
 
 
@@ -67,10 +74,10 @@ def test_a_directory_as_output_file(tmp_path, scenario, capsys, monkeypatch):
 
 def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
     (tmp_path / "afile").write_text("")
-    rc, err = run(["evaluate", "--scenarios", str(scenario), "--policy", "apf",
-                   "--out", str(tmp_path / "afile" / "r.json")], capsys)
+    rc, err, out = run_out(["evaluate", "--scenarios", str(scenario), "--policy", "apf",
+                            "--out", str(tmp_path / "afile" / "r.json")], capsys)
     assert rc == 2 and "afile is not a directory" in err
-    assert "apf on" not in capsys.readouterr().out  # no evaluation ran
+    assert out == ""  # no evaluation ran: it would have printed "apf on ..."
 
 
 @pytest.mark.parametrize(
@@ -312,6 +319,6 @@ def test_a_bad_current_predictor_file_is_one_line(tmp_path, scenario, capsys):
     rc, err = run(["evaluate", "--scenarios", str(scenario), "--policy", "apf+shield",
                    "--shield-current-model", str(bad), "--out", str(tmp_path / "r.json")],
                   capsys)
-    assert rc == 2 or rc == 1
+    assert rc == 2  # refused before any work
     assert "not a current-predictor file" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r.json").exists()

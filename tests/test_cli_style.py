@@ -106,8 +106,7 @@ def test_verbose_is_accepted_after_the_subcommand(tmp_path: Path) -> None:
 
 
 def test_sim_run_is_registered_by_the_bridge_and_the_core_does_not_import_it() -> None:
-    assert "run" in build_parser(["sim"]).format_help() or \
-        "asvnav sim run" in _all_parsers()
+    assert "asvnav sim run" in _all_parsers()
     code = ("import sys, pkgutil, importlib, asvnav.sim as S\n"
             "for m in pkgutil.iter_modules(S.__path__):\n"
             "    importlib.import_module('asvnav.sim.' + m.name)\n"

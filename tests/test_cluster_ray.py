@@ -321,6 +321,20 @@ def _running_task(node: object) -> list[int]:
     return busy
 
 
+def _second_chunk(cluster: Cluster, node: object) -> list[int]:
+    """The node's workers that are running an executor task after finishing one: Ray's
+    worker writes `:task_name:NAME` to its log (worker-...-PID.out) as each task begins, and
+    the driver gives a worker its next task once it holds the result of the last one, so a
+    worker on its second task has delivered a result."""
+    busy = []
+    for pid in _running_task(node):
+        starts = sum(log.read_text(errors="replace").count(":task_name:_on_node")
+                     for log in cluster.ray_tmp.glob(f"session_*/logs/worker-*-{pid}.out"))
+        if starts >= 2:
+            busy.append(pid)
+    return busy
+
+
 def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> None:
     local_json, ray_json = tmp_path / "local.json", tmp_path / "ray.json"
     args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "500", "--policy",
@@ -337,11 +351,9 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
                            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     victim = cluster.nodes[1]
     try:
-        _wait_for(lambda: _running_task(victim), 300, "the worker node never ran a chunk")
-        t_first = time.perf_counter()
-        # later, once it has also finished chunks (whose results must not be run again)
-        busy = _wait_for(lambda: time.perf_counter() - t_first > 4 and _running_task(victim),
-                         300, "the worker node stopped running chunks")
+        # once it has delivered a chunk (whose result must not be run again) and runs another
+        busy = _wait_for(lambda: _second_chunk(cluster, victim), 300,
+                         "the worker node never ran a second chunk")
         t_kill = time.perf_counter() - t0
         assert driver.poll() is None, "the evaluation ended before the kill"
         killed = victim.kill()  # every process of the node, SIGKILL, mid-chunk
@@ -375,9 +387,12 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     # the chunk killed mid-run is among them: its start on record, or not on record
     assert unnoted or any(s["pid"] in busy for rt in ray["retries"] for s in rt["starts"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    dead = next((s["node"] for rt in ray["retries"] for s in rt["starts"]
-                 if s["pid"] in killed), None)  # its results before the kill are kept
-    before = ray["tasks_per_node"].get(dead, 0) if dead else "?"
+    # the killed node's results from before the kill are kept: it is the one node that
+    # gave results and no retry's
+    (dead,) = set(ray["tasks_per_node"]) - {rt["starts"][-1]["node"] for rt in ray["retries"]}
+    before = ray["tasks_per_node"][dead]
+    assert before >= 1 and all(s["node"] == dead for rt in ray["retries"]
+                               for s in rt["starts"][:-1])
     assert text.count("was retried:") == len(chunks)
     assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text
     print(f"\nevaluation, 500 episodes (25 chunks): local 1 process {t_local:.1f} s; on 2 "

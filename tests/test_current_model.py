@@ -205,7 +205,7 @@ def test_learned_current_models_decide_and_report(current):
     pol = make_policy("adaptive-iqn+shield", seed=0, shield_current=current)
     recs = rollout(scs, pol, keep_trajectories=False)
     assert pol.decisions > 500 and pol.interventions > 0
-    assert all(r["interventions"] >= 0 for r in recs)
+    assert sum(r["interventions"] for r in recs) == pol.interventions  # each one counted once
 
 
 def test_a_current_model_file_without_a_learned_model_is_refused():

@@ -92,11 +92,13 @@ def test_arm_ignores_what_is_not_a_pid():
 def test_a_parent_already_gone_is_a_one_line_error():
     """The named parent is not ours (it has exited): asvnav stops at once, before any
     command runs."""
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # reaped: its pid names no process (pids are not reused this soon)
     got = _in_child("""
         import sys
         from asvnav.cli import main
         sys.exit(main(["--version"]))
-        """, {lifeline.ENV: str(os.getpid() + 10**6)})
+        """, {lifeline.ENV: str(gone.pid)})
     assert got.returncode == 1
     assert got.stdout == ""
     assert got.stderr.startswith("asvnav: error: the process that started this one")

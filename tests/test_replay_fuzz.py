@@ -28,7 +28,7 @@ from asvnav.sim_bridge.replay import (
 )
 from asvnav.sim_bridge.run import BridgeOptions, run_bridge
 
-pytestmark = pytest.mark.usefixtures("small_logs")
+pytestmark = pytest.mark.usefixtures("small_logs", "report_tried")
 
 SPEC = "paper:obstacles:250"
 #: Examples per fuzz test (ASVNAV_FUZZ_EXAMPLES=5000 for a long run).
@@ -37,6 +37,16 @@ TRIED = {"bytes": 0, "messages": 0, "attachments": 0}
 
 
 _LOGS: dict[str, bytes] = {}
+
+
+@pytest.fixture(scope="module")
+def report_tried(request: pytest.FixtureRequest):  # noqa: ANN201
+    """After the module: how many inputs its fuzz tests tried (a report, not a test)."""
+    yield
+    capture = request.config.pluginmanager.get_plugin("capturemanager")
+    if capture is not None:
+        with capture.global_and_fixture_disabled():
+            print(f"\nreplay fuzz inputs tried: {TRIED}")
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +226,3 @@ def test_fuzz_hostile_attachments_give_only_run_log_errors(data):
         _analyse(p)
 
 
-def test_fuzz_counts(capsys):
-    """Prints how many inputs the fuzz tests above tried in this session (for the notes)."""
-    with capsys.disabled():
-        print(f"\nreplay fuzz inputs tried: {TRIED}")

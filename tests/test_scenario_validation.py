@@ -159,11 +159,11 @@ def test_scenario_fields_are_checked(own: dict, where: tuple, value, why: str) -
 
 
 @pytest.mark.parametrize("where, value, why", [
-    (("robots", "dt", 0), math.inf, "robots.dt\\[0\\]': non-finite|not numeric|non-finite"),
+    (("robots", "dt", 0), math.inf, "robots\\.dt\\[0\\]': non-finite value"),
     (("robots", "dt", 1), 1e300, "robots.dt\\[1\\]"),
     (("robots", "N", 0), 2.5, "robots.N"),
     (("robots", "r", 2), -5.0, "robots.r\\[2\\]"),
-    (("robots", "goal_dis", 0), None, "not numeric|non-finite"),
+    (("robots", "goal_dis", 0), None, "robots\\.goal_dis\\[0\\]': non-finite value"),
     (("robots", "start", 0), [1e308, 1.0], "start"),
     (("env", "width"), 10**400, "env.width"),
     (("env", "seed"), 2.5, "env.seed"),
@@ -192,7 +192,7 @@ def test_size_limits(own: dict, ref: dict) -> None:
     r = copy.deepcopy(ref)
     for key in ("start", "goal"):
         r["robots"][key] = r["robots"][key][:1] * 20_000
-    _refused(r, "entries|limit")
+    _refused(r, "robots\\.start': 20,000 entries; the limit is")
     r = copy.deepcopy(ref)
     r["env"]["obstacles"] = {"positions": [[1.0, 1.0]] * (MAX_OBSTACLES + 1),
                              "r": [1.0] * (MAX_OBSTACLES + 1)}

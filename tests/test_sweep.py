@@ -55,8 +55,11 @@ def test_train_seeds_argument_takes_ranges(tmp_path: Path,
     assert "duplicates" in capsys.readouterr().err
     assert cli_main(["train", "--resume", str(tmp_path), "--ray", "local"]) == 2
     assert "--ray cannot be used with --resume" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exited:
         cli_main(["train", "--ray", "not an address", "--out", str(tmp_path)])
+    assert exited.value.code == 2
+    assert "expected local, auto, HOST:PORT or ray://HOST:PORT, got 'not an address'" in \
+        capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ sweep files

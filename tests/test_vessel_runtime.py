@@ -247,12 +247,17 @@ class Sim:
         return self.query(P.status_key(run, vessel))
 
     def wait_status(self, run: str, vessel: int, predicate, timeout: float = 10.0) -> dict:
+        """The vessel's first status for which predicate holds; AssertionError (with the
+        last status) if none does within timeout seconds."""
         deadline = time.monotonic() + timeout
         while True:
             status = self.status(run, vessel)
-            if predicate(status) or time.monotonic() > deadline:
+            if predicate(status):
                 return status
-            time.sleep(0.1)
+            if time.monotonic() > deadline:
+                raise AssertionError(f"vessel {vessel}: no such status in {timeout:g} s; "
+                                     f"last: {status}")
+            time.sleep(0.1)  # polling the vessel's status for an event, with a deadline
 
 
 class Vessel:

@@ -499,8 +499,9 @@ class _Reader:
             want = "a list of " + (f"{shape_tail[0]}-vectors" if shape_tail else "numbers")
             raise ScenarioError(f"{self.source}: field {path!r}: expected {want}, got "
                                 f"shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise ScenarioError(f"{self.source}: field {path!r}: non-finite value")
+        if not np.all(np.isfinite(arr)):  # named down to the entry: 'robots.dt[3]'
+            at = "".join(f"[{i}]" for i in np.argwhere(~np.isfinite(arr))[0])
+            raise ScenarioError(f"{self.source}: field {path + at!r}: non-finite value")
         return arr
 
     def point(self, value: Any, path: str) -> np.ndarray:
