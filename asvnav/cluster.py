@@ -27,6 +27,7 @@ in a `TaskLedger` actor on the head node, and the executor lists the retried tas
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from collections.abc import Callable, Iterator, Sequence
@@ -36,6 +37,8 @@ from typing import Any
 
 from asvnav import BLAS_THREADS_DEFAULT
 from asvnav.errors import UserError
+
+log = logging.getLogger(__name__)
 
 INSTALL_HINT = "pip install 'asvnav[cluster]'"
 #: How often (s) a waiting driver wakes up to refresh progress and check the head.
@@ -406,6 +409,8 @@ class RayExecutor:
                     line, results[k] = ray.get(ref)
                     node = line["node"]
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
+                    log.info("task %d of call %d: result taken from attempt %s on node %s, "
+                             "pid %s", k, batch, line.get("attempt"), node, line.get("pid"))
                     if line.get("retry"):
                         self._retried(ray, batch, k, jobs[k], line)
                     if on_done:

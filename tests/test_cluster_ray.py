@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -321,18 +322,18 @@ def _running_task(node: object) -> list[int]:
     return busy
 
 
-def _second_chunk(cluster: Cluster, node: object) -> list[int]:
-    """The node's workers that are running an executor task after finishing one: Ray's
-    worker writes `:task_name:NAME` to its log (worker-...-PID.out) as each task begins, and
-    the driver gives a worker its next task once it holds the result of the last one, so a
-    worker on its second task has delivered a result."""
-    busy = []
-    for pid in _running_task(node):
-        starts = sum(log.read_text(errors="replace").count(":task_name:_on_node")
-                     for log in cluster.ray_tmp.glob(f"session_*/logs/worker-*-{pid}.out"))
-        if starts >= 2:
-            busy.append(pid)
-    return busy
+#: The driver's -v line as it takes a task's result (asvnav.cluster.RayExecutor.map).
+TAKEN = re.compile(r"result taken from attempt \S+ on node (\w+), pid (\d+)")
+
+
+def _delivered_and_busy(log: Path, node: object) -> tuple[str, list[int]] | None:
+    """(the node's id, its workers running a task) once the driver holds a result that the
+    node gave, and the node runs another task; else None."""
+    pids = set(node.pids())  # type: ignore[attr-defined]
+    taken = [m.group(1) for m in TAKEN.finditer(log.read_text(errors="replace"))
+             if int(m.group(2)) in pids]
+    busy = _running_task(node)
+    return (taken[0], busy) if taken and busy else None
 
 
 def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> None:
@@ -347,13 +348,14 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     assert r.returncode == 0, r.stderr[-2000:]
     log = open(tmp_path / "driver.log", "w")  # noqa: SIM115
     t0 = time.perf_counter()
-    driver = cluster.popen(ASVNAV, *args, "--ray", cluster.address, "--out", str(ray_json),
+    driver = cluster.popen(ASVNAV, *args, "-v", "--ray", cluster.address, "--out", str(ray_json),
                            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     victim = cluster.nodes[1]
     try:
-        # once it has delivered a chunk (whose result must not be run again) and runs another
-        busy = _wait_for(lambda: _second_chunk(cluster, victim), 300,
-                         "the worker node never ran a second chunk")
+        # once the driver holds a chunk's result from it (which must not be run again),
+        # and it runs another chunk
+        dead, busy = _wait_for(lambda: _delivered_and_busy(tmp_path / "driver.log", victim),
+                               300, "the worker node never ran a chunk after its first")
         t_kill = time.perf_counter() - t0
         assert driver.poll() is None, "the evaluation ended before the kill"
         killed = victim.kill()  # every process of the node, SIGKILL, mid-chunk
@@ -387,12 +389,12 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     # the chunk killed mid-run is among them: its start on record, or not on record
     assert unnoted or any(s["pid"] in busy for rt in ray["retries"] for s in rt["starts"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    # the killed node's results from before the kill are kept: it is the one node that
-    # gave results and no retry's
-    (dead,) = set(ray["tasks_per_node"]) - {rt["starts"][-1]["node"] for rt in ray["retries"]}
+    # the results the driver took from the killed node before the kill are kept; a result
+    # it had not taken yet is lost with the node's object store, and computed again
     before = ray["tasks_per_node"][dead]
     assert before >= 1 and all(s["node"] == dead for rt in ray["retries"]
                                for s in rt["starts"][:-1])
+    assert all(rt["starts"][-1]["node"] != dead for rt in ray["retries"])
     assert text.count("was retried:") == len(chunks)
     assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text
     print(f"\nevaluation, 500 episodes (25 chunks): local 1 process {t_local:.1f} s; on 2 "

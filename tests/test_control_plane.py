@@ -93,7 +93,7 @@ def test_control_queries_that_used_to_kill_the_vessel_get_ok_false(sim, vessels,
         assert reply["ok"] is (cmd == "reset")
     status = sim.status(run, 0)
     assert status["decisions"] == step.step and status["model_id"] == model_id_of(models["iqn_a"])
-    assert status["rejected"] >= len(payloads) - 1
+    assert status["rejected"] == len(payloads)  # each refused reload, once
     assert len(json.dumps(status)) < 20_000  # nothing big kept
     # still a working reload after all that
     (mdir / "b.onnx").write_bytes(models["iqn_b"])
@@ -345,19 +345,32 @@ def test_sigterm_stops_the_vessel_while_it_serves_reloads(sim, tmp_path, models)
     for attempt in range(4):
         run = new_run()
         v = Vessel(sim, tmp_path, run, 0, "dqn", "--model", str(path)).wait_ready()
-        done = threading.Event()
+        done, stopping = threading.Event(), threading.Event()
+        answered: list[int] = []
+        errors: list[BaseException] = []
 
-        def spam(run: str = run, done: threading.Event = done) -> None:
+        def spam(run: str = run, done: threading.Event = done,
+                 stopping: threading.Event = stopping, answered: list[int] = answered,
+                 errors: list[BaseException] = errors) -> None:
             while not done.is_set():
                 try:
-                    list(sim.session.get(P.control_key(run, 0, "reload"), timeout=1.0))
-                except Exception:
+                    got = list(sim.session.get(P.control_key(run, 0, "reload"), timeout=1.0))
+                except Exception as exc:  # noqa: BLE001 (recorded, and checked below)
+                    if not stopping.is_set():
+                        errors.append(exc)
                     return
+                if got and got[0].ok is not None:
+                    answered.append(1)
 
         threads = [threading.Thread(target=spam, daemon=True) for _ in range(3)]
         for t in threads:
             t.start()
-        time.sleep(0.2 + 0.1 * attempt)  # the attacker's rhythm, not a synchronisation
+        # the signal lands while reloads are being served: after 3 + attempt answers
+        deadline = time.monotonic() + 60
+        while len(answered) < 3 + attempt and not errors and time.monotonic() < deadline:
+            time.sleep(0.01)  # polling the answer count, with a deadline
+        assert len(answered) >= 3 + attempt and not errors, (len(answered), errors, v.log())
+        stopping.set()
         try:
             assert v.stop(signal.SIGTERM) == 0, v.log()
         finally:
