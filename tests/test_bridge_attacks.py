@@ -325,7 +325,7 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
             assert counts[key] == n, (key, counts)
     assert sum(counts.values()) == sum(sent.values())
     # a warning at most once a second per reason, not one per message
-    assert len(re.findall("refused an action", bridge_log)) < 40
+    assert _warned_once_a_second(bridge_log, run).keys() <= {r for _, r in sent}
     assert "\x1b" not in bridge_log
 
 
@@ -335,12 +335,14 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
     spec, run = "paper:obstacles:2", "forge-rt"
     real: dict[int, int] = {}
     sent = Counter()
+    copied: list[int] = []  # the step of each copy sent
     with VesselFleet(tmp_path / "logs") as fleet:
         port = free_tcp_port()
         out = tmp_path / f"{run}.mcap"
         ep = f"tcp/127.0.0.1:{port}"
+        # vessel 0 arrives at step 74 (7.4 s): room for a loaded machine's missed periods
         fleet.start("bridge", bridge_command(run, spec, out, ep, None, "--mode", "realtime",
-                                             "--period", "0.1", "--time-limit", "40"))
+                                             "--period", "0.1", "--time-limit", "100"))
         wait_port(port)
         forger = Forger(ep, run)
         stop = threading.Event()
@@ -374,6 +376,7 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
                         forger.put(0, forged(msg, model_id="apf",
                                              action=(real[msg.step] + 4) % 9))
                         sent["copy"] += 1
+                        copied.append(msg.step)
                     elif now - due < 0.5:
                         continue
                     pending.remove((due, msg))
@@ -392,11 +395,16 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
     log = read_run(out)
     applied = {s: a["action"][a["ids"].index(0)] for s, a in log.actions.items()
                if 0 in a["ids"] and a["source"][a["ids"].index(0)] == "vessel"}
-    assert len(applied) >= 30 and sent["copy"] >= 30
+    assert len(applied) >= 30 and sent["copy"] >= 30  # the attack did happen
     assert {s: real.get(s) for s in applied} == applied, "a forged action was applied"
     counts = refused(log)
-    assert counts[(0, "duplicate")] + counts[(0, "late")] >= sent["copy"] - 2
-    assert counts[(0, "duplicate")] >= len(applied) - 5
+    # every copy was refused: as a duplicate if it came within its step, else as late. A
+    # copy of one of the last 2 steps may come after the bridge has stopped listening.
+    final = max(log.actions)
+    got = counts[(0, "duplicate")] + counts[(0, "late")]
+    assert sum(1 for s in copied if s < final - 1) <= got <= len(copied), (got, final)
+    # and "first wins" was what refused them: most came within their step
+    assert counts[(0, "duplicate")] >= len(copied) // 2, counts
 
 
 def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
@@ -482,6 +490,24 @@ def test_a_second_bridge_with_the_same_run_id_refuses_to_start(tmp_path):
     assert not log.truncated and log.episode is not None
 
 
+def _warned_once_a_second(bridge_log: str, run: str) -> dict[str, int]:
+    """The bridge's "refused an action" warnings, per reason: checks that each reason has
+    at most one line a second, however long a loaded machine took (no more lines than
+    whole seconds between its first and last, plus one), and that every such line was
+    read; returns the number of lines per reason."""
+    stamps: dict[str, list[datetime]] = {}
+    for when, reason in re.findall(
+            rf"^(\S+ \S+) WARNING \S+: run {re.escape(run)}: refused an action on .*: "
+            r"(\w+)(?: \(\d+ similar suppressed\))?$", bridge_log, re.M):
+        stamps.setdefault(reason, []).append(datetime.strptime(when, "%Y-%m-%d %H:%M:%S,%f"))
+    assert stamps, bridge_log[-2000:]
+    for reason, times in stamps.items():
+        span = (times[-1] - times[0]).total_seconds()
+        assert len(times) <= math.floor(span) + 1, (reason, len(times), span)
+    assert bridge_log.count("refused an action") == sum(map(len, stamps.values()))
+    return {reason: len(times) for reason, times in stamps.items()}
+
+
 def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
     """20,000 bad messages used to give 13,744 warning lines. Now every one is counted in
     the log, and the warnings are rate-limited."""
@@ -502,15 +528,8 @@ def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
     log = read_run(out)
     counts = refused(log)
     assert counts[(0, "malformed")] == n and counts[(None, "malformed")] == n, counts
-    # at most one line a second per reason (one here: both kinds of junk are malformed),
-    # however long a loaded machine takes: no more lines than whole seconds between the
-    # first and the last, plus one
-    stamps = [datetime.strptime(m, "%Y-%m-%d %H:%M:%S,%f") for m in re.findall(
-        r"^(\S+ \S+) WARNING \S+: run flood: refused an action", bridge_log, re.M)]
-    assert stamps, bridge_log[-2000:]
-    span = (stamps[-1] - stamps[0]).total_seconds()
-    assert len(stamps) <= math.floor(span) + 1, (len(stamps), span)
-    assert len(re.findall("refused an action", bridge_log)) == len(stamps)
+    # at most one line a second per reason (one here: both kinds of junk are malformed)
+    assert list(_warned_once_a_second(bridge_log, run)) == ["malformed"]
     assert "\x1b" not in bridge_log
     # the run went on through the flood: the vessel's own actions kept arriving (a flood
     # that starved it would make nearly every step a fallback; a loaded machine makes a

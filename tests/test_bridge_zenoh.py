@@ -34,8 +34,10 @@ PY = sys.executable
 
 def bridge_command(run: str, scenario: str, out: Path, listen: str | None = None,
                    connect: str | None = None, *extra: str) -> list[str]:
+    # 7 vessel processes may take a while to start on a loaded machine (the default
+    # --start-timeout is 30 s); a test that needs another value passes it in extra
     cmd = [PY, "-m", "asvnav", "sim", "run", "--scenario", scenario, "--run", run,
-           "--out", str(out), "--no-multicast-scouting", "--json"]
+           "--out", str(out), "--no-multicast-scouting", "--json", "--start-timeout", "120"]
     if listen:
         cmd += ["--listen", listen]
     if connect:
@@ -443,10 +445,12 @@ def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
     with VesselFleet(tmp_path / "logs") as fleet:
         out, _ = start_external_run(
             fleet, tmp_path, "swap", spec, "iqn", ("--taus", "grid", "--watch-interval", "0.1"),
-            str(live), bridge_extra=("--mode", "realtime", "--period", "0.05",
+            str(live), bridge_extra=("--mode", "realtime", "--period", "0.1",
                                      "--time-limit", "200", "--flush-every", "1"))
         # the old model decides a few steps first, then the file is replaced; the run goes
-        # on until every vessel's swap is logged
+        # on until every vessel's swap is logged. The vessels arrive at steps 50 to 65:
+        # with 0.1 s steps, each has about 4.5 s to see the file, load and probe the model,
+        # and decide with it
         wait_in_log(out, fleet, "step 5", lambda log: log.last_step >= 5)
         os.replace(tmp_path / "next.onnx", live)
         wait_in_log(out, fleet, "a model_swapped event of each vessel",

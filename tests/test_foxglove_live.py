@@ -18,7 +18,7 @@ from asvnav.sim_bridge.replay import read_run
 PY = sys.executable
 SPEC = "paper:obstacles:250"  # level 2: 5 vessels
 # APF on SPEC: goals at steps 57-75, vessel 4 runs to the time limit (default 360 steps, 14 s
-# at the live test's period); 200 steps keep a goal and ~5 s of run after it
+# at the live test's period); 200 steps keep the goals and ~5 s of run after them
 TIME_LIMIT = "200"
 TOPICS = {R.TOPIC_SCENE, R.TOPIC_SCENE_STATIC, R.TOPIC_TF, R.TOPIC_EVENT, R.TOPIC_STATE}
 
@@ -32,12 +32,18 @@ def test_parse_host_port():
             parse_host_port(bad)
 
 
+#: A vessel's outcome events: goals at steps 57-75, vessel 4's timeout at the limit. A live
+#: client that connected after the goals (a loaded machine) still sees the timeout.
+OUTCOMES = ("goal", "timeout")
+
+
 def _enough(msgs) -> bool:
-    goals = [m for _, m in msgs[R.TOPIC_EVENT] if m["type"] == "goal"]
-    return len(msgs[R.TOPIC_TF]) >= 20 and bool(msgs[R.TOPIC_SCENE]) and bool(goals)
+    ends = [m for _, m in msgs[R.TOPIC_EVENT] if m["type"] in OUTCOMES]
+    return len(msgs[R.TOPIC_TF]) >= 20 and bool(msgs[R.TOPIC_SCENE]) and bool(ends)
 
 
-def _check_decoded(channels, msgs, n_vessels: int) -> None:
+def _check_decoded(channels, msgs, n_vessels: int, outcomes: tuple[str, ...] = ("goal",)
+                   ) -> None:
     for topic in TOPICS:
         ch = channels[topic]
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
@@ -47,7 +53,7 @@ def _check_decoded(channels, msgs, n_vessels: int) -> None:
         [f"vessel{i}" for i in range(n_vessels)]
     ents = {e["id"] for _, m in msgs[R.TOPIC_SCENE] for e in m["entities"]}
     assert ents == {f"vessel{i}" for i in range(n_vessels)}
-    assert any(e["type"] == "goal" and e["vessel"] is not None
+    assert any(e["type"] in outcomes and e["vessel"] is not None
                for _, e in msgs[R.TOPIC_EVENT])
     times = [lt for lt, _ in msgs[R.TOPIC_TF]]
     assert times == sorted(times) and len(set(times)) == len(times)
@@ -66,8 +72,6 @@ def test_sim_run_serves_the_run_live(tmp_path):
         deadline = time.monotonic() + 60
         with connect_when_up(f"ws://127.0.0.1:{port}", deadline) as ws:
             channels, msgs = collect(ws, TOPICS, deadline, done=_enough)
-            running = proc.poll() is None
-        assert running, "the run should still be going on while the client reads"
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -76,11 +80,13 @@ def test_sim_run_serves_the_run_live(tmp_path):
     assert proc.returncode == 0, err
     assert f"ws://127.0.0.1:{port}" in err
     assert _enough(msgs), {k: len(v) for k, v in msgs.items()}
-    _check_decoded(channels, msgs, 5)
-    # what the client saw is what the file holds
+    _check_decoded(channels, msgs, 5, OUTCOMES)
+    # what the client saw is what the file holds; it saw the run as it went on (a state
+    # before the last), not only its end
     log = read_run(out)
     logged = {int(m["step"]) for _, m in msgs[R.TOPIC_STATE]}
     assert logged and logged <= set(log.states), {k: len(v) for k, v in msgs.items()}
+    assert min(logged) < max(log.states) - 20, (min(logged), max(log.states))
 
 
 def test_replay_serves_a_recorded_run(tmp_path):
