@@ -216,8 +216,9 @@ def test_forged_actions_are_never_applied_in_lockstep(tmp_path):
 
         def real_action(step: int, epoch: int) -> P.ActionMessage:
             """Vessel 0's own answer to (step, epoch), as seen on the wire; taken out, so
-            that a second answer with the same key is waited for."""
-            end = time.monotonic() + 5
+            that a second answer with the same key is waited for (as long as the bridge
+            waits for it)."""
+            end = time.monotonic() + action_timeout
             while (0, step, epoch) not in real and time.monotonic() < end:
                 try:
                     a = forger.actions.get(timeout=0.5)

@@ -348,6 +348,8 @@ def test_only_the_bridge_publishes_observations_and_episodes(fleet_dir, bridge):
             open_as(root, "operator-0") as op:
         v0.declare_subscriber(P.episode_key(run), lambda s: got.append(s.payload.to_bytes()))
         v0.declare_subscriber(P.obs_key(run, 0), lambda s: got.append(s.payload.to_bytes()))
+        v0.declare_queryable(P.status_key(run, 0), lambda q: q.reply(
+            P.status_key(run, 0), P.encode_json({"vessel": 0})))
         # wait until the subscriptions are routed: the bridge's messages arrive
 
         def routed() -> bool:
@@ -367,7 +369,11 @@ def test_only_the_bridge_publishes_observations_and_episodes(fleet_dir, bridge):
         # arrives there before the bridge's next observation
         wait_for(lambda: (v3.put(P.action_key(run, 3), action_bytes(run, 3, 1)),
                           bool(marks))[1], what="vessel 3's marker")
-        list(op.get(P.status_key(run, 0), timeout=5.0))
+        # the operator's marker: a status query that vessel 0 answers went the forged
+        # messages' way (operator -> bridge -> vessel 0), behind them
+        wait_for(lambda: any(r.ok is not None for r in op.get(P.status_key(run, 0),
+                                                              timeout=5.0)),
+                 what="vessel 0's answer to the operator")
         bridge.put(P.obs_key(run, 0), b"bridge observation 2")
         wait_for(lambda: b"bridge observation 2" in got, what="the bridge's observation")
         assert [g for g in got if not g.startswith(b"bridge")] == []

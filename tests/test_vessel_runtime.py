@@ -736,11 +736,12 @@ def test_two_runs_on_one_network_do_not_cross_talk(sim, vessels):
     obs = make_observations(20, 4)
     for step, o in enumerate(obs):
         assert sim.request(run_a, 0, 0, step, o).run == run_a
-    # no sleep to "let cross-talk land": the status queries go over the same session after
-    # the observations, so each vessel has handled every observation it got before replying
     assert sim.status(run_b, 0)["decisions"] == 0 and sim.count(run_b, 0) == 0
     for step, o in enumerate(obs[:5]):
         assert sim.request(run_b, 0, 0, step, o).run == run_b
+    # the proof, with no sleep to "let cross-talk land": vessel B handles observations in
+    # order on one thread, and run A's went out on the same links before B's own; so once
+    # B has answered its 5, any of A's that reached it have been handled and counted
     assert sim.status(run_a, 0)["decisions"] == 20 and sim.status(run_b, 0)["decisions"] == 5
     assert sim.count(run_a, 0) == 20 and sim.count(run_b, 0) == 5
 
