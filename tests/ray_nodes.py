@@ -91,8 +91,8 @@ class Cluster:
                  port: int = 46379, private_dir: Path | None = None) -> None:
         if os.geteuid() != 0 or shutil.which("ip") is None:
             raise Unavailable("needs root and ip netns")
-        if not (BIN / "ray").exists():
-            raise Unavailable("ray is not installed (pip install 'asvnav[cluster]')")
+        if not (BIN / "ray").exists():  # a declared extra: a broken install fails, not skips
+            raise RuntimeError(f"no {BIN / 'ray'}: the test install is pip install -e '.[all]'")
         self.tmp = Path(tmp)
         self.tmp.mkdir(parents=True, exist_ok=True)
         self.ns = f"asvray{uuid.uuid4().hex[:6]}"

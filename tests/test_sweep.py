@@ -16,13 +16,13 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from ray_units import LedgerThatKills, times_ten
 
 from asvnav.cli import main as cli_main
 from asvnav.errors import UserError
 from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
 from asvnav.sim.files import load_scenarios
 from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
+from tests.ray_units import LedgerThatKills, times_ten
 
 TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
         "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
