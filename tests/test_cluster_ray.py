@@ -389,8 +389,8 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     # the chunk killed mid-run is among them: its start on record, or not on record
     assert unnoted or any(s["pid"] in busy for rt in ray["retries"] for s in rt["starts"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    # the results the driver took from the killed node before the kill are kept; a result
-    # it had not taken yet is lost with the node's object store, and computed again
+    # the results the driver took from the killed node before the kill are kept; a chunk
+    # whose result it had not taken yet is run again on the other node
     before = ray["tasks_per_node"][dead]
     assert before >= 1 and all(s["node"] == dead for rt in ray["retries"]
                                for s in rt["starts"][:-1])
