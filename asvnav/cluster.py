@@ -366,9 +366,11 @@ class RayExecutor:
         """Id of this executor's tasks in their task lines."""
         self.retries: list[dict[str, Any]] = []
         """One entry per retried unit, in the order they finished: batch (map call
-        number), task (job index), attempts (the number of starts) and starts (the task
-        lines of every start on record, the one that gave the result last; fewer than
-        attempts where a worker died before it noted its start)."""
+        number), task (job index), attempts (Ray's count of its attempts: at least the
+        starts on record), starts (the task lines of every start on record, the one that
+        gave the result last; fewer than attempts where a worker died before it noted its
+        start) and starts_complete (False if the ledger could not be read, and starts
+        holds only the last)."""
         self._ledger: Any = None
         self.tasks_per_node: dict[str, int] = {}
         """Node id -> tasks it ran (over every map call)."""
@@ -433,9 +435,13 @@ class RayExecutor:
     def _retried(self, ray: Any, batch: int, k: int, job: Any, line: dict[str, Any]) -> None:
         try:
             starts = list(ray.get(self._ledger.starts.remote((batch, k)), timeout=10))
+            complete = True
         except Exception:  # noqa: BLE001 (the record is what the task itself said)
-            starts = [line]
-        retry = {"batch": batch, "task": k, "attempts": line["attempt"], "starts": starts}
+            starts, complete = [], False
+        if not starts or starts[-1] != line:  # its line has not reached the ledger yet
+            starts = [*starts, line]
+        retry = {"batch": batch, "task": k, "attempts": line["attempt"], "starts": starts,
+                 "starts_complete": complete}
         self.retries.append(retry)
         if self.on_retry is not None:
             self.on_retry(job, retry)
@@ -494,10 +500,17 @@ def _on_node(fn: Callable[[Any], Any], cwd: str, start: tuple[Any, str, int], k:
 
     ledger, run_id, batch = start
     line = task_line(run_id, "ray", task=k, batch=batch)
-    try:
-        line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
-    except Exception:  # noqa: BLE001 (not on record: numbered by Ray's count alone)
+    if "ray_attempt" in line:
+        # numbered by Ray's own count; the ledger keeps the line, and the task does not
+        # wait for it: a task blocked in ray.get lends its CPU, and Ray would start
+        # another task on this node meanwhile
         line = number_attempt([], line)
+        ledger.start.remote((batch, k), line)
+    else:  # a Ray without the count: the ledger numbers the starts it has seen
+        try:
+            line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
+        except Exception:  # noqa: BLE001 (not on record: unnumbered, the result counts)
+            line = {**line, "attempt": None, "retry": False}
     job = tuple(items) if is_tuple else items[0]
     enter_directory(cwd)
     return line, fn(job)

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from typing import Any
 
-from asvnav.cluster import TaskLedger
+from asvnav.cluster import TaskLedger, ray_attempt
 
 
 def times_ten(x: int) -> int:
@@ -18,10 +19,22 @@ def times_ten(x: int) -> int:
     return x * 10
 
 
+def times_ten_once_killed(x: int) -> int:
+    """x * 10; except that the first attempt at x = 1 waits to be killed (by
+    LedgerThatKills, as its start reaches the ledger), and fails if it is not."""
+    if x == 1 and ray_attempt() == 0:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            time.sleep(0.05)  # waiting for the ledger's SIGKILL, with a deadline
+        raise RuntimeError("the ledger never killed this worker")
+    return x * 10
+
+
 class LedgerThatKills(TaskLedger):
     """A TaskLedger that, instead of noting the first start of task 1 of the first map
     call, kills the worker that sent it (SIGKILL): the kill lands where a node's death
-    may, after Ray began the task and before its start is on record."""
+    may, after Ray began the task and before its start is on record (the task does not
+    wait for the ledger: `times_ten_once_killed` waits to be killed)."""
 
     def __init__(self) -> None:
         super().__init__()

@@ -400,10 +400,14 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
     assert {s: real.get(s) for s in applied} == applied, "a forged action was applied"
     counts = refused(log)
     # every copy was refused: as a duplicate if it came within its step, else as late. A
-    # copy of one of the last 2 steps may come after the bridge has stopped listening.
+    # copy sent in the last 0.5 s (the attacker's window) may come after the bridge has
+    # stopped listening; vessel 0's own answers that missed their period are late too.
     final = max(log.actions)
+    missed = sum(1 for s, a in log.actions.items()
+                 if 0 in a["ids"] and a["source"][a["ids"].index(0)] != "vessel")
     got = counts[(0, "duplicate")] + counts[(0, "late")]
-    assert sum(1 for s in copied if s < final - 1) <= got <= len(copied), (got, final)
+    assert sum(1 for s in copied if s < final - 5) <= got <= len(copied) + missed, \
+        (got, len(copied), missed, final)
     # and "first wins" was what refused them: most came within their step
     assert counts[(0, "duplicate")] >= len(copied) // 2, counts
 
@@ -495,7 +499,9 @@ def _warned_once_a_second(bridge_log: str, run: str) -> dict[str, int]:
     """The bridge's "refused an action" warnings, per reason: checks that each reason has
     at most one line a second, however long a loaded machine took (no more lines than
     whole seconds between its first and last, plus one), and that every such line was
-    read; returns the number of lines per reason."""
+    read; returns the number of lines per reason. The limiter spaces lines on the
+    monotonic clock, the log stamps them with the wall clock a moment later: 0.25 s of
+    slack for that moment, far below what a missing limit would give (thousands)."""
     stamps: dict[str, list[datetime]] = {}
     for when, reason in re.findall(
             rf"^(\S+ \S+) WARNING \S+: run {re.escape(run)}: refused an action on .*: "
@@ -504,7 +510,7 @@ def _warned_once_a_second(bridge_log: str, run: str) -> dict[str, int]:
     assert stamps, bridge_log[-2000:]
     for reason, times in stamps.items():
         span = (times[-1] - times[0]).total_seconds()
-        assert len(times) <= math.floor(span) + 1, (reason, len(times), span)
+        assert len(times) <= math.floor(span + 0.25) + 1, (reason, len(times), span)
     assert bridge_log.count("refused an action") == sum(map(len, stamps.values()))
     return {reason: len(times) for reason, times in stamps.items()}
 

@@ -323,15 +323,16 @@ def _running_task(node: object) -> list[int]:
 
 
 #: The driver's -v line as it takes a task's result (asvnav.cluster.RayExecutor.map).
-TAKEN = re.compile(r"result taken from attempt \S+ on node (\w+), pid (\d+)")
+TAKEN = re.compile(r"task (\d+) of call \d+: result taken from attempt \S+ on node (\w+), "
+                   r"pid (\d+)")
 
 
 def _delivered_and_busy(log: Path, node: object) -> tuple[str, list[int]] | None:
     """(the node's id, its workers running a task) once the driver holds a result that the
     node gave, and the node runs another task; else None."""
     pids = set(node.pids())  # type: ignore[attr-defined]
-    taken = [m.group(1) for m in TAKEN.finditer(log.read_text(errors="replace"))
-             if int(m.group(2)) in pids]
+    taken = [m.group(2) for m in TAKEN.finditer(log.read_text(errors="replace"))
+             if int(m.group(3)) in pids]
     busy = _running_task(node)
     return (taken[0], busy) if taken and busy else None
 
@@ -384,16 +385,19 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
         assert last["pid"] not in killed and retry["chunk"]["seed"] == 5
         assert all(s["pid"] in killed and s["node"] != last["node"] for s in starts[:-1])
         numbers = [s["attempt"] for s in starts]
-        assert numbers == sorted(set(numbers)) and numbers[0] >= 1  # each attempt once
+        assert numbers == sorted(set(numbers))  # each attempt once
         unnoted += retry["attempts"] - len(starts)
-    # the chunk killed mid-run is among them: its start on record, or not on record
-    assert unnoted or any(s["pid"] in busy for rt in ray["retries"] for s in rt["starts"])
+    # the chunks killed mid-run are among them: their starts on record, or not on record
+    missing = [p for p in busy if not any(s["pid"] == p for rt in ray["retries"]
+                                          for s in rt["starts"])]
+    assert len(missing) <= unnoted, (busy, ray["retries"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    # the results the driver took from the killed node before the kill are kept; a chunk
-    # whose result it had not taken yet is run again on the other node
+    # the results the driver took from the killed node (before the kill) are kept: none of
+    # those chunks ran again; every retry's earlier starts were there, its result not
+    taken = [int(m.group(1)) for m in TAKEN.finditer(text) if m.group(2) == dead]
     before = ray["tasks_per_node"][dead]
-    assert before >= 1 and all(s["node"] == dead for rt in ray["retries"]
-                               for s in rt["starts"][:-1])
+    assert len(taken) == before and not set(taken) & {rt["task"] for rt in ray["retries"]}
+    assert all(s["node"] == dead for rt in ray["retries"] for s in rt["starts"][:-1])
     assert all(rt["starts"][-1]["node"] != dead for rt in ray["retries"])
     assert text.count("was retried:") == len(chunks)
     assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text

@@ -1,8 +1,9 @@
 """Status and reload queries during a realtime run (issue 15's 19.6 s stall): every query
-is answered, and the reloads show as swaps in the actions of the vessels under way (at
-least one per vessel, at most one per vessel and reload: which reloads land in a vessel's
-actions depends on when it leaves the world). The timing figures (step overrun, query
-latencies) come from `python benchmarks/fleet_stress.py`."""
+is answered, and the reloads show as swaps in the actions of the vessels under way: in
+all, at least one per vessel and at most one per vessel and reload (which reloads land in
+a vessel's actions depends on when it leaves the world; this test checks the total). The
+timing figures (step overrun, query latencies) come from
+`python benchmarks/fleet_stress.py`."""
 
 from __future__ import annotations
 

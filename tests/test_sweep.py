@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,7 @@ from asvnav.errors import UserError
 from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
 from asvnav.sim.files import load_scenarios
 from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
-from tests.ray_units import LedgerThatKills, times_ten
+from tests.ray_units import LedgerThatKills, times_ten, times_ten_once_killed
 
 TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
         "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
@@ -290,6 +291,7 @@ def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
                      eval_every=300)
     code = f"""
 import sys
+import time
 import asvnav.runtime.vessel, asvnav.runtime.commands, asvnav.policies.learned
 from asvnav.cli import main
 assert main(["train", "--schedule", "1x0x0", "--total-steps", "300", "--n-envs", "8",
@@ -407,10 +409,10 @@ def test_a_start_killed_before_it_was_noted_is_still_a_retry(
 
     monkeypatch.setattr(cluster, "TaskLedger", LedgerThatKills)
     ex = cluster.RayExecutor()
-    assert ex.map(times_ten, [0, 1, 2]) == [0, 10, 20]
+    assert ex.map(times_ten_once_killed, [0, 1, 2]) == [0, 10, 20]
     (killed,) = ray.get(ex._ledger.killed_pids.remote())
     (retry,) = ex.retries
-    assert retry["task"] == 1 and retry["attempts"] == 2
+    assert retry["task"] == 1 and retry["attempts"] == 2 and retry["starts_complete"]
     (only,) = retry["starts"]  # the killed start was never noted
     assert only["attempt"] == 2 and only["retry"] and only["ray_attempt"] == 1
     assert only["pid"] != killed
@@ -419,9 +421,17 @@ def test_a_start_killed_before_it_was_noted_is_still_a_retry(
         "chunk 1 of apf seed 7 (episodes 20-39) was retried: 1 attempt that died before "
         f"noting its node was lost (its worker or node died); attempt 2 on node "
         f"{only['node'][:8]} gave its result")
-    # the other units ran once, each numbered by the ledger and by Ray alike
-    ex2 = cluster.RayExecutor()
-    assert ex2.map(times_ten, [3]) == [30] and ex2.retries == []
+    # the other units ran once: one line each, attempt 1 by Ray's count (a task does not
+    # wait for the ledger, so its line may reach it after the result)
+    deadline = time.monotonic() + 30
+    while True:
+        lines = [ray.get(ex._ledger.starts.remote((0, k))) for k in (0, 2)]
+        if all(lines) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)  # polling the ledger for the lines, with a deadline
+    for (line,) in lines:
+        assert (line["attempt"], line["retry"], line["ray_attempt"]) == (1, False, 0)
+    assert ex.map(times_ten, [3]) == [30] and len(ex.retries) == 1  # and a later call
 
 
 def test_number_attempt_takes_the_higher_count() -> None:

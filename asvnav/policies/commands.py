@@ -158,6 +158,7 @@ def ray_executor(address: str | None, workers: int | None = None
         yield None
         return
     from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
     from asvnav.cluster import RayExecutor, connect
     from asvnav.policies.evaluate import chunk_info
@@ -169,7 +170,8 @@ def ray_executor(address: str | None, workers: int | None = None
     with connect(address, num_cpus=workers) as cluster:
         print(cluster.describe())
         executor = RayExecutor(on_retry=on_retry)
-        yield executor
+        with logging_redirect_tqdm():  # -v lines (a result per task) above the bar
+            yield executor
         used = executor.tasks_per_node
         n = len(executor.retries)
         print(f"Ray: {sum(used.values())} tasks on {len(used)} node"
@@ -183,7 +185,7 @@ def retry_text(info: dict[str, Any], retry: dict[str, Any]) -> str:
     lost = [f"attempt {s.get('attempt')} on node {str(s.get('node'))[:8]}"
             for s in starts[:-1]]
     unnoted = int(retry["attempts"]) - len(starts)  # died before noting their start
-    if unnoted > 0:
+    if unnoted > 0 and retry.get("starts_complete", True):
         lost.append(f"{unnoted} attempt{'s' * (unnoted != 1)} that died before noting "
                     f"{'its node' if unnoted == 1 else 'their nodes'}")
     last = starts[-1] if starts else {}
