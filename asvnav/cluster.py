@@ -17,12 +17,12 @@ results in job order, exactly as the local process pool does: it is the executor
 `asvnav.policies.evaluate.evaluate` takes (see `Executor` there).
 
 Attempts: every start of a task is a *task line* (`task_line`: node, pid, time), numbered
-by `number_attempt` against the earlier starts of the same task in this invocation (2+ is
-a retry), or by Ray's own count of the task's attempts where that is higher (a start that
-died before it was noted). A training seed keeps its lines in its metrics.jsonl
-(`asvnav.training.sweep`); the executor's tasks, which have no run directory, keep theirs
-in a `TaskLedger` actor on the head node, and the executor lists the retried tasks
-(`RayExecutor.retries`).
+by `number_attempt`: 1 + the earlier starts of the same task in this invocation on record,
+or 1 + Ray's own count of the task's earlier attempts where that is higher (it includes a
+start that died before it was noted); 2+ is a retry. A training seed keeps its lines in
+its metrics.jsonl (`asvnav.training.sweep`); the executor's tasks, which have no run
+directory, send theirs to a `TaskLedger` actor on the head node (without waiting, where
+Ray counts the attempts), and the executor lists the retried tasks (`RayExecutor.retries`).
 """
 
 from __future__ import annotations

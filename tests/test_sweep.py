@@ -566,11 +566,18 @@ def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: 
     assert retry["task"] == 4 and retry["attempts"] == 2
     assert retry["chunk"] == {"policy": "apf", "seed": 7, "chunk": 1, "first_index": 20,
                               "episodes": 20, "first_scenario": scenarios[20].name}
-    first, second = retry["starts"]
-    assert (first["attempt"], second["attempt"]) == (1, 2) and second["retry"]
-    assert first["pid"] == int((tmp_path / "7-1").read_text()) != second["pid"]
-    assert ("Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: attempt 1 on node "
-            f"{first['node'][:8]} was lost") in text
+    assert retry["starts_complete"]
+    *earlier, last = retry["starts"]
+    assert last["attempt"] == 2 and last["retry"] and last["ray_attempt"] == 1
+    assert last["pid"] != int((tmp_path / "7-1").read_text())
+    # a task notes its start without waiting: one that dies at once may leave no line
+    if earlier:
+        (first,) = earlier
+        assert first["attempt"] == 1 and first["pid"] == int((tmp_path / "7-1").read_text())
+        lost = f"attempt 1 on node {first['node'][:8]}"
+    else:
+        lost = "1 attempt that died before noting its node"
+    assert f"Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: {lost} was lost" in text
     assert "Ray: 6 tasks on 1 node (6), 1 retried" in text
 
 
