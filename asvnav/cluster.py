@@ -17,14 +17,17 @@ results in job order, exactly as the local process pool does: it is the executor
 `asvnav.policies.evaluate.evaluate` takes (see `Executor` there).
 
 Attempts: every start of a task is a *task line* (`task_line`: node, pid, time), numbered
-by `number_attempt` against the earlier starts of the same task in this invocation (2+ is
-a retry). A training seed keeps its lines in its metrics.jsonl (`asvnav.training.sweep`);
-the executor's tasks, which have no run directory, keep theirs in a `TaskLedger` actor on
-the head node, and the executor lists the retried tasks (`RayExecutor.retries`).
+by `number_attempt`: 1 + the earlier starts of the same task in this invocation on record,
+or 1 + Ray's own count of the task's earlier attempts where that is higher (it includes a
+start that died before it was noted); 2+ is a retry. A training seed keeps its lines in
+its metrics.jsonl (`asvnav.training.sweep`); the executor's tasks, which have no run
+directory, send theirs to a `TaskLedger` actor on the head node (without waiting, where
+Ray counts the attempts), and the executor lists the retried tasks (`RayExecutor.retries`).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from collections.abc import Callable, Iterator, Sequence
@@ -34,6 +37,8 @@ from typing import Any
 
 from asvnav import BLAS_THREADS_DEFAULT
 from asvnav.errors import UserError
+
+log = logging.getLogger(__name__)
 
 INSTALL_HINT = "pip install 'asvnav[cluster]'"
 #: How often (s) a waiting driver wakes up to refresh progress and check the head.
@@ -234,20 +239,54 @@ def node_id() -> str:
     return socket.gethostname()
 
 
+def ray_attempt() -> int | None:
+    """Ray's count of the earlier attempts of the task this process runs (0 on its first),
+    or None outside a Ray task or where Ray has no such count.
+
+    The count is Ray's own, so it includes an attempt killed before it could note its
+    start anywhere. It is read through `CoreWorker.get_current_task_attempt_number`, a
+    private API of Ray 2.x (checked against the real thing by tests/test_sweep.py)."""
+    import sys
+
+    ray = sys.modules.get("ray")  # never imported here: a local run does not load ray
+    try:
+        if ray is None or not ray.is_initialized():
+            return None
+        worker = ray._private.worker.global_worker
+        if worker.mode != ray.WORKER_MODE:  # the driver runs no task
+            return None
+        n = worker.core_worker.get_current_task_attempt_number()
+    except Exception:  # noqa: BLE001 (another Ray: the task's own record still counts)
+        return None
+    return n if isinstance(n, int) and n >= 0 else None
+
+
 def task_line(run_id: str, executor: str, **extra: Any) -> dict[str, Any]:
-    """The record of one start of a task, made where it runs (not yet numbered)."""
+    """The record of one start of a task, made where it runs (not yet numbered); in a
+    Ray task it holds Ray's count of the earlier attempts too (`ray_attempt`)."""
     import time
 
-    return {"time": time.time(), "event": "task", "sweep_id": run_id, "executor": executor,
+    line = {"time": time.time(), "event": "task", "sweep_id": run_id, "executor": executor,
             "node": node_id(), "pid": os.getpid(), **extra}
+    earlier = ray_attempt()
+    if earlier is not None:
+        line["ray_attempt"] = earlier
+    return line
 
 
 def number_attempt(earlier: Sequence[dict[str, Any]], line: dict[str, Any]
                    ) -> dict[str, Any]:
-    """`line` with its attempt (1 + the earlier starts of this invocation, `sweep_id`) and
-    retry (attempt > 1) set; earlier: the task's lines on record (any invocation)."""
+    """`line` with its attempt and retry (attempt > 1) set; earlier: the task's lines on
+    record (any invocation).
+
+    The attempt is 1 + the earlier starts of this invocation (`sweep_id`) on record, or
+    1 + Ray's count (`ray_attempt`) where that is higher: a worker killed as its task began
+    leaves no line, but Ray counted it."""
     attempt = 1 + sum(1 for r in earlier if r.get("event") == "task"
                       and r.get("sweep_id") == line.get("sweep_id"))
+    counted = line.get("ray_attempt")
+    if isinstance(counted, int) and not isinstance(counted, bool) and counted >= 0:
+        attempt = max(attempt, 1 + counted)
     return {**line, "attempt": attempt, "retry": attempt > 1}
 
 
@@ -327,8 +366,11 @@ class RayExecutor:
         """Id of this executor's tasks in their task lines."""
         self.retries: list[dict[str, Any]] = []
         """One entry per retried unit, in the order they finished: batch (map call
-        number), task (job index), attempts (the number of starts) and starts (the task
-        lines of every start, the one that gave the result last)."""
+        number), task (job index), attempts (Ray's count of its attempts: at least the
+        starts on record), starts (the task lines of every start on record, the one that
+        gave the result last; fewer than attempts where a worker died before it noted its
+        start) and starts_complete (False if the ledger could not be read, and starts
+        holds only the last)."""
         self._ledger: Any = None
         self.tasks_per_node: dict[str, int] = {}
         """Node id -> tasks it ran (over every map call)."""
@@ -369,6 +411,8 @@ class RayExecutor:
                     line, results[k] = ray.get(ref)
                     node = line["node"]
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
+                    log.info("task %d of call %d: result taken from attempt %s on node %s, "
+                             "pid %s", k, batch, line.get("attempt"), node, line.get("pid"))
                     if line.get("retry"):
                         self._retried(ray, batch, k, jobs[k], line)
                     if on_done:
@@ -391,9 +435,13 @@ class RayExecutor:
     def _retried(self, ray: Any, batch: int, k: int, job: Any, line: dict[str, Any]) -> None:
         try:
             starts = list(ray.get(self._ledger.starts.remote((batch, k)), timeout=10))
+            complete = True
         except Exception:  # noqa: BLE001 (the record is what the task itself said)
-            starts = [line]
-        retry = {"batch": batch, "task": k, "attempts": line["attempt"], "starts": starts}
+            starts, complete = [], False
+        if not starts or starts[-1] != line:  # its line has not reached the ledger yet
+            starts = [*starts, line]
+        retry = {"batch": batch, "task": k, "attempts": line["attempt"], "starts": starts,
+                 "starts_complete": complete}
         self.retries.append(retry)
         if self.on_retry is not None:
             self.on_retry(job, retry)
@@ -452,10 +500,17 @@ def _on_node(fn: Callable[[Any], Any], cwd: str, start: tuple[Any, str, int], k:
 
     ledger, run_id, batch = start
     line = task_line(run_id, "ray", task=k, batch=batch)
-    try:
-        line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
-    except Exception:  # noqa: BLE001 (unnumbered: the result still counts)
-        line = {**line, "attempt": None, "retry": False}
+    if "ray_attempt" in line:
+        # numbered by Ray's own count; the ledger keeps the line, and the task does not
+        # wait for it: a task blocked in ray.get lends its CPU, and Ray would start
+        # another task on this node meanwhile
+        line = number_attempt([], line)
+        ledger.start.remote((batch, k), line)
+    else:  # a Ray without the count: the ledger numbers the starts it has seen
+        try:
+            line = ray.get(ledger.start.remote((batch, k), line), timeout=30)
+        except Exception:  # noqa: BLE001 (not on record: unnumbered, the result counts)
+            line = {**line, "attempt": None, "retry": False}
     job = tuple(items) if is_tuple else items[0]
     enter_directory(cwd)
     return line, fn(job)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -321,6 +322,21 @@ def _running_task(node: object) -> list[int]:
     return busy
 
 
+#: The driver's -v line as it takes a task's result (asvnav.cluster.RayExecutor.map).
+TAKEN = re.compile(r"task (\d+) of call \d+: result taken from attempt \S+ on node (\w+), "
+                   r"pid (\d+)")
+
+
+def _delivered_and_busy(log: Path, node: object) -> tuple[str, list[int]] | None:
+    """(the node's id, its workers running a task) once the driver holds a result that the
+    node gave, and the node runs another task; else None."""
+    pids = set(node.pids())  # type: ignore[attr-defined]
+    taken = [m.group(2) for m in TAKEN.finditer(log.read_text(errors="replace"))
+             if int(m.group(3)) in pids]
+    busy = _running_task(node)
+    return (taken[0], busy) if taken and busy else None
+
+
 def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> None:
     local_json, ray_json = tmp_path / "local.json", tmp_path / "ray.json"
     args = ["evaluate", "--scenarios", "paper:obstacles", "--limit", "500", "--policy",
@@ -333,15 +349,14 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     assert r.returncode == 0, r.stderr[-2000:]
     log = open(tmp_path / "driver.log", "w")  # noqa: SIM115
     t0 = time.perf_counter()
-    driver = cluster.popen(ASVNAV, *args, "--ray", cluster.address, "--out", str(ray_json),
+    driver = cluster.popen(ASVNAV, *args, "-v", "--ray", cluster.address, "--out", str(ray_json),
                            stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     victim = cluster.nodes[1]
     try:
-        _wait_for(lambda: _running_task(victim), 300, "the worker node never ran a chunk")
-        t_first = time.perf_counter()
-        # later, once it has also finished chunks (whose results must not be run again)
-        busy = _wait_for(lambda: time.perf_counter() - t_first > 4 and _running_task(victim),
-                         300, "the worker node stopped running chunks")
+        # once the driver holds a chunk's result from it (which must not be run again),
+        # and it runs another chunk
+        dead, busy = _wait_for(lambda: _delivered_and_busy(tmp_path / "driver.log", victim),
+                               300, "the worker node never ran a chunk after its first")
         t_kill = time.perf_counter() - t0
         assert driver.poll() is None, "the evaluation ended before the kill"
         killed = victim.kill()  # every process of the node, SIGKILL, mid-chunk
@@ -360,19 +375,35 @@ def test_evaluation_survives_a_dead_worker(cluster: Cluster, tmp_path: Path) -> 
     ray = b["ray"]
     assert ray["address"] == cluster.address and ray["tasks"] == 25  # one result per chunk
     assert ray["retries"], text[-3000:]
+    # a start is on record once its task line reached the ledger; a kill as the chunk
+    # began leaves none, and Ray's own count (ray_attempt) still makes it a retry
+    unnoted = 0
     for retry in ray["retries"]:
-        first, last = retry["starts"][0], retry["starts"][-1]
-        assert first["attempt"] == 1 and last["attempt"] == retry["attempts"] >= 2
-        assert first["pid"] in killed and last["pid"] not in killed
-        assert last["node"] != first["node"] and retry["chunk"]["seed"] == 5
-    assert any(rt["starts"][0]["pid"] in busy for rt in ray["retries"])
+        starts, last = retry["starts"], retry["starts"][-1]
+        assert last["attempt"] == retry["attempts"] >= 2 and last["retry"]
+        assert last["ray_attempt"] == retry["attempts"] - 1  # Ray counted every attempt
+        assert last["pid"] not in killed and retry["chunk"]["seed"] == 5
+        assert all(s["pid"] in killed and s["node"] != last["node"] for s in starts[:-1])
+        numbers = [s["attempt"] for s in starts]
+        assert numbers == sorted(set(numbers))  # each attempt once
+        unnoted += retry["attempts"] - len(starts)
+    # the chunks killed mid-run are among them: their starts on record, or not on record
+    missing = [p for p in busy if not any(s["pid"] == p for rt in ray["retries"]
+                                          for s in rt["starts"])]
+    assert len(missing) <= unnoted, (busy, ray["retries"])
     chunks = sorted(rt["chunk"]["chunk"] for rt in ray["retries"])
-    dead = ray["retries"][0]["starts"][0]["node"]  # its results before the kill are kept
-    before = ray["tasks_per_node"].get(dead, 0)
+    # the results the driver took from the killed node (before the kill) are kept: none of
+    # those chunks ran again; every retry's earlier starts were there, its result not
+    taken = [int(m.group(1)) for m in TAKEN.finditer(text) if m.group(2) == dead]
+    before = ray["tasks_per_node"][dead]
+    assert len(taken) == before and not set(taken) & {rt["task"] for rt in ray["retries"]}
+    assert all(s["node"] == dead for rt in ray["retries"] for s in rt["starts"][:-1])
+    assert all(rt["starts"][-1]["node"] != dead for rt in ray["retries"])
     assert text.count("was retried:") == len(chunks)
     assert "Ray: 25 tasks on " in text and f"{len(chunks)} retried" in text
     print(f"\nevaluation, 500 episodes (25 chunks): local 1 process {t_local:.1f} s; on 2 "
           f"one-CPU nodes, node {victim.name} killed ({len(killed)} processes) at "
           f"{t_kill:.1f} s while it ran a chunk, after {before} chunks of its own; chunk(s) "
-          f"{chunks} retried on the other node; complete after {t_ray:.1f} s, equal to the "
+          f"{chunks} retried on the other node ({unnoted} attempt(s) killed before noting "
+          f"their start); complete after {t_ray:.1f} s, equal to the "
           "local run")

@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,7 @@ from asvnav.errors import UserError
 from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
 from asvnav.sim.files import load_scenarios
 from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
+from tests.ray_units import LedgerThatKills, times_ten, times_ten_once_killed
 
 TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
         "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
@@ -54,8 +56,11 @@ def test_train_seeds_argument_takes_ranges(tmp_path: Path,
     assert "duplicates" in capsys.readouterr().err
     assert cli_main(["train", "--resume", str(tmp_path), "--ray", "local"]) == 2
     assert "--ray cannot be used with --resume" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exited:
         cli_main(["train", "--ray", "not an address", "--out", str(tmp_path)])
+    assert exited.value.code == 2
+    assert "expected local, auto, HOST:PORT or ray://HOST:PORT, got 'not an address'" in \
+        capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ sweep files
@@ -286,6 +291,7 @@ def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
                      eval_every=300)
     code = f"""
 import sys
+import time
 import asvnav.runtime.vessel, asvnav.runtime.commands, asvnav.policies.learned
 from asvnav.cli import main
 assert main(["train", "--schedule", "1x0x0", "--total-steps", "300", "--n-envs", "8",
@@ -389,6 +395,57 @@ def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  
     assert ex.map(_fail_on_three, [1, 2]) == [10, 20]
     with pytest.raises(UserError, match="job 3 is bad"):
         ex.map(_fail_on_three, [1, 3, 2])
+
+
+def test_a_start_killed_before_it_was_noted_is_still_a_retry(
+        local_ray, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """Ray's own attempt count numbers a retry whose first start left no line: the unit is
+    listed as retried, with 2 attempts and the one start on record, and its notice says
+    that an attempt died before noting its node."""
+    import ray
+
+    import asvnav.cluster as cluster
+    from asvnav.policies.commands import retry_text
+
+    monkeypatch.setattr(cluster, "TaskLedger", LedgerThatKills)
+    ex = cluster.RayExecutor()
+    assert ex.map(times_ten_once_killed, [0, 1, 2]) == [0, 10, 20]
+    (killed,) = ray.get(ex._ledger.killed_pids.remote())
+    (retry,) = ex.retries
+    assert retry["task"] == 1 and retry["attempts"] == 2 and retry["starts_complete"]
+    (only,) = retry["starts"]  # the killed start was never noted
+    assert only["attempt"] == 2 and only["retry"] and only["ray_attempt"] == 1
+    assert only["pid"] != killed
+    info = {"chunk": 1, "policy": "apf", "seed": 7, "first_index": 20, "episodes": 20}
+    assert retry_text(info, retry) == (
+        "chunk 1 of apf seed 7 (episodes 20-39) was retried: 1 attempt that died before "
+        f"noting its node was lost (its worker or node died); attempt 2 on node "
+        f"{only['node'][:8]} gave its result")
+    # the other units ran once: one line each, attempt 1 by Ray's count (a task does not
+    # wait for the ledger, so its line may reach it after the result)
+    deadline = time.monotonic() + 30
+    while True:
+        lines = [ray.get(ex._ledger.starts.remote((0, k))) for k in (0, 2)]
+        if all(lines) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)  # polling the ledger for the lines, with a deadline
+    for (line,) in lines:
+        assert (line["attempt"], line["retry"], line["ray_attempt"]) == (1, False, 0)
+    assert ex.map(times_ten, [3]) == [30] and len(ex.retries) == 1  # and a later call
+
+
+def test_number_attempt_takes_the_higher_count() -> None:
+    from asvnav.cluster import number_attempt
+
+    mine = {"event": "task", "sweep_id": "a"}
+    other = {"event": "task", "sweep_id": "b"}  # an earlier invocation: not this one's
+    assert number_attempt([], {"sweep_id": "a"})["attempt"] == 1
+    assert number_attempt([mine, other], {"sweep_id": "a"})["attempt"] == 2
+    got = number_attempt([], {"sweep_id": "a", "ray_attempt": 2})
+    assert (got["attempt"], got["retry"]) == (3, True)
+    assert number_attempt([mine, mine], {"sweep_id": "a", "ray_attempt": 0})["attempt"] == 3
+    for bad in (-1, True, "2", None, 2.5):  # a line from a file: only a count counts
+        assert number_attempt([], {"sweep_id": "a", "ray_attempt": bad})["attempt"] == 1
 
 
 def test_check_address() -> None:
@@ -509,11 +566,18 @@ def test_a_chunk_whose_worker_dies_is_retried_and_recorded(local_ray, tmp_path: 
     assert retry["task"] == 4 and retry["attempts"] == 2
     assert retry["chunk"] == {"policy": "apf", "seed": 7, "chunk": 1, "first_index": 20,
                               "episodes": 20, "first_scenario": scenarios[20].name}
-    first, second = retry["starts"]
-    assert (first["attempt"], second["attempt"]) == (1, 2) and second["retry"]
-    assert first["pid"] == int((tmp_path / "7-1").read_text()) != second["pid"]
-    assert ("Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: attempt 1 on node "
-            f"{first['node'][:8]} was lost") in text
+    assert retry["starts_complete"]
+    *earlier, last = retry["starts"]
+    assert last["attempt"] == 2 and last["retry"] and last["ray_attempt"] == 1
+    assert last["pid"] != int((tmp_path / "7-1").read_text())
+    # a task notes its start without waiting: one that dies at once may leave no line
+    if earlier:
+        (first,) = earlier
+        assert first["attempt"] == 1 and first["pid"] == int((tmp_path / "7-1").read_text())
+        lost = f"attempt 1 on node {first['node'][:8]}"
+    else:
+        lost = "1 attempt that died before noting its node"
+    assert f"Ray: chunk 1 of apf seed 7 (episodes 20-39) was retried: {lost} was lost" in text
     assert "Ray: 6 tasks on 1 node (6), 1 retried" in text
 
 
