@@ -32,12 +32,19 @@ REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
 
+#: The bridges' --start-timeout (s): 7 vessel processes may take a while to start on a
+#: loaded machine (the default is 30 s); a test that needs another value passes it in extra.
+START_TIMEOUT = 120
+#: How long a test waits for a bridge with START_TIMEOUT to exit (s): the start timeout plus
+#: the episode, so that a slow start ends in the bridge's own error, not in "still running".
+EXIT_TIMEOUT = START_TIMEOUT + 60
+
+
 def bridge_command(run: str, scenario: str, out: Path, listen: str | None = None,
                    connect: str | None = None, *extra: str) -> list[str]:
-    # 7 vessel processes may take a while to start on a loaded machine (the default
-    # --start-timeout is 30 s); a test that needs another value passes it in extra
     cmd = [PY, "-m", "asvnav", "sim", "run", "--scenario", scenario, "--run", run,
-           "--out", str(out), "--no-multicast-scouting", "--json", "--start-timeout", "120"]
+           "--out", str(out), "--no-multicast-scouting", "--json", "--start-timeout",
+           str(START_TIMEOUT)]
     if listen:
         cmd += ["--listen", listen]
     if connect:
@@ -152,7 +159,7 @@ def test_lockstep_external_apf_matches_in_process_rollout(tmp_path):
     spec = "paper:obstacles:450"
     with VesselFleet(tmp_path / "logs") as fleet:
         out, _ = start_external_run(fleet, tmp_path, "det-apf", spec, "apf")
-        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         got = json_line(fleet, "bridge")
     assert got == expected_record(spec, "apf")
     log = read_run(out)
@@ -178,7 +185,7 @@ def test_lockstep_external_iqn_matches_in_process_rollout(tmp_path, iqn_model):
     with VesselFleet(tmp_path / "logs") as fleet:
         start_external_run(fleet, tmp_path, "det-iqn", spec, "iqn",
                            ("--taus", "grid"), str(iqn_model))
-        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         got = json_line(fleet, "bridge")
     want = expected_record(spec, "iqn", model=str(iqn_model), taus="grid")
     assert got == want
@@ -208,7 +215,7 @@ def test_two_concurrent_runs_are_isolated(tmp_path):
                 fleet.start(f"{run}-v{i}", vessel_command(i, run, "apf", [hub]))
         try:
             for run in runs:
-                assert wait_exit(fleet, f"bridge-{run}", 60) == 0, \
+                assert wait_exit(fleet, f"bridge-{run}", EXIT_TIMEOUT) == 0, \
                     fleet.log_tail(f"bridge-{run}")
             end = time.monotonic() + 10  # the end messages may still be on their way
             while len(ends) < len(runs) and time.monotonic() < end:
@@ -280,7 +287,7 @@ def test_realtime_missed_steps_and_killed_vessel(tmp_path):
         wait_in_log(out, fleet, "vessel 1 deciding again",
                     lambda log: any(s > j_seen + 1 and src == "vessel"
                                     for s, src in sources(log, 1)))
-        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     assert not log.truncated
     # A loaded shared machine can make any vessel miss a period now and then: the checks
@@ -335,7 +342,7 @@ def test_stuck_vessel_gets_fallback_then_recovers(tmp_path):
         wait_in_log(out, fleet, "3 fallbacks of the stopped vessel 2",
                     lambda log: len(fallback_steps(log, 2)) >= 3)
         fleet.kill("vessel2", signal.SIGCONT)
-        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     fb = [e for e in log.events if e["type"] == "fallback"]
     assert fb and {e["vessel"] for e in fb} == {2}
@@ -456,7 +463,7 @@ def test_model_swap_mid_run_is_logged(tmp_path, iqn_model):
         wait_in_log(out, fleet, "a model_swapped event of each vessel",
                     lambda log: sorted(e["vessel"] for e in log.events
                                        if e["type"] == "model_swapped") == [0, 1, 2])
-        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
     log = read_run(out)
     swaps = [e for e in log.events if e["type"] == "model_swapped"]
     assert sorted(e["vessel"] for e in swaps) == [0, 1, 2], log.events

@@ -43,6 +43,10 @@ while True:
 
 N_APF = 3
 DQN_ID = N_APF  # vessel 3 runs dqn
+#: Vessels that the reload and watch tests start for themselves and change (a swap, a
+#: fallback, a kill), so that the fixture's vessels 0..3 stay as they started and no test
+#: depends on which ran before it. Outside 0..5, the ids the status tests ask for.
+RELOAD_ID, WATCH_ID = 10, 11
 
 
 def asvnav(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -94,6 +98,37 @@ def open_session(ep: str):
                       connect_timeout=30)
 
 
+def wait_presence(env: dict, vessel: int, present: bool) -> None:
+    """Wait (60 s at most) until `vessel`'s liveliness token is there (present) or gone."""
+    session = open_session(env["ep"])
+    try:
+        f = Fleet(session, env["run"])
+        try:
+            wait_for(lambda: (vessel in f.discover(time.monotonic() + 0.5)) == present
+                     or (present and f"vessel{vessel}" in env["procs"].dead()), 60,
+                     f"vessel {vessel}'s token to {'come' if present else 'go'}")
+        finally:
+            f.close()
+    finally:
+        session.close()
+    if present:
+        assert f"vessel{vessel}" not in env["procs"].dead(), \
+            env["procs"].log_tail(f"vessel{vessel}")
+
+
+def start_dqn_vessel(env: dict, vessel: int) -> None:
+    """Start `vessel` of the fixture's run on the fixture's dqn model (models/dqn.onnx)."""
+    env["procs"].start(f"vessel{vessel}", vessel_command(
+        vessel, env["run"], "dqn", [env["ep"]],
+        extra=("--zenoh-mode", "client", "--model", str(env["models"] / "dqn.onnx"))))
+
+
+def stop_vessel(env: dict, vessel: int) -> None:
+    """Kill `vessel` and wait until its token is gone (the next test does not see it)."""
+    env["procs"].kill(f"vessel{vessel}")
+    wait_presence(env, vessel, False)
+
+
 def test_status_answers_on_every_fresh_session(fleet_env):
     """20 back-to-back tries, each from a freshly opened session: every vessel answers."""
     got = []
@@ -142,7 +177,19 @@ def test_status_names_the_missing_and_fails(fleet_env):
 
 
 def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
+    """On a dqn vessel of its own (RELOAD_ID): a broken and a mismatched model are refused
+    and the old one kept; "all" asks every vessel present; a good model is swapped in."""
     models, run, zargs = fleet_env["models"], fleet_env["run"], fleet_env["zargs"]
+    v = RELOAD_ID
+    start_dqn_vessel(fleet_env, v)
+    try:
+        wait_presence(fleet_env, v, True)
+        _reload_checks(fleet_env, models, run, zargs, v)
+    finally:
+        stop_vessel(fleet_env, v)
+
+
+def _reload_checks(fleet_env: dict, models, run: str, zargs: list[str], v: int) -> None:
     new = build_model("dqn", seed=2)
     (models / "dqn-v2.onnx").write_bytes(new)
     (models / "broken.onnx").write_bytes(b"not an onnx file")
@@ -156,25 +203,33 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
         out["stderr"] = r.stderr  # shown by a failing assertion below
         return r.returncode, out
 
-    rc, out = reload(str(DQN_ID), "broken.onnx")
+    rc, out = reload(str(v), "broken.onnx")
     assert rc == 1, out
     (res,) = out["vessels"]
     assert not res["accepted"] and res["error"] and res["model_id"] == fleet_env["model_id"]
-    rc, out = reload(str(DQN_ID), "iqn.onnx")
+    rc, out = reload(str(v), "iqn.onnx")
     assert rc == 1 and "cannot replace" in out["vessels"][0]["error"], out
-    rc, out = reload("all", "dqn-v2.onnx")
-    assert rc == 1, out  # the apf vessels have no model to reload
+    # "all": every vessel present is asked; none takes a broken file
+    rc, out = reload("all", "broken.onnx")
+    assert rc == 1, out
     by = {r["vessel"]: r for r in out["vessels"]}
-    assert sorted(by) == list(range(N_APF + 1))
-    assert by[DQN_ID]["accepted"] and by[DQN_ID]["swapped"], out
-    assert by[DQN_ID]["model_id"] == model_id_of(new)
-    assert all(not by[i]["accepted"] and "no model" in by[i]["error"]
-               for i in range(N_APF)), out
-    r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1), *zargs)
-    row = {v["vessel"]: v for v in json.loads(r.stdout)["vessels"]}[DQN_ID]
+    assert sorted(by) == [*range(N_APF + 1), v], out
+    assert all(not r["accepted"] for r in by.values()), out
+    assert all("no model" in by[i]["error"] for i in range(N_APF)), out
+    assert by[DQN_ID]["model_id"] == by[v]["model_id"] == fleet_env["model_id"], out
+    rc, out = reload(f"0,{v}", "dqn-v2.onnx")
+    assert rc == 1, out  # the apf vessel has no model to reload
+    by = {r["vessel"]: r for r in out["vessels"]}
+    assert sorted(by) == [0, v]
+    assert by[v]["accepted"] and by[v]["swapped"], out
+    assert by[v]["model_id"] == model_id_of(new)
+    assert not by[0]["accepted"] and "no model" in by[0]["error"], out
+    r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1),
+               *zargs)  # and every vessel whose token is seen: v too
+    row = {x["vessel"]: x for x in json.loads(r.stdout)["vessels"]}[v]
     assert row["model_id"] == model_id_of(new) and row["swaps"] == 1, (row, r.stderr)
     # the swap is in the vessel's log at the default log level (no -v)
-    log = fleet_env["procs"].log_tail(f"vessel{DQN_ID}", 200)
+    log = fleet_env["procs"].log_tail(f"vessel{v}", 200)
     assert f"now deciding with model {model_id_of(new)}" in log, log
     # a vessel that is not there is not asked: reload gives up after --wait, never waits
     # the --timeout of an answer (600 s here; the call itself may take 60 s)
@@ -185,6 +240,8 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
 
 
 def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
+    """On a dqn vessel of its own (WATCH_ID), started after the watch: its join, a fallback,
+    a swap and its loss; and a forged action's intervention flag."""
     import zenoh
 
     run, ep, procs = fleet_env["run"], fleet_env["ep"], fleet_env["procs"]
@@ -208,15 +265,19 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
                 assert left > 0, f"no {what} event; got {[e.as_dict() for e in events]}"
                 cond.wait(left)
 
+    v = WATCH_ID
     f = Fleet(session, run)
     stop = f.watch(on_event)
+    started = False
     try:
-        wait_event(lambda e: e.kind == "joined" and e.vessel == 0, "join")
-        pub = session.declare_publisher(P.obs_key(run, DQN_ID),
+        start_dqn_vessel(fleet_env, v)
+        started = True
+        wait_event(lambda e: e.kind == "joined" and e.vessel == v, "join", 60)
+        pub = session.declare_publisher(P.obs_key(run, v),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         answered: list[int] = []
         action_sub = session.declare_subscriber(
-            P.action_key(run, DQN_ID),
+            P.action_key(run, v),
             lambda s: answered.append(P.decode_action(s.payload.to_bytes()).step))
         obs = np.zeros(OBS_DIM)
         obs[0:2] = (20.0, 3.0)
@@ -225,24 +286,25 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         def send(o: np.ndarray) -> None:
             nonlocal step
             step += 1
-            pub.put(P.encode_obs(run, DQN_ID, 0, step, o, time.time_ns()))
+            pub.put(P.encode_obs(run, v, 0, step, o, time.time_ns()))
 
         wait_for(lambda: (send(obs), answered)[1], 30, "a first action")
         bad = obs.copy()
         bad[5] = np.nan
         send(bad)
         ev = wait_event(lambda e: e.kind == "fallback", "fallback")
-        assert ev.vessel == DQN_ID and "non-finite" in ev.detail
+        assert ev.vessel == v and "non-finite" in ev.detail
         third = build_model("dqn", seed=4)
         (fleet_env["models"] / "dqn-v3.onnx").write_bytes(third)
-        res = f.reload([DQN_ID], str(fleet_env["models"] / "dqn-v3.onnx"),
+        res = f.reload([v], str(fleet_env["models"] / "dqn-v3.onnx"),
                        time.monotonic() + 10, 30)
-        assert res[DQN_ID].body and res[DQN_ID].body["ok"], res
+        assert res[v].body and res[v].body["ok"], res
         send(obs)
         ev = wait_event(lambda e: e.kind == "swap", "swap")
-        assert ev.vessel == DQN_ID and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
-        procs.kill("vessel0")
-        wait_event(lambda e: e.kind == "lost" and e.vessel == 0, "loss")
+        assert ev.vessel == v and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
+        procs.kill(f"vessel{v}")
+        started = False
+        wait_event(lambda e: e.kind == "lost" and e.vessel == v, "loss")
         # a safety layer's intervention, as a vessel running a +shield policy flags it
         now = time.time_ns()
         session.put(P.action_key(run, 7), P.encode_action(
@@ -256,6 +318,10 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         stop()
         f.close()
         session.close()
+        if started:
+            procs.kill(f"vessel{v}")
+    # the vessel's token is gone before the next test asks who is there
+    wait_presence(fleet_env, v, False)
 
 
 def test_watch_cli_runs_for_its_duration(fleet_env):
@@ -264,7 +330,7 @@ def test_watch_cli_runs_for_its_duration(fleet_env):
     assert r.returncode == 0, r.stderr
     joined = {json.loads(ln)["vessel"] for ln in r.stdout.splitlines()
               if json.loads(ln)["event"] == "joined"}
-    assert {1, 2, DQN_ID} <= joined
+    assert joined == set(range(N_APF + 1))  # those of the fixture; none was stopped
 
 
 @pytest.mark.parametrize("argv, msg", [
