@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -169,7 +170,8 @@ def main() -> int:
               f"{f['fallbacks']} fallbacks; status {f['status_rounds_all_answered']}/"
               f"{f['status_rounds']} rounds complete; reloads {f['reload_answers_ok']}/"
               f"{f['reload_answers_expected']} ok (max {f['reload_latency_max_s']:.2f} s); "
-              f"{f['swaps_in_actions']} swaps in the actions", flush=True)
+              f"{f['swaps_in_actions']} swaps in the actions; load average "
+              f"{os.getloadavg()[0]:.2f}", flush=True)
     print(json.dumps(figures if args.repeat > 1 else figures[0]))
     return 0
 

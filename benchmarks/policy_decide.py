@@ -16,6 +16,7 @@ import argparse
 import gzip
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -122,16 +123,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=1.5, help="per policy and batch size")
     parser.add_argument("--no-learned", action="store_true",
                         help="skip the single-decision latency of the ONNX IQN/DQN policies")
+    parser.add_argument("--latency-n", type=int, default=5000,
+                        help="timed decisions per ONNX latency measurement (default 5000)")
     args = parser.parse_args(argv)
     obs = load_observations()
-    print(f"{len(obs)} observations ({'reference file' if DATA.exists() else 'random'})")
+    print(f"{len(obs)} observations ({'reference file' if DATA.exists() else 'random'}); "
+          f"load average {os.getloadavg()[0]:.2f}")
     results: dict = run(args.policies, args.batch_sizes, args.seconds, obs)
     if not args.no_learned:
-        # the learned policies' B = 1 latency, on the shipped IQN's checkpoint if committed
-        from policy_latency import measure, shipped_checkpoint
+        # the learned policies' B = 1 latency: the shipped model files (policy_latency.py)
+        from policy_latency import measure
 
-        print("single-decision latency of the ONNX policies (one thread):")
-        results.update(measure(checkpoint=shipped_checkpoint()))
+        print("single-decision latency of the shipped ONNX models (one thread):")
+        results.update(measure(args.latency_n))
     print(json.dumps(results))
     return 0
 

@@ -232,3 +232,61 @@ def test_tests_skip_only_where_a_user_may_lack_the_condition():
     for line in ("def test_fig3_skips_with_a_reason(tmp_path):", "skipped = 0",
                  "assert not reporter.stats.get('skipped')"):
         assert not SKIP_CALLS.search(line), line
+
+
+BENCHMARKS = PACKAGE.parent / "benchmarks"
+TESTS = PACKAGE.parent / "tests"
+
+
+def _top_names(path: Path) -> set[str]:
+    """Names a module defines at its top level (functions, classes, assignments, imports)."""
+    names: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            names.add(node.name)
+        elif isinstance(node, ast.Assign | ast.AnnAssign):
+            for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                names.update(n.id for n in ast.walk(t) if isinstance(n, ast.Name))
+        elif isinstance(node, ast.Import | ast.ImportFrom):
+            names.update((a.asname or a.name).split(".")[0] for a in node.names)
+    return names
+
+
+def _sibling_imports(path: Path) -> list[tuple[int, str, str, Path]]:
+    """(line, module, name, file) of every `from M import name` in `path` (anywhere) where
+    M is a file of benchmarks/ or tests/ (how benchmarks share code)."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for folder in (BENCHMARKS, TESTS):
+                target = folder / f"{node.module}.py"
+                if target.is_file():
+                    out += [(node.lineno, node.module, a.name, target) for a in node.names]
+                    break
+    return out
+
+
+def test_benchmarks_import_only_what_their_siblings_define():
+    """A benchmark's import of another benchmark's (or a test helper's) function must name
+    one that exists: benchmarks are not run by the default suite, and a renamed helper
+    once left `policy_decide.py` failing with ImportError after its first half."""
+    files = sorted(BENCHMARKS.glob("*.py"))
+    assert len(files) >= 10
+    seen, broken = 0, []
+    for path in files:
+        for line, module, name, target in _sibling_imports(path):
+            seen += 1
+            if name not in _top_names(target):
+                broken.append(f"{path.name}:{line}: {module} has no {name}")
+    assert seen >= 8, seen  # the scan found the imports it is there for
+    assert not broken, broken
+
+
+def test_the_sibling_import_scan(tmp_path):
+    mod = tmp_path / "policy_latency.py"
+    mod.write_text("import os\nX: int = 1\ndef measure():\n    pass\nclass C:\n    pass\n")
+    assert _top_names(mod) == {"os", "X", "measure", "C"}
+    user = tmp_path / "user.py"
+    user.write_text("def f():\n    from policy_latency import measure, gone\n")
+    assert [(m, n) for _, m, n, _ in _sibling_imports(user)] == [
+        ("policy_latency", "measure"), ("policy_latency", "gone")]

@@ -216,11 +216,62 @@ def test_demo_takes_a_named_model_file(tmp_path):
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
     args = argparse.Namespace(policy=None, model=str(model))
-    assert _demo_policy(args) == ("adaptive-iqn+shield", str(model))
+    assert _demo_policy(args) == ("adaptive-iqn+shield", str(model), [])
     args = argparse.Namespace(policy="dqn", model=str(model))
-    assert _demo_policy(args) == ("dqn", str(model))
+    assert _demo_policy(args) == ("dqn", str(model), [])
     with pytest.raises(UserError, match="takes no --model"):
         _demo_policy(argparse.Namespace(policy="apf", model=str(model)))
+
+
+def test_demo_passes_its_shield_options_to_every_vessel():
+    """`asvnav demo --shield ...`: the vessels' command lines carry the options, and the
+    vessel's own parser reads them back as the same layer; bad values stop the demo before
+    any vessel starts."""
+    from asvnav.cli import build_parser
+    from asvnav.policies.commands import shielded_policy
+    from asvnav.sim_bridge.commands import _demo_policy
+
+    parser = build_parser()
+    demo = parser.parse_args(["demo", "--policy", "apf", "--shield", "--shield-margin", "2.5",
+                              "--shield-current", "linear", "--shield-horizon", "3"])
+    policy, model, argv = _demo_policy(demo)
+    assert (policy, model) == ("apf+shield", None)
+    vessel = parser.parse_args(["vessel", "--id", "0", "--run", "r", "--policy", policy,
+                                *argv])
+    want = {"shield_margin": 2.5, "shield_current": "linear", "shield_horizon": 3.0}
+    assert shielded_policy(vessel, vessel.policy, {}) == ("apf+shield", want)
+    # the default policy is behind the layer already: the options alone are enough
+    demo = parser.parse_args(["demo", "--shield-margin", "0.5"])
+    assert _demo_policy(demo)[2] == ["--shield-margin", "0.5"]
+    for bad, msg in ((["--shield-margin", "nan"], "shield margin must be in"),
+                     (["--shield-horizon", "0"], "shield horizon must be in"),
+                     (["--policy", "apf", "--shield-margin", "2"], "only with --shield")):
+        with pytest.raises(UserError, match=msg):
+            _demo_policy(parser.parse_args(["demo", *bad]))
+
+
+def test_sim_run_shield_options_need_an_in_process_policy(tmp_path, capsys):
+    """`sim run --policy P --shield-*` puts P behind the layer with those values (they are in
+    the log's config); without --policy the options are refused in one line."""
+    from asvnav.sim_bridge.replay import read_run
+
+    out = tmp_path / "s.mcap"
+    rc, err, _ = run_out(["sim", "run", "--scenario", "paper:obstacles:2", "--policy", "apf",
+                          "--shield", "--shield-margin", "2.5", "--shield-current", "linear",
+                          "--time-limit", "20", "--out", str(out)], capsys)
+    assert rc == 0, err
+    config = read_run(out).config
+    assert config["policy"] == "apf+shield", config
+    assert config["policy_params"] == {"shield_margin": 2.5, "shield_current": "linear"}, \
+        config
+    rc, err, stdout = run_out(["sim", "run", "--scenario", "paper:obstacles:2",
+                               "--shield-margin", "2", "--out", str(tmp_path / "t.mcap")],
+                              capsys)
+    assert rc == 2 and stdout == ""
+    assert err.strip().splitlines() == [
+        "asvnav: error: --shield-margin: only with --policy (an external vessel's safety "
+        "layer is set on its own `asvnav vessel`)"]
+    assert not (tmp_path / "t.mcap").exists()
 
 
 

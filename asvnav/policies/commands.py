@@ -58,9 +58,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_evaluate)
 
 
-def add_shield_args(p: argparse.ArgumentParser) -> None:
-    """--shield and its parameters (see asvnav.policies.shield)."""
-    g = p.add_argument_group("safety layer (asvnav.policies.shield)")
+#: The parameters of the safety layer, as `--shield-<name>` options (see add_shield_args).
+SHIELD_OPTIONS = ("horizon", "margin", "margin_per_current", "current", "current_model")
+
+
+def add_shield_args(p: argparse.ArgumentParser, note: str = "") -> None:
+    """--shield and its parameters (see asvnav.policies.shield); note: added to the group's
+    title (when the options apply)."""
+    g = p.add_argument_group("safety layer (asvnav.policies.shield)" +
+                             (f"; {note}" if note else ""))
     g.add_argument("--shield", action="store_true",
                    help="put the policy behind the safety layer (same as the policy name "
                    "with '+shield')")
@@ -81,19 +87,34 @@ def add_shield_args(p: argparse.ArgumentParser) -> None:
                    "default: the shipped models/current-grid.npz)")
 
 
+def shield_options(args: argparse.Namespace) -> list[str]:
+    """The safety-layer options given on the command line, as "--shield..." names."""
+    given = ["--shield"] if getattr(args, "shield", False) else []
+    return given + ["--shield-" + k.replace("_", "-") for k in SHIELD_OPTIONS
+                    if getattr(args, f"shield_{k}", None) is not None]
+
+
+def shield_argv(params: dict[str, Any]) -> list[str]:
+    """The `--shield-<name> VALUE` options of the shield_* entries of `params` (as
+    `shielded_policy` returns them), for a vessel process's command line."""
+    argv = []
+    for k in SHIELD_OPTIONS:
+        if params.get(f"shield_{k}") is not None:
+            argv += ["--shield-" + k.replace("_", "-"), str(params[f"shield_{k}"])]
+    return argv
+
+
 def shielded_policy(args: argparse.Namespace, policy: str, params: dict) -> tuple[str, dict]:
     """(policy name, params) with the --shield options applied. Raises UserError."""
     from asvnav.policies.base import SHIELD_SUFFIX
 
-    extra = {f"shield_{k}": getattr(args, f"shield_{k}", None)
-             for k in ("horizon", "margin", "margin_per_current", "current",
-                       "current_model")}
+    extra = {f"shield_{k}": getattr(args, f"shield_{k}", None) for k in SHIELD_OPTIONS}
     extra = {k: v for k, v in extra.items() if v is not None}
     if getattr(args, "shield", False) and not policy.endswith(SHIELD_SUFFIX):
         policy += SHIELD_SUFFIX
     if extra and not policy.endswith(SHIELD_SUFFIX):
-        raise UserError(f"{', '.join('--' + k.replace('_', '-') for k in extra)} need "
-                        "--shield (or a policy name ending in +shield)")
+        raise UserError(f"{', '.join('--' + k.replace('_', '-') for k in extra)}: only "
+                        "with --shield (or a policy name ending in +shield)")
     return policy, {**params, **extra}
 
 

@@ -21,8 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Start the simulator bridge and one `asvnav vessel` process per vessel on "
         "loopback Zenoh, run one episode of a paper evaluation scenario (default: level 4 of "
         "the obstacle set, 7 vessels), write the MCAP log and a PNG of the trajectories and "
-        "print the summary. The vessels use the shipped model iqn.onnx with "
-        "adaptive-iqn if it exists, APF otherwise. Every process started is stopped at the "
+        "print the summary. The vessels run adaptive-iqn+shield on the shipped model "
+        "iqn.onnx if it exists, APF otherwise. Every process started is stopped at the "
         "end, also on Ctrl-C.")
     p.add_argument("--scenario", default="paper:obstacles:450",
                    help="scenario FILE[:INDEX] (default paper:obstacles:450)")
@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="vessel policy (default adaptive-iqn+shield with the shipped iqn.onnx, "
                    "else apf)")
     p.add_argument("--model", default=None, help="ONNX model for a learned policy")
+    from asvnav.policies.commands import add_shield_args
+
+    add_shield_args(p, "passed on to every vessel")
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
     p.add_argument("--out", default="out/demo.png", type=output_file(".png"),
@@ -186,7 +189,23 @@ def explain_failure(record: dict[str, Any]) -> str | None:
     return "episode failed: " + "; ".join(parts)
 
 
-def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None]:
+def _demo_policy(args: argparse.Namespace) -> tuple[str, str | None, list[str]]:
+    """(policy name, model file or None, the vessels' --shield-* options)."""
+    from asvnav.policies.commands import shield_argv, shielded_policy
+
+    policy, model = _demo_base_policy(args)
+    policy, params = shielded_policy(args, policy, {})
+    if params:  # checked here, before any vessel starts with them
+        from asvnav.policies.shield import ShieldedPolicy, split_shield_params
+
+        try:
+            ShieldedPolicy(None, **split_shield_params(params)[1])
+        except ValueError as exc:  # a bad value (a bad current model file: UserError)
+            raise UserError(str(exc)) from None
+    return policy, model, shield_argv(params)
+
+
+def _demo_base_policy(args: argparse.Namespace) -> tuple[str, str | None]:
     from asvnav.policies.commands import policy_params
     from asvnav.policies.learned import DEFAULT_MODELS
 
@@ -224,7 +243,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         sc = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UserError(str(exc)) from None
-    policy, model = _demo_policy(args)
+    policy, model, shield = _demo_policy(args)
     png = Path(args.out)
     mcap = png.with_suffix(".mcap")
     port = free_tcp_port()
@@ -256,6 +275,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             child_env = {k: v for k, v in os.environ.items() if k != "ZENOH_CONFIG"}
             for i in range(sc.n_vessels):
                 extra = ["--zenoh-config", vessel_files[i]] if vessel_files else []
+                extra += shield
                 fleet.start(f"vessel{i}", vessel_command(i, run, policy, [endpoint], model,
                                                          extra), env=child_env)
 

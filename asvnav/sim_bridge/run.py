@@ -119,6 +119,9 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--risk", default=None, help="IQN --policy: greedy, adaptive or phi")
     p.add_argument("--taus", choices=("random", "grid"), default=None,
                    help="IQN --policy quantile fractions")
+    from asvnav.policies.commands import add_shield_args
+
+    add_shield_args(p, "with --policy; external vessels set their own on `asvnav vessel`")
     p.add_argument("--action-timeout", type=positive_float, default=2.0, metavar="S",
                    help="lockstep: seconds to wait for a step's actions (default 2)")
     p.add_argument("--start-timeout", type=positive_float, default=30.0, metavar="S",
@@ -393,11 +396,17 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         P.validate_run_id(run)
     except P.ProtocolError as exc:
         raise UserError(str(exc)) from None
+    from asvnav.policies.commands import policy_params, shield_options, shielded_policy
+
     if args.policy is None and (args.model or args.risk or args.taus):
         raise UserError("--model/--risk/--taus go with --policy")
-    from asvnav.policies.commands import policy_params
-
-    params: dict[str, Any] = policy_params(args, args.policy) if args.policy else {}
+    if args.policy is None and shield_options(args):
+        raise UserError(f"{', '.join(shield_options(args))}: only with --policy (an "
+                        "external vessel's safety layer is set on its own `asvnav vessel`)")
+    params: dict[str, Any] = {}
+    if args.policy:
+        args.policy, params = shielded_policy(args, args.policy,
+                                              policy_params(args, args.policy))
     out = Path(args.out) if args.out else check_output_file(Path("out") / f"{run}.mcap")
     opts = BridgeOptions(
         run=run, out=out, mode=args.mode, time_limit=args.time_limit,
