@@ -3,9 +3,10 @@
 The files measured are the ones a vessel runs: models/iqn.onnx, models/iqn-int8.onnx and
 models/dqn.onnx (or those of --models DIR), loaded as they are, with no re-export and no
 torch. Measured: the full `policy.act` path, and the raw onnxruntime call (`session.run` with
-a feed dict, and `run_with_iobinding` on preallocated buffers), the cases taking turns in 5
-rounds. The int8 greedy-action agreement with fp32 is measured on the export's own check
-set (asvnav.policies.model_checks: 10,000 deployed decisions, CHECK_SEED), where the >= 99%
+a feed dict, and `run_with_iobinding` on preallocated buffers), the cases taking turns every
+20 calls (about 2 ms), so that a busy spell of a shared machine hits all cases alike. The
+int8 greedy-action agreement with fp32 is measured on the export's own check set
+(asvnav.policies.model_checks: 10,000 deployed decisions, CHECK_SEED), where the >= 99%
 target is stated. Ends with one JSON line.
 
 Targets: IQN K=32 p50 <= 150 us; DQN p50 <= 30 us; int8 >= 1.5x faster than fp32.
@@ -49,14 +50,16 @@ def shipped_models(models_dir: Path | None) -> dict[str, Path]:
 
 
 def percentiles(
-    fns: dict[str, Callable[[int], object]], n: int, rounds: int = 5, warmup: int = 500
+    fns: dict[str, Callable[[int], object]], n: int, turn: int = 20, warmup: int = 500
 ) -> dict[str, tuple[float, float]]:
     """name -> (p50, p99) in microseconds of fn(i), i = 0..n-1, after `warmup` calls. The
-    n calls are made in `rounds` turns, the cases taking turns, so that a busy spell of a
-    shared machine hits all cases alike (the ratios between them are what is compared)."""
+    cases take turns every `turn` calls, so that a busy spell of a shared machine hits all
+    cases alike (the ratios between them are what is compared). With turns of 1000 calls
+    (5 rounds, as before), the int8 speed-up of one loaded hour read 1.33x to 2.14x."""
     for fn in fns.values():
         for i in range(warmup):
             fn(i)
+    rounds = -(-n // max(1, turn))
     per_round = -(-n // rounds)
     times = {name: np.empty(per_round * rounds) for name in fns}
     clock = time.perf_counter_ns
