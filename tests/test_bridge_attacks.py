@@ -617,3 +617,54 @@ def test_check_action_reasons():
 def test_every_refusal_reason_is_documented(reason):
     doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
     assert f"`{reason}`" in doc
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False,
+                                                                      allow_infinity=False)
+    | st.text(max_size=40) | st.sampled_from(["\x1b[2J", "\x00\n\r", "\ud800"]),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                               max_size=4),
+    max_leaves=30)
+_STATUS_KEYS = ("model_id", "policy", "host", "pid", "model_path", "model_metadata")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(_STATUS_KEYS) | st.text(max_size=6), _JSON,
+                       max_size=8) | _JSON)
+def test_fuzz_a_vessels_status_is_logged_only_as_safe_values(status):
+    """Whatever a (forged) vessel's status reply holds, the bridge logs printable short
+    texts, a pid only if it is one, text-to-text model metadata, and nothing that the
+    recorder cannot write (vessel_meta_from_status)."""
+    import json
+
+    from asvnav.sim_bridge.run import MAX_STATUS_LOGGED, vessel_meta_from_status
+
+    meta = vessel_meta_from_status(status)
+    assert set(meta) == {*_STATUS_KEYS, "status"}
+    for k in ("model_id", "policy", "host", "model_path"):
+        assert meta[k] is None or not isinstance(meta[k], str) or (
+            meta[k].isprintable() and len(meta[k]) <= 300), meta[k]
+    assert meta["pid"] is None or (type(meta["pid"]) is int and meta["pid"] > 0)
+    assert all(isinstance(k, str) and isinstance(v, str) and (k + v).isprintable()
+               for k, v in meta["model_metadata"].items())
+    assert len(json.dumps(meta["status"])) <= MAX_STATUS_LOGGED
+
+
+def test_a_huge_status_reply_is_logged_as_its_size():
+    import json
+
+    from asvnav.sim_bridge.run import MAX_STATUS_LOGGED, vessel_meta_from_status
+
+    real = {"type": "status", "vessel": 0, "model_id": "985687eabbe12277", "pid": 4242,
+            "host": "boat-3", "policy": "adaptive-iqn+shield", "model_path": "/m/iqn.onnx",
+            "model_metadata": {"asvnav.algo": "iqn"}, "decisions": 12}
+    assert vessel_meta_from_status(real) == {
+        "model_id": "985687eabbe12277", "policy": "adaptive-iqn+shield", "host": "boat-3",
+        "pid": 4242, "model_path": "/m/iqn.onnx", "model_metadata": {"asvnav.algo": "iqn"},
+        "status": real}
+    huge = {**real, "junk": "x" * MAX_STATUS_LOGGED, "pid": True}
+    meta = vessel_meta_from_status(huge)
+    assert meta["status"] == {"dropped": f"a status reply of {len(json.dumps(huge))} "
+                                         "characters"}
+    assert meta["pid"] is None and meta["model_id"] == "985687eabbe12277"

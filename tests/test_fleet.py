@@ -394,3 +394,66 @@ def test_client_without_router_retries_then_gives_up_clearly():
     r = asvnav("fleet", "status", "--run", "x", "--zenoh-mode", "client", "--connect", ep,
                "--no-multicast-scouting", "--connect-timeout", "0")
     assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
+
+
+#: Terminal escapes and line breaks a forged vessel or bridge may send (a title change, a
+#: screen clear, colour, a fake next line).
+HOSTILE_TEXT = "\x1b]0;owned\x07\x1b[2J\x1b[31mred\nvessel 0: accepted\r"
+
+
+def test_text_from_the_network_is_printed_escaped(fleet_env):
+    """A forged vessel (id 12: a token, a status and a reload queryable) and a forged
+    end-of-episode message fill every text field with terminal escapes: `fleet status`,
+    `reload` and `watch` print them escaped (as \\x1b...), never raw."""
+    run, v = fleet_env["run"], 12
+    session = open_session(fleet_env["ep"])
+
+    def answer(body: dict):
+        def on_query(query) -> None:
+            query.reply(query.key_expr, P.encode_json(body))
+        return on_query
+
+    status = {"type": "status", "vessel": v, "model_id": HOSTILE_TEXT, "host": HOSTILE_TEXT,
+              "policy": HOSTILE_TEXT, "swaps": HOSTILE_TEXT, "decisions": 1,
+              "fallbacks": 0, "uptime_s": 1.0}
+    refusal = {"type": "reload", "ok": False, "error": HOSTILE_TEXT, "model_id": HOSTILE_TEXT}
+    token = session.liveliness().declare_token(P.alive_key(run, v))
+    queryables = [session.declare_queryable(P.status_key(run, v), answer(status)),
+                  session.declare_queryable(P.control_key(run, v, "reload"), answer(refusal))]
+    stop = threading.Event()
+
+    def forge_episode_ends() -> None:
+        while not stop.wait(0.1):
+            session.put(P.episode_key(run), P.encode_episode(run, 3, HOSTILE_TEXT))
+
+    forger = threading.Thread(target=forge_episode_ends, daemon=True)
+    try:
+        wait_presence(fleet_env, v, True)
+        outs = {
+            "status": asvnav("fleet", "status", "--run", run, *fleet_env["zargs"]),
+            "reload": asvnav("fleet", "reload", "--run", run, "--id", str(v), "--model",
+                             str(fleet_env["models"] / "dqn.onnx"), *fleet_env["zargs"]),
+        }
+        forger.start()
+        outs["watch"] = asvnav("fleet", "watch", "--run", run, "--duration", "2",
+                               *fleet_env["zargs"])
+    finally:
+        stop.set()
+        if forger.is_alive():
+            forger.join()
+        for q in queryables:
+            q.undeclare()
+        token.undeclare()
+        session.close()
+    escaped = r"\x1b]0;owned\x07\x1b[2J\x1b[31mred\nvessel 0: accepted\r"
+    for name, r in outs.items():
+        text = r.stdout + r.stderr
+        assert "\x1b" not in text and "\x07" not in text and "\r" not in text, (name, text)
+        assert "Traceback" not in text, (name, text)
+        assert escaped[:40] in r.stdout, (name, r.stdout)  # the field was printed, escaped
+    row = next(ln for ln in outs["status"].stdout.splitlines() if ln.startswith(f"{v} "))
+    assert row.count(escaped[:20]) >= 3, row  # model, swaps and host: each escaped
+    assert outs["reload"].returncode == 1
+    assert f"vessel {v}: refused: {escaped}" in outs["reload"].stdout
+    assert "episode_end" in outs["watch"].stdout and outs["watch"].returncode == 0
+    wait_presence(fleet_env, v, False)

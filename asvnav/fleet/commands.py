@@ -113,12 +113,20 @@ def _fleet(session: Any, run: str) -> Any:
         raise UserError(str(exc)) from None
 
 
+def printable(text: object, limit: int) -> str:
+    """Text from the network made safe to print (asvnav.protocol.printable)."""
+    from asvnav.protocol import printable as escape
+
+    return escape(text, limit)
+
+
 def _cell(value: Any) -> str:
+    """A table cell; texts from the network are escaped (no terminal escapes) and cut."""
     if value is None:
         return "-"
     if isinstance(value, float):
         return f"{value:.1f}"
-    return str(value)
+    return printable(value, 64)
 
 
 def status_row(vid: int, body: dict[str, Any]) -> dict[str, Any]:
@@ -181,7 +189,7 @@ def _status(args: argparse.Namespace) -> int:
         if any(r["memory_resets"] is None or r["interventions"] is None for r in rows):
             print("('-': not reported by that vessel's runtime)")
         for m in missing:
-            print(f"vessel {m['vessel']} did not answer: {m['reason']}")
+            print(f"vessel {m['vessel']} did not answer: {printable(m['reason'], 300)}")
         if not rows and not missing:
             print(f"no vessel of run {args.run!r} found within {wait:g} s "
                   "(no liveliness token seen)")
@@ -243,10 +251,11 @@ def _reload(args: argparse.Namespace) -> int:
         for r in results:
             if r["accepted"]:
                 what = "now deciding with" if r["swapped"] else "already deciding with"
-                print(f"vessel {r['vessel']}: accepted, {what} model {r['model_id']}")
+                print(f"vessel {r['vessel']}: accepted, {what} model "
+                      f"{printable(r['model_id'], 80)}")
             else:
-                kept = f" (kept model {r['model_id']})" if r["model_id"] else ""
-                print(f"vessel {r['vessel']}: refused: {r['error']}{kept}")
+                kept = f" (kept model {printable(r['model_id'], 80)})" if r["model_id"] else ""
+                print(f"vessel {r['vessel']}: refused: {printable(r['error'], 300)}{kept}")
     return 0 if ok else 1
 
 
@@ -267,7 +276,8 @@ def _watch(args: argparse.Namespace) -> int:
             else:
                 stamp = time.strftime("%H:%M:%S", time.localtime(ev.t))
                 who = f"vessel {ev.vessel}" if ev.vessel is not None else "run"
-                print(f"{stamp} {ev.kind:<12} {who}: {ev.detail}", flush=True)
+                print(f"{stamp} {ev.kind:<12} {who}: {printable(ev.detail, 300)}",
+                      flush=True)
 
     stop_event = threading.Event()
     try:

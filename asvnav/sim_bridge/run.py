@@ -210,6 +210,39 @@ def _text(value: Any) -> Any:
     return P.printable(value, 300) if isinstance(value, str) else value
 
 
+#: The most of one vessel's status reply (JSON characters) that the log keeps whole; a
+#: vessel's own reply is a few kB (its model's metadata, 20 warnings of 300 characters).
+MAX_STATUS_LOGGED = 64 * 1024
+#: Model metadata entries kept per vessel, and characters per value.
+MAX_META_ENTRIES, MAX_META_VALUE = 64, 4096
+
+
+def vessel_meta_from_status(st: Any) -> dict[str, Any]:
+    """What the log keeps of a vessel's status reply (decoded JSON from the network): texts
+    printable and short, a pid only if it is one, the model metadata only as text to text,
+    and the whole reply only up to MAX_STATUS_LOGGED characters (else a note of its size)."""
+    from asvnav import protocol as P
+
+    st = st if isinstance(st, dict) else {}
+    pid = st.get("pid")
+    meta = st.get("model_metadata")
+    if not isinstance(meta, dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                             for k, v in meta.items()):
+        meta = {}
+    try:
+        size = len(json.dumps(st))
+    except (ValueError, TypeError, RecursionError):
+        size = -1
+    return {"model_id": _text(st.get("model_id", "")), "policy": _text(st.get("policy")),
+            "host": _text(st.get("host")),
+            "pid": pid if type(pid) is int and 0 < pid < 2**31 else None,
+            "model_path": _text(st.get("model_path")),
+            "model_metadata": {P.printable(k, 100): P.printable(v, MAX_META_VALUE)
+                               for k, v in list(meta.items())[:MAX_META_ENTRIES]},
+            "status": st if 0 <= size <= MAX_STATUS_LOGGED else
+            {"dropped": f"a status reply of {size if size >= 0 else 'unknown'} characters"}}
+
+
 @dataclass
 class BridgeOptions:
     """Everything a bridge run needs besides the scenario (CLI-independent)."""
@@ -302,15 +335,8 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
             raise
         status = vessels.query_status()
         for i in range(scenario.n_vessels):
-            st = status.get(i, {})
-            # what the vessels say about themselves is logged, and printed by `replay`:
-            # texts are made printable and short (a model id cannot carry escapes)
-            vessel_meta[i] = {"model_id": _text(st.get("model_id", "")),
-                              "policy": _text(st.get("policy")),
-                              "host": _text(st.get("host")), "pid": st.get("pid"),
-                              "model_path": _text(st.get("model_path")),
-                              "model_metadata": st.get("model_metadata", {}),
-                              "status": st}
+            # what the vessels say about themselves is logged, and printed by `replay`
+            vessel_meta[i] = vessel_meta_from_status(status.get(i, {}))
     recorder = None
     if opts.out is not None:
         try:

@@ -343,7 +343,7 @@ class ZenohVessels:
                     continue
                 if info.kind != "status":
                     continue
-                if info.vessel is not None:
+                if info.vessel is not None and 0 <= info.vessel < self.n:
                     out[info.vessel] = body
         except zenoh.ZError as exc:
             log.warning("run %s: status query failed: %s", self.run, exc)
