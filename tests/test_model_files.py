@@ -340,7 +340,10 @@ def test_fuzz_damaged_models_give_only_model_errors(tmp_path: Path, data) -> Non
 
 _METADATA_VALUES = st.one_of(st.text(max_size=30), st.sampled_from(
     ["0", "-1", "2000000", "1e309", "nan", "[]", "{}", "null", '{"a": [1], "w": [2]}',
-     layout_json()[:-2], action_table_json().replace("0.4", "NaN"), "iqn", "dqn", "2"]))
+     layout_json()[:-2], action_table_json().replace("0.4", "NaN"), "iqn", "dqn", "2",
+     # nested past Python's recursion limit; an integer past float64; terminal escapes
+     "[" * 5000 + "]" * 5000, '{"a": [' * 3000, '{"a": [1' + "0" * 400 + '], "w": [1]}',
+     action_table_json().replace("0.4", "1" + "0" * 400, 1), "\x1b[2J\x1b]0;x\x07"]))
 
 
 @FUZZ
@@ -364,3 +367,29 @@ def test_fuzz_model_metadata_gives_only_model_errors(tmp_path: Path, data) -> No
 @given(data=st.data())
 def test_fuzz_damaged_models_long(tmp_path: Path, data) -> None:
     _only_model_errors(tmp_path, _damaged(data))
+
+
+def test_deep_or_huge_metadata_is_a_model_error_and_model_info_escapes(tmp_path: Path,
+                                                                        capsys) -> None:
+    """Metadata a Python parser chokes on (nesting past the recursion limit, an integer past
+    float64) is a ModelError; texts of an accepted model print escaped in `model info`."""
+    from asvnav.cli import main
+    from asvnav.export.metadata import stamp
+
+    proto = onnx.load_from_string(tiny_model("dqn"))
+    meta = {p.key: p.value for p in proto.metadata_props if p.key != META["model_id"]}
+    for key, value, why in (
+            ("obs_layout", "[" * 5000 + "]" * 5000, "observation layout"),
+            ("action_table", '{"a": [' * 3000, "action table"),
+            ("action_table", action_table_json().replace("0.4", "1" + "0" * 400, 1),
+             "action table")):
+        path = tmp_path / f"{key}.onnx"
+        path.write_bytes(stamp(proto, {**meta, META[key]: value})[0])
+        with pytest.raises(ModelError, match=why):
+            OnnxModel.load(path)
+    path = tmp_path / "escapes.onnx"
+    path.write_bytes(stamp(proto, {**meta, META["run_id"]: "\x1b]0;owned\x07\x1b[2Jrun"})[0])
+    assert main(["model", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\x07" not in out
+    assert r"\x1b]0;owned\x07\x1b[2Jrun" in out

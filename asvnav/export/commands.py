@@ -84,10 +84,14 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         meta = {k: parse_metadata_value(k, v) for k, v in sorted(model.metadata.items())}
         print(json.dumps({"path": str(path), "valid": True, "metadata": meta}, indent=2))
         return 0
+    from asvnav.protocol import printable
+
     print(f"{path}: valid asvnav {model.algo} model, id {model.model_id}")
-    width = max(len(k) for k in model.metadata)
-    for key in sorted(model.metadata):
-        print(f"  {key:<{width}}  {model.metadata[key]}")
+    # a model file may come from anywhere: its texts are printed escaped
+    shown = {printable(k, 100): printable(v, 4096) for k, v in model.metadata.items()}
+    width = max(len(k) for k in shown)
+    for key in sorted(shown):
+        print(f"  {key:<{width}}  {shown[key]}")
     return 0
 
 
@@ -120,15 +124,18 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"directory": str(folder), "models": rows}, indent=2))
         return 0
+    from asvnav.protocol import printable
+
     print(f"shipped models in {folder}:")
-    width = max(len(Path(r["path"]).name) for r in rows)
+    width = max(len(printable(Path(r["path"]).name, 100)) for r in rows)
     for r in rows:
-        name = Path(r["path"]).name
+        name = printable(Path(r["path"]).name, 100)
         if not r["valid"]:
-            print(f"  {name:<{width}}  NOT USABLE: {r['error']}")
+            print(f"  {name:<{width}}  NOT USABLE: {printable(r['error'], 300)}")
             continue
         print(f"  {name:<{width}}  {r['algo']} {r['precision']}  id {r['model_id']}  "
-              f"run {r['run_id'] or '-'} step {r['step'] or '-'}")
+              f"run {printable(r['run_id'] or '-', 100)} step "
+              f"{printable(r['step'] or '-', 40)}")
     return 0
 
 

@@ -150,6 +150,6 @@ def parse_metadata_value(key: str, value: str) -> Any:
     if key in (META["obs_layout"], META["action_table"], META["step"], META["eval_success_rate"]):
         try:
             return json.loads(value)
-        except ValueError:
+        except (ValueError, RecursionError):
             return value
     return value

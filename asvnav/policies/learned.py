@@ -211,20 +211,26 @@ def action_table_json() -> str:
 
 def _check_layout(meta: Mapping[str, str]) -> str | None:
     """None if the metadata's layout and action table equal asvnav.sim.layout's, else why."""
+    from asvnav.protocol import printable
+
     try:
         names = json.loads(meta[META["obs_layout"]])
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, RecursionError):  # RecursionError: nested too deep
         return "missing or unreadable observation layout"
     if names != obs_slot_names():
+        try:
+            shown = printable(json.dumps(names)[:200], 120)
+        except RecursionError:
+            shown = "nested too deep"
         return (
             f"observation layout differs from asvnav.sim.layout "
-            f"({len(names) if isinstance(names, list) else '?'} slots: {str(names)[:120]})"
+            f"({len(names) if isinstance(names, list) else '?'} slots: {shown})"
         )
     try:
         table = json.loads(meta[META["action_table"]])
         a = np.asarray(table["a"], dtype=np.float64)
         w = np.asarray(table["w"], dtype=np.float64)
-    except (KeyError, ValueError, TypeError):
+    except (KeyError, ValueError, TypeError, OverflowError, RecursionError):
         return "missing or unreadable action table"
     ref = action_table()
     if a.shape != (N_ACTIONS,) or w.shape != (N_ACTIONS,):
