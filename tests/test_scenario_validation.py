@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import gzip
 import json
 import math
@@ -484,3 +485,42 @@ def test_evaluate_refuses_bad_scenarios_in_one_line_without_hanging(
     assert proc.returncode == 2 and why in err and "Traceback" not in err, err
     assert len(err.splitlines()) == 1
     assert not (tmp_path / "r.json").exists()
+
+
+@functools.cache
+def _small_scenario() -> S.Scenario:
+    return load_scenario("paper:obstacles:2")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=30) | st.sampled_from(["x:²", "x:" + "9" * 30, "x:4294967296",
+                                               "x:4294967295", "x:٣", "x:-1", ":7", "x:"]))
+def test_fuzz_any_scenario_name_gives_an_episode_key(name):
+    """A scenario file's name is free text: its ":N" is the episode key only when N is an
+    episode number (ASCII digits, a u32); else the position decides. It once raised
+    ValueError ("x:²") or OverflowError ("x:" + 30 nines) inside `asvnav evaluate`."""
+    from asvnav.policies.evaluate import MAX_EPISODE_KEY, scenario_key
+
+    sc = copy.copy(_small_scenario())
+    sc.name = name
+    key = scenario_key(sc, 5)
+    tail = name.rpartition(":")[2]
+    if ":" in name and tail.isascii() and tail.isdigit() and int(tail) <= MAX_EPISODE_KEY:
+        assert key == int(tail)
+    else:
+        assert key == 5
+
+
+def test_a_hostile_scenario_name_evaluates(tmp_path):
+    """End to end: names that broke the episode keys load, and evaluate runs on them."""
+    from asvnav.policies.base import make_policy
+    from asvnav.policies.evaluate import rollout
+
+    base = _small_scenario().to_asvnav_dict()
+    scs = []
+    for name in ("x:²", "x:" + "9" * 30):
+        path = tmp_path / f"s{len(scs)}.json"
+        path.write_text(json.dumps({**base, "name": name}))
+        scs.append(load_scenario(str(path)))
+    records = rollout(scs, make_policy("apf"), time_limit=5)
+    assert [r["vessels"] != [] for r in records] == [True, True]

@@ -56,6 +56,10 @@ class PolicySpec:
         return make_policy(self.name, **params)
 
 
+#: The largest episode key: the episode number of the protocol is a u32.
+MAX_EPISODE_KEY = 2**32 - 1
+
+
 def scenario_key(scenario: Scenario, default: int) -> int:
     """The episode identity that keys a policy's random draws and its per-vessel memory:
     the scenario's index in its file (the ":N" its name ends with), else `default`.
@@ -63,7 +67,10 @@ def scenario_key(scenario: Scenario, default: int) -> int:
     The bridge's in-process source and the vessel processes key by the same number (the
     scenario index of `FILE:INDEX`), so that every path decides alike."""
     head, sep, tail = (scenario.name or "").rpartition(":")
-    if sep and tail.isdigit():
+    # ASCII digits only ("²" is a digit to str.isdigit), and what an episode number can be
+    # (a u32 on the wire): a name is free text of a scenario file
+    if sep and tail.isascii() and tail.isdigit() and len(tail) <= 10 and \
+            int(tail) <= MAX_EPISODE_KEY:
         return int(tail)
     return int(default)
 
