@@ -27,7 +27,8 @@ def test_parse_host_port():
     assert parse_host_port("8765") == ("127.0.0.1", 8765)
     assert parse_host_port("0.0.0.0:9000") == ("0.0.0.0", 9000)
     assert parse_host_port("[::1]:9000") == ("::1", 9000)
-    for bad in ("", "x", "70000", "host:", "1:2:x", "-1"):
+    # "²" and "٣" are digits to str.isdigit; int() of 5000 digits is a ValueError
+    for bad in ("", "x", "70000", "host:", "1:2:x", "-1", "²", "host:٣", "9" * 5000):
         with pytest.raises(LiveError):
             parse_host_port(bad)
 

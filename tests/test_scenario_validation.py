@@ -329,7 +329,8 @@ def test_read_json_refuses_special_and_huge_files_before_reading(tmp_path: Path)
         read_json(huge)
     with pytest.raises(ScenarioError, match="no such file"):
         read_json(tmp_path / "missing.json")
-    for bad in ("a\x00b.json", "x\udcff.json:3"):
+    for bad in ("a\x00b.json", "x\udcff.json:3", "x.json:²", "x.json:" + "9" * 5000,
+                "paper:obstacles:" + "9" * 5000, "paper:obstacles:٣"):
         with pytest.raises(ScenarioError):
             load_scenario(bad)
 

@@ -44,9 +44,12 @@ def split_index(spec: str) -> tuple[str, int | None]:
     if spec in BUILTIN_SETS:
         return spec, None
     head, sep, tail = spec.rpartition(":")
-    if sep and head and tail.lstrip("+-").isdigit() and not _exists(spec):
-        if not tail.isdigit():
-            raise ScenarioError(f"{spec}: bad scenario index {tail!r} (want 0, 1, ...)")
+    digits = tail.lstrip("+-")
+    # ASCII digits only: "²" is a digit to str.isdigit, and int() refuses it
+    if sep and head and digits.isascii() and digits.isdigit() and not _exists(spec):
+        if not tail.isdigit() or len(tail) > 12:
+            raise ScenarioError(f"{spec[:200]}: bad scenario index {tail[:20]!r} "
+                                "(want 0, 1, ...)")
         return head, int(tail)
     return spec, None
 

@@ -422,7 +422,8 @@ def parse_host_port(spec: str) -> tuple[str, int]:
     if not sep:
         host, port_s = DEFAULT_LIVE_HOST, text
     host = host.strip("[]") or DEFAULT_LIVE_HOST
-    if not port_s.isdigit() or not 0 <= int(port_s) <= 65535 or len(port_s) > 5:
+    if len(port_s) > 5 or not (port_s.isascii() and port_s.isdigit()) or \
+            not 0 <= int(port_s) <= 65535:
         raise LiveError(f"--foxglove {text[:80]!r}: expected [HOST:]PORT with a port 0..65535")
     return host, int(port_s)
 
