@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import functools
 import gzip
 import json
 import subprocess
 import sys
+from typing import Any
 
 import numpy as np
 import pytest
 from conftest import DATA
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from asvnav.cli import build_parser, main
 from asvnav.sim import ScenarioError
@@ -153,3 +157,46 @@ def test_render_and_generate_cli(tmp_path):
     conv = tmp_path / "c.json"
     assert main(["sim", "convert", str(gen), "--format", "reference", "--out", str(conv)]) == 0
     assert np.allclose(load_scenarios(conv)[1].start, scs[1].start)
+
+
+#: Values a damaged or forged trace file may hold anywhere.
+_HOSTILE = [None, "x", "\x1b[2J", 2**70, -2**70, 1e308 * 10, float("nan"), -1, 99, [], {},
+            [[1, 2]], True, 10**400]
+
+
+@functools.cache
+def _short_trace_json() -> str:
+    tr = json.loads(gzip.decompress((DATA / "traces_seed101.json.gz").read_bytes()))[0]
+    tr["steps"] = tr["steps"][:3]
+    return json.dumps(tr)
+
+
+def _short_trace() -> dict:
+    """The first reference trace, cut to 3 steps (a fresh copy)."""
+    return json.loads(_short_trace_json())
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_verify_trace_gives_a_verdict_or_a_one_line_error(tmp_path, capsys, data):
+    """A trace with any one value replaced (a step's action, state, flag, the scenario's
+    numbers, whole sections): `sim verify-trace` says ok/FAIL or gives a one-line error
+    (exit 0, 1 or 2); no other exception."""
+    tr = _short_trace()
+    node: Any = tr
+    while isinstance(node, dict | list) and node and data.draw(st.booleans()):
+        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+        key = data.draw(st.sampled_from(keys))
+        if not isinstance(node[key], dict | list) or not node[key]:
+            break
+        node = node[key]
+    if isinstance(node, dict | list) and node:
+        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+        node[data.draw(st.sampled_from(keys))] = data.draw(st.sampled_from(_HOSTILE))
+    path = tmp_path / "t.json"
+    path.write_text(json.dumps(tr))  # NaN and 1e309 as the JSON extensions Python reads
+    rc = main(["sim", "verify-trace", str(path)])
+    out, err = capsys.readouterr()
+    assert rc in (0, 1, 2)
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err

@@ -91,8 +91,9 @@ def cmd_verify_trace(args: argparse.Namespace) -> int:
                 rep = verify_trace(tr, name, tol=args.tol)
             except KeyError as exc:
                 raise UserError(f"{name}: not a valid trace: missing field {exc}") from None
-            except (TypeError, ValueError, IndexError, ScenarioError) as exc:
-                raise UserError(f"{name}: not a valid trace: {exc}") from None
+            except (TypeError, ValueError, IndexError, OverflowError, AttributeError,
+                    ScenarioError) as exc:  # OverflowError: a number past int64 or float64
+                raise UserError(f"{name}: not a valid trace: {str(exc)[:300]}") from None
             ok = rep.ok(args.tol)
             failed += not ok
             print(f"{'ok  ' if ok else 'FAIL'} {name}: {rep.n_vessels} vessels, "
