@@ -142,7 +142,7 @@ def test_sweep_file_not_a_regular_file(tmp_path: Path) -> None:
 
 _values = st.recursive(
     st.none() | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=True)
-    | st.text(max_size=12),
+    | st.text(max_size=12) | st.sampled_from([10**400, -10**400, 2**63]),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
                                                                 max_size=4),
     max_leaves=12)
@@ -176,6 +176,33 @@ def test_fuzz_sweep_structures(doc: dict) -> None:
         parse_sweep(text)
     except UserError:
         pass
+
+
+#: Typed settings of [base] and [grid] (a random key is almost never one of them).
+_FIELDS = st.sampled_from(["learning_rate", "gamma", "total_steps", "n_envs", "batch_size",
+                           "algo", "cvar", "time_limit", "buffer_size"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(["base", "grid"]), st.dictionaries(_FIELDS, _values, max_size=3))
+def test_fuzz_sweep_settings(table: str, values: dict) -> None:
+    """[base]/[grid] with the real settings' names and any values (grid values in lists)."""
+    body = "\n".join(f"{k} = {_to_toml_value([v] if table == 'grid' else v)}"
+                     for k, v in values.items())
+    try:
+        parse_sweep(f"[{table}]\n{body}")
+    except UserError:
+        pass
+
+
+@pytest.mark.parametrize("text", [
+    "x = " + "9" * 5000,  # tomllib's int() past Python's 4300 digits: a plain ValueError
+    "[base]\nlearning_rate = 1" + "0" * 400,  # an int for a float setting, past float64
+    "x = " + "[" * 3000 + "]" * 3000,
+])
+def test_sweep_numbers_past_the_parsers_are_user_errors(text: str) -> None:
+    with pytest.raises(UserError):
+        parse_sweep(text)
 
 
 @settings(max_examples=300, deadline=None)

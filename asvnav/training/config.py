@@ -220,7 +220,11 @@ def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
     for name, value in d.items():
         t = hints[name]
         if t is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:
+                raise ValueError(f"{source}: {name} is too large ({str(value)[:20]}...)") \
+                    from None
         if not isinstance(value, t) or (t is int and isinstance(value, bool)):
             raise ValueError(f"{source}: {name} should be {t.__name__}, got {value!r}")
         values[name] = value

@@ -581,8 +581,9 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     """A validated sweep from TOML text. Raises UserError naming what is wrong."""
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{source}: not valid TOML ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError, and what tomllib lets
+        # through: an integer of more than 4300 digits (ValueError), arrays nested deep
+        raise UserError(f"{source}: not valid TOML ({str(exc)[:200]})") from None
     known = {"name", "out", "seeds", "base", "grid", "configs"}
     unknown = sorted(set(data) - known)
     if unknown:
