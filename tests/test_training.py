@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from asvnav.cli import main as cli_main
 from asvnav.errors import UserError
@@ -528,6 +530,51 @@ def test_plot_learning_curves(tmp_path: Path, capsys: pytest.CaptureFixture) -> 
     (tmp_path / "noeval/metrics.jsonl").write_text("")
     rc, text = _cli(capsys, "plot", str(tmp_path / "noeval"), "--out", str(out))
     assert rc == 2 and "no evaluation lines" in text
+
+
+_HOSTILE_JSON = st.sampled_from(
+    ["5", "null", "[]", '"x"', '{"eval/success_rate": 1}', '{"step": "x", '
+     '"eval/success_rate": 1}', '{"step": 1e999, "eval/success_rate": 1}',
+     '{"step": 1' + "0" * 400 + ', "eval/success_rate": 1}',
+     '{"step": 5, "eval/success_rate": 1' + "0" * 400 + '}', "[" * 5000,
+     '{"step": 7, "eval/success_rate": "\\u001b[2J"}', '{"step": -3, "eval/success_rate": 1}'])
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(_HOSTILE_JSON | st.text(max_size=30), max_size=6),
+       config=st.sampled_from(['{"algo": "iqn"}', '{"algo": "iqn", "seed": "x"}', "[]", "7",
+                               '{"algo": "iqn", "seed": 1' + "0" * 400 + "}", "[" * 5000,
+                               '{"algo": "iqn", "schedule": 5, "total_steps": 1e999}']),
+       raw=st.binary(max_size=20))
+def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw) -> None:
+    """Any metrics.jsonl lines and config.json: load_run gives curves of the valid rows or a
+    UserError; nothing else."""
+    from asvnav.training.plot import load_run
+
+    run = tmp_path / "run"
+    run.mkdir(exist_ok=True)
+    (run / "config.json").write_text(config)
+    (run / "metrics.jsonl").write_bytes(
+        "\n".join([*lines, '{"step": 60000, "eval/success_rate": 0.5}', ""]).encode() + raw)
+    try:
+        curves = load_run(run)
+    except UserError:
+        return
+    assert 60000 in curves.steps.tolist() and curves.steps.dtype.kind == "i"
+
+
+def test_train_plot_never_reads_a_fifo(tmp_path: Path) -> None:
+    import os
+
+    from asvnav.training.plot import load_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"algo": "iqn"}')
+    os.mkfifo(run / "metrics.jsonl")  # an open() of it would block for ever
+    with pytest.raises(UserError, match="not a regular file"):
+        load_run(run)
 
 
 # ------------------------------------------------------------ the safety layer in the loop

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from asvnav.errors import UserError
-from asvnav.paths import atomic_path
+from asvnav.paths import FileRefused, atomic_path, read_regular_file
 from asvnav.training.config import resolve_schedule
 
 COLORS = {"iqn": "tab:blue", "dqn": "tab:orange"}
@@ -43,33 +43,47 @@ class RunCurves:
     """metric name -> [T] values (NaN where missing)."""
 
 
+#: Largest config.json and metrics.jsonl read (a 6M-step run's metrics are a few MB).
+MAX_CONFIG_BYTES, MAX_METRICS_BYTES = 1 << 20, 512 << 20
+
+
+def _read(path: Path, max_bytes: int) -> str:
+    """A run file's text (a FIFO or device is never read; bad UTF-8 is replaced)."""
+    try:
+        return read_regular_file(path, max_bytes).decode("utf-8", errors="replace")
+    except FileRefused as exc:
+        raise UserError(f"{path}: {exc}") from None
+
+
 def load_run(path: str | Path) -> RunCurves:
-    """Read a run directory's config.json and metrics.jsonl. Raises UserError."""
+    """Read a run directory's config.json and metrics.jsonl. Raises UserError.
+
+    Lines of metrics.jsonl that are not evaluation rows (cut short by a crash, not a JSON
+    object, no integer step) are skipped."""
     path = Path(path)
     if not path.is_dir():
         raise UserError(f"{path}: no such run directory")
     try:
-        cfg = json.loads((path / "config.json").read_text())
+        cfg = json.loads(_read(path / "config.json", MAX_CONFIG_BYTES))
         algo, seed = str(cfg["algo"]), int(cfg.get("seed", 0))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise UserError(f"{path}: unreadable config.json ({exc})") from None
+    except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
+        raise UserError(f"{path}: unreadable config.json ({str(exc)[:200]})") from None
     try:
         stages = resolve_schedule(str(cfg["schedule"]), int(cfg["total_steps"]))
         stage_ends = [int(x) for x in np.cumsum([st.steps for st in stages])[:-1]]
-    except (KeyError, ValueError, TypeError):
+    except (KeyError, ValueError, TypeError, OverflowError):
         stage_ends = []
     rows: dict[int, dict] = {}
-    try:
-        with open(path / "metrics.jsonl") as fh:
-            for line in fh:
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut short by a crash
-                if METRICS[0][0] in row:
-                    rows[int(row["step"])] = row  # a repeated step (resume): the last wins
-    except OSError as exc:
-        raise UserError(f"{path}: unreadable metrics.jsonl ({exc})") from None
+    for line in _read(path / "metrics.jsonl", MAX_METRICS_BYTES).splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue  # a line cut short by a crash
+        if not isinstance(row, dict) or METRICS[0][0] not in row:
+            continue
+        step = row.get("step")
+        if type(step) is int and 0 <= step < 2**62:
+            rows[step] = row  # a repeated step (resume): the last wins
     if not rows:
         raise UserError(f"{path}: metrics.jsonl has no evaluation lines yet")
     steps = np.array(sorted(rows))
@@ -78,7 +92,12 @@ def load_run(path: str | Path) -> RunCurves:
 
 
 def _num(v: object) -> float:
-    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+    if isinstance(v, int | float) and not isinstance(v, bool):
+        try:
+            return float(v)
+        except OverflowError:  # an integer past float64
+            return math.nan
+    return math.nan
 
 
 def aggregate(runs: Sequence[RunCurves], metric: str
