@@ -432,6 +432,27 @@ def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
     return rc, cap.out + cap.err
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["--seed", "-1"], "seed must be in 0..2"),
+    (["--eval-seed", "-1"], "eval_seed must be in 0..2"),
+    (["--buffer-size", str(10**12)], "buffer_size must be <= 100,000,000"),
+    (["--n-envs", str(10**9)], "n_envs must be <= 4,096"),
+    (["--eval-min-start-goal", "70.5"], "eval_min_start_goal must be in [0, 70] m"),
+    (["--schedule", "3x4x0@69"], "schedule stage 1: "),
+    (["--eval-min-start-goal", "69"], "schedule stage 1: "),
+])
+def test_train_refuses_what_would_fail_inside_a_run(tmp_path: Path, capsys, argv,
+                                                    msg) -> None:
+    """Values that training itself would trip over (numpy refuses negative seeds, a 10^12
+    buffer does not fit, a 69 m start-goal distance cannot be generated) are one-line
+    errors before any run directory is made."""
+    out = tmp_path / "runs"
+    rc, text = _cli(capsys, "--out", str(out), "--total-steps", "1000", *argv)
+    assert rc == 2 and msg in text, text
+    assert len(text.strip().splitlines()) == 1, text
+    assert not out.exists() or not any(out.iterdir())
+
+
 def _snapshot(run: Path) -> dict[str, bytes]:
     return {str(p): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
 

@@ -107,19 +107,23 @@ def read_run_config(run_dir: Path) -> C.TrainConfig:
     """The config.json of a run directory, validated. Raises UserError."""
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
+    from asvnav.paths import FileMissing, FileRefused, read_regular_file
+
     path = run_dir / "config.json"
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
+        data = json.loads(read_regular_file(path, 1 << 20))
+    except FileMissing:
         raise UserError(f"{run_dir}: not a training run (no config.json)") from None
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path}: unreadable ({exc})") from None
+    except FileRefused as exc:
+        raise UserError(f"{path}: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep
+        raise UserError(f"{path}: unreadable ({str(exc)[:200]})") from None
     if not isinstance(data, dict):
         raise UserError(f"{path}: expected a JSON object")
     try:
         return C.from_dict(data, source=str(path))
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    except (ValueError, TypeError) as exc:
+        raise UserError(str(exc)[:500]) from None
 
 
 def resume_config(run_dir: Path, overrides: dict[str, Any]) -> C.TrainConfig:
@@ -184,6 +188,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise UserError("give either --seed or --seeds, not both")
     try:
         base = C.validate(C.TrainConfig(**overrides))
+        C.check_generation(base)  # before a run directory exists
     except (ValueError, TypeError) as exc:
         raise UserError(f"bad config: {exc}") from None
     _check_device(base)

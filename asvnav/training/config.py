@@ -162,6 +162,15 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
     return tuple(stages)
 
 
+#: Upper bounds of sizes (a replay buffer of 10^8 transitions is tens of GB).
+LIMITS = {"buffer_size": 10**8, "n_envs": 4096, "batch_size": 65536, "n_quantiles": 1024,
+          "n_target_quantiles": 1024, "n_action_quantiles": 1024}
+#: The largest start-goal distance asked of the scenario generator (m): the world is
+#: 50 m x 50 m, so its diagonal (70.7 m) bounds it; whether a distance can be met with a
+#: stage's vessels and obstacles is checked by generating (`check_generation`).
+MAX_START_GOAL = 70.0
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Check ranges and choices; raise ValueError naming the field. Returns cfg."""
     for f in dataclasses.fields(cfg):
@@ -181,6 +190,15 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    for name in ("seed", "eval_seed"):  # numpy's seeds are non-negative
+        if not 0 <= getattr(cfg, name) < 2**63:
+            raise ValueError(f"{name} must be in 0..2**63-1, got {getattr(cfg, name)}")
+    for name, most in LIMITS.items():  # what one host can hold
+        if getattr(cfg, name) > most:
+            raise ValueError(f"{name} must be <= {most:,}, got {getattr(cfg, name):,}")
+    if not 0.0 <= cfg.eval_min_start_goal <= MAX_START_GOAL:
+        raise ValueError(f"eval_min_start_goal must be in [0, {MAX_START_GOAL:g}] m, got "
+                         f"{cfg.eval_min_start_goal}")
     for name in ("learning_starts", "eval_per_stage"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -202,6 +220,23 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"shield_margin must be in [0, 10] m, got {cfg.shield_margin}")
     resolve_schedule(cfg.schedule, cfg.total_steps)
     return cfg
+
+
+def check_generation(cfg: TrainConfig) -> None:
+    """Generate one scenario of every stage and of the evaluation set, so that a stage the
+    generator cannot make (a start-goal distance too long for the world) is a ValueError
+    before a run starts, not a GenerationError inside it (a few ms per stage)."""
+    from asvnav.sim.generate import GenerationError, generate_for_stage, generate_scenario
+
+    stages = resolve_schedule(cfg.schedule, cfg.total_steps)
+    for k, st in enumerate(stages):
+        try:
+            generate_for_stage(k, st)
+            if cfg.eval_per_stage:
+                generate_scenario(k, st.n_vessels, st.n_cores, st.n_obstacles,
+                                  cfg.eval_min_start_goal)
+        except GenerationError as exc:
+            raise ValueError(f"schedule stage {k + 1}: {exc}") from None
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:

@@ -564,6 +564,7 @@ def _config_dict(values: dict[str, Any], where: str) -> dict[str, Any]:
             raise UserError(f"{where}: unknown training setting {key!r}")
     try:
         cfg = C.from_dict(values, source=where)
+        C.check_generation(cfg)
     except (ValueError, TypeError) as exc:
         raise UserError(str(exc)) from None
     return C.to_dict(cfg)
