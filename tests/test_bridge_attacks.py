@@ -34,6 +34,7 @@ from asvnav.sim_bridge.zenoh_vessels import REFUSAL_REASONS, check_action
 from asvnav.zenoh_session import build_config
 from tests import test_bridge_zenoh as _bz
 from tests.test_bridge_zenoh import (
+    EXIT_TIMEOUT,
     bridge_command,
     expected_record,
     json_line,
@@ -387,7 +388,7 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
             t.start()
             for i in range(load_scenario(spec).n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
-            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+            assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         finally:
             stop.set()
             if t.ident is not None:  # started
@@ -430,7 +431,7 @@ def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
                 name = f"bridge{k}"
                 fleet.start(name, bridge_command(run, spec, tmp_path / f"{k}.mcap", None, hub,
                                                  "--action-timeout", "2"))
-                assert wait_exit(fleet, name, 120) == 0, fleet.log_tail(name, 30)
+                assert wait_exit(fleet, name, EXIT_TIMEOUT) == 0, fleet.log_tail(name, 30)
                 got = json_line(fleet, name)
                 assert got == expected_record(spec, "apf"), spec
                 log = read_run(tmp_path / f"{k}.mcap")
@@ -489,7 +490,7 @@ def test_a_second_bridge_with_the_same_run_id_refuses_to_start(tmp_path):
         # the first bridge was not disturbed: its vessels come, it runs and logs the episode
         for i in range(load_scenario(spec).n_vessels):
             fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
-        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         assert json_line(fleet, "bridge") == expected_record(spec, "apf")
     log = read_run(first)
     assert not log.truncated and log.episode is not None
@@ -528,7 +529,7 @@ def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
             for k in range(n):
                 forger.put(0, b"junk %d" % k)
                 forger.put(77, b"\x1b[31m" * 30)  # not a vessel of the scenario
-            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+            assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         finally:
             forger.close()
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
@@ -561,7 +562,7 @@ def test_random_quantiles_over_zenoh_equal_the_in_process_source(tmp_path, iqn_m
     with VesselFleet(tmp_path / "logs") as fleet:
         start_external_run(fleet, tmp_path, "keys-iqn", spec, "iqn", ("--taus", "random"),
                            str(iqn_model))
-        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         got = json_line(fleet, "bridge")
     assert got["vessels"] == in_process[2]["vessels"]
 

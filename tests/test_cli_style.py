@@ -192,14 +192,23 @@ def test_publications_carry_zenoh_encodings(tmp_path: Path) -> None:
         vessels = ZenohVessels(bridge, run, 1)
         fleet.start("vessel0", vessel_command(0, run, "apf", [endpoint]))
         vessels.wait_ready(120.0)  # the vessel's liveliness token
+        # Step until the probe has seen an action too, not only the bridge: the vessel's
+        # subscriber may lag its token, and the probe gets the vessel's actions over a link
+        # of its own to the vessel (peers learn of each other from the bridge; a loaded
+        # machine once took longer than the first answered step to make that link)
         decisions = []
-        for step in range(20):  # until it answers (its subscriber may lag the token)
+        end = time.monotonic() + 60
+        step = 0
+        while time.monotonic() < end:
             decisions = vessels.decide(step, [0], np.zeros((1, 39)), time.monotonic() + 5.0,
                                        wait_all=True)
-            if decisions[0].source == "vessel":
-                break
+            step += 1
+            with cond:
+                if decisions[0].source == "vessel" and cond.wait_for(
+                        lambda: "action" in got, 0.5):
+                    break
         assert decisions and decisions[0].source == "vessel", fleet.log_tail("vessel0")
-        vessels.end("done", {"steps": 1})
+        vessels.end("done", {"steps": step})
         with cond:
             assert cond.wait_for(lambda: {"obs", "action", "episode"} <= set(got), 30), \
                 (got, fleet.log_tail("vessel0"))
