@@ -56,6 +56,20 @@ positive_float = _checked(_float, lambda v: v > 0, "must be > 0")
 #: A finite number >= 0.
 non_negative_float = _checked(_float, lambda v: v >= 0, "must be >= 0")
 
+#: The longest wait an option may ask for (s, about 11.6 days): Python's waits overflow
+#: (OverflowError) past about 9e9 s, and nobody means a wait of centuries.
+MAX_SECONDS = 1e6
+#: A duration in seconds: finite, > 0 and at most MAX_SECONDS.
+seconds = _checked(_float, lambda v: 0 < v <= MAX_SECONDS,
+                   f"must be a number of seconds in (0, {MAX_SECONDS:g}]")
+#: A playback speed: 0.01 (a 0.5 s step lasts 50 s) to 1000 times real time.
+playback_speed = _checked(_float, lambda v: 0.01 <= v <= 1000, "must be in [0.01, 1000]")
+#: A certificate's validity in days: 1 to 36500 (100 years; dates past 9999 overflow).
+validity_days = _checked(_int, lambda v: 1 <= v <= 36500, "must be 1 to 36500 days")
+#: A polling interval in seconds: 0.01 (a busy loop below) to 3600.
+interval_seconds = _checked(_float, lambda v: 0.01 <= v <= 3600,
+                            "must be a number of seconds in [0.01, 3600]")
+
 
 def output_file(*suffixes: str) -> Callable[[str], Path]:
     """A writable output file ending with one of `suffixes` (see check_output_file)."""

@@ -102,6 +102,23 @@ def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
         (["demo", "--time-limit", "-1", "--out", "OUT.png"], "--time-limit"),
         (["demo", "--policy", "nope", "--out", "OUT.png"], "unknown policy 'nope'"),
         (["demo", "--model", "missing.onnx", "--out", "OUT.png"], "no such model file"),
+        # waits Python cannot make (OverflowError past about 9e9 s) or that spin or hang
+        (["sim", "run", "--scenario", "S", "--action-timeout", "1e10"], "--action-timeout"),
+        (["sim", "run", "--scenario", "S", "--mode", "realtime", "--period", "1e10"],
+         "--period"),
+        (["sim", "run", "--scenario", "S", "--start-timeout", "inf"], "--start-timeout"),
+        (["demo", "--start-timeout", "nan", "--out", "OUT.png"], "--start-timeout"),
+        (["vessel", "--id", "0", "--run", "r", "--watch-interval", "nan"], "--watch-interval"),
+        (["vessel", "--id", "0", "--run", "r", "--watch-interval", "1e10"],
+         "--watch-interval"),
+        (["vessel", "--id", "0", "--run", "r", "--watch-interval", "1e-9"],
+         "--watch-interval"),
+        (["fleet", "watch", "--run", "r", "--duration", "inf"], "--duration"),
+        (["fleet", "status", "--run", "r", "--wait", "1e10"], "--wait"),
+        (["fleet", "reload", "--run", "r", "--id", "0", "--model", "m", "--timeout", "inf"],
+         "--timeout"),
+        (["replay", "S", "--foxglove", "0", "--speed", "1e-10"], "--speed"),
+        (["fleet", "keys", "init", "OUT", "--days", "3000000"], "--days"),
     ],
 )
 def test_bad_arguments(tmp_path, scenario, capsys, monkeypatch, argv, message):

@@ -11,6 +11,7 @@ import sys
 import time
 from typing import Any, cast
 
+from asvnav.argtypes import seconds
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
 _ZENOH_NOTE = """\
@@ -43,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--connect tcp/127.0.0.1:7447 --no-multicast-scouting --expect 7",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
-    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+    p.add_argument("--wait", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for every answer (default 5)")
     p.add_argument("--expect", type=int, metavar="N",
                    help="vessels 0..N-1 must answer (default: those whose token is seen)")
@@ -62,9 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", required=True, metavar="ID|all",
                    help="vessel id, comma-separated ids, or all (every vessel present)")
     p.add_argument("--model", required=True, metavar="FILE", help="the new ONNX model")
-    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+    p.add_argument("--wait", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for the vessels to be reachable (default 5)")
-    p.add_argument("--timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--timeout", type=seconds, default=30.0, metavar="S",
                    help="seconds to wait for each vessel's answer (default 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
     p.set_defaults(func=_reload)
@@ -77,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(other action flags) and episode ends. Runs until Ctrl-C or --duration.",
         epilog=_ZENOH_NOTE, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per event")
     p.set_defaults(func=_watch)
 

@@ -457,7 +457,7 @@ def issue(root: str | os.PathLike[str], role: str, node_id: str | int | None = N
 
 def add_keys_commands(sub: argparse._SubParsersAction) -> None:
     """Add ``keys`` (with ``init`` and ``issue``) to the subparsers of ``asvnav fleet``."""
-    from asvnav.argtypes import positive_int
+    from asvnav.argtypes import positive_int, validity_days
 
     help_ = "a fleet's certificate authority, node certificates and secure Zenoh configs"
     p = sub.add_parser("keys", help=help_, description=help_ + ". See docs/security.md.")
@@ -477,8 +477,8 @@ def add_keys_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vessels", type=positive_int, default=DEFAULT_VESSELS,
                    help=f"vessel ids 0..N-1 covered by the access control "
                    f"(default {DEFAULT_VESSELS})")
-    p.add_argument("--days", type=positive_int, default=3650,
-                   help="validity of the CA in days (default 3650)")
+    p.add_argument("--days", type=validity_days, default=3650,
+                   help="validity of the CA in days, at most 36500 (default 3650)")
     p.add_argument("--force", action="store_true",
                    help="make a new CA even if DIR has one (every issued certificate stops "
                    "being accepted)")
@@ -516,8 +516,8 @@ def add_keys_commands(sub: argparse._SubParsersAction) -> None:
                    "others none)")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="tls/HOST:PORT to connect to (default: tls/127.0.0.1:7447, bridge none)")
-    p.add_argument("--days", type=positive_int, default=365,
-                   help="validity of the certificate in days (default 365)")
+    p.add_argument("--days", type=validity_days, default=365,
+                   help="validity of the certificate in days, at most 36500 (default 365)")
     p.add_argument("--force", action="store_true", help="issue the node again (new key)")
     p.set_defaults(func=_cmd_issue)
 

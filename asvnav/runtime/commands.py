@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 
+from asvnav.argtypes import interval_seconds
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
 _BASE_POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
@@ -83,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--watch-interval",
-        type=float,
+        type=interval_seconds,
         default=0.5,
         metavar="SEC",
         help="how often the model file is checked for a new version (default 0.5)",
@@ -127,8 +128,6 @@ def _run_vessel(args: argparse.Namespace) -> int:
                 raise UserError(f"--{name} applies to iqn policies, not to --policy {args.policy}")
             extra[key] = value
     policy, extra = shielded_policy(args, args.policy, extra)
-    if args.watch_interval <= 0:
-        raise UserError("--watch-interval must be positive")
     try:
         vessel_id = int(args.id)
     except ValueError:

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from asvnav.argtypes import output_file, positive_float, positive_int
+from asvnav.argtypes import output_file, playback_speed, positive_int, seconds
 from asvnav.errors import UserError
 
 
@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="steps of 0.5 s (default 360)")
     p.add_argument("--out", default="out/demo.png", type=output_file(".png"),
                    help="PNG to write (default out/demo.png); the MCAP file goes next to it")
-    p.add_argument("--start-timeout", type=positive_float, default=60.0,
+    p.add_argument("--start-timeout", type=seconds, default=60.0,
                    help="seconds to wait for the vessel processes (default 60)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep: as fast as the vessels answer (default); realtime: one "
@@ -78,8 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="serve the log over Foxglove's WebSocket protocol with the live "
                    "view's layout (host default 127.0.0.1; needs 'asvnav[live]'); plays it "
                    "once at --speed when the first client subscribes")
-    p.add_argument("--speed", type=positive_float, default=1.0,
-                   help="with --foxglove: playback speed (default 1: real time)")
+    p.add_argument("--speed", type=playback_speed, default=1.0,
+                   help="with --foxglove: playback speed, 0.01 to 1000 (default 1: real time)")
     p.set_defaults(func=cmd_replay)
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from asvnav.argtypes import non_negative_int, output_file, positive_float, positive_int
+from asvnav.argtypes import non_negative_int, output_file, positive_int, seconds
 from asvnav.errors import UserError
 from asvnav.paths import check_output_file
 from asvnav.sim_bridge.interrupt import INTERRUPTED, raise_if_interrupted
@@ -108,7 +108,7 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
                    help="run id (key space asvnav/<RUN>/; default run-<time>-<pid>)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="stepping mode (default lockstep)")
-    p.add_argument("--period", type=positive_float, default=0.5,
+    p.add_argument("--period", type=seconds, default=0.5,
                    help="realtime step period in seconds (default 0.5)")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--vessels-external", action="store_true",
@@ -122,9 +122,9 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     from asvnav.policies.commands import add_shield_args
 
     add_shield_args(p, "with --policy; external vessels set their own on `asvnav vessel`")
-    p.add_argument("--action-timeout", type=positive_float, default=2.0, metavar="S",
+    p.add_argument("--action-timeout", type=seconds, default=2.0, metavar="S",
                    help="lockstep: seconds to wait for a step's actions (default 2)")
-    p.add_argument("--start-timeout", type=positive_float, default=30.0, metavar="S",
+    p.add_argument("--start-timeout", type=seconds, default=30.0, metavar="S",
                    help="seconds to wait for every vessel to appear (default 30)")
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
