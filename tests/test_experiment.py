@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -621,11 +622,37 @@ def test_bad_seeds_are_one_line_errors(tmp_path, capsys):
     # --report-only on a file that is not an experiment's results: one line
     (tmp_path / "o").mkdir(exist_ok=True)
     for content in ("[1, 2]", json.dumps({"format": "asvnav-experiment", "format_version": 99}),
-                    "{"):
+                    "{", "[" * 5000 + "]" * 5000,  # nested past the recursion limit
+                    # the right format and version, and nothing else (KeyError before)
+                    json.dumps({"format": "asvnav-experiment", "format_version": 1})):
         (tmp_path / "o" / "results.json").write_text(content)
         assert main(["experiment", "--report-only", "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("asvnav: error:")
+        assert len(err) == 1 and err[0].startswith("asvnav: error:"), err
+    (tmp_path / "o" / "results.json").unlink()
+    os.mkfifo(tmp_path / "o" / "results.json")  # reading it would block for ever
+    assert main(["experiment", "--report-only", "--out", str(tmp_path / "o")]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+
+
+def test_results_are_written_before_the_figures(tmp_path, capsys, monkeypatch):
+    """A failure while drawing (a full disk here) loses no evaluation: results.json is on
+    disk before the first figure is drawn."""
+    import errno
+
+    from asvnav.experiments import figures
+
+    def disk_full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(figures, "draw_figures", disk_full)
+    out = tmp_path / "o"
+    assert main(["experiment", "--set", "no-obstacles", "--episodes-per-level", "1",
+                 "--methods", "apf", "--models", str(MODELS), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    results = json.loads((out / "results.json").read_text())
+    assert results["sets"]["no-obstacles"]["methods"]["apf"]["summary"]
 
 
 def test_command_reproduces_the_seeds():

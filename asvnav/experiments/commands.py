@@ -5,12 +5,32 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
 from asvnav.paths import write_bytes_atomic
+
+#: Largest results.json read back (--report-only); a full experiment's is a few MB.
+MAX_RESULTS_BYTES = 256 << 20
+
+
+def read_results(path: Path) -> dict[str, Any]:
+    """A results.json read back: a regular file of bounded size holding a JSON object (a
+    FIFO is never opened for reading). Raises UserError."""
+    from asvnav.paths import FileRefused, read_regular_file
+
+    try:
+        results = json.loads(read_regular_file(path, MAX_RESULTS_BYTES))
+    except FileRefused as exc:
+        raise UserError(f"{path}: cannot read results ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep
+        raise UserError(f"{path}: cannot read results ({str(exc)[:200]})") from None
+    if not isinstance(results, dict):
+        raise UserError(f"{path}: cannot read results (not a JSON object)")
+    return results
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -85,7 +105,25 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     write_bytes_atomic(path, json.dumps(data).encode())
 
 
+def report_only_guard(args: argparse.Namespace, path: Path,
+                      run: Callable[[argparse.Namespace], int]) -> int:
+    """run(args); with --report-only (the results read back from `path`), a missing or
+    mistyped entry of the file is a UserError naming it, not a traceback."""
+    if not args.report_only:
+        return run(args)
+    try:
+        return run(args)
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as exc:
+        raise UserError(f"{path}: incomplete or damaged results ({type(exc).__name__}: "
+                        f"{str(exc)[:200]})") from None
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
+    """Entry point of `asvnav experiment`."""
+    return report_only_guard(args, Path(args.out) / "results.json", _cmd_experiment)
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
     from asvnav.experiments.figures import draw_figures
     from asvnav.experiments.protocol import (
         RESULTS_FORMAT,
@@ -103,10 +141,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = Path(args.out)
     results_path = out / "results.json"
     if args.report_only:
-        try:
-            results = json.loads(results_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise UserError(f"{results_path}: cannot read results ({exc})") from None
+        results = read_results(results_path)
         version = results.get("format_version") if isinstance(results, dict) else None
         if (not isinstance(results, dict) or results.get("format") != RESULTS_FORMAT
                 or not isinstance(version, int) or not 1 <= version <= RESULTS_FORMAT_VERSION):
@@ -136,6 +171,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if ray_ex is not None:  # how it ran (the results do not depend on it)
             results["ray"] = {"address": args.ray, **ray_ex.report()}
         results["command"] = config.command(docs=args.docs)
+        results["wall_time_s"] = time.perf_counter() - t0
+        _write_json(results_path, results)  # before the figures: drawing cannot lose it
     figures, _ = draw_figures(results, out / "figures")
     results["figures"] = figures
     if not args.report_only:

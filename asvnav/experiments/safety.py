@@ -381,6 +381,13 @@ def write_block(md: Path, block: str) -> None:
 
 
 def cmd_safety(args: argparse.Namespace) -> int:
+    """Entry point of `asvnav safety`."""
+    from asvnav.experiments.commands import report_only_guard
+
+    return report_only_guard(args, Path(args.out) / "results.json", _cmd_safety)
+
+
+def _cmd_safety(args: argparse.Namespace) -> int:
     import importlib.util
     import shlex
     import shutil
@@ -392,14 +399,23 @@ def cmd_safety(args: argparse.Namespace) -> int:
         raise UserError("--seeds repeats a seed")
     out = Path(args.out)
     if args.report_only:
-        try:
-            results = json.loads((out / "results.json").read_text())
-            command = results["command"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise UserError(f"{out / 'results.json'}: cannot read results ({exc})") from None
+        from asvnav.experiments.commands import read_results
+
+        results = read_results(out / "results.json")
+        command = results.get("command")
+        if not isinstance(command, str):
+            raise UserError(f"{out / 'results.json'}: cannot read results (no command)")
     else:
         sets = ({Path(f).name: f for f in args.scenarios} if args.scenarios
                 else dict(TEST_SETS))
+        if args.scenarios and len(sets) < len(args.scenarios):  # the report names sets so
+            raise UserError("--scenarios: two files have the same name; the report names "
+                            "each set by its file name, so give files of distinct names")
+        given = [f"--shield-{k.replace('_', '-')}" for k in (
+            "horizon", "margin", "margin_per_current", "current", "current_model")
+            if getattr(args, f"shield_{k}", None) is not None]
+        if given and not any(m.endswith("+shield") for m in args.methods):
+            raise UserError(f"{', '.join(given)}: only with a +shield method in --methods")
         methods = {m: _method_params(m, args) for m in args.methods}
         results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
                              not args.no_progress)
