@@ -56,6 +56,11 @@ positive_float = _checked(_float, lambda v: v > 0, "must be > 0")
 #: A finite number >= 0.
 non_negative_float = _checked(_float, lambda v: v >= 0, "must be >= 0")
 
+def int_in(lo: int, hi: int) -> Callable[[str], Any]:
+    """An argparse type: an integer in lo..hi."""
+    return _checked(_int, lambda v: lo <= v <= hi, f"must be {lo:,} to {hi:,}")
+
+
 #: The longest wait an option may ask for (s, about 11.6 days): Python's waits overflow
 #: (OverflowError) past about 9e9 s, and nobody means a wait of centuries.
 MAX_SECONDS = 1e6

@@ -119,6 +119,11 @@ def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
          "--timeout"),
         (["replay", "S", "--foxglove", "0", "--speed", "1e-10"], "--speed"),
         (["fleet", "keys", "init", "OUT", "--days", "3000000"], "--days"),
+        # sizes that would allocate for ever, or write a file asvnav refuses to read
+        (["fleet", "status", "--run", "r", "--expect", "1000000000"], "--expect"),
+        (["model", "compare", "S", "S", "--n", "1000000000"], "--n"),
+        (["export", "S", "--out", "OUT.onnx", "--k", "2000"], "--k"),
+        (["sim", "generate", "--count", "100001", "--out", "OUT.json"], "--count"),
     ],
 )
 def test_bad_arguments(tmp_path, scenario, capsys, monkeypatch, argv, message):

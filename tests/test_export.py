@@ -576,3 +576,16 @@ def test_export_summary_says_when_int8_is_not_faster(tmp_path: Path) -> None:
     report.int8_p50_us = 6.0
     assert "prefer the fp32 model" not in report.summary()
 
+
+
+def test_cli_constants_equal_their_sources() -> None:
+    """Constants the CLI modules copy (so that `asvnav --help` loads no onnxruntime and no
+    cryptography) equal the originals."""
+    from asvnav.export import commands
+    from asvnav.fleet import commands as fleet_commands
+    from asvnav.fleet.keys import MAX_VESSELS
+    from asvnav.policies import learned, model_checks
+
+    assert commands.CHECK_SEED == model_checks.CHECK_SEED
+    assert commands.MAX_K == learned.MAX_K
+    assert fleet_commands.MAX_VESSELS == MAX_VESSELS

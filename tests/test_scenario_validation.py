@@ -525,3 +525,16 @@ def test_a_hostile_scenario_name_evaluates(tmp_path):
         scs.append(load_scenario(str(path)))
     records = rollout(scs, make_policy("apf"), time_limit=5)
     assert [r["vessels"] != [] for r in records] == [True, True]
+
+
+def test_save_never_writes_a_file_that_load_refuses(tmp_path, monkeypatch):
+    """`save_scenarios` (and `sim generate --count`) refuses to write more than the readers
+    take (here with the limits scaled down: 5 scenarios of ~1.5 kB against 4 kB)."""
+    scs = load_scenarios("paper:obstacles")[:5]
+    monkeypatch.setattr(F, "MAX_JSON_BYTES", 4000)
+    for name in ("many.json", "many.json.gz"):
+        with pytest.raises(ScenarioError, match="write fewer per file"):
+            F.save_scenarios(tmp_path / name, scs)
+        assert not (tmp_path / name).exists()
+    F.save_scenarios(tmp_path / "one.json", scs[0])
+    assert F.load_scenario(str(tmp_path / "one.json")).n_vessels == scs[0].n_vessels

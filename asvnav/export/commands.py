@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from asvnav.argtypes import non_negative_int, output_file, positive_int
+from asvnav.argtypes import int_in, non_negative_int, output_file
 from asvnav.cli import add_group
 from asvnav.errors import UserError
 
@@ -20,6 +20,10 @@ if TYPE_CHECKING:
 
 #: = asvnav.policies.model_checks.CHECK_SEED (not imported here: that loads onnxruntime)
 CHECK_SEED = 7
+#: = asvnav.policies.learned.MAX_K: the most quantile samples a model may default to.
+MAX_K = 1024
+#: The most decisions `model compare` makes (10^6 take minutes and 280 MB of inputs).
+MAX_COMPARE = 1_000_000
 
 
 def _report_json(report: ExportReport) -> str:
@@ -203,8 +207,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="dynamic int8 quantization; reports greedy-action agreement and speed-up vs fp32",
     )
-    p.add_argument("--k", type=positive_int, default=32,
-                   help="default number of quantile samples K")
+    p.add_argument("--k", type=int_in(1, MAX_K), default=32,
+                   help=f"default number of quantile samples K (1 to {MAX_K})")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
     p.set_defaults(func=_cmd_export)
 
@@ -265,8 +269,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("reference", type=Path, help="reference model .onnx (e.g. the fp32 one)")
     p.add_argument("other", type=Path, help="model .onnx to compare with it")
-    p.add_argument("--n", type=positive_int, default=10_000,
-                   help="decisions (default 10000)")
+    p.add_argument("--n", type=int_in(1, MAX_COMPARE), default=10_000,
+                   help=f"decisions (default 10000, at most {MAX_COMPARE:,})")
     p.add_argument("--seed", type=non_negative_int, default=CHECK_SEED,
                    help=f"seed of the observations and samples (default {CHECK_SEED})")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")

@@ -11,7 +11,7 @@ import sys
 import time
 from typing import Any, cast
 
-from asvnav.argtypes import seconds
+from asvnav.argtypes import int_in, seconds
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
 _ZENOH_NOTE = """\
@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     common(p)
     p.add_argument("--wait", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for every answer (default 5)")
-    p.add_argument("--expect", type=int, metavar="N",
+    p.add_argument("--expect", type=int_in(1, MAX_VESSELS), metavar="N",
                    help="vessels 0..N-1 must answer (default: those whose token is seen)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
     p.set_defaults(func=_status)
@@ -112,6 +112,10 @@ def _fleet(session: Any, run: str) -> Any:
         return Fleet(session, run)
     except P.ProtocolError as exc:
         raise UserError(str(exc)) from None
+
+
+#: = asvnav.fleet.keys.MAX_VESSELS, the largest fleet (not imported: keys loads more).
+MAX_VESSELS = 4096
 
 
 def printable(text: object, limit: int) -> str:

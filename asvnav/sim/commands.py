@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from asvnav.argtypes import (
+    int_in,
     non_negative_float,
     non_negative_int,
     output_file,
@@ -54,7 +55,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = g.add_parser("generate", help="generate scenarios with the reference rules",
                      description="Draw scenarios by seeded rejection sampling with the "
                      "reference rules, for a paper evaluation level or explicit counts.")
-    p.add_argument("--count", type=positive_int, default=1, help="number of scenarios")
+    from asvnav.sim.files import MAX_SCENARIOS_PER_FILE
+
+    p.add_argument("--count", type=int_in(1, MAX_SCENARIOS_PER_FILE), default=1,
+                   help=f"number of scenarios (at most {MAX_SCENARIOS_PER_FILE:,}, the most "
+                   "a file may hold)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (>= 0)")
     p.add_argument("--level", type=int, choices=range(5), default=None,
                    help="paper evaluation level 0..4 (3+L vessels, 4+L vortices)")
@@ -164,11 +169,15 @@ def cmd_generate(args: argparse.Namespace) -> int:
                   4 if args.vortices is None else args.vortices,
                   0 if args.n_obstacles is None else args.n_obstacles,
                   40.0 if args.min_start_goal is None else args.min_start_goal)
+    from tqdm import tqdm
+
     rng = np.random.default_rng(args.seed)
     try:
-        scs = [generate_scenario(rng, *counts, level=args.level) for _ in range(args.count)]
-    except (GenerationError, ValueError) as exc:
+        scs = [generate_scenario(rng, *counts, level=args.level)
+               for _ in tqdm(range(args.count), desc="scenarios", unit="scenario",
+                             disable=args.count < 200)]
+        save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
+    except (GenerationError, ValueError) as exc:  # ScenarioError too
         raise UserError(str(exc)) from None
-    save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
     print(f"wrote {len(scs)} scenario(s) to {args.out}")
     return 0

@@ -200,6 +200,14 @@ def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Sce
     dicts = [s.to_asvnav_dict() if fmt == "asvnav" else s.to_reference_dict() for s in items]
     payload = json.dumps(dicts[0] if single else dicts).encode()
     p = Path(path)
+    text_bytes = len(payload)
     if p.suffix == ".gz":
         payload = gzip.compress(payload, mtime=0)
+    # never write a file that load_scenarios would refuse
+    if text_bytes > MAX_JSON_BYTES or len(payload) > MAX_FILE_BYTES:
+        raise ScenarioError(
+            f"{p}: {len(items):,} scenarios make {text_bytes:,} bytes of JSON "
+            f"({len(payload):,} on disk); asvnav reads at most {MAX_JSON_BYTES:,} of JSON "
+            f"and {MAX_FILE_BYTES:,} on disk: write fewer per file"
+            + ("" if p.suffix == ".gz" else ", or a .json.gz"))
     write_bytes_atomic(p, payload)
