@@ -351,6 +351,33 @@ def test_repair_writes_a_file_every_reader_opens(good, tmp_path):
     assert res.returncode == 2 and "exists" in res.stderr
 
 
+def test_an_interrupted_repair_leaves_nothing_behind(good, tmp_path, monkeypatch):
+    """Ctrl-C halfway through --repair: no half-written output and no temporary file, so
+    that the retry is not refused ("exists"); the retry writes the whole file."""
+    from mcap.writer import Writer
+
+    from asvnav.sim_bridge.replay import repair
+
+    real, calls = Writer.add_message, []
+
+    def interrupted(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 50:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Writer, "add_message", interrupted)
+    out = tmp_path / "fixed.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        repair(good, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    monkeypatch.setattr(Writer, "add_message", real)
+    report = repair(good, out)
+    assert report.messages == read_run(good).messages and read_run(out).messages == \
+        report.messages
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.mcap"]
+
+
 def test_replay_refuses_fifos_and_directories_without_blocking(tmp_path):
     import os
 

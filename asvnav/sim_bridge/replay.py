@@ -13,6 +13,7 @@ energy, events and latency statistics, `render_png` / `render_gif` draw it.
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import logging
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from asvnav.paths import atomic_path
 from asvnav.sim.layout import OBS_DIM, action_energy
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 from asvnav.sim_bridge import recorder as R
@@ -563,45 +565,55 @@ def repair(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     scan = _Scan()
     records = _iter_log(src_p, scan)
     first = next(records, None)  # opens and checks src before dst is created
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
-    try:
-        fd = os.open(dst_p, flags, 0o644)
-    except FileExistsError:
-        raise RunLogError(f"{dst_p} exists: refusing to overwrite it") from None
-    except OSError as exc:
-        raise RunLogError(f"{dst_p}: cannot create: {exc.strerror or exc}") from None
+    # the name is claimed first (O_EXCL: an existing file is never replaced without
+    # overwrite), the records go to a temporary file next to it, and that file is renamed
+    # over the claim at the end: a failure or Ctrl-C leaves neither half a file nor the claim
+    if not overwrite:
+        try:
+            os.close(os.open(dst_p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+        except FileExistsError:
+            raise RunLogError(f"{dst_p} exists: refusing to overwrite it") from None
+        except OSError as exc:
+            raise RunLogError(f"{dst_p}: cannot create: {exc.strerror or exc}") from None
     counts = {"messages": 0, "channels": 0, "metadata": 0, "attachments": 0, "dropped": 0}
-    with os.fdopen(fd, "wb") as fh:
-        w = Writer(fh, compression=CompressionType.LZ4)
-        w.start(profile=R.PROFILE, library=f"{R.LIBRARY} (repaired)")
-        schema_ids: dict[int, int] = {}
-        chan_ids: dict[int, int] = {}
-        for rec in _chain_first(first, records):
-            if isinstance(rec, Schema):
-                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, Channel):
-                if rec.id in chan_ids:
-                    continue
-                chan_ids[rec.id] = w.register_channel(
-                    rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
-                    dict(rec.metadata))
-                counts["channels"] += 1
-            elif isinstance(rec, Message):
-                cid = chan_ids.get(rec.channel_id)
-                if cid is None:
-                    counts["dropped"] += 1
-                    continue
-                w.add_message(cid, log_time=rec.log_time, data=rec.data,
-                              publish_time=rec.publish_time, sequence=rec.sequence)
-                counts["messages"] += 1
-            elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
-                counts["metadata"] += 1
-            elif isinstance(rec, Attachment):
-                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
-                                 rec.data)
-                counts["attachments"] += 1
-        w.finish()
+    try:
+        with atomic_path(dst_p) as tmp:
+            with open(tmp, "wb") as fh:
+                w = Writer(fh, compression=CompressionType.LZ4)
+                w.start(profile=R.PROFILE, library=f"{R.LIBRARY} (repaired)")
+                schema_ids: dict[int, int] = {}
+                chan_ids: dict[int, int] = {}
+                for rec in _chain_first(first, records):
+                    if isinstance(rec, Schema):
+                        schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel):
+                        if rec.id in chan_ids:
+                            continue
+                        chan_ids[rec.id] = w.register_channel(
+                            rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
+                            dict(rec.metadata))
+                        counts["channels"] += 1
+                    elif isinstance(rec, Message):
+                        cid = chan_ids.get(rec.channel_id)
+                        if cid is None:
+                            counts["dropped"] += 1
+                            continue
+                        w.add_message(cid, log_time=rec.log_time, data=rec.data,
+                                      publish_time=rec.publish_time, sequence=rec.sequence)
+                        counts["messages"] += 1
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, dict(rec.metadata))
+                        counts["metadata"] += 1
+                    elif isinstance(rec, Attachment):
+                        w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type,
+                                         rec.data)
+                        counts["attachments"] += 1
+                w.finish()
+    except BaseException:
+        if not overwrite:
+            with contextlib.suppress(OSError):
+                dst_p.unlink()
+        raise
     damage = [r for r in (scan.stopped and f"reading stopped at {scan.stopped}",
                           scan.corrupt and f"{scan.corrupt} unreadable record(s) skipped",
                           scan.cut and "the file ended inside a record",
