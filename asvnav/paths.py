@@ -104,6 +104,18 @@ class FileMissing(FileRefused):
     """The file does not exist."""
 
 
+def read_document(path: str | os.PathLike[str], max_bytes: int = 16 << 20) -> str:
+    """A text document that a command rewrites (a --docs Markdown file): "" if it does not
+    exist, else its text (bad UTF-8 replaced); a FIFO, device or directory, or a file over
+    `max_bytes`, is a UserError naming the path."""
+    try:
+        return read_regular_file(path, max_bytes).decode("utf-8", errors="replace")
+    except FileMissing:
+        return ""
+    except FileRefused as exc:
+        raise UserError(f"{path}: {exc}") from None
+
+
 def read_regular_file(path: str | os.PathLike[str], max_bytes: int) -> bytes:
     """The bytes of a regular file of at most `max_bytes` bytes; raises FileRefused.
 

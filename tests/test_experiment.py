@@ -702,3 +702,20 @@ def test_fig4_over_seeds_draws_means_and_min_max(seeded, tmp_path):
     want = [[over[str(lv)]["success_min"], over[str(lv)]["success_max"]] for lv in range(5)]
     assert np.allclose(ranges["adaptive-iqn"], want, atol=1e-12)
     assert _png_pixels(tmp_path / "fig4.png").std() > 20
+
+
+def test_docs_targets_are_read_as_regular_files_and_written_whole(tmp_path):
+    """A --docs target that is a FIFO is a one-line error (reading it would block at the
+    end of a long run); a Markdown file is rewritten through a temporary file."""
+    from asvnav.experiments.safety import BEGIN, END, write_block
+
+    fifo = tmp_path / "results.md"
+    os.mkfifo(fifo)
+    with pytest.raises(UserError, match="not a regular file"):
+        write_block(fifo, BEGIN + "x" + END)
+    md = tmp_path / "ok.md"
+    md.write_text("# results\n")
+    write_block(md, BEGIN + "first" + END)
+    write_block(md, BEGIN + "second" + END)
+    assert md.read_text() == "# results\n\n" + BEGIN + "second" + END + "\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.md", "results.md"]

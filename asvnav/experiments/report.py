@@ -34,6 +34,7 @@ from asvnav.experiments.protocol import (
     seed_runs,
 )
 from asvnav.experiments.stats import paired_over_seeds, sign_test_p
+from asvnav.paths import read_document, write_bytes_atomic
 
 __all__ = ["compare", "paired", "render", "sign_test_p", "targets", "write_report"]
 
@@ -386,9 +387,9 @@ def write_report(results: dict[str, Any], figures: dict[str, Any], figures_dir: 
     text = render(results, figures, command) + "\n"
     from asvnav.experiments.safety import BEGIN, END
 
-    old = md_path.read_text() if md_path.is_file() else ""
+    old = read_document(md_path)
     if BEGIN in old and END in old.split(BEGIN, 1)[1]:  # keep `asvnav safety`'s block
         block = BEGIN + old.split(BEGIN, 1)[1].split(END, 1)[0] + END
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    md_path.write_text(text)
+    write_bytes_atomic(md_path, text.encode())
     return md_path

@@ -27,7 +27,7 @@ import numpy as np
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
 from asvnav.experiments.stats import paired_over_seeds
-from asvnav.paths import write_bytes_atomic
+from asvnav.paths import atomic_path, read_document, write_bytes_atomic
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
 #: Settings of the safety layer beyond its defaults (which were chosen on the validation
@@ -281,8 +281,8 @@ def draw(results: dict[str, Any], out: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic_path(out) as tmp:  # never half a PNG
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return out
 
@@ -362,22 +362,22 @@ def draw_decision(out: Path, obs: np.ndarray | None = None) -> Path:
                  f"({t:.0f} s horizon, {shield.margin:.0f} m margin)", fontsize=9)
     ax.legend(loc="lower left", fontsize=7)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic_path(out) as tmp:  # never half a PNG
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return out
 
 
 def write_block(md: Path, block: str) -> None:
     """Replace the safety block of md (or append it)."""
-    text = md.read_text() if md.exists() else ""
+    text = read_document(md)
     if BEGIN in text and END in text:
         head, rest = text.split(BEGIN, 1)
         tail = rest.split(END, 1)[1]
         text = head + block + tail
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    md.write_text(text)
+    write_bytes_atomic(md, text.encode())
 
 
 def cmd_safety(args: argparse.Namespace) -> int:
