@@ -12,6 +12,8 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from asvnav.cli import main
 from asvnav.errors import UserError
@@ -114,6 +116,65 @@ def test_wrong_checkpoints_are_refused(tmp_path: Path) -> None:
     torch.save(good, tmp_path / "y.pt")
     with pytest.raises(UserError, match="lacks the keys run_id"):
         load_checkpoint(tmp_path / "y.pt")
+
+
+_HOSTILE_PARAMS = st.sampled_from(
+    [None, "156", 156.0, -1, 0, 10**12, 2**70, True, [], {"a": 1}, "nan", 4097, 5])
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_checkpoint_contents_give_only_user_errors(tmp_path: Path, data) -> None:
+    """A real checkpoint with its network parameters, model keys or fields replaced (a file
+    from anywhere, loaded with weights_only): load_checkpoint and network_from_checkpoint
+    give a network or a UserError; nothing else (no ValueError, OverflowError, torch
+    RuntimeError, and no allocation of a 10^12-wide layer)."""
+    algo = data.draw(st.sampled_from(["dqn", "iqn"]))
+    good = _good_checkpoints(tmp_path, algo)
+    ckpt = dict(good)
+    kind = data.draw(st.sampled_from(["net_params", "net_params_value", "model_key", "field"]))
+    if kind == "net_params":
+        ckpt["net_params"] = data.draw(st.sampled_from(["x", 5, [1, 2], {"x": 1}]))
+    elif kind == "net_params_value":
+        key = data.draw(st.sampled_from(sorted(good["net_params"])))
+        ckpt["net_params"] = {**good["net_params"], key: data.draw(_HOSTILE_PARAMS)}
+    elif kind == "model_key":
+        model = dict(good["model"])
+        model[data.draw(st.sampled_from([1, (2, 3), b"cos_embedding.w"]))] = torch.zeros(2)
+        ckpt["model"] = model
+    else:
+        ckpt[data.draw(st.sampled_from(["step", "algo", "model", "config", "version"]))] = \
+            data.draw(_HOSTILE_PARAMS)
+    path = tmp_path / "x.pt"
+    torch.save(ckpt, path)
+    try:
+        network_from_checkpoint(load_checkpoint(path), path)
+    except UserError as exc:
+        assert "\n" not in str(exc)
+
+
+_GOOD: dict[str, dict] = {}
+
+
+def _good_checkpoints(tmp_path: Path, algo: str) -> dict:
+    if algo not in _GOOD:
+        _GOOD[algo] = torch.load(_ckpt(tmp_path / f"good-{algo}.pt", algo), weights_only=True)
+    return _GOOD[algo]
+
+
+def test_init_from_another_networks_weights_is_a_user_error(tmp_path: Path) -> None:
+    """`train --init-from` a checkpoint of other widths: one line, not torch's RuntimeError."""
+    from asvnav.training import config as C
+    from asvnav.training.trainer import train
+
+    small = build_network("dqn", {"hidden_dimension": 8})
+    path = save_checkpoint(tmp_path / "small.pt", algo="dqn", model=small, run_id="r",
+                           config={}, step=1)
+    cfg = C.TrainConfig(algo="dqn", total_steps=100, init_from=str(path), n_envs=1,
+                        eval_per_stage=0)
+    with pytest.raises(UserError, match="do not fit the dqn network"):
+        train(cfg, tmp_path / "run")
 
 
 # ----------------------------------------------------------------------- export
@@ -475,6 +536,25 @@ def test_import_refuses_wrong_weights(tmp_path: Path) -> None:
     params = json.loads((REF / "IQN" / "constructor_params.json").read_text())
     (d / "constructor_params.json").write_text(json.dumps({**params, "action_size": 5}))
     with pytest.raises(ExportError, match="action_size"):
+        import_reference(d, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[" * 5000 + "]" * 5000, "unreadable constructor params"),  # past the recursion limit
+    ('{"hidden_dimension": "wide"}', "'hidden_dimension' must be an integer"),
+    ('{"hidden_dimension": 1' + "0" * 30 + "}", "'hidden_dimension' must be 1 to 4096"),
+    ('{"static_feature_dimension": -1}', "'static_feature_dimension' must be 1 to 4096"),
+    ('{"hidden_dimension": 156.0}', "must be an integer"),
+])
+def test_import_refuses_hostile_constructor_params(tmp_path: Path, text: str,
+                                                   match: str) -> None:
+    """A third party's constructor_params.json: nested deep, mistyped or absurd widths are
+    ExportErrors (RecursionError, ValueError, OverflowError or a huge allocation before)."""
+    d = tmp_path / "ref"
+    shutil.copytree(REF / "IQN", d)
+    (d / "constructor_params.json").write_text(text)
+    with pytest.raises(ExportError, match=match):
         import_reference(d, tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
+from asvnav.paths import FileRefused, read_regular_file
 from asvnav.policies.learned import OnnxModel
 from asvnav.training.checkpoint import compute_config_hash
 from asvnav.training.networks import DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
@@ -64,9 +65,12 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     weights path, params path)."""
     weights, params_path = find_reference_files(directory)
     try:
-        params = json.loads(params_path.read_text())
-    except (OSError, ValueError) as exc:
+        params = json.loads(read_regular_file(params_path, 1 << 20))
+    except FileRefused as exc:
         raise ExportError(f"{params_path}: unreadable constructor params: {exc}") from None
+    except (ValueError, RecursionError) as exc:
+        raise ExportError(f"{params_path}: unreadable constructor params: "
+                          f"{str(exc)[:200]}") from None
     if not isinstance(params, dict):
         raise ExportError(f"{params_path}: constructor params must be a JSON object")
     layout_keys = ("self_dimension", "static_dimension", "dynamic_dimension", "action_size")
@@ -83,10 +87,14 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ExportError(f"{weights}: not a readable PyTorch state_dict: {first}") from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
         raise ExportError(f"{weights}: expected a state_dict (a dict of tensors)")
     algo = detect_algo(state)
-    net = build_network(algo, params)
+    try:
+        net = build_network(algo, params)
+    except ValueError as exc:
+        raise ExportError(f"{params_path}: {exc}") from None
     try:
         net.load_state_dict(state)
     except RuntimeError as exc:

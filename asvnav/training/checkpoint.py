@@ -36,8 +36,18 @@ from torch import nn
 
 from asvnav.errors import UserError
 from asvnav.paths import atomic_path
-from asvnav.training.networks import ALGOS, DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
+from asvnav.training.networks import (
+    ALGOS,
+    DEFAULT_NET_PARAMS,
+    DQN,
+    IQN,
+    build_network,
+    check_net_params,
+    detect_algo,
+)
 
+#: Largest checkpoint file read (the paper's networks with optimizer state: a few MB).
+MAX_CHECKPOINT_BYTES = 1 << 30
 CHECKPOINT_FORMAT = "asvnav-checkpoint"
 CHECKPOINT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
@@ -90,7 +100,7 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
     if ckpt["algo"] not in ALGOS:
         raise UserError(f"{path}: unknown algorithm {ckpt['algo']!r} (expected iqn or dqn)")
     model = ckpt["model"]
-    if not all(isinstance(v, torch.Tensor) for v in model.values()):
+    if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in model.items()):
         raise UserError(f"{path}: checkpoint 'model' is not a state_dict of tensors")
     if detect_algo(model) != ckpt["algo"]:
         raise UserError(
@@ -98,7 +108,10 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
             f"{detect_algo(model)} network"
         )
     out = dict(ckpt)
-    out["net_params"] = dict(ckpt.get("net_params") or DEFAULT_NET_PARAMS)
+    try:
+        out["net_params"] = check_net_params(ckpt.get("net_params") or DEFAULT_NET_PARAMS)
+    except ValueError as exc:
+        raise UserError(f"{path}: {exc}") from None
     return out
 
 
@@ -162,6 +175,9 @@ def load_checkpoint(
                         f"{path / 'checkpoints' / 'best.pt'})")
     if not path.is_file():
         raise UserError(f"{path}: checkpoint not found")
+    if path.stat().st_size > MAX_CHECKPOINT_BYTES:
+        raise UserError(f"{path}: {path.stat().st_size:,} bytes; a checkpoint may have at "
+                        f"most {MAX_CHECKPOINT_BYTES:,}")
     if not zipfile.is_zipfile(path):
         raise UserError(
             f"{path}: not a torch checkpoint (torch.save writes a zip archive; this file is "
@@ -187,7 +203,10 @@ def network_from_checkpoint(
     ckpt: Mapping[str, Any], path: str | Path = "<checkpoint>"
 ) -> IQN | DQN:
     """The checkpoint's online network (eval mode, CPU)."""
-    net = build_network(ckpt["algo"], ckpt.get("net_params"))
+    try:
+        net = build_network(ckpt["algo"], ckpt.get("net_params"))
+    except ValueError as exc:
+        raise UserError(f"{path}: {exc}") from None
     try:
         net.load_state_dict(ckpt["model"])
     except RuntimeError as exc:

@@ -18,6 +18,7 @@ a reference `state_dict` loads with `load_state_dict` directly, no key mapping n
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any, cast
 
 import torch
@@ -200,12 +201,39 @@ class DQNExportWrapper(nn.Module):
         return self.net.head(torch.relu(self.encoder(obs)))
 
 
-def build_network(algo: str, net_params: dict[str, Any] | None = None) -> IQN | DQN:
-    """Create an untrained IQN or DQN. net_params: constructor parameters; extra keys
-    (such as the reference json's "seed") are ignored."""
+#: The widest feature or hidden layer a checkpoint may ask for (the paper's is 160).
+MAX_WIDTH = 4096
+
+
+def check_net_params(net_params: Any) -> dict[str, int]:
+    """The network's constructor parameters from a checkpoint or a reference json (which
+    may come from anywhere): each known key an integer, the observation layout and action
+    count asvnav's, the widths in 1..MAX_WIDTH; extra keys (the reference's "seed") are
+    ignored. Raises ValueError naming the key."""
+    if not isinstance(net_params, Mapping):
+        raise ValueError(f"network parameters must be an object, got "
+                         f"{type(net_params).__name__}")
     params = dict(DEFAULT_NET_PARAMS)
-    if net_params:
-        params.update({k: int(v) for k, v in net_params.items() if k in DEFAULT_NET_PARAMS})
+    for k, v in net_params.items():
+        if k not in DEFAULT_NET_PARAMS:
+            continue
+        if type(v) is not int:
+            raise ValueError(f"network parameter {k!r} must be an integer, got "
+                             f"{str(v)[:40]!r}")
+        if k.endswith("_feature_dimension") or k == "hidden_dimension":
+            if not 1 <= v <= MAX_WIDTH:
+                raise ValueError(f"network parameter {k!r} must be 1 to {MAX_WIDTH}, got {v}")
+        elif v != DEFAULT_NET_PARAMS[k]:
+            raise ValueError(f"network parameter {k!r} is {v}; asvnav's observation layout "
+                             f"and action table need {DEFAULT_NET_PARAMS[k]}")
+        params[k] = v
+    return params
+
+
+def build_network(algo: str, net_params: Mapping[str, Any] | None = None) -> IQN | DQN:
+    """Create an untrained IQN or DQN. net_params: constructor parameters (checked by
+    `check_net_params`; a ValueError says what is wrong)."""
+    params = check_net_params(net_params or {})
     if algo == "iqn":
         return IQN(**params)
     if algo == "dqn":
@@ -215,7 +243,8 @@ def build_network(algo: str, net_params: dict[str, Any] | None = None) -> IQN | 
 
 def detect_algo(state_dict: dict[str, Any]) -> str:
     """'iqn' if the state_dict has the quantile embedding (cos_embedding.*), else 'dqn'."""
-    return "iqn" if any(k.startswith("cos_embedding.") for k in state_dict) else "dqn"
+    return "iqn" if any(isinstance(k, str) and k.startswith("cos_embedding.")
+                        for k in state_dict) else "dqn"
 
 
 def export_wrapper(net: IQN | DQN) -> IQNExportWrapper | DQNExportWrapper:

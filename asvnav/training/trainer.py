@@ -424,7 +424,11 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         if init["algo"] != cfg.algo:
             raise UserError(f"{cfg.init_from}: a {init['algo']} checkpoint cannot start a "
                             f"{cfg.algo} run")
-        q_net.load_state_dict(init["model"])
+        try:
+            q_net.load_state_dict(init["model"])
+        except RuntimeError as exc:  # another network's shapes
+            raise UserError(f"{cfg.init_from}: its weights do not fit the {cfg.algo} network "
+                            f"of this run: {str(exc).splitlines()[0][:300]}") from None
     target_net = build_network(cfg.algo).to(device)
     target_net.load_state_dict(q_net.state_dict())
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.learning_rate, fused=True)
