@@ -131,7 +131,7 @@ def stamp(model: onnx.ModelProto, meta: dict[str, str]) -> tuple[bytes, str]:
     its id. The id hashes everything but metadata_props."""
     try:  # model_version: the recorded step if it is one (stamp also takes foreign metadata)
         step = json.loads(meta.get(META["step"], "null"))
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: nested too deep
         step = None
     ok = isinstance(step, int) and not isinstance(step, bool) and 0 <= step < 2**63
     describe(model, step if ok else None)
