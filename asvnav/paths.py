@@ -8,11 +8,13 @@ library only (a vessel host imports this too).
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from asvnav.errors import UserError
 
@@ -102,6 +104,47 @@ class FileRefused(UserError):
 
 class FileMissing(FileRefused):
     """The file does not exist."""
+
+
+#: Largest JSON-lines file of a run read back (metrics.jsonl of a 6M-step run: a few MB).
+MAX_JSONL_BYTES = 512 << 20
+
+
+def read_json_lines(path: str | os.PathLike[str],
+                    max_bytes: int = MAX_JSONL_BYTES) -> list[tuple[str, dict[str, Any]]]:
+    """(line, object) of each line of a JSON-lines file that is a JSON object; other lines
+    (cut short by a crash, not JSON, nested too deep, not an object) are skipped. A missing
+    file has no lines; a FIFO, device or directory, or a file over `max_bytes`, is a
+    UserError naming the path."""
+    try:
+        text = read_regular_file(path, max_bytes).decode("utf-8", errors="replace")
+    except FileMissing:
+        return []
+    except FileRefused as exc:
+        raise UserError(f"{path}: {exc}") from None
+    out = []
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(row, dict):
+            out.append((line, row))
+    return out
+
+
+def read_json_object(path: str | os.PathLike[str], max_bytes: int = 1 << 20) -> dict[str, Any]:
+    """A JSON object file of bounded size (a config.json); UserError naming the path if it
+    is missing, not a regular file, too large, not JSON or not an object."""
+    try:
+        data = json.loads(read_regular_file(path, max_bytes))
+    except FileRefused as exc:
+        raise UserError(f"{path}: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep
+        raise UserError(f"{path}: unreadable ({str(exc)[:200]})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object")
+    return data
 
 
 def read_document(path: str | os.PathLike[str], max_bytes: int = 16 << 20) -> str:

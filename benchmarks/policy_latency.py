@@ -55,7 +55,9 @@ def percentiles(
     """name -> (p50, p99) in microseconds of fn(i), i = 0..n-1, after `warmup` calls. The
     cases take turns every `turn` calls, so that a busy spell of a shared machine hits all
     cases alike (the ratios between them are what is compared). With turns of 1000 calls
-    (5 rounds, as before), the int8 speed-up of one loaded hour read 1.33x to 2.14x."""
+    (5 rounds, as before), the int8 speed-up of one loaded hour read 1.33x to 2.14x. The
+    first call after a switch is colder: with turns of 20 it is 5% of the samples, so the
+    p99 holds the cost of switching too."""
     for fn in fns.values():
         for i in range(warmup):
             fn(i)

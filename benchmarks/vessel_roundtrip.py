@@ -392,7 +392,9 @@ def policy_floors(models: dict[str, str], obs: np.ndarray, n: int,
 
         fns[f"{name}_act_b1"] = act
         fns[f"{name}_decide_one"] = one
-    for label, (p50, _) in percentiles(fns, n, warmup=200).items():
+    # 5 long rounds: these are the "back to back" floors that docs/runtime.md sets against
+    # "after a pause" (policy_latency's default of turns of 20 calls would mix the two)
+    for label, (p50, _) in percentiles(fns, n, turn=-(-n // 5), warmup=200).items():
         out[label] = round(p50, 2)
     for algo in models:
         out[f"{algo}_model_paused"] = round(paused_p50(fns[f"{algo}_model"], pause_s, n), 2)

@@ -644,12 +644,13 @@ def test_fuzz_a_vessels_status_is_logged_only_as_safe_values(status):
     meta = vessel_meta_from_status(status)
     assert set(meta) == {*_STATUS_KEYS, "status"}
     for k in ("model_id", "policy", "host", "model_path"):
-        assert meta[k] is None or not isinstance(meta[k], str) or (
-            meta[k].isprintable() and len(meta[k]) <= 300), meta[k]
+        assert (k != "model_id" and meta[k] is None) or (
+            isinstance(meta[k], str) and meta[k].isprintable() and len(meta[k]) <= 300), meta[k]
     assert meta["pid"] is None or (type(meta["pid"]) is int and meta["pid"] > 0)
     assert all(isinstance(k, str) and isinstance(v, str) and (k + v).isprintable()
                for k, v in meta["model_metadata"].items())
     assert len(json.dumps(meta["status"])) <= MAX_STATUS_LOGGED
+    assert len(json.dumps(meta)) <= MAX_STATUS_LOGGED + 64 * (100 + 4096) + 2000
 
 
 def test_a_huge_status_reply_is_logged_as_its_size():

@@ -124,6 +124,11 @@ def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
         (["model", "compare", "S", "S", "--n", "1000000000"], "--n"),
         (["export", "S", "--out", "OUT.onnx", "--k", "2000"], "--k"),
         (["sim", "generate", "--count", "100001", "--out", "OUT.json"], "--count"),
+        # refused after the first scenario, not after the 100,000th (64 MiB on disk)
+        (["sim", "generate", "--count", "100000", "--level", "4", "--obstacles", "--out",
+          "OUT.json"], "(or a .json.gz)"),
+        (["sim", "generate", "--count", "100000", "--level", "4", "--obstacles", "--out",
+          "OUT.json.gz"], "write at most 4"),
     ],
 )
 def test_bad_arguments(tmp_path, scenario, capsys, monkeypatch, argv, message):

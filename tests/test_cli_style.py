@@ -149,7 +149,8 @@ def test_demo_exit_code_when_the_episode_fails(tmp_path: Path) -> None:
 
 def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
     parsers = _all_parsers()
-    for name in ("asvnav train", "asvnav evaluate", "asvnav experiment"):
+    for name in ("asvnav train", "asvnav evaluate", "asvnav experiment",
+                 "asvnav sim generate"):
         assert "--no-progress" in _options(parsers[name]), name
     cmd = [sys.executable, "-m", "asvnav", "evaluate", "--scenarios", "paper:no-obstacles",
            "--limit", "2", "--policy", "apf", "--workers", "1", "--time-limit", "3"]

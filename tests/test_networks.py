@@ -128,6 +128,11 @@ def test_fused_encoder_equals_the_three_encoders() -> None:
 def test_build_network_rejects_bad_input() -> None:
     with pytest.raises(ValueError, match="unknown algorithm"):
         build_network("ppo")
-    with pytest.raises(ValueError, match="add up to 39"):
-        build_network("dqn", {"self_dimension": 5})
+    with pytest.raises(ValueError, match="'self_dimension' is 5; asvnav's observation"):
+        build_network("dqn", {"self_dimension": 5})  # refused before any layer is made
+    with pytest.raises(ValueError, match="add up to 39"):  # the constructor's own check
+        DQN(self_dimension=5)
+    for bad in ({"hidden_dimension": 10**12}, {"hidden_dimension": "8"}, [1]):
+        with pytest.raises(ValueError, match="network parameter"):
+            build_network("dqn", bad)  # type: ignore[arg-type]
     assert build_network("dqn", {"seed": 7, "hidden_dimension": 16}).hidden_layer.out_features == 16

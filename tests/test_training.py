@@ -439,7 +439,7 @@ def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
     (["--n-envs", str(10**9)], "n_envs must be <= 4,096"),
     (["--eval-min-start-goal", "70.5"], "eval_min_start_goal must be in [0, 70] m"),
     (["--schedule", "3x4x0@69"], "schedule stage 1: "),
-    (["--eval-min-start-goal", "69"], "schedule stage 1: "),
+    (["--eval-min-start-goal", "69"], "eval_min_start_goal 69 with the vessels of schedule"),
 ])
 def test_train_refuses_what_would_fail_inside_a_run(tmp_path: Path, capsys, argv,
                                                     msg) -> None:
@@ -578,11 +578,12 @@ def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw)
     (run / "config.json").write_text(config)
     (run / "metrics.jsonl").write_bytes(
         "\n".join([*lines, '{"step": 60000, "eval/success_rate": 0.5}', ""]).encode() + raw)
-    try:
-        curves = load_run(run)
-    except UserError:
+    if config in ('{"algo": "iqn"}', '{"algo": "iqn", "schedule": 5, "total_steps": 1e999}'):
+        curves = load_run(run)  # a readable config and one good row: curves, whatever else
+        assert 60000 in curves.steps.tolist() and curves.steps.dtype.kind == "i"
         return
-    assert 60000 in curves.steps.tolist() and curves.steps.dtype.kind == "i"
+    with pytest.raises(UserError, match="config.json"):
+        load_run(run)
 
 
 def test_train_plot_never_reads_a_fifo(tmp_path: Path) -> None:

@@ -391,5 +391,5 @@ def write_report(results: dict[str, Any], figures: dict[str, Any], figures_dir: 
     if BEGIN in old and END in old.split(BEGIN, 1)[1]:  # keep `asvnav safety`'s block
         block = BEGIN + old.split(BEGIN, 1)[1].split(END, 1)[0] + END
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    write_bytes_atomic(md_path, text.encode())
+    write_bytes_atomic(md_path.resolve(), text.encode())  # through a symlink, as before
     return md_path

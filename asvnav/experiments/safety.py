@@ -377,7 +377,7 @@ def write_block(md: Path, block: str) -> None:
         text = head + block + tail
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    write_bytes_atomic(md, text.encode())
+    write_bytes_atomic(md.resolve(), text.encode())  # through a symlink, as before
 
 
 def cmd_safety(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ import torch
 from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
 from asvnav.paths import FileRefused, read_regular_file
 from asvnav.policies.learned import OnnxModel
-from asvnav.training.checkpoint import compute_config_hash
+from asvnav.training.checkpoint import MAX_CHECKPOINT_BYTES, compute_config_hash
 from asvnav.training.networks import DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
 
 _WEIGHT_SUFFIXES = (".pth", ".pt")
@@ -82,6 +82,10 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
             f"{params_path}: network does not fit asvnav's observation layout and action "
             f"table: {mismatched}"
         )
+    size = weights.stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:  # read whole below (torch.load, then its sha256)
+        raise ExportError(f"{weights}: {size:,} bytes; a state_dict may have at most "
+                          f"{MAX_CHECKPOINT_BYTES:,}")
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:

@@ -58,8 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     from asvnav.sim.files import MAX_SCENARIOS_PER_FILE
 
     p.add_argument("--count", type=int_in(1, MAX_SCENARIOS_PER_FILE), default=1,
-                   help=f"number of scenarios (at most {MAX_SCENARIOS_PER_FILE:,}, the most "
-                   "a file may hold)")
+                   help=f"number of scenarios (at most {MAX_SCENARIOS_PER_FILE:,}, and no "
+                   "more than a file that asvnav reads holds: checked after the first one)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (>= 0)")
     p.add_argument("--level", type=int, choices=range(5), default=None,
                    help="paper evaluation level 0..4 (3+L vessels, 4+L vortices)")
@@ -171,11 +172,16 @@ def cmd_generate(args: argparse.Namespace) -> int:
                   40.0 if args.min_start_goal is None else args.min_start_goal)
     from tqdm import tqdm
 
+    from asvnav.sim.files import check_count_fits
+
     rng = np.random.default_rng(args.seed)
     try:
-        scs = [generate_scenario(rng, *counts, level=args.level)
-               for _ in tqdm(range(args.count), desc="scenarios", unit="scenario",
-                             disable=args.count < 200)]
+        first = generate_scenario(rng, *counts, level=args.level)
+        check_count_fits(args.out, first, args.count, args.format)  # before the long part
+        scs = [first] + [generate_scenario(rng, *counts, level=args.level)
+                         for _ in tqdm(range(args.count - 1), desc="scenarios",
+                                       unit="scenario",
+                                       disable=args.no_progress or args.count < 200)]
         save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
     except (GenerationError, ValueError) as exc:  # ScenarioError too
         raise UserError(str(exc)) from None

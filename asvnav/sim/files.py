@@ -187,6 +187,25 @@ def load_scenario(spec: str | os.PathLike[str], index: int | None = None) -> Sce
     return scs[idx]
 
 
+def check_count_fits(path: str | os.PathLike[str], sample: Scenario, count: int,
+                     fmt: str = "asvnav") -> None:
+    """Refuse (ScenarioError) `count` scenarios like `sample` in one file at `path` if their
+    JSON would pass the readers' limits, estimated from `sample`'s own size with 10% to
+    spare (before generating them all). A .json.gz is bounded by its JSON text only; its
+    size on disk is checked when it is written."""
+    one = len(json.dumps(sample.to_asvnav_dict() if fmt == "asvnav"
+                         else sample.to_reference_dict())) + 2
+    estimate = int(one * count * 1.1)
+    limit = MAX_JSON_BYTES if Path(path).suffix == ".gz" else min(MAX_JSON_BYTES,
+                                                                  MAX_FILE_BYTES)
+    if estimate > limit:
+        raise ScenarioError(
+            f"{path}: {count:,} scenarios of about {one:,} bytes make about {estimate:,} "
+            f"bytes of JSON; asvnav reads at most {limit:,}: write at most "
+            f"{int(limit / (one * 1.1)):,} per file"
+            + ("" if Path(path).suffix == ".gz" else " (or a .json.gz)"))
+
+
 def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Scenario,
                    fmt: str = "asvnav") -> None:
     """Write scenarios as JSON ('.gz' suffix: gzip). fmt: 'asvnav' or 'reference'.

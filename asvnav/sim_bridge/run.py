@@ -233,10 +233,14 @@ def vessel_meta_from_status(st: Any) -> dict[str, Any]:
         size = len(json.dumps(st))
     except (ValueError, TypeError, RecursionError):
         size = -1
-    return {"model_id": _text(st.get("model_id", "")), "policy": _text(st.get("policy")),
-            "host": _text(st.get("host")),
+    def text(key: str) -> str | None:  # a text field that is not a text is not kept
+        value = st.get(key)
+        return P.printable(value, 300) if isinstance(value, str) else None
+
+    return {"model_id": text("model_id") or "", "policy": text("policy"),
+            "host": text("host"),
             "pid": pid if type(pid) is int and 0 < pid < 2**31 else None,
-            "model_path": _text(st.get("model_path")),
+            "model_path": text("model_path"),
             "model_metadata": {P.printable(k, 100): P.printable(v, MAX_META_VALUE)
                                for k, v in list(meta.items())[:MAX_META_ENTRIES]},
             "status": st if 0 <= size <= MAX_STATUS_LOGGED else

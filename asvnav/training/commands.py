@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -107,19 +106,12 @@ def read_run_config(run_dir: Path) -> C.TrainConfig:
     """The config.json of a run directory, validated. Raises UserError."""
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
-    from asvnav.paths import FileMissing, FileRefused, read_regular_file
+    from asvnav.paths import read_json_object
 
     path = run_dir / "config.json"
-    try:
-        data = json.loads(read_regular_file(path, 1 << 20))
-    except FileMissing:
-        raise UserError(f"{run_dir}: not a training run (no config.json)") from None
-    except FileRefused as exc:
-        raise UserError(f"{path}: {exc}") from None
-    except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep
-        raise UserError(f"{path}: unreadable ({str(exc)[:200]})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: expected a JSON object")
+    if not path.exists() and not path.is_symlink():
+        raise UserError(f"{run_dir}: not a training run (no config.json)")
+    data = read_json_object(path)
     try:
         return C.from_dict(data, source=str(path))
     except (ValueError, TypeError) as exc:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import json
 import math
@@ -225,18 +226,30 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 def check_generation(cfg: TrainConfig) -> None:
     """Generate one scenario of every stage and of the evaluation set, so that a stage the
     generator cannot make (a start-goal distance too long for the world) is a ValueError
-    before a run starts, not a GenerationError inside it (a few ms per stage)."""
+    before a run starts, not a GenerationError inside it. About 30 ms per stage; the answer
+    is remembered per schedule (a sweep's grid points mostly share theirs). One draw per
+    stage: a distance that the generator meets only now and then may still fail later."""
+    _check_generation(cfg.schedule, cfg.total_steps,
+                      cfg.eval_min_start_goal if cfg.eval_per_stage else None)
+
+
+@functools.lru_cache(maxsize=256)
+def _check_generation(schedule: str, total_steps: int, eval_min_start_goal: float | None
+                      ) -> None:
     from asvnav.sim.generate import GenerationError, generate_for_stage, generate_scenario
 
-    stages = resolve_schedule(cfg.schedule, cfg.total_steps)
-    for k, st in enumerate(stages):
+    for k, st in enumerate(resolve_schedule(schedule, total_steps)):
         try:
             generate_for_stage(k, st)
-            if cfg.eval_per_stage:
-                generate_scenario(k, st.n_vessels, st.n_cores, st.n_obstacles,
-                                  cfg.eval_min_start_goal)
         except GenerationError as exc:
             raise ValueError(f"schedule stage {k + 1}: {exc}") from None
+        if eval_min_start_goal is not None:
+            try:
+                generate_scenario(k, st.n_vessels, st.n_cores, st.n_obstacles,
+                                  eval_min_start_goal)
+            except GenerationError as exc:
+                raise ValueError(f"eval_min_start_goal {eval_min_start_goal:g} with the "
+                                 f"vessels of schedule stage {k + 1}: {exc}") from None
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:

@@ -58,6 +58,7 @@ from typing import Any
 
 from asvnav.cluster import number_attempt, task_line
 from asvnav.errors import UserError
+from asvnav.paths import read_json_lines, read_json_object
 from asvnav.training import config as C
 
 METRICS = "metrics.jsonl"
@@ -151,19 +152,8 @@ class SeedJob:
 
 
 def _read_lines(path: Path) -> list[dict[str, Any]]:
-    rows = []
-    try:
-        with open(path) as fh:
-            for line in fh:
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if isinstance(row, dict):
-                    rows.append(row)
-    except FileNotFoundError:
-        pass
-    return rows
+    """The JSON objects of a metrics.jsonl (asvnav.paths.read_json_lines)."""
+    return [row for _, row in read_json_lines(path)]
 
 
 def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
@@ -175,11 +165,8 @@ def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     cfg_path = run_dir / CONFIG
     if not cfg_path.exists():
         return False, 0
-    try:
-        old = json.loads(cfg_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{cfg_path}: unreadable ({exc})") from None
-    if not isinstance(old, dict) or C.learning_dict(old) != C.learning_dict(cfg):
+    old = read_json_object(cfg_path)
+    if C.learning_dict(old) != C.learning_dict(cfg):
         raise UserError(f"{run_dir}: holds a run with another configuration; "
                         "use another output directory")
     if not (run_dir / LATEST).is_file():  # died before its first checkpoint: start over
@@ -564,9 +551,12 @@ def _config_dict(values: dict[str, Any], where: str) -> dict[str, Any]:
             raise UserError(f"{where}: unknown training setting {key!r}")
     try:
         cfg = C.from_dict(values, source=where)
-        C.check_generation(cfg)
     except (ValueError, TypeError) as exc:
         raise UserError(str(exc)) from None
+    try:
+        C.check_generation(cfg)
+    except ValueError as exc:
+        raise UserError(f"{where}: {exc}") from None
     return C.to_dict(cfg)
 
 

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError
+from asvnav.paths import read_json_lines
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
@@ -757,11 +758,9 @@ def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
     keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line).get("step", 0) <= step:
-                keep.append(line)
-        except json.JSONDecodeError:
-            continue
+    for line, row in read_json_lines(path):  # a line that is not a JSON object goes
+        at = row.get("step", 0)
+        if isinstance(at, int | float) and not isinstance(at, bool) and at <= step:
+            keep.append(line)
     path.write_text("".join(k + "\n" for k in keep))
 
