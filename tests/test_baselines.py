@@ -163,9 +163,38 @@ def test_rvo_avoids_cones_when_it_can(specs) -> None:
 @settings(max_examples=40, deadline=None)
 @given(st.lists(observation, min_size=1, max_size=8))
 def test_rvo_fast_cone_test_matches_angle_test(specs) -> None:
+    """The fast ray form agrees with the reference's angle test, except for a candidate on
+    a cone's edge (to 1e-9 rad), where the two round differently: hypothesis found one
+    whose angle equalled the edge's to the last bit (`test_rvo_edge_ties`)."""
     obs = np.stack([build_obs(s) for s in specs])
     policy = RVOPolicy()
-    np.testing.assert_array_equal(policy.blocked(obs), policy.blocked(obs, exact=True))
+    fast, exact = policy.blocked(obs), policy.blocked(obs, exact=True)
+    for b, j in zip(*np.nonzero(fast != exact), strict=True):
+        assert _edge_gap(policy, obs, b, j) < 1e-9, (b, j, _edge_gap(policy, obs, b, j))
+
+
+def _edge_gap(policy: RVOPolicy, obs: np.ndarray, b: int, j: int) -> float:
+    """Smallest angle (rad) between candidate j of row b and an edge of a valid cone."""
+    cones = policy.cones(obs)
+    cand, _ = policy.candidates(obs)
+    gaps = [math.inf]
+    for k in np.flatnonzero(cones["valid"][b]):
+        d = cand[b, j] - cones["apex"][b, k]
+        td = math.atan2(d[1], d[0])
+        for edge in (cones["right"][b, k], cones["left"][b, k]):
+            gaps.append(abs(math.remainder(td - edge, 2 * math.pi)))
+    return min(gaps)
+
+
+def test_rvo_edge_ties() -> None:
+    """The case hypothesis found: candidate 100 lies on the left edge of the cone of a
+    vessel at (1, 1): the angle test (inclusive) blocks it, the ray form does not. Only
+    such ties may differ."""
+    obs = build_obs(((3.0, 0.0), (0.04, 0.0), [], [(1.0, 1.0, 0.0, 0.0)]))[None]
+    policy = RVOPolicy()
+    fast, exact = policy.blocked(obs), policy.blocked(obs, exact=True)
+    assert np.flatnonzero(fast[0] != exact[0]).tolist() == [100]
+    assert _edge_gap(policy, obs, 0, 100) == 0.0
 
 
 @settings(max_examples=30, deadline=None)
