@@ -24,7 +24,11 @@ import torch
 from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
 from asvnav.paths import FileRefused, read_regular_file
 from asvnav.policies.learned import OnnxModel
-from asvnav.training.checkpoint import MAX_CHECKPOINT_BYTES, compute_config_hash
+from asvnav.training.checkpoint import (
+    MAX_CHECKPOINT_BYTES,
+    compute_config_hash,
+    state_dict_mismatch,
+)
 from asvnav.training.networks import DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
 
 _WEIGHT_SUFFIXES = (".pth", ".pt")
@@ -102,7 +106,8 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     try:
         net.load_state_dict(state)
     except RuntimeError as exc:
-        raise ExportError(f"{weights}: weights do not fit the {algo} network: {exc}") from None
+        raise ExportError(f"{weights}: weights do not fit the {algo} network: "
+                          f"{state_dict_mismatch(exc)}") from None
     return net.eval(), params, weights, params_path
 
 

@@ -164,6 +164,14 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def state_dict_mismatch(exc: BaseException) -> str:
+    """A load_state_dict error on one line: its first specific line and how many more."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    detail = lines[1:] or lines
+    more = f" (and {len(detail) - 1} more)" if len(detail) > 1 else ""
+    return (detail[0][:300] if detail else type(exc).__name__) + more
+
+
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu", trusted: bool = False
 ) -> dict[str, Any]:
@@ -210,7 +218,7 @@ def network_from_checkpoint(
     try:
         net.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
-        raise UserError(
-            f"{path}: model weights do not fit the {ckpt['algo']} network: {exc}"
-        ) from None
+        raise UserError(  # torch's text has a line per tensor: one line says enough
+            f"{path}: model weights do not fit the {ckpt['algo']} network: "
+            f"{state_dict_mismatch(exc)}") from None
     return net.eval()

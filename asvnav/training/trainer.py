@@ -55,7 +55,12 @@ from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
 from asvnav.sim.layout import N_ACTIONS
 from asvnav.sim.scenario import from_asvnav_dict
-from asvnav.training.checkpoint import compute_config_hash, load_checkpoint, save_checkpoint
+from asvnav.training.checkpoint import (
+    compute_config_hash,
+    load_checkpoint,
+    save_checkpoint,
+    state_dict_mismatch,
+)
 from asvnav.training.config import (
     TrainConfig,
     learning_dict,
@@ -429,7 +434,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             q_net.load_state_dict(init["model"])
         except RuntimeError as exc:  # another network's shapes
             raise UserError(f"{cfg.init_from}: its weights do not fit the {cfg.algo} network "
-                            f"of this run: {str(exc).splitlines()[0][:300]}") from None
+                            f"of this run: {state_dict_mismatch(exc)}") from None
     target_net = build_network(cfg.algo).to(device)
     target_net.load_state_dict(q_net.state_dict())
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.learning_rate, fused=True)
