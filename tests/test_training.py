@@ -578,7 +578,7 @@ def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw)
     (run / "config.json").write_text(config)
     (run / "metrics.jsonl").write_bytes(
         "\n".join([*lines, '{"step": 60000, "eval/success_rate": 0.5}', ""]).encode() + raw)
-    if config in ('{"algo": "iqn"}', '{"algo": "iqn", "schedule": 5, "total_steps": 1e999}'):
+    if config.startswith('{"algo": "iqn"') and '"x"' not in config:  # readable configs
         curves = load_run(run)  # a readable config and one good row: curves, whatever else
         assert 60000 in curves.steps.tolist() and curves.steps.dtype.kind == "i"
         return
