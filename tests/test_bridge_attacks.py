@@ -34,6 +34,7 @@ from asvnav.sim_bridge.zenoh_vessels import REFUSAL_REASONS, check_action
 from asvnav.zenoh_session import build_config
 from tests import test_bridge_zenoh as _bz
 from tests.test_bridge_zenoh import (
+    EXIT_TIMEOUT,
     bridge_command,
     expected_record,
     json_line,
@@ -387,7 +388,7 @@ def test_forged_copies_after_the_real_action_do_not_steer_in_realtime(tmp_path):
             t.start()
             for i in range(load_scenario(spec).n_vessels):
                 fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
-            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+            assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         finally:
             stop.set()
             if t.ident is not None:  # started
@@ -430,7 +431,7 @@ def test_restarted_bridge_and_back_to_back_episodes_need_no_reset(tmp_path):
                 name = f"bridge{k}"
                 fleet.start(name, bridge_command(run, spec, tmp_path / f"{k}.mcap", None, hub,
                                                  "--action-timeout", "2"))
-                assert wait_exit(fleet, name, 120) == 0, fleet.log_tail(name, 30)
+                assert wait_exit(fleet, name, EXIT_TIMEOUT) == 0, fleet.log_tail(name, 30)
                 got = json_line(fleet, name)
                 assert got == expected_record(spec, "apf"), spec
                 log = read_run(tmp_path / f"{k}.mcap")
@@ -489,7 +490,7 @@ def test_a_second_bridge_with_the_same_run_id_refuses_to_start(tmp_path):
         # the first bridge was not disturbed: its vessels come, it runs and logs the episode
         for i in range(load_scenario(spec).n_vessels):
             fleet.start(f"vessel{i}", vessel_command(i, run, "apf", [ep]))
-        assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         assert json_line(fleet, "bridge") == expected_record(spec, "apf")
     log = read_run(first)
     assert not log.truncated and log.episode is not None
@@ -528,7 +529,7 @@ def test_a_flood_of_bad_actions_is_counted_and_logged_once_a_second(tmp_path):
             for k in range(n):
                 forger.put(0, b"junk %d" % k)
                 forger.put(77, b"\x1b[31m" * 30)  # not a vessel of the scenario
-            assert wait_exit(fleet, "bridge", 60) == 0, fleet.log_tail("bridge", 30)
+            assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         finally:
             forger.close()
         bridge_log = (fleet.log_dir / "bridge.log").read_text()
@@ -561,7 +562,7 @@ def test_random_quantiles_over_zenoh_equal_the_in_process_source(tmp_path, iqn_m
     with VesselFleet(tmp_path / "logs") as fleet:
         start_external_run(fleet, tmp_path, "keys-iqn", spec, "iqn", ("--taus", "random"),
                            str(iqn_model))
-        assert wait_exit(fleet, "bridge", 90) == 0, fleet.log_tail("bridge", 30)
+        assert wait_exit(fleet, "bridge", EXIT_TIMEOUT) == 0, fleet.log_tail("bridge", 30)
         got = json_line(fleet, "bridge")
     assert got["vessels"] == in_process[2]["vessels"]
 
@@ -617,3 +618,55 @@ def test_check_action_reasons():
 def test_every_refusal_reason_is_documented(reason):
     doc = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
     assert f"`{reason}`" in doc
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=False,
+                                                                      allow_infinity=False)
+    | st.text(max_size=40) | st.sampled_from(["\x1b[2J", "\x00\n\r", "\ud800"]),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                               max_size=4),
+    max_leaves=30)
+_STATUS_KEYS = ("model_id", "policy", "host", "pid", "model_path", "model_metadata")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(_STATUS_KEYS) | st.text(max_size=6), _JSON,
+                       max_size=8) | _JSON)
+def test_fuzz_a_vessels_status_is_logged_only_as_safe_values(status):
+    """Whatever a (forged) vessel's status reply holds, the bridge logs printable short
+    texts, a pid only if it is one, text-to-text model metadata, and nothing that the
+    recorder cannot write (vessel_meta_from_status)."""
+    import json
+
+    from asvnav.sim_bridge.run import MAX_STATUS_LOGGED, vessel_meta_from_status
+
+    meta = vessel_meta_from_status(status)
+    assert set(meta) == {*_STATUS_KEYS, "status"}
+    for k in ("model_id", "policy", "host", "model_path"):
+        assert (k != "model_id" and meta[k] is None) or (
+            isinstance(meta[k], str) and meta[k].isprintable() and len(meta[k]) <= 300), meta[k]
+    assert meta["pid"] is None or (type(meta["pid"]) is int and meta["pid"] > 0)
+    assert all(isinstance(k, str) and isinstance(v, str) and (k + v).isprintable()
+               for k, v in meta["model_metadata"].items())
+    assert len(json.dumps(meta["status"])) <= MAX_STATUS_LOGGED
+    assert len(json.dumps(meta)) <= MAX_STATUS_LOGGED + 64 * (100 + 4096) + 2000
+
+
+def test_a_huge_status_reply_is_logged_as_its_size():
+    import json
+
+    from asvnav.sim_bridge.run import MAX_STATUS_LOGGED, vessel_meta_from_status
+
+    real = {"type": "status", "vessel": 0, "model_id": "985687eabbe12277", "pid": 4242,
+            "host": "boat-3", "policy": "adaptive-iqn+shield", "model_path": "/m/iqn.onnx",
+            "model_metadata": {"asvnav.algo": "iqn"}, "decisions": 12}
+    assert vessel_meta_from_status(real) == {
+        "model_id": "985687eabbe12277", "policy": "adaptive-iqn+shield", "host": "boat-3",
+        "pid": 4242, "model_path": "/m/iqn.onnx", "model_metadata": {"asvnav.algo": "iqn"},
+        "status": real}
+    huge = {**real, "junk": "x" * MAX_STATUS_LOGGED, "pid": True}
+    meta = vessel_meta_from_status(huge)
+    assert meta["status"] == {"dropped": f"a status reply of {len(json.dumps(huge))} "
+                                         "characters"}
+    assert meta["pid"] is None and meta["model_id"] == "985687eabbe12277"

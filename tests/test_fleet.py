@@ -43,6 +43,10 @@ while True:
 
 N_APF = 3
 DQN_ID = N_APF  # vessel 3 runs dqn
+#: Vessels that the reload and watch tests start for themselves and change (a swap, a
+#: fallback, a kill), so that the fixture's vessels 0..3 stay as they started and no test
+#: depends on which ran before it. Outside 0..5, the ids the status tests ask for.
+RELOAD_ID, WATCH_ID = 10, 11
 
 
 def asvnav(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -94,6 +98,37 @@ def open_session(ep: str):
                       connect_timeout=30)
 
 
+def wait_presence(env: dict, vessel: int, present: bool) -> None:
+    """Wait (60 s at most) until `vessel`'s liveliness token is there (present) or gone."""
+    session = open_session(env["ep"])
+    try:
+        f = Fleet(session, env["run"])
+        try:
+            wait_for(lambda: (vessel in f.discover(time.monotonic() + 0.5)) == present
+                     or (present and f"vessel{vessel}" in env["procs"].dead()), 60,
+                     f"vessel {vessel}'s token to {'come' if present else 'go'}")
+        finally:
+            f.close()
+    finally:
+        session.close()
+    if present:
+        assert f"vessel{vessel}" not in env["procs"].dead(), \
+            env["procs"].log_tail(f"vessel{vessel}")
+
+
+def start_dqn_vessel(env: dict, vessel: int) -> None:
+    """Start `vessel` of the fixture's run on the fixture's dqn model (models/dqn.onnx)."""
+    env["procs"].start(f"vessel{vessel}", vessel_command(
+        vessel, env["run"], "dqn", [env["ep"]],
+        extra=("--zenoh-mode", "client", "--model", str(env["models"] / "dqn.onnx"))))
+
+
+def stop_vessel(env: dict, vessel: int) -> None:
+    """Kill `vessel` and wait until its token is gone (the next test does not see it)."""
+    env["procs"].kill(f"vessel{vessel}")
+    wait_presence(env, vessel, False)
+
+
 def test_status_answers_on_every_fresh_session(fleet_env):
     """20 back-to-back tries, each from a freshly opened session: every vessel answers."""
     got = []
@@ -142,7 +177,19 @@ def test_status_names_the_missing_and_fails(fleet_env):
 
 
 def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
+    """On a dqn vessel of its own (RELOAD_ID): a broken and a mismatched model are refused
+    and the old one kept; "all" asks every vessel present; a good model is swapped in."""
     models, run, zargs = fleet_env["models"], fleet_env["run"], fleet_env["zargs"]
+    v = RELOAD_ID
+    start_dqn_vessel(fleet_env, v)
+    try:
+        wait_presence(fleet_env, v, True)
+        _reload_checks(fleet_env, models, run, zargs, v)
+    finally:
+        stop_vessel(fleet_env, v)
+
+
+def _reload_checks(fleet_env: dict, models, run: str, zargs: list[str], v: int) -> None:
     new = build_model("dqn", seed=2)
     (models / "dqn-v2.onnx").write_bytes(new)
     (models / "broken.onnx").write_bytes(b"not an onnx file")
@@ -156,25 +203,33 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
         out["stderr"] = r.stderr  # shown by a failing assertion below
         return r.returncode, out
 
-    rc, out = reload(str(DQN_ID), "broken.onnx")
+    rc, out = reload(str(v), "broken.onnx")
     assert rc == 1, out
     (res,) = out["vessels"]
     assert not res["accepted"] and res["error"] and res["model_id"] == fleet_env["model_id"]
-    rc, out = reload(str(DQN_ID), "iqn.onnx")
+    rc, out = reload(str(v), "iqn.onnx")
     assert rc == 1 and "cannot replace" in out["vessels"][0]["error"], out
-    rc, out = reload("all", "dqn-v2.onnx")
-    assert rc == 1, out  # the apf vessels have no model to reload
+    # "all": every vessel present is asked; none takes a broken file
+    rc, out = reload("all", "broken.onnx")
+    assert rc == 1, out
     by = {r["vessel"]: r for r in out["vessels"]}
-    assert sorted(by) == list(range(N_APF + 1))
-    assert by[DQN_ID]["accepted"] and by[DQN_ID]["swapped"], out
-    assert by[DQN_ID]["model_id"] == model_id_of(new)
-    assert all(not by[i]["accepted"] and "no model" in by[i]["error"]
-               for i in range(N_APF)), out
-    r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1), *zargs)
-    row = {v["vessel"]: v for v in json.loads(r.stdout)["vessels"]}[DQN_ID]
+    assert sorted(by) == [*range(N_APF + 1), v], out
+    assert all(not r["accepted"] for r in by.values()), out
+    assert all("no model" in by[i]["error"] for i in range(N_APF)), out
+    assert by[DQN_ID]["model_id"] == by[v]["model_id"] == fleet_env["model_id"], out
+    rc, out = reload(f"0,{v}", "dqn-v2.onnx")
+    assert rc == 1, out  # the apf vessel has no model to reload
+    by = {r["vessel"]: r for r in out["vessels"]}
+    assert sorted(by) == [0, v]
+    assert by[v]["accepted"] and by[v]["swapped"], out
+    assert by[v]["model_id"] == model_id_of(new)
+    assert not by[0]["accepted"] and "no model" in by[0]["error"], out
+    r = asvnav("fleet", "status", "--run", run, "--json", "--expect", str(N_APF + 1),
+               *zargs)  # and every vessel whose token is seen: v too
+    row = {x["vessel"]: x for x in json.loads(r.stdout)["vessels"]}[v]
     assert row["model_id"] == model_id_of(new) and row["swaps"] == 1, (row, r.stderr)
     # the swap is in the vessel's log at the default log level (no -v)
-    log = fleet_env["procs"].log_tail(f"vessel{DQN_ID}", 200)
+    log = fleet_env["procs"].log_tail(f"vessel{v}", 200)
     assert f"now deciding with model {model_id_of(new)}" in log, log
     # a vessel that is not there is not asked: reload gives up after --wait, never waits
     # the --timeout of an answer (600 s here; the call itself may take 60 s)
@@ -185,6 +240,8 @@ def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):
 
 
 def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
+    """On a dqn vessel of its own (WATCH_ID), started after the watch: its join, a fallback,
+    a swap and its loss; and a forged action's intervention flag."""
     import zenoh
 
     run, ep, procs = fleet_env["run"], fleet_env["ep"], fleet_env["procs"]
@@ -208,15 +265,19 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
                 assert left > 0, f"no {what} event; got {[e.as_dict() for e in events]}"
                 cond.wait(left)
 
+    v = WATCH_ID
     f = Fleet(session, run)
     stop = f.watch(on_event)
+    started = False
     try:
-        wait_event(lambda e: e.kind == "joined" and e.vessel == 0, "join")
-        pub = session.declare_publisher(P.obs_key(run, DQN_ID),
+        start_dqn_vessel(fleet_env, v)
+        started = True
+        wait_event(lambda e: e.kind == "joined" and e.vessel == v, "join", 60)
+        pub = session.declare_publisher(P.obs_key(run, v),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         answered: list[int] = []
         action_sub = session.declare_subscriber(
-            P.action_key(run, DQN_ID),
+            P.action_key(run, v),
             lambda s: answered.append(P.decode_action(s.payload.to_bytes()).step))
         obs = np.zeros(OBS_DIM)
         obs[0:2] = (20.0, 3.0)
@@ -225,24 +286,25 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         def send(o: np.ndarray) -> None:
             nonlocal step
             step += 1
-            pub.put(P.encode_obs(run, DQN_ID, 0, step, o, time.time_ns()))
+            pub.put(P.encode_obs(run, v, 0, step, o, time.time_ns()))
 
         wait_for(lambda: (send(obs), answered)[1], 30, "a first action")
         bad = obs.copy()
         bad[5] = np.nan
         send(bad)
         ev = wait_event(lambda e: e.kind == "fallback", "fallback")
-        assert ev.vessel == DQN_ID and "non-finite" in ev.detail
+        assert ev.vessel == v and "non-finite" in ev.detail
         third = build_model("dqn", seed=4)
         (fleet_env["models"] / "dqn-v3.onnx").write_bytes(third)
-        res = f.reload([DQN_ID], str(fleet_env["models"] / "dqn-v3.onnx"),
+        res = f.reload([v], str(fleet_env["models"] / "dqn-v3.onnx"),
                        time.monotonic() + 10, 30)
-        assert res[DQN_ID].body and res[DQN_ID].body["ok"], res
+        assert res[v].body and res[v].body["ok"], res
         send(obs)
         ev = wait_event(lambda e: e.kind == "swap", "swap")
-        assert ev.vessel == DQN_ID and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
-        procs.kill("vessel0")
-        wait_event(lambda e: e.kind == "lost" and e.vessel == 0, "loss")
+        assert ev.vessel == v and ev.detail.split(" -> ")[1].startswith(model_id_of(third))
+        procs.kill(f"vessel{v}")
+        started = False
+        wait_event(lambda e: e.kind == "lost" and e.vessel == v, "loss")
         # a safety layer's intervention, as a vessel running a +shield policy flags it
         now = time.time_ns()
         session.put(P.action_key(run, 7), P.encode_action(
@@ -256,6 +318,10 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         stop()
         f.close()
         session.close()
+        if started:
+            procs.kill(f"vessel{v}")
+    # the vessel's token is gone before the next test asks who is there
+    wait_presence(fleet_env, v, False)
 
 
 def test_watch_cli_runs_for_its_duration(fleet_env):
@@ -264,7 +330,7 @@ def test_watch_cli_runs_for_its_duration(fleet_env):
     assert r.returncode == 0, r.stderr
     joined = {json.loads(ln)["vessel"] for ln in r.stdout.splitlines()
               if json.loads(ln)["event"] == "joined"}
-    assert {1, 2, DQN_ID} <= joined
+    assert joined == set(range(N_APF + 1))  # those of the fixture; none was stopped
 
 
 @pytest.mark.parametrize("argv, msg", [
@@ -328,3 +394,66 @@ def test_client_without_router_retries_then_gives_up_clearly():
     r = asvnav("fleet", "status", "--run", "x", "--zenoh-mode", "client", "--connect", ep,
                "--no-multicast-scouting", "--connect-timeout", "0")
     assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
+
+
+#: Terminal escapes and line breaks a forged vessel or bridge may send (a title change, a
+#: screen clear, colour, a fake next line).
+HOSTILE_TEXT = "\x1b]0;owned\x07\x1b[2J\x1b[31mred\nvessel 0: accepted\r"
+
+
+def test_text_from_the_network_is_printed_escaped(fleet_env):
+    """A forged vessel (id 12: a token, a status and a reload queryable) and a forged
+    end-of-episode message fill every text field with terminal escapes: `fleet status`,
+    `reload` and `watch` print them escaped (as \\x1b...), never raw."""
+    run, v = fleet_env["run"], 12
+    session = open_session(fleet_env["ep"])
+
+    def answer(body: dict):
+        def on_query(query) -> None:
+            query.reply(query.key_expr, P.encode_json(body))
+        return on_query
+
+    status = {"type": "status", "vessel": v, "model_id": HOSTILE_TEXT, "host": HOSTILE_TEXT,
+              "policy": HOSTILE_TEXT, "swaps": HOSTILE_TEXT, "decisions": 1,
+              "fallbacks": 0, "uptime_s": 1.0}
+    refusal = {"type": "reload", "ok": False, "error": HOSTILE_TEXT, "model_id": HOSTILE_TEXT}
+    token = session.liveliness().declare_token(P.alive_key(run, v))
+    queryables = [session.declare_queryable(P.status_key(run, v), answer(status)),
+                  session.declare_queryable(P.control_key(run, v, "reload"), answer(refusal))]
+    stop = threading.Event()
+
+    def forge_episode_ends() -> None:
+        while not stop.wait(0.1):
+            session.put(P.episode_key(run), P.encode_episode(run, 3, HOSTILE_TEXT))
+
+    forger = threading.Thread(target=forge_episode_ends, daemon=True)
+    try:
+        wait_presence(fleet_env, v, True)
+        outs = {
+            "status": asvnav("fleet", "status", "--run", run, *fleet_env["zargs"]),
+            "reload": asvnav("fleet", "reload", "--run", run, "--id", str(v), "--model",
+                             str(fleet_env["models"] / "dqn.onnx"), *fleet_env["zargs"]),
+        }
+        forger.start()
+        outs["watch"] = asvnav("fleet", "watch", "--run", run, "--duration", "2",
+                               *fleet_env["zargs"])
+    finally:
+        stop.set()
+        if forger.is_alive():
+            forger.join()
+        for q in queryables:
+            q.undeclare()
+        token.undeclare()
+        session.close()
+    escaped = r"\x1b]0;owned\x07\x1b[2J\x1b[31mred\nvessel 0: accepted\r"
+    for name, r in outs.items():
+        text = r.stdout + r.stderr
+        assert "\x1b" not in text and "\x07" not in text and "\r" not in text, (name, text)
+        assert "Traceback" not in text, (name, text)
+        assert escaped[:40] in r.stdout, (name, r.stdout)  # the field was printed, escaped
+    row = next(ln for ln in outs["status"].stdout.splitlines() if ln.startswith(f"{v} "))
+    assert row.count(escaped[:20]) >= 3, row  # model, swaps and host: each escaped
+    assert outs["reload"].returncode == 1
+    assert f"vessel {v}: refused: {escaped}" in outs["reload"].stdout
+    assert "episode_end" in outs["watch"].stdout and outs["watch"].returncode == 0
+    wait_presence(fleet_env, v, False)

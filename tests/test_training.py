@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from asvnav.cli import main as cli_main
 from asvnav.errors import UserError
@@ -430,6 +432,27 @@ def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
     return rc, cap.out + cap.err
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["--seed", "-1"], "seed must be in 0..2"),
+    (["--eval-seed", "-1"], "eval_seed must be in 0..2"),
+    (["--buffer-size", str(10**12)], "buffer_size must be <= 100,000,000"),
+    (["--n-envs", str(10**9)], "n_envs must be <= 4,096"),
+    (["--eval-min-start-goal", "70.5"], "eval_min_start_goal must be in [0, 70] m"),
+    (["--schedule", "3x4x0@69"], "schedule stage 1: "),
+    (["--eval-min-start-goal", "69"], "eval_min_start_goal 69 with the vessels of schedule"),
+])
+def test_train_refuses_what_would_fail_inside_a_run(tmp_path: Path, capsys, argv,
+                                                    msg) -> None:
+    """Values that training itself would trip over (numpy refuses negative seeds, a 10^12
+    buffer does not fit, a 69 m start-goal distance cannot be generated) are one-line
+    errors before any run directory is made."""
+    out = tmp_path / "runs"
+    rc, text = _cli(capsys, "--out", str(out), "--total-steps", "1000", *argv)
+    assert rc == 2 and msg in text, text
+    assert len(text.strip().splitlines()) == 1, text
+    assert not out.exists() or not any(out.iterdir())
+
+
 def _snapshot(run: Path) -> dict[str, bytes]:
     return {str(p): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
 
@@ -528,6 +551,52 @@ def test_plot_learning_curves(tmp_path: Path, capsys: pytest.CaptureFixture) -> 
     (tmp_path / "noeval/metrics.jsonl").write_text("")
     rc, text = _cli(capsys, "plot", str(tmp_path / "noeval"), "--out", str(out))
     assert rc == 2 and "no evaluation lines" in text
+
+
+_HOSTILE_JSON = st.sampled_from(
+    ["5", "null", "[]", '"x"', '{"eval/success_rate": 1}', '{"step": "x", '
+     '"eval/success_rate": 1}', '{"step": 1e999, "eval/success_rate": 1}',
+     '{"step": 1' + "0" * 400 + ', "eval/success_rate": 1}',
+     '{"step": 5, "eval/success_rate": 1' + "0" * 400 + '}', "[" * 5000,
+     '{"step": 7, "eval/success_rate": "\\u001b[2J"}', '{"step": -3, "eval/success_rate": 1}'])
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(_HOSTILE_JSON | st.text(max_size=30), max_size=6),
+       config=st.sampled_from(['{"algo": "iqn"}', '{"algo": "iqn", "seed": "x"}', "[]", "7",
+                               '{"algo": "iqn", "seed": 1' + "0" * 400 + "}", "[" * 5000,
+                               '{"algo": "iqn", "schedule": 5, "total_steps": 1e999}']),
+       raw=st.binary(max_size=20))
+def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw) -> None:
+    """Any metrics.jsonl lines and config.json: load_run gives curves of the valid rows or a
+    UserError; nothing else."""
+    from asvnav.training.plot import load_run
+
+    run = tmp_path / "run"
+    run.mkdir(exist_ok=True)
+    (run / "config.json").write_text(config)
+    (run / "metrics.jsonl").write_bytes(
+        "\n".join([*lines, '{"step": 60000, "eval/success_rate": 0.5}', ""]).encode() + raw)
+    if config.startswith('{"algo": "iqn"') and '"x"' not in config:  # readable configs
+        curves = load_run(run)  # a readable config and one good row: curves, whatever else
+        assert 60000 in curves.steps.tolist() and curves.steps.dtype.kind == "i"
+        return
+    with pytest.raises(UserError, match="config.json"):
+        load_run(run)
+
+
+def test_train_plot_never_reads_a_fifo(tmp_path: Path) -> None:
+    import os
+
+    from asvnav.training.plot import load_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"algo": "iqn"}')
+    os.mkfifo(run / "metrics.jsonl")  # an open() of it would block for ever
+    with pytest.raises(UserError, match="not a regular file"):
+        load_run(run)
 
 
 # ------------------------------------------------------------ the safety layer in the loop

@@ -27,7 +27,7 @@ import numpy as np
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
 from asvnav.experiments.stats import paired_over_seeds
-from asvnav.paths import write_bytes_atomic
+from asvnav.paths import atomic_path, read_document, write_bytes_atomic
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
 #: Settings of the safety layer beyond its defaults (which were chosen on the validation
@@ -281,8 +281,8 @@ def draw(results: dict[str, Any], out: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic_path(out) as tmp:  # never half a PNG
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return out
 
@@ -362,25 +362,32 @@ def draw_decision(out: Path, obs: np.ndarray | None = None) -> Path:
                  f"({t:.0f} s horizon, {shield.margin:.0f} m margin)", fontsize=9)
     ax.legend(loc="lower left", fontsize=7)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    with atomic_path(out) as tmp:  # never half a PNG
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return out
 
 
 def write_block(md: Path, block: str) -> None:
     """Replace the safety block of md (or append it)."""
-    text = md.read_text() if md.exists() else ""
+    text = read_document(md)
     if BEGIN in text and END in text:
         head, rest = text.split(BEGIN, 1)
         tail = rest.split(END, 1)[1]
         text = head + block + tail
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    md.write_text(text)
+    write_bytes_atomic(md.resolve(), text.encode())  # through a symlink, as before
 
 
 def cmd_safety(args: argparse.Namespace) -> int:
+    """Entry point of `asvnav safety`."""
+    from asvnav.experiments.commands import report_only_guard
+
+    return report_only_guard(args, Path(args.out) / "results.json", _cmd_safety)
+
+
+def _cmd_safety(args: argparse.Namespace) -> int:
     import importlib.util
     import shlex
     import shutil
@@ -392,14 +399,23 @@ def cmd_safety(args: argparse.Namespace) -> int:
         raise UserError("--seeds repeats a seed")
     out = Path(args.out)
     if args.report_only:
-        try:
-            results = json.loads((out / "results.json").read_text())
-            command = results["command"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise UserError(f"{out / 'results.json'}: cannot read results ({exc})") from None
+        from asvnav.experiments.commands import read_results
+
+        results = read_results(out / "results.json")
+        command = results.get("command")
+        if not isinstance(command, str):
+            raise UserError(f"{out / 'results.json'}: cannot read results (no command)")
     else:
         sets = ({Path(f).name: f for f in args.scenarios} if args.scenarios
                 else dict(TEST_SETS))
+        if args.scenarios and len(sets) < len(args.scenarios):  # the report names sets so
+            raise UserError("--scenarios: two files have the same name; the report names "
+                            "each set by its file name, so give files of distinct names")
+        given = [f"--shield-{k.replace('_', '-')}" for k in (
+            "horizon", "margin", "margin_per_current", "current", "current_model")
+            if getattr(args, f"shield_{k}", None) is not None]
+        if given and not any(m.endswith("+shield") for m in args.methods):
+            raise UserError(f"{', '.join(given)}: only with a +shield method in --methods")
         methods = {m: _method_params(m, args) for m in args.methods}
         results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
                              not args.no_progress)

@@ -11,6 +11,7 @@ import sys
 import time
 from typing import Any, cast
 
+from asvnav.argtypes import int_in, seconds
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
 _ZENOH_NOTE = """\
@@ -43,9 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--connect tcp/127.0.0.1:7447 --no-multicast-scouting --expect 7",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
-    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+    p.add_argument("--wait", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for every answer (default 5)")
-    p.add_argument("--expect", type=int, metavar="N",
+    p.add_argument("--expect", type=int_in(1, MAX_VESSELS), metavar="N",
                    help="vessels 0..N-1 must answer (default: those whose token is seen)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
     p.set_defaults(func=_status)
@@ -62,9 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", required=True, metavar="ID|all",
                    help="vessel id, comma-separated ids, or all (every vessel present)")
     p.add_argument("--model", required=True, metavar="FILE", help="the new ONNX model")
-    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+    p.add_argument("--wait", type=seconds, default=5.0, metavar="S",
                    help="seconds to wait for the vessels to be reachable (default 5)")
-    p.add_argument("--timeout", type=float, default=30.0, metavar="S",
+    p.add_argument("--timeout", type=seconds, default=30.0, metavar="S",
                    help="seconds to wait for each vessel's answer (default 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
     p.set_defaults(func=_reload)
@@ -77,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(other action flags) and episode ends. Runs until Ctrl-C or --duration.",
         epilog=_ZENOH_NOTE, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(p)
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per event")
     p.set_defaults(func=_watch)
 
@@ -113,12 +114,24 @@ def _fleet(session: Any, run: str) -> Any:
         raise UserError(str(exc)) from None
 
 
+#: = asvnav.fleet.keys.MAX_VESSELS, the largest fleet (not imported: keys loads more).
+MAX_VESSELS = 4096
+
+
+def printable(text: object, limit: int) -> str:
+    """Text from the network made safe to print (asvnav.protocol.printable)."""
+    from asvnav.protocol import printable as escape
+
+    return escape(text, limit)
+
+
 def _cell(value: Any) -> str:
+    """A table cell; texts from the network are escaped (no terminal escapes) and cut."""
     if value is None:
         return "-"
     if isinstance(value, float):
         return f"{value:.1f}"
-    return str(value)
+    return printable(value, 64)
 
 
 def status_row(vid: int, body: dict[str, Any]) -> dict[str, Any]:
@@ -181,7 +194,7 @@ def _status(args: argparse.Namespace) -> int:
         if any(r["memory_resets"] is None or r["interventions"] is None for r in rows):
             print("('-': not reported by that vessel's runtime)")
         for m in missing:
-            print(f"vessel {m['vessel']} did not answer: {m['reason']}")
+            print(f"vessel {m['vessel']} did not answer: {printable(m['reason'], 300)}")
         if not rows and not missing:
             print(f"no vessel of run {args.run!r} found within {wait:g} s "
                   "(no liveliness token seen)")
@@ -243,10 +256,11 @@ def _reload(args: argparse.Namespace) -> int:
         for r in results:
             if r["accepted"]:
                 what = "now deciding with" if r["swapped"] else "already deciding with"
-                print(f"vessel {r['vessel']}: accepted, {what} model {r['model_id']}")
+                print(f"vessel {r['vessel']}: accepted, {what} model "
+                      f"{printable(r['model_id'], 80)}")
             else:
-                kept = f" (kept model {r['model_id']})" if r["model_id"] else ""
-                print(f"vessel {r['vessel']}: refused: {r['error']}{kept}")
+                kept = f" (kept model {printable(r['model_id'], 80)})" if r["model_id"] else ""
+                print(f"vessel {r['vessel']}: refused: {printable(r['error'], 300)}{kept}")
     return 0 if ok else 1
 
 
@@ -267,7 +281,8 @@ def _watch(args: argparse.Namespace) -> int:
             else:
                 stamp = time.strftime("%H:%M:%S", time.localtime(ev.t))
                 who = f"vessel {ev.vessel}" if ev.vessel is not None else "run"
-                print(f"{stamp} {ev.kind:<12} {who}: {ev.detail}", flush=True)
+                print(f"{stamp} {ev.kind:<12} {who}: {printable(ev.detail, 300)}",
+                      flush=True)
 
     stop_event = threading.Event()
     try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from asvnav.argtypes import (
+    int_in,
     non_negative_float,
     non_negative_int,
     output_file,
@@ -54,7 +55,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = g.add_parser("generate", help="generate scenarios with the reference rules",
                      description="Draw scenarios by seeded rejection sampling with the "
                      "reference rules, for a paper evaluation level or explicit counts.")
-    p.add_argument("--count", type=positive_int, default=1, help="number of scenarios")
+    from asvnav.sim.files import MAX_SCENARIOS_PER_FILE
+
+    p.add_argument("--count", type=int_in(1, MAX_SCENARIOS_PER_FILE), default=1,
+                   help=f"number of scenarios (at most {MAX_SCENARIOS_PER_FILE:,}, and no "
+                   "more than a file that asvnav reads holds: checked after the first one)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (>= 0)")
     p.add_argument("--level", type=int, choices=range(5), default=None,
                    help="paper evaluation level 0..4 (3+L vessels, 4+L vortices)")
@@ -91,8 +97,9 @@ def cmd_verify_trace(args: argparse.Namespace) -> int:
                 rep = verify_trace(tr, name, tol=args.tol)
             except KeyError as exc:
                 raise UserError(f"{name}: not a valid trace: missing field {exc}") from None
-            except (TypeError, ValueError, IndexError, ScenarioError) as exc:
-                raise UserError(f"{name}: not a valid trace: {exc}") from None
+            except (TypeError, ValueError, IndexError, OverflowError, AttributeError,
+                    ScenarioError) as exc:  # OverflowError: a number past int64 or float64
+                raise UserError(f"{name}: not a valid trace: {str(exc)[:300]}") from None
             ok = rep.ok(args.tol)
             failed += not ok
             print(f"{'ok  ' if ok else 'FAIL'} {name}: {rep.n_vessels} vessels, "
@@ -163,11 +170,20 @@ def cmd_generate(args: argparse.Namespace) -> int:
                   4 if args.vortices is None else args.vortices,
                   0 if args.n_obstacles is None else args.n_obstacles,
                   40.0 if args.min_start_goal is None else args.min_start_goal)
+    from tqdm import tqdm
+
+    from asvnav.sim.files import check_count_fits
+
     rng = np.random.default_rng(args.seed)
     try:
-        scs = [generate_scenario(rng, *counts, level=args.level) for _ in range(args.count)]
-    except (GenerationError, ValueError) as exc:
+        first = generate_scenario(rng, *counts, level=args.level)
+        check_count_fits(args.out, first, args.count, args.format)  # before the long part
+        scs = [first] + [generate_scenario(rng, *counts, level=args.level)
+                         for _ in tqdm(range(args.count - 1), desc="scenarios",
+                                       unit="scenario",
+                                       disable=args.no_progress or args.count < 200)]
+        save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
+    except (GenerationError, ValueError) as exc:  # ScenarioError too
         raise UserError(str(exc)) from None
-    save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
     print(f"wrote {len(scs)} scenario(s) to {args.out}")
     return 0

@@ -44,9 +44,12 @@ def split_index(spec: str) -> tuple[str, int | None]:
     if spec in BUILTIN_SETS:
         return spec, None
     head, sep, tail = spec.rpartition(":")
-    if sep and head and tail.lstrip("+-").isdigit() and not _exists(spec):
-        if not tail.isdigit():
-            raise ScenarioError(f"{spec}: bad scenario index {tail!r} (want 0, 1, ...)")
+    digits = tail.lstrip("+-")
+    # ASCII digits only: "²" is a digit to str.isdigit, and int() refuses it
+    if sep and head and digits.isascii() and digits.isdigit() and not _exists(spec):
+        if not tail.isdigit() or len(tail) > 12:
+            raise ScenarioError(f"{spec[:200]}: bad scenario index {tail[:20]!r} "
+                                "(want 0, 1, ...)")
         return head, int(tail)
     return spec, None
 
@@ -184,6 +187,25 @@ def load_scenario(spec: str | os.PathLike[str], index: int | None = None) -> Sce
     return scs[idx]
 
 
+def check_count_fits(path: str | os.PathLike[str], sample: Scenario, count: int,
+                     fmt: str = "asvnav") -> None:
+    """Refuse (ScenarioError) `count` scenarios like `sample` in one file at `path` if their
+    JSON would pass the readers' limits, estimated from `sample`'s own size with 10% to
+    spare (before generating them all). A .json.gz is bounded by its JSON text only; its
+    size on disk is checked when it is written."""
+    one = len(json.dumps(sample.to_asvnav_dict() if fmt == "asvnav"
+                         else sample.to_reference_dict())) + 2
+    estimate = int(one * count * 1.1)
+    limit = MAX_JSON_BYTES if Path(path).suffix == ".gz" else min(MAX_JSON_BYTES,
+                                                                  MAX_FILE_BYTES)
+    if estimate > limit:
+        raise ScenarioError(
+            f"{path}: {count:,} scenarios of about {one:,} bytes make about {estimate:,} "
+            f"bytes of JSON; asvnav reads at most {limit:,}: write at most "
+            f"{int(limit / (one * 1.1)):,} per file"
+            + ("" if Path(path).suffix == ".gz" else " (or a .json.gz)"))
+
+
 def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Scenario,
                    fmt: str = "asvnav") -> None:
     """Write scenarios as JSON ('.gz' suffix: gzip). fmt: 'asvnav' or 'reference'.
@@ -197,6 +219,14 @@ def save_scenarios(path: str | os.PathLike[str], scenarios: list[Scenario] | Sce
     dicts = [s.to_asvnav_dict() if fmt == "asvnav" else s.to_reference_dict() for s in items]
     payload = json.dumps(dicts[0] if single else dicts).encode()
     p = Path(path)
+    text_bytes = len(payload)
     if p.suffix == ".gz":
         payload = gzip.compress(payload, mtime=0)
+    # never write a file that load_scenarios would refuse
+    if text_bytes > MAX_JSON_BYTES or len(payload) > MAX_FILE_BYTES:
+        raise ScenarioError(
+            f"{p}: {len(items):,} scenarios make {text_bytes:,} bytes of JSON "
+            f"({len(payload):,} on disk); asvnav reads at most {MAX_JSON_BYTES:,} of JSON "
+            f"and {MAX_FILE_BYTES:,} on disk: write fewer per file"
+            + ("" if p.suffix == ".gz" else ", or a .json.gz"))
     write_bytes_atomic(p, payload)

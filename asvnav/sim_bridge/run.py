@@ -25,7 +25,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from asvnav.argtypes import non_negative_int, output_file, positive_float, positive_int
+from asvnav.argtypes import non_negative_int, output_file, positive_int, seconds
 from asvnav.errors import UserError
 from asvnav.paths import check_output_file
 from asvnav.sim_bridge.interrupt import INTERRUPTED, raise_if_interrupted
@@ -108,7 +108,7 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
                    help="run id (key space asvnav/<RUN>/; default run-<time>-<pid>)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="stepping mode (default lockstep)")
-    p.add_argument("--period", type=positive_float, default=0.5,
+    p.add_argument("--period", type=seconds, default=0.5,
                    help="realtime step period in seconds (default 0.5)")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--vessels-external", action="store_true",
@@ -119,9 +119,12 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--risk", default=None, help="IQN --policy: greedy, adaptive or phi")
     p.add_argument("--taus", choices=("random", "grid"), default=None,
                    help="IQN --policy quantile fractions")
-    p.add_argument("--action-timeout", type=positive_float, default=2.0, metavar="S",
+    from asvnav.policies.commands import add_shield_args
+
+    add_shield_args(p, "with --policy; external vessels set their own on `asvnav vessel`")
+    p.add_argument("--action-timeout", type=seconds, default=2.0, metavar="S",
                    help="lockstep: seconds to wait for a step's actions (default 2)")
-    p.add_argument("--start-timeout", type=positive_float, default=30.0, metavar="S",
+    p.add_argument("--start-timeout", type=seconds, default=30.0, metavar="S",
                    help="seconds to wait for every vessel to appear (default 30)")
     p.add_argument("--time-limit", type=positive_int, default=360,
                    help="steps of 0.5 s (default 360)")
@@ -205,6 +208,43 @@ def _text(value: Any) -> Any:
     from asvnav import protocol as P
 
     return P.printable(value, 300) if isinstance(value, str) else value
+
+
+#: The most of one vessel's status reply (JSON characters) that the log keeps whole; a
+#: vessel's own reply is a few kB (its model's metadata, 20 warnings of 300 characters).
+MAX_STATUS_LOGGED = 64 * 1024
+#: Model metadata entries kept per vessel, and characters per value.
+MAX_META_ENTRIES, MAX_META_VALUE = 64, 4096
+
+
+def vessel_meta_from_status(st: Any) -> dict[str, Any]:
+    """What the log keeps of a vessel's status reply (decoded JSON from the network): texts
+    printable and short, a pid only if it is one, the model metadata only as text to text,
+    and the whole reply only up to MAX_STATUS_LOGGED characters (else a note of its size)."""
+    from asvnav import protocol as P
+
+    st = st if isinstance(st, dict) else {}
+    pid = st.get("pid")
+    meta = st.get("model_metadata")
+    if not isinstance(meta, dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                             for k, v in meta.items()):
+        meta = {}
+    try:
+        size = len(json.dumps(st))
+    except (ValueError, TypeError, RecursionError):
+        size = -1
+    def text(key: str) -> str | None:  # a text field that is not a text is not kept
+        value = st.get(key)
+        return P.printable(value, 300) if isinstance(value, str) else None
+
+    return {"model_id": text("model_id") or "", "policy": text("policy"),
+            "host": text("host"),
+            "pid": pid if type(pid) is int and 0 < pid < 2**31 else None,
+            "model_path": text("model_path"),
+            "model_metadata": {P.printable(k, 100): P.printable(v, MAX_META_VALUE)
+                               for k, v in list(meta.items())[:MAX_META_ENTRIES]},
+            "status": st if 0 <= size <= MAX_STATUS_LOGGED else
+            {"dropped": f"a status reply of {size if size >= 0 else 'unknown'} characters"}}
 
 
 @dataclass
@@ -299,15 +339,8 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
             raise
         status = vessels.query_status()
         for i in range(scenario.n_vessels):
-            st = status.get(i, {})
-            # what the vessels say about themselves is logged, and printed by `replay`:
-            # texts are made printable and short (a model id cannot carry escapes)
-            vessel_meta[i] = {"model_id": _text(st.get("model_id", "")),
-                              "policy": _text(st.get("policy")),
-                              "host": _text(st.get("host")), "pid": st.get("pid"),
-                              "model_path": _text(st.get("model_path")),
-                              "model_metadata": st.get("model_metadata", {}),
-                              "status": st}
+            # what the vessels say about themselves is logged, and printed by `replay`
+            vessel_meta[i] = vessel_meta_from_status(status.get(i, {}))
     recorder = None
     if opts.out is not None:
         try:
@@ -393,11 +426,17 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         P.validate_run_id(run)
     except P.ProtocolError as exc:
         raise UserError(str(exc)) from None
+    from asvnav.policies.commands import policy_params, shield_options, shielded_policy
+
     if args.policy is None and (args.model or args.risk or args.taus):
         raise UserError("--model/--risk/--taus go with --policy")
-    from asvnav.policies.commands import policy_params
-
-    params: dict[str, Any] = policy_params(args, args.policy) if args.policy else {}
+    if args.policy is None and shield_options(args):
+        raise UserError(f"{', '.join(shield_options(args))}: only with --policy (an "
+                        "external vessel's safety layer is set on its own `asvnav vessel`)")
+    params: dict[str, Any] = {}
+    if args.policy:
+        args.policy, params = shielded_policy(args, args.policy,
+                                              policy_params(args, args.policy))
     out = Path(args.out) if args.out else check_output_file(Path("out") / f"{run}.mcap")
     opts = BridgeOptions(
         run=run, out=out, mode=args.mode, time_limit=args.time_limit,

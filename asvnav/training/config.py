@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import json
 import math
@@ -162,6 +163,15 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
     return tuple(stages)
 
 
+#: Upper bounds of sizes (a replay buffer of 10^8 transitions is tens of GB).
+LIMITS = {"buffer_size": 10**8, "n_envs": 4096, "batch_size": 65536, "n_quantiles": 1024,
+          "n_target_quantiles": 1024, "n_action_quantiles": 1024}
+#: The largest start-goal distance asked of the scenario generator (m): the world is
+#: 50 m x 50 m, so its diagonal (70.7 m) bounds it; whether a distance can be met with a
+#: stage's vessels and obstacles is checked by generating (`check_generation`).
+MAX_START_GOAL = 70.0
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Check ranges and choices; raise ValueError naming the field. Returns cfg."""
     for f in dataclasses.fields(cfg):
@@ -181,6 +191,15 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    for name in ("seed", "eval_seed"):  # numpy's seeds are non-negative
+        if not 0 <= getattr(cfg, name) < 2**63:
+            raise ValueError(f"{name} must be in 0..2**63-1, got {getattr(cfg, name)}")
+    for name, most in LIMITS.items():  # what one host can hold
+        if getattr(cfg, name) > most:
+            raise ValueError(f"{name} must be <= {most:,}, got {getattr(cfg, name):,}")
+    if not 0.0 <= cfg.eval_min_start_goal <= MAX_START_GOAL:
+        raise ValueError(f"eval_min_start_goal must be in [0, {MAX_START_GOAL:g}] m, got "
+                         f"{cfg.eval_min_start_goal}")
     for name in ("learning_starts", "eval_per_stage"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -204,6 +223,35 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def check_generation(cfg: TrainConfig) -> None:
+    """Generate one scenario of every stage and of the evaluation set, so that a stage the
+    generator cannot make (a start-goal distance too long for the world) is a ValueError
+    before a run starts, not a GenerationError inside it. About 30 ms per stage; the answer
+    is remembered per schedule (a sweep's grid points mostly share theirs). One draw per
+    stage: a distance that the generator meets only now and then may still fail later."""
+    _check_generation(cfg.schedule, cfg.total_steps,
+                      cfg.eval_min_start_goal if cfg.eval_per_stage else None)
+
+
+@functools.lru_cache(maxsize=256)
+def _check_generation(schedule: str, total_steps: int, eval_min_start_goal: float | None
+                      ) -> None:
+    from asvnav.sim.generate import GenerationError, generate_for_stage, generate_scenario
+
+    for k, st in enumerate(resolve_schedule(schedule, total_steps)):
+        try:
+            generate_for_stage(k, st)
+        except GenerationError as exc:
+            raise ValueError(f"schedule stage {k + 1}: {exc}") from None
+        if eval_min_start_goal is not None:
+            try:
+                generate_scenario(k, st.n_vessels, st.n_cores, st.n_obstacles,
+                                  eval_min_start_goal)
+            except GenerationError as exc:
+                raise ValueError(f"eval_min_start_goal {eval_min_start_goal:g} with the "
+                                 f"vessels of schedule stage {k + 1}: {exc}") from None
+
+
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:
     """The config as a JSON-ready dict (field order)."""
     return dataclasses.asdict(cfg)
@@ -220,7 +268,11 @@ def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
     for name, value in d.items():
         t = hints[name]
         if t is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:
+                raise ValueError(f"{source}: {name} is too large ({str(value)[:20]}...)") \
+                    from None
         if not isinstance(value, t) or (t is int and isinstance(value, bool)):
             raise ValueError(f"{source}: {name} should be {t.__name__}, got {value!r}")
         values[name] = value

@@ -49,12 +49,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError
+from asvnav.paths import read_json_lines
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
 from asvnav.sim.layout import N_ACTIONS
 from asvnav.sim.scenario import from_asvnav_dict
-from asvnav.training.checkpoint import compute_config_hash, load_checkpoint, save_checkpoint
+from asvnav.training.checkpoint import (
+    compute_config_hash,
+    load_checkpoint,
+    save_checkpoint,
+    state_dict_mismatch,
+)
 from asvnav.training.config import (
     TrainConfig,
     learning_dict,
@@ -424,7 +430,11 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         if init["algo"] != cfg.algo:
             raise UserError(f"{cfg.init_from}: a {init['algo']} checkpoint cannot start a "
                             f"{cfg.algo} run")
-        q_net.load_state_dict(init["model"])
+        try:
+            q_net.load_state_dict(init["model"])
+        except RuntimeError as exc:  # another network's shapes
+            raise UserError(f"{cfg.init_from}: its weights do not fit the {cfg.algo} network "
+                            f"of this run: {state_dict_mismatch(exc)}") from None
     target_net = build_network(cfg.algo).to(device)
     target_net.load_state_dict(q_net.state_dict())
     optimizer = torch.optim.Adam(q_net.parameters(), lr=cfg.learning_rate, fused=True)
@@ -753,11 +763,9 @@ def _truncate_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
     keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line).get("step", 0) <= step:
-                keep.append(line)
-        except json.JSONDecodeError:
-            continue
+    for line, row in read_json_lines(path):  # a line that is not a JSON object goes
+        at = row.get("step", 0)
+        if isinstance(at, int | float) and not isinstance(at, bool) and at <= step:
+            keep.append(line)
     path.write_text("".join(k + "\n" for k in keep))
 
