@@ -18,19 +18,11 @@ MAX_RESULTS_BYTES = 256 << 20
 
 
 def read_results(path: Path) -> dict[str, Any]:
-    """A results.json read back: a regular file of bounded size holding a JSON object (a
-    FIFO is never opened for reading). Raises UserError."""
-    from asvnav.paths import FileRefused, read_regular_file
+    """A results.json read back (asvnav.paths.read_json_object: a FIFO is never opened for
+    reading, and the file must be a JSON object of at most MAX_RESULTS_BYTES)."""
+    from asvnav.paths import read_json_object
 
-    try:
-        results = json.loads(read_regular_file(path, MAX_RESULTS_BYTES))
-    except FileRefused as exc:
-        raise UserError(f"{path}: cannot read results ({exc})") from None
-    except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep
-        raise UserError(f"{path}: cannot read results ({str(exc)[:200]})") from None
-    if not isinstance(results, dict):
-        raise UserError(f"{path}: cannot read results (not a JSON object)")
-    return results
+    return read_json_object(path, MAX_RESULTS_BYTES)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
