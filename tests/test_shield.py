@@ -4,6 +4,7 @@ neutrality when nothing is near, and the policy registry's '+shield' names."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -244,6 +245,22 @@ def test_the_safety_commands_help_states_the_layers_defaults():
     choices = next(a.choices for a in parser._subparsers._group_actions[0].choices[  # type: ignore[union-attr]
         "safety"]._actions if a.dest == "shield_current")
     assert tuple(choices) == CURRENT_MODELS
+    # and every --shield-<name> help that states a default states the layer's own
+    from asvnav.policies.commands import SHIELD_OPTIONS, add_shield_args
+
+    p = argparse.ArgumentParser()
+    add_shield_args(p)
+    helps = {a.dest: a.help for a in p._actions if a.dest.startswith("shield_")}
+    assert sorted(helps) == sorted(f"shield_{k}" for k in SHIELD_OPTIONS)
+    stated = 0
+    for k in SHIELD_OPTIONS:
+        m = re.search(r"\(default (\S+?)[:)]", helps[f"shield_{k}"] or "")
+        if m and k in d:
+            default = d[k].default
+            assert m.group(1) == (f"{default:.1f}" if isinstance(default, float)
+                                  else str(default)), k
+            stated += 1
+    assert stated == 4  # horizon, margin, margin per current, current
 
 
 def test_values_the_protocol_accepts_never_break_the_layer():

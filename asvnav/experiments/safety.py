@@ -28,6 +28,7 @@ from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_
 from asvnav.errors import UserError
 from asvnav.experiments.stats import paired_over_seeds
 from asvnav.paths import atomic_path, read_document, write_bytes_atomic
+from asvnav.policies.commands import SHIELD_OPTIONS, add_shield_args, shield_options
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
 #: Settings of the safety layer beyond its defaults (which were chosen on the validation
@@ -65,19 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scenario files to run instead of the paper's sets (validation)")
     p.add_argument("--levels", type=non_negative_int, nargs="+", default=None, metavar="L",
                    help="only these levels")
-    p.add_argument("--shield-horizon", type=float, default=None, metavar="S",
-                   help="the layer's prediction horizon (s)")
-    p.add_argument("--shield-margin", type=float, default=None, metavar="M",
-                   help="the clearance an action must keep (m)")
-    p.add_argument("--shield-margin-per-current", type=float, default=None, metavar="T",
-                   help="extra clearance per m/s of measured current (s)")
-    p.add_argument("--shield-current", default=None, metavar="MODEL",
-                   choices=("constant", "linear", "vortex", "learned", "linear+learned"),
-                   help="the layer's current model: constant, linear, vortex, learned or "
-                   "linear+learned")
-    p.add_argument("--shield-current-model", default=None, metavar="FILE",
-                   help="the learned current predictor's file (default: the shipped "
-                   "models/current-grid.npz)")
+    add_shield_args(p, "of the +shield methods", flag=False)
     p.add_argument("--workers", type=positive_int, default=None,
                    help="processes (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -96,7 +85,7 @@ def _method_params(name: str, args: argparse.Namespace) -> dict[str, Any]:
     if not name.endswith("+shield"):
         return {}
     params = dict(SHIELD_DEFAULTS)
-    for key in ("horizon", "margin", "margin_per_current", "current", "current_model"):
+    for key in SHIELD_OPTIONS:
         value = getattr(args, f"shield_{key}", None)
         if value is not None:
             params[f"shield_{key}"] = value
@@ -411,9 +400,7 @@ def _cmd_safety(args: argparse.Namespace) -> int:
         if args.scenarios and len(sets) < len(args.scenarios):  # the report names sets so
             raise UserError("--scenarios: two files have the same name; the report names "
                             "each set by its file name, so give files of distinct names")
-        given = [f"--shield-{k.replace('_', '-')}" for k in (
-            "horizon", "margin", "margin_per_current", "current", "current_model")
-            if getattr(args, f"shield_{k}", None) is not None]
+        given = shield_options(args)
         if given and not any(m.endswith("+shield") for m in args.methods):
             raise UserError(f"{', '.join(given)}: only with a +shield method in --methods")
         methods = {m: _method_params(m, args) for m in args.methods}

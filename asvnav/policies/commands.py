@@ -62,14 +62,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 SHIELD_OPTIONS = ("horizon", "margin", "margin_per_current", "current", "current_model")
 
 
-def add_shield_args(p: argparse.ArgumentParser, note: str = "") -> None:
-    """--shield and its parameters (see asvnav.policies.shield); note: added to the group's
-    title (when the options apply)."""
+def add_shield_args(p: argparse.ArgumentParser, note: str = "", flag: bool = True) -> None:
+    """--shield (unless not `flag`) and its parameters (see asvnav.policies.shield); note:
+    added to the group's title (when the options apply)."""
     g = p.add_argument_group("safety layer (asvnav.policies.shield)" +
                              (f"; {note}" if note else ""))
-    g.add_argument("--shield", action="store_true",
-                   help="put the policy behind the safety layer (same as the policy name "
-                   "with '+shield')")
+    if flag:
+        g.add_argument("--shield", action="store_true",
+                       help="put the policy behind the safety layer (same as the policy "
+                       "name with '+shield')")
     g.add_argument("--shield-horizon", type=float, default=None, metavar="S",
                    help="prediction horizon in seconds (default 4.0)")
     g.add_argument("--shield-margin", type=float, default=None, metavar="M",

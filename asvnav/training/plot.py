@@ -9,7 +9,6 @@ evaluation step the mean and standard error are over the runs that reached that 
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from asvnav.errors import UserError
-from asvnav.paths import FileRefused, atomic_path, read_regular_file
+from asvnav.paths import atomic_path, read_json_lines, read_json_object
 from asvnav.training.config import resolve_schedule
 
 COLORS = {"iqn": "tab:blue", "dqn": "tab:orange"}
@@ -47,14 +46,6 @@ class RunCurves:
 MAX_CONFIG_BYTES, MAX_METRICS_BYTES = 1 << 20, 512 << 20
 
 
-def _read(path: Path, max_bytes: int) -> str:
-    """A run file's text (a FIFO or device is never read; bad UTF-8 is replaced)."""
-    try:
-        return read_regular_file(path, max_bytes).decode("utf-8", errors="replace")
-    except FileRefused as exc:
-        raise UserError(f"{path}: {exc}") from None
-
-
 def load_run(path: str | Path) -> RunCurves:
     """Read a run directory's config.json and metrics.jsonl. Raises UserError.
 
@@ -63,10 +54,10 @@ def load_run(path: str | Path) -> RunCurves:
     path = Path(path)
     if not path.is_dir():
         raise UserError(f"{path}: no such run directory")
+    cfg = read_json_object(path / "config.json", MAX_CONFIG_BYTES)
     try:
-        cfg = json.loads(_read(path / "config.json", MAX_CONFIG_BYTES))
         algo, seed = str(cfg["algo"]), int(cfg.get("seed", 0))
-    except (ValueError, KeyError, TypeError, OverflowError, RecursionError) as exc:
+    except (ValueError, KeyError, TypeError, OverflowError) as exc:
         raise UserError(f"{path}: unreadable config.json ({str(exc)[:200]})") from None
     try:
         stages = resolve_schedule(str(cfg["schedule"]), int(cfg["total_steps"]))
@@ -74,12 +65,8 @@ def load_run(path: str | Path) -> RunCurves:
     except (KeyError, ValueError, TypeError, OverflowError):
         stage_ends = []
     rows: dict[int, dict] = {}
-    for line in _read(path / "metrics.jsonl", MAX_METRICS_BYTES).splitlines():
-        try:
-            row = json.loads(line)
-        except (ValueError, RecursionError):
-            continue  # a line cut short by a crash
-        if not isinstance(row, dict) or METRICS[0][0] not in row:
+    for _, row in read_json_lines(path / "metrics.jsonl", MAX_METRICS_BYTES):
+        if METRICS[0][0] not in row:
             continue
         step = row.get("step")
         if type(step) is int and 0 <= step < 2**62:
