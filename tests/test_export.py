@@ -546,6 +546,8 @@ def test_import_refuses_wrong_weights(tmp_path: Path) -> None:
     ('{"hidden_dimension": 1' + "0" * 30 + "}", "'hidden_dimension' must be 1 to 4096"),
     ('{"static_feature_dimension": -1}', "'static_feature_dimension' must be 1 to 4096"),
     ('{"hidden_dimension": 156.0}', "must be an integer"),
+    ("[1, 2]", "unreadable constructor params: .*expected a JSON object"),
+    ("{" + '"a": 1, ' * 200_000 + "}", "unreadable constructor params: .*bytes"),  # > 1 MiB
 ])
 def test_import_refuses_hostile_constructor_params(tmp_path: Path, text: str,
                                                    match: str) -> None:
@@ -555,6 +557,21 @@ def test_import_refuses_hostile_constructor_params(tmp_path: Path, text: str,
     shutil.copytree(REF / "IQN", d)
     (d / "constructor_params.json").write_text(text)
     with pytest.raises(ExportError, match=match):
+        import_reference(d, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_import_refuses_weights_past_the_checkpoint_limit(tmp_path: Path) -> None:
+    """A weights file over 1 GiB (sparse here) is refused by its size, before torch reads
+    it whole; no model file is written."""
+    from asvnav.training.checkpoint import MAX_CHECKPOINT_BYTES
+
+    d = tmp_path / "ref"
+    shutil.copytree(REF / "IQN", d)
+    with open(d / "network_params.pth", "r+b") as f:
+        f.truncate(MAX_CHECKPOINT_BYTES + 1)
+    with pytest.raises(ExportError, match=r"network_params.pth: 1,073,741,825 bytes; a "
+                       r"state_dict may have at most 1,073,741,824"):
         import_reference(d, tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
 

@@ -14,15 +14,15 @@ greedy actions. The check runs before the file is moved into place.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from asvnav.errors import UserError
 from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
-from asvnav.paths import FileRefused, read_regular_file
+from asvnav.paths import read_json_object
 from asvnav.policies.learned import OnnxModel
 from asvnav.training.checkpoint import (
     MAX_CHECKPOINT_BYTES,
@@ -69,14 +69,9 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     weights path, params path)."""
     weights, params_path = find_reference_files(directory)
     try:
-        params = json.loads(read_regular_file(params_path, 1 << 20))
-    except FileRefused as exc:
-        raise ExportError(f"{params_path}: unreadable constructor params: {exc}") from None
-    except (ValueError, RecursionError) as exc:
-        raise ExportError(f"{params_path}: unreadable constructor params: "
-                          f"{str(exc)[:200]}") from None
-    if not isinstance(params, dict):
-        raise ExportError(f"{params_path}: constructor params must be a JSON object")
+        params = read_json_object(params_path)
+    except UserError as exc:
+        raise ExportError(f"unreadable constructor params: {exc}") from None
     layout_keys = ("self_dimension", "static_dimension", "dynamic_dimension", "action_size")
     mismatched = {
         k: params[k] for k in layout_keys if k in params and params[k] != DEFAULT_NET_PARAMS[k]
