@@ -597,6 +597,30 @@ def test_report_only_reads_format_1_and_keeps_the_safety_block(run, tmp_path):
         assert (old_out / "figures" / F.FIGURE_FILES[fig]).is_file()
 
 
+def test_docs_written_through_a_symlink_keep_the_link(run, tmp_path):
+    """A --docs target that is a symlink (a docs tree kept elsewhere): the file it points
+    to is rewritten, and the link stays a link; figures are copied whole, with no
+    temporary file left."""
+    from asvnav.experiments.safety import BEGIN, END, write_block
+
+    results, out, _ = run
+    real = tmp_path / "elsewhere" / "results.md"
+    real.parent.mkdir()
+    real.write_text("stale report\n")
+    docs = tmp_path / "docs" / "results.md"
+    docs.parent.mkdir()
+    docs.symlink_to(real)
+    assert main(["experiment", "--report-only", "--out", str(out), "--docs", str(docs)]) == 0
+    assert docs.is_symlink() and docs.resolve() == real
+    assert "stale report" not in real.read_text() and "# Results" in real.read_text()
+    write_block(docs, BEGIN + "safety" + END)
+    assert docs.is_symlink() and real.read_text().endswith(BEGIN + "safety" + END + "\n")
+    figures = sorted(p.name for p in (docs.parent / "figures").iterdir())
+    assert figures == sorted(F.FIGURE_FILES[f] for f in ("fig4", "fig5", "fig6"))
+    assert sorted(p.name for p in docs.parent.iterdir()) == ["figures", "results.md"]
+    assert sorted(p.name for p in real.parent.iterdir()) == ["results.md"]
+
+
 def test_bad_seeds_are_one_line_errors(tmp_path, capsys):
     from asvnav.experiments.protocol import check_seeds
 

@@ -158,7 +158,7 @@ def test_summary(good):
         assert f"vessel {i}: {v['outcome']:<9} time {v['time']:6.1f} s" in summary_text(log)
 
 
-def test_render_png_and_gif(tmp_path):
+def test_render_png_and_gif(tmp_path, monkeypatch):
     from asvnav.sim_bridge.replay import render_gif, render_png
     from asvnav.sim_bridge.run import BridgeOptions, run_bridge
 
@@ -178,6 +178,26 @@ def test_render_png_and_gif(tmp_path):
         im.seek(0)
         first = np.asarray(im.convert("RGB"))
     assert (frame != first).any(), "the vessels move between the first and the last frame"
+    # a render that fails half way (here: the last frame) leaves the old GIF whole, and no
+    # temporary file
+    from matplotlib.animation import PillowWriter
+
+    before = gif.read_bytes()
+    calls = {"n": 0}
+    grab = PillowWriter.grab_frame
+
+    def failing_grab(self, **kw):
+        calls["n"] += 1
+        if calls["n"] == 13:
+            raise OSError("disk full")
+        return grab(self, **kw)
+
+    monkeypatch.setattr(PillowWriter, "grab_frame", failing_grab)
+    with pytest.raises(OSError, match="disk full"):
+        render_gif(log, gif)
+    monkeypatch.undo()
+    assert calls["n"] == 13 and gif.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["short.mcap", "t.gif", "t.png"]
     res = asvnav("replay", str(short), "--render", str(tmp_path / "t.bmp"))
     assert res.returncode == 2 and ".png or .gif" in res.stderr
 

@@ -18,7 +18,6 @@ the Markdown file is kept.
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +33,7 @@ from asvnav.experiments.protocol import (
     seed_runs,
 )
 from asvnav.experiments.stats import paired_over_seeds, sign_test_p
-from asvnav.paths import read_document, write_bytes_atomic
+from asvnav.paths import copy_file_atomic, read_document, write_bytes_atomic
 
 __all__ = ["compare", "paired", "render", "sign_test_p", "targets", "write_report"]
 
@@ -381,7 +380,7 @@ def write_report(results: dict[str, Any], figures: dict[str, Any], figures_dir: 
     dest.mkdir(parents=True, exist_ok=True)
     for name, file in FIGURE_FILES.items():
         if "file" in figures.get(name, {}):
-            shutil.copyfile(figures_dir / file, dest / file)
+            copy_file_atomic(figures_dir / file, dest / file)
         else:
             (dest / file).unlink(missing_ok=True)
     text = render(results, figures, command) + "\n"

@@ -27,7 +27,7 @@ import numpy as np
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
 from asvnav.errors import UserError
 from asvnav.experiments.stats import paired_over_seeds
-from asvnav.paths import atomic_path, read_document, write_bytes_atomic
+from asvnav.paths import atomic_path, copy_file_atomic, read_document, write_bytes_atomic
 from asvnav.policies.commands import SHIELD_OPTIONS, add_shield_args, shield_options
 
 BEGIN, END = "<!-- safety:begin -->", "<!-- safety:end -->"
@@ -379,7 +379,6 @@ def cmd_safety(args: argparse.Namespace) -> int:
 def _cmd_safety(args: argparse.Namespace) -> int:
     import importlib.util
     import shlex
-    import shutil
     import sys
 
     if importlib.util.find_spec("matplotlib") is None:
@@ -416,7 +415,7 @@ def _cmd_safety(args: argparse.Namespace) -> int:
         md = Path(args.docs)
         dest = md.parent / "figures" / "safety_success.png"
         dest.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(png, dest)
+        copy_file_atomic(png, dest)
         draw_decision(md.parent / "figures" / "safety_decision.png")
         figure = "figures/safety_success.png"
     block = render(results, command, figure)

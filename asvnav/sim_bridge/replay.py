@@ -1111,7 +1111,9 @@ def render_gif(run: RunLog, out: str | os.PathLike[str], fps: int = 10,
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(out, writer=PillowWriter(fps=fps))
-    plt.close(fig)
+    try:
+        with atomic_path(out, suffix=".tmp.gif") as tmp:  # never half a GIF
+            anim.save(tmp, writer=PillowWriter(fps=fps))
+    finally:
+        plt.close(fig)
     return out
