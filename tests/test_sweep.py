@@ -225,6 +225,103 @@ def test_fuzz_seeds(items: list) -> None:
     assert len(seeds) == len(set(seeds)) and all(0 <= s < 2**31 for s in seeds)
 
 
+# ------------------------------------------------- a seed's damaged files, at a restart
+
+#: Lines a crash, a full disk or another program may leave in a metrics.jsonl.
+_METRIC_LINES = st.sampled_from([
+    '{"event": "task", "sweep_id": "s1", "pid": 3}', '{"event": "task", "sweep_id": "s2"}',
+    '{"event": "task", "sweep_id": "s1"', '{"step": 300, "train/loss": 1.0}', "[1, 2]",
+    '"task"', "null", "[" * 5000, '{"event": "task", "sweep_id": ["s1"]}',
+    '{"event": "task", "sweep_id": "s1", "ray_attempt": 1' + "0" * 30 + "}",
+    '{"step": 1e999}', '{"event": "eval", "step": 600}', "\x00\x01",
+    '{"event": "task", "sweep_id": "s1", "x": "\ud800"}',
+]) | st.text(max_size=20)
+
+
+def _task_lines_of(text: str) -> list[dict]:
+    """The oracle: the lines of `text` that are JSON objects with event "task"."""
+    out = []
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(row, dict) and row.get("event") == "task":
+            out.append(row)
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(lines=st.lists(_METRIC_LINES, max_size=8), raw=st.binary(max_size=12))
+def test_fuzz_a_seed_restarting_over_a_damaged_metrics_file(tmp_path_factory, lines,
+                                                            raw) -> None:
+    """A seed that died before its first checkpoint starts over: of any metrics.jsonl, only
+    its task lines are kept, and the next start is numbered among this sweep's."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare, _record_task
+
+    run = tmp_path_factory.mktemp("seed")
+    cfg = C.from_dict({**TINY, "seed": 0})
+    C.save_json(cfg, run / "config.json")
+    text = "\n".join(lines).encode("utf-8", "surrogatepass") + b"\n" + raw
+    (run / "metrics.jsonl").write_bytes(text)
+    want = _task_lines_of(text.decode("utf-8", errors="replace"))
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run), sweep_id="s1")
+    assert _prepare(job, cfg) == (False, 0)  # no checkpoint: start over
+    assert not (run / "config.json").exists()
+    kept = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert kept == want
+    attempt = _record_task(job, 0, False)
+    assert attempt == 1 + sum(r.get("sweep_id") == "s1" for r in want)
+    assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["attempt"] == \
+        attempt
+
+
+def test_a_seed_with_a_fifo_for_its_files_is_a_user_error(tmp_path) -> None:
+    """A FIFO in place of a seed's config.json or metrics.jsonl is refused at once (an
+    open() of it would block the worker for ever)."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare, _record_task
+
+    cfg = C.from_dict({**TINY, "seed": 0})
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(tmp_path))
+    os.mkfifo(tmp_path / "config.json")
+    with pytest.raises(UserError, match="config.json: not a regular file"):
+        _prepare(job, cfg)
+    os.unlink(tmp_path / "config.json")
+    os.mkfifo(tmp_path / "metrics.jsonl")
+    with pytest.raises(UserError, match="metrics.jsonl: not a regular file"):
+        _record_task(job, 0, False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lines=st.lists(_METRIC_LINES | st.builds(
+    lambda s: json.dumps({"step": s, "eval/success_rate": 0.5}),
+    st.one_of(st.integers(-10, 3000), st.floats(allow_nan=True), st.booleans()))),
+    step=st.integers(0, 2000))
+def test_fuzz_resume_truncates_any_metrics_file(tmp_path_factory, lines, step) -> None:
+    """A resume from `step` keeps exactly the metrics lines that are JSON objects logged at
+    or before it (a line without a step counts as step 0), whatever else the file holds."""
+    from asvnav.training.trainer import _truncate_metrics
+
+    path = tmp_path_factory.mktemp("resume") / "metrics.jsonl"
+    path.write_bytes("\n".join(lines).encode("utf-8", "surrogatepass"))
+    want = []
+    for line in path.read_bytes().decode("utf-8", errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if not isinstance(row, dict):
+            continue
+        at = row.get("step", 0)
+        if type(at) in (int, float) and at <= step:  # NaN is never <= step
+            want.append(row)
+    _truncate_metrics(path, step)
+    got = [json.loads(x) for x in path.read_text().splitlines()]
+    assert got == want
+
+
 # ------------------------------------------------------------------ the executor seam
 
 
