@@ -150,7 +150,7 @@ def test_demo_exit_code_when_the_episode_fails(tmp_path: Path) -> None:
 def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
     parsers = _all_parsers()
     for name in ("asvnav train", "asvnav evaluate", "asvnav experiment",
-                 "asvnav sim generate"):
+                 "asvnav sim generate", "asvnav safety", "asvnav sim run", "asvnav demo"):
         assert "--no-progress" in _options(parsers[name]), name
     cmd = [sys.executable, "-m", "asvnav", "evaluate", "--scenarios", "paper:no-obstacles",
            "--limit", "2", "--policy", "apf", "--workers", "1", "--time-limit", "3"]
@@ -162,6 +162,48 @@ def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
                            capture_output=True, text=True)
     assert quiet.returncode == 0, quiet.stderr
     assert "evaluate apf" not in quiet.stderr
+
+
+def test_sim_run_draws_its_step_bar_on_a_terminal_only(tmp_path: Path) -> None:
+    """`sim run` (and `demo`, through the same options) draws a bar of the episode's steps
+    when stderr is a terminal (a pty here), none with --no-progress, and none into a pipe
+    or a log file."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    def run(extra: list[str], tty: bool) -> str:
+        cmd = [sys.executable, "-m", "asvnav", "sim", "run", "--level", "1", "--seed", "3",
+               "--policy", "apf", "--time-limit", "40", "--run", "bar-test", "--overwrite",
+               "--out", str(tmp_path / "r.mcap"), *extra]
+        if not tty:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            assert res.returncode == 0, res.stderr
+            return res.stderr
+        master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=slave)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: the child closed its end
+                break
+            if not data:
+                break
+            chunks.append(data)
+        os.close(master)
+        assert proc.wait(timeout=300) == 0
+        return b"".join(chunks).decode("utf-8", errors="replace")
+
+    bar = re.compile(r"bar-test: +\d+%\|.*\| *\d+/40 ")
+    assert bar.search(run([], tty=True))
+    assert not bar.search(run(["--no-progress"], tty=True))
+    assert "bar-test:" not in run([], tty=False)
 
 
 def test_publications_carry_zenoh_encodings(tmp_path: Path) -> None:

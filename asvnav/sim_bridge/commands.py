@@ -260,7 +260,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
                          scenario_spec=args.scenario, overwrite=args.overwrite,
-                         zenoh={})
+                         zenoh={}, progress=not args.no_progress)
     t0 = time.perf_counter()
     fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
     session: Any = None

@@ -295,12 +295,14 @@ def _recording(recorder: RunRecorder, step: int, ids: list[int], obs: np.ndarray
 def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder | None = None,
                 *, mode: str = "lockstep", time_limit: int = EVAL_TIME_LIMIT,
                 action_timeout: float = 2.0, period: float = 0.5,
-                index: int = 0, profile: StepProfile | None = None) -> EpisodeResult:
+                index: int = 0, profile: StepProfile | None = None,
+                on_step: Callable[[int, int], None] | None = None) -> EpisodeResult:
     """Run one episode of `scenario` with decisions from `source`; log it to `recorder`.
 
     mode: "lockstep" or "realtime"; action_timeout: lockstep deadline per step (s); period:
     realtime step period (s); index: the record's "index"; profile: sums each step's phase
-    times there (a source with a `profile` attribute marks its own phases).
+    times there (a source with a `profile` attribute marks its own phases); on_step: called
+    after each step with (steps done, vessels still active), e.g. for a progress bar.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -310,7 +312,7 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
     sys.setswitchinterval(SWITCH_INTERVAL)
     try:
         return _run_episode(scenario, source, recorder, mode, time_limit, action_timeout,
-                            period, index, profile)
+                            period, index, profile, on_step)
     finally:
         sys.setswitchinterval(old_switch)
         if hasattr(source, "profile"):
@@ -319,7 +321,8 @@ def run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder 
 
 def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder | None,
                  mode: str, time_limit: int, action_timeout: float, period: float,
-                 index: int, prof: StepProfile | None) -> EpisodeResult:
+                 index: int, prof: StepProfile | None,
+                 on_step: Callable[[int, int], None] | None = None) -> EpisodeResult:
     n = scenario.n_vessels
     sim = BatchSim(1, max_vessels=n, max_cores=max(1, scenario.n_cores),
                    max_obstacles=max(1, scenario.n_obstacles), time_limit=time_limit)
@@ -426,6 +429,8 @@ def _run_episode(scenario: Scenario, source: ActionSource, recorder: RunRecorder
             prof.mark(BOOKKEEP)
         result.step_times.append(time.perf_counter() - t_step)
         result.step_vessels.append(len(ids))
+        if on_step is not None:
+            on_step(step, len(ids) - len(ended))
     flush_pending()
     for ev in source.events():  # what arrived during the last step (refused actions...)
         if recorder is not None:

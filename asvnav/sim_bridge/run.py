@@ -142,7 +142,9 @@ def register_sim_run(sub: argparse._SubParsersAction) -> None:
 
 
 def add_log_args(p: argparse.ArgumentParser) -> None:
-    """--overwrite and --foxglove (shared by `sim run` and `demo`)."""
+    """--overwrite, --foxglove and --no-progress (shared by `sim run` and `demo`)."""
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar of the steps (it is drawn only on a terminal)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing MCAP file (default: refuse to start)")
     p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None,
@@ -269,6 +271,8 @@ class BridgeOptions:
     """Replace an existing log file (otherwise the run refuses to start)."""
     live: Any = None
     """A recorder LiveSink (asvnav.sim_bridge.foxglove.LiveServer) or None."""
+    progress: bool = False
+    """A progress bar of the episode's steps on stderr (drawn only if it is a terminal)."""
 
     def config(self) -> dict[str, Any]:
         """The resolved configuration written to the MCAP file."""
@@ -354,10 +358,19 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
             if vessels is not None:
                 vessels.close()
             raise UserError(str(exc)) from None
+    from tqdm import tqdm
+
+    bar = tqdm(total=opts.time_limit, unit="step", desc=opts.run[:40], leave=False,
+               disable=None if opts.progress else True)  # None: only on a terminal
+
+    def on_step(step: int, active: int) -> None:
+        bar.update(step - bar.n)
+        bar.set_postfix_str(f"{active}/{scenario.n_vessels} vessels under way", refresh=False)
+
     try:
         result = run_episode(scenario, source, recorder, mode=opts.mode,
                              time_limit=opts.time_limit, action_timeout=opts.action_timeout,
-                             period=opts.period, index=opts.index)
+                             period=opts.period, index=opts.index, on_step=on_step)
     except BaseException as exc:
         if recorder is not None:  # SIGINT/SIGTERM arrive as KeyboardInterrupt: finish the file
             recorder.close("interrupted (signal)" if isinstance(exc, KeyboardInterrupt)
@@ -369,6 +382,7 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
                 log.debug("could not publish the episode end: %s", exc)
         raise
     finally:
+        bar.close()
         if vessels is not None:
             vessels.close()
         if token is not None:
@@ -443,7 +457,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,
         period=args.period, flush_every=args.flush_every, policy=args.policy,
         policy_params=params, index=index, scenario_spec=spec,
-        zenoh={}, overwrite=args.overwrite)
+        zenoh={}, overwrite=args.overwrite, progress=not args.no_progress)
     config = None
     if args.policy is None:
         from asvnav.zenoh_session import effective_settings
