@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from asvnav import BLAS_THREADS_DEFAULT, __version__, lifeline
+from asvnav import BLAS_THREADS_DEFAULT, __version__, lifeline, paths
 from asvnav.errors import UserError
 
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
@@ -127,7 +127,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"asvnav: error: {exc}", file=sys.stderr)
         return 1
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    paths.forget_created_dirs()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a bad argument after an --out that made its directories
+        if exc.code:
+            paths.remove_created_dirs()
+        raise
+    try:
+        rc = _run(parser, args)
+    except BaseException:
+        paths.remove_created_dirs()
+        raise
+    if rc != 0:  # a failed command leaves no empty directory it made for its output
+        paths.remove_created_dirs()
+    return rc
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     verbosity = args.verbose + getattr(args, "verbose_sub", 0)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(verbosity, 2),

@@ -51,14 +51,39 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+#: Directories that the output checks created in this command, outermost first (see
+#: remove_created_dirs).
+_created_dirs: list[Path] = []
+
+
+def forget_created_dirs() -> None:
+    """Start a command: the directories created so far are kept whatever happens."""
+    _created_dirs.clear()
+
+
+def remove_created_dirs() -> None:
+    """A command failed: remove the directories its output checks created that are still
+    empty, innermost first (nothing that holds a file is touched)."""
+    while _created_dirs:
+        with contextlib.suppress(OSError):
+            _created_dirs.pop().rmdir()
+
+
 def _make_writable_dir(d: Path, what: str) -> None:
-    """mkdir -p `d`, then prove it writable with a temporary file; UserError(what: why)."""
+    """mkdir -p `d`, then prove it writable with a temporary file; UserError(what: why).
+    The directories made are remembered for remove_created_dirs."""
+    missing = []
     for ancestor in (d, *d.parents):
         if ancestor.exists():
             if not ancestor.is_dir():
                 raise UserError(f"{what}: {ancestor} is not a directory")
             break
+        missing.append(ancestor)
     try:
+        for m in reversed(missing):
+            with contextlib.suppress(FileExistsError):  # made meanwhile by someone else
+                m.mkdir()
+                _created_dirs.append(m)
         d.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=d, prefix=".asvnav.", suffix=".probe")
         os.close(fd)

@@ -227,6 +227,36 @@ def test_check_output_file_creates_parents(tmp_path):
         check_output_file(tmp_path / "e.gz", (".json", ".json.gz"))
 
 
+def test_a_failed_command_leaves_no_empty_directory_it_made(tmp_path, capsys):
+    """--out makes its directories when the arguments are read; a command that then fails
+    (its own check, argparse's, or an exception) removes the ones still empty, and only
+    those: a directory that was there before, or that holds a file, stays."""
+    from asvnav.cli import main
+
+    out = tmp_path / "a" / "b" / "safety"
+    assert main(["safety", "--seeds", "0", "0", "--out", str(out)]) == 2
+    assert "--seeds repeats a seed" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == []  # a, a/b and a/b/safety are gone
+    with pytest.raises(SystemExit):  # argparse: --workers after the --out that made x/y
+        main(["evaluate", "--scenarios", "paper:obstacles", "--policy", "apf", "--out",
+              str(tmp_path / "x" / "y" / "r.json"), "--workers", "0"])
+    assert sorted(os.listdir(tmp_path)) == []
+    (tmp_path / "kept").mkdir()  # there before: kept, empty or not
+    assert main(["safety", "--seeds", "1", "1", "--out", str(tmp_path / "kept" / "new")]) == 2
+    assert sorted(os.listdir(tmp_path)) == ["kept"] and os.listdir(tmp_path / "kept") == []
+    # a failure after a file was written in a new directory keeps that directory and file
+    target = tmp_path / "n" / "m" / "scen.json"
+    gen = ["sim", "generate", "--level", "0", "--count", "1", "--no-progress", "--out"]
+    assert main([*gen, str(target)]) == 0
+    assert main([*gen, str(tmp_path / "n" / "m" / "z" / "s.json"), "--n-obstacles", "3"]) == 2
+    assert sorted(os.listdir(tmp_path / "n" / "m")) == ["scen.json"]
+    # what an earlier command made is not a later one's to remove, even if empty by then
+    assert main([*gen, str(tmp_path / "p" / "q" / "scen.json")]) == 0
+    (tmp_path / "p" / "q" / "scen.json").unlink()
+    assert main(["safety", "--seeds", "2", "2", "--out", str(tmp_path / "o")]) == 2
+    assert (tmp_path / "p" / "q").is_dir() and not (tmp_path / "o").exists()
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
