@@ -134,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         if exc.code:
             paths.remove_created_dirs()
         raise
+    args._argv = list(argv)  # the arguments as given, for a command that records them
     try:
         rc = _run(parser, args)
     except BaseException:

@@ -120,8 +120,8 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
 
 def copy_file_atomic(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
     """Copy the file `src` to `dst` through `atomic_path` (a reader of `dst` sees the old
-    file or the new one, never half of it)."""
-    with atomic_path(dst) as tmp:
+    file or the new one, never half of it); a `dst` that is a symlink is written through."""
+    with atomic_path(Path(dst).resolve()) as tmp:
         shutil.copyfile(src, tmp)
 
 

@@ -171,37 +171,55 @@ def test_sim_run_draws_its_step_bar_on_a_terminal_only(tmp_path: Path) -> None:
     import fcntl
     import os
     import pty
+    import select
     import struct
     import termios
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TQDM_")}
+    env["TQDM_MININTERVAL"] = "0"  # every step drawn: the bar's last state is on the pty
 
     def run(extra: list[str], tty: bool) -> str:
         cmd = [sys.executable, "-m", "asvnav", "sim", "run", "--level", "1", "--seed", "3",
                "--policy", "apf", "--time-limit", "40", "--run", "bar-test", "--overwrite",
                "--out", str(tmp_path / "r.mcap"), *extra]
         if not tty:
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
             assert res.returncode == 0, res.stderr
             return res.stderr
         master, slave = pty.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 160, 0, 0))
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=slave)
+                                stderr=slave, env=env)
         os.close(slave)
         chunks = []
-        while True:
-            try:
-                data = os.read(master, 65536)
-            except OSError:  # EIO: the child closed its end
-                break
-            if not data:
-                break
-            chunks.append(data)
-        os.close(master)
-        assert proc.wait(timeout=300) == 0
+        deadline = time.monotonic() + 300
+        try:
+            while time.monotonic() < deadline:
+                ready, _, _ = select.select([master], [], [], 1.0)
+                if not ready:
+                    if proc.poll() is not None:
+                        break
+                    continue
+                try:
+                    data = os.read(master, 65536)
+                except OSError:  # EIO: the child closed its end
+                    break
+                if not data:
+                    break
+                chunks.append(data)
+            else:
+                raise AssertionError("sim run did not end in 300 s")
+        finally:
+            os.close(master)
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.wait(timeout=60) == 0
         return b"".join(chunks).decode("utf-8", errors="replace")
 
-    bar = re.compile(r"bar-test: +\d+%\|.*\| *\d+/40 ")
-    assert bar.search(run([], tty=True))
+    shown = run([], tty=True)
+    assert re.search(r"bar-test: +0%\|.*\| *0/40 ", shown)  # drawn at the start
+    assert re.search(r"bar-test: +100%\|.*\| *40/40 .*4/4 vessels under way", shown)
+    bar = re.compile(r"bar-test: +\d+%\|")
     assert not bar.search(run(["--no-progress"], tty=True))
     assert "bar-test:" not in run([], tty=False)
 

@@ -574,6 +574,7 @@ def test_import_refuses_weights_past_the_checkpoint_limit(tmp_path: Path) -> Non
                        r"state_dict may have at most 1,073,741,824"):
         import_reference(d, tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
+    (d / "network_params.pth").unlink()  # pytest keeps the last runs' folders
 
 
 # -------------------------------------------------------------------------- CLI

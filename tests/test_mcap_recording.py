@@ -606,3 +606,21 @@ def test_a_swallowed_interrupt_still_stops_the_run_and_finishes_its_file(tmp_pat
     assert run.interrupted and run.episode is None
     res = run_episode(sc, PolicySource(make_policy("apf")), None)
     assert res.steps > 3
+
+
+def test_run_episode_reports_every_step_to_on_step():
+    """on_step gets (steps done, vessels still under way) after every step, as the progress
+    bar of `sim run` draws it."""
+    from asvnav.policies.base import make_policy
+    from asvnav.sim_bridge.engine import PolicySource, run_episode
+
+    sc = load_scenario("paper:obstacles:450")
+    calls: list[tuple[int, int]] = []
+    res = run_episode(sc, PolicySource(make_policy("apf")), None, time_limit=60,
+                      on_step=lambda step, active: calls.append((step, active)))
+    assert [c[0] for c in calls] == list(range(1, res.steps + 1))
+    # vessels under way after step k are those that decided at step k+1
+    assert [c[1] for c in calls[:-1]] == res.step_vessels[1:]
+    assert calls[-1][1] == 0  # the episode ends when no vessel is under way
+    assert [v["outcome"] for v in res.record["vessels"]].count("") == 0
+

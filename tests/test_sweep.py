@@ -277,6 +277,31 @@ def test_fuzz_a_seed_restarting_over_a_damaged_metrics_file(tmp_path_factory, li
         attempt
 
 
+def test_a_restart_and_a_resume_over_a_known_damaged_file(tmp_path) -> None:
+    """The fuzz tests' oracles, pinned by hand on one file."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare
+    from asvnav.training.trainer import _truncate_metrics
+
+    lines = ['{"event": "task", "sweep_id": "s1"}', '{"step": 300, "eval/x": 1}',
+             '{"event": "task", "sweep_id": "s2", "step": 600}', '{"event": "tas', "[1]",
+             '{"step": 900}', '{"step": true}', '{"event": "eval", "step": 0}', "\x00"]
+    text = "\n".join(lines) + "\n"
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(text)
+    _truncate_metrics(path, 600)
+    assert path.read_text().splitlines() == [lines[0], lines[1], lines[2], lines[7]]
+    run = tmp_path / "seed"
+    run.mkdir()
+    cfg = C.from_dict({**TINY, "seed": 0})
+    C.save_json(cfg, run / "config.json")
+    (run / "metrics.jsonl").write_text(text)
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run))
+    assert _prepare(job, cfg) == (False, 0)
+    assert [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()] == [
+        {"event": "task", "sweep_id": "s1"}, {"event": "task", "sweep_id": "s2", "step": 600}]
+
+
 def test_a_seed_with_a_fifo_for_its_files_is_a_user_error(tmp_path) -> None:
     """A FIFO in place of a seed's config.json or metrics.jsonl is refused at once (an
     open() of it would block the worker for ever)."""

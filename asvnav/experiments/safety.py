@@ -405,7 +405,8 @@ def _cmd_safety(args: argparse.Namespace) -> int:
         methods = {m: _method_params(m, args) for m in args.methods}
         results = run_safety(sets, methods, list(args.seeds), args.levels, args.workers,
                              not args.no_progress)
-        command = "asvnav " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        argv = getattr(args, "_argv", None)  # set by asvnav.cli.main
+        command = "asvnav " + shlex.join(sys.argv[1:] if argv is None else argv)
         results["command"] = command
         out.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(out / "results.json", json.dumps(results).encode())

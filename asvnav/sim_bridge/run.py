@@ -11,6 +11,7 @@ loop runs with in-process policies and no Zenoh at all.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -294,6 +295,9 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
     StartTimeout if vessels are missing. The MCAP file is finished even on an exception
     (then without the episode record).
     """
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     from asvnav.sim_bridge.engine import PolicySource, run_episode
     from asvnav.sim_bridge.recorder import RecorderError, RunRecorder
 
@@ -358,19 +362,20 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
             if vessels is not None:
                 vessels.close()
             raise UserError(str(exc)) from None
-    from tqdm import tqdm
-
-    bar = tqdm(total=opts.time_limit, unit="step", desc=opts.run[:40], leave=False,
-               disable=None if opts.progress else True)  # None: only on a terminal
+    bar: Any = None
 
     def on_step(step: int, active: int) -> None:
         bar.update(step - bar.n)
         bar.set_postfix_str(f"{active}/{scenario.n_vessels} vessels under way", refresh=False)
 
     try:
-        result = run_episode(scenario, source, recorder, mode=opts.mode,
-                             time_limit=opts.time_limit, action_timeout=opts.action_timeout,
-                             period=opts.period, index=opts.index, on_step=on_step)
+        bar = tqdm(total=opts.time_limit, unit="step", desc=opts.run[:40], leave=False,
+                   disable=None if opts.progress else True)  # None: only on a terminal
+        with contextlib.nullcontext() if bar.disable else logging_redirect_tqdm():
+            result = run_episode(scenario, source, recorder, mode=opts.mode,
+                                 time_limit=opts.time_limit,
+                                 action_timeout=opts.action_timeout, period=opts.period,
+                                 index=opts.index, on_step=on_step)
     except BaseException as exc:
         if recorder is not None:  # SIGINT/SIGTERM arrive as KeyboardInterrupt: finish the file
             recorder.close("interrupted (signal)" if isinstance(exc, KeyboardInterrupt)
@@ -382,11 +387,13 @@ def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
                 log.debug("could not publish the episode end: %s", exc)
         raise
     finally:
-        bar.close()
         if vessels is not None:
             vessels.close()
         if token is not None:
             token.undeclare()
+        if bar is not None:
+            with contextlib.suppress(Exception):  # a terminal gone: nothing to clear
+                bar.close()
     return result
 
 
