@@ -95,3 +95,27 @@ def test_evaluate_cli(tmp_path, capsys):
                  "steer", "--out", str(out)]) == 2
     assert main(["evaluate", "--scenarios", str(path), "--policy", "steer", "--levels", "4",
                  "--out", str(out)]) == 2
+
+
+def test_cli_risk_and_taus_reach_the_learned_policy(tmp_path):
+    """`evaluate --policy iqn --risk PHI --taus grid` records the settings and runs the
+    policy with them: its episodes are those of the in-process harness with that spec, and
+    the risk level changes decisions (CVaR 0.25 against greedy, grid fractions)."""
+    scs = load_scenarios("paper:obstacles")[440:443]
+    save_scenarios(tmp_path / "s.json", scs)
+    runs = {}
+    for risk in ("0.25", "greedy"):
+        out = tmp_path / f"{risk}.json"
+        assert main(["evaluate", "--scenarios", str(tmp_path / "s.json"), "--policy", "iqn",
+                     "--risk", risk, "--taus", "grid", "--workers", "1", "--time-limit",
+                     "60", "--no-progress", "--out", str(out)]) == 0
+        runs[risk] = json.loads(out.read_text())
+    assert runs["0.25"]["policy_params"] == {"risk": 0.25, "taus": "grid"}
+    assert runs["greedy"]["policy_params"] == {"risk": "greedy", "taus": "grid"}
+    want = evaluate(scs, PolicySpec("iqn", {"risk": 0.25, "taus": "grid"}), seed=0,
+                    time_limit=60, workers=1)
+    assert [e["vessels"] for e in runs["0.25"]["episodes"]] == json.loads(json.dumps(
+        [e["vessels"] for e in want]))
+    traj = [[v["trajectory"] for v in e["vessels"]] for r in runs.values()
+            for e in r["episodes"]]
+    assert traj[:3] != traj[3:]  # the risk level is not ignored

@@ -598,6 +598,13 @@ def test_cli_commands(
     ckpt = _ckpt(tmp_path / "c.pt", "dqn")
     assert main(["export", str(ckpt), "--out", str(tmp_path / "d.onnx"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["algo"] == "dqn"
+    # --k: the model's default number of quantile samples, as a vessel reads it
+    iqn_ckpt = _ckpt(tmp_path / "i.pt", "iqn")
+    assert main(["export", str(iqn_ckpt), "--out", str(tmp_path / "k8.onnx"), "--k", "8"]) == 0
+    capsys.readouterr()
+    assert OnnxModel.load(tmp_path / "k8.onnx").default_k == 8
+    assert main(["model", "info", str(tmp_path / "k8.onnx"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["metadata"][META["default_k"]] == "8"
     assert main(["import-reference", str(REF / "DQN"), "--out", str(tmp_path / "r.onnx")]) == 0
     assert "wrote" in capsys.readouterr().out
     assert main(["export", str(tmp_path / "r.onnx"), "--out", str(tmp_path / "x.onnx")]) == 2

@@ -157,6 +157,18 @@ def test_render_and_generate_cli(tmp_path):
     conv = tmp_path / "c.json"
     assert main(["sim", "convert", str(gen), "--format", "reference", "--out", str(conv)]) == 0
     assert np.allclose(load_scenarios(conv)[1].start, scs[1].start)
+    # explicit counts instead of a level, in the reference's format, reproducible by seed
+    own = [tmp_path / "own1.json", tmp_path / "own2.json"]
+    for f in own:
+        assert main(["sim", "generate", "--vessels", "5", "--vortices", "2", "--n-obstacles",
+                     "3", "--min-start-goal", "45", "--count", "3", "--seed", "4",
+                     "--format", "reference", "--no-progress", "--out", str(f)]) == 0
+    assert own[0].read_bytes() == own[1].read_bytes()
+    assert {"env", "robots"} <= set(json.loads(own[0].read_text())[0])  # the reference's
+    scs = load_scenarios(own[0])
+    assert [(s.n_vessels, s.n_cores, s.n_obstacles) for s in scs] == [(5, 2, 3)] * 3
+    gaps = [np.linalg.norm(np.asarray(s.goal) - np.asarray(s.start), axis=1) for s in scs]
+    assert min(g.min() for g in gaps) >= 45
 
 
 #: Values a damaged or forged trace file may hold anywhere.

@@ -427,6 +427,21 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
     # a third run trains nothing
     assert cli_main(["sweep", str(f), "--no-progress", "--no-plots"]) == 0
     assert capsys.readouterr().out.count("finished earlier") == 2
+    # --report-only rewrites the table and the curves from the run directories alone
+    metrics = {n: (out / n / "seed-1" / "metrics.jsonl").read_bytes()
+               for n in ("algo=iqn", "algo=dqn")}
+    results = json.loads((out / "results.json").read_text())
+    (out / "results.md").unlink()
+    (out / "results.json").unlink()
+    for png in (out / "curves").iterdir():
+        png.unlink()
+    assert cli_main(["sweep", str(f), "--report-only", "--no-progress"]) == 0
+    assert "resuming" not in capsys.readouterr().out
+    assert (out / "results.md").read_text() == md
+    assert json.loads((out / "results.json").read_text()) == results
+    for name, before in metrics.items():
+        assert (out / name / "seed-1" / "metrics.jsonl").read_bytes() == before  # no task
+        assert (out / "curves" / f"{name}.png").stat().st_size > 1000
     # the directory now holds this configuration: another one there is refused
     f2 = _write_sweep(tmp_path / "s2.toml", out, seeds="1", learning_rate=0.01,
                       total_steps=2400)
