@@ -211,6 +211,40 @@ def test_issue_refuses_bad_requests(fleet_dir, tmp_path, capsys):
     assert err.count("\n") == 1 and "outside this fleet" in err
 
 
+def test_issue_names_the_hosts_and_bounds_the_validity(tmp_path, capsys):
+    """`issue --host/--listen` put every name and address in the certificate's subject
+    alternative names; `--days` sets its expiry, never past the CA's; `--force` replaces the
+    key and certificate, which still chain to the CA."""
+    import datetime as dt
+    import ipaddress
+
+    assert main(["fleet", "keys", "init", str(tmp_path), "--vessels", "2", "--days",
+                 "100"]) == 0
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca" / "ca.pem").read_bytes())
+    now = dt.datetime.now(dt.UTC)
+    assert abs(ca.not_valid_after_utc - (now + dt.timedelta(days=100))) < dt.timedelta(hours=1)
+    argv = ["fleet", "keys", "issue", str(tmp_path), "--role", "bridge", "--host",
+            "10.0.0.5", "--host", "bridge.fleet.example", "--listen", "tls/10.0.0.6:7447"]
+    assert main([*argv, "--days", "30"]) == 0
+    cert_path = tmp_path / "bridge" / "cert.pem"
+    cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {ipaddress.ip_address("10.0.0.5"), ipaddress.ip_address("10.0.0.6")} <= set(
+        san.get_values_for_type(x509.IPAddress))
+    assert {"bridge.fleet.example", "localhost"} <= set(san.get_values_for_type(x509.DNSName))
+    assert abs(cert.not_valid_after_utc - (now + dt.timedelta(days=30))) < dt.timedelta(hours=1)
+    # longer than the CA: cut to the CA's own end
+    key_before = (tmp_path / "bridge" / "key.pem").read_bytes()
+    assert main([*argv, "--days", "400"]) == 2
+    assert "already holds" in capsys.readouterr().err
+    assert main([*argv, "--days", "400", "--force"]) == 0
+    forced = x509.load_pem_x509_certificate(cert_path.read_bytes())
+    assert forced.not_valid_after_utc == ca.not_valid_after_utc
+    assert (tmp_path / "bridge" / "key.pem").read_bytes() != key_before
+    assert forced.serial_number != cert.serial_number
+    forced.verify_directly_issued_by(ca)
+
+
 def test_init_keeps_the_ca_and_changes_the_vessel_count(tmp_path):
     keys.init_fleet(tmp_path, vessels=2)
     ca = (tmp_path / "ca" / "ca.pem").read_bytes()
