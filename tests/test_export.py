@@ -177,6 +177,35 @@ def test_init_from_another_networks_weights_is_a_user_error(tmp_path: Path) -> N
         train(cfg, tmp_path / "run")
 
 
+def test_init_from_starts_the_run_from_the_checkpoints_weights(tmp_path: Path) -> None:
+    """`train --init-from`: the run's network starts as the checkpoint's (here nothing is
+    learned: learning starts after the run ends, so the run ends with those weights); a
+    checkpoint of the other algorithm is a one-line error."""
+    from asvnav.training import config as C
+    from asvnav.training.checkpoint import load_checkpoint
+    from asvnav.training.trainer import train
+
+    torch.manual_seed(123)
+    start = build_network("dqn")
+    path = save_checkpoint(tmp_path / "start.pt", algo="dqn", model=start, run_id="r",
+                           config={}, step=1)
+    cfg = C.TrainConfig(algo="dqn", total_steps=64, learning_starts=10_000, init_from=str(
+        path), n_envs=2, eval_per_stage=0, seed=5)
+    train(cfg, tmp_path / "run")
+    end = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["model"]
+    assert set(end) == set(start.state_dict())
+    assert all(torch.equal(end[k], v) for k, v in start.state_dict().items())
+    fresh = C.TrainConfig(algo="dqn", total_steps=64, learning_starts=10_000, n_envs=2,
+                          eval_per_stage=0, seed=5)
+    train(fresh, tmp_path / "fresh")  # without --init-from: the seed's own initialisation
+    other = load_checkpoint(tmp_path / "fresh" / "checkpoints" / "latest.pt")["model"]
+    assert not all(torch.equal(other[k], v) for k, v in start.state_dict().items())
+    wrong = C.TrainConfig(algo="iqn", total_steps=64, init_from=str(path), n_envs=2,
+                          eval_per_stage=0)
+    with pytest.raises(UserError, match="a dqn checkpoint cannot start a iqn run"):
+        train(wrong, tmp_path / "wrong")
+
+
 # ----------------------------------------------------------------------- export
 
 

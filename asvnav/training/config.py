@@ -92,7 +92,8 @@ class TrainConfig:
     eval_every: int = 60_000
     """Environment steps between evaluations (each one also writes the checkpoints)."""
     eval_per_stage: int = 10
-    """Evaluation episodes per curriculum stage's settings (a fixed set)."""
+    """Evaluation episodes per curriculum stage's settings (a fixed set); 0: no evaluation
+    (the checkpoint is still written every eval_every steps, and there is no best.pt)."""
     eval_min_start_goal: float = 40.0
     """Minimum start-goal distance of the evaluation scenarios (m)."""
     eval_time_limit: int = 1000

@@ -611,6 +611,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             rb.save(run_dir / REPLAY, c.global_step)
 
     def evaluate_and_checkpoint() -> None:
+        if not eval_set:  # eval_per_stage 0: checkpoints only
+            c.last_eval_step = c.global_step
+            save_latest()
+            return
         res = evaluate_network(q_net, eval_set, eval_stage_of,
                                n_quantiles=cfg.n_action_quantiles, cvar=1.0,
                                time_limit=cfg.eval_time_limit, seed=cfg.eval_seed,
