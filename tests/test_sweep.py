@@ -598,6 +598,44 @@ def test_a_start_killed_before_it_was_noted_is_still_a_retry(
     assert ex.map(times_ten, [3]) == [30] and len(ex.retries) == 1  # and a later call
 
 
+def test_train_seeds_on_ray_resume_where_they_stopped(local_ray, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]
+                                                    ) -> None:  # noqa: ANN001
+    """`train --seeds --ray`: one Ray task per seed, run directories named without a time
+    stamp, so that the same command again resumes each seed from its checkpoint and a
+    third one trains nothing."""
+    out = tmp_path / "runs"
+    argv = ["train", "--seeds", "1", "2", "--ray", "local", "--out", str(out), "--no-progress",
+            "--schedule", "1x0x0", "--total-steps", "600", "--n-envs", "4",
+            "--learning-starts", "100", "--eval-every", "300", "--eval-per-stage", "1",
+            "--buffer-size", "5000", "--log-every", "300", "--time-limit", "150",
+            "--eval-time-limit", "150"]
+    assert cli_main([*argv, "--until", "300"]) == 0
+    text = capsys.readouterr().out
+    runs = sorted(p.name for p in out.iterdir())
+    assert runs == ["custom__iqn__1", "custom__iqn__2"]  # {schedule name}__{algo}__{seed}
+    for name in runs:
+        assert f"{out / name}: step 300, stopped (resume with --resume)" in text
+    assert cli_main(argv) == 0
+    text = capsys.readouterr().out
+    for name in runs:
+        assert f"{out / name}: step 600, finished" in text
+        rows = [json.loads(x) for x in (out / name / "metrics.jsonl").read_text().splitlines()]
+        tasks = [r for r in rows if r.get("event") == "task"]
+        assert [(t["executor"], t["resume_from"]) for t in tasks] == [("ray", None),
+                                                                      ("ray", 300)]
+        assert [r["step"] for r in rows if "eval/success_rate" in r] == [300, 600]
+        cfg = json.loads((out / name / "config.json").read_text())
+        assert cfg["seed"] == int(name[-1]) and cfg["total_steps"] == 600
+    before = {n: (out / n / "metrics.jsonl").read_bytes() for n in runs}
+    assert cli_main(argv) == 0
+    text = capsys.readouterr().out
+    for name in runs:
+        assert f"{out / name}: step 600, finished" in text
+        assert (out / name / "metrics.jsonl").read_bytes() == before[name]  # not started
+    assert sorted(p.name for p in out.iterdir()) == runs
+
+
 def test_number_attempt_takes_the_higher_count() -> None:
     from asvnav.cluster import number_attempt
 
