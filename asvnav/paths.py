@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import stat
 import tempfile
 from collections.abc import Iterator
@@ -50,14 +51,39 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+#: Directories that the output checks created in this command, outermost first (see
+#: remove_created_dirs).
+_created_dirs: list[Path] = []
+
+
+def forget_created_dirs() -> None:
+    """Start a command: the directories created so far are kept whatever happens."""
+    _created_dirs.clear()
+
+
+def remove_created_dirs() -> None:
+    """A command failed: remove the directories its output checks created that are still
+    empty, innermost first (nothing that holds a file is touched)."""
+    while _created_dirs:
+        with contextlib.suppress(OSError):
+            _created_dirs.pop().rmdir()
+
+
 def _make_writable_dir(d: Path, what: str) -> None:
-    """mkdir -p `d`, then prove it writable with a temporary file; UserError(what: why)."""
+    """mkdir -p `d`, then prove it writable with a temporary file; UserError(what: why).
+    The directories made are remembered for remove_created_dirs."""
+    missing = []
     for ancestor in (d, *d.parents):
         if ancestor.exists():
             if not ancestor.is_dir():
                 raise UserError(f"{what}: {ancestor} is not a directory")
             break
+        missing.append(ancestor)
     try:
+        for m in reversed(missing):
+            with contextlib.suppress(FileExistsError):  # made meanwhile by someone else
+                m.mkdir()
+                _created_dirs.append(m)
         d.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=d, prefix=".asvnav.", suffix=".probe")
         os.close(fd)
@@ -67,12 +93,13 @@ def _make_writable_dir(d: Path, what: str) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path next to `path`; on success it is renamed to `path`, on any
-    error it is removed (so neither half a file nor a stray temporary file is left)."""
+def atomic_path(path: str | os.PathLike[str], suffix: str = ".tmp") -> Iterator[Path]:
+    """Yield a temporary path next to `path` (ending in `suffix`, for writers that tell the
+    format from the name); on success it is renamed to `path`, on any error it is removed
+    (so neither half a file nor a stray temporary file is left)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    fd, name = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=suffix)
     os.close(fd)
     tmp = Path(name)
     try:
@@ -89,6 +116,13 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     """Write `data` to `path` through `atomic_path`."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def copy_file_atomic(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Copy the file `src` to `dst` through `atomic_path` (a reader of `dst` sees the old
+    file or the new one, never half of it); a `dst` that is a symlink is written through."""
+    with atomic_path(Path(dst).resolve()) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 def _umask() -> int:

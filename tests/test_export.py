@@ -177,6 +177,35 @@ def test_init_from_another_networks_weights_is_a_user_error(tmp_path: Path) -> N
         train(cfg, tmp_path / "run")
 
 
+def test_init_from_starts_the_run_from_the_checkpoints_weights(tmp_path: Path) -> None:
+    """`train --init-from`: the run's network starts as the checkpoint's (here nothing is
+    learned: learning starts after the run ends, so the run ends with those weights); a
+    checkpoint of the other algorithm is a one-line error."""
+    from asvnav.training import config as C
+    from asvnav.training.checkpoint import load_checkpoint
+    from asvnav.training.trainer import train
+
+    torch.manual_seed(123)
+    start = build_network("dqn")
+    path = save_checkpoint(tmp_path / "start.pt", algo="dqn", model=start, run_id="r",
+                           config={}, step=1)
+    cfg = C.TrainConfig(algo="dqn", total_steps=64, learning_starts=10_000, init_from=str(
+        path), n_envs=2, eval_per_stage=0, seed=5)
+    train(cfg, tmp_path / "run")
+    end = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["model"]
+    assert set(end) == set(start.state_dict())
+    assert all(torch.equal(end[k], v) for k, v in start.state_dict().items())
+    fresh = C.TrainConfig(algo="dqn", total_steps=64, learning_starts=10_000, n_envs=2,
+                          eval_per_stage=0, seed=5)
+    train(fresh, tmp_path / "fresh")  # without --init-from: the seed's own initialisation
+    other = load_checkpoint(tmp_path / "fresh" / "checkpoints" / "latest.pt")["model"]
+    assert not all(torch.equal(other[k], v) for k, v in start.state_dict().items())
+    wrong = C.TrainConfig(algo="iqn", total_steps=64, init_from=str(path), n_envs=2,
+                          eval_per_stage=0)
+    with pytest.raises(UserError, match="a dqn checkpoint cannot start a iqn run"):
+        train(wrong, tmp_path / "wrong")
+
+
 # ----------------------------------------------------------------------- export
 
 
@@ -546,6 +575,8 @@ def test_import_refuses_wrong_weights(tmp_path: Path) -> None:
     ('{"hidden_dimension": 1' + "0" * 30 + "}", "'hidden_dimension' must be 1 to 4096"),
     ('{"static_feature_dimension": -1}', "'static_feature_dimension' must be 1 to 4096"),
     ('{"hidden_dimension": 156.0}', "must be an integer"),
+    ("[1, 2]", "unreadable constructor params: .*expected a JSON object"),
+    ("{" + '"a": 1, ' * 200_000 + "}", "unreadable constructor params: .*bytes"),  # > 1 MiB
 ])
 def test_import_refuses_hostile_constructor_params(tmp_path: Path, text: str,
                                                    match: str) -> None:
@@ -557,6 +588,22 @@ def test_import_refuses_hostile_constructor_params(tmp_path: Path, text: str,
     with pytest.raises(ExportError, match=match):
         import_reference(d, tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_import_refuses_weights_past_the_checkpoint_limit(tmp_path: Path) -> None:
+    """A weights file over 1 GiB (sparse here) is refused by its size, before torch reads
+    it whole; no model file is written."""
+    from asvnav.training.checkpoint import MAX_CHECKPOINT_BYTES
+
+    d = tmp_path / "ref"
+    shutil.copytree(REF / "IQN", d)
+    with open(d / "network_params.pth", "r+b") as f:
+        f.truncate(MAX_CHECKPOINT_BYTES + 1)
+    with pytest.raises(ExportError, match=r"network_params.pth: 1,073,741,825 bytes; a "
+                       r"state_dict may have at most 1,073,741,824"):
+        import_reference(d, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+    (d / "network_params.pth").unlink()  # pytest keeps the last runs' folders
 
 
 # -------------------------------------------------------------------------- CLI
@@ -580,6 +627,13 @@ def test_cli_commands(
     ckpt = _ckpt(tmp_path / "c.pt", "dqn")
     assert main(["export", str(ckpt), "--out", str(tmp_path / "d.onnx"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["algo"] == "dqn"
+    # --k: the model's default number of quantile samples, as a vessel reads it
+    iqn_ckpt = _ckpt(tmp_path / "i.pt", "iqn")
+    assert main(["export", str(iqn_ckpt), "--out", str(tmp_path / "k8.onnx"), "--k", "8"]) == 0
+    capsys.readouterr()
+    assert OnnxModel.load(tmp_path / "k8.onnx").default_k == 8
+    assert main(["model", "info", str(tmp_path / "k8.onnx"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["metadata"][META["default_k"]] == "8"
     assert main(["import-reference", str(REF / "DQN"), "--out", str(tmp_path / "r.onnx")]) == 0
     assert "wrote" in capsys.readouterr().out
     assert main(["export", str(tmp_path / "r.onnx"), "--out", str(tmp_path / "x.onnx")]) == 2

@@ -225,6 +225,128 @@ def test_fuzz_seeds(items: list) -> None:
     assert len(seeds) == len(set(seeds)) and all(0 <= s < 2**31 for s in seeds)
 
 
+# ------------------------------------------------- a seed's damaged files, at a restart
+
+#: Lines a crash, a full disk or another program may leave in a metrics.jsonl.
+_METRIC_LINES = st.sampled_from([
+    '{"event": "task", "sweep_id": "s1", "pid": 3}', '{"event": "task", "sweep_id": "s2"}',
+    '{"event": "task", "sweep_id": "s1"', '{"step": 300, "train/loss": 1.0}', "[1, 2]",
+    '"task"', "null", "[" * 5000, '{"event": "task", "sweep_id": ["s1"]}',
+    '{"event": "task", "sweep_id": "s1", "ray_attempt": 1' + "0" * 30 + "}",
+    '{"step": 1e999}', '{"event": "eval", "step": 600}', "\x00\x01",
+    '{"event": "task", "sweep_id": "s1", "x": "\ud800"}',
+]) | st.text(max_size=20)
+
+
+def _task_lines_of(text: str) -> list[dict]:
+    """The oracle: the lines of `text` that are JSON objects with event "task"."""
+    out = []
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if isinstance(row, dict) and row.get("event") == "task":
+            out.append(row)
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(lines=st.lists(_METRIC_LINES, max_size=8), raw=st.binary(max_size=12))
+def test_fuzz_a_seed_restarting_over_a_damaged_metrics_file(tmp_path_factory, lines,
+                                                            raw) -> None:
+    """A seed that died before its first checkpoint starts over: of any metrics.jsonl, only
+    its task lines are kept, and the next start is numbered among this sweep's."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare, _record_task
+
+    run = tmp_path_factory.mktemp("seed")
+    cfg = C.from_dict({**TINY, "seed": 0})
+    C.save_json(cfg, run / "config.json")
+    text = "\n".join(lines).encode("utf-8", "surrogatepass") + b"\n" + raw
+    (run / "metrics.jsonl").write_bytes(text)
+    want = _task_lines_of(text.decode("utf-8", errors="replace"))
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run), sweep_id="s1")
+    assert _prepare(job, cfg) == (False, 0)  # no checkpoint: start over
+    assert not (run / "config.json").exists()
+    kept = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert kept == want
+    attempt = _record_task(job, 0, False)
+    assert attempt == 1 + sum(r.get("sweep_id") == "s1" for r in want)
+    assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["attempt"] == \
+        attempt
+
+
+def test_a_restart_and_a_resume_over_a_known_damaged_file(tmp_path) -> None:
+    """The fuzz tests' oracles, pinned by hand on one file."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare
+    from asvnav.training.trainer import _truncate_metrics
+
+    lines = ['{"event": "task", "sweep_id": "s1"}', '{"step": 300, "eval/x": 1}',
+             '{"event": "task", "sweep_id": "s2", "step": 600}', '{"event": "tas', "[1]",
+             '{"step": 900}', '{"step": true}', '{"event": "eval", "step": 0}', "\x00"]
+    text = "\n".join(lines) + "\n"
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(text)
+    _truncate_metrics(path, 600)
+    assert path.read_text().splitlines() == [lines[0], lines[1], lines[2], lines[7]]
+    run = tmp_path / "seed"
+    run.mkdir()
+    cfg = C.from_dict({**TINY, "seed": 0})
+    C.save_json(cfg, run / "config.json")
+    (run / "metrics.jsonl").write_text(text)
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run))
+    assert _prepare(job, cfg) == (False, 0)
+    assert [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()] == [
+        {"event": "task", "sweep_id": "s1"}, {"event": "task", "sweep_id": "s2", "step": 600}]
+
+
+def test_a_seed_with_a_fifo_for_its_files_is_a_user_error(tmp_path) -> None:
+    """A FIFO in place of a seed's config.json or metrics.jsonl is refused at once (an
+    open() of it would block the worker for ever)."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import SeedJob, _prepare, _record_task
+
+    cfg = C.from_dict({**TINY, "seed": 0})
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(tmp_path))
+    os.mkfifo(tmp_path / "config.json")
+    with pytest.raises(UserError, match="config.json: not a regular file"):
+        _prepare(job, cfg)
+    os.unlink(tmp_path / "config.json")
+    os.mkfifo(tmp_path / "metrics.jsonl")
+    with pytest.raises(UserError, match="metrics.jsonl: not a regular file"):
+        _record_task(job, 0, False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lines=st.lists(_METRIC_LINES | st.builds(
+    lambda s: json.dumps({"step": s, "eval/success_rate": 0.5}),
+    st.one_of(st.integers(-10, 3000), st.floats(allow_nan=True), st.booleans()))),
+    step=st.integers(0, 2000))
+def test_fuzz_resume_truncates_any_metrics_file(tmp_path_factory, lines, step) -> None:
+    """A resume from `step` keeps exactly the metrics lines that are JSON objects logged at
+    or before it (a line without a step counts as step 0), whatever else the file holds."""
+    from asvnav.training.trainer import _truncate_metrics
+
+    path = tmp_path_factory.mktemp("resume") / "metrics.jsonl"
+    path.write_bytes("\n".join(lines).encode("utf-8", "surrogatepass"))
+    want = []
+    for line in path.read_bytes().decode("utf-8", errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except (ValueError, RecursionError):
+            continue
+        if not isinstance(row, dict):
+            continue
+        at = row.get("step", 0)
+        if type(at) in (int, float) and at <= step:  # NaN is never <= step
+            want.append(row)
+    _truncate_metrics(path, step)
+    got = [json.loads(x) for x in path.read_text().splitlines()]
+    assert got == want
+
+
 # ------------------------------------------------------------------ the executor seam
 
 
@@ -305,6 +427,21 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
     # a third run trains nothing
     assert cli_main(["sweep", str(f), "--no-progress", "--no-plots"]) == 0
     assert capsys.readouterr().out.count("finished earlier") == 2
+    # --report-only rewrites the table and the curves from the run directories alone
+    metrics = {n: (out / n / "seed-1" / "metrics.jsonl").read_bytes()
+               for n in ("algo=iqn", "algo=dqn")}
+    results = json.loads((out / "results.json").read_text())
+    (out / "results.md").unlink()
+    (out / "results.json").unlink()
+    for png in (out / "curves").iterdir():
+        png.unlink()
+    assert cli_main(["sweep", str(f), "--report-only", "--no-progress"]) == 0
+    assert "resuming" not in capsys.readouterr().out
+    assert (out / "results.md").read_text() == md
+    assert json.loads((out / "results.json").read_text()) == results
+    for name, before in metrics.items():
+        assert (out / name / "seed-1" / "metrics.jsonl").read_bytes() == before  # no task
+        assert (out / "curves" / f"{name}.png").stat().st_size > 1000
     # the directory now holds this configuration: another one there is refused
     f2 = _write_sweep(tmp_path / "s2.toml", out, seeds="1", learning_rate=0.01,
                       total_steps=2400)
@@ -459,6 +596,44 @@ def test_a_start_killed_before_it_was_noted_is_still_a_retry(
     for (line,) in lines:
         assert (line["attempt"], line["retry"], line["ray_attempt"]) == (1, False, 0)
     assert ex.map(times_ten, [3]) == [30] and len(ex.retries) == 1  # and a later call
+
+
+def test_train_seeds_on_ray_resume_where_they_stopped(local_ray, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]
+                                                    ) -> None:  # noqa: ANN001
+    """`train --seeds --ray`: one Ray task per seed, run directories named without a time
+    stamp, so that the same command again resumes each seed from its checkpoint and a
+    third one trains nothing."""
+    out = tmp_path / "runs"
+    argv = ["train", "--seeds", "1", "2", "--ray", "local", "--out", str(out), "--no-progress",
+            "--schedule", "1x0x0", "--total-steps", "600", "--n-envs", "4",
+            "--learning-starts", "100", "--eval-every", "300", "--eval-per-stage", "1",
+            "--buffer-size", "5000", "--log-every", "300", "--time-limit", "150",
+            "--eval-time-limit", "150"]
+    assert cli_main([*argv, "--until", "300"]) == 0
+    text = capsys.readouterr().out
+    runs = sorted(p.name for p in out.iterdir())
+    assert runs == ["custom__iqn__1", "custom__iqn__2"]  # {schedule name}__{algo}__{seed}
+    for name in runs:
+        assert f"{out / name}: step 300, stopped (resume with --resume)" in text
+    assert cli_main(argv) == 0
+    text = capsys.readouterr().out
+    for name in runs:
+        assert f"{out / name}: step 600, finished" in text
+        rows = [json.loads(x) for x in (out / name / "metrics.jsonl").read_text().splitlines()]
+        tasks = [r for r in rows if r.get("event") == "task"]
+        assert [(t["executor"], t["resume_from"]) for t in tasks] == [("ray", None),
+                                                                      ("ray", 300)]
+        assert [r["step"] for r in rows if "eval/success_rate" in r] == [300, 600]
+        cfg = json.loads((out / name / "config.json").read_text())
+        assert cfg["seed"] == int(name[-1]) and cfg["total_steps"] == 600
+    before = {n: (out / n / "metrics.jsonl").read_bytes() for n in runs}
+    assert cli_main(argv) == 0
+    text = capsys.readouterr().out
+    for name in runs:
+        assert f"{out / name}: step 600, finished" in text
+        assert (out / name / "metrics.jsonl").read_bytes() == before[name]  # not started
+    assert sorted(p.name for p in out.iterdir()) == runs
 
 
 def test_number_attempt_takes_the_higher_count() -> None:
