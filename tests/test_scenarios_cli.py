@@ -212,3 +212,24 @@ def test_fuzz_verify_trace_gives_a_verdict_or_a_one_line_error(tmp_path, capsys,
     out, err = capsys.readouterr()
     assert rc in (0, 1, 2)
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
+
+
+def test_file_index_selects_one_scenario_wherever_a_file_is_expected(tmp_path, capsys):
+    """README: wherever a scenario file is expected, FILE:INDEX selects one scenario; a
+    file that is a set gives that one scenario, and `evaluate` runs it alone."""
+    whole = load_scenarios("paper:obstacles")
+    (one,) = load_scenarios("paper:obstacles:450")
+    assert one.name == whole[450].name and np.array_equal(one.start, whole[450].start)
+    gen = tmp_path / "g.json"
+    assert main(["sim", "generate", "--level", "0", "--count", "3", "--seed", "2",
+                 "--no-progress", "--out", str(gen)]) == 0
+    assert [s.name for s in load_scenarios(f"{gen}:2")] == ["g.json:2"]
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--scenarios", f"{gen}:2", "--policy", "apf", "--workers", "1",
+                 "--no-progress", "--no-trajectories", "--out", str(out)]) == 0
+    episodes = json.loads(out.read_text())["episodes"]
+    assert [e["scenario"] for e in episodes] == ["g.json:2"]
+    capsys.readouterr()
+    assert main(["evaluate", "--scenarios", f"{gen}:3", "--policy", "apf",
+                 "--no-progress", "--out", str(out)]) == 2
+    assert "index 3 out of range (the file has 3 scenarios)" in capsys.readouterr().err

@@ -152,7 +152,10 @@ def read_json(path: str | os.PathLike[str]) -> Any:
 
 
 def load_scenarios(path: str | os.PathLike[str]) -> list[Scenario]:
-    """All scenarios of a file (one scenario or a list). Names are 'file:index'."""
+    """All scenarios of a file (one scenario or a list), or with 'FILE:INDEX' that one
+    scenario alone. Names are 'file:index' (the index in the file)."""
+    if isinstance(path, str) and split_index(path)[1] is not None:
+        return [load_scenario(path)]
     p = resolve_path(path)
     data = read_json(p)
     items = data if isinstance(data, list) else [data]
