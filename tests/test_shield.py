@@ -319,7 +319,7 @@ print(json.dumps([kernels.HAVE_NUMBA, out]))
 
 def test_the_pure_python_layer_decides_as_the_compiled_one():
     """Without numba (ASVNAV_NO_JIT=1) the layer's kernels run as Python: the same
-    decisions and clearances, also for a hostile sample."""
+    decisions and clearances, also for a hostile sample, and one warning that says so."""
     import json
     import os
     import subprocess
@@ -334,6 +334,8 @@ def test_the_pure_python_layer_decides_as_the_compiled_one():
                              text=True, check=True, timeout=600)
         jit, out = json.loads(res.stdout.strip().splitlines()[-1])
         assert jit is not no_jit
+        # without numba the layer says so, once per process (a vessel host's base install)
+        assert res.stderr.count("numba is not installed: the safety layer") == int(no_jit)
         return out
 
     compiled, python = run(False), run(True)

@@ -57,6 +57,7 @@ import numpy as np
 
 from asvnav.policies.base import Policy, check_obs
 from asvnav.policies.current_model import CurrentPredictor, load_current_model
+from asvnav.sim import kernels as _kernels
 from asvnav.sim.kernels import jit
 from asvnav.sim.layout import N_ACTIONS, PAD_EPS
 from asvnav.sim.scenario import VesselParams
@@ -706,6 +707,22 @@ class _OneShield(_Outputs):
         self.base = np.zeros(1, dtype=np.int64)
 
 
+_warned_without_numba = False
+
+
+def _warn_without_numba() -> None:
+    """Once per process: without numba the prediction runs as Python (a vessel host's base
+    install), tens of times slower."""
+    global _warned_without_numba
+    if not _kernels.HAVE_NUMBA and not _warned_without_numba:
+        _warned_without_numba = True
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "numba is not installed: the safety layer's prediction runs as plain Python, "
+            "milliseconds per decision instead of about 0.1 ms (pip install 'asvnav[fast]')")
+
+
 class ShieldedPolicy:
     """A base policy behind the safety layer (see the module docstring).
 
@@ -743,6 +760,7 @@ class ShieldedPolicy:
                              f"{', '.join(CURRENT_MODELS)}, got {current!r}")
         self.base = base
         self.name = f"{base.name}+shield" if base is not None else "shield"
+        _warn_without_numba()
         self.horizon = float(horizon)
         self.margin = float(margin)
         self.margin_per_current = float(margin_per_current)
