@@ -173,7 +173,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         return 2
     except UserError as exc:
         print(f"asvnav: error: {exc}", file=sys.stderr)
-        return 2
+        return int(exc.exit_code)
     except BrokenPipeError:  # the reader went away (`asvnav replay ... | head`): stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

@@ -47,7 +47,10 @@ _ADDRESS_RE = re.compile(r"^(ray://)?[A-Za-z0-9.\-\[\]:]+:\d{1,5}$")
 
 
 class HeadLostError(UserError):
-    """The connection to the Ray head was lost (the head node stopped or is unreachable)."""
+    """The connection to the Ray head was lost (the head node stopped or is unreachable):
+    exit code 3, as when the watchdog gives up (docs/cluster.md)."""
+
+    exit_code = 3
 
 
 def check_address(text: str) -> str:

@@ -101,6 +101,8 @@ def test_evaluate_checks_its_output_before_running(tmp_path, scenario, capsys):
         (["sim", "render", "S:0", "--index", "1", "--out", "OUT.png"], "disagree"),
         (["demo", "--time-limit", "-1", "--out", "OUT.png"], "--time-limit"),
         (["demo", "--policy", "nope", "--out", "OUT.png"], "unknown policy 'nope'"),
+        (["demo", "--policy", "steer", "--out", "OUT.png"],
+         "--policy steer: not one a vessel process runs"),
         (["demo", "--model", "missing.onnx", "--out", "OUT.png"], "no such model file"),
         # waits Python cannot make (OverflowError past about 9e9 s) or that spin or hang
         (["sim", "run", "--scenario", "S", "--action-timeout", "1e10"], "--action-timeout"),
@@ -430,3 +432,21 @@ def test_a_bad_current_predictor_file_is_one_line(tmp_path, scenario, capsys):
     assert rc == 2  # refused before any work
     assert "not a current-predictor file" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r.json").exists()
+
+
+def test_a_lost_ray_head_exits_3_as_documented(monkeypatch, capsys):
+    """docs/cluster.md: losing the Ray head ends a command with code 3, whether the
+    watchdog sees it or a Ray call reports it (HeadLostError); other errors stay 2."""
+    import asvnav.policies.commands as pc
+    from asvnav.cli import main
+    from asvnav.cluster import HeadLostError
+
+    def lost(args):
+        raise HeadLostError("lost the Ray cluster while 3 of 5 tasks were unfinished")
+
+    monkeypatch.setattr(pc, "cmd_evaluate", lost)
+    assert main(["evaluate", "--scenarios", "paper:obstacles", "--policy", "apf"]) == 3
+    assert capsys.readouterr().err == ("asvnav: error: lost the Ray cluster while 3 of 5 "
+                                       "tasks were unfinished\n")
+    assert UserError.exit_code == 2
+
