@@ -743,3 +743,19 @@ def test_docs_targets_are_read_as_regular_files_and_written_whole(tmp_path):
     write_block(md, BEGIN + "second" + END)
     assert md.read_text() == "# results\n\n" + BEGIN + "second" + END + "\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.md", "results.md"]
+
+
+def test_models_default_to_the_shipped_ones_outside_a_clone(tmp_path, monkeypatch):
+    """`experiment` without --models: models/ of the working directory if it holds a model,
+    else the shipped models (an installed wheel run from anywhere), never a silent skip."""
+    from asvnav.experiments.commands import _models_dir
+    from asvnav.policies.learned import shipped_models_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert _models_dir(None) == shipped_models_dir()
+    assert (shipped_models_dir() / "iqn.onnx").is_file()
+    (tmp_path / "models").mkdir()
+    assert _models_dir(None) == shipped_models_dir()  # an empty models/ is not a clone's
+    (tmp_path / "models" / "dqn.onnx").write_bytes(b"")
+    assert _models_dir(None) == Path("models")
+    assert _models_dir("elsewhere") == Path("elsewhere")

@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the first N scenarios of each level (default 100: all)")
     p.add_argument("--methods", default="adaptive-iqn,iqn,dqn,apf,rvo",
                    help="comma-separated methods (default adaptive-iqn,iqn,dqn,apf,rvo)")
-    p.add_argument("--models", default="models", metavar="DIR",
-                   help="directory with asvnav's iqn.onnx and dqn.onnx (default models/)")
+    p.add_argument("--models", default=None, metavar="DIR",
+                   help="directory with asvnav's iqn.onnx and dqn.onnx (default: models/ if "
+                   "it holds them, else the shipped models of `asvnav model list`)")
     p.add_argument("--compare-reference", default=None, metavar="DIR",
                    help="directory with reference checkpoints IQN/ and DQN/: adds the methods "
                    "ref-adaptive-iqn, ref-iqn, ref-dqn")
@@ -110,6 +111,19 @@ def report_only_guard(args: argparse.Namespace, path: Path,
                         f"{str(exc)[:200]})") from None
 
 
+def _models_dir(given: str | None) -> Path:
+    """--models, or models/ of the working directory if it holds a model (a clone), or the
+    shipped models (an installed wheel run from anywhere)."""
+    if given is not None:
+        return Path(given)
+    here = Path("models")
+    if any((here / f"{algo}.onnx").is_file() for algo in ("iqn", "dqn")):
+        return here
+    from asvnav.policies.learned import shipped_models_dir
+
+    return shipped_models_dir()
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Entry point of `asvnav experiment`."""
     return report_only_guard(args, Path(args.out) / "results.json", _cmd_experiment)
@@ -149,12 +163,14 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             sets=tuple(SETS) if args.set == "both" else (args.set,),
             episodes_per_level=args.episodes_per_level,
             methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
-            models_dir=Path(args.models),
+            models_dir=_models_dir(args.models),
             reference_dir=Path(args.compare_reference) if args.compare_reference else None,
             runs=tuple(Path(r) for r in args.runs),
             seeds=seeds, workers=args.workers, out=out, progress=not args.no_progress)
         if config.reference_dir is not None and not config.reference_dir.is_dir():
-            raise UserError(f"--compare-reference {config.reference_dir}: not a directory")
+            raise UserError(f"--compare-reference {config.reference_dir}: not a directory (a "
+                            "clone holds the reference's checkpoints in "
+                            "tests/data/reference_pretrained)")
         from asvnav.policies.commands import ray_executor
 
         with ray_executor(args.ray, args.workers) as ray_ex:

@@ -24,8 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = add_group(sub, "sim", "the simulator: verify fidelity, draw, convert, generate, run")
 
     p = g.add_parser("verify-trace", help="replay reference traces and report the errors",
-                     description="Replay reference traces (format of ../shared/reference/"
-                     "README.md) from their scenario and actions, and print per trace the "
+                     description="Replay reference traces (the format of the authors' "
+                     "recorded traces, e.g. tests/data/traces_seed101.json.gz of a clone) "
+                     "from their scenario and actions, and print per trace the "
                      "largest absolute error in states, observations, rewards and current "
                      "samples, and any flag mismatch. Exits 1 if anything exceeds --tol.")
     p.add_argument("files", nargs="+", metavar="FILE", help="trace files (.json or .json.gz)")

@@ -25,7 +25,9 @@ for every vessel, 6M environment steps (one step of one environment, all its ves
 gradient step every 4 environment steps, evaluation every 60,000 steps. Each seed gets a run
 directory OUT/{schedule}__{algo}__{seed}__{time} with config.json, metrics.jsonl and
 checkpoints/{latest,best}.pt (+ replay.npz with --save-replay). --resume RUN_DIR continues a
-run exactly where its latest checkpoint left it."""
+run from its latest checkpoint: exactly where it left off if the run saved its replay buffer
+(--save-replay); otherwise the buffer is refilled first with the current policy, without
+learning, and the run goes on from there."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:

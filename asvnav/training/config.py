@@ -114,7 +114,9 @@ class TrainConfig:
     """Checkpoint whose online network starts the run (fine-tuning); empty: a fresh init."""
     shield: bool = False
     """Run the safety layer in the loop: the executed (and stored) action is the shielded
-    one, and the in-training evaluation is shielded too."""
+    one, and the in-training evaluation is shielded too. The layer in training has its own
+    settings (--shield-horizon, --shield-margin; a linear current model, no margin growth),
+    not those of the deployed default (4 s, linear+learned; docs/safety.md)."""
     shield_penalty: float = 0.0
     """With `shield`: added to the reward of each decision the layer changed or found no
     safe action for, so that the network learns to keep out of such states (0: none)."""
