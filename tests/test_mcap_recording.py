@@ -624,3 +624,15 @@ def test_run_episode_reports_every_step_to_on_step():
     assert calls[-1][1] == 0  # the episode ends when no vessel is under way
     assert [v["outcome"] for v in res.record["vessels"]].count("") == 0
 
+
+
+def test_the_log_records_the_command_line_it_was_given(tmp_path):
+    """The MCAP config's argv is the command given to asvnav (not the caller's own argv,
+    here pytest's, when `main` runs in process)."""
+    from asvnav.cli import main
+
+    out = tmp_path / "r.mcap"
+    argv = ["sim", "run", "--level", "0", "--seed", "1", "--policy", "apf", "--time-limit",
+            "3", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    assert read_run(out).config["argv"] == ["asvnav", *argv]

@@ -403,6 +403,14 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
         assert any("600/600" in x and "eval=0." in x for x in bars), bars[-3:]
     assert any("2 seeds:" in x and "1.20k/1.20k" in x and "done=2/2" in x
                for x in got.err.replace("\r", "\n").splitlines()), got.err[-500:]
+    # --report-only on the stopped sweep trains nothing: no task line, no checkpoint moves
+    stopped = {n: (out / n / "seed-1" / "metrics.jsonl").read_bytes()
+               for n in ("algo=iqn", "algo=dqn")}
+    assert cli_main(["sweep", str(f), "--report-only", "--no-progress", "--no-plots"]) == 0
+    assert "resuming" not in capsys.readouterr().out
+    for name, before in stopped.items():
+        assert (out / name / "seed-1" / "metrics.jsonl").read_bytes() == before
+    assert results_table(load_sweep(f))["algo=iqn"]["steps"]["mean"] == 600
     # stopped at 600 of 1200 steps: a second run resumes both seeds and finishes them
     assert cli_main(["sweep", str(f), "--no-progress"]) == 0
     text = capsys.readouterr().out

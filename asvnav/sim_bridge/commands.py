@@ -238,6 +238,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.replay import read_run, summary_text
     from asvnav.sim_bridge.run import (
         BridgeOptions,
+        command_line,
         run_bridge,
         sigterm_as_interrupt,
         start_live_view,
@@ -265,7 +266,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
                          scenario_spec=args.scenario, overwrite=args.overwrite,
-                         zenoh={}, progress=not args.no_progress)
+                         zenoh={}, progress=not args.no_progress,
+                         argv=command_line(args))
     t0 = time.perf_counter()
     fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
     session: Any = None

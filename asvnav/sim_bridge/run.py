@@ -274,6 +274,8 @@ class BridgeOptions:
     """A recorder LiveSink (asvnav.sim_bridge.foxglove.LiveServer) or None."""
     progress: bool = False
     """A progress bar of the episode's steps on stderr (drawn only if it is a terminal)."""
+    argv: list[str] | None = None
+    """The command line, for the record (None: this process's `sys.argv`)."""
 
     def config(self) -> dict[str, Any]:
         """The resolved configuration written to the MCAP file."""
@@ -283,7 +285,8 @@ class BridgeOptions:
                 "vessels": "in-process" if self.policy else "external",
                 "policy": self.policy, "policy_params": self.policy_params,
                 "scenario": self.scenario_spec, "index": self.index, "zenoh": self.zenoh,
-                "bridge_host": socket.gethostname(), "argv": sys.argv}
+                "bridge_host": socket.gethostname(),
+                "argv": sys.argv if self.argv is None else self.argv}
 
 
 def run_bridge(scenario: Any, opts: BridgeOptions, session: Any = None,
@@ -436,6 +439,12 @@ def format_result(result: Any, scenario: Any) -> str:
     return "\n".join(lines)
 
 
+def command_line(args: argparse.Namespace) -> list[str] | None:
+    """["asvnav", *the arguments given to asvnav.cli.main] (None outside it)."""
+    given = getattr(args, "_argv", None)
+    return None if given is None else ["asvnav", *given]
+
+
 def cmd_sim_run(args: argparse.Namespace) -> int:
     """Entry point of `asvnav sim run`."""
     from asvnav import protocol as P
@@ -464,7 +473,8 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         action_timeout=args.action_timeout, start_timeout=args.start_timeout,
         period=args.period, flush_every=args.flush_every, policy=args.policy,
         policy_params=params, index=index, scenario_spec=spec,
-        zenoh={}, overwrite=args.overwrite, progress=not args.no_progress)
+        zenoh={}, overwrite=args.overwrite, progress=not args.no_progress,
+        argv=command_line(args))
     config = None
     if args.policy is None:
         from asvnav.zenoh_session import effective_settings
