@@ -233,3 +233,25 @@ def test_file_index_selects_one_scenario_wherever_a_file_is_expected(tmp_path, c
     assert main(["evaluate", "--scenarios", f"{gen}:3", "--policy", "apf",
                  "--no-progress", "--out", str(out)]) == 2
     assert "index 3 out of range (the file has 3 scenarios)" in capsys.readouterr().err
+
+
+def test_file_index_keys_a_named_scenario_by_its_index(tmp_path):
+    """A scenario picked with FILE:INDEX is episode INDEX, as `sim run --scenario
+    FILE:INDEX` keys it, also when its own name carries no ":N": its decisions (random
+    quantile draws, keyed by the episode) and its record are those of that scenario in a
+    run of the whole file."""
+    from asvnav.policies.evaluate import PolicySpec, evaluate
+    from asvnav.sim.files import save_scenarios
+
+    scs = load_scenarios("paper:obstacles")[440:443]
+    for k, sc in enumerate(scs):
+        sc.name = f"harbor-{'abc'[k]}"
+    save_scenarios(tmp_path / "h.json", scs)
+    spec = PolicySpec("adaptive-iqn", {"taus": "random"})
+    whole = evaluate(load_scenarios(tmp_path / "h.json"), spec, seed=3, time_limit=80,
+                     workers=1)
+    (one,) = evaluate(load_scenarios(f"{tmp_path / 'h.json'}:2"), spec, seed=3,
+                      time_limit=80, workers=1)
+    assert one["scenario"] == "harbor-c" and one["index"] == 2 == whole[2]["index"]
+    assert one["vessels"] == whole[2]["vessels"]
+

@@ -308,6 +308,7 @@ obs[:, 4:7] = (3.0, 0.5, 1.0)
 obs[:, 19:23] = rng.normal(size=(16, 4)) * (4.0, 4.0, 1.0, 1.0)
 obs[7, 3] = 3e38  # a hostile current (NaN paths)
 p = make_policy("apf+shield")
+make_policy("iqn+shield")  # a second layer in the process: no second warning
 out = []
 for i, o in enumerate(obs):
     a = p.decide_one(o, o.tolist(), (0, 0, i))
@@ -335,7 +336,8 @@ def test_the_pure_python_layer_decides_as_the_compiled_one():
         jit, out = json.loads(res.stdout.strip().splitlines()[-1])
         assert jit is not no_jit
         # without numba the layer says so, once per process (a vessel host's base install)
-        assert res.stderr.count("numba is not installed: the safety layer") == int(no_jit)
+        assert res.stderr.count("numba is not in use (not installed, or ASVNAV_NO_JIT=1): "
+                                "the safety layer") == int(no_jit)
         return out
 
     compiled, python = run(False), run(True)

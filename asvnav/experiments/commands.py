@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated methods (default adaptive-iqn,iqn,dqn,apf,rvo)")
     p.add_argument("--models", default=None, metavar="DIR",
                    help="directory with asvnav's iqn.onnx and dqn.onnx (default: models/ if "
-                   "it holds them, else the shipped models of `asvnav model list`)")
+                   "it holds either, else the shipped models of `asvnav model list`)")
     p.add_argument("--compare-reference", default=None, metavar="DIR",
                    help="directory with reference checkpoints IQN/ and DQN/: adds the methods "
                    "ref-adaptive-iqn, ref-iqn, ref-dqn")

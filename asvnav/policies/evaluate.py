@@ -62,7 +62,8 @@ MAX_EPISODE_KEY = 2**32 - 1
 
 def scenario_key(scenario: Scenario, default: int) -> int:
     """The episode identity that keys a policy's random draws and its per-vessel memory:
-    the scenario's index in its file (the ":N" its name ends with), else `default`.
+    the scenario's index in its file (the ":N" its name ends with, else the index it was
+    picked with, FILE:INDEX), else `default`.
 
     The bridge's in-process source and the vessel processes key by the same number (the
     scenario index of `FILE:INDEX`), so that every path decides alike."""
@@ -72,6 +73,8 @@ def scenario_key(scenario: Scenario, default: int) -> int:
     if sep and tail.isascii() and tail.isdigit() and len(tail) <= 10 and \
             int(tail) <= MAX_EPISODE_KEY:
         return int(tail)
+    if scenario.file_index is not None:
+        return int(scenario.file_index)
     return int(default)
 
 
@@ -188,7 +191,7 @@ def rollout(scenarios: Sequence[Scenario], policy: Policy, time_limit: int = EVA
             vessels.append(rec)
         records.append({
             "scenario": sc.name,
-            "index": first_index + e,
+            "index": sc.file_index if sc.file_index is not None else first_index + e,
             "level": sc.level,
             "n_vessels": n,
             "success": all(v["outcome"] == "goal" for v in vessels),

@@ -719,8 +719,9 @@ def _warn_without_numba() -> None:
         import logging
 
         logging.getLogger(__name__).warning(
-            "numba is not installed: the safety layer's prediction runs as plain Python, "
-            "milliseconds per decision instead of about 0.1 ms (pip install 'asvnav[fast]')")
+            "numba is not in use (not installed, or ASVNAV_NO_JIT=1): the safety layer's "
+            "prediction runs as plain Python, milliseconds per decision instead of about "
+            "0.1 ms (pip install 'asvnav[fast]')")
 
 
 class ShieldedPolicy:

@@ -154,9 +154,20 @@ def read_json(path: str | os.PathLike[str]) -> Any:
 def load_scenarios(path: str | os.PathLike[str]) -> list[Scenario]:
     """All scenarios of a file (one scenario or a list), or with 'FILE:INDEX' that one
     scenario alone. Names are 'file:index' (the index in the file)."""
-    if isinstance(path, str) and split_index(path)[1] is not None:
-        return [load_scenario(path)]
-    p = resolve_path(path)
+    if isinstance(path, str):
+        head, idx = split_index(path)
+        if idx is not None:  # one scenario of the file `head` (itself never split again)
+            scs = _load_file(resolve_path(head))
+            if not 0 <= idx < len(scs):
+                raise ScenarioError(f"{head}: index {idx} out of range (the file has "
+                                    f"{len(scs)} scenarios)")
+            scs[idx].file_index = idx
+            return [scs[idx]]
+    return _load_file(resolve_path(path))
+
+
+def _load_file(p: Path) -> list[Scenario]:
+    """Every scenario of the file `p`."""
     data = read_json(p)
     items = data if isinstance(data, list) else [data]
     if not items:

@@ -231,6 +231,9 @@ class Scenario:
     """Evaluation level (0..4), if the scenario comes from an evaluation set."""
     name: str | None = None
     """Optional identifier, e.g. "eval_obstacles_seed3:17"."""
+    file_index: int | None = field(default=None, compare=False, repr=False)
+    """Set when the scenario was picked out of its file with FILE:INDEX: that index, which
+    is then its episode key and record index (as `sim run --scenario FILE:INDEX` uses)."""
 
     def __post_init__(self) -> None:
         try:
