@@ -77,6 +77,10 @@ def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
 #: Suffix of a policy name that puts the policy behind the safety layer
 #: (`asvnav.policies.shield`), e.g. "adaptive-iqn+shield".
 SHIELD_SUFFIX = "+shield"
+#: The policies a vessel process (`asvnav vessel`) runs: each base policy, also behind the
+#: safety layer (docs/safety.md).
+VESSEL_BASE_POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
+VESSEL_POLICIES = VESSEL_BASE_POLICIES + tuple(p + SHIELD_SUFFIX for p in VESSEL_BASE_POLICIES)
 
 
 def policy_names() -> list[str]:

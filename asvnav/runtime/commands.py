@@ -8,11 +8,11 @@ from __future__ import annotations
 import argparse
 
 from asvnav.argtypes import interval_seconds
+from asvnav.policies.base import VESSEL_POLICIES
 from asvnav.zenoh_session import add_zenoh_args, config_from_args
 
-_BASE_POLICIES = ("adaptive-iqn", "iqn", "dqn", "apf", "rvo")
 #: Each base policy, also behind the safety layer ("+shield", see docs/safety.md).
-POLICIES = _BASE_POLICIES + tuple(f"{p}+shield" for p in _BASE_POLICIES)
+POLICIES = VESSEL_POLICIES
 
 _DESCRIPTION = """\
 Run the decision loop of one vessel. The vessel subscribes to its observations on

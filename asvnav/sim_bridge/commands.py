@@ -210,12 +210,12 @@ def _demo_base_policy(args: argparse.Namespace) -> tuple[str, str | None]:
     from asvnav.policies.learned import DEFAULT_MODELS
 
     if args.policy is not None:
-        from asvnav.runtime.commands import POLICIES  # what `asvnav vessel` runs
+        from asvnav.policies.base import VESSEL_POLICIES  # what `asvnav vessel` runs
 
         policy_params(args, args.policy)  # checks the name and --model (exists, fits)
-        if args.policy not in POLICIES:
+        if args.policy not in VESSEL_POLICIES:
             raise UserError(f"--policy {args.policy}: not one a vessel process runs (one "
-                            f"of {', '.join(POLICIES)})")
+                            f"of {', '.join(VESSEL_POLICIES)})")
         return args.policy, args.model
     if args.model is not None:  # a model named by the user must exist: no silent fallback
         policy_params(args, DEMO_POLICY)
