@@ -210,7 +210,12 @@ def _demo_base_policy(args: argparse.Namespace) -> tuple[str, str | None]:
     from asvnav.policies.learned import DEFAULT_MODELS
 
     if args.policy is not None:
+        from asvnav.policies.base import VESSEL_POLICIES  # what `asvnav vessel` runs
+
         policy_params(args, args.policy)  # checks the name and --model (exists, fits)
+        if args.policy not in VESSEL_POLICIES:
+            raise UserError(f"--policy {args.policy}: not one a vessel process runs (one "
+                            f"of {', '.join(VESSEL_POLICIES)})")
         return args.policy, args.model
     if args.model is not None:  # a model named by the user must exist: no silent fallback
         policy_params(args, DEMO_POLICY)
@@ -233,6 +238,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from asvnav.sim_bridge.replay import read_run, summary_text
     from asvnav.sim_bridge.run import (
         BridgeOptions,
+        command_line,
         run_bridge,
         sigterm_as_interrupt,
         start_live_view,
@@ -260,7 +266,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                          start_timeout=args.start_timeout, action_timeout=5.0,
                          index=int(split_index(args.scenario)[1] or 0),
                          scenario_spec=args.scenario, overwrite=args.overwrite,
-                         zenoh={}, progress=not args.no_progress)
+                         zenoh={}, progress=not args.no_progress,
+                         argv=command_line(args))
     t0 = time.perf_counter()
     fleet = VesselFleet(log_dir=png.parent / f"{png.stem}-logs")
     session: Any = None
