@@ -307,8 +307,8 @@ def _only_model_errors(tmp: Path, data: bytes) -> None:
     path.write_bytes(data)
     try:
         model = OnnxModel.load(path)
-    except ModelError as exc:
-        assert "\n" not in str(exc)
+    except ModelError as exc:  # one printable line (no newline or terminal escape), short
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:2000]
         return
     # accepted: then it decides, and never anything but 0..8
     acts = DQNPolicy(model).act(_realistic(8)) if model.algo == "dqn" else IQNPolicy(
@@ -359,6 +359,46 @@ def test_fuzz_model_metadata_gives_only_model_errors(tmp_path: Path, data) -> No
     for key in data.draw(st.lists(st.sampled_from(sorted(META)), min_size=1, max_size=3)):
         meta[META[key]] = data.draw(_METADATA_VALUES)
     _only_model_errors(tmp_path, stamp(proto, meta)[0])
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_model_metadata_with_any_model_id_gives_only_model_errors(tmp_path: Path,
+                                                                       data) -> None:
+    """Metadata values, the model id among them, written as they are (not re-stamped)."""
+    proto = onnx.load_from_string(tiny_model(data.draw(st.sampled_from(["dqn", "iqn"]))))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    for key in data.draw(st.lists(st.sampled_from(sorted(META)), min_size=1, max_size=3)):
+        meta[META[key]] = data.draw(st.one_of(_METADATA_VALUES, st.text(max_size=70000)))
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    _only_model_errors(tmp_path, proto.SerializeToString())
+
+
+def test_hostile_metadata_texts_print_escaped_in_load_errors(tmp_path: Path) -> None:
+    """The texts a load error quotes from the file (a model id with a newline, as the fuzz
+    test once drew; a 64 KiB algorithm name; terminal escapes) come out escaped and cut."""
+    from asvnav.export.metadata import stamp
+
+    proto = onnx.load_from_string(tiny_model("dqn"))
+    meta = {p.key: p.value for p in proto.metadata_props if p.key != META["model_id"]}
+    good, _ = stamp(proto, meta)
+    bad = onnx.load_from_string(good)
+    for p in bad.metadata_props:
+        if p.key == META["model_id"]:
+            p.value = "\n0aba0ff\x1b[2J"
+    path = tmp_path / "id.onnx"
+    path.write_bytes(bad.SerializeToString())
+    with pytest.raises(ModelError, match=r"recorded model id \\n0aba0ff\\x1b\[2J: the file"):
+        OnnxModel.load(path)
+    for key, value, why in (("algo", "x" * 60000 + "\n", "unknown algorithm 'xxx"),
+                            ("format_version", "\x1b]0;1\x07", "format version")):
+        path = tmp_path / f"{key}.onnx"
+        path.write_bytes(stamp(proto, {**meta, META[key]: value})[0])
+        with pytest.raises(ModelError, match=why) as exc:
+            OnnxModel.load(path)
+        assert str(exc.value).isprintable() and len(str(exc.value)) < 400
 
 
 @pytest.mark.slow

@@ -300,6 +300,7 @@ class OnnxModel:
             return ModelError(f"{path}: {what}")
 
         from asvnav.paths import FileMissing, FileRefused, read_regular_file
+        from asvnav.protocol import printable
 
         try:
             data = read_regular_file(path, MAX_MODEL_BYTES)
@@ -336,7 +337,8 @@ class OnnxModel:
         try:
             version_int = int(version)
         except ValueError:
-            raise fail(f"unreadable model format version {version!r}") from None
+            raise fail(f"unreadable model format version {printable(repr(version), 60)}"
+                       ) from None
         if version_int not in SUPPORTED_FORMAT_VERSIONS:
             raise fail(
                 f"model format version {version_int} is not supported by this asvnav "
@@ -346,11 +348,12 @@ class OnnxModel:
         if stored_id != content_id:
             raise fail(
                 f"content hash {content_id} does not match the recorded model id "
-                f"{stored_id or '(none)'}: the file was modified or is corrupt"
+                f"{printable(stored_id, 40) or '(none)'}: the file was modified or is corrupt"
             )
         algo = meta.get(META["algo"], "")
         if algo not in ALGOS:
-            raise fail(f"unknown algorithm {algo!r} (expected one of {', '.join(ALGOS)})")
+            raise fail(f"unknown algorithm {printable(repr(algo), 60)} (expected one of "
+                       f"{', '.join(ALGOS)})")
         problem = _check_layout(meta)
         if problem:
             raise fail(f"incompatible with this asvnav: {problem}")
@@ -368,7 +371,8 @@ class OnnxModel:
         if inputs != GRAPH_INPUTS[algo] or outputs != GRAPH_OUTPUTS[algo]:
             raise fail(
                 f"{algo} graph must have inputs {GRAPH_INPUTS[algo]} and outputs "
-                f"{GRAPH_OUTPUTS[algo]}, got {inputs} -> {outputs}"
+                f"{GRAPH_OUTPUTS[algo]}, got {printable(inputs, 200)} -> "
+                f"{printable(outputs, 200)}"
             )
         model = cls(path, content_id, meta, algo, default_k, session)
         model._test_inference(fail)
