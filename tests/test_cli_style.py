@@ -150,7 +150,8 @@ def test_demo_exit_code_when_the_episode_fails(tmp_path: Path) -> None:
 def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
     parsers = _all_parsers()
     for name in ("asvnav train", "asvnav evaluate", "asvnav experiment",
-                 "asvnav sim generate", "asvnav safety", "asvnav sim run", "asvnav demo"):
+                 "asvnav sim generate", "asvnav safety", "asvnav sim run", "asvnav demo",
+                 "asvnav export", "asvnav import-reference"):
         assert "--no-progress" in _options(parsers[name]), name
     cmd = [sys.executable, "-m", "asvnav", "evaluate", "--scenarios", "paper:no-obstacles",
            "--limit", "2", "--policy", "apf", "--workers", "1", "--time-limit", "3"]
@@ -164,10 +165,10 @@ def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
     assert "evaluate apf" not in quiet.stderr
 
 
-def test_sim_run_draws_its_step_bar_on_a_terminal_only(tmp_path: Path) -> None:
-    """`sim run` (and `demo`, through the same options) draws a bar of the episode's steps
-    when stderr is a terminal (a pty here), none with --no-progress, and none into a pipe
-    or a log file."""
+def _stderr_on_a_terminal(cmd: list[str], timeout: float = 300.0) -> str:
+    """Run `cmd` with its stderr on a pty (160 columns: tqdm draws nothing at width 0), with
+    every tqdm refresh drawn (TQDM_MININTERVAL=0); returns what it wrote there. Fails on a
+    non-zero exit or past `timeout` seconds."""
     import fcntl
     import os
     import pty
@@ -177,51 +178,84 @@ def test_sim_run_draws_its_step_bar_on_a_terminal_only(tmp_path: Path) -> None:
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("TQDM_")}
     env["TQDM_MININTERVAL"] = "0"  # every step drawn: the bar's last state is on the pty
-
-    def run(extra: list[str], tty: bool) -> str:
-        cmd = [sys.executable, "-m", "asvnav", "sim", "run", "--level", "1", "--seed", "3",
-               "--policy", "apf", "--time-limit", "40", "--run", "bar-test", "--overwrite",
-               "--out", str(tmp_path / "r.mcap"), *extra]
-        if not tty:
-            res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-            assert res.returncode == 0, res.stderr
-            return res.stderr
-        master, slave = pty.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 160, 0, 0))
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=slave, env=env)
-        os.close(slave)
-        chunks = []
-        deadline = time.monotonic() + 300
-        try:
-            while time.monotonic() < deadline:
-                ready, _, _ = select.select([master], [], [], 1.0)
-                if not ready:
-                    if proc.poll() is not None:
-                        break
-                    continue
-                try:
-                    data = os.read(master, 65536)
-                except OSError:  # EIO: the child closed its end
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 160, 0, 0))
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=slave, env=env)
+    os.close(slave)
+    chunks = []
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([master], [], [], 1.0)
+            if not ready:
+                if proc.poll() is not None:
                     break
-                if not data:
-                    break
-                chunks.append(data)
-            else:
-                raise AssertionError("sim run did not end in 300 s")
-        finally:
-            os.close(master)
-            if proc.poll() is None:
-                proc.kill()
-        assert proc.wait(timeout=60) == 0
-        return b"".join(chunks).decode("utf-8", errors="replace")
+                continue
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: the child closed its end
+                break
+            if not data:
+                break
+            chunks.append(data)
+        else:
+            raise AssertionError(f"{cmd[3:5]} did not end in {timeout:.0f} s")
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+    shown = b"".join(chunks).decode("utf-8", errors="replace")
+    assert proc.wait(timeout=60) == 0, shown
+    return shown
 
-    shown = run([], tty=True)
+
+def _stderr_in_a_pipe(cmd: list[str]) -> str:
+    """Run `cmd` with its stderr in a pipe; returns it. Fails on a non-zero exit."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TQDM_")}
+    env["TQDM_MININTERVAL"] = "0"
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    return res.stderr
+
+
+def test_sim_run_draws_its_step_bar_on_a_terminal_only(tmp_path: Path) -> None:
+    """`sim run` (and `demo`, through the same options) draws a bar of the episode's steps
+    when stderr is a terminal (a pty here), none with --no-progress, and none into a pipe
+    or a log file."""
+    cmd = [sys.executable, "-m", "asvnav", "sim", "run", "--level", "1", "--seed", "3",
+           "--policy", "apf", "--time-limit", "40", "--run", "bar-test", "--overwrite",
+           "--out", str(tmp_path / "r.mcap")]
+    shown = _stderr_on_a_terminal(cmd)
     assert re.search(r"bar-test: +0%\|.*\| *0/40 ", shown)  # drawn at the start
     assert re.search(r"bar-test: +100%\|.*\| *40/40 .*4/4 vessels under way", shown)
     bar = re.compile(r"bar-test: +\d+%\|")
-    assert not bar.search(run(["--no-progress"], tty=True))
-    assert "bar-test:" not in run([], tty=False)
+    assert not bar.search(_stderr_on_a_terminal([*cmd, "--no-progress"]))
+    assert "bar-test:" not in _stderr_in_a_pipe(cmd)
+
+
+def test_export_draws_its_stage_bar_on_a_terminal_only(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """`import-reference --int8` (and `export`, through the same bar) draws each stage of
+    the export, in order, on a terminal; nothing with --no-progress or into a pipe (here
+    pytest's capture, in this process)."""
+    from asvnav.export.onnx_export import export_stages
+
+    cmd = [sys.executable, "-m", "asvnav", "import-reference",
+           str(ROOT / "tests" / "data" / "reference_pretrained" / "DQN"), "--int8"]
+    shown = _stderr_on_a_terminal([*cmd, "--out", str(tmp_path / "a.onnx")])
+    stages = export_stages("dqn", int8=True)
+    drawn = re.findall(r"([a-z0-9 ]+): (\d+)/(\d+) stages \|", shown)
+    last = {name: (int(done), int(total)) for name, done, total in drawn}
+    assert [name for name in last if name in stages] == list(stages), drawn
+    assert all(last[name] == (i, len(stages)) for i, name in enumerate(stages)), last
+    assert last["done"] == (len(stages), len(stages))
+    assert "stages |" not in _stderr_on_a_terminal(
+        [*cmd, "--out", str(tmp_path / "b.onnx"), "--no-progress"])
+    assert main([*cmd[3:], "--out", str(tmp_path / "c.onnx")]) == 0
+    assert "stages |" not in capsys.readouterr().err
 
 
 def test_publications_carry_zenoh_encodings(tmp_path: Path) -> None:

@@ -6,7 +6,9 @@ Only argparse at import time; torch, onnx and onnxruntime are imported inside ha
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -15,7 +17,7 @@ from asvnav.cli import add_group
 from asvnav.errors import UserError
 
 if TYPE_CHECKING:
-    from asvnav.export.onnx_export import ExportReport
+    from asvnav.export.onnx_export import ExportReport, Progress
     from asvnav.policies.learned import OnnxModel
 
 #: = asvnav.policies.model_checks.CHECK_SEED (not imported here: that loads onnxruntime)
@@ -53,10 +55,30 @@ def _print_report(report: ExportReport, as_json: bool) -> None:
     print(_report_json(report) if as_json else report.summary())
 
 
+@contextlib.contextmanager
+def _stage_bar(args: argparse.Namespace) -> Iterator[Progress]:
+    """A bar of the export's stages on stderr, drawn only on a terminal and without
+    --no-progress (an int8 export takes some 20 s); yields the export's progress callback."""
+    from tqdm import tqdm
+
+    with tqdm(total=1, desc="export", unit="stage", leave=False,
+              bar_format="{desc}: {n_fmt}/{total_fmt} stages |{bar}| {elapsed}",
+              disable=True if args.no_progress else None) as bar:  # None: only on a terminal
+
+        def progress(done: int, total: int, stage: str) -> None:
+            bar.total, bar.n = total, done
+            bar.set_description_str(stage, refresh=False)
+            bar.refresh()
+
+        yield progress
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     from asvnav.export.onnx_export import export_checkpoint
 
-    report = export_checkpoint(args.checkpoint, args.out, int8=args.int8, default_k=args.k)
+    with _stage_bar(args) as progress:
+        report = export_checkpoint(args.checkpoint, args.out, int8=args.int8,
+                                   default_k=args.k, progress=progress)
     _print_report(report, args.json)
     return 0
 
@@ -64,7 +86,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_import_reference(args: argparse.Namespace) -> int:
     from asvnav.export.reference import import_reference
 
-    report = import_reference(args.directory, args.out, forward=args.check_forward, int8=args.int8)
+    with _stage_bar(args) as progress:
+        report = import_reference(args.directory, args.out, forward=args.check_forward,
+                                  int8=args.int8, progress=progress)
     _print_report(report, args.json)
     return 0
 
@@ -210,6 +234,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--k", type=int_in(1, MAX_K), default=32,
                    help=f"default number of quantile samples K (1 to {MAX_K})")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no bar of the export's stages (it is drawn only on a terminal)")
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser(
@@ -230,6 +256,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--int8", action="store_true", help="dynamic int8 quantization")
     p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no bar of the import's stages (it is drawn only on a terminal)")
     p.set_defaults(func=_cmd_import_reference)
 
     models = add_group(sub, "model", "inspect asvnav ONNX models")

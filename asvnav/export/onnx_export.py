@@ -127,6 +127,19 @@ INT8_SPLITS: dict[str, dict[str, int]] = {
 }
 
 
+#: An export's progress: called as progress(done, total, stage) when `stage` starts, with
+#: `done` of `total` stages finished, and once more as progress(total, total, "done").
+Progress = Callable[[int, int, str], None]
+
+
+def export_stages(algo: str, int8: bool) -> tuple[str, ...]:
+    """The stages an export of `algo` goes through, in order (for its progress bar)."""
+    if not int8:
+        return ("export", "check")
+    split = ("split channels",) if INT8_SPLITS[algo] else ()
+    return ("export", "check fp32", *split, "quantize int8", "check int8")
+
+
 class ExportError(UserError):
     """An export or import that failed; no output file was written."""
 
@@ -606,15 +619,24 @@ def export_model(
     extra_metadata: dict[str, str] | None = None,
     extra_check: Callable[[OnnxModel], dict[str, Any]] | None = None,
     n_int8_agreement: int = N_INT8_AGREEMENT,
+    progress: Progress | None = None,
 ) -> ExportReport:
     """Export `net` to `out_path` as a verified asvnav ONNX model (see module docstring).
 
     `extra_check(model)` runs on the final model before it is moved into place; it returns
-    figures for the report or raises ExportError. Raises ExportError (a UserError) and
-    writes nothing if any check fails."""
+    figures for the report or raises ExportError. `progress` is told of each stage
+    (`export_stages`). Raises ExportError (a UserError) and writes nothing if any check
+    fails."""
     out = Path(out_path)
     if algo != net.algo:
         raise ExportError(f"{out}: algo {algo!r} does not match the network ({net.algo})")
+    stages = export_stages(algo, int8)
+
+    def stage(name: str) -> None:
+        if progress is not None:
+            progress(stages.index(name) if name in stages else len(stages), len(stages), name)
+
+    stage("export")
     fp32_model = to_onnx(net, opset)
     try:
         onnx.checker.check_model(fp32_model, full_check=True)
@@ -669,9 +691,11 @@ def export_model(
         return extra_check(model) if extra_check is not None else {}
 
     if not int8:
+        stage("check")
         model, ((diffs, tols), checks) = _write_verified(
             fp32_bytes, out, lambda m: (check_fp32(m), run_extra(m))
         )
+        stage("done")
         return ExportReport(
             out,
             algo,
@@ -687,14 +711,18 @@ def export_model(
 
     # int8: the fp32 model is verified in a temp dir first, then the quantized one.
     with tempfile.TemporaryDirectory(prefix="asvnav-export-") as tmp:
+        stage("check fp32")
         fp32, (diffs, tols) = _write_verified(fp32_bytes, Path(tmp) / "fp32.onnx", check_fp32)
         # calibrated on the deployed risk rule (adaptive phi), on other draws than the check
         calibration = deployed_inputs(N_INT8_CALIBRATION, default_k, seed + 11)
         graph = fp32_model
         if INT8_SPLITS[algo]:
+            stage("split channels")
             graph = to_onnx(net, opset, split_channels(net, INT8_SPLITS[algo]))
             _check_same_function(graph, fp32, calibration, out)
+        stage("quantize int8")
         int8_bytes, _ = stamp(quantize_int8(graph, algo, calibration), meta("int8"))
+        stage("check int8")
         agree_inputs = deployed_inputs(n_int8_agreement, default_k, seed + CHECK_SEED)
         q_fp32 = single_decision_q(fp32, agree_inputs)
         resample = None
@@ -730,6 +758,7 @@ def export_model(
         model, (agreement, regret, p50_fp32, p50_int8, checks) = _write_verified(
             int8_bytes, out, check_int8
         )
+    stage("done")
     return ExportReport(
         out,
         algo,
@@ -752,9 +781,11 @@ def export_model(
 
 
 def export_checkpoint(
-    checkpoint: str | Path, out_path: str | Path, *, int8: bool = False, default_k: int = DEFAULT_K
+    checkpoint: str | Path, out_path: str | Path, *, int8: bool = False,
+    default_k: int = DEFAULT_K, progress: Progress | None = None,
 ) -> ExportReport:
-    """`asvnav export`: load an asvnav training checkpoint and export its model."""
+    """`asvnav export`: load an asvnav training checkpoint and export its model (`progress`:
+    see export_model)."""
     from asvnav.training.checkpoint import load_checkpoint, network_from_checkpoint
 
     ckpt = load_checkpoint(checkpoint)
@@ -770,4 +801,5 @@ def export_checkpoint(
         eval_success_rate=ckpt["eval_success_rate"],
         default_k=default_k,
         int8=int8,
+        progress=progress,
     )

@@ -21,7 +21,13 @@ import numpy as np
 import torch
 
 from asvnav.errors import UserError
-from asvnav.export.onnx_export import ExportError, ExportReport, export_model, parity
+from asvnav.export.onnx_export import (
+    ExportError,
+    ExportReport,
+    Progress,
+    export_model,
+    parity,
+)
 from asvnav.paths import read_json_object
 from asvnav.policies.learned import OnnxModel
 from asvnav.training.checkpoint import (
@@ -169,8 +175,10 @@ def import_reference(
     *,
     forward: str | Path | None = None,
     int8: bool = False,
+    progress: Progress | None = None,
 ) -> ExportReport:
-    """Convert a reference checkpoint directory into a verified asvnav ONNX model."""
+    """Convert a reference checkpoint directory into a verified asvnav ONNX model
+    (`progress`: see export_model)."""
     directory = Path(directory)
     net, params, weights, params_path = load_reference(directory)
     forward_data = load_forward(forward) if forward is not None else None
@@ -191,6 +199,7 @@ def import_reference(
         },
         int8=int8,
         extra_check=extra_check,
+        progress=progress,
     )
     if forward is not None:
         report.checks = {f"forward check ({Path(forward).name})": report.checks}
