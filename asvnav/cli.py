@@ -15,7 +15,7 @@ import os
 import sys
 
 from asvnav import BLAS_THREADS_DEFAULT, __version__, lifeline, paths
-from asvnav.errors import UserError
+from asvnav.errors import UserError, error_text, printable
 
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
 #: current predictor, a few hundred rows at most) are faster on one BLAS thread, and an
@@ -171,16 +171,16 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    except UserError as exc:
-        print(f"asvnav: error: {exc}", file=sys.stderr)
+    except UserError as exc:  # escaped: a message may quote a hostile file or peer
+        print(f"asvnav: error: {error_text(exc)}", file=sys.stderr)
         return int(exc.exit_code)
     except BrokenPipeError:  # the reader went away (`asvnav replay ... | head`): stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
     except OSError as exc:  # a file system failure the command did not foresee: no traceback
-        where = f" {exc.filename}:" if exc.filename else ""
-        print(f"asvnav: error:{where} {exc.strerror or exc}", file=sys.stderr)
+        where = f" {printable(exc.filename, 1000)}:" if exc.filename else ""
+        print(f"asvnav: error:{where} {printable(exc.strerror or exc, 500)}", file=sys.stderr)
         return 2
     return int(rc or 0)
 

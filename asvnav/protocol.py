@@ -37,6 +37,7 @@ from typing import Any, Final, TypeGuard
 
 import numpy as np
 
+from asvnav.errors import printable
 from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 
 #: Version of the binary observation and action messages (2: the epoch nonce was added).
@@ -312,17 +313,6 @@ class ActionMessage:
     def nonfinite_obs(self) -> bool:
         """True if the vessel held because the observation was not finite."""
         return bool(self.flags & ACTION_FLAG_NONFINITE_OBS)
-
-
-def printable(text: object, limit: int = 200) -> str:
-    """`text` made safe to print: non-printable characters (terminal escapes, newlines, NUL,
-    lone surrogates) escaped as ``\\xNN``/``\\uNNNN``, cut to `limit` characters (with "...")."""
-    s = text if isinstance(text, str) else str(text)
-    if len(s) > 4 * limit:
-        s = s[: 4 * limit]
-    if not s.isprintable():
-        s = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in s)
-    return s if len(s) <= limit else s[: max(0, limit - 3)] + "..."
 
 
 def _pack_text(text: str, size: int, what: str) -> bytes:

@@ -28,7 +28,7 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 
 if TYPE_CHECKING:
     import zenoh
@@ -151,7 +151,8 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
-        raise UserError(f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}") from None
+        raise UserError(f"invalid Zenoh setting {key}={printable(repr(value), 200)}: "
+                        f"{zenoh_message(exc)}") from None
 
 
 def _load_file(path: str) -> zenoh.Config:
@@ -242,9 +243,10 @@ def effective_settings(config: zenoh.Config) -> dict[str, Any]:
 
 
 def zenoh_message(exc: BaseException) -> str:
-    """A zenoh error's text without the Rust source locations (" at /path/file.rs:123.")."""
+    """A zenoh error's text without the Rust source locations (" at /path/file.rs:123."),
+    on one line, escaped and cut: its parser quotes the config it was given."""
     text = re.sub(r"\s*at \S+\.rs:\d+\.?", "", str(exc))
-    return re.sub(r"\s+", " ", text).strip() or type(exc).__name__
+    return printable(re.sub(r"\s+", " ", text).strip(), 500) or type(exc).__name__
 
 
 def _is_client(config: zenoh.Config) -> bool:

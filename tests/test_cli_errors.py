@@ -189,6 +189,7 @@ def test_zenoh_failure_is_one_line(capsys):
                    "--no-multicast-scouting", "--listen", "tcp/192.0.2.1:7447"], capsys)
     assert rc == 2 and "cannot open the Zenoh session" in err, err
     assert ".rs:" not in err and len(err.strip().splitlines()) == 1
+    assert err.strip().isprintable(), err
 
 
 
@@ -197,6 +198,9 @@ def test_zenoh_failure_is_one_line(capsys):
     [
         ("{ mode: ", "invalid Zenoh config file"),  # not JSON5
         ('{ mode: "satellite" }', "invalid Zenoh config file"),  # JSON5, not a Zenoh config
+        # Zenoh's parser quotes the file: its escapes and line breaks come out escaped
+        ('{ mode: "sat\x1b[2J\x1b]0;x\x07",\n  scouting: {\n\x1b[31m } }',
+         "invalid Zenoh config file"),
         (None, "Zenoh config file not found"),
     ],
 )
@@ -208,6 +212,33 @@ def test_bad_zenoh_config_file_is_one_line(tmp_path, capsys, text, message):
                    "--zenoh-config", str(cfg)], capsys)
     assert rc == 2 and message in err and str(cfg) in err, err
     assert ".rs:" not in err and len(err.strip().splitlines()) == 1
+    assert err.strip().isprintable(), err
+
+def test_error_text_is_one_printable_line_unless_multiline_by_design():
+    """What `asvnav.cli.main` prints of a UserError (error_text): the message escaped on one
+    line and cut; a `multiline` one (a child's log tail) keeps its lines, each escaped."""
+    from asvnav.errors import MAX_ERROR_CHARS, MAX_ERROR_LINES, error_text
+
+    assert error_text(UserError("plain")) == "plain"
+    assert error_text(UserError("a\nb\x1b[2J\x00")) == r"a\nb\x1b[2J\x00"
+    long = error_text(UserError("x" * 10**6))
+    assert len(long) == MAX_ERROR_CHARS and long.endswith("...")
+    err = UserError("vessel0 exited:\nline \x1b[31mred\n" + "tail\n" * 100)
+    err.multiline = True
+    lines = error_text(err).split("\n")
+    assert lines[:2] == ["vessel0 exited:", r"line \x1b[31mred"]
+    assert len(lines) == MAX_ERROR_LINES + 1 and lines[-1].endswith("more lines)")
+    assert all(line.isprintable() for line in lines)
+
+
+def test_a_hostile_file_name_is_printed_escaped(tmp_path, capsys):
+    """The CLI's last line of defence: a message quoting a name with a line break and a
+    terminal escape is printed as one escaped line."""
+    bad = tmp_path / "m\n\x1b]0;owned\x07.onnx"
+    rc, err = run(["model", "info", str(bad)], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and err.strip().isprintable(), err
+    assert r"m\n\x1b]0;owned\x07.onnx" in err and "model file not found" in err
+
 
 def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     target = tmp_path / "x.bin"

@@ -148,7 +148,7 @@ def test_fuzzed_predictor_files_raise_only_the_projects_error(tmp_path_factory, 
     try:
         q = load_current_model(f)
     except CurrentModelError as exc:
-        assert "\n" not in str(exc)
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:300]
         return
     out = q.predict(np.zeros((1, q.spec.history, 4)), np.ones((1, q.spec.history)))
     assert np.isfinite(out).all()

@@ -118,8 +118,11 @@ def test_wrong_checkpoints_are_refused(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "y.pt")
 
 
-_HOSTILE_PARAMS = st.sampled_from(
-    [None, "156", 156.0, -1, 0, 10**12, 2**70, True, [], {"a": 1}, "nan", 4097, 5])
+_HOSTILE_PARAMS = st.one_of(st.sampled_from(
+    [None, "156", 156.0, -1, 0, 10**12, 2**70, True, [], {"a": 1}, "nan", 4097, 5,
+     # texts a message might quote: a newline and terminal escapes, a 100 kB string, and
+     # a 2-D tensor (its repr has line breaks)
+     "iqn\n\x1b[2J\x1b]0;x\x07", "x" * 100_000]), st.builds(lambda: torch.zeros(3, 3)))
 
 
 @settings(max_examples=40, deadline=None,
@@ -141,17 +144,19 @@ def test_fuzz_checkpoint_contents_give_only_user_errors(tmp_path: Path, data) ->
         ckpt["net_params"] = {**good["net_params"], key: data.draw(_HOSTILE_PARAMS)}
     elif kind == "model_key":
         model = dict(good["model"])
-        model[data.draw(st.sampled_from([1, (2, 3), b"cos_embedding.w"]))] = torch.zeros(2)
+        model[data.draw(st.sampled_from([1, (2, 3), b"cos_embedding.w",
+                                         "hidden\n\x1b[2Jlayer.weight"]))] = torch.zeros(2)
         ckpt["model"] = model
     else:
-        ckpt[data.draw(st.sampled_from(["step", "algo", "model", "config", "version"]))] = \
+        ckpt[data.draw(st.sampled_from(["step", "algo", "model", "config", "version",
+                                        "format", "config_hash"]))] = \
             data.draw(_HOSTILE_PARAMS)
     path = tmp_path / "x.pt"
     torch.save(ckpt, path)
     try:
         network_from_checkpoint(load_checkpoint(path), path)
-    except UserError as exc:
-        assert "\n" not in str(exc)
+    except UserError as exc:  # one printable line (no escape), short
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:300]
 
 
 _GOOD: dict[str, dict] = {}

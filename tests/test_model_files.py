@@ -401,6 +401,21 @@ def test_hostile_metadata_texts_print_escaped_in_load_errors(tmp_path: Path) -> 
         assert str(exc.value).isprintable() and len(str(exc.value)) < 400
 
 
+def test_onnxruntime_errors_quoting_the_graph_print_escaped(tmp_path: Path) -> None:
+    """onnxruntime's load and run errors quote node names and op types from the file; a
+    model's errors carry them escaped and cut."""
+    proto = onnx.load_from_string(tiny_model("dqn"))
+    node = proto.graph.node[0]
+    node.name = "n\x1b]0;owned\x07" + "x" * 5000
+    node.op_type = "Bogus\x1b[2J"
+    path = tmp_path / "op.onnx"
+    path.write_bytes(proto.SerializeToString())
+    with pytest.raises(ModelError, match="onnxruntime cannot load it") as exc:
+        OnnxModel.load(path)
+    assert str(exc.value).isprintable() and len(str(exc.value)) < 600, str(exc.value)[:300]
+    assert r"\x1b" in str(exc.value)
+
+
 @pytest.mark.slow
 @settings(max_examples=5000, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

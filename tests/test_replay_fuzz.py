@@ -103,13 +103,13 @@ def _analyse(path: Path) -> None:
     try:
         log = read_run(path)
         rec = episode_from_log(log)
-        summary_text(log, rec)
+        assert all(line.isprintable() for line in summary_text(log, rec).split("\n"))
         event_counts(log)
         json.dumps(rec)
         rep = verify(log)
         assert isinstance(rep.message, str)
     except RunLogError as exc:
-        assert "\n" not in str(exc), "one line"
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:300]
     with tempfile.TemporaryDirectory() as d:
         try:
             repair(path, Path(d) / "r.mcap")

@@ -387,8 +387,8 @@ def _mutations(base: dict) -> st.SearchStrategy[dict]:
 def _only_scenario_errors(d: object) -> None:
     try:
         sc = scenario_from_dict(d, source="fuzz")
-    except ScenarioError as exc:
-        assert "\n" not in str(exc)
+    except ScenarioError as exc:  # one printable line (no escape), short
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:300]
         return
     # accepted: then it is within the limits and round-trips
     assert sc.n_vessels <= MAX_VESSELS and np.all(np.isfinite(sc.start))
@@ -438,7 +438,7 @@ def test_fuzz_file_bytes_give_only_scenario_errors(tmp_path_factory, data) -> No
     try:
         load_scenarios(p)
     except ScenarioError as exc:
-        assert "\n" not in str(exc)
+        assert str(exc).isprintable() and len(str(exc)) < 1200, str(exc)[:300]
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import write_bytes_atomic
 
 #: Largest results.json read back (--report-only); a full experiment's is a few MB.
@@ -85,13 +85,16 @@ def _print_rates(results: dict[str, Any]) -> None:
         levels = level_keys(set_result["methods"][methods[0]]["summary"])
         what = (f"mean over seeds {' '.join(map(str, seeds))}, deterministic methods: one run"
                 if several else f"seed {seeds[0]}")
-        print(f"\nsuccess rate, {set_result['scenarios']} "
-              f"({set_result['episodes']} episodes per method and seed; {what})")
-        print(f"{'method':>18} " + " ".join(f"{'L' + lv:>6}" for lv in levels) + f" {'all':>6}")
+        lines = [f"\nsuccess rate, {set_result['scenarios']} "
+                 f"({set_result['episodes']} episodes per method and seed; {what})",
+                 f"{'method':>18} " + " ".join(f"{'L' + lv:>6}" for lv in levels)
+                 + f" {'all':>6}"]
         for m in methods:
             s = over_seeds(set_result["methods"][m])
-            print(f"{m:>18} " + " ".join(f"{100 * s[lv]['success_mean']:>5.1f}%"
-                                          for lv in [*levels, "all"]))
+            lines.append(f"{m:>18} " + " ".join(f"{100 * s[lv]['success_mean']:>5.1f}%"
+                                                for lv in [*levels, "all"]))
+        for line in lines:  # names from results.json, escaped
+            print(("\n" if line.startswith("\n") else "") + printable(line.lstrip("\n"), 1000))
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:

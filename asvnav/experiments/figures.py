@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from asvnav.errors import printable
 from asvnav.experiments.protocol import LABELS, METHOD_ORDER, SETS, over_seeds
 from asvnav.plotting import draw_scenario, draw_trajectories, pyplot
 from asvnav.sim.layout import action_table
@@ -344,5 +345,5 @@ def draw_figures(results: dict[str, Any], out_dir: Path,
         except FigureSkipped as exc:
             path.unlink(missing_ok=True)  # never leave a stale figure of an earlier run
             status[name] = {"skipped": str(exc)}
-            note(f"{name} skipped: {exc}")
+            note(f"{name} skipped: {printable(exc, 500)}")
     return status, data

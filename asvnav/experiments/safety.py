@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from asvnav.argtypes import non_negative_int, output_dir, output_file, positive_int
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.experiments.stats import paired_over_seeds
 from asvnav.paths import atomic_path, copy_file_atomic, read_document, write_bytes_atomic
 from asvnav.policies.commands import SHIELD_OPTIONS, add_shield_args, shield_options
@@ -420,7 +420,8 @@ def _cmd_safety(args: argparse.Namespace) -> int:
         draw_decision(md.parent / "figures" / "safety_decision.png")
         figure = "figures/safety_success.png"
     block = render(results, command, figure)
-    print(block.replace(BEGIN, "").replace(END, "").strip())
+    shown = block.replace(BEGIN, "").replace(END, "").strip()
+    print("\n".join(printable(line, 2000) for line in shown.split("\n")))  # results.json's
     if args.docs:
         write_block(Path(args.docs), block)
         print(f"wrote the safety block of {args.docs}")

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.export.onnx_export import (
     ExportError,
     ExportReport,
@@ -48,7 +48,7 @@ def _pick(candidates: list[Path], hint: str, what: str, directory: Path) -> Path
         return hinted[0]
     if not candidates:
         raise ExportError(f"{directory}: no {what} file found")
-    names = ", ".join(p.name for p in candidates)
+    names = printable(", ".join(p.name for p in candidates), 300)
     raise ExportError(f"{directory}: several {what} files ({names}); keep only one")
 
 
@@ -85,7 +85,7 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     if mismatched:
         raise ExportError(
             f"{params_path}: network does not fit asvnav's observation layout and action "
-            f"table: {mismatched}"
+            f"table: {printable(mismatched, 300)}"
         )
     size = weights.stat().st_size
     if size > MAX_CHECKPOINT_BYTES:  # read whole below (torch.load, then its sha256)
@@ -95,6 +95,7 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = printable(first, 300)  # torch quotes the archive's record names
         raise ExportError(f"{weights}: not a readable PyTorch state_dict: {first}") from None
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):

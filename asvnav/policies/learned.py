@@ -320,6 +320,7 @@ class OnnxModel:
             )
         except Exception as exc:  # onnxruntime raises several private exception types
             msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            msg = printable(msg, 300)  # onnxruntime quotes node and graph names of the file
             raise fail(
                 f"onnxruntime cannot load it (corrupt or not an ONNX model): {msg}"
             ) from None

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from asvnav.errors import printable
 from asvnav.policies.learned import GRAPH_INPUTS, GRAPH_OUTPUTS, OnnxModel
 from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 
@@ -84,7 +85,7 @@ def probe_problem(model: OnnxModel) -> str | None:
             outs = model.session.run(list(GRAPH_OUTPUTS[model.algo]), part)
         except Exception as exc:  # onnxruntime raises several private exception types
             text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            return f"the graph fails on the probe observations: {text[:300]}"
+            return f"the graph fails on the probe observations: {printable(text, 300)}"
         shapes = [(b, k, N_ACTIONS), (b, N_ACTIONS)] if model.algo == "iqn" else [(b, N_ACTIONS)]
         for name, out, shape in zip(GRAPH_OUTPUTS[model.algo], outs, shapes, strict=True):
             if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32:

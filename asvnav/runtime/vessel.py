@@ -765,7 +765,8 @@ class VesselRuntime:
                     return
             query.reply(key, P.encode_json(body), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:  # the querier may be gone; never kill the runtime for it
-            log.warning("could not reply to %s: %s", query.key_expr, exc)
+            log.warning("could not reply to %s: %s", P.printable(query.key_expr, 200),
+                        P.printable(exc, 300))
         finally:
             try:
                 query.drop()

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from asvnav.errors import printable
+
 ASVNAV_FORMAT = "asvnav-scenario"
 ASVNAV_FORMAT_VERSION = 1
 
@@ -676,7 +678,8 @@ def from_asvnav_dict(d: Any, source: str = "scenario") -> Scenario:
         raise ScenarioError(f"{source}: field 'format': expected {ASVNAV_FORMAT!r}")
     version = rd.get(d, "version", "")
     if isinstance(version, bool) or version != ASVNAV_FORMAT_VERSION:
-        raise ScenarioError(f"{source}: field 'version': unsupported version {version!r} "
+        raise ScenarioError(f"{source}: field 'version': unsupported version "
+                            f"{printable(repr(version), 60)} "
                             f"(this asvnav reads version {ASVNAV_FORMAT_VERSION})")
     wdict = rd.get(d, "world", "", {})
     if not isinstance(wdict, dict):

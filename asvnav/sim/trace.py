@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from asvnav.errors import printable
 from asvnav.sim.batch import BatchSim, current_at
 from asvnav.sim.scenario import from_reference_dict
 
@@ -72,7 +73,8 @@ def verify_trace(trace: dict[str, Any], name: str = "trace", tol: float = 1e-9) 
             actions[0, i] = 0 if acts[i] is None else acts[i]
             if (acts[i] is None) == bool(sim.active[0, i]):
                 rep.flag_mismatches.append(f"step {t} vessel {i}: active={sim.active[0, i]} "
-                                           f"but trace action is {acts[i]}")
+                                           f"but trace action is "
+                                           f"{printable(repr(acts[i]), 40)}")
         out = sim.step(actions)
         st = sim.states(0)
         for i in range(n):

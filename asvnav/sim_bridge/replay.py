@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from asvnav.errors import printable
 from asvnav.paths import atomic_path
 from asvnav.sim.layout import OBS_DIM, action_energy
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
@@ -990,16 +991,8 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
                      f"{printable(ev.get('detail', ''))}")
     lines.append(f"decision latency: {_pct(lat['decision_all'])}")
     lines.append(f"round trip:       {_pct(lat['round_trip_all'])}")
-    return "\n".join(lines)
-
-
-def printable(text: Any, limit: int = 200) -> str:
-    """`text` safe for a terminal: control characters (escape sequences...) escaped, cut
-    to `limit` characters."""
-    s = str(text)[:limit]
-    if s.isprintable():
-        return s
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in s)
+    # every text of the log (its config, events, errors) printed escaped, line by line
+    return "\n".join(printable(line, 2000) for line in lines)
 
 
 def damage_lines(run: RunLog) -> list[str]:

@@ -34,7 +34,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import atomic_path
 from asvnav.training.networks import (
     ALGOS,
@@ -77,14 +77,18 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
     Raises UserError naming `path` and what is wrong."""
     if not isinstance(ckpt, Mapping):
         raise UserError(f"{path}: not an asvnav checkpoint (holds a {type(ckpt).__name__})")
-    if ckpt.get("format") != CHECKPOINT_FORMAT:
+    fmt, version = ckpt.get("format"), ckpt.get("version")
+    if not isinstance(fmt, str) or fmt != CHECKPOINT_FORMAT:  # a tensor compares elementwise
         raise UserError(
-            f"{path}: not an asvnav checkpoint (format is {ckpt.get('format')!r}, expected "
+            f"{path}: not an asvnav checkpoint (format is "
+            f"{printable(repr(fmt), 80)}, expected "
             f"{CHECKPOINT_FORMAT!r}); for a reference state_dict use `asvnav import-reference`"
         )
-    if ckpt.get("version") not in SUPPORTED_VERSIONS:
+    if not isinstance(version, int) or isinstance(version, bool) \
+            or version not in SUPPORTED_VERSIONS:
         raise UserError(
-            f"{path}: checkpoint version {ckpt.get('version')!r} is not supported "
+            f"{path}: checkpoint version {printable(repr(version), 80)} is not "
+            "supported "
             f"(supported: {', '.join(map(str, SUPPORTED_VERSIONS))})"
         )
     missing = [k for k in REQUIRED_KEYS if k not in ckpt]
@@ -98,7 +102,8 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
                 f"{' or '.join(t.__name__ for t in types)}"
             )
     if ckpt["algo"] not in ALGOS:
-        raise UserError(f"{path}: unknown algorithm {ckpt['algo']!r} (expected iqn or dqn)")
+        raise UserError(f"{path}: unknown algorithm {printable(repr(ckpt['algo']), 80)} "
+                        "(expected iqn or dqn)")
     model = ckpt["model"]
     if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in model.items()):
         raise UserError(f"{path}: checkpoint 'model' is not a state_dict of tensors")
@@ -160,8 +165,9 @@ def save_checkpoint(
 
 
 def _first_line(exc: BaseException) -> str:
+    """The first line of a library's error, escaped and cut (it may quote the file)."""
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    return printable(text.splitlines()[0], 300) if text else type(exc).__name__
 
 
 def state_dict_mismatch(exc: BaseException) -> str:
@@ -169,7 +175,7 @@ def state_dict_mismatch(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     detail = lines[1:] or lines
     more = f" (and {len(detail) - 1} more)" if len(detail) > 1 else ""
-    return (detail[0][:300] if detail else type(exc).__name__) + more
+    return (printable(detail[0], 300) if detail else type(exc).__name__) + more
 
 
 def load_checkpoint(

@@ -32,6 +32,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from asvnav.errors import printable
 from asvnav.sim.generate import SCHEDULES, Stage
 
 ALGOS = ("iqn", "dqn")
@@ -153,7 +154,8 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
     parts = [p.strip() for p in spec.split(",")]
     matches = [_STAGE_RE.match(p) for p in parts]
     if not parts or not all(matches):
-        raise ValueError(f"unknown schedule {spec!r}: use paper, reference or stages like "
+        raise ValueError(f"unknown schedule {printable(repr(spec), 100)}: use paper, "
+                         "reference or stages like "
                          f"'3x4x0,7x8x8@40' (vessels x vortices x obstacles [@ min start-goal])")
     n = len(parts)
     stages = []
@@ -161,7 +163,8 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
         assert m is not None
         v, c, o = int(m[1]), int(m[2]), int(m[3])
         if v < 1:
-            raise ValueError(f"schedule {spec!r}: a stage needs at least one vessel")
+            raise ValueError(f"schedule {printable(repr(spec), 100)}: a stage needs at "
+                             "least one vessel")
         stages.append(Stage(max(1, total_steps // n), v, c, o, float(m[4] or 40.0)))
     return tuple(stages)
 
@@ -180,7 +183,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for f in dataclasses.fields(cfg):
         choices = f.metadata.get("choices")
         if choices and getattr(cfg, f.name) not in choices:
-            raise ValueError(f"{f.name}: {getattr(cfg, f.name)!r} is not one of "
+            raise ValueError(f"{f.name}: {printable(repr(getattr(cfg, f.name)), 100)} is "
+                             "not one of "
                              f"{', '.join(choices)}")
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
@@ -265,7 +269,7 @@ def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(d) - names)
     if unknown:
-        raise ValueError(f"{source}: unknown config keys {', '.join(unknown)}")
+        raise ValueError(f"{source}: unknown config keys {printable(', '.join(unknown), 300)}")
     hints = typing.get_type_hints(TrainConfig)
     values = {}
     for name, value in d.items():
@@ -277,7 +281,8 @@ def from_dict(d: dict[str, Any], source: str = "config") -> TrainConfig:
                 raise ValueError(f"{source}: {name} is too large ({str(value)[:20]}...)") \
                     from None
         if not isinstance(value, t) or (t is int and isinstance(value, bool)):
-            raise ValueError(f"{source}: {name} should be {t.__name__}, got {value!r}")
+            raise ValueError(f"{source}: {name} should be {t.__name__}, got "
+                             f"{printable(repr(value), 100)}")
         values[name] = value
     return validate(TrainConfig(**values))
 

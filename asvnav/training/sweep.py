@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from asvnav.cluster import number_attempt, task_line
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import read_json_lines, read_json_object
 from asvnav.training import config as C
 
@@ -548,7 +548,7 @@ def _config_dict(values: dict[str, Any], where: str) -> dict[str, Any]:
         if key == "seed":
             raise UserError(f"{where}: give seeds with `seeds`, not `seed`")
         if key not in names:
-            raise UserError(f"{where}: unknown training setting {key!r}")
+            raise UserError(f"{where}: unknown training setting {printable(repr(key), 80)}")
     try:
         cfg = C.from_dict(values, source=where)
     except (ValueError, TypeError) as exc:
@@ -578,14 +578,17 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     known = {"name", "out", "seeds", "base", "grid", "configs"}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise UserError(f"{source}: unknown key(s) {', '.join(unknown)} (expected "
+        raise UserError(f"{source}: unknown key(s) {printable(', '.join(unknown), 200)} "
+                        "(expected "
                         f"{', '.join(sorted(known))})")
     name = data.get("name", default_name)
     if not isinstance(name, str) or not _NAME_RE.match(name):
         raise UserError(f"{source}: name must be a short file-name-safe string, got {name!r}")
     out = data.get("out", f"sweeps/{name}")
-    if not isinstance(out, str) or not out.strip() or "\0" in out or len(out) > 4096:
-        raise UserError(f"{source}: out must be a directory path, got {out!r}")
+    if not isinstance(out, str) or not out.strip() or not out.isprintable() \
+            or len(out) > 4096:  # printable: it is quoted in messages and the report
+        raise UserError(f"{source}: out must be a directory path, got "
+                        f"{printable(repr(out), 200)}")
     seeds = _seeds_value(data["seeds"], f"{source}: seeds") if "seeds" in data else None
     base = _check_table(data.get("base", {}), f"{source}: [base]")
     grid = _check_table(data.get("grid", {}), f"{source}: [grid]")
@@ -596,7 +599,8 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     if grid:
         for key, values in grid.items():
             if not isinstance(values, list) or not values:
-                raise UserError(f"{source}: [grid] {key} must be a non-empty list of values")
+                raise UserError(f"{source}: [grid] {printable(key, 80)} must be a non-empty "
+                                "list of values")
         n = math.prod(len(v) for v in grid.values())
         if n > MAX_CONFIGS:
             raise UserError(f"{source}: the grid has {n} configurations (at most "

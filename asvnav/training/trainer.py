@@ -48,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import read_json_lines
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
@@ -457,7 +457,8 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         ckpt = load_checkpoint(run_dir / LATEST)
         if ckpt["config_hash"] != config_hash:
             raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
-                            f"{ckpt['config_hash']} does not match the run's config.json "
+                            f"{printable(ckpt['config_hash'], 80)} does not match the run's "
+                            "config.json "
                             f"({config_hash})")
         try:
             q_net.load_state_dict(ckpt["model"])
@@ -477,7 +478,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             ep_reached = ckpt["ep_reached"].numpy().copy()
         except (KeyError, RuntimeError, ValueError, TypeError) as exc:
             raise UserError(f"{run_dir / LATEST}: incomplete or corrupt training state "
-                            f"({type(exc).__name__}: {exc})") from None
+                            f"({type(exc).__name__}: {printable(exc, 300)})") from None
         if c.global_step >= cfg.total_steps:
             log.warning("%s: already finished (%d steps)", run_dir, c.global_step)
             return {"run_dir": str(run_dir), "step": c.global_step, "updates": c.n_updates,
@@ -490,7 +491,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             try:
                 loaded = rb.load(replay_path)
             except ValueError as exc:
-                log.warning("%s; refilling the replay buffer", exc)
+                log.warning("%s; refilling the replay buffer", printable(exc, 500))
         if loaded is not None and loaded != c.global_step:
             log.warning("%s is from step %d, the checkpoint from step %d; refilling",
                         replay_path, loaded, c.global_step)
