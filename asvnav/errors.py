@@ -22,20 +22,22 @@ def printable(text: object, limit: int = 200) -> str:
     s = text if isinstance(text, str) else str(text)
     if len(s) > 4 * limit:
         s = s[: 4 * limit]
-    if not s.isprintable():
-        s = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in s)
+    if not s.isprintable():  # a backslash doubled too, so that "\\n" cannot pass for "\n"
+        s = "".join(ch if ch.isprintable() and ch != "\\" else ascii(ch)[1:-1] for ch in s)
     return s if len(s) <= limit else s[: max(0, limit - 3)] + "..."
 
 
 def error_text(exc: BaseException) -> str:
     """The message of `exc` as the CLI prints it: one printable line of at most
     MAX_ERROR_CHARS (a message may quote a hostile file or peer), or, for a UserError that is
-    `multiline`, at most MAX_ERROR_LINES such lines."""
+    `multiline`, at most MAX_ERROR_LINES such lines (the last saying how many were left
+    out)."""
     text = str(exc)
     if isinstance(exc, UserError) and exc.multiline:
         lines = text.split("\n")
-        shown = [printable(line, MAX_ERROR_CHARS) for line in lines[:MAX_ERROR_LINES]]
         if len(lines) > MAX_ERROR_LINES:
-            shown.append(f"... ({len(lines) - MAX_ERROR_LINES} more lines)")
+            left = len(lines) - (MAX_ERROR_LINES - 1)
+            lines = [*lines[: MAX_ERROR_LINES - 1], f"... ({left} more line(s))"]
+        shown = [printable(line, MAX_ERROR_CHARS) for line in lines]
         return "\n".join(shown)
     return printable(text, MAX_ERROR_CHARS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import pytest
 
@@ -214,6 +215,7 @@ def test_bad_zenoh_config_file_is_one_line(tmp_path, capsys, text, message):
     assert ".rs:" not in err and len(err.strip().splitlines()) == 1
     assert err.strip().isprintable(), err
 
+
 def test_error_text_is_one_printable_line_unless_multiline_by_design():
     """What `asvnav.cli.main` prints of a UserError (error_text): the message escaped on one
     line and cut; a `multiline` one (a child's log tail) keeps its lines, each escaped."""
@@ -221,14 +223,43 @@ def test_error_text_is_one_printable_line_unless_multiline_by_design():
 
     assert error_text(UserError("plain")) == "plain"
     assert error_text(UserError("a\nb\x1b[2J\x00")) == r"a\nb\x1b[2J\x00"
+    assert error_text(UserError("C:\\new\\t.onnx")) == "C:\\new\\t.onnx"  # printable: as is
+    # a backslash beside an escape is doubled: "\\n" cannot pass for an escaped newline
+    assert error_text(UserError("a\\nb\n")) == r"a\\nb\n"
     long = error_text(UserError("x" * 10**6))
     assert len(long) == MAX_ERROR_CHARS and long.endswith("...")
     err = UserError("vessel0 exited:\nline \x1b[31mred\n" + "tail\n" * 100)
     err.multiline = True
     lines = error_text(err).split("\n")
     assert lines[:2] == ["vessel0 exited:", r"line \x1b[31mred"]
-    assert len(lines) == MAX_ERROR_LINES + 1 and lines[-1].endswith("more lines)")
+    assert len(lines) == MAX_ERROR_LINES and lines[-1] == "... (64 more line(s))"
     assert all(line.isprintable() for line in lines)
+    err = UserError("\n".join(map(str, range(MAX_ERROR_LINES))))
+    err.multiline = True
+    assert error_text(err) == str(err)  # exactly the cap: every line
+
+
+def test_demo_prints_a_dead_vessels_log_tail_line_by_line(tmp_path, monkeypatch, capsys):
+    """A vessel that dies before the run starts (here a child that writes a traceback with a
+    terminal escape, and exits 1): the demo's error keeps the lines of its log tail, each
+    escaped."""
+    import sys
+
+    import asvnav.sim_bridge.processes as processes
+
+    def dying(i, *args, **kwargs):
+        return [sys.executable, "-c", "import sys; print('ModelError: no such model');"
+                f"print('  boom{i} \\x1b[31m red'); sys.exit(1)"]
+
+    monkeypatch.setattr(processes, "vessel_command", dying)
+    rc, err = run(["demo", "--scenario", "paper:obstacles:450", "--no-progress",
+                   "--out", str(tmp_path / "d.png")], capsys)
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert re.fullmatch(r"asvnav: error: vessel\d exited with code 1 before the run started:",
+                        lines[0]), err
+    assert lines[1] == "ModelError: no such model"
+    assert re.fullmatch(r"  boom\d \\x1b\[31m red", lines[2]), err
 
 
 def test_a_hostile_file_name_is_printed_escaped(tmp_path, capsys):

@@ -217,7 +217,9 @@ def test_init_from_starts_the_run_from_the_checkpoints_weights(tmp_path: Path) -
 @pytest.mark.parametrize("algo", ["iqn", "dqn"])
 def test_export_parity_and_metadata_round_trip(tmp_path: Path, algo: str) -> None:
     ckpt = _ckpt(tmp_path / "c.pt", algo, eval_success_rate=0.5)
-    report = export_checkpoint(ckpt, tmp_path / "m.onnx")
+    calls: list[tuple[int, int, str]] = []
+    report = export_checkpoint(ckpt, tmp_path / "m.onnx", progress=lambda *c: calls.append(c))
+    assert calls == [(0, 2, "export"), (1, 2, "check"), (2, 2, "done")]
     for name, diff in report.parity.items():
         assert diff <= report.tolerance[name]
     model = OnnxModel.load(tmp_path / "m.onnx")
@@ -292,13 +294,22 @@ def int8_iqn(tmp_path_factory: pytest.TempPathFactory) -> tuple[torch.nn.Module,
     (an int8 export takes about 8 s, most of it GPTQ): (network, report, path)."""
     net = build_network("iqn")
     path = tmp_path_factory.mktemp("int8") / "q.onnx"
-    report = export_model(net, "iqn", path, int8=True, n_int8_agreement=500)
+    report = export_model(net, "iqn", path, int8=True, n_int8_agreement=500,
+                          progress=lambda *call: _INT8_IQN_PROGRESS.append(call))
     return net, report, path
+
+
+#: The progress calls of the int8_iqn fixture's export: (done, total, stage).
+_INT8_IQN_PROGRESS: list[tuple[int, int, str]] = []
 
 
 def test_int8_export(int8_iqn: tuple[torch.nn.Module, ExportReport, Path], tmp_path: Path,
                      monkeypatch: pytest.MonkeyPatch) -> None:
     net, report, path = int8_iqn
+    # its progress: every stage once, in order, then done (the IQN's has channel splits)
+    assert _INT8_IQN_PROGRESS == [
+        (0, 5, "export"), (1, 5, "check fp32"), (2, 5, "split channels"),
+        (3, 5, "quantize int8"), (4, 5, "check int8"), (5, 5, "done")]
     model = OnnxModel.load(path)
     assert model.precision == "int8" and report.precision == "int8"
     ops = {n.op_type for n in onnx.load(path).graph.node}

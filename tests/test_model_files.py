@@ -393,7 +393,8 @@ def test_hostile_metadata_texts_print_escaped_in_load_errors(tmp_path: Path) -> 
     with pytest.raises(ModelError, match=r"recorded model id \\n0aba0ff\\x1b\[2J: the file"):
         OnnxModel.load(path)
     for key, value, why in (("algo", "x" * 60000 + "\n", "unknown algorithm 'xxx"),
-                            ("format_version", "\x1b]0;1\x07", "format version")):
+                            ("format_version", "\x1b]0;1\x07" + "9" * 60000,
+                             "format version")):
         path = tmp_path / f"{key}.onnx"
         path.write_bytes(stamp(proto, {**meta, META[key]: value})[0])
         with pytest.raises(ModelError, match=why) as exc:

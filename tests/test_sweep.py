@@ -97,6 +97,10 @@ seeds = [7]
     f.write_text('seeds = [1]\n[base]\nalgo = "dqn"\n')
     sw2 = load_sweep(f)
     assert sw2.name == "my_sweep" and sw2.out == Path("sweeps/my_sweep")
+    # any name without control characters is a folder: a no-break or an ideographic space,
+    # an emoji sequence (a tab or a newline is a control character)
+    odd = "runs/a b\xa0c\u3000d\U0001f468\u200d\U0001f469"
+    assert parse_sweep(f"seeds = [1]\nout = {json.dumps(odd, ensure_ascii=False)}", "f.toml").out == Path(odd)
     assert list(sw2.configs) == ["base"]
 
 
@@ -111,6 +115,9 @@ seeds = [7]
     ("seeds = '1-2'\nextra = 1", "unknown key"),
     ("seeds = [1, 1]", "duplicates"),
     ("seeds = [1]\nname = '../x'", "name must be"),
+    ("seeds = [1]\nout = \"a\\nb\"", "out must be a directory path, got 'a\\nb'"),
+    ("seeds = [1]\nout = \"a\\u001b[2J\"", "out must be a directory path, got 'a\\x1b[2J'"),
+    ("seeds = [1]\n\"a\\u001b[2J\" = 1", "unknown key(s) a\\x1b[2J (expected"),
     ("seeds = [1]\n[[configs]]\nname = 'a/b'", "not file-name-safe"),
     ("seeds = [1]\n[[configs]]\nname = 'a'\n[[configs]]\nname = 'a'", "two configurations"),
     ("seeds = [1\n", "not valid TOML"),

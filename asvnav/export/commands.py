@@ -61,16 +61,25 @@ def _stage_bar(args: argparse.Namespace) -> Iterator[Progress]:
     --no-progress (an int8 export takes some 20 s); yields the export's progress callback."""
     from tqdm import tqdm
 
-    with tqdm(total=1, desc="export", unit="stage", leave=False,
-              bar_format="{desc}: {n_fmt}/{total_fmt} stages |{bar}| {elapsed}",
-              disable=True if args.no_progress else None) as bar:  # None: only on a terminal
+    bars: list[Any] = []  # made at the first stage, when the number of stages is known
 
-        def progress(done: int, total: int, stage: str) -> None:
-            bar.total, bar.n = total, done
-            bar.set_description_str(stage, refresh=False)
-            bar.refresh()
+    def progress(done: int, total: int, stage: str) -> None:
+        with contextlib.suppress(OSError):  # a terminal gone must not fail a written model
+            if not bars:
+                bars.append(tqdm(total=total, unit="stage", leave=False,
+                                 bar_format="{desc}: {n_fmt}/{total_fmt} stages |{bar}| "
+                                 "{elapsed}",  # None: drawn only on a terminal
+                                 disable=True if args.no_progress else None))
+            bars[0].n = done
+            bars[0].set_description_str(stage, refresh=False)
+            bars[0].refresh()
 
+    try:
         yield progress
+    finally:
+        with contextlib.suppress(OSError):
+            for bar in bars:
+                bar.close()
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -112,7 +121,7 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         meta = {k: parse_metadata_value(k, v) for k, v in sorted(model.metadata.items())}
         print(json.dumps({"path": str(path), "valid": True, "metadata": meta}, indent=2))
         return 0
-    from asvnav.protocol import printable
+    from asvnav.errors import printable
 
     print(f"{path}: valid asvnav {model.algo} model, id {model.model_id}")
     # a model file may come from anywhere: its texts are printed escaped
@@ -152,7 +161,7 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"directory": str(folder), "models": rows}, indent=2))
         return 0
-    from asvnav.protocol import printable
+    from asvnav.errors import printable
 
     print(f"shipped models in {folder}:")
     width = max(len(printable(Path(r["path"]).name, 100)) for r in rows)

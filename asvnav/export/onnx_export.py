@@ -633,6 +633,7 @@ def export_model(
     stages = export_stages(algo, int8)
 
     def stage(name: str) -> None:
+        assert name in stages or name == "done", name
         if progress is not None:
             progress(stages.index(name) if name in stages else len(stages), len(stages), name)
 

@@ -119,8 +119,8 @@ MAX_VESSELS = 4096
 
 
 def printable(text: object, limit: int) -> str:
-    """Text from the network made safe to print (asvnav.protocol.printable)."""
-    from asvnav.protocol import printable as escape
+    """Text from the network made safe to print (asvnav.errors.printable)."""
+    from asvnav.errors import printable as escape
 
     return escape(text, limit)
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import FileRefused, read_regular_file
 
 #: Format version of a predictor file.
@@ -222,5 +222,5 @@ def load_current_model(path: str | os.PathLike[str] | None = None) -> CurrentPre
         raise
     except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, TypeError,
             IndexError, RecursionError, MemoryError, NotImplementedError) as exc:
-        msg = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        msg = printable(str(exc).splitlines()[0], 200) if str(exc) else type(exc).__name__
         raise CurrentModelError(f"{p}: not a current-predictor file: {msg}") from None

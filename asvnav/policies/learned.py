@@ -211,7 +211,7 @@ def action_table_json() -> str:
 
 def _check_layout(meta: Mapping[str, str]) -> str | None:
     """None if the metadata's layout and action table equal asvnav.sim.layout's, else why."""
-    from asvnav.protocol import printable
+    from asvnav.errors import printable
 
     try:
         names = json.loads(meta[META["obs_layout"]])
@@ -299,8 +299,8 @@ class OnnxModel:
         def fail(what: str) -> ModelError:
             return ModelError(f"{path}: {what}")
 
+        from asvnav.errors import printable
         from asvnav.paths import FileMissing, FileRefused, read_regular_file
-        from asvnav.protocol import printable
 
         try:
             data = read_regular_file(path, MAX_MODEL_BYTES)

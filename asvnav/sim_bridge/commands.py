@@ -296,12 +296,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
             try:
                 result = run_bridge(sc, opts, session, abort=abort)
-            except StartTimeout as exc:  # may carry a vessel's log tail: lines kept
+            except StartTimeout as exc:
+                raise UserError(str(exc)) from None
+            except RuntimeError as exc:  # abort(): a vessel's log tail, its lines kept
                 err = UserError(str(exc))
                 err.multiline = True
                 raise err from None
-            except RuntimeError as exc:
-                raise UserError(str(exc)) from None
         finally:
             fleet.stop()
             if session is not None:

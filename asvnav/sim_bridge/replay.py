@@ -992,7 +992,7 @@ def summary_text(run: RunLog, record: dict[str, Any] | None = None) -> str:
     lines.append(f"decision latency: {_pct(lat['decision_all'])}")
     lines.append(f"round trip:       {_pct(lat['round_trip_all'])}")
     # every text of the log (its config, events, errors) printed escaped, line by line
-    return "\n".join(printable(line, 2000) for line in lines)
+    return "\n".join(printable(line, 100_000) for line in lines)  # each field is cut
 
 
 def damage_lines(run: RunLog) -> list[str]:

@@ -50,6 +50,7 @@ import re
 import threading
 import time
 import tomllib
+import unicodedata
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -585,8 +586,8 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     if not isinstance(name, str) or not _NAME_RE.match(name):
         raise UserError(f"{source}: name must be a short file-name-safe string, got {name!r}")
     out = data.get("out", f"sweeps/{name}")
-    if not isinstance(out, str) or not out.strip() or not out.isprintable() \
-            or len(out) > 4096:  # printable: it is quoted in messages and the report
+    if not isinstance(out, str) or not out.strip() or len(out) > 4096 \
+            or any(unicodedata.category(c) == "Cc" for c in out):  # NUL, newline, ESC...
         raise UserError(f"{source}: out must be a directory path, got "
                         f"{printable(repr(out), 200)}")
     seeds = _seeds_value(data["seeds"], f"{source}: seeds") if "seeds" in data else None
