@@ -211,7 +211,7 @@ def action_table_json() -> str:
 
 def _check_layout(meta: Mapping[str, str]) -> str | None:
     """None if the metadata's layout and action table equal asvnav.sim.layout's, else why."""
-    from asvnav.protocol import printable
+    from asvnav.errors import printable
 
     try:
         names = json.loads(meta[META["obs_layout"]])
@@ -299,6 +299,7 @@ class OnnxModel:
         def fail(what: str) -> ModelError:
             return ModelError(f"{path}: {what}")
 
+        from asvnav.errors import printable
         from asvnav.paths import FileMissing, FileRefused, read_regular_file
 
         try:
@@ -319,6 +320,7 @@ class OnnxModel:
             )
         except Exception as exc:  # onnxruntime raises several private exception types
             msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            msg = printable(msg, 300)  # onnxruntime quotes node and graph names of the file
             raise fail(
                 f"onnxruntime cannot load it (corrupt or not an ONNX model): {msg}"
             ) from None
@@ -336,7 +338,8 @@ class OnnxModel:
         try:
             version_int = int(version)
         except ValueError:
-            raise fail(f"unreadable model format version {version!r}") from None
+            raise fail(f"unreadable model format version {printable(repr(version), 60)}"
+                       ) from None
         if version_int not in SUPPORTED_FORMAT_VERSIONS:
             raise fail(
                 f"model format version {version_int} is not supported by this asvnav "
@@ -346,11 +349,12 @@ class OnnxModel:
         if stored_id != content_id:
             raise fail(
                 f"content hash {content_id} does not match the recorded model id "
-                f"{stored_id or '(none)'}: the file was modified or is corrupt"
+                f"{printable(stored_id, 40) or '(none)'}: the file was modified or is corrupt"
             )
         algo = meta.get(META["algo"], "")
         if algo not in ALGOS:
-            raise fail(f"unknown algorithm {algo!r} (expected one of {', '.join(ALGOS)})")
+            raise fail(f"unknown algorithm {printable(repr(algo), 60)} (expected one of "
+                       f"{', '.join(ALGOS)})")
         problem = _check_layout(meta)
         if problem:
             raise fail(f"incompatible with this asvnav: {problem}")
@@ -368,7 +372,8 @@ class OnnxModel:
         if inputs != GRAPH_INPUTS[algo] or outputs != GRAPH_OUTPUTS[algo]:
             raise fail(
                 f"{algo} graph must have inputs {GRAPH_INPUTS[algo]} and outputs "
-                f"{GRAPH_OUTPUTS[algo]}, got {inputs} -> {outputs}"
+                f"{GRAPH_OUTPUTS[algo]}, got {printable(inputs, 200)} -> "
+                f"{printable(outputs, 200)}"
             )
         model = cls(path, content_id, meta, algo, default_k, session)
         model._test_inference(fail)
