@@ -13,9 +13,10 @@ import importlib.util
 import logging
 import os
 import sys
+from typing import NoReturn
 
 from asvnav import BLAS_THREADS_DEFAULT, __version__, lifeline, paths
-from asvnav.errors import UserError, error_text, printable
+from asvnav.errors import MAX_ERROR_CHARS, UserError, error_text, printable
 
 #: Set before numpy is first imported: the matrix products asvnav makes (the safety layer's
 #: current predictor, a few hundred rows at most) are faster on one BLAS thread, and an
@@ -48,9 +49,19 @@ COMMAND_MODULES: list[str] = list(dict.fromkeys(COMMANDS.values()))
 GROUP_EXTENSIONS: dict[str, list[str]] = {"sim": ["asvnav.sim_bridge.commands"]}
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose usage errors are one printable line: argparse quotes the
+    user's words as they are (`unrecognized arguments: ...`), and a word may hold a line
+    break or a terminal escape. Its subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {printable(message, MAX_ERROR_CHARS)}\n")
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The argument parser. Given argv naming a command, only that command's module loads."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="asvnav",
         description="Decentralized multi-vessel navigation with risk-aware distributional RL.",
     )

@@ -28,6 +28,7 @@ Ray counts the attempts), and the executor lists the retried tasks (`RayExecutor
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 from collections.abc import Callable, Iterator, Sequence
@@ -36,7 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from asvnav import BLAS_THREADS_DEFAULT
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +97,9 @@ def connect(address: str, num_cpus: int | None = None) -> Iterator[ClusterInfo]:
     """Connect to (or, for `local`, start) Ray for the duration of the block.
 
     num_cpus: only for `local` (default: every core). Raises UserError when Ray is missing
-    or the cluster cannot be reached."""
+    or the cluster cannot be reached, or when Ray's reconnect timeout is set to a bad
+    value (checked before anything starts)."""
+    reconnect_timeout_s()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     # every worker, on every node, starts with the driver's BLAS setting (one thread unless
     # the user said otherwise): a node's workers do not inherit the driver's environment,
@@ -162,6 +165,26 @@ def _restore_env(value: str | None) -> None:
         os.environ[_SINGLE_HOST_ENV] = value
 
 
+#: Ray's own setting of how long a worker waits for a lost GCS (its default: 60 s).
+RECONNECT_TIMEOUT_ENV = "RAY_gcs_rpc_server_reconnect_timeout_s"
+
+
+def reconnect_timeout_s() -> float:
+    """Ray's GCS reconnect timeout in seconds, from RECONNECT_TIMEOUT_ENV (default 60).
+    Raises UserError if it is set to anything but a positive finite number."""
+    raw = os.environ.get(RECONNECT_TIMEOUT_ENV)
+    if raw is None or raw.strip() == "":
+        return 60.0
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise UserError(f"{RECONNECT_TIMEOUT_ENV}={printable(raw, 40)!s} is not a positive "
+                        "number of seconds")
+    return value
+
+
 class HeadWatchdog:
     """Ends the command with a clear message when the Ray head stops answering.
 
@@ -181,7 +204,7 @@ class HeadWatchdog:
             self.target: tuple[str, int] | None = (host.strip("[]"), int(port))
         except (AttributeError, ValueError, TypeError):
             self.target = None
-        ray_timeout = float(os.environ.get("RAY_gcs_rpc_server_reconnect_timeout_s", 60))
+        ray_timeout = reconnect_timeout_s()
         self.grace_s = grace_s if grace_s is not None else max(2.0, min(10.0,
                                                                         ray_timeout - 3))
         self._stop = threading.Event()
@@ -412,7 +435,7 @@ class RayExecutor:
                 for ref in ready:
                     k = pending.pop(ref)
                     line, results[k] = ray.get(ref)
-                    node = line["node"]
+                    node = printable(line["node"], 80)  # a worker's report, quoted in logs
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
                     log.info("task %d of call %d: result taken from attempt %s on node %s, "
                              "pid %s", k, batch, line.get("attempt"), node, line.get("pid"))

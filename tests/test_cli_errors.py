@@ -512,3 +512,43 @@ def test_a_lost_ray_head_exits_3_as_documented(monkeypatch, capsys):
                                        "tasks were unfinished\n")
     assert UserError.exit_code == 2
 
+
+
+@pytest.mark.parametrize("argv", [
+    ["evaluate", "--scenarios", "x", "--policy", "apf", "extra\n\x1b[2Jword"],
+    ["sim", "run", "--scenario", "x", "--bogus\x1b]0;t\x07"],
+    ["evaluate", "--levels", "1\n2", "--scenarios", "x", "--policy", "apf"],
+])
+def test_usage_errors_quote_the_words_escaped(argv, capsys):
+    """argparse's own usage errors quote the user's words: a word with a line break or a
+    terminal escape is printed escaped, in one error line after the usage."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    last = err.rstrip("\n").split("\n")[-1]
+    assert last.startswith("asvnav") and ": error: " in last, err
+    assert "\x1b" not in err and (r"\x1b" in last or r"\n" in last), err
+
+
+def test_a_bad_ray_reconnect_timeout_is_one_line(monkeypatch, capsys):
+    """Ray's reconnect-timeout variable, which the head watchdog reads, set to a word, NaN
+    or a negative number: a one-line error before Ray starts (it was a traceback)."""
+    import asvnav.cluster as cluster
+
+    def no_ray():
+        raise AssertionError("Ray must not be started")
+
+    monkeypatch.setattr(cluster, "import_ray", no_ray)
+    for bad in ["abc", "nan", "-5", "inf", "1e\n9"]:
+        monkeypatch.setenv(cluster.RECONNECT_TIMEOUT_ENV, bad)
+        with pytest.raises(UserError) as exc:
+            with cluster.connect("local"):
+                pass
+        text = str(exc.value)
+        assert cluster.RECONNECT_TIMEOUT_ENV in text and "\n" not in text, text
+        assert "positive number of seconds" in text
+    monkeypatch.setenv(cluster.RECONNECT_TIMEOUT_ENV, "12.5")
+    assert cluster.reconnect_timeout_s() == 12.5
+    monkeypatch.delenv(cluster.RECONNECT_TIMEOUT_ENV)
+    assert cluster.reconnect_timeout_s() == 60.0

@@ -636,3 +636,24 @@ def test_the_log_records_the_command_line_it_was_given(tmp_path):
             "3", "--no-progress", "--out", str(out)]
     assert main(argv) == 0
     assert read_run(out).config["argv"] == ["asvnav", *argv]
+
+
+def test_an_events_detail_is_logged_as_one_escaped_line(tmp_path, caplog):
+    """A peer's event detail with line breaks and terminal escapes cannot forge log lines:
+    the recorder's log line quotes it escaped, while the MCAP message keeps the text."""
+    from asvnav.sim_bridge.recorder import RunRecorder
+
+    sc = load_scenario(SPEC)
+    path = tmp_path / "detail.mcap"
+    rec = RunRecorder(path, sc, {})
+    rec.start({})
+    detail = "turned\n2026-01-01 INFO fake line\x1b[2J"
+    with caplog.at_level("INFO", logger="asvnav.sim_bridge.recorder"):
+        rec.event(0, "shield_intervention", 1, detail)
+    rec.close("test")
+    lines = [r.getMessage() for r in caplog.records if "event step 0" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].isprintable(), lines
+    assert r"turned\n2026-01-01 INFO fake line\x1b[2J" in lines[0]
+    _, msgs, _, _ = read_all(path)
+    sent = [json.loads(m.data) for _, c, m in msgs if c.topic == R.TOPIC_EVENT]
+    assert [e["detail"] for e in sent if e["type"] == "shield_intervention"] == [detail]

@@ -272,6 +272,124 @@ def test_fuzz_fleet_file_gives_only_user_errors(tmp_path, raw):
     assert 1 <= fleet.vessels <= keys.MAX_VESSELS
 
 
+@pytest.fixture(scope="module")
+def real_ca(tmp_path_factory) -> dict[str, bytes]:
+    """The PEM files of a real fleet CA, and of a key and a certificate that are not one
+    (an RSA key; a vessel's certificate), for the fuzz test to mutate."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import rsa
+
+    root = tmp_path_factory.mktemp("real_ca")
+    fleet, _ = keys.init_fleet(root, vessels=2)
+    issued = keys.issue(root, "vessel", 0)
+    rsa_key = rsa.generate_private_key(public_exponent=65537, key_size=1024)
+    return {"cert": fleet.ca_cert.read_bytes(), "key": fleet.ca_key.read_bytes(),
+            "vessel_cert": (issued.folder / "cert.pem").read_bytes(),
+            "rsa_key": rsa_key.private_bytes(serialization.Encoding.PEM,
+                                             serialization.PrivateFormat.PKCS8,
+                                             serialization.NoEncryption())}
+
+
+def _mutated_pem(draw: st.DrawFn, real: bytes) -> bytes:
+    """`real` cut, with a byte changed, a line dropped or repeated, or base64 garbled."""
+    how = draw(st.sampled_from(["cut", "flip", "drop", "repeat", "body"]))
+    if how == "cut":
+        return real[: draw(st.integers(0, len(real)))]
+    if how == "flip":
+        i = draw(st.integers(0, len(real) - 1))
+        return real[:i] + bytes([real[i] ^ draw(st.integers(1, 255))]) + real[i + 1:]
+    lines = real.split(b"\n")
+    i = draw(st.integers(1, max(1, len(lines) - 3)))
+    if how == "drop":
+        return b"\n".join(lines[:i] + lines[i + 1:])
+    if how == "repeat":
+        return b"\n".join(lines[:i] + [lines[i]] * draw(st.integers(2, 5)) + lines[i:])
+    return b"\n".join([lines[0], draw(st.binary(max_size=120)), *lines[-2:]])
+
+
+@st.composite
+def hostile_ca_files(draw: st.DrawFn, real: dict[str, bytes]) -> tuple[bytes, bytes]:
+    """(CA certificate, CA key) file contents: one or both hostile."""
+    def one(kind: str) -> bytes:
+        return draw(st.one_of(
+            st.just(real[kind]), st.binary(max_size=300),
+            st.builds(lambda b: _mutated_pem(draw, b), st.just(real[kind])),
+            st.just(real["vessel_cert"] if kind == "cert" else real["rsa_key"]),
+            st.just(real["key"] if kind == "cert" else real["cert"])))
+    return one("cert"), one("key")
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_ca_files_give_only_user_errors(tmp_path_factory, real_ca, data):
+    """Hostile CA certificate and key files (garbage, cut or garbled PEM, a vessel's
+    certificate or an RSA key in their place): issuing a node's files raises only UserError,
+    whose text the CLI prints as one line; when it succeeds, the node chains to that CA."""
+    from asvnav.errors import error_text
+
+    cert, key = data.draw(hostile_ca_files(real_ca))
+    root = tmp_path_factory.mktemp("hostile_ca")
+    fleet, _ = keys.init_fleet(root, vessels=2)
+    fleet.ca_cert.write_bytes(cert)
+    fleet.ca_key.write_bytes(key)
+    try:
+        issued = keys.issue(root, "vessel", 1)
+    except UserError as exc:
+        text = error_text(exc)
+        assert text.isprintable() and len(text) <= 2000, text
+        return
+    ca = x509.load_pem_x509_certificate(cert)
+    node = x509.load_pem_x509_certificate((issued.folder / "cert.pem").read_bytes())
+    node.verify_directly_issued_by(ca)
+
+
+@pytest.mark.parametrize("cert, key, message", [
+    ("cert", "key", None),
+    ("vessel_cert", "key", "is not a CA certificate"),
+    ("cert", "rsa_key", "is not an EC key"),
+    ("key", "cert", "cannot read the fleet's CA"),
+])
+def test_issue_checks_the_ca_is_a_ca_with_its_own_key(tmp_path, real_ca, cert, key, message):
+    """A vessel's certificate in the CA's place, with the CA's key, used to issue
+    certificates that chain to nothing; a foreign key too. Both are refused."""
+    fleet, _ = keys.init_fleet(tmp_path, vessels=2)
+    fleet.ca_cert.write_bytes(real_ca[cert])
+    fleet.ca_key.write_bytes(real_ca[key])
+    if message is None:
+        issued = keys.issue(tmp_path, "vessel", 1)
+        node = x509.load_pem_x509_certificate((issued.folder / "cert.pem").read_bytes())
+        node.verify_directly_issued_by(x509.load_pem_x509_certificate(real_ca["cert"]))
+        return
+    with pytest.raises(UserError, match=message):
+        keys.issue(tmp_path, "vessel", 1)
+    other, _ = keys.init_fleet(tmp_path / "other", vessels=2)
+    fleet.ca_cert.write_bytes(other.ca_cert.read_bytes())  # another fleet's CA, our key
+    fleet.ca_key.write_bytes(real_ca["key"])
+    with pytest.raises(UserError, match="is not the key of the CA certificate"):
+        keys.issue(tmp_path, "vessel", 1)
+
+
+def test_issue_refuses_an_expired_ca(tmp_path):
+    """An expired CA is named, not passed to the certificate builder (a traceback)."""
+    import datetime as dt
+
+    from cryptography.hazmat.primitives import hashes, serialization
+
+    fleet, _ = keys.init_fleet(tmp_path, vessels=2)
+    key = serialization.load_pem_private_key(fleet.ca_key.read_bytes(), password=None)
+    old = x509.load_pem_x509_certificate(fleet.ca_cert.read_bytes())
+    past = dt.datetime(2020, 1, 1, tzinfo=dt.UTC)
+    expired = (x509.CertificateBuilder().subject_name(old.subject).issuer_name(old.subject)
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(past).not_valid_after(past + dt.timedelta(days=30))
+               .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+               .sign(key, hashes.SHA256()))
+    fleet.ca_cert.write_bytes(expired.public_bytes(serialization.Encoding.PEM))
+    with pytest.raises(UserError, match=r"expired on 2020-01-31.*--force"):
+        keys.issue(tmp_path, "vessel", 0)
+
+
 @settings(max_examples=100, deadline=None)
 @given(host=st.text(max_size=40), endpoint=st.text(max_size=40))
 def test_fuzz_issue_arguments_give_only_user_errors(fleet_dir, host, endpoint):

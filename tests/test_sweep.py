@@ -100,7 +100,8 @@ seeds = [7]
     # any name without control characters is a folder: a no-break or an ideographic space,
     # an emoji sequence (a tab or a newline is a control character)
     odd = "runs/a b\xa0c\u3000d\U0001f468\u200d\U0001f469"
-    assert parse_sweep(f"seeds = [1]\nout = {json.dumps(odd, ensure_ascii=False)}", "f.toml").out == Path(odd)
+    text = f"seeds = [1]\nout = {json.dumps(odd, ensure_ascii=False)}"
+    assert parse_sweep(text, "f.toml").out == Path(odd)
     assert list(sw2.configs) == ["base"]
 
 

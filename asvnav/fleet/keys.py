@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 
 ROLES = ("vessel", "bridge", "operator")
 #: Certificate common names: the identities the access control matches.
@@ -284,19 +284,40 @@ def init_fleet(root: str | os.PathLike[str], vessels: int = DEFAULT_VESSELS,
 
 
 def _load_ca(fleet: Fleet) -> tuple[Any, Any]:
+    """The fleet's CA certificate and key. UserError unless they are a CA certificate
+    (basic constraints CA) and the EC key of that certificate, as `init` makes them."""
     from cryptography import x509
+    from cryptography.exceptions import UnsupportedAlgorithm
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ec
 
     cert_pem = _read_small(fleet.ca_cert, "CA certificate")
     key_pem = _read_small(fleet.ca_key, "CA key")
+    remake = (f" (`asvnav fleet keys init {fleet.root} --force` makes a new CA; every "
+              "certificate issued before then stops being accepted)")
     try:
         cert = x509.load_pem_x509_certificate(cert_pem)
         key = serialization.load_pem_private_key(key_pem, password=None)
-    except (ValueError, TypeError) as exc:
-        raise UserError(f"cannot read the fleet's CA in {fleet.root / 'ca'}: {exc}") from None
+        is_ca = cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        cert_key = cert.public_key()
+        cert.subject.rfc4514_string()  # parsed when first used: here, not while issuing
+        expires = cert.not_valid_after_utc
+    except x509.ExtensionNotFound:
+        is_ca, cert_key, expires = False, None, None
+    except (ValueError, TypeError, UnsupportedAlgorithm, x509.InvalidVersion,
+            x509.DuplicateExtension, x509.UnsupportedGeneralNameType) as exc:
+        raise UserError(f"cannot read the fleet's CA in {fleet.root / 'ca'}: "
+                        f"{printable(exc, 300)}{remake}") from None
     if not isinstance(key, ec.EllipticCurvePrivateKey):
-        raise UserError(f"{fleet.ca_key} is not an EC key made by `asvnav fleet keys init`")
+        raise UserError(f"{fleet.ca_key} is not an EC key made by `asvnav fleet keys init`"
+                        f"{remake}")
+    if not is_ca:
+        raise UserError(f"{fleet.ca_cert} is not a CA certificate{remake}")
+    if cert_key != key.public_key():
+        raise UserError(f"{fleet.ca_key} is not the key of the CA certificate "
+                        f"{fleet.ca_cert}{remake}")
+    if expires is not None and expires <= _now():
+        raise UserError(f"the fleet's CA {fleet.ca_cert} expired on {expires:%Y-%m-%d}{remake}")
     return cert, key
 
 

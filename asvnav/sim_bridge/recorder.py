@@ -61,6 +61,7 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from asvnav import __version__
+from asvnav.errors import printable
 from asvnav.sim.scenario import Scenario
 from asvnav.sim_bridge.foxglove import (
     FRAME_TRANSFORMS_SCHEMA,
@@ -758,7 +759,8 @@ class RunRecorder:
         step = int(step)
         t = time.perf_counter()
         detail = str(detail)[:MAX_DETAIL]
-        log.info("event step %d %s vessel %s %s", step, type, vessel, detail)
+        log.info("event step %d %s vessel %s %s", step, type, vessel,
+                 printable(detail, MAX_DETAIL))  # one log line, whatever a peer sent
         self._put(TOPIC_EVENT, step, json.dumps({"step": step, "type": type, "vessel": vessel,
                                                  "detail": detail}).encode())
         key = (type, vessel)
