@@ -739,3 +739,67 @@ def test_cli_constants_equal_their_sources() -> None:
     assert commands.CHECK_SEED == model_checks.CHECK_SEED
     assert commands.MAX_K == learned.MAX_K
     assert fleet_commands.MAX_VESSELS == MAX_VESSELS
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4),
+    max_leaves=12)
+_PARAM_KEYS = ["hidden_dimension", "self_feature_dimension", "static_feature_dimension",
+               "dynamic_feature_dimension", "self_dimension", "static_dimension",
+               "dynamic_dimension", "action_size", "seed", "device"]
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(params=_JSON | st.dictionaries(st.sampled_from(_PARAM_KEYS), _JSON | st.integers(
+    -2, 10_000), max_size=5), algo=st.sampled_from(["IQN", "DQN"]))
+def test_fuzz_reference_constructor_params_give_only_export_errors(
+        tmp_path_factory: pytest.TempPathFactory, params: object, algo: str) -> None:
+    """Any JSON as a reference checkpoint's constructor params: loading it raises only
+    ExportError (one printable line), or builds the network the weights fit."""
+    from asvnav.errors import error_text
+    from asvnav.export.reference import load_reference
+
+    d = tmp_path_factory.mktemp("ref") / algo
+    shutil.copytree(REF / algo, d)
+    name = "constructor_params.json" if algo == "IQN" else "dqn_constructor_params.json"
+    (d / name).write_text(json.dumps(params))
+    try:
+        net, _, _, _ = load_reference(d)
+    except ExportError as exc:
+        text = error_text(exc)
+        assert text.isprintable() and len(text) <= 2000, text
+        return
+    assert not net.training
+    shutil.rmtree(d)
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_reference_weights_give_only_export_errors(
+        tmp_path_factory: pytest.TempPathFactory, data: st.DataObject) -> None:
+    """The reference's state_dict file cut, with bytes changed, or replaced by garbage:
+    loading it raises only ExportError, or loads weights that fit the network."""
+    from asvnav.export.reference import load_reference
+
+    d = tmp_path_factory.mktemp("refw") / "IQN"
+    shutil.copytree(REF / "IQN", d)
+    real = (d / "network_params.pth").read_bytes()
+    how = data.draw(st.sampled_from(["cut", "flip", "garbage"]))
+    if how == "cut":
+        raw = real[: data.draw(st.integers(0, len(real) - 1))]
+    elif how == "flip":
+        raw = bytearray(real)
+        for i in data.draw(st.lists(st.integers(0, len(real) - 1), min_size=1, max_size=8)):
+            raw[i] ^= data.draw(st.integers(1, 255))
+        raw = bytes(raw)
+    else:
+        raw = data.draw(st.binary(max_size=400))
+    (d / "network_params.pth").write_bytes(raw)
+    try:
+        load_reference(d)
+    except ExportError as exc:
+        assert str(exc).isprintable() and len(str(exc)) <= 2000, str(exc)
+    shutil.rmtree(d)

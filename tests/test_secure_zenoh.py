@@ -163,6 +163,53 @@ def test_fuzz_zenoh_config_files_give_only_user_errors(tmp_path, text):
         pass
 
 
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.text(min_size=1, max_size=60) | st.sampled_from(
+    ["a\udcff.json5", "b\ud800", "bad\n\x1b[2J.json5", "x\x00y", "." * 300]),
+    make=st.sampled_from(
+    ["none", "file", "dir", "fifo"]), absolute=st.sampled_from(
+    [None, "/dev/zero", "/dev/null", "/proc/self/mem", "/", "/nonexistent/x.json5"]))
+def test_fuzz_zenoh_config_env_paths_give_only_user_errors(tmp_path, monkeypatch, name,
+                                                           make, absolute):
+    """ZENOH_CONFIG (or --zenoh-config) naming anything: a name with control characters,
+    a lone surrogate (as os.environ decodes bytes it cannot) or a NUL, a directory, a FIFO,
+    a device. Only UserError, as one printable line; a FIFO is never opened (it would
+    block)."""
+    import argparse
+
+    from asvnav.errors import error_text
+    from asvnav.zenoh_session import config_file_from_args
+
+    path = absolute
+    if path is None:
+        import tempfile  # a new folder per example: a FIFO left by one would block the next
+
+        path = os.path.join(tempfile.mkdtemp(dir=tmp_path), name.replace("/", "_"))
+        try:
+            if make == "file":
+                with open(path, "wb") as fh:
+                    fh.write(b"{ mode: 'peer' }")
+            elif make == "dir":
+                os.mkdir(path)
+            elif make == "fifo":
+                os.mkfifo(path)
+        except (OSError, ValueError, UnicodeEncodeError):  # a name the file system refuses
+            pass
+    args = argparse.Namespace(zenoh_config=None)
+    try:
+        monkeypatch.setenv("ZENOH_CONFIG", path)
+    except (ValueError, UnicodeEncodeError):  # no environment can hold it: the option can
+        args.zenoh_config = path
+    chosen = config_file_from_args(args)
+    assert chosen == path
+    try:
+        build_config(chosen)
+    except UserError as exc:
+        text = error_text(exc)
+        assert text.isprintable() and "\n" not in text, text
+
+
 # ---------------------------------------------------------------------------------------
 # Keys and configs
 # ---------------------------------------------------------------------------------------
