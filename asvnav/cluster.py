@@ -414,27 +414,31 @@ class RayExecutor:
         several tuple jobs hold (the same object, e.g. the scenario chunk that every seed
         and method of an experiment runs): the tasks get a reference to it."""
         ray = import_ray()
-        if self._remote is None:  # one remote function per executor: exported once
-            self._remote = ray.remote(num_cpus=self.num_cpus, max_retries=self.max_retries,
-                                      retry_exceptions=False)(_on_node)
-        if self._ledger is None:
-            self._ledger = head_actor(ray, TaskLedger)
-        fn_ref = ray.put(fn)
-        cwd = os.getcwd()
-        parts = _share(ray, jobs)
-        self.shared_puts += parts.puts
-        batch = len(self.batches)
-        start = (self._ledger, self.run_id, batch)
-        pending = {self._remote.remote(fn_ref, cwd, start, k, *parts.args(job)): k
-                   for k, job in enumerate(jobs)}
-        self.batches.append(len(pending))
+        pending: dict[Any, int] = {}
         results: list[Any] = [None] * len(jobs)
-        try:
+        batch = len(self.batches)
+        done = 0
+        try:  # the head may go away while the work is sent too, not only while it runs
+            if self._remote is None:  # one remote function per executor: exported once
+                self._remote = ray.remote(num_cpus=self.num_cpus,
+                                          max_retries=self.max_retries,
+                                          retry_exceptions=False)(_on_node)
+            if self._ledger is None:
+                self._ledger = head_actor(ray, TaskLedger)
+            fn_ref = ray.put(fn)
+            cwd = os.getcwd()
+            parts = _share(ray, jobs)
+            self.shared_puts += parts.puts
+            start = (self._ledger, self.run_id, batch)
+            for k, job in enumerate(jobs):
+                pending[self._remote.remote(fn_ref, cwd, start, k, *parts.args(job))] = k
+            self.batches.append(len(pending))
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in ready:
                     k = pending.pop(ref)
                     line, results[k] = ray.get(ref)
+                    done += 1
                     node = printable(line["node"], 80)  # a worker's report, quoted in logs
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
                     log.info("task %d of call %d: result taken from attempt %s on node %s, "
@@ -449,7 +453,7 @@ class RayExecutor:
             _cancel(ray, pending)
             if head_lost(exc):
                 raise HeadLostError(
-                    f"lost the Ray cluster while {len(pending)} of {len(jobs)} tasks were "
+                    f"lost the Ray cluster while {len(jobs) - done} of {len(jobs)} tasks were "
                     f"unfinished ({type(exc).__name__}): run the same command again once "
                     "the head is back") from None
             err = _task_error(exc)

@@ -552,3 +552,53 @@ def test_a_bad_ray_reconnect_timeout_is_one_line(monkeypatch, capsys):
     assert cluster.reconnect_timeout_s() == 12.5
     monkeypatch.delenv(cluster.RECONNECT_TIMEOUT_ENV)
     assert cluster.reconnect_timeout_s() == 60.0
+
+
+@pytest.mark.parametrize("fails", ["nodes", "put", "remote"])
+def test_a_ray_head_lost_while_work_is_sent_is_head_lost(monkeypatch, fails):
+    """The loss of the head while a map call sends its work (the ledger actor, the
+    function, the tasks), not only while it waits, is a HeadLostError (exit code 3). A
+    stand-in for Ray's module: the real loss is tests/test_cluster_ray.py's."""
+    import types
+
+    import asvnav.cluster as cluster
+
+    class SystemError_(Exception):
+        pass
+
+    class TaskError(Exception):
+        pass
+
+    def maybe_fail(where):
+        if where == fails:
+            raise ConnectionError("GCS at 127.0.0.1:6379 is unreachable")
+
+    class Remote:
+        def remote(self, *args):
+            maybe_fail("remote")
+            return object()
+
+        def options(self, **kw):
+            return self
+
+    def nodes():
+        maybe_fail("nodes")
+        return [{"NodeID": "ab" * 28, "Alive": True, "Resources": {"node:__internal_head__": 1}}]
+
+    def put(obj):
+        maybe_fail("put")
+        return obj
+
+    cancelled = []
+    fake = types.SimpleNamespace(
+        exceptions=types.SimpleNamespace(RaySystemError=SystemError_, RayTaskError=TaskError),
+        remote=lambda *a, **kw: (lambda f: Remote()), nodes=nodes, put=put,
+        cancel=cancelled.append,
+        get_runtime_context=lambda: types.SimpleNamespace(get_node_id=lambda: "ab" * 28))
+    monkeypatch.setattr(cluster, "import_ray", lambda: fake)
+    with pytest.raises(cluster.HeadLostError, match=r"while 3 of 3 tasks were unfinished "
+                       r"\(ConnectionError\)") as exc:
+        cluster.RayExecutor().map(len, [[1], [2], [3]])
+    assert exc.value.exit_code == 3
+    if fails == "remote":  # what was sent before the loss is cancelled (none here)
+        assert cancelled == []
