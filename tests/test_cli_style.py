@@ -151,7 +151,7 @@ def test_no_progress_on_every_command_with_a_bar(tmp_path: Path) -> None:
     parsers = _all_parsers()
     for name in ("asvnav train", "asvnav evaluate", "asvnav experiment",
                  "asvnav sim generate", "asvnav safety", "asvnav sim run", "asvnav demo",
-                 "asvnav export", "asvnav import-reference"):
+                 "asvnav export", "asvnav import-reference", "asvnav model compare"):
         assert "--no-progress" in _options(parsers[name]), name
     cmd = [sys.executable, "-m", "asvnav", "evaluate", "--scenarios", "paper:no-obstacles",
            "--limit", "2", "--policy", "apf", "--workers", "1", "--time-limit", "3"]
@@ -256,6 +256,20 @@ def test_export_draws_its_stage_bar_on_a_terminal_only(
         [*cmd, "--out", str(tmp_path / "b.onnx"), "--no-progress"])
     assert main([*cmd[3:], "--out", str(tmp_path / "c.onnx")]) == 0
     assert "stages |" not in capsys.readouterr().err
+
+
+def test_model_compare_draws_its_decision_bar_on_a_terminal_only() -> None:
+    """`model compare` counts both models' decisions (2 x --n) on a terminal; nothing with
+    --no-progress or into a pipe, where --json's line is all there is."""
+    models = ROOT / "models"
+    cmd = [sys.executable, "-m", "asvnav", "model", "compare", str(models / "iqn.onnx"),
+           str(models / "iqn-int8.onnx"), "--n", "2500"]
+    shown = _stderr_on_a_terminal(cmd)
+    counts = [int(n) for n in re.findall(r"compare: +\d+%\|.*?\| *(\d+)/5000 ", shown)]
+    assert counts and counts == sorted(counts) and counts[-1] == 5000, shown
+    assert 1000 in counts and 3500 in counts  # every 1,000, and a model's last 500
+    assert "compare:" not in _stderr_on_a_terminal([*cmd, "--no-progress"])
+    assert "compare:" not in _stderr_in_a_pipe([*cmd, "--json"])
 
 
 def test_publications_carry_zenoh_encodings(tmp_path: Path) -> None:

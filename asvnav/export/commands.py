@@ -178,6 +178,7 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
 
 def _cmd_model_compare(args: argparse.Namespace) -> int:
     import numpy as np
+    from tqdm import tqdm
 
     from asvnav.policies.model_checks import (
         deployed_inputs,
@@ -188,8 +189,12 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
 
     ref, other = _load(args.reference), _load(args.other)
     inputs = deployed_inputs(args.n, ref.default_k, args.seed)
-    q_ref = single_decision_q(ref, inputs)
-    q_other = single_decision_q(other, inputs)
+    # on stderr, on a terminal only (None), without --no-progress: 10,000 decisions take
+    # some 2 s, the most allowed some 3 minutes
+    with tqdm(total=2 * args.n, unit="decision", desc="compare", leave=False,
+              disable=True if args.no_progress else None) as bar:
+        q_ref = single_decision_q(ref, inputs, bar.update)
+        q_other = single_decision_q(other, inputs, bar.update)
     agreement, regret = greedy_agreement(q_ref, q_other)
     top2 = np.sort(q_ref, axis=1)[:, -2:]
     gap = top2[:, 1] - top2[:, 0]  # how clear the reference's own choice is
@@ -311,5 +316,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative_int, default=CHECK_SEED,
                    help=f"seed of the observations and samples (default {CHECK_SEED})")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (drawn on stderr, only on a terminal)")
     p.set_defaults(func=_cmd_model_compare)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -104,14 +105,18 @@ def model_feeds(model: OnnxModel, inputs: dict[str, np.ndarray]) -> dict[str, np
     return {name: inputs[name] for name in GRAPH_INPUTS[model.algo]}
 
 
-def single_decision_q(model: OnnxModel, inputs: dict[str, np.ndarray]) -> np.ndarray:
-    """q [n, 9] computed one decision (B=1) at a time."""
+def single_decision_q(model: OnnxModel, inputs: dict[str, np.ndarray],
+                      progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """q [n, 9] computed one decision (B=1) at a time; progress(d) after every d more
+    decisions (every 1,000 and at the end)."""
     feeds = model_feeds(model, inputs)
     n = len(inputs["obs"])
     out = np.empty((n, 9), np.float32)
     run = model.session.run
     for i in range(n):
         out[i] = run(["q"], {k: v[i : i + 1] for k, v in feeds.items()})[0][0]
+        if progress is not None and ((i + 1) % 1000 == 0 or i + 1 == n):
+            progress(1000 if (i + 1) % 1000 == 0 else (i + 1) % 1000)
     return out
 
 
