@@ -95,6 +95,18 @@ def test_evaluate_cli(tmp_path, capsys):
                  "steer", "--out", str(out)]) == 2
     assert main(["evaluate", "--scenarios", str(path), "--policy", "steer", "--levels", "4",
                  "--out", str(out)]) == 2
+    # an existing --out is kept (refused before anything runs) unless --overwrite
+    before = out.read_bytes()
+    capsys.readouterr()
+    again = ["evaluate", "--scenarios", str(path), "--policy", "steer", "--workers", "1",
+             "--limit", "2", "--no-progress", "--out", str(out)]
+    assert main(again) == 2
+    err = capsys.readouterr().err
+    assert err == (f"asvnav: error: {out} exists: refusing to replace results (use "
+                   "--overwrite, or another --out)\n"), err
+    assert out.read_bytes() == before
+    assert main([*again, "--overwrite"]) == 0
+    assert json.loads(out.read_text())["summary"]["all"]["episodes"] == 2
 
 
 def test_cli_risk_and_taus_reach_the_learned_policy(tmp_path):

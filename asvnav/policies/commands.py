@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from asvnav.argtypes import non_negative_int, output_file, positive_int
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.paths import write_bytes_atomic
 
 if TYPE_CHECKING:
@@ -53,7 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="leave trajectories out of results.json (much smaller)")
     add_ray_argument(p)
     p.add_argument("--out", default=None, type=output_file(".json"),
-                   help="output JSON (default out/results.json)")
+                   help="output JSON (default out/results.json); an existing file is kept "
+                   "unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out (checked before anything runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)
 
@@ -261,6 +265,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from asvnav.paths import check_output_file
 
         args.out = check_output_file("out/results.json", (".json",))
+    if os.path.lexists(args.out) and not args.overwrite:  # an hour's evaluation, say
+        raise UserError(f"{printable(args.out, 300)} exists: refusing to replace results "
+                        "(use --overwrite, or another --out)")
     t0 = time.perf_counter()
     with ray_executor(args.ray, args.workers) as ray_ex, \
             tqdm(total=len(scenarios) * len(seeds), unit="ep", desc=f"evaluate {name}",
