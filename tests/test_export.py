@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -803,3 +804,85 @@ def test_fuzz_reference_weights_give_only_export_errors(
     except ExportError as exc:
         assert str(exc).isprintable() and len(str(exc)) <= 2000, str(exc)
     shutil.rmtree(d)
+
+
+def test_cli_import_reference_checks_a_forward_file(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """`import-reference --check-forward F --json`: the forward figures are in the report
+    and within tolerance; a forward file whose Q values are off, or that lacks the arrays of
+    the model's algorithm, fails the import and no model file is written."""
+    import gzip
+
+    out = tmp_path / "dqn.onnx"
+    assert main(["import-reference", str(REF / "DQN"), "--out", str(out), "--check-forward",
+                 str(FORWARD), "--json", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    fwd = report["checks"][f"forward check ({FORWARD.name})"]
+    assert fwd["n"] == 256 and fwd["greedy_agreement"] == 1.0
+    assert 0 <= fwd["q_max_abs_diff"] <= fwd["q_tolerance"] < 1e-2
+    assert OnnxModel.load(out).algo == "dqn"
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    off = {**data, "dqn_q": (np.asarray(data["dqn_q"]) + 0.5).tolist()}
+    (tmp_path / "off.json").write_text(json.dumps(off))
+    no_iqn = {k: v for k, v in data.items() if not k.startswith("iqn_")}
+    (tmp_path / "no_iqn.json").write_text(json.dumps(no_iqn))
+    for algo, name, message in [("DQN", "off.json", "the model's q differs from the "
+                                 r"reference forward data by 0.5 \(> .*\): no file written"),
+                                ("IQN", "no_iqn.json", "the forward file has no "
+                                 "iqn_quantiles, iqn_greedy_action: it cannot check this "
+                                 "iqn model; no file written")]:
+        bad = tmp_path / f"bad-{algo}.onnx"
+        assert main(["import-reference", str(REF / algo), "--out", str(bad),
+                     "--check-forward", str(tmp_path / name), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert re.fullmatch(f"asvnav: error: {message}\n", err), err
+        assert not bad.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: {"x": 1}, r"not a forward file \(no observations\)"),
+    (lambda d: {**d, "observations": [[1, 2], [3]]}, "'observations' is not a rectangular"),
+    (lambda d: {**d, "observations": "abc"}, "'observations' is not a rectangular"),
+    (lambda d: {**d, "observations": []}, "'observations' has 1 dimension"),
+    (lambda d: {**d, "dqn_q": d["dqn_q"][:10]}, r"'dqn_q' has shape \(10, 9\): its n = 10 "
+     "disagrees with the other arrays' 256"),
+    (lambda d: {**d, "taus": [r[:4] for r in d["taus"]]}, "'iqn_quantiles' has shape"),
+    (lambda d: {**d, "dqn_greedy_action": [9] * 256}, "not an action 0..8"),
+    (lambda d: {**d, "dqn_greedy_action": [0.5] * 256}, "not an action 0..8"),
+    (lambda d: {**d, "cvar": [1e309] * 256}, "not a finite number"),
+    (lambda d: {**d, "observations": [[0.0] * 40] * 256}, r"expected \(n, 39\)"),
+])
+def test_hostile_forward_files_are_export_errors(tmp_path: Path, edit, message: str) -> None:
+    """A forward file is third-party data: ragged, non-numeric, mis-shaped or out-of-range
+    arrays are ExportErrors naming the array (they were tracebacks: ValueError, KeyError)."""
+    import gzip
+
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    (tmp_path / "f.json").write_text(json.dumps(edit(data)).replace("Infinity", "1e309"))
+    with pytest.raises(ExportError, match=message):
+        load_forward(tmp_path / "f.json")
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(["observations", "taus", "cvar", "iqn_quantiles",
+                            "iqn_greedy_action", "dqn_q", "dqn_greedy_action"]),
+       value=_JSON)
+def test_fuzz_forward_files_give_only_export_errors(tmp_path_factory, imported, key: str,
+                                                    value: object) -> None:
+    """Any JSON in place of one array of the real forward file: loading it and checking the
+    reference DQN and IQN against it raise only ExportError."""
+    import gzip
+
+    from asvnav.export.reference import check_forward
+
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    path = tmp_path_factory.mktemp("fwd") / "f.json"
+    path.write_text(json.dumps({**data, key: value}))
+    try:
+        forward = load_forward(path)
+        for algo in ("iqn", "dqn"):
+            check_forward(OnnxModel.load(imported[algo]), forward)
+    except ExportError as exc:
+        assert str(exc).isprintable(), str(exc)
+

@@ -29,7 +29,8 @@ from asvnav.export.onnx_export import (
     parity,
 )
 from asvnav.paths import read_json_object
-from asvnav.policies.learned import OnnxModel
+from asvnav.policies.learned import MAX_K, OnnxModel
+from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 from asvnav.training.checkpoint import (
     MAX_CHECKPOINT_BYTES,
     compute_config_hash,
@@ -113,8 +114,29 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
     return net.eval(), params, weights, params_path
 
 
+#: A forward file's arrays: key -> (shape, with "n" the observations and "k" the quantile
+#: samples, and whether it holds action indices). The file may hold other keys (a "note").
+FORWARD_ARRAYS: dict[str, tuple[tuple[str | int, ...], bool]] = {
+    "observations": (("n", OBS_DIM), False),
+    "taus": (("n", "k"), False),
+    "cvar": (("n",), False),
+    "adaptive_cvar": (("n",), False),
+    "iqn_quantiles": (("n", "k", N_ACTIONS), False),
+    "iqn_greedy_action": (("n",), True),
+    "dqn_q": (("n", N_ACTIONS), False),
+    "dqn_greedy_action": (("n",), True),
+}
+#: The keys `check_forward` reads, per algorithm.
+FORWARD_NEEDS = {"iqn": ("observations", "taus", "cvar", "iqn_quantiles", "iqn_greedy_action"),
+                 "dqn": ("observations", "dqn_q", "dqn_greedy_action")}
+
+
 def load_forward(path: str | Path) -> dict[str, np.ndarray]:
-    """A reference forward file (JSON, gzipped or not, like forward_seed5.json.gz) as arrays."""
+    """A reference forward file (JSON, gzipped or not, like forward_seed5.json.gz) as arrays
+    (FORWARD_ARRAYS: observations [n, OBS_DIM] and, each where present, taus [n, k], cvar
+    [n], iqn_quantiles [n, k, 9], dqn_q [n, 9], greedy actions [n]). ExportError, naming the
+    key, for anything else: a missing observations array, a ragged, non-numeric or
+    non-finite one, shapes that disagree, an action index outside 0..8."""
     from asvnav.sim.files import read_json
     from asvnav.sim.scenario import ScenarioError
 
@@ -125,13 +147,50 @@ def load_forward(path: str | Path) -> dict[str, np.ndarray]:
         raise ExportError(f"unreadable forward file: {exc}") from None
     if not isinstance(raw, dict):
         raise ExportError(f"{path}: not a forward file (expected a JSON object)")
-    return {k: np.asarray(v) for k, v in raw.items() if k != "note"}
+    if "observations" not in raw:
+        raise ExportError(f"{path}: not a forward file (no observations)")
+    sizes: dict[str, int] = {}
+    out: dict[str, np.ndarray] = {}
+    for key, (shape, actions) in FORWARD_ARRAYS.items():
+        if key not in raw:
+            continue
+        where = f"{path}: forward array {key!r}"
+        try:
+            arr = np.asarray(raw[key], dtype=np.float64)
+        except (ValueError, TypeError, OverflowError):
+            raise ExportError(f"{where} is not a rectangular array of numbers") from None
+        if arr.ndim != len(shape):
+            raise ExportError(f"{where} has {arr.ndim} dimension(s), not {len(shape)}")
+        for dim, want in zip(arr.shape, shape, strict=True):
+            if isinstance(want, int):
+                if dim != want:
+                    raise ExportError(f"{where} has shape {arr.shape}, expected "
+                                      f"({', '.join(map(str, shape))})")
+            elif sizes.setdefault(want, dim) != dim:
+                raise ExportError(f"{where} has shape {arr.shape}: its {want} = {dim} "
+                                  f"disagrees with the other arrays' {sizes[want]}")
+        if not np.isfinite(arr).all():
+            raise ExportError(f"{where} holds a value that is not a finite number")
+        if actions:
+            if not (np.all(arr == np.round(arr)) and np.all((arr >= 0) & (arr < N_ACTIONS))):
+                raise ExportError(f"{where} holds a value that is not an action 0..8")
+            arr = arr.astype(np.int64)
+        out[key] = arr
+    if sizes.get("n", 0) == 0:
+        raise ExportError(f"{path}: the forward file holds no observations")
+    if not 1 <= sizes.get("k", 1) <= MAX_K:
+        raise ExportError(f"{path}: {sizes['k']} quantile samples (1 to {MAX_K})")
+    return out
 
 
 def check_forward(model: OnnxModel, forward: dict[str, np.ndarray]) -> dict[str, Any]:
     """Compare a model with reference forward data. fp32 models must match values (export
     parity rule) and greedy actions exactly; int8 models only report agreement.
     Returns the figures; raises ExportError on a mismatch."""
+    missing = [k for k in FORWARD_NEEDS[model.algo] if k not in forward]
+    if missing:
+        raise ExportError(f"the forward file has no {', '.join(missing)}: it cannot check "
+                          f"this {model.algo} model; no file written")
     obs = forward["observations"].astype(np.float32)
     strict = model.precision == "fp32"
     figures: dict[str, Any] = {}
@@ -157,14 +216,15 @@ def check_forward(model: OnnxModel, forward: dict[str, np.ndarray]) -> dict[str,
         figures[f"{name}_tolerance"] = tol
         if strict and not diff <= tol:
             raise ExportError(
-                f"{model.path}: {name} differs from the reference forward data by {diff:.3g} "
-                f"(> {tol:.3g})"
+                f"the model's {name} differs from the reference forward data by {diff:.3g} "
+                f"(> {tol:.3g}): no file written"
             )
     figures["greedy_agreement"] = float(np.mean(greedy == ref_greedy))
     if strict and figures["greedy_agreement"] != 1.0:
         n_diff = int(np.sum(greedy != ref_greedy))
         raise ExportError(
-            f"{model.path}: greedy action differs from the reference on {n_diff} observations"
+            f"the model's greedy action differs from the reference on {n_diff} of "
+            f"{len(obs)} observations: no file written"
         )
     figures["n"] = int(len(obs))
     return figures
