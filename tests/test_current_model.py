@@ -233,16 +233,28 @@ def test_the_oracle_field_is_used_once_and_checked():
         pol.act(obs)
 
 
-def test_train_current_writes_a_predictor_that_beats_a_constant_current(tmp_path):
+def test_train_current_writes_a_predictor_that_beats_a_constant_current(tmp_path, capsys):
+    """`train current` writes a predictor whose validation error (the one it prints) is
+    below a constant current's; an existing --out is kept unless --overwrite."""
     from asvnav.cli import main
 
     out = tmp_path / "c.npz"
-    assert main(["train", "current", "--out", str(out), "--episodes", "3", "--epochs", "2",
-                 "--no-progress"]) == 0
+    argv = ["train", "current", "--out", str(out), "--episodes", "3", "--epochs", "2",
+            "--no-progress"]
+    assert main(argv) == 0
     q = load_current_model(out)
     assert q.meta["trained_by"] == "asvnav train current" and q.meta["epochs"] == 2
     assert q.meta["validation_error"] < q.meta["constant_error"]
-    assert main(["train", "current", "--out", str(out), "--episodes", "3"]) != 0  # exists
+    said = capsys.readouterr().out
+    assert f"validation error {q.meta['validation_error']:.4f} (m/s)^2 against " \
+           f"{q.meta['constant_error']:.4f} for a constant current" in said, said
+    before = out.read_bytes()
+    assert main(argv) == 2
+    assert capsys.readouterr().err == (f"asvnav: error: {out} exists: use --overwrite to "
+                                       "replace it\n")
+    assert out.read_bytes() == before
+    assert main([*argv, "--seed", "1", "--overwrite"]) == 0
+    assert out.read_bytes() != before and load_current_model(out).meta["epochs"] == 2
 
 
 def test_the_layers_grid_points_are_the_predictors_grid():
