@@ -143,6 +143,26 @@ def test_record_from_log_equals_rollout(good):
     assert got == want
 
 
+def test_record_from_log_tells_what_each_vessel_hit(tmp_path):
+    """A run with collisions of both kinds (paper:obstacles:308 with APF: a vessel hits an
+    obstacle, two hit each other): the record rebuilt from the log names what each vessel
+    hit, as the bridge's own record and the evaluation harness do. It used to count the
+    collisions but put 0 obstacle and 0 vessel collisions."""
+    spec = "paper:obstacles:308"
+    out = tmp_path / "hits.mcap"
+    res = asvnav("sim", "run", "--scenario", spec, "--policy", "apf", "--run", "hits",
+                 "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    log = read_run(out)
+    got = episode_from_log(log)
+    want = rollout([load_scenario(spec)], make_policy("apf"), first_index=308)[0]
+    assert [v.get("collision_with") for v in got["vessels"]] == \
+        [v.get("collision_with") for v in want["vessels"]]
+    assert (got["collisions_obstacle"], got["collisions_vessel"]) == (1, 2) == \
+        (want["collisions_obstacle"], want["collisions_vessel"])
+    assert got == want == log.episode
+
+
 def test_summary(good):
     res = asvnav("replay", str(good), "--summary")
     assert res.returncode == 0

@@ -78,23 +78,33 @@ def scenario_key(scenario: Scenario, default: int) -> int:
     return int(default)
 
 
+def collision_kind(pos: np.ndarray, radius: float, obstacle_pos: np.ndarray,
+                   obstacle_r: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray
+                   ) -> str:
+    """"obstacle", "vessel" or "both": what a vessel at pos [2] of `radius` touches, among
+    obstacles obstacle_pos [O, 2] of radii obstacle_r [O] and the other vessels active
+    before the step, at others_pos [M, 2] of radii others_r [M] ("obstacle" if neither:
+    the simulator's collision test is the same distance test)."""
+    d_o = np.hypot(*(obstacle_pos - pos).T) if len(obstacle_pos) else np.zeros(0)
+    hit_o = bool(np.any(d_o <= obstacle_r + radius))
+    d_v = np.hypot(*(others_pos - pos).T) if len(others_pos) else np.zeros(0)
+    hit_v = bool(np.any(d_v <= others_r + radius))
+    return "both" if hit_o and hit_v else "vessel" if hit_v else "obstacle"
+
+
 def collision_kinds(sim: BatchSim, live: np.ndarray, collided: np.ndarray
-                     ) -> list[tuple[int, int, str]]:
+                    ) -> list[tuple[int, int, str]]:
     """(env, vessel, "obstacle" | "vessel" | "both") for each collision of the step just
     taken. live: bool [E, R] vessels active before the step; collided: bool [E, R]."""
     out = []
     rad = sim.vessel_params[..., K.VP_RADIUS]
     for e, r in np.argwhere(collided):
-        p = sim.pos[e, r]
         n_o = int(sim.n_obstacles[e])
-        d_o = np.hypot(*(sim.obstacle_pos[e, :n_o] - p).T) if n_o else np.zeros(0)
-        hit_o = bool(np.any(d_o <= sim.obstacle_r[e, :n_o] + rad[e, r]))
         others = live[e].copy()
         others[r] = False
-        d_v = np.hypot(*(sim.pos[e, others] - p).T)
-        hit_v = bool(np.any(d_v <= rad[e, others] + rad[e, r]))
-        out.append((int(e), int(r), "both" if hit_o and hit_v else
-                    "vessel" if hit_v else "obstacle"))
+        kind = collision_kind(sim.pos[e, r], rad[e, r], sim.obstacle_pos[e, :n_o],
+                              sim.obstacle_r[e, :n_o], sim.pos[e, others], rad[e, others])
+        out.append((int(e), int(r), kind))
     return out
 
 

@@ -690,6 +690,7 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
     log too: if the log ends before the episode, vessels still under way are "unfinished"
     and the record says "truncated": true.
     """
+    from asvnav.policies.evaluate import collision_kind
     from asvnav.sim_bridge.engine import episode_record
 
     sc = run.scenario
@@ -697,6 +698,8 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
     steps = np.zeros(n, dtype=np.int64)
     energy = np.zeros(n)
     outcome = ["" for _ in range(n)]
+    collision_with = ["" for _ in range(n)]
+    radius = np.array([sc.vessel_params(i).r for i in range(n)])
     s0 = run.states.get(0)
     if s0 is None:
         start = sc.start
@@ -725,6 +728,13 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
             collided, reached, truncated = flags[i]
             if collided:
                 outcome[i] = "collision"
+                # what it hit, from the logged state after the step (as the bridge and the
+                # evaluation harness tell it), among the vessels under way before the step
+                others = [j for j in ids if j != i]
+                where = nxt["exact"][:, :2]
+                collision_with[i] = collision_kind(
+                    where[i], radius[i], sc.obstacle_pos, sc.obstacle_r, where[others],
+                    radius[others])
             elif reached:
                 outcome[i] = "goal"
             elif truncated:
@@ -735,7 +745,7 @@ def episode_from_log(run: RunLog, decimals: int = 3) -> dict[str, Any]:
         if ev["type"] == "shield_intervention" and ev.get("vessel") is not None:
             shielded[ev["vessel"]] += 1
     record = episode_record(sc, index, outcome, steps, energy, traj, decimals,
-                            interventions=shielded)
+                            collision_with=collision_with, interventions=shielded)
     unknown = [i for i in sorted(no_reward) if not outcome[i]]
     if unknown:
         # no reward flags logged for them: their outcome is not known (not a timeout)
