@@ -16,7 +16,10 @@ list) and do not run. A fence without a language fails the test. Markers, on the
 before the fence (visible in the Markdown source):
 
 - ``<!-- doc-test: skip (reason) -->``: never run (several hosts, an install from PyPI);
-- ``<!-- doc-test: slow (reason) -->``: runs only in the slow test (``-m slow``).
+- ``<!-- doc-test: slow (reason) -->``: runs only in the slow test (``-m slow``);
+- ``<!-- doc-test: expect (regex) -->``: the block's output (stdout and stderr) must match
+  the regex (``re.search``, multiline); one marker line per regex, any number of them, and
+  with a skip or slow marker too. An exit code of 0 alone says little of what a command did.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MARKER_RE = re.compile(r"<!--\s*doc-test:\s*(skip|slow)\s*\((.+?)\)\s*-->")
+MARKER_RE = re.compile(r"<!--\s*doc-test:\s*(skip|slow|expect)\s*\((.+?)\)\s*-->")
 FENCE_RE = re.compile(r"^(\s*)```\s*([A-Za-z0-9_+-]*)\s*$")
 RUN_LANGS = {"bash": "bash", "sh": "bash", "shell": "bash", "python": "python"}
 DATA_LANGS = {"json", "text"}
@@ -53,6 +56,7 @@ class Block:
     text: str
     marker: str | None = None  # "skip" | "slow" | None
     reason: str = ""
+    expect: tuple[str, ...] = ()  # regexes the output must match
 
     def where(self) -> str:
         return f"{self.path}:{self.line}"
@@ -78,15 +82,18 @@ def parse_blocks(path: str, text: str) -> list[Block]:
         if i >= len(lines):
             raise AssertionError(f"{path}:{start + 1}: code fence never closed")
         marker = reason = None
+        expect: list[str] = []
         k = start - 1
         while k >= 0 and not lines[k].strip():
             k -= 1
-        if k >= 0:
-            mm = MARKER_RE.search(lines[k])
-            if mm:
+        while k >= 0 and (mm := MARKER_RE.search(lines[k])):  # the marker lines above it
+            if mm.group(1) == "expect":
+                expect.insert(0, mm.group(2).strip())
+            elif marker is None:
                 marker, reason = mm.group(1), mm.group(2).strip()
+            k -= 1
         blocks.append(Block(path, start + 1, lang, "\n".join(body) + "\n", marker,
-                            reason or ""))
+                            reason or "", tuple(expect)))
         i += 1
     return blocks
 
@@ -185,6 +192,12 @@ def run_block(block: Block, clone: Path, port: int, timeout: float) -> None:
         tail = "\n".join(out.decode(errors="replace").splitlines()[-40:])
         raise AssertionError(f"{block.where()}: the {block.lang} block failed ({why}):\n"
                              f"{block.text}\n--- output (tail) ---\n{tail}")
+    shown = out.decode(errors="replace")
+    missing = [rx for rx in block.expect if not re.search(rx, shown, re.MULTILINE)]
+    if missing:
+        tail = "\n".join(shown.splitlines()[-40:])
+        raise AssertionError(f"{block.where()}: the {block.lang} block's output does not "
+                             f"match {missing}:\n{block.text}\n--- output (tail) ---\n{tail}")
 
 
 def check_block_kind(block: Block) -> str | None:
@@ -273,6 +286,22 @@ def test_parser_and_runner_catch_a_broken_unmarked_block(tmp_path):
     with pytest.raises(AssertionError, match=r"x\.md:12: the bash block failed \(exit code 4"):
         run_block(blocks[2], tmp_path, free_port(), 30)
     assert check_block_kind(blocks[3]) and not check_block_kind(blocks[1])
+
+
+def test_expect_markers_check_the_output(tmp_path):
+    """Expect markers (one regex per line, over a skip marker or not) must all match."""
+    md = ("<!-- doc-test: expect (^hello \\d+$) -->\n<!-- doc-test: expect (wrote out/) -->\n"
+          "```bash\necho hello 42; echo wrote out/x >&2\n```\n\n"
+          "<!-- doc-test: expect (nothing) -->\n<!-- doc-test: skip (a reason) -->\n"
+          "```bash\ntrue\n```\n")
+    ok, skipped = parse_blocks("x.md", md)
+    assert ok.expect == (r"^hello \d+$", "wrote out/") and ok.marker is None
+    assert skipped.marker == "skip" and skipped.expect == ("nothing",)
+    run_block(ok, tmp_path, free_port(), 30)
+    with pytest.raises(AssertionError, match=r"x\.md:8: the bash block's output does not "
+                       r"match \['nothing'\]"):
+        run_block(Block("x.md", 8, "bash", "echo something\n", expect=("nothing",)),
+                  tmp_path, free_port(), 30)
 
 
 def test_docs_run(tmp_path):

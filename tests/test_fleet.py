@@ -174,6 +174,32 @@ def test_status_names_the_missing_and_fails(fleet_env):
     r = asvnav("fleet", "status", "--run", "nobody-" + uuid.uuid4().hex[:6], "--wait", "1",
                *fleet_env["zargs"])
     assert r.returncode == 1 and "no vessel of run" in r.stdout
+    # no bridge steps this run: every vessel answers, none with a decision
+    r = asvnav("fleet", "status", "--run", fleet_env["run"], "--expect", str(N_APF + 1),
+               "--min-decisions", "1", "--wait", "1.5", *fleet_env["zargs"])
+    assert r.returncode == 1, r.stdout
+    for v in range(N_APF + 1):
+        assert f"vessel {v}: 0 decision(s), fewer than 1 within 1.5 s" in r.stdout, r.stdout
+    assert "did not answer" not in r.stdout
+    r = asvnav("fleet", "status", "--run", fleet_env["run"], "--min-decisions", "1",
+               "--wait", "1", "--json", *fleet_env["zargs"])
+    out = json.loads(r.stdout)
+    assert r.returncode == 1 and not out["ok"] and not out["missing"]
+    assert out["short_of_decisions"] == [{"vessel": v, "decisions": 0}
+                                         for v in range(N_APF + 1)]
+
+
+def test_short_of_decisions_counts_only_whole_answers():
+    """`--min-decisions`: a vessel is short until it has answered, without an error, with a
+    count that is an int of at least D (a bool or a string counts as 0)."""
+    from asvnav.fleet import Answer
+    from asvnav.fleet.commands import _short_of
+
+    answers = {0: Answer(0, body={"decisions": 5}), 1: Answer(1, body={"decisions": True}),
+               2: Answer(2, error="refused"), 3: Answer(3, body={"decisions": "9"}),
+               4: Answer(4, body={"decisions": 1})}
+    assert _short_of(answers, {0, 1, 2, 3, 4, 5}, 2) == [1, 2, 3, 4, 5]
+    assert _short_of(answers, {0, 4}, 1) == []
 
 
 def test_reload_accepts_refuses_and_keeps_the_old_model(fleet_env):

@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seconds to wait for every answer (default 5)")
     p.add_argument("--expect", type=int_in(1, MAX_VESSELS), metavar="N",
                    help="vessels 0..N-1 must answer (default: those whose token is seen)")
+    p.add_argument("--min-decisions", type=int_in(1, 2**31), default=None, metavar="D",
+                   help="also wait (within --wait) until every vessel has made D decisions: "
+                   "the episode is under way (a script's cue for a reload during it)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead")
     p.set_defaults(func=_status)
 
@@ -148,6 +151,18 @@ def status_row(vid: int, body: dict[str, Any]) -> dict[str, Any]:
             "policy": body.get("policy"), "last_error": body.get("last_error")}
 
 
+def _decisions(body: dict[str, Any]) -> int:
+    """A status reply's decision count (0 if it reports none that is an int)."""
+    d = body.get("decisions")
+    return d if isinstance(d, int) and not isinstance(d, bool) else 0
+
+
+def _short_of(answers: dict[int, Any], expected: set[int], need: int) -> list[int]:
+    """The expected vessels that have not answered, or not with `need` decisions."""
+    return [v for v in sorted(expected) if v not in answers or answers[v].error is not None
+            or answers[v].body is None or _decisions(answers[v].body) < need]
+
+
 def _status(args: argparse.Namespace) -> int:
     from asvnav.errors import UserError
 
@@ -156,10 +171,19 @@ def _status(args: argparse.Namespace) -> int:
         raise UserError("--expect must be at least 1")
     expect = set(range(args.expect)) if args.expect else set()
     session = _open(args)
+    deadline = time.monotonic() + wait
+    need = args.min_decisions
     try:
         fleet = _fleet(session, args.run)
         try:
-            answers, expected = fleet.status(time.monotonic() + wait, expect)
+            answers, expected = fleet.status(deadline, expect)
+            while need is not None and _short_of(answers, expected, need) \
+                    and time.monotonic() < deadline:
+                time.sleep(0.1)  # ask again: the counts grow as the episode runs
+                again, expected_now = fleet.status(deadline, expect)
+                expected |= expected_now
+                answers.update({v: a for v, a in again.items()  # a late round's timeouts
+                                if a.error is None or v not in answers})  # keep the last
             present = fleet.present()
         finally:
             fleet.close()
@@ -168,6 +192,10 @@ def _status(args: argparse.Namespace) -> int:
     rows = [status_row(v, a.body) for v, a in sorted(answers.items()) if a.body is not None
             and a.error is None]
     missing = []
+    short = [] if need is None else [  # answered, but not yet with --min-decisions
+        {"vessel": v, "decisions": _decisions(answers[v].body)}
+        for v in _short_of(answers, expected, need)
+        if v in answers and answers[v].error is None and answers[v].body is not None]
     for v in sorted(expected):
         a = answers.get(v)
         if a is not None and a.body is not None and a.error is None:
@@ -176,9 +204,10 @@ def _status(args: argparse.Namespace) -> int:
                else "no liveliness token" if v not in present
                else f"no status reply within {wait:g} s")
         missing.append({"vessel": v, "reason": why})
-    ok = bool(rows) and not missing
+    ok = bool(rows) and not missing and not short
     if args.json:
         print(json.dumps({"run": args.run, "ok": ok, "vessels": rows, "missing": missing,
+                          **({} if need is None else {"short_of_decisions": short}),
                           "status": {str(v): a.body for v, a in sorted(answers.items())}}))
     else:
         header = ("vessel", "model", "swaps", "memory resets", "decisions", "fallbacks",
@@ -195,6 +224,9 @@ def _status(args: argparse.Namespace) -> int:
             print("('-': not reported by that vessel's runtime)")
         for m in missing:
             print(f"vessel {m['vessel']} did not answer: {printable(m['reason'], 300)}")
+        for m in short:
+            print(f"vessel {m['vessel']}: {m['decisions']} decision(s), fewer than {need} "
+                  f"within {wait:g} s")
         if not rows and not missing:
             print(f"no vessel of run {args.run!r} found within {wait:g} s "
                   "(no liveliness token seen)")
