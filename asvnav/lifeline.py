@@ -64,7 +64,7 @@ def arm(environ: MutableMapping[str, str] | None = None) -> bool:
         parent = int(raw)
     except ValueError:
         return False
-    if parent <= 1:
+    if not 1 < parent < 2**22:  # Linux pids stop at 2**22 (pid_max); os.kill takes no more
         return False
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:

@@ -80,7 +80,9 @@ def test_arm_reads_and_removes_the_variable():
 
 
 def test_arm_ignores_what_is_not_a_pid():
-    for raw in ("", "abc", "1", "0", "-5", "1e3"):
+    # past any pid (os.kill raised OverflowError: a traceback on every command)
+    for raw in ("", "abc", "1", "0", "-5", "1e3", "99999999999999999999999", "2147483648",
+                str(2**22)):
         got = _in_child("""
             from asvnav import lifeline
             print(lifeline.arm())
