@@ -22,11 +22,14 @@ VESSEL_COLORS = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink"
 
 
 def pyplot() -> Any:
-    """matplotlib.pyplot with the Agg backend, or a UserError naming the extra to install."""
+    """matplotlib.pyplot with the Agg backend and every text drawn as it is (no mathtext:
+    names from files, such as a scenario's "$\\frac$", would fail to draw, and asvnav's
+    own texts use none), or a UserError naming the extra to install."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
+        matplotlib.rcParams["text.parse_math"] = False
         import matplotlib.pyplot as plt
     except ImportError as exc:
         raise UserError("this command draws and needs matplotlib: "

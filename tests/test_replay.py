@@ -222,6 +222,31 @@ def test_render_png_and_gif(tmp_path, monkeypatch):
     assert res.returncode == 2 and ".png or .gif" in res.stderr
 
 
+def test_names_from_files_are_drawn_as_text_not_mathtext(tmp_path):
+    """A scenario named "$\\frac$" (a valid name) and a plot title like it: every figure
+    draws them as they are (matplotlib's mathtext raised ValueError: a traceback)."""
+    import dataclasses
+
+    from asvnav.cli import main
+    from asvnav.sim.files import save_scenarios
+    from asvnav.sim_bridge.replay import render_gif, render_png
+    from asvnav.sim_bridge.run import BridgeOptions, run_bridge
+
+    sc = dataclasses.replace(load_scenario("paper:obstacles:0"), name="$\\frac$ x^2_y")
+    save_scenarios(tmp_path / "math.json", [sc])
+    assert main(["sim", "render", str(tmp_path / "math.json"), "--out",
+                 str(tmp_path / "s.png")]) == 0
+    run_bridge(sc, BridgeOptions(run="math", out=tmp_path / "m.mcap", policy="apf",
+                                 time_limit=3))
+    log = read_run(tmp_path / "m.mcap")
+    assert log.scenario.name == "$\\frac$ x^2_y"
+    assert render_png(log, tmp_path / "m.png").stat().st_size > 0
+    assert render_gif(log, tmp_path / "m.gif").stat().st_size > 0
+    run = Path(__file__).parents[1] / "training_runs" / "custom__iqn__11__20261218-103730"
+    assert main(["train", "plot", str(run), "--out", str(tmp_path / "c.png"), "--title",
+                 "$\\frac$"]) == 0  # a title from the command line
+
+
 def test_not_a_run_log(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"hello, this is not an MCAP file at all")
