@@ -119,6 +119,20 @@ def test_wrong_checkpoints_are_refused(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "y.pt")
 
 
+@pytest.mark.parametrize("rate", [float("nan"), float("inf"), -0.5, 1.5])
+def test_a_checkpoints_success_rate_must_be_a_rate(tmp_path: Path, rate: float) -> None:
+    """eval_success_rate NaN, inf or outside [0, 1] is refused on load: `asvnav export`
+    failed late, with a ValueError traceback from the model's metadata."""
+    good = torch.load(_ckpt(tmp_path / "g.pt", "dqn"), weights_only=True)
+    torch.save({**good, "eval_success_rate": rate}, tmp_path / "x.pt")
+    with pytest.raises(UserError, match=r"eval_success_rate .* is not a success rate in "
+                       r"\[0, 1\]"):
+        load_checkpoint(tmp_path / "x.pt")
+    assert main(["export", str(tmp_path / "x.pt"), "--out", str(tmp_path / "x.onnx"),
+                 "--no-progress"]) == 2
+    assert not (tmp_path / "x.onnx").exists()
+
+
 _HOSTILE_PARAMS = st.one_of(st.sampled_from(
     [None, "156", 156.0, -1, 0, 10**12, 2**70, True, [], {"a": 1}, "nan", 4097, 5,
      # texts a message might quote: a newline and terminal escapes, a 100 kB string, and
@@ -150,8 +164,8 @@ def test_fuzz_checkpoint_contents_give_only_user_errors(tmp_path: Path, data) ->
         ckpt["model"] = model
     else:
         ckpt[data.draw(st.sampled_from(["step", "algo", "model", "config", "version",
-                                        "format", "config_hash"]))] = \
-            data.draw(_HOSTILE_PARAMS)
+                                        "format", "config_hash", "eval_success_rate"]))] = \
+            data.draw(_HOSTILE_PARAMS | st.floats())
     path = tmp_path / "x.pt"
     torch.save(ckpt, path)
     try:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import pickle
 import zipfile
 from collections.abc import Mapping
@@ -101,6 +102,10 @@ def validate_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
                 f"{path}: checkpoint key {key!r} has type {type(value).__name__}, expected "
                 f"{' or '.join(t.__name__ for t in types)}"
             )
+    rate = ckpt["eval_success_rate"]
+    if rate is not None and not (math.isfinite(rate) and 0.0 <= rate <= 1.0):
+        raise UserError(f"{path}: checkpoint eval_success_rate {printable(rate, 40)} is not "
+                        "a success rate in [0, 1]")
     if ckpt["algo"] not in ALGOS:
         raise UserError(f"{path}: unknown algorithm {printable(repr(ckpt['algo']), 80)} "
                         "(expected iqn or dqn)")
