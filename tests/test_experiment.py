@@ -759,3 +759,17 @@ def test_models_default_to_the_shipped_ones_outside_a_clone(tmp_path, monkeypatc
     (tmp_path / "models" / "dqn.onnx").write_bytes(b"")
     assert _models_dir(None) == Path("models")
     assert _models_dir("elsewhere") == Path("elsewhere")
+
+
+def test_report_only_with_a_400_digit_figure_is_one_line(run, tmp_path, capsys):
+    """results.json with an integer too large for a float as a figure: one line (an
+    OverflowError traceback before)."""
+    results, _, _ = run
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({**results, "wall_time_s": 10**400}))
+    capsys.readouterr()
+    assert main(["experiment", "--report-only", "--out", str(out), "--docs",
+                 str(tmp_path / "r.md")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "incomplete or damaged results (OverflowError" in err

@@ -109,7 +109,8 @@ def report_only_guard(args: argparse.Namespace, path: Path,
         return run(args)
     try:
         return run(args)
-    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as exc:
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError,
+            OverflowError) as exc:  # OverflowError: an integer of 400 digits as a figure
         raise UserError(f"{path}: incomplete or damaged results ({type(exc).__name__}: "
                         f"{str(exc)[:200]})") from None
 

@@ -357,13 +357,28 @@ def draw_decision(out: Path, obs: np.ndarray | None = None) -> Path:
     return out
 
 
+def block_span(md: Path, text: str) -> tuple[int, int] | None:
+    """(start, end) of the safety block in text (md's): from BEGIN to the end of END, or
+    None if it has neither. UserError unless each marker is there once, BEGIN first (the
+    block would be put in the wrong place, or the rest of the file lost)."""
+    begins, ends = text.count(BEGIN), text.count(END)
+    if begins == ends == 0:
+        return None
+    start, stop = text.find(BEGIN), text.find(END)
+    if begins != 1 or ends != 1 or stop < start:
+        raise UserError(f"{printable(md, 300)}: its safety block markers are not one "
+                        f"{BEGIN} followed by one {END} ({begins} and {ends}"
+                        f"{', the end first' if begins == ends == 1 else ''}): fix them, or "
+                        "remove both to have the block appended")
+    return start, stop + len(END)
+
+
 def write_block(md: Path, block: str) -> None:
     """Replace the safety block of md (or append it)."""
     text = read_document(md)
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        tail = rest.split(END, 1)[1]
-        text = head + block + tail
+    span = block_span(md, text)
+    if span is not None:
+        text = text[: span[0]] + block + text[span[1]:]
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
     write_bytes_atomic(md.resolve(), text.encode())  # through a symlink, as before
@@ -386,6 +401,8 @@ def _cmd_safety(args: argparse.Namespace) -> int:
     if len(set(args.seeds)) != len(args.seeds):
         raise UserError("--seeds repeats a seed")
     out = Path(args.out)
+    if args.docs:  # the markers checked before an evaluation of minutes, not after it
+        block_span(Path(args.docs), read_document(Path(args.docs)))
     if args.report_only:
         from asvnav.experiments.commands import read_results
 
