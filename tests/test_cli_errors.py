@@ -602,3 +602,37 @@ def test_a_ray_head_lost_while_work_is_sent_is_head_lost(monkeypatch, fails):
     assert exc.value.exit_code == 3
     if fails == "remote":  # what was sent before the loss is cancelled (none here)
         assert cancelled == []
+
+
+def test_file_names_in_normal_output_are_printed_escaped(tmp_path, capsys):
+    """A trace file or a model file named with a line break and a terminal escape: the
+    lines that name it (not only the errors) print it escaped, one line each."""
+    import shutil
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data"
+    evil = "evil\x1b[31mRED\nfake"
+    trace = tmp_path / f"{evil}.json.gz"
+    shutil.copy(data / "traces_seed101.json.gz", trace)
+    models = Path(__file__).parents[1] / "models"
+    model = tmp_path / f"{evil}.onnx"
+    shutil.copy(models / "dqn.onnx", model)
+    for argv in (["sim", "verify-trace", str(trace)], ["model", "info", str(model)],
+                 ["model", "compare", str(model), str(model), "--n", "20", "--no-progress"]):
+        capsys.readouterr()
+        assert main(argv) == 0, argv
+        out = capsys.readouterr().out
+        assert "\x1b" not in out and "\nfake" not in out, (argv, out)
+        assert r"evil\x1b[31mRED\nfake" in out, (argv, out)
+
+
+def test_sim_convert_past_the_file_limit_is_one_line(tmp_path, capsys, monkeypatch):
+    """Scenarios too many for one file of the format (its readers' size limit, made small
+    here): one line, no file (it was a ScenarioError traceback, exit 1)."""
+    from asvnav.sim import files
+
+    monkeypatch.setattr(files, "MAX_FILE_BYTES", 400_000)  # the set is 307 kB gzipped
+    rc, err = run(["sim", "convert", "paper:obstacles", "--format", "reference", "--out",
+                   str(tmp_path / "all.json")], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "bytes" in err, err
+    assert not (tmp_path / "all.json").exists()

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from asvnav.argtypes import int_in, non_negative_int, output_file
 from asvnav.cli import add_group
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 
 if TYPE_CHECKING:
     from asvnav.export.onnx_export import ExportReport, Progress
@@ -121,9 +121,7 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         meta = {k: parse_metadata_value(k, v) for k, v in sorted(model.metadata.items())}
         print(json.dumps({"path": str(path), "valid": True, "metadata": meta}, indent=2))
         return 0
-    from asvnav.errors import printable
-
-    print(f"{path}: valid asvnav {model.algo} model, id {model.model_id}")
+    print(f"{printable(path, 1000)}: valid asvnav {model.algo} model, id {model.model_id}")
     # a model file may come from anywhere: its texts are printed escaped
     shown = {printable(k, 100): printable(v, 4096) for k, v in model.metadata.items()}
     width = max(len(k) for k in shown)
@@ -161,9 +159,7 @@ def _cmd_model_list(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"directory": str(folder), "models": rows}, indent=2))
         return 0
-    from asvnav.errors import printable
-
-    print(f"shipped models in {folder}:")
+    print(f"shipped models in {printable(folder, 1000)}:")
     width = max(len(printable(Path(r["path"]).name, 100)) for r in rows)
     for r in rows:
         name = printable(Path(r["path"]).name, 100)
@@ -214,8 +210,11 @@ def _cmd_model_compare(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"reference {args.reference} ({ref.algo} {ref.precision}, id {ref.model_id})")
-    print(f"other     {args.other} ({other.algo} {other.precision}, id {other.model_id})")
+    # names given on the command line, printed escaped (a file name may hold anything)
+    print(f"reference {printable(args.reference, 1000)} ({ref.algo} {ref.precision}, id "
+          f"{ref.model_id})")
+    print(f"other     {printable(args.other, 1000)} ({other.algo} {other.precision}, id "
+          f"{other.model_id})")
     print(f"greedy-action agreement: {100 * agreement:.2f}% of {args.n} single decisions "
           f"(simulator observations, seed {args.seed}, adaptive phi, K={ref.default_k}); "
           f"mean Q regret {regret:.4g}")

@@ -74,7 +74,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 from asvnav.export.metadata import DEFAULT_K, build_metadata, describe, stamp
 from asvnav.paths import atomic_path
 from asvnav.policies.learned import (
@@ -174,7 +174,8 @@ class ExportReport:
     def summary(self) -> str:
         """Human-readable lines for the CLI."""
         lines = [
-            f"wrote {self.path} ({self.algo}, {self.precision}, opset {self.opset})",
+            f"wrote {printable(self.path, 1000)} ({self.algo}, {self.precision}, opset "
+            f"{self.opset})",
             f"model id: {self.model_id}",
         ]
         for name, diff in self.parity.items():

@@ -16,7 +16,7 @@ from asvnav.argtypes import (
     positive_int,
 )
 from asvnav.cli import add_group
-from asvnav.errors import UserError
+from asvnav.errors import UserError, printable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -93,7 +93,7 @@ def cmd_verify_trace(args: argparse.Namespace) -> int:
             raise UserError(str(exc)) from None
         traces = data if isinstance(data, list) else [data]
         for k, tr in enumerate(traces):
-            name = f"{path}[{k}]"
+            name = f"{printable(path, 1000)}[{k}]"  # a file name is printed escaped
             try:
                 rep = verify_trace(tr, name, tol=args.tol)
             except KeyError as exc:
@@ -142,10 +142,11 @@ def cmd_convert(args: argparse.Namespace) -> int:
     try:
         path, index = split_index(args.input)
         scs = load_scenarios(path) if index is None else [load_scenario(path, index)]
-    except ScenarioError as exc:
+        save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
+    except ScenarioError as exc:  # also a file too large for the format's readers
         raise UserError(str(exc)) from None
-    save_scenarios(args.out, scs if len(scs) > 1 else scs[0], fmt=args.format)
-    print(f"wrote {len(scs)} scenario(s) to {args.out} ({args.format} format)")
+    print(f"wrote {len(scs)} scenario(s) to {printable(args.out, 1000)} ({args.format} "
+          "format)")
     return 0
 
 
