@@ -491,6 +491,81 @@ def test_cli_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture,
         train(tiny(), straight_run, progress=False)
 
 
+@pytest.fixture(scope="module")
+def half_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run stopped half way (800 of 1600 steps, replay buffer saved): copy it to resume."""
+    run = tmp_path_factory.mktemp("runs") / "half"
+    assert not train(tiny(total_steps=1600), run, progress=False, until=800)["finished"]
+    return run
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    (dst / ".lock").unlink()
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling", "fifo", "dir"])
+def test_resume_refuses_a_hostile_lock_file(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                            half_run: Path, kind: str) -> None:
+    """A .lock that is a symlink is neither followed nor emptied, a FIFO does not hang."""
+    import os
+
+    run = _copy_run(half_run, tmp_path / "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    if kind == "symlink":
+        (run / ".lock").symlink_to("../victim.txt")
+    elif kind == "dangling":
+        (run / ".lock").symlink_to("../made.txt")
+    elif kind == "fifo":
+        os.mkfifo(run / ".lock")
+    else:
+        (run / ".lock").mkdir()
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and ".lock" in out and len(out.strip().splitlines()) == 1, out
+    assert victim.read_text() == "precious" and not (tmp_path / "made.txt").exists()
+    assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 800
+
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling", "fifo"])
+def test_resume_refuses_a_hostile_metrics_file(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                               half_run: Path, kind: str) -> None:
+    """A metrics.jsonl that is a symlink is never written through; a FIFO does not hang."""
+    import os
+
+    run = _copy_run(half_run, tmp_path / "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text('{"step": 5000}\n')
+    (run / "metrics.jsonl").unlink()
+    if kind == "symlink":
+        (run / "metrics.jsonl").symlink_to("../victim.txt")
+    elif kind == "dangling":
+        (run / "metrics.jsonl").symlink_to("../made.txt")
+    else:
+        os.mkfifo(run / "metrics.jsonl")
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "metrics.jsonl" in out and len(out.strip().splitlines()) == 1, out
+    assert victim.read_text() == '{"step": 5000}\n' and not (tmp_path / "made.txt").exists()
+
+
+def test_resume_truncates_metrics_atomically(tmp_path: Path, half_run: Path) -> None:
+    """The lines after the checkpoint go; the file is replaced, not rewritten in place."""
+    run = _copy_run(half_run, tmp_path / "run")
+    with (run / "metrics.jsonl").open("a") as fh:
+        fh.write('{"step": 99999, "later": 1}\n')
+    inode = (run / "metrics.jsonl").stat().st_ino
+    from asvnav.training.trainer import _truncate_metrics
+
+    _truncate_metrics(run / "metrics.jsonl", 800)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+    assert rows and all(r["step"] <= 800 for r in rows)
+    assert (run / "metrics.jsonl").stat().st_ino != inode
+    assert [p.name for p in run.iterdir() if p.name.startswith(".metrics")] == []
+
+
 def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     args = ["--schedule", "2x1x0", "--total-steps", "480", "--n-envs", "8",
             "--learning-starts", "200", "--eval-every", "480", "--eval-per-stage", "1",

@@ -31,11 +31,14 @@ metrics.jsonl).
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
+import os
 import random
 import signal
+import stat
 import threading
 import time
 from collections.abc import Callable
@@ -49,7 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError, printable
-from asvnav.paths import read_json_lines
+from asvnav.paths import read_json_lines, write_bytes_atomic
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
@@ -501,7 +504,9 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         _truncate_metrics(run_dir / METRICS, c.global_step)
     else:
         save_json(cfg, run_dir / CONFIG)
-    metrics_file = open(run_dir / METRICS, "a")  # noqa: SIM115 (closed in finally)
+    # never through a symlink, never blocking on a FIFO (closed in finally)
+    metrics_file = os.fdopen(_open_run_file(run_dir / METRICS, os.O_WRONLY | os.O_APPEND),
+                             "a")
     run_id = run_dir.name
 
     def write_metrics(row: dict[str, Any]) -> None:
@@ -751,26 +756,64 @@ def _progress_bar(enabled: bool, total: int, initial: int, position: int | None,
 
 
 def _lock_run(run_dir: Path) -> Any:
-    """Hold an exclusive lock on the run directory (released when the file is closed)."""
+    """Hold an exclusive lock on the run directory (released when the file is closed).
+
+    The lock file is opened without following a symlink, without blocking on a FIFO and
+    without truncating, and must be a regular file: a hostile `.lock` is refused, never
+    written through."""
     import fcntl
 
-    fh = open(run_dir / ".lock", "w")  # noqa: SIM115 (the caller closes it)
+    path = run_dir / ".lock"
+    fd = _open_run_file(path, os.O_RDWR)
     try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
-        fh.close()
+        os.close(fd)
         raise UserError(f"{run_dir}: in use by another training process") from None
-    return fh
+    return os.fdopen(fd, "r+b", buffering=0)
+
+
+def _open_run_file(path: Path, mode: int) -> int:
+    """A descriptor of the regular file `path` in a run directory, created if missing (never
+    truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on the descriptor.
+    A symlink, FIFO, device or directory is a UserError."""
+    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+             | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
+               else exc.strerror or type(exc).__name__)
+        raise UserError(f"{path}: cannot open: {why}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
+                            "used)")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop metrics lines written after `step` (they will be written again)."""
-    if not path.exists():
+    """Drop metrics lines written after `step` (they will be written again). The file is
+    replaced atomically; a metrics file that is a symlink or not a regular file is a
+    UserError (nothing is written through a link)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
         return
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; a run's metrics file must be a regular file")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"{path}: not a regular file")
     keep = []
     for line, row in read_json_lines(path):  # a line that is not a JSON object goes
         at = row.get("step", 0)
         if isinstance(at, int | float) and not isinstance(at, bool) and at <= step:
             keep.append(line)
-    path.write_text("".join(k + "\n" for k in keep))
-
+    write_bytes_atomic(path, "".join(k + "\n" for k in keep).encode())
