@@ -15,7 +15,7 @@ import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from asvnav.errors import UserError
 
@@ -238,3 +238,34 @@ def read_regular_file(path: str | os.PathLike[str], max_bytes: int) -> bytes:
         raise FileRefused(f"cannot read: {exc.strerror or type(exc).__name__}") from None
     finally:
         os.close(fd)
+
+
+def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
+    """A binary file object (seekable, for readers like np.load) of a regular file of at
+    most `max_bytes` bytes, opened and checked as `read_regular_file` does; raises
+    FileRefused. The caller closes it."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        raise FileMissing("no such file") from None
+    except IsADirectoryError:
+        raise FileRefused("is a directory, not a file") from None
+    except OSError as exc:
+        raise FileRefused(f"cannot open: {exc.strerror or type(exc).__name__}") from None
+    except (ValueError, TypeError) as exc:
+        raise FileRefused(f"not a usable path ({type(exc).__name__})") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise FileRefused("is a directory, not a file")
+        if not stat.S_ISREG(st.st_mode):
+            raise FileRefused("not a regular file (a FIFO, device or socket is never read)")
+        if st.st_size > max_bytes:
+            raise FileRefused(f"file too large ({st.st_size:,} bytes; the limit is "
+                              f"{max_bytes:,})")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise

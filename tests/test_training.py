@@ -187,6 +187,121 @@ def test_replay_ring_sample_and_roundtrip(tmp_path: Path) -> None:
         rb2.load(tmp_path / "bad.npz")
 
 
+def _replay_file(path: Path, **changes: object) -> Path:
+    """A 3-row replay file of a 5-row buffer saved at step 7, with arrays replaced."""
+    rb = ReplayBuffer(5)
+    rb.add(np.ones((3, 39), np.float32), np.array([0, 4, 8]), np.ones(3, np.float32),
+           np.ones((3, 39), np.float32), np.array([True, False, True]))
+    rb.save(path, step=7)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)  # type: ignore[arg-type]
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+def _npy_bytes(header_shape: tuple[int, ...], dtype: str = "<f4") -> bytes:
+    """An npy member whose header claims `header_shape` but holds no data."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False,
+                                               "shape": header_shape})
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("change, msg", [
+    ({"capacity": np.array([1, 2])}, "capacity is int64 (2,)"),
+    ({"capacity": np.int64(6)}, "replay capacity 6 != 5"),
+    ({"obs": np.float32(1.0)}, "obs is float32 ()"),
+    ({"obs": np.ones((3, 38), np.float32)}, "obs is float32 (3, 38)"),
+    ({"obs": np.ones((3, 39), np.float64)}, "obs is float64"),
+    ({"reward": np.array([1.0, np.nan, 0.0], np.float32)}, "reward holds NaN"),
+    ({"action": np.array([0, 9, 1], np.uint8)}, "action is outside 0..8"),
+    ({"size": np.int64(6)}, "inconsistent sizes"),
+    ({"pos": np.int64(-1)}, "inconsistent sizes"),
+    ({"terminal": np.array(["a", "b", "c"])}, "terminal is <U1"),
+    ({"format": np.array(b"asvnav-replay-1")}, "not an asvnav replay file"),
+    ({"format": np.array([1.5])}, "format is float64 (1,)"),
+    ({"step": np.array("x")}, "step is <U1"),
+])
+def test_replay_load_refuses_damaged_arrays(tmp_path: Path, change: dict, msg: str) -> None:
+    """A damaged replay file is a ValueError naming what is wrong (the trainer then refills
+    the buffer with a warning), never a TypeError; the buffer is left as it was."""
+    path = _replay_file(tmp_path / "r.npz", **change)
+    rb = ReplayBuffer(5)
+    with pytest.raises(ValueError, match="r.npz: ") as info:
+        rb.load(path)
+    assert msg in str(info.value), info.value
+    assert len(rb) == 0 and rb.pos == 0 and not rb.obs.any()
+
+
+def test_replay_load_checks_headers_before_reading(tmp_path: Path) -> None:
+    """An npy header that claims 10^12 rows (or a huge string) is refused from the header,
+    nothing allocated; a file beyond a full buffer's size, a FIFO and a directory are
+    refused before reading."""
+    import os
+    import zipfile
+
+    def replaced(name: str, member: bytes) -> Path:
+        path = _replay_file(tmp_path / "r.npz")
+        with zipfile.ZipFile(path) as zf:
+            members = {n: zf.read(n) for n in zf.namelist()}
+        members[name] = member
+        with zipfile.ZipFile(path, "w") as zf:
+            for n, b in members.items():
+                zf.writestr(n, b)
+        return path
+
+    with pytest.raises(ValueError, match=r"obs is float32 \(1000000000000, 39\)"):
+        ReplayBuffer(5).load(replaced("obs.npy", _npy_bytes((10**12, 39))))
+    with pytest.raises(ValueError, match="format is <U100000"):
+        ReplayBuffer(5).load(replaced("format.npy", _npy_bytes((), "<U100000")))
+    with pytest.raises(ValueError, match="unreadable replay file"):
+        ReplayBuffer(5).load(replaced("step.npy", b"\x93NUMPY\x09\x00junk"))
+    big = tmp_path / "big.npz"
+    big.write_bytes(b"\0" * (ReplayBuffer(5).max_file_bytes() + 1))
+    with pytest.raises(ValueError, match="file too large"):
+        ReplayBuffer(5).load(big)
+    os.mkfifo(tmp_path / "fifo.npz")  # np.load of it blocked for ever
+    with pytest.raises(ValueError, match="not a regular file"):
+        ReplayBuffer(5).load(tmp_path / "fifo.npz")
+    with pytest.raises(ValueError, match="directory"):
+        ReplayBuffer(5).load(tmp_path)
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_replay_load(tmp_path: Path, data: st.DataObject) -> None:
+    """Damaged bytes or replaced arrays of a replay file: load gives the saved step or a
+    ValueError, nothing else, and a refused file leaves the buffer untouched."""
+    keys = ["format", "step", "capacity", "pos", "size", "obs", "next_obs", "action",
+            "reward", "terminal"]
+    values = st.sampled_from([np.int64(3), np.int64(-5), np.array([1, 2]), np.float32(1),
+                              np.array("x"), np.ones((3, 39), np.float32),
+                              np.full(3, np.inf, np.float32), np.zeros(3, np.uint8),
+                              np.zeros((0,), np.bool_), np.ones((2, 2, 2)),
+                              np.array([True, False, True]), np.int64(2**62)])
+    change = data.draw(st.dictionaries(st.sampled_from(keys), values, max_size=3))
+    path = _replay_file(tmp_path / "r.npz", **change)
+    raw = bytearray(path.read_bytes())
+    for at, byte in data.draw(st.lists(st.tuples(st.integers(0, len(raw) - 1),
+                                                 st.integers(0, 255)), max_size=4)):
+        raw[at] = byte
+    if data.draw(st.booleans()):
+        raw = raw[:data.draw(st.integers(0, len(raw)))]
+    path.write_bytes(bytes(raw))
+    rb = ReplayBuffer(5)
+    try:
+        step = rb.load(path)
+    except ValueError:
+        assert len(rb) == 0 and not rb.obs.any()
+        return
+    assert step >= 0 and len(rb) <= 5 and np.isfinite(rb.obs).all()
+
+
 def test_config_docs_cli_and_validation(capsys: pytest.CaptureFixture) -> None:
     docs = C.field_docs()
     names = [f.name for f in dataclasses.fields(C.TrainConfig)]
@@ -343,6 +458,33 @@ def test_resume_without_replay_refills(tmp_path: Path) -> None:
     refill = [r for r in rows if r.get("event") == "replay_refill"]
     assert len(refill) == 1 and refill[0]["step"] == 800 and refill[0]["env_steps"] >= 400
     assert rows[-1].get("event") == "done"
+
+
+def test_resume_with_a_fifo_or_damaged_replay_file_refills(tmp_path: Path, half_run: Path,
+                                                           caplog: pytest.LogCaptureFixture
+                                                           ) -> None:
+    """A replay.npz that is a FIFO (np.load of it hung) or damaged is dropped with a
+    warning, and the buffer refilled, as documented."""
+    import os
+
+    for kind in ("fifo", "damaged"):
+        run = _copy_run(half_run, tmp_path / kind)
+        replay = run / "checkpoints/replay.npz"
+        with np.load(replay) as z:
+            arrays = {k: z[k] for k in z.files}
+        replay.unlink()
+        if kind == "fifo":
+            os.mkfifo(replay)
+        else:  # a 0-d obs array: a TypeError (len() of unsized object) inside load
+            with open(replay, "wb") as fh:
+                np.savez(fh, **{**arrays, "obs": np.float32(1)})
+        res = train(tiny(total_steps=1600, save_replay=False), run, resume=True,
+                    progress=False, until=808)
+        assert res["step"] == 808
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+        assert [r["replay"] for r in rows if r.get("event") == "resume"] == ["refill"]
+    assert "not a regular file" in caplog.text, caplog.text
+    assert "obs is float32 ()" in caplog.text, caplog.text
 
 
 def test_dqn_end_to_end(tmp_path: Path) -> None:
