@@ -582,6 +582,8 @@ def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
     (["--eval-min-start-goal", "70.5"], "eval_min_start_goal must be in [0, 70] m"),
     (["--schedule", "3x4x0@69"], "schedule stage 1: "),
     (["--eval-min-start-goal", "69"], "eval_min_start_goal 69 with the vessels of schedule"),
+    (["--threads", str(10**6)], "threads must be in 1..256"),  # libgomp segfaulted
+    (["--threads", "0"], "threads must be in 1..256"),
 ])
 def test_train_refuses_what_would_fail_inside_a_run(tmp_path: Path, capsys, argv,
                                                     msg) -> None:
@@ -706,6 +708,25 @@ def test_resume_truncates_metrics_atomically(tmp_path: Path, half_run: Path) -> 
     assert rows and all(r["step"] <= 800 for r in rows)
     assert (run / "metrics.jsonl").stat().st_ino != inode
     assert [p.name for p in run.iterdir() if p.name.startswith(".metrics")] == []
+
+
+def test_threads_are_bounded_on_resume_too(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                           half_run: Path) -> None:
+    """10^6 threads (which crashed libgomp, leaving the .lock behind) are refused before
+    anything starts, from the CLI and from a resumed run's config.json."""
+    with pytest.raises(ValueError, match=r"threads must be in 1\.\.256, got 1000000"):
+        C.validate(C.TrainConfig(threads=10**6))
+    assert C.validate(C.TrainConfig(threads=C.MAX_THREADS)).threads == 256
+    run = _copy_run(half_run, tmp_path / "run")
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress", "--threads", str(10**6))
+    assert rc == 2 and "threads must be in 1..256" in out and len(out.splitlines()) == 1, out
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "threads": 10**6}))
+    before[str(run / "config.json")] = (run / "config.json").read_bytes()
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "threads must be in 1..256" in out and len(out.splitlines()) == 1, out
+    assert _snapshot(run) == before and not (run / ".lock").exists()
 
 
 def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

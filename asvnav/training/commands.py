@@ -134,8 +134,11 @@ def resume_config(run_dir: Path, overrides: dict[str, Any]) -> C.TrainConfig:
     if not (run_dir / "checkpoints" / "latest.pt").is_file():
         raise UserError(f"{run_dir}: no checkpoint to resume from "
                         "(checkpoints/latest.pt is missing)")
-    return dataclasses.replace(cfg, **{k: v for k, v in overrides.items()
-                                       if k in C.RUNTIME_FIELDS})
+    try:  # the runtime overrides are checked as a fresh run's options are
+        return C.validate(dataclasses.replace(cfg, **{k: v for k, v in overrides.items()
+                                                      if k in C.RUNTIME_FIELDS}))
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"bad config: {exc}") from None
 
 
 def _check_device(cfg: C.TrainConfig) -> None:

@@ -106,7 +106,8 @@ class TrainConfig:
     fused_backward: bool = True
     """IQN: hand-derived forward/backward of the online network (same gradients, faster)."""
     threads: int = 1
-    """torch intra-op threads; 2 helps only on an otherwise idle machine (see benchmarks)."""
+    """torch intra-op threads, 1..256; 2 helps only on an otherwise idle machine (see
+    benchmarks)."""
     device: str = field(default="cpu", metadata={"choices": DEVICES})
     """torch device of the networks."""
     save_replay: bool = False
@@ -172,6 +173,8 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
 #: Upper bounds of sizes (a replay buffer of 10^8 transitions is tens of GB).
 LIMITS = {"buffer_size": 10**8, "n_envs": 4096, "batch_size": 65536, "n_quantiles": 1024,
           "n_target_quantiles": 1024, "n_action_quantiles": 1024}
+#: The most torch threads a run may ask for (a fixed bound, whatever the host).
+MAX_THREADS = 256
 #: The largest start-goal distance asked of the scenario generator (m): the world is
 #: 50 m x 50 m, so its diagonal (70.7 m) bounds it; whether a distance can be met with a
 #: stage's vessels and obstacles is checked by generating (`check_generation`).
@@ -196,8 +199,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for name in positive:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
-    if cfg.threads < 1:
-        raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    if not 1 <= cfg.threads <= MAX_THREADS:  # 10^6 threads crashed libgomp and the machine
+        raise ValueError(f"threads must be in 1..{MAX_THREADS}, got {cfg.threads}")
     for name in ("seed", "eval_seed"):  # numpy's seeds are non-negative
         if not 0 <= getattr(cfg, name) < 2**63:
             raise ValueError(f"{name} must be in 0..2**63-1, got {getattr(cfg, name)}")
