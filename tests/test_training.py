@@ -729,6 +729,114 @@ def test_threads_are_bounded_on_resume_too(tmp_path: Path, capsys: pytest.Captur
     assert _snapshot(run) == before and not (run / ".lock").exists()
 
 
+def _edit_latest(run: Path, edit: object) -> None:
+    """Rewrite the run's latest.pt with `edit(ckpt)` applied (what an attacker can do)."""
+    path = run / "checkpoints/latest.pt"
+    ck = torch.load(path, weights_only=True)
+    edit(ck)  # type: ignore[operator]
+    torch.save(ck, path)
+
+
+def _set(keys: tuple, value: object) -> object:
+    def edit(ck: dict) -> None:
+        d = ck
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize("keys, value, msg", [
+    (("counters", "global_step"), "x", "counter global_step is 'x'"),
+    (("counters", "global_step"), -5, "counter global_step is -5"),
+    (("counters", "n_updates"), 10**9, "more than 800 steps owe"),
+    (("counters", "acc"), {"loss": float("nan")}, "acc is not a dict of finite"),
+    (("counters", "eval_success_rate"), "1", "not a rate"),
+    (("counters",), [1], "counters is a list"),
+    (("ep_return",), [1.0], "ep_return is a list"),
+    (("ep_return",), torch.zeros(8, 2, dtype=torch.float64), "ep_return is float64 (8, 2)"),
+    (("ep_reached",), torch.zeros(8, 3), "ep_reached is float32"),
+    (("sim", "capacity"), [10**6, 10**6, 8, 8, 1000], "is not the config's [8, 3, 2, 1, 200]"),
+    (("sim", "capacity"), "x", "sim capacity x"),
+    (("sim", "pos"), torch.zeros(3), "sim pos is float32 (3,)"),
+    (("sim", "n_vessels"), torch.full((8,), 10**6), "sim n_vessels is outside 0..3"),
+    (("sim", "steps"), torch.full((8,), -1), "sim steps is outside 0..200"),
+    (("sim", "theta"), torch.full((8, 3), float("nan"), dtype=torch.float64), "NaN"),
+    (("sim", "scenarios"), [None], "sim scenarios is not a list of 8"),
+    (("sim",), 5, "sim is not a dict"),
+    (("rng", "python"), "x", "incomplete or corrupt"),
+    (("rng", "scenarios", "state"), "9" * 5000, "incomplete or corrupt"),
+    (("rng", "act_taus"), [1], "incomplete or corrupt"),
+])
+def test_resume_refuses_a_hostile_training_state(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                 half_run: Path, keys: tuple, value: object,
+                                                 msg: str) -> None:
+    """An edited latest.pt (types, shapes, sizes of the resume state) is a one-line error
+    before anything is written: it gave TypeErrors, AttributeErrors and a 14.6 TiB
+    allocation."""
+    run = _copy_run(half_run, tmp_path / "run")
+    _edit_latest(run, _set(keys, value))
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "incomplete or corrupt training state" in out and msg in out, out
+    assert len(out.strip().splitlines()) == 1, out
+    after = _snapshot(run)
+    after.pop(str(run / ".lock"))
+    assert after == before
+
+
+def test_resume_restores_the_optimizer_settings_of_the_config(tmp_path: Path,
+                                                              half_run: Path) -> None:
+    """A checkpoint's optimizer settings are not taken (lr "x" broke the first update, after
+    the resume had started); mis-shaped Adam state is refused."""
+    run = _copy_run(half_run, tmp_path / "run")
+    _edit_latest(run, lambda ck: ck["optimizer"]["param_groups"][0].update(lr="x"))
+    assert train(tiny(total_steps=1600), run, resume=True, progress=False,
+                 until=808)["step"] == 808
+    run = _copy_run(half_run, tmp_path / "run2")
+    _edit_latest(run, lambda ck: ck["optimizer"]["state"][0].update(exp_avg=torch.zeros(2)))
+    with pytest.raises(UserError, match="optimizer exp_avg is float32 \\(2,\\)"):
+        train(tiny(total_steps=1600), run, resume=True, progress=False, until=808)
+
+
+_HOSTILE_VALUES = st.sampled_from(["x", -1, 2**70, 1.5, float("nan"), None, [1], {}, {"a": 1},
+                                   [10**6] * 5, torch.zeros(0), torch.zeros(8, 3),
+                                   torch.full((8,), 10**6), torch.zeros(8, 3, dtype=torch.bool),
+                                   torch.zeros(8, 3, dtype=torch.float64)])
+_STATE_KEYS = st.sampled_from([
+    ("counters",), ("counters", "global_step"), ("counters", "n_updates"),
+    ("counters", "episodes"), ("counters", "last_eval_step"), ("counters", "acc"),
+    ("counters", "best_success_rate"), ("counters", "bogus"), ("ep_return",), ("ep_reached",),
+    ("sim",), ("sim", "capacity"), ("sim", "scenarios"), ("sim", "obs"), ("sim", "active"),
+    ("sim", "n_obstacles"), ("sim", "core_cw"), ("rng",), ("rng", "python"), ("rng", "torch"),
+    ("rng", "sample"), ("rng", "sample", "inc"), ("rng", "act", "bit_generator"),
+    ("rng", "act", "has_uint32"), ("rng", "learn_taus"), ("target_model",), ("optimizer",)])
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(edits=st.lists(st.tuples(_STATE_KEYS, _HOSTILE_VALUES), min_size=1, max_size=2))
+def test_fuzz_resume_state(tmp_path: Path, half_run: Path, edits: list) -> None:
+    """Hostile values anywhere in the resume state: the resume runs or is a UserError."""
+    run = tmp_path / "run"
+    if not run.exists():
+        _copy_run(half_run, run)
+    for name in ("checkpoints/latest.pt", "checkpoints/replay.npz", "metrics.jsonl"):
+        (run / name).write_bytes((half_run / name).read_bytes())
+
+    def edit(ck: dict) -> None:
+        for keys, value in edits:
+            try:
+                _set(keys, value)(ck)
+            except (TypeError, KeyError, IndexError):
+                pass  # an earlier edit replaced the container
+    _edit_latest(run, edit)
+    try:
+        train(tiny(total_steps=1600), run, resume=True, progress=False, until=808)
+    except UserError:
+        pass
+
+
 def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     args = ["--schedule", "2x1x0", "--total-steps", "480", "--n-envs", "8",
             "--learning-starts", "200", "--eval-every", "480", "--eval-per-stage", "1",

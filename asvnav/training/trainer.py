@@ -31,6 +31,7 @@ metrics.jsonl).
 
 from __future__ import annotations
 
+import copy
 import errno
 import json
 import logging
@@ -335,13 +336,116 @@ def _sim_state(sim: BatchSim) -> dict[str, Any]:
     return state
 
 
-def _restore_sim(state: dict[str, Any]) -> BatchSim:
-    E, R, V, O, limit = state["capacity"]
+def _sim_capacity(cfg: TrainConfig, stages: tuple[Stage, ...]) -> list[int]:
+    """[n_envs, vessels, vortices, obstacles, time limit] of the run's BatchSim, as the
+    config implies (what a checkpoint's sim state must have)."""
+    return [cfg.n_envs, max(1, max(s.n_vessels for s in stages)),
+            max(1, max(s.n_cores for s in stages)),
+            max(1, max(s.n_obstacles for s in stages)), cfg.time_limit]
+
+
+def _checked_array(value: Any, name: str, dtype: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """The numpy view of a checkpoint tensor of `dtype` and `shape`, finite if floating;
+    ValueError naming it otherwise."""
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} is a {type(value).__name__}, not a tensor")
+    if value.layout != torch.strided or value.device.type != "cpu":
+        raise ValueError(f"{name} is not a dense CPU tensor")
+    a = value.numpy()
+    if a.dtype != np.dtype(dtype) or a.shape != shape:
+        raise ValueError(f"{name} is {a.dtype} {tuple(a.shape)}, expected "
+                         f"{np.dtype(dtype)} {shape}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    return a
+
+
+def _restore_sim(state: Any, capacity: list[int]) -> BatchSim:
+    """The BatchSim of a checkpoint's sim state; its capacity must be `capacity` (what the
+    config implies: a hostile one asked for terabytes) and every array must have the dtype
+    and shape of a fresh BatchSim's, counts within the capacity. Raises ValueError."""
+    if not isinstance(state, dict):
+        raise ValueError("sim is not a dict")
+    got = state["capacity"]
+    if not isinstance(got, list | tuple) or [type(x) for x in got] != [int] * 5 \
+            or list(got) != capacity:
+        raise ValueError(f"sim capacity {printable(got, 80)} is not the config's {capacity}")
+    E, R, V, O, limit = capacity
     sim = BatchSim(E, max_vessels=R, max_cores=V, max_obstacles=O, time_limit=limit)
-    for k in SIM_ARRAYS:
-        getattr(sim, k)[...] = state[k].numpy()
-    sim.scenarios = [None if d is None else from_asvnav_dict(d) for d in state["scenarios"]]
+    arrays = {k: _checked_array(state[k], f"sim {k}", getattr(sim, k).dtype,
+                                getattr(sim, k).shape) for k in SIM_ARRAYS}
+    for k, most in (("n_vessels", R), ("n_cores", V), ("n_obstacles", O), ("steps", limit)):
+        if not ((arrays[k] >= 0) & (arrays[k] <= most)).all():
+            raise ValueError(f"sim {k} is outside 0..{most}")
+    for k, a in arrays.items():
+        getattr(sim, k)[...] = a
+    scenarios = state["scenarios"]
+    if not isinstance(scenarios, list) or len(scenarios) != E:
+        raise ValueError(f"sim scenarios is not a list of {E}")
+    sim.scenarios = [None if d is None else from_asvnav_dict(d) for d in scenarios]
     return sim
+
+
+#: Counters that are integers, and the smallest value each may have.
+_INT_COUNTERS = {"global_step": 0, "n_updates": 0, "episodes": 0, "last_eval_step": -1,
+                 "last_log_step": 0}
+
+
+def _checked_counters(value: Any, cfg: TrainConfig) -> dict[str, Any]:
+    """A checkpoint's counters, each of its type and range (global_step and n_updates
+    required, at most as many updates as the steps owe). Raises ValueError."""
+    if not isinstance(value, dict):
+        raise ValueError(f"counters is a {type(value).__name__}, not a dict")
+    out: dict[str, Any] = {}
+    for k, v in value.items():
+        if k in _INT_COUNTERS:
+            if type(v) is not int or not _INT_COUNTERS[k] <= v < 2**62:
+                raise ValueError(f"counter {k} is {printable(repr(v), 60)}, not an integer "
+                                 f">= {_INT_COUNTERS[k]}")
+        elif k in ("eval_success_rate", "best_success_rate"):
+            if v is not None and (type(v) not in (int, float) or not 0 <= v <= 1):
+                raise ValueError(f"counter {k} is {printable(repr(v), 60)}, not a rate")
+        elif k == "acc":
+            if not isinstance(v, dict) or len(v) > 64 or not all(
+                    isinstance(a, str) and type(b) in (int, float) and math.isfinite(b)
+                    for a, b in v.items()):
+                raise ValueError("counter acc is not a dict of finite numbers")
+            v = {**Counters().acc, **{a: float(b) for a, b in v.items()}}
+        else:
+            raise ValueError(f"unknown counter {printable(repr(k), 60)}")
+        out[k] = v
+    for k in ("global_step", "n_updates"):
+        if k not in out:
+            raise ValueError(f"counter {k} is missing")
+    if out["n_updates"] > updates_owed(out["global_step"], cfg):
+        raise ValueError(f"{out['n_updates']} updates is more than {out['global_step']} "
+                         "steps owe")
+    return out
+
+
+def _optimizer_settings(optimizer: torch.optim.Optimizer) -> list[dict[str, Any]]:
+    """The optimizer's settings per parameter group (all but the parameters)."""
+    return [{k: copy.deepcopy(v) for k, v in g.items() if k != "params"}
+            for g in optimizer.param_groups]
+
+
+def _check_optimizer(optimizer: torch.optim.Optimizer, settings: list[dict[str, Any]]
+                     ) -> None:
+    """After load_state_dict: the settings are put back to the run's (`settings`, a fresh
+    optimizer's, which the config determines: a checkpoint's lr "x" broke the first step),
+    and each parameter's Adam state must be shaped as the parameter; ValueError."""
+    for group, fresh in zip(optimizer.param_groups, settings, strict=True):
+        group.update(copy.deepcopy(fresh))
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            st = optimizer.state.get(p, {})
+            if set(st) - {"step", "exp_avg", "exp_avg_sq"}:
+                raise ValueError("optimizer state has unknown entries")
+            for k in ("exp_avg", "exp_avg_sq"):
+                if k in st:
+                    _checked_array(st[k], f"optimizer {k}", np.float32, tuple(p.shape))
+            if "step" in st:
+                _checked_array(st["step"], "optimizer step", np.float32, ())
 
 
 def _np_state(rng: np.random.Generator) -> dict[str, Any]:
@@ -466,8 +570,10 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         try:
             q_net.load_state_dict(ckpt["model"])
             target_net.load_state_dict(ckpt["target_model"])
+            groups = _optimizer_settings(optimizer)
             optimizer.load_state_dict(ckpt["optimizer"])
-            for k, v in ckpt["counters"].items():
+            _check_optimizer(optimizer, groups)
+            for k, v in _checked_counters(ckpt["counters"], cfg).items():
                 setattr(c, k, v)
             rng = ckpt["rng"]
             random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
@@ -476,10 +582,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
                                              ("scenarios", "act", "sample"))
             act_gen.set_state(rng["act_taus"])
             learn_gen.set_state(rng["learn_taus"])
-            sim = _restore_sim(ckpt["sim"])
-            ep_return = ckpt["ep_return"].numpy().copy()
-            ep_reached = ckpt["ep_reached"].numpy().copy()
-        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            sim = _restore_sim(ckpt["sim"], _sim_capacity(cfg, stages))
+            ep_return = _checked_array(ckpt["ep_return"], "ep_return", np.float64,
+                                       (E, sim.R)).copy()
+            ep_reached = _checked_array(ckpt["ep_reached"], "ep_reached", np.bool_,
+                                        (E, sim.R)).copy()
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError,
+                OverflowError) as exc:
             raise UserError(f"{run_dir / LATEST}: incomplete or corrupt training state "
                             f"({type(exc).__name__}: {printable(exc, 300)})") from None
         if c.global_step >= cfg.total_steps:
