@@ -837,6 +837,25 @@ def test_fuzz_resume_state(tmp_path: Path, half_run: Path, edits: list) -> None:
         pass
 
 
+def test_resume_checks_the_config_as_a_fresh_run_does(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture,
+                                                      half_run: Path) -> None:
+    """A resumed config.json whose schedule cannot be generated is a one-line error before
+    anything is generated or written (a GenerationError traceback came from inside the
+    run, before the config-hash check)."""
+    run = _copy_run(half_run, tmp_path / "run")
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "schedule": "1x1x1@" + "9" * 400}))
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "schedule stage 1:" in out and len(out.strip().splitlines()) == 1, out
+    assert _snapshot(run) == before
+    with pytest.raises(UserError, match="config.json: bad config: schedule stage 1"):
+        train(tiny(total_steps=1600, schedule="1x1x1@" + "9" * 400), run, resume=True,
+              progress=False)
+    assert _snapshot(run) == before
+
+
 def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     args = ["--schedule", "2x1x0", "--total-steps", "480", "--n-envs", "8",
             "--learning-starts", "200", "--eval-every", "480", "--eval-per-stage", "1",

@@ -134,9 +134,11 @@ def resume_config(run_dir: Path, overrides: dict[str, Any]) -> C.TrainConfig:
     if not (run_dir / "checkpoints" / "latest.pt").is_file():
         raise UserError(f"{run_dir}: no checkpoint to resume from "
                         "(checkpoints/latest.pt is missing)")
-    try:  # the runtime overrides are checked as a fresh run's options are
-        return C.validate(dataclasses.replace(cfg, **{k: v for k, v in overrides.items()
-                                                      if k in C.RUNTIME_FIELDS}))
+    try:  # checked as a fresh run's config is (with the runtime overrides)
+        cfg = C.validate(dataclasses.replace(cfg, **{k: v for k, v in overrides.items()
+                                                     if k in C.RUNTIME_FIELDS}))
+        C.check_generation(cfg)
+        return cfg
     except (ValueError, TypeError) as exc:
         raise UserError(f"bad config: {exc}") from None
 

@@ -67,10 +67,12 @@ from asvnav.training.checkpoint import (
 )
 from asvnav.training.config import (
     TrainConfig,
+    check_generation,
     learning_dict,
     resolve_schedule,
     save_json,
     to_dict,
+    validate,
 )
 from asvnav.training.evaluation import (
     eval_scenarios,
@@ -504,6 +506,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     run_dir = Path(run_dir)
     if not resume and (run_dir / CONFIG).exists():
         raise UserError(f"{run_dir}: already holds a run (config.json); resume it instead")
+    if resume:  # the checks of a fresh run's config, before anything is generated
+        try:
+            check_generation(validate(cfg))
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"{run_dir / CONFIG}: bad config: {printable(exc, 300)}") \
+                from None
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock_run(run_dir)
     try:
@@ -517,6 +525,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
     """The body of `train`."""
     stages: tuple[Stage, ...] = resolve_schedule(cfg.schedule, cfg.total_steps)
     config_hash = compute_config_hash(learning_dict(cfg))
+    if resume:  # the checkpoint must be this config's before anything is generated
+        ckpt = load_checkpoint(run_dir / LATEST)
+        if ckpt["config_hash"] != config_hash:
+            raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
+                            f"{printable(ckpt['config_hash'], 80)} does not match the run's "
+                            "config.json "
+                            f"({config_hash})")
     device = torch.device(cfg.device)
     torch.set_num_threads(cfg.threads)
     E = cfg.n_envs
@@ -561,12 +576,6 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     # ---- resume: everything that determines the future of the run
     if resume:
-        ckpt = load_checkpoint(run_dir / LATEST)
-        if ckpt["config_hash"] != config_hash:
-            raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
-                            f"{printable(ckpt['config_hash'], 80)} does not match the run's "
-                            "config.json "
-                            f"({config_hash})")
         try:
             q_net.load_state_dict(ckpt["model"])
             target_net.load_state_dict(ckpt["target_model"])
