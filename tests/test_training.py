@@ -951,6 +951,31 @@ def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw)
         load_run(run)
 
 
+def test_schedule_has_at_most_1000_stages(tmp_path: Path, capsys: pytest.CaptureFixture
+                                          ) -> None:
+    """1000 stages are a schedule, 1001 are refused; a config.json of 170,000 tiny stages
+    no longer keeps `train plot` drawing stage lines for minutes."""
+    import time
+
+    from asvnav.training.plot import load_run
+
+    assert len(C.resolve_schedule(",".join(["1x0x0"] * C.MAX_STAGES), 10**6)) == 1000
+    with pytest.raises(ValueError, match="1,001 stages; at most 1,000"):
+        C.resolve_schedule(",".join(["1x0x0"] * 1001), 10**6)
+    rc, out = _cli(capsys, "--schedule", ",".join(["1x0x0"] * 1001), "--out",
+                   str(tmp_path / "runs"))
+    assert rc == 2 and "at most 1,000" in out and not (tmp_path / "runs").exists(), out
+    run = _fake_run(tmp_path / "run", "iqn", 1, [0.5])
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "schedule": ",".join(["1x0x0"] * 170_000),
+                                                 "total_steps": 10**6}))
+    t0 = time.perf_counter()
+    curves = load_run(run)
+    assert curves.stage_ends == [] and time.perf_counter() - t0 < 1.0
+    rc, out = _cli(capsys, "plot", str(run), "--out", str(tmp_path / "p.png"))
+    assert rc == 0 and time.perf_counter() - t0 < 10.0
+
+
 def test_train_plot_never_reads_a_fifo(tmp_path: Path) -> None:
     import os
 

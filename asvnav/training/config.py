@@ -13,7 +13,8 @@ environments stepped together advance the count by `n_envs`.
 
 Schedules: "paper" (Table I), "reference" (the reference code's obstacle counts), or a
 custom list of stages "VxCxO[@D]" separated by commas (V vessels, C vortices, O obstacles,
-minimum start-goal distance D, default 40 m), which share `total_steps` equally; e.g.
+minimum start-goal distance D, default 40 m; at most 1000 stages), which share
+`total_steps` equally; e.g.
 "1x0x0" for one vessel in still water, "7x8x8" for the hardest stage alone.
 """
 
@@ -132,6 +133,10 @@ class TrainConfig:
 RUNTIME_FIELDS = frozenset({"threads", "device", "save_replay", "log_every"})
 # fused_backward changes float rounding only, but a resume should stay bit-exact: hashed.
 
+#: The most stages of a custom schedule (a config.json of 170,000 tiny stages made
+#: `train plot` draw for minutes).
+MAX_STAGES = 1000
+
 _STAGE_RE = re.compile(r"^(\d+)x(\d+)x(\d+)(?:@(\d+(?:\.\d*)?))?$")
 
 
@@ -152,6 +157,9 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
     """The stages of a schedule spec (see the module docstring). Raises ValueError."""
     if spec in SCHEDULES:
         return SCHEDULES[spec]
+    if spec.count(",") >= MAX_STAGES:
+        raise ValueError(f"schedule has {spec.count(',') + 1:,} stages; at most "
+                         f"{MAX_STAGES:,}")
     parts = [p.strip() for p in spec.split(",")]
     matches = [_STAGE_RE.match(p) for p in parts]
     if not parts or not all(matches):
