@@ -7,6 +7,7 @@ import copy
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -729,15 +730,15 @@ def test_threads_are_bounded_on_resume_too(tmp_path: Path, capsys: pytest.Captur
     assert _snapshot(run) == before and not (run / ".lock").exists()
 
 
-def _edit_latest(run: Path, edit: object) -> None:
+def _edit_latest(run: Path, edit: Callable[[dict], object]) -> None:
     """Rewrite the run's latest.pt with `edit(ckpt)` applied (what an attacker can do)."""
     path = run / "checkpoints/latest.pt"
     ck = torch.load(path, weights_only=True)
-    edit(ck)  # type: ignore[operator]
+    edit(ck)
     torch.save(ck, path)
 
 
-def _set(keys: tuple, value: object) -> object:
+def _set(keys: tuple, value: object) -> Callable[[dict], None]:
     def edit(ck: dict) -> None:
         d = ck
         for k in keys[:-1]:
