@@ -7,6 +7,7 @@ import copy
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -187,6 +188,121 @@ def test_replay_ring_sample_and_roundtrip(tmp_path: Path) -> None:
         rb2.load(tmp_path / "bad.npz")
 
 
+def _replay_file(path: Path, **changes: object) -> Path:
+    """A 3-row replay file of a 5-row buffer saved at step 7, with arrays replaced."""
+    rb = ReplayBuffer(5)
+    rb.add(np.ones((3, 39), np.float32), np.array([0, 4, 8]), np.ones(3, np.float32),
+           np.ones((3, 39), np.float32), np.array([True, False, True]))
+    rb.save(path, step=7)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)  # type: ignore[arg-type]
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+def _npy_bytes(header_shape: tuple[int, ...], dtype: str = "<f4") -> bytes:
+    """An npy member whose header claims `header_shape` but holds no data."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False,
+                                               "shape": header_shape})
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("change, msg", [
+    ({"capacity": np.array([1, 2])}, "capacity is int64 (2,)"),
+    ({"capacity": np.int64(6)}, "replay capacity 6 != 5"),
+    ({"obs": np.float32(1.0)}, "obs is float32 ()"),
+    ({"obs": np.ones((3, 38), np.float32)}, "obs is float32 (3, 38)"),
+    ({"obs": np.ones((3, 39), np.float64)}, "obs is float64"),
+    ({"reward": np.array([1.0, np.nan, 0.0], np.float32)}, "reward holds NaN"),
+    ({"action": np.array([0, 9, 1], np.uint8)}, "action is outside 0..8"),
+    ({"size": np.int64(6)}, "inconsistent sizes"),
+    ({"pos": np.int64(-1)}, "inconsistent sizes"),
+    ({"terminal": np.array(["a", "b", "c"])}, "terminal is <U1"),
+    ({"format": np.array(b"asvnav-replay-1")}, "not an asvnav replay file"),
+    ({"format": np.array([1.5])}, "format is float64 (1,)"),
+    ({"step": np.array("x")}, "step is <U1"),
+])
+def test_replay_load_refuses_damaged_arrays(tmp_path: Path, change: dict, msg: str) -> None:
+    """A damaged replay file is a ValueError naming what is wrong (the trainer then refills
+    the buffer with a warning), never a TypeError; the buffer is left as it was."""
+    path = _replay_file(tmp_path / "r.npz", **change)
+    rb = ReplayBuffer(5)
+    with pytest.raises(ValueError, match="r.npz: ") as info:
+        rb.load(path)
+    assert msg in str(info.value), info.value
+    assert len(rb) == 0 and rb.pos == 0 and not rb.obs.any()
+
+
+def test_replay_load_checks_headers_before_reading(tmp_path: Path) -> None:
+    """An npy header that claims 10^12 rows (or a huge string) is refused from the header,
+    nothing allocated; a file beyond a full buffer's size, a FIFO and a directory are
+    refused before reading."""
+    import os
+    import zipfile
+
+    def replaced(name: str, member: bytes) -> Path:
+        path = _replay_file(tmp_path / "r.npz")
+        with zipfile.ZipFile(path) as zf:
+            members = {n: zf.read(n) for n in zf.namelist()}
+        members[name] = member
+        with zipfile.ZipFile(path, "w") as zf:
+            for n, b in members.items():
+                zf.writestr(n, b)
+        return path
+
+    with pytest.raises(ValueError, match=r"obs is float32 \(1000000000000, 39\)"):
+        ReplayBuffer(5).load(replaced("obs.npy", _npy_bytes((10**12, 39))))
+    with pytest.raises(ValueError, match="format is <U100000"):
+        ReplayBuffer(5).load(replaced("format.npy", _npy_bytes((), "<U100000")))
+    with pytest.raises(ValueError, match="unreadable replay file"):
+        ReplayBuffer(5).load(replaced("step.npy", b"\x93NUMPY\x09\x00junk"))
+    big = tmp_path / "big.npz"
+    big.write_bytes(b"\0" * (ReplayBuffer(5).max_file_bytes() + 1))
+    with pytest.raises(ValueError, match="file too large"):
+        ReplayBuffer(5).load(big)
+    os.mkfifo(tmp_path / "fifo.npz")  # np.load of it blocked for ever
+    with pytest.raises(ValueError, match="not a regular file"):
+        ReplayBuffer(5).load(tmp_path / "fifo.npz")
+    with pytest.raises(ValueError, match="directory"):
+        ReplayBuffer(5).load(tmp_path)
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_replay_load(tmp_path: Path, data: st.DataObject) -> None:
+    """Damaged bytes or replaced arrays of a replay file: load gives the saved step or a
+    ValueError, nothing else, and a refused file leaves the buffer untouched."""
+    keys = ["format", "step", "capacity", "pos", "size", "obs", "next_obs", "action",
+            "reward", "terminal"]
+    values = st.sampled_from([np.int64(3), np.int64(-5), np.array([1, 2]), np.float32(1),
+                              np.array("x"), np.ones((3, 39), np.float32),
+                              np.full(3, np.inf, np.float32), np.zeros(3, np.uint8),
+                              np.zeros((0,), np.bool_), np.ones((2, 2, 2)),
+                              np.array([True, False, True]), np.int64(2**62)])
+    change = data.draw(st.dictionaries(st.sampled_from(keys), values, max_size=3))
+    path = _replay_file(tmp_path / "r.npz", **change)
+    raw = bytearray(path.read_bytes())
+    for at, byte in data.draw(st.lists(st.tuples(st.integers(0, len(raw) - 1),
+                                                 st.integers(0, 255)), max_size=4)):
+        raw[at] = byte
+    if data.draw(st.booleans()):
+        raw = raw[:data.draw(st.integers(0, len(raw)))]
+    path.write_bytes(bytes(raw))
+    rb = ReplayBuffer(5)
+    try:
+        step = rb.load(path)
+    except ValueError:
+        assert len(rb) == 0 and not rb.obs.any()
+        return
+    assert step >= 0 and len(rb) <= 5 and np.isfinite(rb.obs).all()
+
+
 def test_config_docs_cli_and_validation(capsys: pytest.CaptureFixture) -> None:
     docs = C.field_docs()
     names = [f.name for f in dataclasses.fields(C.TrainConfig)]
@@ -345,6 +461,33 @@ def test_resume_without_replay_refills(tmp_path: Path) -> None:
     assert rows[-1].get("event") == "done"
 
 
+def test_resume_with_a_fifo_or_damaged_replay_file_refills(tmp_path: Path, half_run: Path,
+                                                           caplog: pytest.LogCaptureFixture
+                                                           ) -> None:
+    """A replay.npz that is a FIFO (np.load of it hung) or damaged is dropped with a
+    warning, and the buffer refilled, as documented."""
+    import os
+
+    for kind in ("fifo", "damaged"):
+        run = _copy_run(half_run, tmp_path / kind)
+        replay = run / "checkpoints/replay.npz"
+        with np.load(replay) as z:
+            arrays = {k: z[k] for k in z.files}
+        replay.unlink()
+        if kind == "fifo":
+            os.mkfifo(replay)
+        else:  # a 0-d obs array: a TypeError (len() of unsized object) inside load
+            with open(replay, "wb") as fh:
+                np.savez(fh, **{**arrays, "obs": np.float32(1)})
+        res = train(tiny(total_steps=1600, save_replay=False), run, resume=True,
+                    progress=False, until=808)
+        assert res["step"] == 808
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+        assert [r["replay"] for r in rows if r.get("event") == "resume"] == ["refill"]
+    assert "not a regular file" in caplog.text, caplog.text
+    assert "obs is float32 ()" in caplog.text, caplog.text
+
+
 def test_dqn_end_to_end(tmp_path: Path) -> None:
     cfg = tiny(total_steps=1200, eval_every=1200, algo="dqn", n_envs=7)
     train(cfg, tmp_path / "dqn", progress=False)
@@ -440,6 +583,8 @@ def _cli(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str]:
     (["--eval-min-start-goal", "70.5"], "eval_min_start_goal must be in [0, 70] m"),
     (["--schedule", "3x4x0@69"], "schedule stage 1: "),
     (["--eval-min-start-goal", "69"], "eval_min_start_goal 69 with the vessels of schedule"),
+    (["--threads", str(10**6)], "threads must be in 1..256"),  # libgomp segfaulted
+    (["--threads", "0"], "threads must be in 1..256"),
 ])
 def test_train_refuses_what_would_fail_inside_a_run(tmp_path: Path, capsys, argv,
                                                     msg) -> None:
@@ -489,6 +634,227 @@ def test_cli_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture,
     assert rc == 2 and "no checkpoint to resume from" in out
     with pytest.raises(UserError, match="already holds a run"):
         train(tiny(), straight_run, progress=False)
+
+
+@pytest.fixture(scope="module")
+def half_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run stopped half way (800 of 1600 steps, replay buffer saved): copy it to resume."""
+    run = tmp_path_factory.mktemp("runs") / "half"
+    assert not train(tiny(total_steps=1600), run, progress=False, until=800)["finished"]
+    return run
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    (dst / ".lock").unlink()
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling", "fifo", "dir"])
+def test_resume_refuses_a_hostile_lock_file(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                            half_run: Path, kind: str) -> None:
+    """A .lock that is a symlink is neither followed nor emptied, a FIFO does not hang."""
+    import os
+
+    run = _copy_run(half_run, tmp_path / "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    if kind == "symlink":
+        (run / ".lock").symlink_to("../victim.txt")
+    elif kind == "dangling":
+        (run / ".lock").symlink_to("../made.txt")
+    elif kind == "fifo":
+        os.mkfifo(run / ".lock")
+    else:
+        (run / ".lock").mkdir()
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and ".lock" in out and len(out.strip().splitlines()) == 1, out
+    assert victim.read_text() == "precious" and not (tmp_path / "made.txt").exists()
+    assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 800
+
+
+@pytest.mark.parametrize("kind", ["symlink", "dangling", "fifo"])
+def test_resume_refuses_a_hostile_metrics_file(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                               half_run: Path, kind: str) -> None:
+    """A metrics.jsonl that is a symlink is never written through; a FIFO does not hang."""
+    import os
+
+    run = _copy_run(half_run, tmp_path / "run")
+    victim = tmp_path / "victim.txt"
+    victim.write_text('{"step": 5000}\n')
+    (run / "metrics.jsonl").unlink()
+    if kind == "symlink":
+        (run / "metrics.jsonl").symlink_to("../victim.txt")
+    elif kind == "dangling":
+        (run / "metrics.jsonl").symlink_to("../made.txt")
+    else:
+        os.mkfifo(run / "metrics.jsonl")
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "metrics.jsonl" in out and len(out.strip().splitlines()) == 1, out
+    assert victim.read_text() == '{"step": 5000}\n' and not (tmp_path / "made.txt").exists()
+
+
+def test_resume_truncates_metrics_atomically(tmp_path: Path, half_run: Path) -> None:
+    """The lines after the checkpoint go; the file is replaced, not rewritten in place."""
+    run = _copy_run(half_run, tmp_path / "run")
+    with (run / "metrics.jsonl").open("a") as fh:
+        fh.write('{"step": 99999, "later": 1}\n')
+    inode = (run / "metrics.jsonl").stat().st_ino
+    from asvnav.training.trainer import _truncate_metrics
+
+    _truncate_metrics(run / "metrics.jsonl", 800)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").open()]
+    assert rows and all(r["step"] <= 800 for r in rows)
+    assert (run / "metrics.jsonl").stat().st_ino != inode
+    assert [p.name for p in run.iterdir() if p.name.startswith(".metrics")] == []
+
+
+def test_threads_are_bounded_on_resume_too(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                           half_run: Path) -> None:
+    """10^6 threads (which crashed libgomp, leaving the .lock behind) are refused before
+    anything starts, from the CLI and from a resumed run's config.json."""
+    with pytest.raises(ValueError, match=r"threads must be in 1\.\.256, got 1000000"):
+        C.validate(C.TrainConfig(threads=10**6))
+    assert C.validate(C.TrainConfig(threads=C.MAX_THREADS)).threads == 256
+    run = _copy_run(half_run, tmp_path / "run")
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress", "--threads", str(10**6))
+    assert rc == 2 and "threads must be in 1..256" in out and len(out.splitlines()) == 1, out
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "threads": 10**6}))
+    before[str(run / "config.json")] = (run / "config.json").read_bytes()
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "threads must be in 1..256" in out and len(out.splitlines()) == 1, out
+    assert _snapshot(run) == before and not (run / ".lock").exists()
+
+
+def _edit_latest(run: Path, edit: Callable[[dict], object]) -> None:
+    """Rewrite the run's latest.pt with `edit(ckpt)` applied (what an attacker can do)."""
+    path = run / "checkpoints/latest.pt"
+    ck = torch.load(path, weights_only=True)
+    edit(ck)
+    torch.save(ck, path)
+
+
+def _set(keys: tuple, value: object) -> Callable[[dict], None]:
+    def edit(ck: dict) -> None:
+        d = ck
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize("keys, value, msg", [
+    (("counters", "global_step"), "x", "counter global_step is 'x'"),
+    (("counters", "global_step"), -5, "counter global_step is -5"),
+    (("counters", "n_updates"), 10**9, "more than 800 steps owe"),
+    (("counters", "acc"), {"loss": float("nan")}, "acc is not a dict of finite"),
+    (("counters", "eval_success_rate"), "1", "not a rate"),
+    (("counters",), [1], "counters is a list"),
+    (("ep_return",), [1.0], "ep_return is a list"),
+    (("ep_return",), torch.zeros(8, 2, dtype=torch.float64), "ep_return is float64 (8, 2)"),
+    (("ep_reached",), torch.zeros(8, 3), "ep_reached is float32"),
+    (("sim", "capacity"), [10**6, 10**6, 8, 8, 1000], "is not the config's [8, 3, 2, 1, 200]"),
+    (("sim", "capacity"), "x", "sim capacity x"),
+    (("sim", "pos"), torch.zeros(3), "sim pos is float32 (3,)"),
+    (("sim", "n_vessels"), torch.full((8,), 10**6), "sim n_vessels is outside 0..3"),
+    (("sim", "steps"), torch.full((8,), -1), "sim steps is outside 0..200"),
+    (("sim", "theta"), torch.full((8, 3), float("nan"), dtype=torch.float64), "NaN"),
+    (("sim", "scenarios"), [None], "sim scenarios is not a list of 8"),
+    (("sim",), 5, "sim is not a dict"),
+    (("rng", "python"), "x", "incomplete or corrupt"),
+    (("rng", "scenarios", "state"), "9" * 5000, "incomplete or corrupt"),
+    (("rng", "act_taus"), [1], "incomplete or corrupt"),
+])
+def test_resume_refuses_a_hostile_training_state(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                 half_run: Path, keys: tuple, value: object,
+                                                 msg: str) -> None:
+    """An edited latest.pt (types, shapes, sizes of the resume state) is a one-line error
+    before anything is written: it gave TypeErrors, AttributeErrors and a 14.6 TiB
+    allocation."""
+    run = _copy_run(half_run, tmp_path / "run")
+    _edit_latest(run, _set(keys, value))
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "incomplete or corrupt training state" in out and msg in out, out
+    assert len(out.strip().splitlines()) == 1, out
+    after = _snapshot(run)
+    after.pop(str(run / ".lock"))
+    assert after == before
+
+
+def test_resume_restores_the_optimizer_settings_of_the_config(tmp_path: Path,
+                                                              half_run: Path) -> None:
+    """A checkpoint's optimizer settings are not taken (lr "x" broke the first update, after
+    the resume had started); mis-shaped Adam state is refused."""
+    run = _copy_run(half_run, tmp_path / "run")
+    _edit_latest(run, lambda ck: ck["optimizer"]["param_groups"][0].update(lr="x"))
+    assert train(tiny(total_steps=1600), run, resume=True, progress=False,
+                 until=808)["step"] == 808
+    run = _copy_run(half_run, tmp_path / "run2")
+    _edit_latest(run, lambda ck: ck["optimizer"]["state"][0].update(exp_avg=torch.zeros(2)))
+    with pytest.raises(UserError, match="optimizer exp_avg is float32 \\(2,\\)"):
+        train(tiny(total_steps=1600), run, resume=True, progress=False, until=808)
+
+
+_HOSTILE_VALUES = st.sampled_from(["x", -1, 2**70, 1.5, float("nan"), None, [1], {}, {"a": 1},
+                                   [10**6] * 5, torch.zeros(0), torch.zeros(8, 3),
+                                   torch.full((8,), 10**6), torch.zeros(8, 3, dtype=torch.bool),
+                                   torch.zeros(8, 3, dtype=torch.float64)])
+_STATE_KEYS = st.sampled_from([
+    ("counters",), ("counters", "global_step"), ("counters", "n_updates"),
+    ("counters", "episodes"), ("counters", "last_eval_step"), ("counters", "acc"),
+    ("counters", "best_success_rate"), ("counters", "bogus"), ("ep_return",), ("ep_reached",),
+    ("sim",), ("sim", "capacity"), ("sim", "scenarios"), ("sim", "obs"), ("sim", "active"),
+    ("sim", "n_obstacles"), ("sim", "core_cw"), ("rng",), ("rng", "python"), ("rng", "torch"),
+    ("rng", "sample"), ("rng", "sample", "inc"), ("rng", "act", "bit_generator"),
+    ("rng", "act", "has_uint32"), ("rng", "learn_taus"), ("target_model",), ("optimizer",)])
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(edits=st.lists(st.tuples(_STATE_KEYS, _HOSTILE_VALUES), min_size=1, max_size=2))
+def test_fuzz_resume_state(tmp_path: Path, half_run: Path, edits: list) -> None:
+    """Hostile values anywhere in the resume state: the resume runs or is a UserError."""
+    run = tmp_path / "run"
+    if not run.exists():
+        _copy_run(half_run, run)
+    for name in ("checkpoints/latest.pt", "checkpoints/replay.npz", "metrics.jsonl"):
+        (run / name).write_bytes((half_run / name).read_bytes())
+
+    def edit(ck: dict) -> None:
+        for keys, value in edits:
+            try:
+                _set(keys, value)(ck)
+            except (TypeError, KeyError, IndexError):
+                pass  # an earlier edit replaced the container
+    _edit_latest(run, edit)
+    try:
+        train(tiny(total_steps=1600), run, resume=True, progress=False, until=808)
+    except UserError:
+        pass
+
+
+def test_resume_checks_the_config_as_a_fresh_run_does(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture,
+                                                      half_run: Path) -> None:
+    """A resumed config.json whose schedule cannot be generated is a one-line error before
+    anything is generated or written (a GenerationError traceback came from inside the
+    run, before the config-hash check)."""
+    run = _copy_run(half_run, tmp_path / "run")
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "schedule": "1x1x1@" + "9" * 400}))
+    before = _snapshot(run)
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and "schedule stage 1:" in out and len(out.strip().splitlines()) == 1, out
+    assert _snapshot(run) == before
+    with pytest.raises(UserError, match="config.json: bad config: schedule stage 1"):
+        train(tiny(total_steps=1600, schedule="1x1x1@" + "9" * 400), run, resume=True,
+              progress=False)
+    assert _snapshot(run) == before
 
 
 def test_cli_train_and_resume_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -584,6 +950,31 @@ def test_fuzz_train_plot_reads_any_run_files(tmp_path: Path, lines, config, raw)
         return
     with pytest.raises(UserError, match="config.json"):
         load_run(run)
+
+
+def test_schedule_has_at_most_1000_stages(tmp_path: Path, capsys: pytest.CaptureFixture
+                                          ) -> None:
+    """1000 stages are a schedule, 1001 are refused; a config.json of 170,000 tiny stages
+    no longer keeps `train plot` drawing stage lines for minutes."""
+    import time
+
+    from asvnav.training.plot import load_run
+
+    assert len(C.resolve_schedule(",".join(["1x0x0"] * C.MAX_STAGES), 10**6)) == 1000
+    with pytest.raises(ValueError, match="1,001 stages; at most 1,000"):
+        C.resolve_schedule(",".join(["1x0x0"] * 1001), 10**6)
+    rc, out = _cli(capsys, "--schedule", ",".join(["1x0x0"] * 1001), "--out",
+                   str(tmp_path / "runs"))
+    assert rc == 2 and "at most 1,000" in out and not (tmp_path / "runs").exists(), out
+    run = _fake_run(tmp_path / "run", "iqn", 1, [0.5])
+    cfg = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**cfg, "schedule": ",".join(["1x0x0"] * 170_000),
+                                                 "total_steps": 10**6}))
+    t0 = time.perf_counter()
+    curves = load_run(run)
+    assert curves.stage_ends == [] and time.perf_counter() - t0 < 1.0
+    rc, out = _cli(capsys, "plot", str(run), "--out", str(tmp_path / "p.png"))
+    assert rc == 0 and time.perf_counter() - t0 < 10.0
 
 
 def test_train_plot_never_reads_a_fifo(tmp_path: Path) -> None:
