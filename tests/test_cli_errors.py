@@ -512,3 +512,127 @@ def test_a_lost_ray_head_exits_3_as_documented(monkeypatch, capsys):
                                        "tasks were unfinished\n")
     assert UserError.exit_code == 2
 
+
+
+@pytest.mark.parametrize("argv", [
+    ["evaluate", "--scenarios", "x", "--policy", "apf", "extra\n\x1b[2Jword"],
+    ["sim", "run", "--scenario", "x", "--bogus\x1b]0;t\x07"],
+    ["evaluate", "--levels", "1\n2", "--scenarios", "x", "--policy", "apf"],
+])
+def test_usage_errors_quote_the_words_escaped(argv, capsys):
+    """argparse's own usage errors quote the user's words: a word with a line break or a
+    terminal escape is printed escaped, in one error line after the usage."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    last = err.rstrip("\n").split("\n")[-1]
+    assert last.startswith("asvnav") and ": error: " in last, err
+    assert "\x1b" not in err and (r"\x1b" in last or r"\n" in last), err
+
+
+def test_a_bad_ray_reconnect_timeout_is_one_line(monkeypatch, capsys):
+    """Ray's reconnect-timeout variable, which the head watchdog reads, set to a word, NaN
+    or a negative number: a one-line error before Ray starts (it was a traceback)."""
+    import asvnav.cluster as cluster
+
+    def no_ray():
+        raise AssertionError("Ray must not be started")
+
+    monkeypatch.setattr(cluster, "import_ray", no_ray)
+    for bad in ["abc", "nan", "-5", "inf", "1e\n9"]:
+        monkeypatch.setenv(cluster.RECONNECT_TIMEOUT_ENV, bad)
+        with pytest.raises(UserError) as exc:
+            with cluster.connect("local"):
+                pass
+        text = str(exc.value)
+        assert cluster.RECONNECT_TIMEOUT_ENV in text and "\n" not in text, text
+        assert "positive number of seconds" in text
+    monkeypatch.setenv(cluster.RECONNECT_TIMEOUT_ENV, "12.5")
+    assert cluster.reconnect_timeout_s() == 12.5
+    monkeypatch.delenv(cluster.RECONNECT_TIMEOUT_ENV)
+    assert cluster.reconnect_timeout_s() == 60.0
+
+
+@pytest.mark.parametrize("fails", ["nodes", "put", "remote"])
+def test_a_ray_head_lost_while_work_is_sent_is_head_lost(monkeypatch, fails):
+    """The loss of the head while a map call sends its work (the ledger actor, the
+    function, the tasks), not only while it waits, is a HeadLostError (exit code 3). A
+    stand-in for Ray's module: the real loss is tests/test_cluster_ray.py's."""
+    import types
+
+    import asvnav.cluster as cluster
+
+    class SystemError_(Exception):
+        pass
+
+    class TaskError(Exception):
+        pass
+
+    def maybe_fail(where):
+        if where == fails:
+            raise ConnectionError("GCS at 127.0.0.1:6379 is unreachable")
+
+    class Remote:
+        def remote(self, *args):
+            maybe_fail("remote")
+            return object()
+
+        def options(self, **kw):
+            return self
+
+    def nodes():
+        maybe_fail("nodes")
+        return [{"NodeID": "ab" * 28, "Alive": True, "Resources": {"node:__internal_head__": 1}}]
+
+    def put(obj):
+        maybe_fail("put")
+        return obj
+
+    cancelled = []
+    fake = types.SimpleNamespace(
+        exceptions=types.SimpleNamespace(RaySystemError=SystemError_, RayTaskError=TaskError),
+        remote=lambda *a, **kw: (lambda f: Remote()), nodes=nodes, put=put,
+        cancel=cancelled.append,
+        get_runtime_context=lambda: types.SimpleNamespace(get_node_id=lambda: "ab" * 28))
+    monkeypatch.setattr(cluster, "import_ray", lambda: fake)
+    with pytest.raises(cluster.HeadLostError, match=r"while 3 of 3 tasks were unfinished "
+                       r"\(ConnectionError\)") as exc:
+        cluster.RayExecutor().map(len, [[1], [2], [3]])
+    assert exc.value.exit_code == 3
+    if fails == "remote":  # what was sent before the loss is cancelled (none here)
+        assert cancelled == []
+
+
+def test_file_names_in_normal_output_are_printed_escaped(tmp_path, capsys):
+    """A trace file or a model file named with a line break and a terminal escape: the
+    lines that name it (not only the errors) print it escaped, one line each."""
+    import shutil
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data"
+    evil = "evil\x1b[31mRED\nfake"
+    trace = tmp_path / f"{evil}.json.gz"
+    shutil.copy(data / "traces_seed101.json.gz", trace)
+    models = Path(__file__).parents[1] / "models"
+    model = tmp_path / f"{evil}.onnx"
+    shutil.copy(models / "dqn.onnx", model)
+    for argv in (["sim", "verify-trace", str(trace)], ["model", "info", str(model)],
+                 ["model", "compare", str(model), str(model), "--n", "20", "--no-progress"]):
+        capsys.readouterr()
+        assert main(argv) == 0, argv
+        out = capsys.readouterr().out
+        assert "\x1b" not in out and "\nfake" not in out, (argv, out)
+        assert r"evil\x1b[31mRED\nfake" in out, (argv, out)
+
+
+def test_sim_convert_past_the_file_limit_is_one_line(tmp_path, capsys, monkeypatch):
+    """Scenarios too many for one file of the format (its readers' size limit, made small
+    here): one line, no file (it was a ScenarioError traceback, exit 1)."""
+    from asvnav.sim import files
+
+    monkeypatch.setattr(files, "MAX_FILE_BYTES", 400_000)  # the set is 307 kB gzipped
+    rc, err = run(["sim", "convert", "paper:obstacles", "--format", "reference", "--out",
+                   str(tmp_path / "all.json")], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "bytes" in err, err
+    assert not (tmp_path / "all.json").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -118,6 +119,20 @@ def test_wrong_checkpoints_are_refused(tmp_path: Path) -> None:
         load_checkpoint(tmp_path / "y.pt")
 
 
+@pytest.mark.parametrize("rate", [float("nan"), float("inf"), -0.5, 1.5])
+def test_a_checkpoints_success_rate_must_be_a_rate(tmp_path: Path, rate: float) -> None:
+    """eval_success_rate NaN, inf or outside [0, 1] is refused on load: `asvnav export`
+    failed late, with a ValueError traceback from the model's metadata."""
+    good = torch.load(_ckpt(tmp_path / "g.pt", "dqn"), weights_only=True)
+    torch.save({**good, "eval_success_rate": rate}, tmp_path / "x.pt")
+    with pytest.raises(UserError, match=r"eval_success_rate .* is not a success rate in "
+                       r"\[0, 1\]"):
+        load_checkpoint(tmp_path / "x.pt")
+    assert main(["export", str(tmp_path / "x.pt"), "--out", str(tmp_path / "x.onnx"),
+                 "--no-progress"]) == 2
+    assert not (tmp_path / "x.onnx").exists()
+
+
 _HOSTILE_PARAMS = st.one_of(st.sampled_from(
     [None, "156", 156.0, -1, 0, 10**12, 2**70, True, [], {"a": 1}, "nan", 4097, 5,
      # texts a message might quote: a newline and terminal escapes, a 100 kB string, and
@@ -149,8 +164,8 @@ def test_fuzz_checkpoint_contents_give_only_user_errors(tmp_path: Path, data) ->
         ckpt["model"] = model
     else:
         ckpt[data.draw(st.sampled_from(["step", "algo", "model", "config", "version",
-                                        "format", "config_hash"]))] = \
-            data.draw(_HOSTILE_PARAMS)
+                                        "format", "config_hash", "eval_success_rate"]))] = \
+            data.draw(_HOSTILE_PARAMS | st.floats())
     path = tmp_path / "x.pt"
     torch.save(ckpt, path)
     try:
@@ -739,3 +754,149 @@ def test_cli_constants_equal_their_sources() -> None:
     assert commands.CHECK_SEED == model_checks.CHECK_SEED
     assert commands.MAX_K == learned.MAX_K
     assert fleet_commands.MAX_VESSELS == MAX_VESSELS
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4),
+    max_leaves=12)
+_PARAM_KEYS = ["hidden_dimension", "self_feature_dimension", "static_feature_dimension",
+               "dynamic_feature_dimension", "self_dimension", "static_dimension",
+               "dynamic_dimension", "action_size", "seed", "device"]
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(params=_JSON | st.dictionaries(st.sampled_from(_PARAM_KEYS), _JSON | st.integers(
+    -2, 10_000), max_size=5), algo=st.sampled_from(["IQN", "DQN"]))
+def test_fuzz_reference_constructor_params_give_only_export_errors(
+        tmp_path_factory: pytest.TempPathFactory, params: object, algo: str) -> None:
+    """Any JSON as a reference checkpoint's constructor params: loading it raises only
+    ExportError (one printable line), or builds the network the weights fit."""
+    from asvnav.errors import error_text
+    from asvnav.export.reference import load_reference
+
+    d = tmp_path_factory.mktemp("ref") / algo
+    shutil.copytree(REF / algo, d)
+    name = "constructor_params.json" if algo == "IQN" else "dqn_constructor_params.json"
+    (d / name).write_text(json.dumps(params))
+    try:
+        net, _, _, _ = load_reference(d)
+    except ExportError as exc:
+        text = error_text(exc)
+        assert text.isprintable() and len(text) <= 2000, text
+        return
+    assert not net.training
+    shutil.rmtree(d)
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_reference_weights_give_only_export_errors(
+        tmp_path_factory: pytest.TempPathFactory, data: st.DataObject) -> None:
+    """The reference's state_dict file cut, with bytes changed, or replaced by garbage:
+    loading it raises only ExportError, or loads weights that fit the network."""
+    from asvnav.export.reference import load_reference
+
+    d = tmp_path_factory.mktemp("refw") / "IQN"
+    shutil.copytree(REF / "IQN", d)
+    real = (d / "network_params.pth").read_bytes()
+    how = data.draw(st.sampled_from(["cut", "flip", "garbage"]))
+    if how == "cut":
+        raw = real[: data.draw(st.integers(0, len(real) - 1))]
+    elif how == "flip":
+        raw = bytearray(real)
+        for i in data.draw(st.lists(st.integers(0, len(real) - 1), min_size=1, max_size=8)):
+            raw[i] ^= data.draw(st.integers(1, 255))
+        raw = bytes(raw)
+    else:
+        raw = data.draw(st.binary(max_size=400))
+    (d / "network_params.pth").write_bytes(raw)
+    try:
+        load_reference(d)
+    except ExportError as exc:
+        assert str(exc).isprintable() and len(str(exc)) <= 2000, str(exc)
+    shutil.rmtree(d)
+
+
+def test_cli_import_reference_checks_a_forward_file(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """`import-reference --check-forward F --json`: the forward figures are in the report
+    and within tolerance; a forward file whose Q values are off, or that lacks the arrays of
+    the model's algorithm, fails the import and no model file is written."""
+    import gzip
+
+    out = tmp_path / "dqn.onnx"
+    assert main(["import-reference", str(REF / "DQN"), "--out", str(out), "--check-forward",
+                 str(FORWARD), "--json", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    fwd = report["checks"][f"forward check ({FORWARD.name})"]
+    assert fwd["n"] == 256 and fwd["greedy_agreement"] == 1.0
+    assert 0 <= fwd["q_max_abs_diff"] <= fwd["q_tolerance"] < 1e-2
+    assert OnnxModel.load(out).algo == "dqn"
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    off = {**data, "dqn_q": (np.asarray(data["dqn_q"]) + 0.5).tolist()}
+    (tmp_path / "off.json").write_text(json.dumps(off))
+    no_iqn = {k: v for k, v in data.items() if not k.startswith("iqn_")}
+    (tmp_path / "no_iqn.json").write_text(json.dumps(no_iqn))
+    for algo, name, message in [("DQN", "off.json", "the model's q differs from the "
+                                 r"reference forward data by 0.5 \(> .*\): no file written"),
+                                ("IQN", "no_iqn.json", "the forward file has no "
+                                 "iqn_quantiles, iqn_greedy_action: it cannot check this "
+                                 "iqn model; no file written")]:
+        bad = tmp_path / f"bad-{algo}.onnx"
+        assert main(["import-reference", str(REF / algo), "--out", str(bad),
+                     "--check-forward", str(tmp_path / name), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert re.fullmatch(f"asvnav: error: {message}\n", err), err
+        assert not bad.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: {"x": 1}, r"not a forward file \(no observations\)"),
+    (lambda d: {**d, "observations": [[1, 2], [3]]}, "'observations' is not a rectangular"),
+    (lambda d: {**d, "observations": "abc"}, "'observations' is not a rectangular"),
+    (lambda d: {**d, "observations": []}, "'observations' has 1 dimension"),
+    (lambda d: {**d, "dqn_q": d["dqn_q"][:10]}, r"'dqn_q' has shape \(10, 9\): its n = 10 "
+     "disagrees with the other arrays' 256"),
+    (lambda d: {**d, "taus": [r[:4] for r in d["taus"]]}, "'iqn_quantiles' has shape"),
+    (lambda d: {**d, "dqn_greedy_action": [9] * 256}, "not an action 0..8"),
+    (lambda d: {**d, "dqn_greedy_action": [0.5] * 256}, "not an action 0..8"),
+    (lambda d: {**d, "cvar": [1e309] * 256}, "not a finite number"),
+    (lambda d: {**d, "observations": [[0.0] * 40] * 256}, r"expected \(n, 39\)"),
+])
+def test_hostile_forward_files_are_export_errors(tmp_path: Path, edit, message: str) -> None:
+    """A forward file is third-party data: ragged, non-numeric, mis-shaped or out-of-range
+    arrays are ExportErrors naming the array (they were tracebacks: ValueError, KeyError)."""
+    import gzip
+
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    (tmp_path / "f.json").write_text(json.dumps(edit(data)).replace("Infinity", "1e309"))
+    with pytest.raises(ExportError, match=message):
+        load_forward(tmp_path / "f.json")
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(["observations", "taus", "cvar", "iqn_quantiles",
+                            "iqn_greedy_action", "dqn_q", "dqn_greedy_action"]),
+       value=_JSON)
+def test_fuzz_forward_files_give_only_export_errors(tmp_path_factory, imported, key: str,
+                                                    value: object) -> None:
+    """Any JSON in place of one array of the real forward file: loading it and checking the
+    reference DQN and IQN against it raise only ExportError."""
+    import gzip
+
+    from asvnav.export.reference import check_forward
+
+    data = json.loads(gzip.decompress(FORWARD.read_bytes()))
+    path = tmp_path_factory.mktemp("fwd") / "f.json"
+    path.write_text(json.dumps({**data, key: value}))
+    try:
+        forward = load_forward(path)
+        for algo in ("iqn", "dqn"):
+            check_forward(OnnxModel.load(imported[algo]), forward)
+    except ExportError as exc:
+        assert str(exc).isprintable(), str(exc)
+

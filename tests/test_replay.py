@@ -143,6 +143,26 @@ def test_record_from_log_equals_rollout(good):
     assert got == want
 
 
+def test_record_from_log_tells_what_each_vessel_hit(tmp_path):
+    """A run with collisions of both kinds (paper:obstacles:308 with APF: a vessel hits an
+    obstacle, two hit each other): the record rebuilt from the log names what each vessel
+    hit, as the bridge's own record and the evaluation harness do. It used to count the
+    collisions but put 0 obstacle and 0 vessel collisions."""
+    spec = "paper:obstacles:308"
+    out = tmp_path / "hits.mcap"
+    res = asvnav("sim", "run", "--scenario", spec, "--policy", "apf", "--run", "hits",
+                 "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    log = read_run(out)
+    got = episode_from_log(log)
+    want = rollout([load_scenario(spec)], make_policy("apf"), first_index=308)[0]
+    assert [v.get("collision_with") for v in got["vessels"]] == \
+        [v.get("collision_with") for v in want["vessels"]]
+    assert (got["collisions_obstacle"], got["collisions_vessel"]) == (1, 2) == \
+        (want["collisions_obstacle"], want["collisions_vessel"])
+    assert got == want == log.episode
+
+
 def test_summary(good):
     res = asvnav("replay", str(good), "--summary")
     assert res.returncode == 0
@@ -200,6 +220,31 @@ def test_render_png_and_gif(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["short.mcap", "t.gif", "t.png"]
     res = asvnav("replay", str(short), "--render", str(tmp_path / "t.bmp"))
     assert res.returncode == 2 and ".png or .gif" in res.stderr
+
+
+def test_names_from_files_are_drawn_as_text_not_mathtext(tmp_path):
+    """A scenario named "$\\frac$" (a valid name) and a plot title like it: every figure
+    draws them as they are (matplotlib's mathtext raised ValueError: a traceback)."""
+    import dataclasses
+
+    from asvnav.cli import main
+    from asvnav.sim.files import save_scenarios
+    from asvnav.sim_bridge.replay import render_gif, render_png
+    from asvnav.sim_bridge.run import BridgeOptions, run_bridge
+
+    sc = dataclasses.replace(load_scenario("paper:obstacles:0"), name="$\\frac$ x^2_y")
+    save_scenarios(tmp_path / "math.json", [sc])
+    assert main(["sim", "render", str(tmp_path / "math.json"), "--out",
+                 str(tmp_path / "s.png")]) == 0
+    run_bridge(sc, BridgeOptions(run="math", out=tmp_path / "m.mcap", policy="apf",
+                                 time_limit=3))
+    log = read_run(tmp_path / "m.mcap")
+    assert log.scenario.name == "$\\frac$ x^2_y"
+    assert render_png(log, tmp_path / "m.png").stat().st_size > 0
+    assert render_gif(log, tmp_path / "m.gif").stat().st_size > 0
+    run = Path(__file__).parents[1] / "training_runs" / "custom__iqn__11__20261218-103730"
+    assert main(["train", "plot", str(run), "--out", str(tmp_path / "c.png"), "--title",
+                 "$\\frac$"]) == 0  # a title from the command line
 
 
 def test_not_a_run_log(tmp_path):

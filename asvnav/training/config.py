@@ -13,7 +13,8 @@ environments stepped together advance the count by `n_envs`.
 
 Schedules: "paper" (Table I), "reference" (the reference code's obstacle counts), or a
 custom list of stages "VxCxO[@D]" separated by commas (V vessels, C vortices, O obstacles,
-minimum start-goal distance D, default 40 m), which share `total_steps` equally; e.g.
+minimum start-goal distance D, default 40 m; at most 1000 stages), which share
+`total_steps` equally; e.g.
 "1x0x0" for one vessel in still water, "7x8x8" for the hardest stage alone.
 """
 
@@ -106,7 +107,8 @@ class TrainConfig:
     fused_backward: bool = True
     """IQN: hand-derived forward/backward of the online network (same gradients, faster)."""
     threads: int = 1
-    """torch intra-op threads; 2 helps only on an otherwise idle machine (see benchmarks)."""
+    """torch intra-op threads, 1..256; 2 helps only on an otherwise idle machine (see
+    benchmarks)."""
     device: str = field(default="cpu", metadata={"choices": DEVICES})
     """torch device of the networks."""
     save_replay: bool = False
@@ -131,6 +133,10 @@ class TrainConfig:
 RUNTIME_FIELDS = frozenset({"threads", "device", "save_replay", "log_every"})
 # fused_backward changes float rounding only, but a resume should stay bit-exact: hashed.
 
+#: The most stages of a custom schedule (a config.json of 170,000 tiny stages made
+#: `train plot` draw for minutes).
+MAX_STAGES = 1000
+
 _STAGE_RE = re.compile(r"^(\d+)x(\d+)x(\d+)(?:@(\d+(?:\.\d*)?))?$")
 
 
@@ -151,6 +157,9 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
     """The stages of a schedule spec (see the module docstring). Raises ValueError."""
     if spec in SCHEDULES:
         return SCHEDULES[spec]
+    if spec.count(",") >= MAX_STAGES:
+        raise ValueError(f"schedule has {spec.count(',') + 1:,} stages; at most "
+                         f"{MAX_STAGES:,}")
     parts = [p.strip() for p in spec.split(",")]
     matches = [_STAGE_RE.match(p) for p in parts]
     if not parts or not all(matches):
@@ -172,6 +181,8 @@ def resolve_schedule(spec: str, total_steps: int) -> tuple[Stage, ...]:
 #: Upper bounds of sizes (a replay buffer of 10^8 transitions is tens of GB).
 LIMITS = {"buffer_size": 10**8, "n_envs": 4096, "batch_size": 65536, "n_quantiles": 1024,
           "n_target_quantiles": 1024, "n_action_quantiles": 1024}
+#: The most torch threads a run may ask for (a fixed bound, whatever the host).
+MAX_THREADS = 256
 #: The largest start-goal distance asked of the scenario generator (m): the world is
 #: 50 m x 50 m, so its diagonal (70.7 m) bounds it; whether a distance can be met with a
 #: stage's vessels and obstacles is checked by generating (`check_generation`).
@@ -196,8 +207,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     for name in positive:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
-    if cfg.threads < 1:
-        raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    if not 1 <= cfg.threads <= MAX_THREADS:  # 10^6 threads crashed libgomp and the machine
+        raise ValueError(f"threads must be in 1..{MAX_THREADS}, got {cfg.threads}")
     for name in ("seed", "eval_seed"):  # numpy's seeds are non-negative
         if not 0 <= getattr(cfg, name) < 2**63:
             raise ValueError(f"{name} must be in 0..2**63-1, got {getattr(cfg, name)}")

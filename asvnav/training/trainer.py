@@ -31,11 +31,15 @@ metrics.jsonl).
 
 from __future__ import annotations
 
+import copy
+import errno
 import json
 import logging
 import math
+import os
 import random
 import signal
+import stat
 import threading
 import time
 from collections.abc import Callable
@@ -49,7 +53,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError, printable
-from asvnav.paths import read_json_lines
+from asvnav.paths import read_json_lines, write_bytes_atomic
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
 from asvnav.sim.generate import Stage, generate_for_stage, stage_at
@@ -63,10 +67,12 @@ from asvnav.training.checkpoint import (
 )
 from asvnav.training.config import (
     TrainConfig,
+    check_generation,
     learning_dict,
     resolve_schedule,
     save_json,
     to_dict,
+    validate,
 )
 from asvnav.training.evaluation import (
     eval_scenarios,
@@ -332,13 +338,116 @@ def _sim_state(sim: BatchSim) -> dict[str, Any]:
     return state
 
 
-def _restore_sim(state: dict[str, Any]) -> BatchSim:
-    E, R, V, O, limit = state["capacity"]
+def _sim_capacity(cfg: TrainConfig, stages: tuple[Stage, ...]) -> list[int]:
+    """[n_envs, vessels, vortices, obstacles, time limit] of the run's BatchSim, as the
+    config implies (what a checkpoint's sim state must have)."""
+    return [cfg.n_envs, max(1, max(s.n_vessels for s in stages)),
+            max(1, max(s.n_cores for s in stages)),
+            max(1, max(s.n_obstacles for s in stages)), cfg.time_limit]
+
+
+def _checked_array(value: Any, name: str, dtype: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """The numpy view of a checkpoint tensor of `dtype` and `shape`, finite if floating;
+    ValueError naming it otherwise."""
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} is a {type(value).__name__}, not a tensor")
+    if value.layout != torch.strided or value.device.type != "cpu":
+        raise ValueError(f"{name} is not a dense CPU tensor")
+    a = value.numpy()
+    if a.dtype != np.dtype(dtype) or a.shape != shape:
+        raise ValueError(f"{name} is {a.dtype} {tuple(a.shape)}, expected "
+                         f"{np.dtype(dtype)} {shape}")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    return a
+
+
+def _restore_sim(state: Any, capacity: list[int]) -> BatchSim:
+    """The BatchSim of a checkpoint's sim state; its capacity must be `capacity` (what the
+    config implies: a hostile one asked for terabytes) and every array must have the dtype
+    and shape of a fresh BatchSim's, counts within the capacity. Raises ValueError."""
+    if not isinstance(state, dict):
+        raise ValueError("sim is not a dict")
+    got = state["capacity"]
+    if not isinstance(got, list | tuple) or [type(x) for x in got] != [int] * 5 \
+            or list(got) != capacity:
+        raise ValueError(f"sim capacity {printable(got, 80)} is not the config's {capacity}")
+    E, R, V, O, limit = capacity
     sim = BatchSim(E, max_vessels=R, max_cores=V, max_obstacles=O, time_limit=limit)
-    for k in SIM_ARRAYS:
-        getattr(sim, k)[...] = state[k].numpy()
-    sim.scenarios = [None if d is None else from_asvnav_dict(d) for d in state["scenarios"]]
+    arrays = {k: _checked_array(state[k], f"sim {k}", getattr(sim, k).dtype,
+                                getattr(sim, k).shape) for k in SIM_ARRAYS}
+    for k, most in (("n_vessels", R), ("n_cores", V), ("n_obstacles", O), ("steps", limit)):
+        if not ((arrays[k] >= 0) & (arrays[k] <= most)).all():
+            raise ValueError(f"sim {k} is outside 0..{most}")
+    for k, a in arrays.items():
+        getattr(sim, k)[...] = a
+    scenarios = state["scenarios"]
+    if not isinstance(scenarios, list) or len(scenarios) != E:
+        raise ValueError(f"sim scenarios is not a list of {E}")
+    sim.scenarios = [None if d is None else from_asvnav_dict(d) for d in scenarios]
     return sim
+
+
+#: Counters that are integers, and the smallest value each may have.
+_INT_COUNTERS = {"global_step": 0, "n_updates": 0, "episodes": 0, "last_eval_step": -1,
+                 "last_log_step": 0}
+
+
+def _checked_counters(value: Any, cfg: TrainConfig) -> dict[str, Any]:
+    """A checkpoint's counters, each of its type and range (global_step and n_updates
+    required, at most as many updates as the steps owe). Raises ValueError."""
+    if not isinstance(value, dict):
+        raise ValueError(f"counters is a {type(value).__name__}, not a dict")
+    out: dict[str, Any] = {}
+    for k, v in value.items():
+        if k in _INT_COUNTERS:
+            if type(v) is not int or not _INT_COUNTERS[k] <= v < 2**62:
+                raise ValueError(f"counter {k} is {printable(repr(v), 60)}, not an integer "
+                                 f">= {_INT_COUNTERS[k]}")
+        elif k in ("eval_success_rate", "best_success_rate"):
+            if v is not None and (type(v) not in (int, float) or not 0 <= v <= 1):
+                raise ValueError(f"counter {k} is {printable(repr(v), 60)}, not a rate")
+        elif k == "acc":
+            if not isinstance(v, dict) or len(v) > 64 or not all(
+                    isinstance(a, str) and type(b) in (int, float) and math.isfinite(b)
+                    for a, b in v.items()):
+                raise ValueError("counter acc is not a dict of finite numbers")
+            v = {**Counters().acc, **{a: float(b) for a, b in v.items()}}
+        else:
+            raise ValueError(f"unknown counter {printable(repr(k), 60)}")
+        out[k] = v
+    for k in ("global_step", "n_updates"):
+        if k not in out:
+            raise ValueError(f"counter {k} is missing")
+    if out["n_updates"] > updates_owed(out["global_step"], cfg):
+        raise ValueError(f"{out['n_updates']} updates is more than {out['global_step']} "
+                         "steps owe")
+    return out
+
+
+def _optimizer_settings(optimizer: torch.optim.Optimizer) -> list[dict[str, Any]]:
+    """The optimizer's settings per parameter group (all but the parameters)."""
+    return [{k: copy.deepcopy(v) for k, v in g.items() if k != "params"}
+            for g in optimizer.param_groups]
+
+
+def _check_optimizer(optimizer: torch.optim.Optimizer, settings: list[dict[str, Any]]
+                     ) -> None:
+    """After load_state_dict: the settings are put back to the run's (`settings`, a fresh
+    optimizer's, which the config determines: a checkpoint's lr "x" broke the first step),
+    and each parameter's Adam state must be shaped as the parameter; ValueError."""
+    for group, fresh in zip(optimizer.param_groups, settings, strict=True):
+        group.update(copy.deepcopy(fresh))
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            st = optimizer.state.get(p, {})
+            if set(st) - {"step", "exp_avg", "exp_avg_sq"}:
+                raise ValueError("optimizer state has unknown entries")
+            for k in ("exp_avg", "exp_avg_sq"):
+                if k in st:
+                    _checked_array(st[k], f"optimizer {k}", np.float32, tuple(p.shape))
+            if "step" in st:
+                _checked_array(st["step"], "optimizer step", np.float32, ())
 
 
 def _np_state(rng: np.random.Generator) -> dict[str, Any]:
@@ -397,6 +506,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     run_dir = Path(run_dir)
     if not resume and (run_dir / CONFIG).exists():
         raise UserError(f"{run_dir}: already holds a run (config.json); resume it instead")
+    if resume:  # the checks of a fresh run's config, before anything is generated
+        try:
+            check_generation(validate(cfg))
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"{run_dir / CONFIG}: bad config: {printable(exc, 300)}") \
+                from None
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock_run(run_dir)
     try:
@@ -410,6 +525,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
     """The body of `train`."""
     stages: tuple[Stage, ...] = resolve_schedule(cfg.schedule, cfg.total_steps)
     config_hash = compute_config_hash(learning_dict(cfg))
+    if resume:  # the checkpoint must be this config's before anything is generated
+        ckpt = load_checkpoint(run_dir / LATEST)
+        if ckpt["config_hash"] != config_hash:
+            raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
+                            f"{printable(ckpt['config_hash'], 80)} does not match the run's "
+                            "config.json "
+                            f"({config_hash})")
     device = torch.device(cfg.device)
     torch.set_num_threads(cfg.threads)
     E = cfg.n_envs
@@ -454,17 +576,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
 
     # ---- resume: everything that determines the future of the run
     if resume:
-        ckpt = load_checkpoint(run_dir / LATEST)
-        if ckpt["config_hash"] != config_hash:
-            raise UserError(f"{run_dir / LATEST}: checkpoint config hash "
-                            f"{printable(ckpt['config_hash'], 80)} does not match the run's "
-                            "config.json "
-                            f"({config_hash})")
         try:
             q_net.load_state_dict(ckpt["model"])
             target_net.load_state_dict(ckpt["target_model"])
+            groups = _optimizer_settings(optimizer)
             optimizer.load_state_dict(ckpt["optimizer"])
-            for k, v in ckpt["counters"].items():
+            _check_optimizer(optimizer, groups)
+            for k, v in _checked_counters(ckpt["counters"], cfg).items():
                 setattr(c, k, v)
             rng = ckpt["rng"]
             random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
@@ -473,10 +591,13 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
                                              ("scenarios", "act", "sample"))
             act_gen.set_state(rng["act_taus"])
             learn_gen.set_state(rng["learn_taus"])
-            sim = _restore_sim(ckpt["sim"])
-            ep_return = ckpt["ep_return"].numpy().copy()
-            ep_reached = ckpt["ep_reached"].numpy().copy()
-        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            sim = _restore_sim(ckpt["sim"], _sim_capacity(cfg, stages))
+            ep_return = _checked_array(ckpt["ep_return"], "ep_return", np.float64,
+                                       (E, sim.R)).copy()
+            ep_reached = _checked_array(ckpt["ep_reached"], "ep_reached", np.bool_,
+                                        (E, sim.R)).copy()
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError,
+                OverflowError) as exc:
             raise UserError(f"{run_dir / LATEST}: incomplete or corrupt training state "
                             f"({type(exc).__name__}: {printable(exc, 300)})") from None
         if c.global_step >= cfg.total_steps:
@@ -501,7 +622,9 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
         _truncate_metrics(run_dir / METRICS, c.global_step)
     else:
         save_json(cfg, run_dir / CONFIG)
-    metrics_file = open(run_dir / METRICS, "a")  # noqa: SIM115 (closed in finally)
+    # never through a symlink, never blocking on a FIFO (closed in finally)
+    metrics_file = os.fdopen(_open_run_file(run_dir / METRICS, os.O_WRONLY | os.O_APPEND),
+                             "a")
     run_id = run_dir.name
 
     def write_metrics(row: dict[str, Any]) -> None:
@@ -751,26 +874,64 @@ def _progress_bar(enabled: bool, total: int, initial: int, position: int | None,
 
 
 def _lock_run(run_dir: Path) -> Any:
-    """Hold an exclusive lock on the run directory (released when the file is closed)."""
+    """Hold an exclusive lock on the run directory (released when the file is closed).
+
+    The lock file is opened without following a symlink, without blocking on a FIFO and
+    without truncating, and must be a regular file: a hostile `.lock` is refused, never
+    written through."""
     import fcntl
 
-    fh = open(run_dir / ".lock", "w")  # noqa: SIM115 (the caller closes it)
+    path = run_dir / ".lock"
+    fd = _open_run_file(path, os.O_RDWR)
     try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
-        fh.close()
+        os.close(fd)
         raise UserError(f"{run_dir}: in use by another training process") from None
-    return fh
+    return os.fdopen(fd, "r+b", buffering=0)
+
+
+def _open_run_file(path: Path, mode: int) -> int:
+    """A descriptor of the regular file `path` in a run directory, created if missing (never
+    truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on the descriptor.
+    A symlink, FIFO, device or directory is a UserError."""
+    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+             | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
+               else exc.strerror or type(exc).__name__)
+        raise UserError(f"{path}: cannot open: {why}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
+                            "used)")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop metrics lines written after `step` (they will be written again)."""
-    if not path.exists():
+    """Drop metrics lines written after `step` (they will be written again). The file is
+    replaced atomically; a metrics file that is a symlink or not a regular file is a
+    UserError (nothing is written through a link)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
         return
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; a run's metrics file must be a regular file")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"{path}: not a regular file")
     keep = []
     for line, row in read_json_lines(path):  # a line that is not a JSON object goes
         at = row.get("step", 0)
         if isinstance(at, int | float) and not isinstance(at, bool) and at <= step:
             keep.append(line)
-    path.write_text("".join(k + "\n" for k in keep))
-
+    write_bytes_atomic(path, "".join(k + "\n" for k in keep).encode())
