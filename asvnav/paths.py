@@ -201,6 +201,27 @@ def read_regular_file(path: str | os.PathLike[str], max_bytes: int) -> bytes:
     directories are refused, and so is a file larger than `max_bytes` (also one that grows
     past it while being read, or a /proc file that claims size 0).
     """
+    with open_regular_file(path, max_bytes) as f:
+        chunks: list[bytes] = []
+        total = 0
+        try:
+            while True:
+                chunk = f.read(min(1 << 20, max_bytes + 1 - total))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+                if total > max_bytes:
+                    raise FileRefused(f"file too large (more than {max_bytes:,} bytes)")
+        except OSError as exc:
+            raise FileRefused(f"cannot read: {exc.strerror or type(exc).__name__}") from None
+        return b"".join(chunks)
+
+
+def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
+    """A binary file object (seekable, for readers like np.load) of a regular file of at
+    most `max_bytes` bytes, opened and checked as `read_regular_file` does; raises
+    FileRefused. The caller closes it."""
     flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     try:
         fd = os.open(path, flags)
@@ -223,49 +244,10 @@ def read_regular_file(path: str | os.PathLike[str], max_bytes: int) -> bytes:
                               f"{max_bytes:,})")
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
-        chunks: list[bytes] = []
-        total = 0
-        while True:
-            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            total += len(chunk)
-            if total > max_bytes:
-                raise FileRefused(f"file too large (more than {max_bytes:,} bytes)")
-        return b"".join(chunks)
-    except OSError as exc:
-        raise FileRefused(f"cannot read: {exc.strerror or type(exc).__name__}") from None
-    finally:
-        os.close(fd)
-
-
-def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
-    """A binary file object (seekable, for readers like np.load) of a regular file of at
-    most `max_bytes` bytes, opened and checked as `read_regular_file` does; raises
-    FileRefused. The caller closes it."""
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
-    try:
-        fd = os.open(path, flags)
-    except FileNotFoundError:
-        raise FileMissing("no such file") from None
-    except IsADirectoryError:
-        raise FileRefused("is a directory, not a file") from None
-    except OSError as exc:
-        raise FileRefused(f"cannot open: {exc.strerror or type(exc).__name__}") from None
-    except (ValueError, TypeError) as exc:
-        raise FileRefused(f"not a usable path ({type(exc).__name__})") from None
-    try:
-        st = os.fstat(fd)
-        if stat.S_ISDIR(st.st_mode):
-            raise FileRefused("is a directory, not a file")
-        if not stat.S_ISREG(st.st_mode):
-            raise FileRefused("not a regular file (a FIFO, device or socket is never read)")
-        if st.st_size > max_bytes:
-            raise FileRefused(f"file too large ({st.st_size:,} bytes; the limit is "
-                              f"{max_bytes:,})")
-        os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
+    except OSError as exc:  # fstat or set_blocking on a descriptor that went bad
+        os.close(fd)
+        raise FileRefused(f"cannot read: {exc.strerror or type(exc).__name__}") from None
     except BaseException:
         os.close(fd)
         raise

@@ -11,6 +11,13 @@ import pytest
 
 DATA = Path(__file__).parent / "data"
 
+# Ray starts its workers at niceness 15 (its `worker_niceness` setting). On a machine whose
+# cores are busy (tools/stress_suite.sh loads both), such a worker gets about 3% of a core
+# and a Ray test runs 25 times slower than idle: 200 s instead of 8 for the train-resume
+# test. The suite's local Ray instances (and those of the subprocesses it starts) run their
+# workers at the same priority as the rest of the suite.
+os.environ.setdefault("RAY_worker_niceness", "0")
+
 
 def load_data(name: str):
     """Load a (gzipped) JSON file from tests/data."""

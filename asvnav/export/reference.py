@@ -35,6 +35,7 @@ from asvnav.training.checkpoint import (
     MAX_CHECKPOINT_BYTES,
     compute_config_hash,
     state_dict_mismatch,
+    torch_load,
 )
 from asvnav.training.networks import DEFAULT_NET_PARAMS, DQN, IQN, build_network, detect_algo
 
@@ -93,7 +94,7 @@ def load_reference(directory: str | Path) -> tuple[IQN | DQN, dict[str, Any], Pa
         raise ExportError(f"{weights}: {size:,} bytes; a state_dict may have at most "
                           f"{MAX_CHECKPOINT_BYTES:,}")
     try:
-        state = torch.load(weights, map_location="cpu", weights_only=True)
+        state = torch_load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         first = printable(first, 300)  # torch quotes the archive's record names

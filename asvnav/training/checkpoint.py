@@ -27,6 +27,7 @@ import hashlib
 import json
 import math
 import pickle
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -183,6 +184,16 @@ def state_dict_mismatch(exc: BaseException) -> str:
     return (printable(detail[0], 300) if detail else type(exc).__name__) + more
 
 
+
+def torch_load(path: str | Path, **kwargs: Any) -> Any:
+    """`torch.load(path, **kwargs)` without torch's warning about a file's unusual pickle
+    protocol: a damaged or hostile file is refused with one error line, not a warning
+    that quotes torch's own source first."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Detected pickle protocol",
+                                category=UserWarning)
+        return torch.load(path, **kwargs)
+
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu", trusted: bool = False
 ) -> dict[str, Any]:
@@ -203,7 +214,7 @@ def load_checkpoint(
             "not one: corrupt, truncated, or another kind of file)"
         )
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=not trusted)
+        ckpt = torch_load(path, map_location=map_location, weights_only=not trusted)
     except pickle.UnpicklingError as exc:
         if "Unsupported global" in str(exc):
             raise UserError(

@@ -458,6 +458,10 @@ def _np_state(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def _np_restore(d: dict[str, Any]) -> np.random.Generator:
+    """The generator whose state `_np_state` saved as `d`; a TypeError if `d` is not a
+    dict (a damaged checkpoint may hold anything there, a tensor too)."""
+    if not isinstance(d, dict):
+        raise TypeError(f"a generator state is a dict, not {type(d).__name__}")
     rng = np.random.default_rng()
     rng.bit_generator.state = {
         "bit_generator": d["bit_generator"],
