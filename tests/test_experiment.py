@@ -773,3 +773,27 @@ def test_report_only_with_a_400_digit_figure_is_one_line(run, tmp_path, capsys):
                  str(tmp_path / "r.md")]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "incomplete or damaged results (OverflowError" in err
+
+
+def test_experiment_keeps_an_existing_results_file_unless_overwrite(tmp_path, capsys):
+    """A rerun into the same --out is refused before it evaluates (a dangling link counts
+    too), and the old results.json is kept; with --overwrite it is replaced."""
+    out = tmp_path / "o"
+    out.mkdir()
+    argv = ["experiment", "--set", "no-obstacles", "--episodes-per-level", "1", "--methods",
+            "apf", "--models", str(MODELS), "--out", str(out), "--no-progress"]
+    (out / "results.json").symlink_to(tmp_path / "nowhere")
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "results.json exists: refusing to overwrite" in err[0], err
+    assert (out / "results.json").is_symlink() and not (tmp_path / "nowhere").exists()
+    (out / "results.json").unlink()
+    (out / "results.json").write_text("an hour of work")
+    assert main(argv) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "results.json").read_text() == "an hour of work"
+    assert sorted(p.name for p in out.iterdir()) == ["results.json"]
+    assert main([*argv, "--overwrite"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["sets"]["no-obstacles"]["methods"]["apf"]["summary"]

@@ -271,3 +271,23 @@ def test_safety_targets_on_the_paper_sets():
         = 31.6
     got = {t["check"]: t["holds"] for t in check_targets(results)}
     assert got["obstacles level 4: m+shield time (median) within +5% of m"] is False
+
+
+def test_safety_keeps_an_existing_results_file_unless_overwrite(sets, tmp_path, capsys):
+    """A rerun into the same --out is refused before it evaluates, and the old results.json
+    is kept byte for byte; with --overwrite it is replaced."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text("an hour of work")
+    argv = ["safety", "--scenarios", str(sets["open.json"]), "--methods", "apf", "--seeds",
+            "0", "--workers", "1", "--no-progress", "--out", str(out)]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == [f"asvnav: error: {out / 'results.json'} exists: refusing to "
+                                "overwrite an experiment's results (use --overwrite, or "
+                                "another --out)"]
+    assert (out / "results.json").read_text() == "an hour of work"
+    assert sorted(p.name for p in out.iterdir()) == ["results.json"]
+    assert main([*argv, "--overwrite"]) == 0
+    assert json.loads((out / "results.json").read_text())["command"].endswith("--overwrite")

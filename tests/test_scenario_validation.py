@@ -110,6 +110,22 @@ def test_vessel_params_are_checked(own: dict, key: str, value, why: str) -> None
     assert "vessels[0].params" in msg
 
 
+def test_a_huge_or_escaping_value_is_quoted_short_and_printable(own: dict) -> None:
+    """An unknown parameter named by 10^6 characters with terminal escapes, and a flag
+    given as a list of 10^5 items: one short printable line, the list never rendered
+    whole (the peak allocation stays far below its full repr, about 0.6 MB)."""
+    d = copy.deepcopy(own)
+    d["vessels"][0]["params"]["\x1b[2J" + "k" * 10**6] = 1
+    msg = _refused(d, "unknown parameter")
+    assert len(msg) < 400 and msg.isprintable() and "\x1b" not in msg
+    d = copy.deepcopy(own)
+    d["vortices"][0]["clockwise"] = list(range(10**5))
+    with _peak_memory() as peak:
+        msg = _refused(d, "clockwise")
+    assert len(msg) < 300 and "[0, 1, 2, 3, ...]" in msg, msg
+    assert peak[0] < 200_000, peak
+
+
 def test_vessel_params_that_pass_are_plain_floats(own: dict) -> None:
     d = copy.deepcopy(own)
     d["vessels"][0]["params"].update(n_sub=12.0, dt=np.float32(0.05).item(), a=[-1, 0, 1])

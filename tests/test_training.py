@@ -696,6 +696,28 @@ def test_resume_refuses_a_hostile_metrics_file(tmp_path: Path, capsys: pytest.Ca
     assert victim.read_text() == '{"step": 5000}\n' and not (tmp_path / "made.txt").exists()
 
 
+@pytest.mark.parametrize("kind", ["symlink", "file"])
+def test_resume_refuses_a_checkpoints_dir_that_is_not_its_own(
+        tmp_path: Path, capsys: pytest.CaptureFixture, half_run: Path, kind: str) -> None:
+    """A checkpoints/ that is a symlink to another directory is never written through (a
+    resume there would replace that directory's latest.pt); a file there is refused too."""
+    import shutil
+
+    run = _copy_run(half_run, tmp_path / "run")
+    elsewhere = tmp_path / "elsewhere"
+    shutil.move(run / "checkpoints", elsewhere)
+    before = {p.name: p.read_bytes() for p in elsewhere.iterdir()}
+    if kind == "symlink":
+        (run / "checkpoints").symlink_to(elsewhere)
+    else:
+        (run / "checkpoints").write_text("x")
+    rc, out = _cli(capsys, "--resume", str(run), "--no-progress")
+    assert rc == 2 and len(out.strip().splitlines()) == 1, out
+    assert "checkpoints" in out and (kind != "symlink" or "is a symlink" in out), out
+    assert {p.name: p.read_bytes() for p in elsewhere.iterdir()} == before
+    assert json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 800
+
+
 def test_resume_truncates_metrics_atomically(tmp_path: Path, half_run: Path) -> None:
     """The lines after the checkpoint go; the file is replaced, not rewritten in place."""
     run = _copy_run(half_run, tmp_path / "run")
@@ -1023,3 +1045,23 @@ def test_shielded_training_run_logs_interventions(tmp_path: Path) -> None:
     changed = [r["charts/shield_changed"] for r in rows if "charts/shield_changed" in r]
     assert changed and all(0.0 <= x <= 1.0 for x in changed) and max(changed) > 0.0
     assert C.from_dict(json.loads((tmp_path / "run/config.json").read_text())) == cfg
+
+
+def test_docs_state_the_training_limits_the_code_applies() -> None:
+    """docs/inputs.md's training table gives the limits that validate() applies."""
+    from asvnav.training.config import LIMITS, MAX_STAGES, MAX_START_GOAL, MAX_THREADS
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "inputs.md").read_text()
+    rows = {line.split("|")[1].strip(): line.split("|")[2].strip()
+            for line in text.splitlines() if line.startswith("| `")}
+    assert rows["`threads` (`MAX_THREADS`)"].startswith(f"1..{MAX_THREADS},")
+    assert rows["`schedule` (`MAX_STAGES`)"] == f"at most {MAX_STAGES:,} stages"
+    assert rows["`eval_min_start_goal` (`MAX_START_GOAL`)"].startswith(
+        f"[0, {MAX_START_GOAL:g}] m")
+    sizes = rows["`buffer_size` / `n_envs` / `batch_size` (`LIMITS`)"]
+    assert sizes == (f"1..10^{len(str(LIMITS['buffer_size'])) - 1} / "
+                     f"1..{LIMITS['n_envs']:,} / 1..{LIMITS['batch_size']:,}")
+    assert LIMITS["buffer_size"] == 10 ** (len(str(LIMITS["buffer_size"])) - 1)
+    quantiles = {LIMITS[k] for k in ("n_quantiles", "n_target_quantiles", "n_action_quantiles")}
+    assert rows["`n_quantiles`, `n_target_quantiles`, `n_action_quantiles`"] == (
+        f"1..{quantiles.pop():,} each") and not quantiles

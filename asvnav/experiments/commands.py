@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -70,8 +71,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="do not evaluate: redraw the figures and rewrite --docs from "
                    "<out>/results.json")
+    add_overwrite_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
+
+
+def add_overwrite_argument(p: argparse.ArgumentParser) -> None:
+    """--overwrite: an experiment's results.json is replaced only when it is given."""
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing <out>/results.json (without it, an existing "
+                   "one is refused before anything is evaluated)")
+
+
+def refuse_overwrite(args: argparse.Namespace, results_path: Path) -> None:
+    """A UserError if `results_path` exists (a file, a link, anything) and neither
+    --overwrite nor --report-only was given: an evaluation of an hour is not lost to a
+    rerun that forgot its --out."""
+    if not args.report_only and not args.overwrite and os.path.lexists(results_path):
+        raise UserError(f"{results_path} exists: refusing to overwrite an experiment's "
+                        "results (use --overwrite, or another --out)")
 
 
 def _print_rates(results: dict[str, Any]) -> None:
@@ -150,6 +168,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     out = Path(args.out)
     results_path = out / "results.json"
+    refuse_overwrite(args, results_path)
     if args.report_only:
         results = read_results(results_path)
         version = results.get("format_version") if isinstance(results, dict) else None

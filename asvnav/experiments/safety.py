@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="do not evaluate: redraw and rewrite the report from "
                    "<out>/results.json")
+    from asvnav.experiments.commands import add_overwrite_argument
+
+    add_overwrite_argument(p)
     p.set_defaults(func=cmd_safety)
 
 
@@ -401,6 +404,9 @@ def _cmd_safety(args: argparse.Namespace) -> int:
     if len(set(args.seeds)) != len(args.seeds):
         raise UserError("--seeds repeats a seed")
     out = Path(args.out)
+    from asvnav.experiments.commands import refuse_overwrite
+
+    refuse_overwrite(args, out / "results.json")
     if args.docs:  # the markers checked before an evaluation of minutes, not after it
         block_span(Path(args.docs), read_document(Path(args.docs)))
     if args.report_only:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import re
+import reprlib
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -469,10 +470,19 @@ def _vessel_params_dict(vp: VesselParams) -> dict[str, Any]:
 _MAX_LIST = 4 * (MAX_VESSELS + MAX_OBSTACLES + MAX_VORTICES)
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlong = 2, 40, 40, 40
+_REPR.maxtuple = _REPR.maxlist = _REPR.maxdict = _REPR.maxset = 4
+
+
 def _short(value: Any) -> str:
-    """repr of a value, cut to 40 characters."""
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
+    """A printable repr of a value of a file, at most 40 characters; bounded work however
+    large the value (a list of 10^6 items is not rendered whole)."""
+    try:
+        text = _REPR.repr(value)
+    except ValueError:  # an integer past Python's digit limit has no repr
+        text = f"<{type(value).__name__} too large to show>"
+    return printable(text, 40)
 
 
 class _Reader:

@@ -519,6 +519,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock_run(run_dir)
     try:
+        _check_checkpoints_dir(run_dir / Path(LATEST).parent)
         return _train(cfg, run_dir, resume, until, progress, progress_position)
     finally:
         lock.close()
@@ -893,6 +894,23 @@ def _lock_run(run_dir: Path) -> Any:
         os.close(fd)
         raise UserError(f"{run_dir}: in use by another training process") from None
     return os.fdopen(fd, "r+b", buffering=0)
+
+
+def _check_checkpoints_dir(path: Path) -> None:
+    """A run's checkpoints/ is missing (it is created) or a directory of its own: a
+    symlink (checkpoints written through it would land elsewhere) or any other kind of
+    file is a UserError, before anything is trained."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; a run's checkpoints must be a directory of "
+                        "its own (never followed)")
+    if not stat.S_ISDIR(st.st_mode):
+        raise UserError(f"{path}: not a directory")
 
 
 def _open_run_file(path: Path, mode: int) -> int:
