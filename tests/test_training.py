@@ -790,7 +790,13 @@ def _set(keys: tuple, value: object) -> Callable[[dict], None]:
     (("rng", "python"), "x", "incomplete or corrupt"),
     (("rng", "scenarios", "state"), "9" * 5000, "incomplete or corrupt"),
     (("rng", "act_taus"), [1], "incomplete or corrupt"),
+    # tensors where tuples and dicts were: torch warned (tensor indexing) before the error
+    (("rng",), torch.zeros(3), "rng is a Tensor, not a dict"),
+    (("rng", "python"), torch.zeros(8, 3), "rng python is not the state"),
+    (("rng", "sample"), torch.zeros(8, 3), "a generator state is a dict, not Tensor"),
+    (("rng", "learn_taus"), torch.zeros(8), "rng learn_taus is not a generator state"),
 ])
+@pytest.mark.filterwarnings("error")  # one line, and nothing printed before it
 def test_resume_refuses_a_hostile_training_state(tmp_path: Path, capsys: pytest.CaptureFixture,
                                                  half_run: Path, keys: tuple, value: object,
                                                  msg: str) -> None:

@@ -457,6 +457,21 @@ def _np_state(rng: np.random.Generator) -> dict[str, Any]:
             "uinteger": st["uinteger"]}
 
 
+def _checked_rng(rng: Any) -> dict[str, Any]:
+    """A checkpoint's generator states, their types checked before any is indexed or set
+    (a damaged file may hold a tensor where a tuple was: torch would warn, then fail).
+    Raises TypeError."""
+    if not isinstance(rng, dict):
+        raise TypeError(f"rng is a {type(rng).__name__}, not a dict")
+    py = rng["python"]
+    if not (isinstance(py, list | tuple) and len(py) == 3 and isinstance(py[1], list | tuple)):
+        raise TypeError("rng python is not the state of Python's random (3 items)")
+    for key in ("torch", "act_taus", "learn_taus"):
+        if not isinstance(rng[key], torch.Tensor) or rng[key].dtype != torch.uint8:
+            raise TypeError(f"rng {key} is not a generator state (a uint8 tensor)")
+    return rng
+
+
 def _np_restore(d: dict[str, Any]) -> np.random.Generator:
     """The generator whose state `_np_state` saved as `d`; a TypeError if `d` is not a
     dict (a damaged checkpoint may hold anything there, a tensor too)."""
@@ -589,7 +604,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             _check_optimizer(optimizer, groups)
             for k, v in _checked_counters(ckpt["counters"], cfg).items():
                 setattr(c, k, v)
-            rng = ckpt["rng"]
+            rng = _checked_rng(ckpt["rng"])
             random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
             torch.set_rng_state(rng["torch"])
             scen_rng, act_rng, sample_rng = (_np_restore(rng[k]) for k in
