@@ -457,7 +457,26 @@ def _np_state(rng: np.random.Generator) -> dict[str, Any]:
             "uinteger": st["uinteger"]}
 
 
+def _checked_rng(rng: Any) -> dict[str, Any]:
+    """A checkpoint's generator states, their types checked before any is indexed or set
+    (a damaged file may hold a tensor where a tuple was: torch would warn, then fail).
+    Raises TypeError."""
+    if not isinstance(rng, dict):
+        raise TypeError(f"rng is a {type(rng).__name__}, not a dict")
+    py = rng["python"]
+    if not (isinstance(py, list | tuple) and len(py) == 3 and isinstance(py[1], list | tuple)):
+        raise TypeError("rng python is not the state of Python's random (3 items)")
+    for key in ("torch", "act_taus", "learn_taus"):
+        if not isinstance(rng[key], torch.Tensor) or rng[key].dtype != torch.uint8:
+            raise TypeError(f"rng {key} is not a generator state (a uint8 tensor)")
+    return rng
+
+
 def _np_restore(d: dict[str, Any]) -> np.random.Generator:
+    """The generator whose state `_np_state` saved as `d`; a TypeError if `d` is not a
+    dict (a damaged checkpoint may hold anything there, a tensor too)."""
+    if not isinstance(d, dict):
+        raise TypeError(f"a generator state is a dict, not {type(d).__name__}")
     rng = np.random.default_rng()
     rng.bit_generator.state = {
         "bit_generator": d["bit_generator"],
@@ -515,6 +534,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock_run(run_dir)
     try:
+        _check_checkpoints_dir(run_dir / Path(LATEST).parent)
         return _train(cfg, run_dir, resume, until, progress, progress_position)
     finally:
         lock.close()
@@ -584,7 +604,7 @@ def _train(cfg: TrainConfig, run_dir: Path, resume: bool, until: int | None, pro
             _check_optimizer(optimizer, groups)
             for k, v in _checked_counters(ckpt["counters"], cfg).items():
                 setattr(c, k, v)
-            rng = ckpt["rng"]
+            rng = _checked_rng(ckpt["rng"])
             random.setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
             torch.set_rng_state(rng["torch"])
             scen_rng, act_rng, sample_rng = (_np_restore(rng[k]) for k in
@@ -889,6 +909,23 @@ def _lock_run(run_dir: Path) -> Any:
         os.close(fd)
         raise UserError(f"{run_dir}: in use by another training process") from None
     return os.fdopen(fd, "r+b", buffering=0)
+
+
+def _check_checkpoints_dir(path: Path) -> None:
+    """A run's checkpoints/ is missing (it is created) or a directory of its own: a
+    symlink (checkpoints written through it would land elsewhere) or any other kind of
+    file is a UserError, before anything is trained."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; a run's checkpoints must be a directory of "
+                        "its own (never followed)")
+    if not stat.S_ISDIR(st.st_mode):
+        raise UserError(f"{path}: not a directory")
 
 
 def _open_run_file(path: Path, mode: int) -> int:
