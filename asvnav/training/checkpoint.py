@@ -184,7 +184,6 @@ def state_dict_mismatch(exc: BaseException) -> str:
     return (printable(detail[0], 300) if detail else type(exc).__name__) + more
 
 
-
 def torch_load(path: str | Path, **kwargs: Any) -> Any:
     """`torch.load(path, **kwargs)` without torch's warning about a file's unusual pickle
     protocol: a damaged or hostile file is refused with one error line, not a warning
@@ -193,6 +192,7 @@ def torch_load(path: str | Path, **kwargs: Any) -> Any:
         warnings.filterwarnings("ignore", message="Detected pickle protocol",
                                 category=UserWarning)
         return torch.load(path, **kwargs)
+
 
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu", trusted: bool = False
