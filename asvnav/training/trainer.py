@@ -915,17 +915,25 @@ def _check_checkpoints_dir(path: Path) -> None:
     """A run's checkpoints/ is missing (it is created) or a directory of its own: a
     symlink (checkpoints written through it would land elsewhere) or any other kind of
     file is a UserError, before anything is trained."""
+    _check_kind(path, stat.S_ISDIR, "a run's checkpoints must be a directory of its own "
+                "(never followed)", "not a directory")
+
+
+def _check_kind(path: Path, is_kind: Any, link_why: str, kind_why: str) -> bool:
+    """False if `path` does not exist; True if it is of the kind `is_kind` (a stat.S_IS*
+    test of its mode, not following a link). A symlink ("is a symlink; {link_why}"), any
+    other kind (kind_why) or an lstat error is a UserError naming the path."""
     try:
         st = os.lstat(path)
     except FileNotFoundError:
-        return
+        return False
     except OSError as exc:
         raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
     if stat.S_ISLNK(st.st_mode):
-        raise UserError(f"{path}: is a symlink; a run's checkpoints must be a directory of "
-                        "its own (never followed)")
-    if not stat.S_ISDIR(st.st_mode):
-        raise UserError(f"{path}: not a directory")
+        raise UserError(f"{path}: is a symlink; {link_why}")
+    if not is_kind(st.st_mode):
+        raise UserError(f"{path}: {kind_why}")
+    return True
 
 
 def _open_run_file(path: Path, mode: int) -> int:
@@ -956,16 +964,9 @@ def _truncate_metrics(path: Path, step: int) -> None:
     """Drop metrics lines written after `step` (they will be written again). The file is
     replaced atomically; a metrics file that is a symlink or not a regular file is a
     UserError (nothing is written through a link)."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
+    if not _check_kind(path, stat.S_ISREG, "a run's metrics file must be a regular file",
+                       "not a regular file"):
         return
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise UserError(f"{path}: is a symlink; a run's metrics file must be a regular file")
-    if not stat.S_ISREG(st.st_mode):
-        raise UserError(f"{path}: not a regular file")
     keep = []
     for line, row in read_json_lines(path):  # a line that is not a JSON object goes
         at = row.get("step", 0)
