@@ -140,6 +140,24 @@ class FileMissing(FileRefused):
     """The file does not exist."""
 
 
+def json_depth(value: Any, limit: int) -> int:
+    """Nesting depth of parsed JSON (a scalar: 0, [1]: 1, [[1]]: 2, ...), counted without
+    recursion; the walk stops as soon as the depth passes `limit` (and returns it)."""
+    if not isinstance(value, list | dict):
+        return 0
+    deepest = 1
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        obj, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if depth > limit:
+            return depth
+        for item in obj.values() if isinstance(obj, dict) else obj:
+            if isinstance(item, list | dict):
+                stack.append((item, depth + 1))
+    return deepest
+
+
 #: Largest JSON-lines file of a run read back (metrics.jsonl of a 6M-step run: a few MB).
 MAX_JSONL_BYTES = 512 << 20
 

@@ -38,6 +38,7 @@ from typing import Any, Final, TypeGuard
 import numpy as np
 
 from asvnav.errors import printable
+from asvnav.paths import json_depth
 from asvnav.sim.layout import N_ACTIONS, OBS_DIM
 
 #: Version of the binary observation and action messages (2: the epoch nonce was added).
@@ -64,6 +65,8 @@ VESSEL_KINDS: Final = ("obs", "action", "status", "control", "alive")
 RUN_KINDS: Final = ("episode", "bridge")
 #: Largest JSON message a decoder accepts by default (bytes).
 JSON_MAX_BYTES: Final = 1 << 20
+#: Deepest nesting of arrays and objects in a JSON message (status replies need 3).
+JSON_MAX_DEPTH: Final = 16
 #: Largest control query payload a vessel reads (bytes).
 CONTROL_MAX_BYTES: Final = 64 * 1024
 #: Longest model path a reload request may carry (UTF-8 bytes; Linux PATH_MAX).
@@ -606,6 +609,14 @@ def _reject_constant(name: str) -> Any:
     raise ProtocolError(f"non-finite number {name} in JSON message")
 
 
+def _finite_float(text: str) -> float:
+    """A JSON number with a fraction or exponent; one that overflows (1e999) is refused."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ProtocolError(f"JSON number {printable(text, 40)} is beyond float64's range")
+    return value
+
+
 def _brief(value: Any) -> str:
     """A short printable description of a decoded JSON value for an error text."""
     if isinstance(value, dict | list):
@@ -635,13 +646,15 @@ def decode_json(buf: bytes | bytearray | memoryview | str,
         except UnicodeDecodeError:
             raise ProtocolError("JSON message is not valid UTF-8") from None
     try:
-        body = json.loads(text, parse_constant=_reject_constant)
+        body = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
     except ProtocolError:
         raise
     except (ValueError, RecursionError) as exc:
         raise ProtocolError(f"malformed JSON message: {printable(exc, 120)}") from None
     if not isinstance(body, dict):
         raise ProtocolError("JSON message must be an object")
+    if json_depth(body, JSON_MAX_DEPTH) > JSON_MAX_DEPTH:
+        raise ProtocolError(f"JSON message nested deeper than {JSON_MAX_DEPTH}")
     version = body.get("v")
     if not _is_int(version) or version != JSON_VERSION:
         raise ProtocolError(f"unsupported JSON message version {_brief(version)}")

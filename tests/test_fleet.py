@@ -331,13 +331,20 @@ def test_watch_sees_swaps_fallbacks_joins_and_losses(fleet_env):
         procs.kill(f"vessel{v}")
         started = False
         wait_event(lambda e: e.kind == "lost" and e.vessel == v, "loss")
-        # a safety layer's intervention, as a vessel running a +shield policy flags it
+        # a safety layer's intervention, as a vessel running a +shield policy flags it;
+        # first, the same from vessel 7 in vessel 3's name: the key says who sent it, so
+        # that one is no event (one session's puts arrive in order)
         now = time.time_ns()
+        session.put(P.action_key(run, 7), P.encode_action(
+            run, 3, 0, 5, 3, "apf", t_obs_sent_ns=now, t_obs_recv_ns=now,
+            decision_latency_s=0.001, flags=P.ACTION_FLAG_SHIELD_CHANGED))
         session.put(P.action_key(run, 7), P.encode_action(
             run, 7, 0, 5, 3, "apf", t_obs_sent_ns=now, t_obs_recv_ns=now,
             decision_latency_s=0.001, flags=P.ACTION_FLAG_SHIELD_CHANGED))
         ev = wait_event(lambda e: e.kind == "intervention", "intervention")
         assert ev.vessel == 7 and "changed the action" in ev.detail
+        assert not [e for e in events if e.kind == "intervention" and e.vessel == 3], \
+            [e.as_dict() for e in events]
         action_sub.undeclare()
         pub.undeclare()
     finally:

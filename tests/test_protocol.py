@@ -358,6 +358,53 @@ def test_json_version_must_be_the_integer_1():
         P.decode_json(b'{"v": 1, "a": 2}', max_bytes=10)
 
 
+def test_json_numbers_beyond_float64_and_deep_nesting_are_refused():
+    """json.loads turns 1e999 into inf (parse_constant only sees the NaN/Infinity words);
+    a decoded message holds only finite numbers, and no deeper than JSON_MAX_DEPTH."""
+    for big in ("1e999", "-1e999", "1.5e400", "[1e999]"):
+        with pytest.raises(P.ProtocolError, match="beyond float64"):
+            P.decode_json(f'{{"v": 1, "x": {big}}}'.encode())
+    assert P.decode_json(b'{"v": 1, "x": 1e308, "y": 5e-324}')["x"] == 1e308
+
+    def nested(depth: int) -> bytes:  # the object itself is depth 1
+        return b'{"v": 1, "x": ' + b"[" * (depth - 1) + b"]" * (depth - 1) + b"}"
+
+    assert P.decode_json(nested(P.JSON_MAX_DEPTH))["v"] == 1
+    with pytest.raises(P.ProtocolError, match=f"nested deeper than {P.JSON_MAX_DEPTH}"):
+        P.decode_json(nested(P.JSON_MAX_DEPTH + 1))
+    # about 1 kB that json.loads takes, and that the recorder's json_safe walk could not
+    with pytest.raises(P.ProtocolError, match="nested deeper"):
+        P.decode_json(b'{"v": 1, "x": ' + b"[" * 500 + b"1" + b"]" * 500 + b"}")
+
+
+def _json_text_values() -> st.SearchStrategy[str]:
+    """JSON value texts, with numbers beyond float64 and nesting of any depth."""
+    number = st.sampled_from(["1e999", "-1e999", "1e308", "0.5", "-0", "12345678901234567890"])
+    return st.recursive(
+        number | st.sampled_from(["null", "true", '"s"']),
+        lambda inner: st.lists(inner, max_size=3).map(lambda xs: "[" + ",".join(xs) + "]")
+        | st.lists(inner, max_size=3).map(
+            lambda xs: "{" + ",".join(f'"k{i}":{x}' for i, x in enumerate(xs)) + "}"),
+        max_leaves=40)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_json_text_values(), st.integers(0, 40))
+def test_fuzz_a_decoded_json_message_can_always_be_written_strictly(value, extra_depth):
+    """What decode_json accepts, the recorder can write with allow_nan=False, and its
+    json_safe walk does not hit the recursion limit."""
+    from asvnav.sim_bridge.recorder import json_safe
+
+    text = '{"v":1,"x":' + "[" * extra_depth + value + "]" * extra_depth + "}"
+    try:
+        body = P.decode_json(text.encode())
+    except P.ProtocolError as exc:
+        assert len(str(exc)) < 400 and "\n" not in str(exc)
+        return
+    assert json.loads(json.dumps(json_safe(body), allow_nan=False)) == json_safe(body)
+    assert json.dumps(body, allow_nan=False)
+
+
 def test_reload_request_refuses_nul_surrogates_and_long_paths_without_echoing_them():
     cases = {
         '{"v":1,"path":"a\\u0000"}': "non-printable",

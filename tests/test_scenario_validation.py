@@ -311,7 +311,7 @@ def test_read_json_reads_multi_member_gzip_and_nesting_at_the_limit(tmp_path: Pa
     p = _write(tmp_path, "two.json.gz", gzip.compress(b"[1, ") + gzip.compress(b"2]"))
     assert read_json(p) == [1, 2]
     p = _write(tmp_path, "deep64.json", b"[" * 64 + b"]" * 64)
-    assert F.json_depth(read_json(p)) == 64
+    assert F.json_depth(read_json(p), F.MAX_JSON_DEPTH) == 64
 
 
 def test_read_json_refuses_special_and_huge_files_before_reading(tmp_path: Path) -> None:

@@ -35,6 +35,9 @@ log = logging.getLogger(__name__)
 STATUS_TRY_S = 1.0
 #: Poll period while waiting for a token or a matching queryable (s).
 POLL_S = 0.02
+#: Most vessel ids one `Fleet` keeps track of (present tokens; model ids per watch); beyond
+#: it, new ids are ignored, so a peer that invents ids cannot grow memory without bound.
+MAX_WATCHED_VESSELS = 4096
 
 
 @dataclass
@@ -71,7 +74,6 @@ class Fleet:
         self.run = P.validate_run_id(run)
         self._cond = threading.Condition()
         self._present: set[int] = set()
-        self._ever: set[int] = set()
         self._listeners: list[Callable[[FleetEvent], None]] = []
         self._zenoh = zenoh
         # last: with history, Zenoh calls _on_alive from its own thread before this returns,
@@ -93,8 +95,11 @@ class Fleet:
             if put:
                 if vid in self._present:
                     return
+                if len(self._present) >= MAX_WATCHED_VESSELS:
+                    log.debug("run %s: ignoring vessel %d: already %d vessels present",
+                              self.run, vid, MAX_WATCHED_VESSELS)
+                    return
                 self._present.add(vid)
-                self._ever.add(vid)
             else:
                 if vid not in self._present:
                     return
@@ -296,15 +301,18 @@ class Fleet:
 
         def on_action(sample: zenoh.Sample) -> None:
             try:
+                info = P.parse_key(str(sample.key_expr))
                 msg = P.decode_action(sample.payload.to_bytes())
             except P.ProtocolError:
                 return
-            if msg.run != self.run:
+            # the key, not the payload, says who sent it (the access list is on keys)
+            if info.kind != "action" or msg.vessel != info.vessel or self.run != msg.run:
                 return
             where = {"episode": msg.episode, "step": msg.step, "model_id": msg.model_id}
             with lock:
                 prev = models.get(msg.vessel)
-                models[msg.vessel] = msg.model_id
+                if prev is not None or len(models) < MAX_WATCHED_VESSELS:
+                    models[msg.vessel] = msg.model_id
             if prev is not None and prev != msg.model_id:
                 on_event(FleetEvent(time.time(), "swap", msg.vessel,
                                     f"{prev} -> {msg.model_id} from episode {msg.episode} "

@@ -573,6 +573,9 @@ class VesselRuntime:
                 f"observation for run {msg.run!r} vessel {msg.vessel} arrived on {self._obs_key}"
             )
             return
+        if msg.step > _I64_MAX:  # the policies' int64 (episode, vessel, step) keys
+            self._reject(f"observation step {msg.step} is beyond the int64 range")
+            return
         if marks is not None:
             marks.append(time.perf_counter_ns())
         with self.lock:

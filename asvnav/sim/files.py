@@ -14,7 +14,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from asvnav.paths import FileRefused, read_regular_file, write_bytes_atomic
+from asvnav.paths import FileRefused, json_depth, read_regular_file, write_bytes_atomic
 from asvnav.sim.scenario import Scenario, ScenarioError, scenario_from_dict
 
 _GZIP_MAGIC = b"\x1f\x8b"
@@ -62,23 +62,6 @@ MAX_JSON_BYTES = 128 * 1024 * 1024
 MAX_JSON_DEPTH = 64
 #: Most scenarios in one file.
 MAX_SCENARIOS_PER_FILE = 100_000
-
-def json_depth(value: Any, limit: int = MAX_JSON_DEPTH) -> int:
-    """Nesting depth of parsed JSON (a scalar: 0, [1]: 1, [[1]]: 2, ...), counted without
-    recursion; the walk stops as soon as the depth passes `limit` (and returns it)."""
-    if not isinstance(value, list | dict):
-        return 0
-    deepest = 1
-    stack: list[tuple[Any, int]] = [(value, 1)]
-    while stack:
-        obj, depth = stack.pop()
-        deepest = max(deepest, depth)
-        if depth > limit:
-            return depth
-        for item in obj.values() if isinstance(obj, dict) else obj:
-            if isinstance(item, list | dict):
-                stack.append((item, depth + 1))
-    return deepest
 
 
 def _gunzip(raw: bytes, limit: int) -> bytes:
@@ -145,7 +128,7 @@ def read_json(path: str | os.PathLike[str]) -> Any:
         raise ScenarioError(f"{p}: refused: JSON nested deeper than {MAX_JSON_DEPTH}") from None
     except MemoryError:
         raise ScenarioError(f"{p}: cannot parse the JSON (out of memory)") from None
-    depth = json_depth(data)
+    depth = json_depth(data, MAX_JSON_DEPTH)
     if depth > MAX_JSON_DEPTH:
         raise ScenarioError(f"{p}: refused: JSON nested deeper than {MAX_JSON_DEPTH}")
     return data
