@@ -24,11 +24,13 @@ import json
 import logging
 import os
 import re
+import stat
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from asvnav.errors import UserError, printable
+from asvnav.paths import FileMissing, FileRefused, read_regular_file
 
 if TYPE_CHECKING:
     import zenoh
@@ -156,14 +158,20 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
 
 
 def _load_file(path: str) -> zenoh.Config:
+    """The JSON5 config file at `path`, read once through one checked descriptor (a FIFO
+    swapped in after a check cannot block the read); relative TLS paths made absolute."""
     import zenoh
 
-    if not os.path.isfile(path):  # also refuses a directory, a FIFO or a device
-        raise UserError(f"Zenoh config file not found (or not a regular file): {path}")
-    if os.path.getsize(path) > CONFIG_MAX_BYTES:
-        raise UserError(f"Zenoh config file {path} is larger than {CONFIG_MAX_BYTES} bytes")
     try:
-        config = zenoh.Config.from_file(path)
+        data = read_regular_file(path, CONFIG_MAX_BYTES)
+    except FileMissing:
+        raise UserError(f"Zenoh config file not found: {path}") from None
+    except FileRefused as exc:
+        raise UserError(f"Zenoh config file {path} refused: {exc}") from None
+    try:
+        config = zenoh.Config.from_json5(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise UserError(f"invalid Zenoh config file {path}: not UTF-8 text") from None
     except zenoh.ZError as exc:
         raise UserError(f"invalid Zenoh config file {path}: {zenoh_message(exc)}") from None
     base = os.path.dirname(os.path.abspath(path))
@@ -171,7 +179,17 @@ def _load_file(path: str) -> zenoh.Config:
         key = f"transport/link/tls/{name}"
         value = _get(config, key)
         if isinstance(value, str) and value and not os.path.isabs(value):
-            _insert(config, key, os.path.join(base, value))
+            value = os.path.join(base, value)
+            _insert(config, key, value)
+        if isinstance(value, str) and value:  # Zenoh opens these itself: no FIFO, no device
+            try:
+                st = os.stat(value)
+            except (OSError, ValueError):
+                continue  # Zenoh names a missing file when the session opens
+            if not stat.S_ISREG(st.st_mode) or st.st_size > CONFIG_MAX_BYTES:
+                raise UserError(f"Zenoh config file {path}: {name} "
+                                f"{printable(value, 200)} is not a regular file of at most "
+                                f"{CONFIG_MAX_BYTES} bytes")
     return config
 
 

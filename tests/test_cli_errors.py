@@ -203,17 +203,50 @@ def test_zenoh_failure_is_one_line(capsys):
         ('{ mode: "sat\x1b[2J\x1b]0;x\x07",\n  scouting: {\n\x1b[31m } }',
          "invalid Zenoh config file"),
         (None, "Zenoh config file not found"),
+        (b"{ mode: \"\xff\" }", "not UTF-8 text"),
+        ("fifo", "refused: not a regular file"),
+        ("dir", "refused: "),
+        ("big", "refused: file too large"),
     ],
 )
 def test_bad_zenoh_config_file_is_one_line(tmp_path, capsys, text, message):
+    """Read through one checked descriptor: a FIFO does not block, a big file is not read."""
     cfg = tmp_path / "z.json5"
-    if text is not None:
+    if text == "fifo":
+        os.mkfifo(cfg)
+    elif text == "dir":
+        cfg.mkdir()
+    elif text == "big":
+        with open(cfg, "wb") as f:
+            f.truncate((1 << 20) + 1)  # sparse: nothing written
+    elif isinstance(text, bytes):
+        cfg.write_bytes(text)
+    elif text is not None:
         cfg.write_text(text)
     rc, err = run(["vessel", "--id", "0", "--run", "r1", "--policy", "apf",
                    "--zenoh-config", str(cfg)], capsys)
     assert rc == 2 and message in err and str(cfg) in err, err
     assert ".rs:" not in err and len(err.strip().splitlines()) == 1
     assert err.strip().isprintable(), err
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dir", "big"])
+def test_a_zenoh_certificate_path_that_is_no_regular_file_is_one_line(tmp_path, capsys, kind):
+    """Zenoh opens the TLS files itself, by path: a FIFO there would block it."""
+    ca = tmp_path / "ca.pem"
+    if kind == "fifo":
+        os.mkfifo(ca)
+    elif kind == "dir":
+        ca.mkdir()
+    else:
+        with open(ca, "wb") as f:
+            f.truncate((1 << 20) + 1)
+    cfg = tmp_path / "z.json5"
+    cfg.write_text('{ transport: { link: { tls: { root_ca_certificate: "ca.pem" } } } }')
+    rc, err = run(["vessel", "--id", "0", "--run", "r1", "--policy", "apf",
+                   "--zenoh-config", str(cfg)], capsys)
+    assert rc == 2 and "root_ca_certificate" in err and "not a regular file" in err, err
+    assert str(ca) in err and len(err.strip().splitlines()) == 1
 
 
 def test_error_text_is_one_printable_line_unless_multiline_by_design():
