@@ -465,6 +465,55 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
     assert "another configuration" in capsys.readouterr().err
 
 
+def _one_run_sweep(path: Path, out: Path, **extra: object) -> Path:
+    """A sweep file of one configuration ("base") and one seed (1), 300 steps."""
+    base = {**TINY, "total_steps": 300, "eval_every": 300, "learning_starts": 100, **extra}
+    path.write_text(f'name = "one"\nout = "{out}"\nseeds = [1]\n[base]\n{_toml(base)}\n')
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The output directory of a finished one-run sweep (`_one_run_sweep`); read only."""
+    tmp = tmp_path_factory.mktemp("finished")
+    out = tmp / "out"
+    assert cli_main(["sweep", str(_one_run_sweep(tmp / "s.toml", out)), "--no-progress",
+                     "--no-plots"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("change", [{"learning_rate": 0.01}, {"algo": "dqn"}])
+def test_a_finished_seed_of_another_configuration_is_not_skipped(
+        finished_run: Path, tmp_path: Path, change: dict,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A rerun whose configuration differs from a finished run's (the same total_steps,
+    so the run looks finished) is refused before anything runs: its old numbers are never
+    reported as the new configuration's (a sweep, --report-only, `train --seeds --ray`)."""
+    from asvnav.training.sweep import run_jobs
+
+    run = finished_run / "base" / "seed-1"
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    f = _one_run_sweep(tmp_path / "s.toml", finished_run, **change)
+    ((key, value),) = change.items()
+    old = json.loads((run / "config.json").read_text())[key]
+    want = (f"{run}: holds a run with another configuration ({key} {old!r} there, "
+            f"{value!r} here); use another output directory")
+    with pytest.raises(UserError) as info:
+        run_jobs(load_sweep(f).jobs(), progress=False, note=lambda msg: None)
+    assert str(info.value) == want
+    with pytest.raises(UserError) as info:
+        results_table(load_sweep(f))  # --report-only's table
+    assert str(info.value) == want
+    capsys.readouterr()
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    # the same configuration again is still a finished seed
+    same = load_sweep(_one_run_sweep(tmp_path / "same.toml", finished_run))
+    notes: list[str] = []
+    (res,) = run_jobs(same.jobs(), progress=False, note=notes.append)
+    assert res["skipped"] and res["step"] >= 300
+    assert notes == [f"base/seed-1: finished earlier ({res['step']} steps), not trained again"]
+
+
 def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
     """A vessel host's modules, a plain training run and a local sweep do not load ray."""
     f = _write_sweep(tmp_path / "s.toml", tmp_path / "sw", seeds="1", total_steps=300,

@@ -157,6 +157,25 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
     return [row for _, row in read_json_lines(path)]
 
 
+def check_run_config(run_dir: Path, cfg: C.TrainConfig) -> bool:
+    """False if `run_dir` holds no config.json; True if it holds a run of `cfg` (the same
+    learning settings). Raises UserError if it holds another configuration's run: its
+    results are never reported, resumed or skipped as this configuration's."""
+    cfg_path = run_dir / CONFIG
+    if not cfg_path.exists() and not cfg_path.is_symlink():
+        return False
+    old, new = C.learning_dict(read_json_object(cfg_path)), C.learning_dict(cfg)
+    if old != new:
+        diff = [k for k in new if old.get(k, "(unset)") != new[k]] + \
+            [k for k in old if k not in new]
+        shown = ", ".join(f"{k} {printable(repr(old.get(k, '(unset)')), 40)} there, "
+                          f"{printable(repr(new.get(k, '(unset)')), 40)} here"
+                          for k in diff[:3])
+        raise UserError(f"{run_dir}: holds a run with another configuration ({shown}"
+                        f"{', ...' if len(diff) > 3 else ''}); use another output directory")
+    return True
+
+
 def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     """Decide how the seed starts: (resume, from step). A run that died before its first
     checkpoint starts over (its task lines are kept). Raises UserError if the directory
@@ -164,12 +183,8 @@ def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     run_dir = Path(job.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = run_dir / CONFIG
-    if not cfg_path.exists():
+    if not check_run_config(run_dir, cfg):
         return False, 0
-    old = read_json_object(cfg_path)
-    if C.learning_dict(old) != C.learning_dict(cfg):
-        raise UserError(f"{run_dir}: holds a run with another configuration; "
-                        "use another output directory")
     if not (run_dir / LATEST).is_file():  # died before its first checkpoint: start over
         cfg_path.unlink()
         keep = [r for r in _read_lines(run_dir / METRICS) if r.get("event") == "task"]
@@ -324,10 +339,13 @@ def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
 def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1,
              progress: bool = True, note: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Run the seed jobs; returns their summaries in job order. Finished seeds are not run
-    again (their summary comes from their metrics)."""
+    again (their summary comes from their metrics). Every run directory that holds a run
+    is checked first: one of another configuration is a UserError before anything runs."""
     sweep_id = uuid.uuid4().hex[:12]
     results: list[dict[str, Any] | None] = [None] * len(jobs)
     todo: list[int] = []
+    for job in jobs:
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
     for k, job in enumerate(jobs):
         job.sweep_id = sweep_id
         job.progress = progress
@@ -700,8 +718,11 @@ def _spread(values: list[float]) -> dict[str, float | int | None]:
 
 
 def results_table(sweep: Sweep) -> dict[str, Any]:
-    """Per configuration: its seeds' results and the mean/sd over seeds."""
+    """Per configuration: its seeds' results and the mean/sd over seeds. A run directory
+    holding another configuration's run is a UserError (`check_run_config`)."""
     out: dict[str, Any] = {}
+    for job in sweep.jobs():
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
     for name in sweep.configs:
         runs = [summary_from_metrics(sweep.out / name / f"seed-{s}") for s in sweep.seeds[name]]
         out[name] = {
