@@ -354,12 +354,30 @@ def _info(ray: Any, address: str) -> ClusterInfo:
     return ClusterInfo(address, len(nodes), float(ray.cluster_resources().get("CPU", 0.0)))
 
 
-def _task_error(exc: BaseException) -> BaseException:
-    """The exception a failed Ray task should raise in the driver: the task's own
-    exception where Ray can rebuild it (a UserError stays a UserError)."""
-    cause = getattr(exc, "cause", None)
-    if isinstance(cause, UserError):
-        return cause
+#: Ray's errors for a task whose worker or node died (after its retries), by name.
+WORKER_DIED = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError",
+               "LocalRayletDiedError")
+
+
+def task_failure(exc: BaseException, what: str, retries: int, hint: str = "") -> BaseException:
+    """The exception to raise in the driver when `ray.get` of task `what` raised `exc`.
+
+    A task's own UserError comes back from Ray as a RayTaskError that is also a UserError
+    and whose text is the worker's whole traceback: the task's own error (its `cause`) is
+    returned instead, one line. A task whose worker or node kept dying (Ray gave up after
+    `retries` retries) is a one-line UserError naming it (then `hint`). Anything else
+    (a bug in a task, a lost head) is `exc` itself."""
+    ray = import_ray()
+    if isinstance(exc, ray.exceptions.RayTaskError):
+        cause = getattr(exc, "cause", None)
+        return cause if isinstance(cause, UserError) else exc
+    died = tuple(t for t in (getattr(ray.exceptions, n, None) for n in WORKER_DIED)
+                 if isinstance(t, type))
+    if died and isinstance(exc, died):
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+        return UserError(f"{what}: its worker or node died, and Ray gave up on it after at "
+                         f"most {retries} retries ({type(exc).__name__}: "
+                         f"{printable(first, 200)}){'; ' + hint if hint else ''}")
     return exc
 
 
@@ -379,15 +397,19 @@ class RayExecutor:
 
     A unit whose worker dies (its process or its whole node) is retried by Ray up to
     `max_retries` times; an exception raised by the unit itself is not retried (it would
-    fail again) and is raised in the driver. Each start of a unit is numbered in a
-    `TaskLedger`; a unit whose result came from attempt 2 or later is listed in `retries`
-    and passed to `on_retry(job, retry)` when it finishes."""
+    fail again) and is raised in the driver (a UserError as its own one line); a unit whose
+    worker died on every attempt is a one-line UserError (`task_failure`). Each start of a
+    unit is numbered in a `TaskLedger`; a unit whose result came from attempt 2 or later is
+    listed in `retries` and passed to `on_retry(job, retry)` when it finishes."""
 
     def __init__(self, num_cpus: float = 1.0, max_retries: int = 3,
-                 on_retry: Callable[[Any, dict[str, Any]], None] | None = None) -> None:
+                 on_retry: Callable[[Any, dict[str, Any]], None] | None = None,
+                 describe: Callable[[Any], str] | None = None) -> None:
         self.num_cpus = num_cpus
         self.max_retries = max_retries
         self.on_retry = on_retry
+        self.describe = describe
+        """A unit's name in the error of a unit whose worker kept dying."""
         self.run_id = _new_id()
         """Id of this executor's tasks in their task lines."""
         self.retries: list[dict[str, Any]] = []
@@ -437,7 +459,14 @@ class RayExecutor:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in ready:
                     k = pending.pop(ref)
-                    line, results[k] = ray.get(ref)
+                    try:
+                        line, results[k] = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 (sorted out by task_failure)
+                        err = task_failure(exc, self._describe(k, jobs[k], batch),
+                                           self.max_retries)
+                        if err is exc:
+                            raise
+                        raise err from None
                     done += 1
                     node = printable(line["node"], 80)  # a worker's report, quoted in logs
                     self.tasks_per_node[node] = self.tasks_per_node.get(node, 0) + 1
@@ -447,20 +476,24 @@ class RayExecutor:
                         self._retried(ray, batch, k, jobs[k], line)
                     if on_done:
                         on_done(k)
-        except UserError:
-            raise
         except Exception as exc:
-            _cancel(ray, pending)
-            if head_lost(exc):
+            _cancel(ray, pending)  # the other units of a call that failed are not wanted
+            if not isinstance(exc, UserError) and head_lost(exc):
                 raise HeadLostError(
                     f"lost the Ray cluster while {len(jobs) - done} of {len(jobs)} tasks were "
                     f"unfinished ({type(exc).__name__}): run the same command again once "
                     "the head is back") from None
-            err = _task_error(exc)
-            if err is exc:
-                raise
-            raise err from None
+            raise
         return results
+
+    def _describe(self, k: int, job: Any, batch: int) -> str:
+        """A unit's name in an error: `describe(job)` if given, else its numbers."""
+        if self.describe is not None:
+            try:
+                return self.describe(job)
+            except Exception:  # noqa: BLE001 (only a name)
+                pass
+        return f"Ray task {k} of call {batch}"
 
     def _retried(self, ray: Any, batch: int, k: int, job: Any, line: dict[str, Any]) -> None:
         try:

@@ -51,3 +51,8 @@ class LedgerThatKills(TaskLedger):
     def killed_pids(self) -> list[int]:
         """The pids of the workers it killed."""
         return self.killed
+
+
+def exit_at_once(code: int) -> None:
+    """A work unit whose process ends at once (as a killed worker's would), every time."""
+    os._exit(code)

@@ -23,7 +23,7 @@ from asvnav.errors import UserError
 from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
 from asvnav.sim.files import load_scenarios
 from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
-from tests.ray_units import LedgerThatKills, times_ten, times_ten_once_killed
+from tests.ray_units import LedgerThatKills, exit_at_once, times_ten, times_ten_once_killed
 
 TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
         "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
@@ -622,8 +622,88 @@ def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  
     assert json.dumps(on_ray) == json.dumps(base)  # bit-identical, trajectories included
     assert sum(got) == 45 and sum(ex.tasks_per_node.values()) == 3
     assert ex.map(_fail_on_three, [1, 2]) == [10, 20]
-    with pytest.raises(UserError, match="job 3 is bad"):
+    with pytest.raises(UserError) as info:
         ex.map(_fail_on_three, [1, 3, 2])
+    assert type(info.value) is UserError and str(info.value) == "job 3 is bad"
+
+
+def test_a_ray_task_s_own_error_is_its_one_line(local_ray) -> None:  # noqa: ANN001
+    """A unit's UserError reaches the driver as that error, its message alone: not Ray's
+    RayTaskError, which is a UserError too but whose text is the worker's traceback."""
+    from asvnav.cluster import RayExecutor
+
+    with pytest.raises(UserError) as info:
+        RayExecutor().map(_fail_on_three, [3])
+    assert type(info.value) is UserError and str(info.value) == "job 3 is bad"
+
+
+def test_a_sweep_seed_s_own_error_on_ray_is_its_one_line(
+        local_ray, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+    """A seed whose task fails by itself on Ray (a damaged checkpoint) ends the sweep with
+    that task's one-line error, as the same seed does locally (no worker traceback)."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import _prepare
+
+    out = tmp_path / "out"
+    f = _one_run_sweep(tmp_path / "s.toml", out)
+    (job,) = load_sweep(f).jobs()
+    run = Path(job.run_dir)
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = C.from_dict(job.config)
+    C.save_json(cfg, run / "config.json")
+    (run / "checkpoints" / "latest.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError) as local:
+        _prepare(job, cfg)
+    msg = str(local.value)
+    assert "\n" not in msg and "latest.pt" in msg
+    assert cli_main(["sweep", str(f), "--ray", "local", "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == f"asvnav: error: {msg}\n"
+
+
+def test_a_ray_unit_whose_worker_keeps_dying_is_one_line(local_ray) -> None:  # noqa: ANN001
+    """A unit whose worker dies on its every attempt (none here: max_retries=0) ends the
+    call with one line naming the unit, not Ray's WorkerCrashedError."""
+    from asvnav.cluster import RayExecutor
+
+    with pytest.raises(UserError) as info:
+        RayExecutor(max_retries=0).map(exit_at_once, [7])
+    assert type(info.value) is UserError and str(info.value) == (
+        "Ray task 0 of call 0: its worker or node died, and Ray gave up on it after at most "
+        "0 retries (WorkerCrashedError: The worker died unexpectedly while executing this "
+        "task. Check python-core-worker-*.log files for more information.)")
+
+
+def test_task_failure_of_a_worker_that_kept_dying_is_one_line() -> None:
+    """Ray's errors for a task whose worker or node died after its retries become one
+    line naming the task; a task's own UserError is unwrapped; anything else is kept."""
+    import ray.exceptions as rx
+
+    from asvnav.cluster import task_failure
+
+    def wrapped(cause: BaseException) -> BaseException:
+        tb = f"Traceback (most recent call last):\n  File \"x.py\", line 1\n{cause!r}"
+        return rx.RayTaskError("f", tb, cause, proctitle="ray::f", pid=1,
+                               ip="127.0.0.1").as_instanceof_cause()
+
+    own = wrapped(UserError("job 3 is bad"))
+    assert isinstance(own, UserError) and "x.py" in str(own)  # what used to print
+    got = task_failure(own, "cfg/seed-3", 3)
+    assert type(got) is UserError and str(got) == "job 3 is bad"
+    for exc, first in ((rx.WorkerCrashedError(), "The worker died unexpectedly while "
+                        "executing this task. Check python-core-worker-*.log files for more "
+                        "information."),
+                       (rx.NodeDiedError("node 1 died\n\x1b[2Jdetails"), "node 1 died"),
+                       (rx.OutOfMemoryError("\nTask was killed: low memory\nMore"),
+                        "Task was killed: low memory"),
+                       (rx.LocalRayletDiedError(), "The task's local raylet died. Check "
+                        "raylet.out for more information.")):
+        got = task_failure(exc, "cfg/seed-3", 3, hint="run it again")
+        assert type(got) is UserError
+        assert str(got) == (f"cfg/seed-3: its worker or node died, and Ray gave up on it "
+                            f"after at most 3 retries ({type(exc).__name__}: {first}); run "
+                            "it again")
+    for other in (ValueError("bug"), wrapped(ValueError("bug")), rx.RaySystemError("x")):
+        assert task_failure(other, "t", 3) is other
 
 
 def test_a_start_killed_before_it_was_noted_is_still_a_retry(

@@ -195,7 +195,8 @@ def ray_executor(address: str | None, workers: int | None = None
 
     with connect(address, num_cpus=workers) as cluster:
         print(cluster.describe())
-        executor = RayExecutor(on_retry=on_retry)
+        executor = RayExecutor(on_retry=on_retry,
+                               describe=lambda job: chunk_text(chunk_info(job)))
         with logging_redirect_tqdm():  # -v lines (a result per task) above the bar
             yield executor
         used = executor.tasks_per_node
@@ -203,6 +204,12 @@ def ray_executor(address: str | None, workers: int | None = None
         print(f"Ray: {sum(used.values())} tasks on {len(used)} node"
               f"{'s' * (len(used) != 1)} ({', '.join(str(n) for n in sorted(used.values()))})"
               f"{f', {n} retried' if n else ''}")
+
+
+def chunk_text(info: dict[str, Any]) -> str:
+    """A chunk's name for messages, from its `chunk_info`."""
+    return (f"chunk {info['chunk']} of {info['policy']} seed {info['seed']} (episodes "
+            f"{info['first_index']}-{info['first_index'] + info['episodes'] - 1})")
 
 
 def retry_text(info: dict[str, Any], retry: dict[str, Any]) -> str:
@@ -215,8 +222,7 @@ def retry_text(info: dict[str, Any], retry: dict[str, Any]) -> str:
         lost.append(f"{unnoted} attempt{'s' * (unnoted != 1)} that died before noting "
                     f"{'its node' if unnoted == 1 else 'their nodes'}")
     last = starts[-1] if starts else {}
-    return (f"chunk {info['chunk']} of {info['policy']} seed {info['seed']} (episodes "
-            f"{info['first_index']}-{info['first_index'] + info['episodes'] - 1}) was retried:"
+    return (f"{chunk_text(info)} was retried:"
             f" {', '.join(lost) or 'an earlier attempt'} was lost (its worker or node died);"
             f" attempt {retry['attempts']} on node {str(last.get('node'))[:8]} gave its "
             "result")

@@ -72,6 +72,8 @@ MAX_SWEEP_BYTES = 1 << 20
 MAX_SEEDS = 10_000
 MAX_CONFIGS = 10_000
 MAX_SEED = 2**31 - 1
+#: Times Ray runs a seed's task again after its worker or node died.
+RAY_RETRIES = 3
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=,+-]{0,127}$")
 
 
@@ -418,7 +420,7 @@ class _Board:
 
 def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
              note: Callable[[str], None]) -> list[dict[str, Any]]:
-    from asvnav.cluster import HeadLostError, _task_error, connect, head_actor, head_lost
+    from asvnav.cluster import HeadLostError, connect, head_actor, head_lost, task_failure
 
     with connect(address) as info:
         import ray
@@ -432,7 +434,7 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
             Path(job.run_dir).mkdir(parents=True, exist_ok=True)
             (Path(job.run_dir) / MARKER).write_text(job.sweep_id + "\n")
             threads = int(job.config.get("threads", 1))
-            ref = remote.options(num_cpus=threads, max_retries=3,
+            ref = remote.options(num_cpus=threads, max_retries=RAY_RETRIES,
                                  retry_exceptions=False, name=f"train {job.label}").remote(job)
             pending[ref] = k
         results: list[dict[str, Any] | None] = [None] * len(jobs)
@@ -442,7 +444,15 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
                 for ref in ready:
                     k = pending.pop(ref)
-                    res = ray.get(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 (sorted out by task_failure)
+                        err = task_failure(exc, jobs[k].label, RAY_RETRIES, hint=(
+                            "finished seeds are kept; run the same command again to resume "
+                            "the rest from their checkpoints"))
+                        if err is exc:
+                            raise
+                        raise err from None
                     _gather(jobs[k], res)
                     results[k] = res
                     view.finished(jobs[k], res)
@@ -461,10 +471,7 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
                     f"seeds unfinished ({type(exc).__name__}): finished seeds are kept; run "
                     "the same command again to resume the rest from their checkpoints"
                 ) from None
-            err = _task_error(exc)
-            if err is exc:
-                raise
-            raise err from None
+            raise
         finally:
             view.close()
     return [r for r in results if r is not None]
