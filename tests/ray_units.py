@@ -56,3 +56,24 @@ class LedgerThatKills(TaskLedger):
 def exit_at_once(code: int) -> None:
     """A work unit whose process ends at once (as a killed worker's would), every time."""
     os._exit(code)
+
+
+def fake_seed_or_death(job: Any) -> dict[str, Any]:
+    """A stand-in for asvnav.training.sweep.run_seed in a `--procs` worker: seed 2's
+    process ends at once with exit code 3, seed 4's kills itself (SIGKILL), seed 5 fails
+    with a UserError; any other seed returns a summary without training."""
+    from asvnav.errors import UserError
+
+    if job.seed == 2:
+        os._exit(3)
+    if job.seed == 4:
+        os.kill(os.getpid(), signal.SIGKILL)
+    if job.seed == 5:
+        raise UserError("seed 5 is bad")
+    return {"name": job.name, "seed": job.seed, "step": 0, "finished": False,
+            "eval_success_rate": None, "attempt": 1}
+
+
+def exit_in_training(job: Any) -> dict[str, Any]:
+    """A stand-in for asvnav.training.commands._train_one whose process ends at once."""
+    os._exit(5)

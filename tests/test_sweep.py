@@ -514,6 +514,49 @@ def test_a_finished_seed_of_another_configuration_is_not_skipped(
     assert notes == [f"base/seed-1: finished earlier ({res['step']} steps), not trained again"]
 
 
+@pytest.mark.parametrize("seeds,want", [
+    ([1, 2], "x/seed-2: its worker process died (exit code 3) before it finished; finished "
+     "seeds are kept; run the same command again to resume the rest from their checkpoints"),
+    ([4, 1], "x/seed-4: its worker process died (killed by SIGKILL, perhaps for lack of "
+     "memory) before it finished; finished seeds are kept; run the same command again to "
+     "resume the rest from their checkpoints"),
+    ([1, 5], "seed 5 is bad"),
+])
+def test_a_procs_worker_that_dies_is_one_line_not_a_wait(tmp_path: Path, seeds: list[int],
+                                                         want: str) -> None:
+    """`--procs`: a worker process that dies (it ends itself, or is killed) is a one-line
+    error naming its seed (a process pool waited for its result for ever); a seed's own
+    error is raised as it is."""
+    from asvnav.training.sweep import SeedJob, _run_local
+    from tests.ray_units import fake_seed_or_death
+
+    jobs = [SeedJob("x", s, {**TINY, "seed": s}, str(tmp_path / f"seed-{s}")) for s in seeds]
+    with pytest.raises(UserError) as info:
+        _run_local(jobs, 2, False, fn=fake_seed_or_death)
+    assert type(info.value) is UserError and str(info.value) == want
+
+
+def test_train_seeds_procs_worker_that_dies_is_one_line(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """`train --seeds 1 2 --procs 2` whose workers die: one line naming a run, not a wait
+    for ever (the stand-in for the training is importable in the spawned processes)."""
+    import asvnav.training.commands as commands
+    from tests.ray_units import exit_in_training
+
+    monkeypatch.setattr(commands, "_train_one", exit_in_training)
+    assert cli_main(["train", "--seeds", "1", "2", "--procs", "2", "--out", str(tmp_path),
+                     "--schedule", "1x0x0", "--total-steps", "300", "--no-progress"]) == 2
+    got = capsys.readouterr()
+    runs = [line.removeprefix("run ") for line in got.out.splitlines()]
+    assert len(runs) == 2
+    first = got.err.removeprefix("asvnav: error: ").split(":")[0]
+    assert first in runs and got.err == (
+        f"asvnav: error: {first}: its worker process died (exit code 5) before it finished; "
+        "the other runs were stopped (a run with a checkpoint continues with --resume "
+        "RUN_DIR)\n")
+
+
 def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
     """A vessel host's modules, a plain training run and a local sweep do not load ray."""
     f = _write_sweep(tmp_path / "s.toml", tmp_path / "sw", seeds="1", total_steps=300,

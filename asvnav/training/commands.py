@@ -209,11 +209,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         position = i if args.procs > 1 and len(seeds) > 1 else None
         jobs.append((C.to_dict(cfg), str(run_dir), False, args.until, progress, position))
     if args.procs > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+        from asvnav.training.sweep import run_in_processes
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(args.procs, len(jobs), os.cpu_count() or 1)) as pool:
-            results = pool.map(_train_one, jobs, chunksize=1)
+        # a worker that dies (killed, out of memory) is an error naming its run, not a wait
+        results = run_in_processes(_train_one, jobs, min(args.procs, os.cpu_count() or 1),
+                                   [job[1] for job in jobs],
+                                   hint="the other runs were stopped (a run with a "
+                                   "checkpoint continues with --resume RUN_DIR)")
     else:
         results = [_train_one(job) for job in jobs]
     _report(results)

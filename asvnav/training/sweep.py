@@ -375,34 +375,127 @@ def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1
     return [r for r in results if r is not None]
 
 
-def _run_local(jobs: list[SeedJob], procs: int, progress: bool) -> list[dict[str, Any]]:
-    """In this process (the trainer's own progress bar), or in `procs` processes: then
-    this process shows the same bars as a Ray sweep, from the runs' metrics.jsonl."""
+def _run_local(jobs: list[SeedJob], procs: int, progress: bool,
+               fn: Callable[[SeedJob], dict[str, Any]] = run_seed) -> list[dict[str, Any]]:
+    """fn (run_seed) of each job in this process (the trainer's own progress bar), or in
+    `procs` processes (`run_in_processes`): then this process shows the same bars as a Ray
+    sweep, from the runs' metrics.jsonl."""
     for job in jobs:
         job.executor = "local"
         Path(job.run_dir).mkdir(parents=True, exist_ok=True)
     if procs <= 1 or len(jobs) <= 1:
-        return [run_seed(job) for job in jobs]
-    import multiprocessing as mp
-
+        return [fn(job) for job in jobs]
     view = _Progress(jobs, enabled=progress)
     tails = {j.label: _Tail(Path(j.run_dir) / METRICS, int(j.config["total_steps"]))
              for j in jobs}
-    results: list[dict[str, Any] | None] = [None] * len(jobs)
     try:
-        with mp.get_context("spawn").Pool(min(procs, len(jobs))) as pool:
-            pending = {k: pool.apply_async(run_seed, (dataclasses.replace(j, progress=False),))
-                       for k, j in enumerate(jobs)}
-            while pending:
-                next(iter(pending.values())).wait(1.0)
-                for k in [k for k, r in pending.items() if r.ready()]:
-                    results[k] = pending.pop(k).get()  # the seed's own error, if any
-                    view.finished(jobs[k], results[k])  # type: ignore[arg-type]
-                view.update({label: info for label, tail in tails.items()
-                             if (info := tail.poll()) is not None})
+        return run_in_processes(
+            fn, [dataclasses.replace(j, progress=False) for j in jobs], procs,
+            [j.label for j in jobs], on_done=lambda k, res: view.finished(jobs[k], res),
+            poll=lambda: view.update({label: info for label, tail in tails.items()
+                                      if (info := tail.poll()) is not None}),
+            hint="finished seeds are kept; run the same command again to resume the rest "
+            "from their checkpoints")
     finally:
         view.close()
-    return [r for r in results if r is not None]
+
+
+def run_in_processes(fn: Callable[[Any], Any], jobs: Sequence[Any], procs: int,
+                     labels: Sequence[str],
+                     on_done: Callable[[int, Any], None] | None = None,
+                     poll: Callable[[], None] | None = None, hint: str = "") -> list[Any]:
+    """[fn(job) for job in jobs], each job in a spawned process of its own, at most `procs`
+    at a time; on_done(k, result) as job k finishes, poll() about every second.
+
+    A job's own exception is raised here; a process that ends without sending its result
+    (killed, out of memory, os._exit) is a UserError naming its job (`labels`), then
+    `hint`. Either way the other processes are ended first."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    results: list[Any] = [None] * len(jobs)
+    todo = list(range(len(jobs)))[::-1]
+    running: dict[int, tuple[Any, Any]] = {}  # job -> (process, its result's pipe)
+    try:
+        while todo or running:
+            while todo and len(running) < procs:
+                k = todo.pop()
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_in_process, args=(fn, jobs[k], send), daemon=True,
+                                   name=f"asvnav {labels[k]}")
+                proc.start()
+                send.close()  # the child holds the only write end: EOF when it ends
+                running[k] = (proc, recv)
+            ready = wait([conn for _, conn in running.values()], timeout=1.0)
+            for k in [k for k, (_, conn) in running.items() if conn in ready]:
+                proc, conn = running.pop(k)
+                try:
+                    status, value = conn.recv()
+                except EOFError:
+                    proc.join(10)
+                    raise UserError(f"{labels[k]}: its worker process died "
+                                    f"({_exit_text(proc.exitcode)}) before it finished"
+                                    f"{'; ' + hint if hint else ''}") from None
+                except Exception as exc:  # noqa: BLE001 (a result that cannot be rebuilt)
+                    raise UserError(f"{labels[k]}: its worker process sent a result that "
+                                    f"cannot be read ({type(exc).__name__})") from None
+                finally:
+                    conn.close()
+                proc.join()
+                if status != "ok":
+                    raise value
+                results[k] = value
+                if on_done is not None:
+                    on_done(k, value)
+            if poll is not None:
+                poll()
+    finally:
+        for proc, _ in running.values():
+            proc.terminate()
+        for proc, conn in running.values():
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
+    return results
+
+
+def _in_process(fn: Callable[[Any], Any], job: Any, conn: Any) -> None:
+    """A `run_in_processes` process: send ("ok", fn(job)) or ("error", its exception; with
+    the traceback as a note unless it is a UserError) back."""
+    try:
+        out: tuple[str, Any] = ("ok", fn(job))
+    except BaseException as exc:  # noqa: BLE001 (sent to the driver, raised there)
+        if not isinstance(exc, UserError):
+            import traceback
+
+            exc.add_note("in the worker process:\n" + "".join(
+                traceback.format_exception(exc)).rstrip())
+        out = ("error", exc)
+    try:
+        conn.send(out)
+    except Exception as exc:  # noqa: BLE001 (a result or exception that cannot be pickled)
+        conn.send(("error", RuntimeError(f"{out[0]}: cannot send it to the driver "
+                                         f"({type(exc).__name__}: {exc})")))
+    conn.close()
+
+
+def _exit_text(code: int | None) -> str:
+    """How a process ended, from its exit code."""
+    import signal
+
+    if code is None:
+        return "still running"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"killed by {name}" + (", perhaps for lack of memory"
+                                      if -code == signal.SIGKILL else "")
+    return f"exit code {code}"
 
 
 class _Board:
