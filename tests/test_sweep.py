@@ -355,6 +355,98 @@ def test_fuzz_resume_truncates_any_metrics_file(tmp_path_factory, lines, step) -
     assert got == want
 
 
+#: Records a damaged or hostile metrics.jsonl may hold: the keys the results and the
+#: progress read, with values of any type (null, text, NaN, inf, huge ints, nested).
+_RECORDS = st.dictionaries(
+    st.sampled_from(["step", "eval/success_rate", "eval/mean_return", "event", "retry",
+                     "charts/steps_per_s"]),
+    _values | st.sampled_from(["done", "task", float("inf"), float("-inf"), 1e308, -1e308,
+                               0.5, 300, 2**62, -1]), max_size=6)
+
+
+def _json_line(record: dict) -> str:
+    try:
+        return json.dumps(record)  # NaN and inf as Python writes them (NaN, Infinity)
+    except ValueError:  # an integer past Python's digit limit for str()
+        return "{}"
+
+
+@settings(max_examples=150, deadline=None)
+@given(records=st.lists(_RECORDS, max_size=8))
+def test_fuzz_results_and_progress_over_hostile_metrics(tmp_path_factory, records) -> None:
+    """The table (results.json, results.md), a run's summary, its state at a restart and
+    the progress bars over any metrics records: clean output (finite numbers or None,
+    JSON without NaN) or a UserError, never a TypeError or a ValueError."""
+    from asvnav.training.sweep import (
+        Sweep,
+        _Progress,
+        _Tail,
+        format_markdown,
+        seed_state,
+        summary_from_metrics,
+    )
+
+    out = tmp_path_factory.mktemp("hostile")
+    sweep = Sweep("h", out, configs={"c": {**TINY}}, seeds={"c": [1, 2]})
+    for s in (1, 2):
+        run = out / "c" / f"seed-{s}"
+        run.mkdir(parents=True)
+        (run / "metrics.jsonl").write_text("".join(_json_line(r) + "\n" for r in records))
+    summary = summary_from_metrics(out / "c" / "seed-1")
+    for key in ("eval_success_rate", "eval_mean_return", "best_success_rate"):
+        v = summary[key]
+        assert v is None or (type(v) is float and v == v and abs(v) != float("inf"))
+    assert type(summary["step"]) is int and summary["step"] >= 0
+    table = results_table(sweep)
+    json.dumps(table, allow_nan=False)
+    assert format_markdown(sweep, table).startswith("# sweep h")
+    step, done = seed_state(out / "c" / "seed-1", 600)
+    assert type(step) is int and isinstance(done, bool)
+    jobs = sweep.jobs()
+    view = _Progress(jobs, enabled=False)
+    try:
+        info = _Tail(out / "c" / "seed-1" / "metrics.jsonl", 600).poll()
+        view.update({jobs[0].label: info} if info is not None else {})
+        for record in records:  # a board (a Ray actor) that sends anything
+            view.update({jobs[1].label: {"step": record.get("step"),
+                                         "eval": record.get("eval/success_rate")}})
+            view.update({jobs[1].label: record})
+        view.finished(jobs[0], {**summary, "attempt": records[0].get("retry")
+                                if records else 1})
+    finally:
+        view.close()
+
+
+def test_a_table_over_mixed_evaluation_values(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Pinned by hand: null next to 0.5 (max() of them was a TypeError), text for a
+    success rate in the progress bar (format() was a ValueError), NaN and a huge int."""
+    from asvnav.training.sweep import Sweep, _Progress, summary_from_metrics, write_results
+
+    out = tmp_path / "out"
+    run = out / "c" / "seed-1"
+    run.mkdir(parents=True)
+    (run / "metrics.jsonl").write_text(
+        '{"step": 300, "eval/success_rate": null, "eval/mean_return": NaN}\n'
+        '{"step": 600, "eval/success_rate": 0.5, "eval/mean_return": ' + "9" * 400 + '}\n'
+        '{"step": "900", "eval/success_rate": 0.25, "eval/mean_return": -3}\n')
+    got = summary_from_metrics(run)
+    assert (got["step"], got["eval_success_rate"], got["best_success_rate"],
+            got["eval_mean_return"], got["ignored"]) == (600, 0.25, 0.5, -3.0, 4)
+    sweep = Sweep("h", out, configs={"c": {**TINY}}, seeds={"c": [1]})
+    notes: list[str] = []
+    table = write_results(sweep, plots=False, note=notes.append)
+    assert notes == [f"{run / 'metrics.jsonl'}: 4 value(s) that are not finite numbers (or "
+                     "not steps) ignored"]
+    assert table["c"]["best_success_rate"]["mean"] == 0.5
+    assert json.loads((out / "results.json").read_text())["configs"]["c"]["steps"] == {
+        "n": 1, "mean": 600, "sd": 0, "min": 600, "max": 600}
+    view = _Progress(sweep.jobs(), enabled=False)
+    view.update({"c/seed-1": {"step": 300, "eval": "0.5"}})
+    view.update({"c/seed-1": {"step": 300, "eval": {"x": 1}}})
+    view.close()
+
+
 # ------------------------------------------------------------------ the executor seam
 
 

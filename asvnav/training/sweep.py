@@ -159,6 +159,27 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
     return [row for _, row in read_json_lines(path)]
 
 
+#: Steps past this are not a step of a run (as in asvnav.training.plot).
+MAX_STEP = 2**62
+
+
+def _finite(value: Any) -> float | None:
+    """`value` as a float if it is a finite number (not a bool), else None: a metrics line
+    is read as hostile (null, text, NaN, an integer past float64, a nested value)."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        try:
+            f = float(value)
+        except OverflowError:
+            return None
+        return f if math.isfinite(f) else None
+    return None
+
+
+def _step(value: Any) -> int | None:
+    """`value` if it is a step (an int in 0..MAX_STEP, not a bool), else None."""
+    return value if type(value) is int and 0 <= value < MAX_STEP else None
+
+
 def check_run_config(run_dir: Path, cfg: C.TrainConfig) -> bool:
     """False if `run_dir` holds no config.json; True if it holds a run of `cfg` (the same
     learning settings). Raises UserError if it holds another configuration's run: its
@@ -238,12 +259,12 @@ class _Tail:
                 continue
             if not isinstance(row, dict):
                 continue
-            if isinstance(row.get("step"), int):
-                self.info["step"] = row["step"]
-            if "eval/success_rate" in row:
-                self.info["eval"] = row["eval/success_rate"]
+            if (step := _step(row.get("step"))) is not None:
+                self.info["step"] = step
+            if "eval/success_rate" in row:  # a damaged value: no value, not a crash
+                self.info["eval"] = _finite(row["eval/success_rate"])
             if "charts/steps_per_s" in row:
-                self.info["sps"] = row["charts/steps_per_s"]
+                self.info["sps"] = _finite(row["charts/steps_per_s"])
         return dict(self.info)
 
 
@@ -333,7 +354,7 @@ def _gather(job: SeedJob, res: dict[str, Any]) -> None:
 def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
     """(last step on record, finished) of a run directory, from its metrics.jsonl."""
     rows = _read_lines(run_dir / METRICS)
-    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    step = max((s for r in rows if (s := _step(r.get("step"))) is not None), default=0)
     done = any(r.get("event") == "done" for r in rows) and (run_dir / LATEST).is_file()
     return step, done and step >= total_steps
 
@@ -591,21 +612,26 @@ class _Progress:
         self.done = 0
 
     def update(self, state: dict[str, dict[str, Any]]) -> None:
+        """Show the progress of seeds (label -> step, eval), as the board or the runs'
+        metrics report it: a value of the wrong type is not shown (never an error)."""
+        if not isinstance(state, dict):
+            state = {}
         for label, info in state.items():
-            bar = self.bars.get(label)
-            if bar is None:
+            bar = self.bars.get(label) if isinstance(label, str) else None
+            if bar is None or not isinstance(info, dict):
                 continue
             if label not in self.seen:  # the seed's task started: its rate counts from now
                 self.seen[label] = 1
                 bar.reset(total=self.stop_at[label])
-            step = min(int(info.get("step") or 0), self.stop_at[label])
+            got = _step(info.get("step"))
+            step = min(bar.n if got is None else got, self.stop_at[label])
             delta = step - bar.n
             if delta:  # a retry that resumed from an earlier checkpoint goes back too
                 bar.update(delta)
                 self.overall.update(delta)
             post = {}
-            if info.get("eval") is not None:
-                post["eval"] = f"{info['eval']:.2f}"
+            if (rate := _finite(info.get("eval"))) is not None:
+                post["eval"] = f"{rate:.2f}"
             bar.set_postfix(post, refresh=False)
         self.overall.set_postfix({"done": f"{self.done}/{len(self.bars)}"}, refresh=False)
         for bar in (*self.bars.values(), self.overall):
@@ -613,16 +639,17 @@ class _Progress:
 
     def finished(self, job: SeedJob, res: dict[str, Any]) -> None:
         self.done += 1
-        sr = res.get("eval_success_rate")
-        msg = (f"{job.label}: step {res['step']:,}, "
+        sr = _finite(res.get("eval_success_rate"))
+        step = _step(res.get("step"))
+        msg = (f"{job.label}: step {'?' if step is None else format(step, ',')}, "
                f"{'finished' if res.get('finished') else 'stopped'}, last eval success "
                f"{'-' if sr is None else format(sr, '.3f')}"
-               f"{', after a retry' if res.get('attempt', 1) > 1 else ''}")
+               f"{', after a retry' if (_step(res.get('attempt')) or 1) > 1 else ''}")
         if self.enabled:
             self.overall.write(msg)
         else:
             print(msg, flush=True)
-        self.update({job.label: {"step": res["step"], "eval": sr}})
+        self.update({job.label: {"step": step, "eval": sr}})
 
     def close(self) -> None:
         for bar in (*self.bars.values(), self.overall):
@@ -791,29 +818,43 @@ def _safe_stem(path: Path) -> str:
 
 
 def summary_from_metrics(run_dir: Path) -> dict[str, Any]:
-    """A run's result from its metrics.jsonl: steps, last and best evaluation, retries."""
+    """A run's result from its metrics.jsonl: steps, last and best evaluation, retries.
+
+    Every value is read as hostile: one that is not a finite number (a step: an int in
+    0..MAX_STEP) counts as missing and is counted in `ignored` (the last evaluation's
+    success rate is then None, not an earlier one's)."""
     rows = _read_lines(run_dir / METRICS)
     evals = [r for r in rows if "eval/success_rate" in r]
     tasks = [r for r in rows if r.get("event") == "task"]
     last = evals[-1] if evals else {}
-    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    steps = [_step(r["step"]) for r in rows if "step" in r]
+    rates = [_finite(r["eval/success_rate"]) for r in evals]
+    returns = [_finite(r["eval/mean_return"]) for r in evals if "eval/mean_return" in r]
     return {
-        "run_dir": str(run_dir), "step": step,
+        "run_dir": str(run_dir),
+        "step": max((s for s in steps if s is not None), default=0),
         "finished": any(r.get("event") == "done" for r in rows),
-        "eval_success_rate": last.get("eval/success_rate"),
-        "eval_mean_return": last.get("eval/mean_return"),
-        "best_success_rate": max((r["eval/success_rate"] for r in evals), default=None),
-        "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry")),
+        "eval_success_rate": _finite(last.get("eval/success_rate")),
+        "eval_mean_return": _finite(last.get("eval/mean_return")),
+        "best_success_rate": max((v for v in rates if v is not None), default=None),
+        "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry") is True),
+        "ignored": sum(v is None for v in (*steps, *rates, *returns)),
     }
 
 
-def _spread(values: list[float]) -> dict[str, float | int | None]:
-    vals = [v for v in values if isinstance(v, int | float) and math.isfinite(v)]
+def _spread(values: list[Any]) -> dict[str, float | int | None]:
+    """n, mean, sample sd, min and max of the finite numbers among `values` (sd None if
+    it is past float64)."""
+    vals = [v for v in values if _finite(v) is not None]  # ints stay ints
     if not vals:
         return {"n": 0, "mean": None, "sd": None, "min": None, "max": None}
     n = len(vals)
-    mean = sum(vals) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else 0.0
+    scale = max(abs(v) for v in vals) or 1.0  # scaled: no overflow for values near 1e308
+    mean = sum(v / scale for v in vals) / n * scale
+    sd: float | None = 0.0
+    if n > 1:
+        sd = math.sqrt(sum(((v - mean) / scale) ** 2 for v in vals) / (n - 1)) * scale
+        sd = sd if math.isfinite(sd) else None
     return {"n": n, "mean": mean, "sd": sd, "min": min(vals), "max": max(vals)}
 
 
@@ -844,7 +885,7 @@ def format_markdown(sweep: Sweep, table: dict[str, Any]) -> str:
     def ms(s: dict[str, Any], spec: str = ".3f") -> str:
         if s["mean"] is None:
             return "-"
-        return f"{format(s['mean'], spec)} ± {format(s['sd'], spec)}"
+        return f"{format(s['mean'], spec)} ± {'-' if s['sd'] is None else format(s['sd'], spec)}"
 
     lines = [f"# sweep {sweep.name}", "",
              "Mean ± standard deviation over seeds, from the last evaluation of each run "
@@ -866,8 +907,13 @@ def write_results(sweep: Sweep, plots: bool = True,
     from asvnav.paths import write_bytes_atomic
 
     table = results_table(sweep)
-    write_bytes_atomic(sweep.out / "results.json",
-                       json.dumps({"sweep": sweep.name, "configs": table}, indent=1).encode())
+    for row in table.values():
+        for run in row["runs"]:
+            if run["ignored"]:
+                note(f"{Path(run['run_dir']) / METRICS}: {run['ignored']} value(s) that are "
+                     "not finite numbers (or not steps) ignored")
+    write_bytes_atomic(sweep.out / "results.json", json.dumps(
+        {"sweep": sweep.name, "configs": table}, indent=1, allow_nan=False).encode())
     md = format_markdown(sweep, table)
     write_bytes_atomic(sweep.out / "results.md", md.encode())
     if plots:
