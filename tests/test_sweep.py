@@ -131,6 +131,33 @@ def test_sweep_file_errors(text: str, needle: str) -> None:
     assert needle in str(info.value), str(info.value)
 
 
+def test_a_sweep_of_too_many_seed_runs_is_refused_before_they_are_expanded() -> None:
+    """[[configs]] entries with seeds of their own are counted as they are read: a file of
+    100 entries of 10,000 seeds each (3 KB; 1 MiB holds 60,000) is one line, and no more
+    than two entries' seeds are ever held (all of them: a million ints, about 36 MB)."""
+    import tracemalloc
+
+    text = 'seeds = "0-9999"\n' + '[[configs]]\nseeds = "0-9999"\n' * 100
+    tracemalloc.start()
+    try:
+        with pytest.raises(UserError) as info:
+            parse_sweep(text, "f.toml")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20, peak
+    assert str(info.value) == ("f.toml: more than 10000 seed runs (configurations times "
+                               "seeds)")
+    # the limit itself still holds: 10,000 runs in two entries are a sweep
+    ok = parse_sweep('[[configs]]\nseeds = "0-4999"\n[[configs]]\nseeds = "1-5000"\n')
+    assert sum(len(v) for v in ok.seeds.values()) == 10_000
+    with pytest.raises(UserError, match="more than 10000 seed runs"):
+        parse_sweep('seeds = "0-4999"\n[grid]\ncvar = [1.0, 0.5, 0.25]\n')
+    with pytest.raises(UserError, match="more than 10000 configurations"):
+        parse_sweep('seeds = [1]\n[grid]\ncvar = [' + "1.0, " * 5000 + ']\n'
+                    + "[[configs]]\n" * 5001)
+
+
 def test_sweep_file_not_a_regular_file(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="no such sweep file"):
         load_sweep(tmp_path / "missing.toml")

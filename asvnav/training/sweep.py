@@ -52,6 +52,7 @@ import time
 import tomllib
 import unicodedata
 import uuid
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,8 +106,7 @@ def parse_seeds(items: Sequence[str | int], what: str = "--seeds") -> list[int]:
         seeds.extend(range(lo, hi + 1))
     if not seeds:
         raise UserError(f"{what}: no seeds")
-    dup = sorted({s for s in seeds if seeds.count(s) > 1}) if len(set(seeds)) < len(seeds) \
-        else []
+    dup = sorted(s for s, n in Counter(seeds).items() if n > 1)
     if dup:
         raise UserError(f"{what} has duplicates: {dup[:10]}")
     return seeds
@@ -742,6 +742,7 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     if not isinstance(listed, list) or not all(isinstance(c, dict) for c in listed):
         raise UserError(f"{source}: configs must be an array of tables ([[configs]])")
     entries: list[tuple[str, dict[str, Any], list[int] | None]] = []
+    n = 0
     if grid:
         for key, values in grid.items():
             if not isinstance(values, list) or not values:
@@ -751,6 +752,15 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         if n > MAX_CONFIGS:
             raise UserError(f"{source}: the grid has {n} configurations (at most "
                             f"{MAX_CONFIGS})")
+    if n + len(listed) > MAX_CONFIGS:  # counted before anything is expanded
+        raise UserError(f"{source}: more than {MAX_CONFIGS} configurations")
+    # the seed runs are counted as each entry's seeds are read, and the file is refused as
+    # soon as they pass the limit: never more than two entries' worth of seeds in memory
+    runs = n * len(seeds or [])
+    too_many = f"{source}: more than {MAX_SEEDS} seed runs (configurations times seeds)"
+    if runs > MAX_SEEDS:
+        raise UserError(too_many)
+    if grid:
         for combo in itertools.product(*grid.values()):
             point = dict(zip(grid, combo, strict=True))
             label = ",".join(f"{k}={_fmt_value(v)}" for k, v in point.items())
@@ -759,6 +769,9 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         entry = dict(entry)
         own_seeds = (_seeds_value(entry.pop("seeds"), f"{source}: configs[{i}].seeds")
                      if "seeds" in entry else None)
+        runs += len(own_seeds if own_seeds is not None else seeds or [])
+        if runs > MAX_SEEDS:
+            raise UserError(too_many)
         label = entry.pop("name", None)
         if label is None:
             label = ",".join(f"{k}={_fmt_value(v)}" for k, v in entry.items()) or f"config{i}"
