@@ -59,10 +59,16 @@ def check_address(text: str) -> str:
     import argparse
 
     text = text.strip()
-    if text in ("local", "auto") or (_ADDRESS_RE.match(text) and len(text) <= 300):
+    if text in ("local", "auto"):
         return text
+    if _ADDRESS_RE.match(text) and len(text) <= 300:
+        port = int(text.rpartition(":")[2])
+        if 1 <= port <= 65535:
+            return text
+        raise argparse.ArgumentTypeError(f"{text!r}: port {port} is not a TCP port "
+                                         "(1..65535)")
     raise argparse.ArgumentTypeError(
-        f"expected local, auto, HOST:PORT or ray://HOST:PORT, got {text!r}")
+        f"expected local, auto, HOST:PORT or ray://HOST:PORT, got {printable(repr(text), 200)}")
 
 
 def import_ray() -> Any:

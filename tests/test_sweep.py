@@ -969,6 +969,40 @@ def test_check_address() -> None:
             check_address(bad)
 
 
+@pytest.mark.parametrize("address,port", [("head:0", 0), ("head:65536", 65536),
+                                          ("ray://head:99999", 99999), ("[::1]:00000", 0),
+                                          ("10.0.0.1:70000", 70000)])
+def test_check_address_refuses_ports_outside_1_to_65535(address: str, port: int) -> None:
+    import argparse
+
+    from asvnav.cluster import check_address
+
+    with pytest.raises(argparse.ArgumentTypeError) as info:
+        check_address(address)
+    assert str(info.value) == f"{address!r}: port {port} is not a TCP port (1..65535)"
+    for ok in ("head:1", "head:65535", "ray://head:00080"):
+        assert check_address(ok) == ok
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(st.sampled_from("ab.:[]-19065 \x1b\n/"), max_size=20) | st.builds(
+    lambda host, port: f"{host}:{port}", st.sampled_from(["head", "ray://h", "[::1]", "1.2"]),
+    st.integers(0, 10**6)))
+def test_fuzz_check_address(text: str) -> None:
+    """An address is local, auto or HOST:PORT with a port in 1..65535; anything else is
+    argparse's one-line error, printable."""
+    import argparse
+
+    from asvnav.cluster import check_address
+
+    try:
+        got = check_address(text)
+    except argparse.ArgumentTypeError as exc:
+        assert str(exc).isprintable()
+        return
+    assert got in ("local", "auto") or 1 <= int(got.rpartition(":")[2]) <= 65535
+
+
 # slow: 212 s on a loaded 2-core machine (the whole experiment twice, then each seed alone);
 # the default suite keeps test_experiment_command_on_ray_says_how_it_ran and the evaluation
 # equalities on the same local Ray instance
