@@ -121,6 +121,9 @@ seeds = [7]
     ("seeds = [1]\n\"a\\u001b[2J\" = 1", "unknown key(s) a\\x1b[2J (expected"),
     ("seeds = [1]\n[[configs]]\nname = 'a/b'", "not file-name-safe"),
     ("seeds = [1]\n[[configs]]\nname = 'a'\n[[configs]]\nname = 'a'", "two configurations"),
+    *[(f"seeds = [1]\n[[configs]]\nname = '{n}'", f"configuration name '{n}' is taken by the "
+       "sweep's own output (results.json, results.md, sweep.json, curves)")
+      for n in ("results.json", "Results.MD", "sweep.json", "curves")],
     ("seeds = [1\n", "not valid TOML"),
     ("seeds = [1]\n[grid]\n" + "\n".join(f"lr{i} = [1,2,3,4,5,6,7,8,9,10]" for i in range(5)),
      "at most"),

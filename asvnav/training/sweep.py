@@ -76,6 +76,9 @@ MAX_SEED = 2**31 - 1
 #: Times Ray runs a seed's task again after its worker or node died.
 RAY_RETRIES = 3
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=,+-]{0,127}$")
+#: What the sweep writes in OUT besides the configurations' directories: no configuration
+#: takes one of these names (in any case: a file system may ignore it).
+OUT_FILES = ("results.json", "results.md", "sweep.json", "curves")
 
 
 # =====================================================================================
@@ -785,6 +788,9 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         if not isinstance(label, str) or not _NAME_RE.match(label):
             raise UserError(f"{source}: configuration name {label!r} is not file-name-safe "
                             "(letters, digits and ._=,+- only, at most 128)")
+        if label.lower() in OUT_FILES:
+            raise UserError(f"{source}: configuration name {label!r} is taken by the sweep's "
+                            f"own output ({', '.join(OUT_FILES)})")
         if label in sweep.configs:
             raise UserError(f"{source}: two configurations are named {label!r}")
         merged = {**base, **values}
