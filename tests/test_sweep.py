@@ -584,6 +584,8 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
     f2 = _write_sweep(tmp_path / "s2.toml", out, seeds="1", learning_rate=0.01,
                       total_steps=2400)
     assert cli_main(["sweep", str(f2), "--no-progress", "--no-plots"]) == 2
+    assert "holds another sweep, not this one" in capsys.readouterr().err
+    assert cli_main(["sweep", str(f2), "--no-progress", "--no-plots", "--overwrite"]) == 2
     assert "another configuration" in capsys.readouterr().err
 
 
@@ -634,6 +636,55 @@ def test_a_finished_seed_of_another_configuration_is_not_skipped(
     (res,) = run_jobs(same.jobs(), progress=False, note=notes.append)
     assert res["skipped"] and res["step"] >= 300
     assert notes == [f"base/seed-1: finished earlier ({res['step']} steps), not trained again"]
+
+
+def test_another_sweep_does_not_replace_a_sweep_s_results(
+        finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """OUT's sweep.json, results.json and results.md are replaced by another sweep only
+    with --overwrite (and then not if a run directory holds another configuration's run);
+    the same sweep again resumes (skips) and redraws without it."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(finished_run, out)
+    kept = ("sweep.json", "results.json", "results.md")
+    before = {n: (out / n).read_bytes() for n in kept}
+    other = _one_run_sweep(tmp_path / "other.toml", out, learning_rate=0.01)
+    refused = (f"asvnav: error: {out / 'sweep.json'}: holds another sweep, not this one: "
+               "refusing to overwrite its results (use --overwrite, or another --out)\n")
+    for extra in ([], ["--report-only"]):
+        assert cli_main(["sweep", str(other), "--no-progress", "--no-plots", *extra]) == 2
+        assert capsys.readouterr().err == refused
+    assert cli_main(["sweep", str(other), "--no-progress", "--no-plots", "--overwrite"]) == 2
+    run = out / "base" / "seed-1"
+    assert capsys.readouterr().err == (
+        f"asvnav: error: {run}: holds a run with another configuration (learning_rate 0.0001 "
+        "there, 0.01 here); use another output directory\n")
+    assert {n: (out / n).read_bytes() for n in kept} == before  # nothing written
+    # the same sweep: a rerun that skips the finished seed, and --report-only
+    same = _one_run_sweep(tmp_path / "same.toml", out)
+    for extra in ([], ["--report-only"]):
+        assert cli_main(["sweep", str(same), "--no-progress", "--no-plots", *extra]) == 0
+        assert capsys.readouterr().err == ""
+    assert (out / "sweep.json").read_bytes() == before["sweep.json"]
+    # a sweep of another name over the same runs is another sweep; --overwrite replaces
+    renamed = tmp_path / "renamed.toml"
+    renamed.write_text(same.read_text().replace('name = "one"', 'name = "two"'))
+    assert cli_main(["sweep", str(renamed), "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == refused
+    assert cli_main(["sweep", str(renamed), "--no-progress", "--no-plots", "--overwrite"]) == 0
+    assert json.loads((out / "sweep.json").read_text())["name"] == "two"
+    assert (out / "results.md").read_text().startswith("# sweep two")
+    # results without a sweep.json (another command's output, or an older sweep's)
+    (out / "sweep.json").unlink()
+    assert cli_main(["sweep", str(same), "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == (
+        f"asvnav: error: {out / 'results.json'} exists, with no sweep.json: refusing to "
+        "overwrite it (use --overwrite, or another --out)\n")
+    # a damaged sweep.json is not this sweep's either
+    (out / "sweep.json").write_text("[1, 2")
+    assert cli_main(["sweep", str(same), "--no-progress", "--no-plots"]) == 2
+    assert "sweep.json: holds no readable sweep (" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("seeds,want", [

@@ -956,6 +956,43 @@ def write_results(sweep: Sweep, plots: bool = True,
 # =====================================================================================
 
 
+#: The largest OUT/sweep.json read back (10,000 configurations: about 20 MB).
+MAX_RECORD_BYTES = 64 << 20
+
+
+def sweep_record(sweep: Sweep) -> dict[str, Any]:
+    """What OUT/sweep.json holds: the resolved sweep (name, configurations, seeds)."""
+    return {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds}
+
+
+def check_out(sweep: Sweep, overwrite: bool) -> None:
+    """Refuse (UserError) to write this sweep's sweep.json and table over another sweep's.
+
+    OUT may hold nothing of a sweep yet, or this same sweep (its sweep.json equal to this
+    one's: a rerun resumes and skips, and --report-only redraws). A sweep.json of another
+    sweep (or a damaged one), or results.json or results.md without a sweep.json, is
+    replaced only with `overwrite` (--overwrite). The run directories are never replaced:
+    one that holds another configuration's run is refused whatever (`check_run_config`)."""
+    if overwrite:
+        return
+    path = sweep.out / "sweep.json"
+    if os.path.lexists(path):
+        try:
+            same = read_json_object(path, MAX_RECORD_BYTES) == json.loads(json.dumps(
+                sweep_record(sweep)))
+            why = "another sweep"
+        except UserError as exc:
+            same, why = False, f"no readable sweep ({printable(exc, 200)})"
+        if not same:
+            raise UserError(f"{path}: holds {why}, not this one: refusing to overwrite its "
+                            "results (use --overwrite, or another --out)")
+        return
+    for name in ("results.json", "results.md"):
+        if os.path.lexists(sweep.out / name):
+            raise UserError(f"{sweep.out / name} exists, with no sweep.json: refusing to "
+                            "overwrite it (use --overwrite, or another --out)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `sweep` command."""
     from asvnav.cluster import check_address
@@ -979,6 +1016,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="do not train: rewrite the table and the curves from the run "
                    "directories")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace OUT's sweep.json, results.json and results.md when they are "
+                   "another sweep's (without it, that is refused before anything runs; the "
+                   "same sweep again resumes without it, and run directories are never "
+                   "replaced)")
     p.add_argument("--no-plots", action="store_true", help="no learning-curve PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_sweep)
@@ -994,13 +1036,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UserError(f"--until must be >= 1, got {args.until}")
     if sweep.out.exists() and not sweep.out.is_dir():
         raise UserError(f"{sweep.out}: exists and is not a directory")
+    # every check before anything is written: OUT holds no results or this sweep's, and
+    # no run directory holds another configuration's run
+    check_out(sweep, args.overwrite)
+    jobs = sweep.jobs(args.until)
+    for job in jobs:
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
     sweep.out.mkdir(parents=True, exist_ok=True)
     from asvnav.paths import write_bytes_atomic
 
-    write_bytes_atomic(sweep.out / "sweep.json", json.dumps(
-        {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds},
-        indent=1).encode())
-    jobs = sweep.jobs(args.until)
+    write_bytes_atomic(sweep.out / "sweep.json", json.dumps(sweep_record(sweep),
+                                                            indent=1).encode())
     n_cfg = len(sweep.configs)
     print(f"sweep {sweep.name}: {n_cfg} configuration{'s' * (n_cfg != 1)}, {len(jobs)} "
           f"seed runs -> {sweep.out}")
