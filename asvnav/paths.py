@@ -8,6 +8,7 @@ library only (a vessel host imports this too).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -251,3 +252,45 @@ def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
     except BaseException:
         os.close(fd)
         raise
+
+
+def check_kind(path: str | os.PathLike[str], is_kind: Any, link_why: str,
+               kind_why: str) -> bool:
+    """False if `path` does not exist; True if it is of the kind `is_kind` (a stat.S_IS*
+    test of its mode, not following a link). A symlink ("is a symlink; {link_why}"), any
+    other kind (kind_why) or an lstat error is a UserError naming the path."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; {link_why}")
+    if not is_kind(st.st_mode):
+        raise UserError(f"{path}: {kind_why}")
+    return True
+
+
+def open_run_file(path: str | os.PathLike[str], mode: int) -> int:
+    """A descriptor of the regular file `path` (a run's metrics.jsonl, its lock), created if
+    missing (never truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on
+    the descriptor. A symlink, FIFO, device or directory is a UserError."""
+    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+             | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
+               else exc.strerror or type(exc).__name__)
+        raise UserError(f"{path}: cannot open: {why}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
+                            "used)")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd

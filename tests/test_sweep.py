@@ -357,6 +357,48 @@ def test_a_seed_with_a_fifo_for_its_files_is_a_user_error(tmp_path) -> None:
         _record_task(job, 0, False)
 
 
+def test_a_seed_never_writes_through_a_symlink(tmp_path: Path) -> None:
+    """A symlink in place of a seed's metrics.jsonl (at its start or its restart), of the
+    driver's mark, of a gathered file or of checkpoints/ is refused or replaced, never
+    written through: the file it points at is unchanged."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import MARKER, SeedJob, _gather, _mark, _prepare, _record_task
+
+    outside = tmp_path / "outside"
+    outside.write_text("keep\n")
+    cfg = C.from_dict({**TINY, "seed": 0})
+    run = tmp_path / "run"
+    run.mkdir()
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run), sweep_id="s1")
+    (run / "metrics.jsonl").symlink_to(outside)
+    with pytest.raises(UserError) as info:
+        _record_task(job, 0, False)
+    assert str(info.value) == f"{run / 'metrics.jsonl'}: cannot open: is a symlink (never " \
+        "followed)"
+    C.save_json(cfg, run / "config.json")  # a run that died before its first checkpoint
+    with pytest.raises(UserError) as info:
+        _prepare(job, cfg)
+    assert str(info.value) == (f"{run / 'metrics.jsonl'}: is a symlink; a run's metrics "
+                               "file must be a regular file")
+    assert (run / "config.json").is_file()  # refused before anything was removed
+    (run / MARKER).symlink_to(outside)
+    _mark(run, "s1")
+    assert not (run / MARKER).is_symlink() and (run / MARKER).read_text() == "s1\n"
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "latest.pt").symlink_to(outside)
+    (run / "checkpoints" / "latest.pt.tmp").symlink_to(outside)
+    _gather(job, {"files": {"checkpoints/latest.pt": b"sent back"}})
+    assert (run / "checkpoints" / "latest.pt").read_bytes() == b"sent back"
+    assert not (run / "checkpoints" / "latest.pt").is_symlink()
+    (run / "checkpoints" / "latest.pt").unlink()
+    (run / "checkpoints").rename(tmp_path / "elsewhere")
+    (run / "checkpoints").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(UserError, match="checkpoints: is a symlink; a run's checkpoints"):
+        _gather(job, {"files": {"checkpoints/latest.pt": b"sent back"}})
+    assert not (tmp_path / "elsewhere" / "latest.pt").exists()
+    assert outside.read_text() == "keep\n"
+
+
 @settings(max_examples=60, deadline=None)
 @given(lines=st.lists(_METRIC_LINES | st.builds(
     lambda s: json.dumps({"step": s, "eval/success_rate": 0.5}),

@@ -47,6 +47,7 @@ import json
 import math
 import os
 import re
+import stat
 import threading
 import time
 import tomllib
@@ -60,7 +61,15 @@ from typing import Any
 
 from asvnav.cluster import number_attempt, task_line
 from asvnav.errors import UserError, printable
-from asvnav.paths import read_json_lines, read_json_object
+from asvnav.paths import (
+    FileRefused,
+    check_kind,
+    open_run_file,
+    read_json_lines,
+    read_json_object,
+    read_regular_file,
+    write_bytes_atomic,
+)
 from asvnav.training import config as C
 
 METRICS = "metrics.jsonl"
@@ -212,9 +221,12 @@ def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     if not check_run_config(run_dir, cfg):
         return False, 0
     if not (run_dir / LATEST).is_file():  # died before its first checkpoint: start over
+        metrics = run_dir / METRICS
+        check_kind(metrics, stat.S_ISREG, "a run's metrics file must be a regular file",
+                   "not a regular file")  # replaced below, never written through
+        keep = [r for r in _read_lines(metrics) if r.get("event") == "task"]
         cfg_path.unlink()
-        keep = [r for r in _read_lines(run_dir / METRICS) if r.get("event") == "task"]
-        (run_dir / METRICS).write_text("".join(json.dumps(r) + "\n" for r in keep))
+        write_bytes_atomic(metrics, "".join(json.dumps(r) + "\n" for r in keep).encode())
         return False, 0
     from asvnav.training.checkpoint import load_checkpoint
 
@@ -227,7 +239,8 @@ def _record_task(job: SeedJob, step: int, resume: bool) -> int:
     path = Path(job.run_dir) / METRICS
     row = number_attempt(_read_lines(path), task_line(
         job.sweep_id, job.executor, step=step, resume_from=step if resume else None))
-    with open(path, "a") as fh:
+    # never through a symlink, never blocking on a FIFO
+    with os.fdopen(open_run_file(path, os.O_WRONLY | os.O_APPEND), "a") as fh:
         fh.write(json.dumps(row) + "\n")
     return int(row["attempt"])
 
@@ -302,8 +315,7 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
     cfg = C.from_dict(job.config)
     # the driver marks the directory before sending the job: if this worker does not see
     # the mark, it shares no file system with the driver and must send the files back
-    marker = run_dir / MARKER
-    shared = marker.is_file() and marker.read_text().strip() == job.sweep_id
+    shared = _marked(run_dir, job.sweep_id)
     resume, step = _prepare(job, cfg)
     attempt = _record_task(job, step, resume)
     stop = threading.Event()
@@ -333,20 +345,40 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
     return res
 
 
+def _mark(run_dir: Path, sweep_id: str) -> None:
+    """Mark a run directory as this sweep invocation's, before its task is sent (the file
+    is replaced: never written through a symlink, never a FIFO opened)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(run_dir / MARKER, (sweep_id + "\n").encode())
+
+
+def _marked(run_dir: Path, sweep_id: str) -> bool:
+    """True if this worker sees the driver's mark (`_mark`): a shared file system. A mark
+    that is not a small regular file is no mark."""
+    try:
+        return read_regular_file(run_dir / MARKER, 256).decode(errors="replace").strip() \
+            == sweep_id
+    except FileRefused:
+        return False
+
+
 def _gather(job: SeedJob, res: dict[str, Any]) -> None:
-    """Write the files a task sent back into the driver's run directory."""
+    """Write the files a task sent back into the driver's run directory (each replaced
+    atomically, never written through a symlink; a checkpoints/ that is not a directory
+    of its own is a UserError)."""
     files = res.pop("files", None)
-    if not files:
+    if not isinstance(files, dict) or not files:
         return
     run_dir = Path(job.run_dir)
     for rel, data in files.items():
         if rel not in GATHERED or not isinstance(data, bytes):
             continue
         dst = run_dir / rel
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(dst)
+        if dst.parent != run_dir and not check_kind(
+                dst.parent, stat.S_ISDIR, "a run's checkpoints must be a directory of its own "
+                "(never followed)", "not a directory"):
+            dst.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(dst, data)
 
 
 # =====================================================================================
@@ -548,8 +580,7 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
         pending: dict[Any, int] = {}
         for k, job in enumerate(jobs):
             job.executor, job.board = "ray", board
-            Path(job.run_dir).mkdir(parents=True, exist_ok=True)
-            (Path(job.run_dir) / MARKER).write_text(job.sweep_id + "\n")
+            _mark(Path(job.run_dir), job.sweep_id)
             threads = int(job.config.get("threads", 1))
             ref = remote.options(num_cpus=threads, max_retries=RAY_RETRIES,
                                  retry_exceptions=False, name=f"train {job.label}").remote(job)
@@ -923,8 +954,6 @@ def format_markdown(sweep: Sweep, table: dict[str, Any]) -> str:
 def write_results(sweep: Sweep, plots: bool = True,
                   note: Callable[[str], None] = print) -> dict[str, Any]:
     """Write OUT/results.json, OUT/results.md and OUT/curves/<configuration>.png."""
-    from asvnav.paths import write_bytes_atomic
-
     table = results_table(sweep)
     for row in table.values():
         for run in row["runs"]:
@@ -1043,8 +1072,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for job in jobs:
         check_run_config(Path(job.run_dir), C.from_dict(job.config))
     sweep.out.mkdir(parents=True, exist_ok=True)
-    from asvnav.paths import write_bytes_atomic
-
     write_bytes_atomic(sweep.out / "sweep.json", json.dumps(sweep_record(sweep),
                                                             indent=1).encode())
     n_cfg = len(sweep.configs)

@@ -32,7 +32,6 @@ metrics.jsonl).
 from __future__ import annotations
 
 import copy
-import errno
 import json
 import logging
 import math
@@ -53,6 +52,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError, printable
+from asvnav.paths import check_kind as _check_kind
+from asvnav.paths import open_run_file as _open_run_file
 from asvnav.paths import read_json_lines, write_bytes_atomic
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
@@ -917,47 +918,6 @@ def _check_checkpoints_dir(path: Path) -> None:
     file is a UserError, before anything is trained."""
     _check_kind(path, stat.S_ISDIR, "a run's checkpoints must be a directory of its own "
                 "(never followed)", "not a directory")
-
-
-def _check_kind(path: Path, is_kind: Any, link_why: str, kind_why: str) -> bool:
-    """False if `path` does not exist; True if it is of the kind `is_kind` (a stat.S_IS*
-    test of its mode, not following a link). A symlink ("is a symlink; {link_why}"), any
-    other kind (kind_why) or an lstat error is a UserError naming the path."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        return False
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise UserError(f"{path}: is a symlink; {link_why}")
-    if not is_kind(st.st_mode):
-        raise UserError(f"{path}: {kind_why}")
-    return True
-
-
-def _open_run_file(path: Path, mode: int) -> int:
-    """A descriptor of the regular file `path` in a run directory, created if missing (never
-    truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on the descriptor.
-    A symlink, FIFO, device or directory is a UserError."""
-    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
-             | getattr(os, "O_CLOEXEC", 0))
-    try:
-        fd = os.open(path, flags, 0o666)
-    except OSError as exc:
-        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
-               else exc.strerror or type(exc).__name__)
-        raise UserError(f"{path}: cannot open: {why}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
-                            "used)")
-        os.set_blocking(fd, True)
-    except BaseException:
-        os.close(fd)
-        raise
-    return fd
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
