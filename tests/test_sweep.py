@@ -23,7 +23,7 @@ from asvnav.errors import UserError
 from asvnav.policies.evaluate import PolicySpec, evaluate, process_map
 from asvnav.sim.files import load_scenarios
 from asvnav.training.sweep import load_sweep, parse_seeds, parse_sweep, results_table
-from tests.ray_units import LedgerThatKills, times_ten, times_ten_once_killed
+from tests.ray_units import LedgerThatKills, exit_at_once, times_ten, times_ten_once_killed
 
 TINY = {"schedule": "1x0x0", "total_steps": 1200, "n_envs": 8, "learning_starts": 300,
         "eval_every": 600, "eval_per_stage": 2, "buffer_size": 10000, "log_every": 300,
@@ -121,6 +121,9 @@ seeds = [7]
     ("seeds = [1]\n\"a\\u001b[2J\" = 1", "unknown key(s) a\\x1b[2J (expected"),
     ("seeds = [1]\n[[configs]]\nname = 'a/b'", "not file-name-safe"),
     ("seeds = [1]\n[[configs]]\nname = 'a'\n[[configs]]\nname = 'a'", "two configurations"),
+    *[(f"seeds = [1]\n[[configs]]\nname = '{n}'", f"configuration name '{n}' is taken by the "
+       "sweep's own output (results.json, results.md, sweep.json, curves)")
+      for n in ("results.json", "Results.MD", "sweep.json", "curves")],
     ("seeds = [1\n", "not valid TOML"),
     ("seeds = [1]\n[grid]\n" + "\n".join(f"lr{i} = [1,2,3,4,5,6,7,8,9,10]" for i in range(5)),
      "at most"),
@@ -129,6 +132,33 @@ def test_sweep_file_errors(text: str, needle: str) -> None:
     with pytest.raises(UserError, match=None) as info:
         parse_sweep(text, "f.toml")
     assert needle in str(info.value), str(info.value)
+
+
+def test_a_sweep_of_too_many_seed_runs_is_refused_before_they_are_expanded() -> None:
+    """[[configs]] entries with seeds of their own are counted as they are read: a file of
+    100 entries of 10,000 seeds each (3 KB; 1 MiB holds 60,000) is one line, and no more
+    than two entries' seeds are ever held (all of them: a million ints, about 36 MB)."""
+    import tracemalloc
+
+    text = 'seeds = "0-9999"\n' + '[[configs]]\nseeds = "0-9999"\n' * 100
+    tracemalloc.start()
+    try:
+        with pytest.raises(UserError) as info:
+            parse_sweep(text, "f.toml")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20, peak
+    assert str(info.value) == ("f.toml: more than 10000 seed runs (configurations times "
+                               "seeds)")
+    # the limit itself still holds: 10,000 runs in two entries are a sweep
+    ok = parse_sweep('[[configs]]\nseeds = "0-4999"\n[[configs]]\nseeds = "1-5000"\n')
+    assert sum(len(v) for v in ok.seeds.values()) == 10_000
+    with pytest.raises(UserError, match="more than 10000 seed runs"):
+        parse_sweep('seeds = "0-4999"\n[grid]\ncvar = [1.0, 0.5, 0.25]\n')
+    with pytest.raises(UserError, match="more than 10000 configurations"):
+        parse_sweep('seeds = [1]\n[grid]\ncvar = [' + "1.0, " * 5000 + ']\n'
+                    + "[[configs]]\n" * 5001)
 
 
 def test_sweep_file_not_a_regular_file(tmp_path: Path) -> None:
@@ -327,6 +357,48 @@ def test_a_seed_with_a_fifo_for_its_files_is_a_user_error(tmp_path) -> None:
         _record_task(job, 0, False)
 
 
+def test_a_seed_never_writes_through_a_symlink(tmp_path: Path) -> None:
+    """A symlink in place of a seed's metrics.jsonl (at its start or its restart), of the
+    driver's mark, of a gathered file or of checkpoints/ is refused or replaced, never
+    written through: the file it points at is unchanged."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import MARKER, SeedJob, _gather, _mark, _prepare, _record_task
+
+    outside = tmp_path / "outside"
+    outside.write_text("keep\n")
+    cfg = C.from_dict({**TINY, "seed": 0})
+    run = tmp_path / "run"
+    run.mkdir()
+    job = SeedJob(name="", seed=0, config=C.to_dict(cfg), run_dir=str(run), sweep_id="s1")
+    (run / "metrics.jsonl").symlink_to(outside)
+    with pytest.raises(UserError) as info:
+        _record_task(job, 0, False)
+    assert str(info.value) == f"{run / 'metrics.jsonl'}: cannot open: is a symlink (never " \
+        "followed)"
+    C.save_json(cfg, run / "config.json")  # a run that died before its first checkpoint
+    with pytest.raises(UserError) as info:
+        _prepare(job, cfg)
+    assert str(info.value) == (f"{run / 'metrics.jsonl'}: is a symlink; a run's metrics "
+                               "file must be a regular file")
+    assert (run / "config.json").is_file()  # refused before anything was removed
+    (run / MARKER).symlink_to(outside)
+    _mark(run, "s1")
+    assert not (run / MARKER).is_symlink() and (run / MARKER).read_text() == "s1\n"
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "latest.pt").symlink_to(outside)
+    (run / "checkpoints" / "latest.pt.tmp").symlink_to(outside)
+    _gather(job, {"files": {"checkpoints/latest.pt": b"sent back"}})
+    assert (run / "checkpoints" / "latest.pt").read_bytes() == b"sent back"
+    assert not (run / "checkpoints" / "latest.pt").is_symlink()
+    (run / "checkpoints" / "latest.pt").unlink()
+    (run / "checkpoints").rename(tmp_path / "elsewhere")
+    (run / "checkpoints").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(UserError, match="checkpoints: is a symlink; a run's checkpoints"):
+        _gather(job, {"files": {"checkpoints/latest.pt": b"sent back"}})
+    assert not (tmp_path / "elsewhere" / "latest.pt").exists()
+    assert outside.read_text() == "keep\n"
+
+
 @settings(max_examples=60, deadline=None)
 @given(lines=st.lists(_METRIC_LINES | st.builds(
     lambda s: json.dumps({"step": s, "eval/success_rate": 0.5}),
@@ -353,6 +425,98 @@ def test_fuzz_resume_truncates_any_metrics_file(tmp_path_factory, lines, step) -
     _truncate_metrics(path, step)
     got = [json.loads(x) for x in path.read_text().splitlines()]
     assert got == want
+
+
+#: Records a damaged or hostile metrics.jsonl may hold: the keys the results and the
+#: progress read, with values of any type (null, text, NaN, inf, huge ints, nested).
+_RECORDS = st.dictionaries(
+    st.sampled_from(["step", "eval/success_rate", "eval/mean_return", "event", "retry",
+                     "charts/steps_per_s"]),
+    _values | st.sampled_from(["done", "task", float("inf"), float("-inf"), 1e308, -1e308,
+                               0.5, 300, 2**62, -1]), max_size=6)
+
+
+def _json_line(record: dict) -> str:
+    try:
+        return json.dumps(record)  # NaN and inf as Python writes them (NaN, Infinity)
+    except ValueError:  # an integer past Python's digit limit for str()
+        return "{}"
+
+
+@settings(max_examples=150, deadline=None)
+@given(records=st.lists(_RECORDS, max_size=8))
+def test_fuzz_results_and_progress_over_hostile_metrics(tmp_path_factory, records) -> None:
+    """The table (results.json, results.md), a run's summary, its state at a restart and
+    the progress bars over any metrics records: clean output (finite numbers or None,
+    JSON without NaN) or a UserError, never a TypeError or a ValueError."""
+    from asvnav.training.sweep import (
+        Sweep,
+        _Progress,
+        _Tail,
+        format_markdown,
+        seed_state,
+        summary_from_metrics,
+    )
+
+    out = tmp_path_factory.mktemp("hostile")
+    sweep = Sweep("h", out, configs={"c": {**TINY}}, seeds={"c": [1, 2]})
+    for s in (1, 2):
+        run = out / "c" / f"seed-{s}"
+        run.mkdir(parents=True)
+        (run / "metrics.jsonl").write_text("".join(_json_line(r) + "\n" for r in records))
+    summary = summary_from_metrics(out / "c" / "seed-1")
+    for key in ("eval_success_rate", "eval_mean_return", "best_success_rate"):
+        v = summary[key]
+        assert v is None or (type(v) is float and v == v and abs(v) != float("inf"))
+    assert type(summary["step"]) is int and summary["step"] >= 0
+    table = results_table(sweep)
+    json.dumps(table, allow_nan=False)
+    assert format_markdown(sweep, table).startswith("# sweep h")
+    step, done = seed_state(out / "c" / "seed-1", 600)
+    assert type(step) is int and isinstance(done, bool)
+    jobs = sweep.jobs()
+    view = _Progress(jobs, enabled=False)
+    try:
+        info = _Tail(out / "c" / "seed-1" / "metrics.jsonl", 600).poll()
+        view.update({jobs[0].label: info} if info is not None else {})
+        for record in records:  # a board (a Ray actor) that sends anything
+            view.update({jobs[1].label: {"step": record.get("step"),
+                                         "eval": record.get("eval/success_rate")}})
+            view.update({jobs[1].label: record})
+        view.finished(jobs[0], {**summary, "attempt": records[0].get("retry")
+                                if records else 1})
+    finally:
+        view.close()
+
+
+def test_a_table_over_mixed_evaluation_values(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Pinned by hand: null next to 0.5 (max() of them was a TypeError), text for a
+    success rate in the progress bar (format() was a ValueError), NaN and a huge int."""
+    from asvnav.training.sweep import Sweep, _Progress, summary_from_metrics, write_results
+
+    out = tmp_path / "out"
+    run = out / "c" / "seed-1"
+    run.mkdir(parents=True)
+    (run / "metrics.jsonl").write_text(
+        '{"step": 300, "eval/success_rate": null, "eval/mean_return": NaN}\n'
+        '{"step": 600, "eval/success_rate": 0.5, "eval/mean_return": ' + "9" * 400 + '}\n'
+        '{"step": "900", "eval/success_rate": 0.25, "eval/mean_return": -3}\n')
+    got = summary_from_metrics(run)
+    assert (got["step"], got["eval_success_rate"], got["best_success_rate"],
+            got["eval_mean_return"], got["ignored"]) == (600, 0.25, 0.5, -3.0, 4)
+    sweep = Sweep("h", out, configs={"c": {**TINY}}, seeds={"c": [1]})
+    notes: list[str] = []
+    table = write_results(sweep, plots=False, note=notes.append)
+    assert notes == [f"{run / 'metrics.jsonl'}: 4 value(s) that are not finite numbers (or "
+                     "not steps) ignored"]
+    assert table["c"]["best_success_rate"]["mean"] == 0.5
+    assert json.loads((out / "results.json").read_text())["configs"]["c"]["steps"] == {
+        "n": 1, "mean": 600, "sd": 0, "min": 600, "max": 600}
+    view = _Progress(sweep.jobs(), enabled=False)
+    view.update({"c/seed-1": {"step": 300, "eval": "0.5"}})
+    view.update({"c/seed-1": {"step": 300, "eval": {"x": 1}}})
+    view.close()
 
 
 # ------------------------------------------------------------------ the executor seam
@@ -462,7 +626,150 @@ def test_local_sweep_table_curves_and_rerun(tmp_path: Path,
     f2 = _write_sweep(tmp_path / "s2.toml", out, seeds="1", learning_rate=0.01,
                       total_steps=2400)
     assert cli_main(["sweep", str(f2), "--no-progress", "--no-plots"]) == 2
+    assert "holds another sweep, not this one" in capsys.readouterr().err
+    assert cli_main(["sweep", str(f2), "--no-progress", "--no-plots", "--overwrite"]) == 2
     assert "another configuration" in capsys.readouterr().err
+
+
+def _one_run_sweep(path: Path, out: Path, **extra: object) -> Path:
+    """A sweep file of one configuration ("base") and one seed (1), 300 steps."""
+    base = {**TINY, "total_steps": 300, "eval_every": 300, "learning_starts": 100, **extra}
+    path.write_text(f'name = "one"\nout = "{out}"\nseeds = [1]\n[base]\n{_toml(base)}\n')
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The output directory of a finished one-run sweep (`_one_run_sweep`); read only."""
+    tmp = tmp_path_factory.mktemp("finished")
+    out = tmp / "out"
+    assert cli_main(["sweep", str(_one_run_sweep(tmp / "s.toml", out)), "--no-progress",
+                     "--no-plots"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("change", [{"learning_rate": 0.01}, {"algo": "dqn"}])
+def test_a_finished_seed_of_another_configuration_is_not_skipped(
+        finished_run: Path, tmp_path: Path, change: dict,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A rerun whose configuration differs from a finished run's (the same total_steps,
+    so the run looks finished) is refused before anything runs: its old numbers are never
+    reported as the new configuration's (a sweep, --report-only, `train --seeds --ray`)."""
+    from asvnav.training.sweep import run_jobs
+
+    run = finished_run / "base" / "seed-1"
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    f = _one_run_sweep(tmp_path / "s.toml", finished_run, **change)
+    ((key, value),) = change.items()
+    old = json.loads((run / "config.json").read_text())[key]
+    want = (f"{run}: holds a run with another configuration ({key} {old!r} there, "
+            f"{value!r} here); use another output directory")
+    with pytest.raises(UserError) as info:
+        run_jobs(load_sweep(f).jobs(), progress=False, note=lambda msg: None)
+    assert str(info.value) == want
+    with pytest.raises(UserError) as info:
+        results_table(load_sweep(f))  # --report-only's table
+    assert str(info.value) == want
+    capsys.readouterr()
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    # the same configuration again is still a finished seed
+    same = load_sweep(_one_run_sweep(tmp_path / "same.toml", finished_run))
+    notes: list[str] = []
+    (res,) = run_jobs(same.jobs(), progress=False, note=notes.append)
+    assert res["skipped"] and res["step"] >= 300
+    assert notes == [f"base/seed-1: finished earlier ({res['step']} steps), not trained again"]
+
+
+def test_another_sweep_does_not_replace_a_sweep_s_results(
+        finished_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """OUT's sweep.json, results.json and results.md are replaced by another sweep only
+    with --overwrite (and then not if a run directory holds another configuration's run);
+    the same sweep again resumes (skips) and redraws without it."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(finished_run, out)
+    kept = ("sweep.json", "results.json", "results.md")
+    before = {n: (out / n).read_bytes() for n in kept}
+    other = _one_run_sweep(tmp_path / "other.toml", out, learning_rate=0.01)
+    refused = (f"asvnav: error: {out / 'sweep.json'}: holds another sweep, not this one: "
+               "refusing to overwrite its results (use --overwrite, or another --out)\n")
+    for extra in ([], ["--report-only"]):
+        assert cli_main(["sweep", str(other), "--no-progress", "--no-plots", *extra]) == 2
+        assert capsys.readouterr().err == refused
+    assert cli_main(["sweep", str(other), "--no-progress", "--no-plots", "--overwrite"]) == 2
+    run = out / "base" / "seed-1"
+    assert capsys.readouterr().err == (
+        f"asvnav: error: {run}: holds a run with another configuration (learning_rate 0.0001 "
+        "there, 0.01 here); use another output directory\n")
+    assert {n: (out / n).read_bytes() for n in kept} == before  # nothing written
+    # the same sweep: a rerun that skips the finished seed, and --report-only
+    same = _one_run_sweep(tmp_path / "same.toml", out)
+    for extra in ([], ["--report-only"]):
+        assert cli_main(["sweep", str(same), "--no-progress", "--no-plots", *extra]) == 0
+        assert capsys.readouterr().err == ""
+    assert (out / "sweep.json").read_bytes() == before["sweep.json"]
+    # a sweep of another name over the same runs is another sweep; --overwrite replaces
+    renamed = tmp_path / "renamed.toml"
+    renamed.write_text(same.read_text().replace('name = "one"', 'name = "two"'))
+    assert cli_main(["sweep", str(renamed), "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == refused
+    assert cli_main(["sweep", str(renamed), "--no-progress", "--no-plots", "--overwrite"]) == 0
+    assert json.loads((out / "sweep.json").read_text())["name"] == "two"
+    assert (out / "results.md").read_text().startswith("# sweep two")
+    # results without a sweep.json (another command's output, or an older sweep's)
+    (out / "sweep.json").unlink()
+    assert cli_main(["sweep", str(same), "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == (
+        f"asvnav: error: {out / 'results.json'} exists, with no sweep.json: refusing to "
+        "overwrite it (use --overwrite, or another --out)\n")
+    # a damaged sweep.json is not this sweep's either
+    (out / "sweep.json").write_text("[1, 2")
+    assert cli_main(["sweep", str(same), "--no-progress", "--no-plots"]) == 2
+    assert "sweep.json: holds no readable sweep (" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("seeds,want", [
+    ([1, 2], "x/seed-2: its worker process died (exit code 3) before it finished; finished "
+     "seeds are kept; run the same command again to resume the rest from their checkpoints"),
+    ([4, 1], "x/seed-4: its worker process died (killed by SIGKILL, perhaps for lack of "
+     "memory) before it finished; finished seeds are kept; run the same command again to "
+     "resume the rest from their checkpoints"),
+    ([1, 5], "seed 5 is bad"),
+])
+def test_a_procs_worker_that_dies_is_one_line_not_a_wait(tmp_path: Path, seeds: list[int],
+                                                         want: str) -> None:
+    """`--procs`: a worker process that dies (it ends itself, or is killed) is a one-line
+    error naming its seed (a process pool waited for its result for ever); a seed's own
+    error is raised as it is."""
+    from asvnav.training.sweep import SeedJob, _run_local
+    from tests.ray_units import fake_seed_or_death
+
+    jobs = [SeedJob("x", s, {**TINY, "seed": s}, str(tmp_path / f"seed-{s}")) for s in seeds]
+    with pytest.raises(UserError) as info:
+        _run_local(jobs, 2, False, fn=fake_seed_or_death)
+    assert type(info.value) is UserError and str(info.value) == want
+
+
+def test_train_seeds_procs_worker_that_dies_is_one_line(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """`train --seeds 1 2 --procs 2` whose workers die: one line naming a run, not a wait
+    for ever (the stand-in for the training is importable in the spawned processes)."""
+    import asvnav.training.commands as commands
+    from tests.ray_units import exit_in_training
+
+    monkeypatch.setattr(commands, "_train_one", exit_in_training)
+    assert cli_main(["train", "--seeds", "1", "2", "--procs", "2", "--out", str(tmp_path),
+                     "--schedule", "1x0x0", "--total-steps", "300", "--no-progress"]) == 2
+    got = capsys.readouterr()
+    runs = [line.removeprefix("run ") for line in got.out.splitlines()]
+    assert len(runs) == 2
+    first = got.err.removeprefix("asvnav: error: ").split(":")[0]
+    assert first in runs and got.err == (
+        f"asvnav: error: {first}: its worker process died (exit code 5) before it finished; "
+        "the other runs were stopped (a run with a checkpoint continues with --resume "
+        "RUN_DIR)\n")
 
 
 def test_plain_paths_never_import_ray(tmp_path: Path) -> None:
@@ -573,8 +880,88 @@ def test_ray_executor_equals_local_and_reports_task_errors(local_ray) -> None:  
     assert json.dumps(on_ray) == json.dumps(base)  # bit-identical, trajectories included
     assert sum(got) == 45 and sum(ex.tasks_per_node.values()) == 3
     assert ex.map(_fail_on_three, [1, 2]) == [10, 20]
-    with pytest.raises(UserError, match="job 3 is bad"):
+    with pytest.raises(UserError) as info:
         ex.map(_fail_on_three, [1, 3, 2])
+    assert type(info.value) is UserError and str(info.value) == "job 3 is bad"
+
+
+def test_a_ray_task_s_own_error_is_its_one_line(local_ray) -> None:  # noqa: ANN001
+    """A unit's UserError reaches the driver as that error, its message alone: not Ray's
+    RayTaskError, which is a UserError too but whose text is the worker's traceback."""
+    from asvnav.cluster import RayExecutor
+
+    with pytest.raises(UserError) as info:
+        RayExecutor().map(_fail_on_three, [3])
+    assert type(info.value) is UserError and str(info.value) == "job 3 is bad"
+
+
+def test_a_sweep_seed_s_own_error_on_ray_is_its_one_line(
+        local_ray, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+    """A seed whose task fails by itself on Ray (a damaged checkpoint) ends the sweep with
+    that task's one-line error, as the same seed does locally (no worker traceback)."""
+    from asvnav.training import config as C
+    from asvnav.training.sweep import _prepare
+
+    out = tmp_path / "out"
+    f = _one_run_sweep(tmp_path / "s.toml", out)
+    (job,) = load_sweep(f).jobs()
+    run = Path(job.run_dir)
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = C.from_dict(job.config)
+    C.save_json(cfg, run / "config.json")
+    (run / "checkpoints" / "latest.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError) as local:
+        _prepare(job, cfg)
+    msg = str(local.value)
+    assert "\n" not in msg and "latest.pt" in msg
+    assert cli_main(["sweep", str(f), "--ray", "local", "--no-progress", "--no-plots"]) == 2
+    assert capsys.readouterr().err == f"asvnav: error: {msg}\n"
+
+
+def test_a_ray_unit_whose_worker_keeps_dying_is_one_line(local_ray) -> None:  # noqa: ANN001
+    """A unit whose worker dies on its every attempt (none here: max_retries=0) ends the
+    call with one line naming the unit, not Ray's WorkerCrashedError."""
+    from asvnav.cluster import RayExecutor
+
+    with pytest.raises(UserError) as info:
+        RayExecutor(max_retries=0).map(exit_at_once, [7])
+    assert type(info.value) is UserError and str(info.value) == (
+        "Ray task 0 of call 0: its worker or node died, and Ray gave up on it after at most "
+        "0 retries (WorkerCrashedError: The worker died unexpectedly while executing this "
+        "task. Check python-core-worker-*.log files for more information.)")
+
+
+def test_task_failure_of_a_worker_that_kept_dying_is_one_line() -> None:
+    """Ray's errors for a task whose worker or node died after its retries become one
+    line naming the task; a task's own UserError is unwrapped; anything else is kept."""
+    import ray.exceptions as rx
+
+    from asvnav.cluster import task_failure
+
+    def wrapped(cause: BaseException) -> BaseException:
+        tb = f"Traceback (most recent call last):\n  File \"x.py\", line 1\n{cause!r}"
+        return rx.RayTaskError("f", tb, cause, proctitle="ray::f", pid=1,
+                               ip="127.0.0.1").as_instanceof_cause()
+
+    own = wrapped(UserError("job 3 is bad"))
+    assert isinstance(own, UserError) and "x.py" in str(own)  # what used to print
+    got = task_failure(own, "cfg/seed-3", 3)
+    assert type(got) is UserError and str(got) == "job 3 is bad"
+    for exc, first in ((rx.WorkerCrashedError(), "The worker died unexpectedly while "
+                        "executing this task. Check python-core-worker-*.log files for more "
+                        "information."),
+                       (rx.NodeDiedError("node 1 died\n\x1b[2Jdetails"), "node 1 died"),
+                       (rx.OutOfMemoryError("\nTask was killed: low memory\nMore"),
+                        "Task was killed: low memory"),
+                       (rx.LocalRayletDiedError(), "The task's local raylet died. Check "
+                        "raylet.out for more information.")):
+        got = task_failure(exc, "cfg/seed-3", 3, hint="run it again")
+        assert type(got) is UserError
+        assert str(got) == (f"cfg/seed-3: its worker or node died, and Ray gave up on it "
+                            f"after at most 3 retries ({type(exc).__name__}: {first}); run "
+                            "it again")
+    for other in (ValueError("bug"), wrapped(ValueError("bug")), rx.RaySystemError("x")):
+        assert task_failure(other, "t", 3) is other
 
 
 def test_a_start_killed_before_it_was_noted_is_still_a_retry(
@@ -676,6 +1063,40 @@ def test_check_address() -> None:
     for bad in ("", "head", "127.0.0.1", "x y:1", "a:b"):
         with pytest.raises(argparse.ArgumentTypeError):
             check_address(bad)
+
+
+@pytest.mark.parametrize("address,port", [("head:0", 0), ("head:65536", 65536),
+                                          ("ray://head:99999", 99999), ("[::1]:00000", 0),
+                                          ("10.0.0.1:70000", 70000)])
+def test_check_address_refuses_ports_outside_1_to_65535(address: str, port: int) -> None:
+    import argparse
+
+    from asvnav.cluster import check_address
+
+    with pytest.raises(argparse.ArgumentTypeError) as info:
+        check_address(address)
+    assert str(info.value) == f"{address!r}: port {port} is not a TCP port (1..65535)"
+    for ok in ("head:1", "head:65535", "ray://head:00080"):
+        assert check_address(ok) == ok
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(st.sampled_from("ab.:[]-19065 \x1b\n/"), max_size=20) | st.builds(
+    lambda host, port: f"{host}:{port}", st.sampled_from(["head", "ray://h", "[::1]", "1.2"]),
+    st.integers(0, 10**6)))
+def test_fuzz_check_address(text: str) -> None:
+    """An address is local, auto or HOST:PORT with a port in 1..65535; anything else is
+    argparse's one-line error, printable."""
+    import argparse
+
+    from asvnav.cluster import check_address
+
+    try:
+        got = check_address(text)
+    except argparse.ArgumentTypeError as exc:
+        assert str(exc).isprintable()
+        return
+    assert got in ("local", "auto") or 1 <= int(got.rpartition(":")[2]) <= 65535
 
 
 # slow: 212 s on a loaded 2-core machine (the whole experiment twice, then each seed alone);
