@@ -300,6 +300,7 @@ def open_run_file(path: str | os.PathLike[str], mode: int) -> int:
         fd = os.open(path, flags, 0o666)
     except OSError as exc:
         why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
+               else "not a regular file (a FIFO with no reader)" if exc.errno == errno.ENXIO
                else exc.strerror or type(exc).__name__)
         raise UserError(f"{path}: cannot open: {why}") from None
     try:

@@ -140,3 +140,34 @@ def test_child_env_names_this_process_only_from_the_main_thread(monkeypatch):
         t.start()
         t.join()
         assert seen[-1] is not None and lifeline.ENV not in seen[-1]
+
+
+def test_a_childs_log_is_never_written_through_a_planted_link_nor_read_whole(tmp_path: Path):
+    """VesselFleet's logs: a symlink planted at <log_dir>/<name>.log is refused (its target
+    is not truncated), a FIFO there does not block, and log_tail reads only the end."""
+    import pytest
+
+    from asvnav.errors import UserError
+    from asvnav.sim_bridge.processes import TAIL_BYTES, VesselFleet
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    (logs / "a.log").symlink_to(victim)
+    os.mkfifo(logs / "b.log")
+    quiet = [sys.executable, "-c", "pass"]
+    with VesselFleet(logs) as fleet:
+        with pytest.raises(UserError, match="symlink"):
+            fleet.start("a", quiet)
+        with pytest.raises(UserError, match="not a regular file"):
+            fleet.start("b", quiet)
+        assert fleet.procs == {}
+        text = "x" * (TAIL_BYTES * 4) + "\nlast line\n"
+        proc = fleet.start("c", [sys.executable, "-c", f"print({text!r}, end='')"])
+        assert proc.wait(60) == 0
+        assert fleet.log_tail("c", 1) == "last line"
+        (logs / "c.log").unlink()
+        os.mkfifo(logs / "c.log")  # the log replaced by a FIFO: no tail, and no wait
+        assert fleet.log_tail("c") == ""
+    assert victim.read_text() == "keep me"

@@ -14,6 +14,7 @@ import logging
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -24,6 +25,7 @@ from types import TracebackType
 from typing import IO
 
 from asvnav import lifeline
+from asvnav.paths import open_run_file
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,8 @@ def vessel_command(vessel: int, run: str, policy: str, connect: Sequence[str] = 
 
 
 _DEFERRED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: Most bytes of a child's log that `log_tail` reads (from its end).
+TAIL_BYTES = 64 * 1024
 
 
 @contextlib.contextmanager
@@ -91,7 +95,9 @@ class VesselFleet:
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             path = self.log_dir / f"{name}.log"
-            fh = open(path, "wb")  # noqa: SIM115 - the child keeps it; closed below
+            fd = open_run_file(path, os.O_WRONLY)  # never through a planted symlink or FIFO
+            os.ftruncate(fd, 0)
+            fh = os.fdopen(fd, "wb")  # the child keeps it; closed below
             self._logs[name] = path
             out = fh
         with _signals_deferred():  # a Ctrl-C now must not orphan an unregistered child
@@ -111,11 +117,26 @@ class VesselFleet:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
     def log_tail(self, name: str, lines: int = 8) -> str:
-        """The last lines of child `name`'s output ('' if not logged)."""
+        """The last lines of child `name`'s output, from at most its last `TAIL_BYTES`
+        ('' if not logged, or if the log is no longer a regular file of its own)."""
         path = self._logs.get(name)
-        if path is None or not path.exists():
+        if path is None:
             return ""
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+        flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | os.O_CLOEXEC
+        try:
+            fd = os.open(path, flags)
+        except OSError:
+            return ""
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                return ""
+            data = os.pread(fd, TAIL_BYTES, max(0, st.st_size - TAIL_BYTES))
+        except OSError:
+            return ""
+        finally:
+            os.close(fd)
+        return "\n".join(data.decode(errors="replace").splitlines()[-lines:])
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         """Send `sig` to child `name`'s process group."""
