@@ -163,8 +163,8 @@ def test_a_childs_log_is_never_written_through_a_planted_link_nor_read_whole(tmp
         with pytest.raises(UserError, match="not a regular file"):
             fleet.start("b", quiet)
         assert fleet.procs == {}
-        text = "x" * (TAIL_BYTES * 4) + "\nlast line\n"
-        proc = fleet.start("c", [sys.executable, "-c", f"print({text!r}, end='')"])
+        proc = fleet.start("c", [sys.executable, "-c",
+                                 f"print('x' * {TAIL_BYTES * 4}); print('last line')"])
         assert proc.wait(60) == 0
         assert fleet.log_tail("c", 1) == "last line"
         (logs / "c.log").unlink()
