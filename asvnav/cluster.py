@@ -361,8 +361,8 @@ def _info(ray: Any, address: str) -> ClusterInfo:
 
 
 #: Ray's errors for a task whose worker or node died (after its retries), by name.
-WORKER_DIED = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError",
-               "LocalRayletDiedError")
+#: (Not LocalRayletDiedError: the driver's own raylet is gone, so the cluster is lost.)
+WORKER_DIED = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError")
 
 
 def task_failure(exc: BaseException, what: str, retries: int, hint: str = "") -> BaseException:
@@ -392,9 +392,10 @@ def head_lost(exc: BaseException) -> bool:
     own failure)."""
     ray = import_ray()
     lost: tuple[type, ...] = (ray.exceptions.RaySystemError, ConnectionError)
-    rpc = getattr(ray.exceptions, "RpcError", None)
-    if rpc is not None:
-        lost = (*lost, rpc)
+    for name in ("RpcError", "LocalRayletDiedError"):  # the driver's own raylet: gone too
+        kind = getattr(ray.exceptions, name, None)
+        if isinstance(kind, type):
+            lost = (*lost, kind)
     return isinstance(exc, lost) and not isinstance(exc, ray.exceptions.RayTaskError)
 
 

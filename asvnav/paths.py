@@ -10,11 +10,12 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import math
 import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -159,6 +160,27 @@ def json_depth(value: Any, limit: int) -> int:
     return deepest
 
 
+#: Steps past this are not a step of a run (a run's metrics read back as hostile).
+MAX_STEP = 2**62
+
+
+def json_finite(value: Any) -> float | None:
+    """`value` as a float if it is a finite number (not a bool), else None: a value read
+    back from JSON lines is hostile (null, text, NaN, an integer past float64, nested)."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        try:
+            f = float(value)
+        except OverflowError:
+            return None
+        return f if math.isfinite(f) else None
+    return None
+
+
+def json_step(value: Any) -> int | None:
+    """`value` if it is a step (an int in 0..MAX_STEP, not a bool), else None."""
+    return value if type(value) is int and 0 <= value < MAX_STEP else None
+
+
 #: Largest JSON-lines file of a run read back (metrics.jsonl of a 6M-step run: a few MB).
 MAX_JSONL_BYTES = 512 << 20
 
@@ -272,7 +294,7 @@ def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
         raise
 
 
-def check_kind(path: str | os.PathLike[str], is_kind: Any, link_why: str,
+def check_kind(path: str | os.PathLike[str], is_kind: Callable[[int], bool], link_why: str,
                kind_why: str) -> bool:
     """False if `path` does not exist; True if it is of the kind `is_kind` (a stat.S_IS*
     test of its mode, not following a link). A symlink ("is a symlink; {link_why}"), any

@@ -159,7 +159,8 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
 
 def _load_file(path: str) -> zenoh.Config:
     """The JSON5 config file at `path`, read once through one checked descriptor (a FIFO
-    swapped in after a check cannot block the read); relative TLS paths made absolute."""
+    swapped in after a check cannot block the read; a YAML file, which Zenoh reads only
+    by path, is checked the same way first); relative TLS paths made absolute."""
     import zenoh
 
     try:
@@ -169,7 +170,11 @@ def _load_file(path: str) -> zenoh.Config:
     except FileRefused as exc:
         raise UserError(f"Zenoh config file {path} refused: {exc}") from None
     try:
-        config = zenoh.Config.from_json5(data.decode("utf-8"))
+        text = data.decode("utf-8")
+        if path.lower().endswith((".yaml", ".yml")):  # Zenoh reads YAML only from a file
+            config = zenoh.Config.from_file(path)
+        else:
+            config = zenoh.Config.from_json5(text)
     except UnicodeDecodeError:
         raise UserError(f"invalid Zenoh config file {path}: not UTF-8 text") from None
     except zenoh.ZError as exc:

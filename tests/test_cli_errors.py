@@ -230,6 +230,18 @@ def test_bad_zenoh_config_file_is_one_line(tmp_path, capsys, text, message):
     assert err.strip().isprintable(), err
 
 
+def test_a_yaml_zenoh_config_file_still_loads(tmp_path):
+    """Zenoh reads YAML only by path: a .yaml file is checked, then given to Zenoh."""
+    from asvnav.zenoh_session import build_config
+
+    cfg = tmp_path / "z.yaml"
+    cfg.write_text("mode: client\n")
+    assert json.loads(build_config(cfg).get_json("mode")) == "client"
+    os.mkfifo(tmp_path / "f.yml")
+    with pytest.raises(UserError, match="refused: not a regular file"):
+        build_config(tmp_path / "f.yml")
+
+
 @pytest.mark.parametrize("kind", ["fifo", "dir", "big"])
 def test_a_zenoh_certificate_path_that_is_no_regular_file_is_one_line(tmp_path, capsys, kind):
     """Zenoh opens the TLS files itself, by path: a FIFO there would block it."""

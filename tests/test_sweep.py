@@ -709,6 +709,10 @@ def test_another_sweep_does_not_replace_a_sweep_s_results(
         assert cli_main(["sweep", str(same), "--no-progress", "--no-plots", *extra]) == 0
         assert capsys.readouterr().err == ""
     assert (out / "sweep.json").read_bytes() == before["sweep.json"]
+    # other runtime settings (a resume on another machine) are the same sweep too
+    threads = _one_run_sweep(tmp_path / "threads.toml", out, threads=2)
+    assert cli_main(["sweep", str(threads), "--no-progress", "--no-plots"]) == 0
+    assert capsys.readouterr().err == ""
     # a sweep of another name over the same runs is another sweep; --overwrite replaces
     renamed = tmp_path / "renamed.toml"
     renamed.write_text(same.read_text().replace('name = "one"', 'name = "two"'))
@@ -936,7 +940,7 @@ def test_task_failure_of_a_worker_that_kept_dying_is_one_line() -> None:
     line naming the task; a task's own UserError is unwrapped; anything else is kept."""
     import ray.exceptions as rx
 
-    from asvnav.cluster import task_failure
+    from asvnav.cluster import head_lost, task_failure
 
     def wrapped(cause: BaseException) -> BaseException:
         tb = f"Traceback (most recent call last):\n  File \"x.py\", line 1\n{cause!r}"
@@ -952,16 +956,17 @@ def test_task_failure_of_a_worker_that_kept_dying_is_one_line() -> None:
                         "information."),
                        (rx.NodeDiedError("node 1 died\n\x1b[2Jdetails"), "node 1 died"),
                        (rx.OutOfMemoryError("\nTask was killed: low memory\nMore"),
-                        "Task was killed: low memory"),
-                       (rx.LocalRayletDiedError(), "The task's local raylet died. Check "
-                        "raylet.out for more information.")):
+                        "Task was killed: low memory")):
         got = task_failure(exc, "cfg/seed-3", 3, hint="run it again")
         assert type(got) is UserError
         assert str(got) == (f"cfg/seed-3: its worker or node died, and Ray gave up on it "
                             f"after at most 3 retries ({type(exc).__name__}: {first}); run "
                             "it again")
-    for other in (ValueError("bug"), wrapped(ValueError("bug")), rx.RaySystemError("x")):
+    for other in (ValueError("bug"), wrapped(ValueError("bug")), rx.RaySystemError("x"),
+                  rx.LocalRayletDiedError()):
         assert task_failure(other, "t", 3) is other
+    # the driver's own raylet gone is a lost cluster (exit code 3), not a task's death
+    assert head_lost(rx.LocalRayletDiedError()) and not head_lost(rx.WorkerCrashedError())
 
 
 def test_a_start_killed_before_it_was_noted_is_still_a_retry(

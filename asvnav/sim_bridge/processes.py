@@ -96,8 +96,12 @@ class VesselFleet:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             path = self.log_dir / f"{name}.log"
             fd = open_run_file(path, os.O_WRONLY)  # never through a planted symlink or FIFO
-            os.ftruncate(fd, 0)
             fh = os.fdopen(fd, "wb")  # the child keeps it; closed below
+            try:
+                fh.truncate(0)
+            except BaseException:
+                fh.close()
+                raise
             self._logs[name] = path
             out = fh
         with _signals_deferred():  # a Ctrl-C now must not orphan an unregistered child

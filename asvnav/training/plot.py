@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from asvnav.errors import UserError
-from asvnav.paths import atomic_path, read_json_lines, read_json_object
+from asvnav.paths import atomic_path, json_finite, json_step, read_json_lines, read_json_object
 from asvnav.training.config import resolve_schedule
 
 COLORS = {"iqn": "tab:blue", "dqn": "tab:orange"}
@@ -68,8 +68,8 @@ def load_run(path: str | Path) -> RunCurves:
     for _, row in read_json_lines(path / "metrics.jsonl", MAX_METRICS_BYTES):
         if METRICS[0][0] not in row:
             continue
-        step = row.get("step")
-        if type(step) is int and 0 <= step < 2**62:
+        step = json_step(row.get("step"))
+        if step is not None:
             rows[step] = row  # a repeated step (resume): the last wins
     if not rows:
         raise UserError(f"{path}: metrics.jsonl has no evaluation lines yet")
@@ -79,12 +79,9 @@ def load_run(path: str | Path) -> RunCurves:
 
 
 def _num(v: object) -> float:
-    if isinstance(v, int | float) and not isinstance(v, bool):
-        try:
-            return float(v)
-        except OverflowError:  # an integer past float64
-            return math.nan
-    return math.nan
+    """`v` as a float; NaN for what is not a finite number."""
+    f = json_finite(v)
+    return math.nan if f is None else f
 
 
 def aggregate(runs: Sequence[RunCurves], metric: str

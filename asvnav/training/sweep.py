@@ -64,6 +64,8 @@ from asvnav.errors import UserError, printable
 from asvnav.paths import (
     FileRefused,
     check_kind,
+    json_finite,
+    json_step,
     open_run_file,
     read_json_lines,
     read_json_object,
@@ -171,27 +173,6 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
     return [row for _, row in read_json_lines(path)]
 
 
-#: Steps past this are not a step of a run (as in asvnav.training.plot).
-MAX_STEP = 2**62
-
-
-def _finite(value: Any) -> float | None:
-    """`value` as a float if it is a finite number (not a bool), else None: a metrics line
-    is read as hostile (null, text, NaN, an integer past float64, a nested value)."""
-    if isinstance(value, int | float) and not isinstance(value, bool):
-        try:
-            f = float(value)
-        except OverflowError:
-            return None
-        return f if math.isfinite(f) else None
-    return None
-
-
-def _step(value: Any) -> int | None:
-    """`value` if it is a step (an int in 0..MAX_STEP, not a bool), else None."""
-    return value if type(value) is int and 0 <= value < MAX_STEP else None
-
-
 def check_run_config(run_dir: Path, cfg: C.TrainConfig) -> bool:
     """False if `run_dir` holds no config.json; True if it holds a run of `cfg` (the same
     learning settings). Raises UserError if it holds another configuration's run: its
@@ -275,12 +256,12 @@ class _Tail:
                 continue
             if not isinstance(row, dict):
                 continue
-            if (step := _step(row.get("step"))) is not None:
+            if (step := json_step(row.get("step"))) is not None:
                 self.info["step"] = step
             if "eval/success_rate" in row:  # a damaged value: no value, not a crash
-                self.info["eval"] = _finite(row["eval/success_rate"])
+                self.info["eval"] = json_finite(row["eval/success_rate"])
             if "charts/steps_per_s" in row:
-                self.info["sps"] = _finite(row["charts/steps_per_s"])
+                self.info["sps"] = json_finite(row["charts/steps_per_s"])
         return dict(self.info)
 
 
@@ -389,7 +370,7 @@ def _gather(job: SeedJob, res: dict[str, Any]) -> None:
 def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
     """(last step on record, finished) of a run directory, from its metrics.jsonl."""
     rows = _read_lines(run_dir / METRICS)
-    step = max((s for r in rows if (s := _step(r.get("step"))) is not None), default=0)
+    step = max((s for r in rows if (s := json_step(r.get("step"))) is not None), default=0)
     done = any(r.get("event") == "done" for r in rows) and (run_dir / LATEST).is_file()
     return step, done and step >= total_steps
 
@@ -485,7 +466,7 @@ def run_in_processes(fn: Callable[[Any], Any], jobs: Sequence[Any], procs: int,
                 running[k] = (proc, recv)
             ready = wait([conn for _, conn in running.values()], timeout=1.0)
             for k in [k for k, (_, conn) in running.items() if conn in ready]:
-                proc, conn = running.pop(k)
+                proc, conn = running[k]  # stays listed until it has ended (see finally)
                 try:
                     status, value = conn.recv()
                 except EOFError:
@@ -496,9 +477,9 @@ def run_in_processes(fn: Callable[[Any], Any], jobs: Sequence[Any], procs: int,
                 except Exception as exc:  # noqa: BLE001 (a result that cannot be rebuilt)
                     raise UserError(f"{labels[k]}: its worker process sent a result that "
                                     f"cannot be read ({type(exc).__name__})") from None
-                finally:
-                    conn.close()
-                proc.join()
+                _end(proc, 30)  # it has sent its result: it returns at once
+                conn.close()
+                del running[k]
                 if status != "ok":
                     raise value
                 results[k] = value
@@ -510,12 +491,20 @@ def run_in_processes(fn: Callable[[Any], Any], jobs: Sequence[Any], procs: int,
         for proc, _ in running.values():
             proc.terminate()
         for proc, conn in running.values():
-            proc.join(10)
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
+            _end(proc, 10)
             conn.close()
     return results
+
+
+def _end(proc: Any, timeout: float) -> None:
+    """Wait up to `timeout` s for process `proc` to end, then SIGTERM it, then SIGKILL it."""
+    proc.join(timeout)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(5)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
 
 
 def _in_process(fn: Callable[[Any], Any], job: Any, conn: Any) -> None:
@@ -533,8 +522,9 @@ def _in_process(fn: Callable[[Any], Any], job: Any, conn: Any) -> None:
     try:
         conn.send(out)
     except Exception as exc:  # noqa: BLE001 (a result or exception that cannot be pickled)
-        conn.send(("error", RuntimeError(f"{out[0]}: cannot send it to the driver "
-                                         f"({type(exc).__name__}: {exc})")))
+        what = "the result" if out[0] == "ok" else f"its {type(out[1]).__name__}"
+        conn.send(("error", RuntimeError(f"the worker process cannot send {what} to the "
+                                         f"driver ({type(exc).__name__}: {exc})")))
     conn.close()
 
 
@@ -657,14 +647,14 @@ class _Progress:
             if label not in self.seen:  # the seed's task started: its rate counts from now
                 self.seen[label] = 1
                 bar.reset(total=self.stop_at[label])
-            got = _step(info.get("step"))
+            got = json_step(info.get("step"))
             step = min(bar.n if got is None else got, self.stop_at[label])
             delta = step - bar.n
             if delta:  # a retry that resumed from an earlier checkpoint goes back too
                 bar.update(delta)
                 self.overall.update(delta)
             post = {}
-            if (rate := _finite(info.get("eval"))) is not None:
+            if (rate := json_finite(info.get("eval"))) is not None:
                 post["eval"] = f"{rate:.2f}"
             bar.set_postfix(post, refresh=False)
         self.overall.set_postfix({"done": f"{self.done}/{len(self.bars)}"}, refresh=False)
@@ -673,12 +663,12 @@ class _Progress:
 
     def finished(self, job: SeedJob, res: dict[str, Any]) -> None:
         self.done += 1
-        sr = _finite(res.get("eval_success_rate"))
-        step = _step(res.get("step"))
+        sr = json_finite(res.get("eval_success_rate"))
+        step = json_step(res.get("step"))
         msg = (f"{job.label}: step {'?' if step is None else format(step, ',')}, "
                f"{'finished' if res.get('finished') else 'stopped'}, last eval success "
                f"{'-' if sr is None else format(sr, '.3f')}"
-               f"{', after a retry' if (_step(res.get('attempt')) or 1) > 1 else ''}")
+               f"{', after a retry' if (json_step(res.get('attempt')) or 1) > 1 else ''}")
         if self.enabled:
             self.overall.write(msg)
         else:
@@ -871,21 +861,21 @@ def summary_from_metrics(run_dir: Path) -> dict[str, Any]:
     """A run's result from its metrics.jsonl: steps, last and best evaluation, retries.
 
     Every value is read as hostile: one that is not a finite number (a step: an int in
-    0..MAX_STEP) counts as missing and is counted in `ignored` (the last evaluation's
-    success rate is then None, not an earlier one's)."""
+    0..paths.MAX_STEP) counts as missing and is counted in `ignored` (the last
+    evaluation's success rate is then None, not an earlier one's)."""
     rows = _read_lines(run_dir / METRICS)
     evals = [r for r in rows if "eval/success_rate" in r]
     tasks = [r for r in rows if r.get("event") == "task"]
     last = evals[-1] if evals else {}
-    steps = [_step(r["step"]) for r in rows if "step" in r]
-    rates = [_finite(r["eval/success_rate"]) for r in evals]
-    returns = [_finite(r["eval/mean_return"]) for r in evals if "eval/mean_return" in r]
+    steps = [json_step(r["step"]) for r in rows if "step" in r]
+    rates = [json_finite(r["eval/success_rate"]) for r in evals]
+    returns = [json_finite(r["eval/mean_return"]) for r in evals if "eval/mean_return" in r]
     return {
         "run_dir": str(run_dir),
         "step": max((s for s in steps if s is not None), default=0),
         "finished": any(r.get("event") == "done" for r in rows),
-        "eval_success_rate": _finite(last.get("eval/success_rate")),
-        "eval_mean_return": _finite(last.get("eval/mean_return")),
+        "eval_success_rate": json_finite(last.get("eval/success_rate")),
+        "eval_mean_return": json_finite(last.get("eval/mean_return")),
         "best_success_rate": max((v for v in rates if v is not None), default=None),
         "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry") is True),
         "ignored": sum(v is None for v in (*steps, *rates, *returns)),
@@ -895,7 +885,7 @@ def summary_from_metrics(run_dir: Path) -> dict[str, Any]:
 def _spread(values: list[Any]) -> dict[str, float | int | None]:
     """n, mean, sample sd, min and max of the finite numbers among `values` (sd None if
     it is past float64)."""
-    vals = [v for v in values if _finite(v) is not None]  # ints stay ints
+    vals = [v for v in values if json_finite(v) is not None]  # ints stay ints
     if not vals:
         return {"n": 0, "mean": None, "sd": None, "min": None, "max": None}
     n = len(vals)
@@ -994,11 +984,27 @@ def sweep_record(sweep: Sweep) -> dict[str, Any]:
     return {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds}
 
 
+def _same_sweep(record: dict[str, Any], sweep: Sweep) -> bool:
+    """True if a sweep.json `record` is of `sweep`: the same name and configurations, with
+    the same learning settings (runtime settings such as threads, and the seeds, may
+    differ: a seed added, or a resume on another machine, is the same sweep)."""
+    configs = record.get("configs")
+    if record.get("name") != sweep.name or not isinstance(configs, dict) \
+            or set(configs) != set(sweep.configs):
+        return False
+    try:
+        return all(isinstance(configs[k], dict)
+                   and C.learning_dict(configs[k]) == C.learning_dict(v)
+                   for k, v in json.loads(json.dumps(sweep.configs)).items())
+    except (TypeError, ValueError):
+        return False
+
+
 def check_out(sweep: Sweep, overwrite: bool) -> None:
     """Refuse (UserError) to write this sweep's sweep.json and table over another sweep's.
 
-    OUT may hold nothing of a sweep yet, or this same sweep (its sweep.json equal to this
-    one's: a rerun resumes and skips, and --report-only redraws). A sweep.json of another
+    OUT may hold nothing of a sweep yet, or this same sweep (`_same_sweep`: a rerun resumes
+    and skips, and --report-only redraws). A sweep.json of another
     sweep (or a damaged one), or results.json or results.md without a sweep.json, is
     replaced only with `overwrite` (--overwrite). The run directories are never replaced:
     one that holds another configuration's run is refused whatever (`check_run_config`)."""
@@ -1007,8 +1013,7 @@ def check_out(sweep: Sweep, overwrite: bool) -> None:
     path = sweep.out / "sweep.json"
     if os.path.lexists(path):
         try:
-            same = read_json_object(path, MAX_RECORD_BYTES) == json.loads(json.dumps(
-                sweep_record(sweep)))
+            same = _same_sweep(read_json_object(path, MAX_RECORD_BYTES), sweep)
             why = "another sweep"
         except UserError as exc:
             same, why = False, f"no readable sweep ({printable(exc, 200)})"
