@@ -490,3 +490,74 @@ def test_text_from_the_network_is_printed_escaped(fleet_env):
     assert f"vessel {v}: refused: {escaped}" in outs["reload"].stdout
     assert "episode_end" in outs["watch"].stdout and outs["watch"].returncode == 0
     wait_presence(fleet_env, v, False)
+
+
+class _Sub:
+    def undeclare(self) -> None:
+        pass
+
+
+class _Bytes:
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr, self.payload = key, _Bytes(data)
+
+
+class _Session:
+    """Stands in for a Zenoh session in the unit fuzz below: keeps the watch's callbacks."""
+
+    def __init__(self) -> None:
+        self.callbacks: dict[str, object] = {}
+
+    def liveliness(self) -> _Session:
+        return self
+
+    def declare_subscriber(self, key: str, callback: object, **_: object) -> _Sub:
+        self.callbacks[key] = callback
+        return _Sub()
+
+
+_KEYS = st.sampled_from(["asvnav/fz/vessel/3/action", "asvnav/fz/vessel/7/action",
+                         "asvnav/fz/vessel/3/obs", "asvnav/other/vessel/3/action",
+                         "asvnav/fz/vessel/03/action", "asvnav/fz/vessel/x/action", "junk",
+                         "asvnav/fz/vessel/4294967295/action"])
+
+
+@st.composite
+def _actions(draw: st.DrawFn) -> bytes:
+    """Action payloads: well formed (of any vessel, run, flags, model id) or damaged."""
+    payload = P.encode_action(
+        draw(st.sampled_from(["fz", "other"])), draw(st.sampled_from([3, 7, 2**32 - 1])),
+        draw(st.integers(0, 2**32 - 1)), draw(st.integers(0, 2**64 - 1)),
+        draw(st.integers(0, 8)), draw(st.sampled_from(["apf", "m-1", "m-2\u00e9"])),
+        t_obs_sent_ns=1, t_obs_recv_ns=2, decision_latency_s=0.001,
+        flags=draw(st.integers(0, 0xF)))  # the four known flags (others do not encode)
+    cut = draw(st.integers(0, len(payload)))
+    return draw(st.sampled_from([payload, payload[:cut], payload[:cut] + b"\xff" * 3]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(_KEYS, _actions() | st.binary(max_size=200)), max_size=12))
+def test_fuzz_watch_events_name_only_the_key_s_vessel(samples):
+    """Whatever arrives on the action keys, the watch never raises, and every event it
+    makes names the vessel of the key the sample came on (a vessel can publish only on
+    its own key), with printable details."""
+    session = _Session()
+    fleet = Fleet(session, "fz")  # type: ignore[arg-type]
+    events: list[FleetEvent] = []
+    stop = fleet.watch(events.append)
+    on_action = session.callbacks[P.any_vessel_key("fz", "action")]
+    for key, data in samples:
+        before = len(events)
+        on_action(_Sample(key, data))  # type: ignore[operator]
+        for ev in events[before:]:
+            assert key == P.action_key("fz", ev.vessel), (key, ev)
+            assert ev.detail.isprintable() and len(ev.detail) < 400
+    stop()

@@ -306,7 +306,8 @@ class Fleet:
             except P.ProtocolError:
                 return
             # the key, not the payload, says who sent it (the access list is on keys)
-            if info.kind != "action" or msg.vessel != info.vessel or self.run != msg.run:
+            if (info.kind != "action" or msg.vessel != info.vessel
+                    or not self.run == info.run == msg.run):
                 return
             where = {"episode": msg.episode, "step": msg.step, "model_id": msg.model_id}
             with lock:
