@@ -144,7 +144,7 @@ def test_zenoh_config_file_must_be_a_small_regular_file(tmp_path):
         build_config(fifo)
     big = tmp_path / "big.json5"
     big.write_bytes(b" " * (2 << 20))
-    with pytest.raises(UserError, match="larger than"):
+    with pytest.raises(UserError, match="too large"):
         build_config(big)
 
 

@@ -448,8 +448,8 @@ def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_p
             got[run].append((msg.action, msg.flags))
         assert got[run_fast] == got[run_generic]
         assert got[run_fast][40][1] == P.ACTION_FLAG_NONFINITE_OBS
-        if vid == 0:  # keyed: (episode, vessel, step) must fit int64 keys
-            assert got[run_fast][-1] == (HOLD_ACTION, P.ACTION_FLAG_POLICY_ERROR)
+        if vid == 0:  # keyed: a step past int64 keeps its 64 bits in the int64 key
+            assert not got[run_fast][-1][1] & P.ACTION_FLAG_POLICY_ERROR, got[run_fast][-1]
             assert sum(f & P.ACTION_FLAG_SHIELD_CHANGED > 0 for _, f, *_ in got[run_fast]) > 0
         fast, generic = sim.status(run_fast, vid), sim.status(run_generic, vid)
         assert fast["decisions"] == generic["decisions"] == 81
@@ -631,7 +631,6 @@ def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
         valid[:4] + b"\x07" + valid[5:],
         P.encode_obs(run, 5, 0, 11, good),  # another vessel's observation on our key
         P.encode_obs("elsewhere", 0, 0, 12, good),  # another run's
-        P.encode_obs(run, 0, 0, 2**64 - 1, good),  # a step beyond the policies' int64 keys
     ):
         sim.publish(run, 0, payload)
     assert sim.request(run, 0, 0, 10, good).action in range(9)
@@ -656,8 +655,8 @@ def test_malformed_stale_duplicate_and_non_finite_messages(sim, vessels):
     assert sim.wait_status(run, 0, lambda s: s["duplicates"] == 2)["duplicates"] == 2
     assert sim.query(P.control_key(run, 0, "reset"))["ok"] is True
     assert sim.request(run, 0, 0, 0, good, epoch=1).step == 0  # accepted again after a reset
-    status = sim.wait_status(run, 0, lambda s: s["rejected"] >= 9 and s["episodes_ended"] >= 1)
-    assert status["rejected"] == 9, status
+    status = sim.wait_status(run, 0, lambda s: s["rejected"] >= 8 and s["episodes_ended"] >= 1)
+    assert status["rejected"] == 8, status
     assert status["duplicates"] == 2 and status["stale"] == 1 and status["implausible"] == 1
     assert status["epochs"] == 3  # 0, 1, and 1 again after the reset
     assert status["nonfinite_obs"] == 1 and status["decisions"] == 5

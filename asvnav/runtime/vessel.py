@@ -488,7 +488,7 @@ class VesselRuntime:
             fields = _OBS_REST.unpack_from(data, _OBS_PREFIX.size)
             row = fields[5:]
             # this run; finite and within float32's range (a NaN makes the sum fail the
-            # test); a step that fits the int64 keys (the generic path refuses others)
+            # test); a step that fits the int64 keys (the generic path wraps others)
             if (fields[4] == self._run_raw and sum(map(abs, row)) <= P.FLOAT32_MAX
                     and fields[1] <= _I64_MAX):
                 self._decide_fast(data, row, fields[0], fields[1], fields[2], fields[3],
@@ -573,9 +573,6 @@ class VesselRuntime:
                 f"observation for run {msg.run!r} vessel {msg.vessel} arrived on {self._obs_key}"
             )
             return
-        if msg.step > _I64_MAX:  # the policies' int64 (episode, vessel, step) keys
-            self._reject(f"observation step {msg.step} is beyond the int64 range")
-            return
         if marks is not None:
             marks.append(time.perf_counter_ns())
         with self.lock:
@@ -608,7 +605,10 @@ class VesselRuntime:
                 try:
                     if self._act_keyed is not None:
                         keys = self._keys
-                        keys[0, 0], keys[0, 2] = msg.episode, msg.step
+                        # a step past int64 (the protocol's steps are uint64) keeps its
+                        # 64 bits in the int64 key: the same step, the same draws
+                        keys[0, 0] = msg.episode
+                        keys[0, 2] = msg.step - (msg.step > _I64_MAX) * 2**64
                         action = int(self._act_keyed(msg.obs[None, :], keys)[0])
                     else:
                         action = int(self.policy.act(msg.obs[None, :])[0])
