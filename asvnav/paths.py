@@ -8,12 +8,14 @@ library only (a vessel host imports this too).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import math
 import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -140,6 +142,45 @@ class FileMissing(FileRefused):
     """The file does not exist."""
 
 
+def json_depth(value: Any, limit: int) -> int:
+    """Nesting depth of parsed JSON (a scalar: 0, [1]: 1, [[1]]: 2, ...), counted without
+    recursion; the walk stops as soon as the depth passes `limit` (and returns it)."""
+    if not isinstance(value, list | dict):
+        return 0
+    deepest = 1
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        obj, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if depth > limit:
+            return depth
+        for item in obj.values() if isinstance(obj, dict) else obj:
+            if isinstance(item, list | dict):
+                stack.append((item, depth + 1))
+    return deepest
+
+
+#: Steps past this are not a step of a run (a run's metrics read back as hostile).
+MAX_STEP = 2**62
+
+
+def json_finite(value: Any) -> float | None:
+    """`value` as a float if it is a finite number (not a bool), else None: a value read
+    back from JSON lines is hostile (null, text, NaN, an integer past float64, nested)."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        try:
+            f = float(value)
+        except OverflowError:
+            return None
+        return f if math.isfinite(f) else None
+    return None
+
+
+def json_step(value: Any) -> int | None:
+    """`value` if it is a step (an int in 0..MAX_STEP, not a bool), else None."""
+    return value if type(value) is int and 0 <= value < MAX_STEP else None
+
+
 #: Largest JSON-lines file of a run read back (metrics.jsonl of a 6M-step run: a few MB).
 MAX_JSONL_BYTES = 512 << 20
 
@@ -251,3 +292,46 @@ def open_regular_file(path: str | os.PathLike[str], max_bytes: int) -> BinaryIO:
     except BaseException:
         os.close(fd)
         raise
+
+
+def check_kind(path: str | os.PathLike[str], is_kind: Callable[[int], bool], link_why: str,
+               kind_why: str) -> bool:
+    """False if `path` does not exist; True if it is of the kind `is_kind` (a stat.S_IS*
+    test of its mode, not following a link). A symlink ("is a symlink; {link_why}"), any
+    other kind (kind_why) or an lstat error is a UserError naming the path."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(f"{path}: is a symlink; {link_why}")
+    if not is_kind(st.st_mode):
+        raise UserError(f"{path}: {kind_why}")
+    return True
+
+
+def open_run_file(path: str | os.PathLike[str], mode: int) -> int:
+    """A descriptor of the regular file `path` (a run's metrics.jsonl, its lock), created if
+    missing (never truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on
+    the descriptor. A symlink, FIFO, device or directory is a UserError."""
+    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+             | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
+               else "not a regular file (a FIFO with no reader)" if exc.errno == errno.ENXIO
+               else exc.strerror or type(exc).__name__)
+        raise UserError(f"{path}: cannot open: {why}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
+                            "used)")
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd

@@ -448,8 +448,8 @@ def test_the_fast_and_the_generic_path_send_the_same_actions(sim, vessels, tmp_p
             got[run].append((msg.action, msg.flags))
         assert got[run_fast] == got[run_generic]
         assert got[run_fast][40][1] == P.ACTION_FLAG_NONFINITE_OBS
-        if vid == 0:  # keyed: (episode, vessel, step) must fit int64 keys
-            assert got[run_fast][-1] == (HOLD_ACTION, P.ACTION_FLAG_POLICY_ERROR)
+        if vid == 0:  # keyed: a step past int64 keeps its 64 bits in the int64 key
+            assert not got[run_fast][-1][1] & P.ACTION_FLAG_POLICY_ERROR, got[run_fast][-1]
             assert sum(f & P.ACTION_FLAG_SHIELD_CHANGED > 0 for _, f, *_ in got[run_fast]) > 0
         fast, generic = sim.status(run_fast, vid), sim.status(run_generic, vid)
         assert fast["decisions"] == generic["decisions"] == 81

@@ -47,11 +47,13 @@ import json
 import math
 import os
 import re
+import stat
 import threading
 import time
 import tomllib
 import unicodedata
 import uuid
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +61,17 @@ from typing import Any
 
 from asvnav.cluster import number_attempt, task_line
 from asvnav.errors import UserError, printable
-from asvnav.paths import read_json_lines, read_json_object
+from asvnav.paths import (
+    FileRefused,
+    check_kind,
+    json_finite,
+    json_step,
+    open_run_file,
+    read_json_lines,
+    read_json_object,
+    read_regular_file,
+    write_bytes_atomic,
+)
 from asvnav.training import config as C
 
 METRICS = "metrics.jsonl"
@@ -72,7 +84,12 @@ MAX_SWEEP_BYTES = 1 << 20
 MAX_SEEDS = 10_000
 MAX_CONFIGS = 10_000
 MAX_SEED = 2**31 - 1
+#: Times Ray runs a seed's task again after its worker or node died.
+RAY_RETRIES = 3
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=,+-]{0,127}$")
+#: What the sweep writes in OUT besides the configurations' directories: no configuration
+#: takes one of these names (in any case: a file system may ignore it).
+OUT_FILES = ("results.json", "results.md", "sweep.json", "curves")
 
 
 # =====================================================================================
@@ -103,8 +120,7 @@ def parse_seeds(items: Sequence[str | int], what: str = "--seeds") -> list[int]:
         seeds.extend(range(lo, hi + 1))
     if not seeds:
         raise UserError(f"{what}: no seeds")
-    dup = sorted({s for s in seeds if seeds.count(s) > 1}) if len(set(seeds)) < len(seeds) \
-        else []
+    dup = sorted(s for s, n in Counter(seeds).items() if n > 1)
     if dup:
         raise UserError(f"{what} has duplicates: {dup[:10]}")
     return seeds
@@ -157,6 +173,25 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
     return [row for _, row in read_json_lines(path)]
 
 
+def check_run_config(run_dir: Path, cfg: C.TrainConfig) -> bool:
+    """False if `run_dir` holds no config.json; True if it holds a run of `cfg` (the same
+    learning settings). Raises UserError if it holds another configuration's run: its
+    results are never reported, resumed or skipped as this configuration's."""
+    cfg_path = run_dir / CONFIG
+    if not cfg_path.exists() and not cfg_path.is_symlink():
+        return False
+    old, new = C.learning_dict(read_json_object(cfg_path)), C.learning_dict(cfg)
+    if old != new:
+        diff = [k for k in new if old.get(k, "(unset)") != new[k]] + \
+            [k for k in old if k not in new]
+        shown = ", ".join(f"{k} {printable(repr(old.get(k, '(unset)')), 40)} there, "
+                          f"{printable(repr(new.get(k, '(unset)')), 40)} here"
+                          for k in diff[:3])
+        raise UserError(f"{run_dir}: holds a run with another configuration ({shown}"
+                        f"{', ...' if len(diff) > 3 else ''}); use another output directory")
+    return True
+
+
 def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     """Decide how the seed starts: (resume, from step). A run that died before its first
     checkpoint starts over (its task lines are kept). Raises UserError if the directory
@@ -164,16 +199,15 @@ def _prepare(job: SeedJob, cfg: C.TrainConfig) -> tuple[bool, int]:
     run_dir = Path(job.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = run_dir / CONFIG
-    if not cfg_path.exists():
+    if not check_run_config(run_dir, cfg):
         return False, 0
-    old = read_json_object(cfg_path)
-    if C.learning_dict(old) != C.learning_dict(cfg):
-        raise UserError(f"{run_dir}: holds a run with another configuration; "
-                        "use another output directory")
     if not (run_dir / LATEST).is_file():  # died before its first checkpoint: start over
+        metrics = run_dir / METRICS
+        check_kind(metrics, stat.S_ISREG, "a run's metrics file must be a regular file",
+                   "not a regular file")  # replaced below, never written through
+        keep = [r for r in _read_lines(metrics) if r.get("event") == "task"]
         cfg_path.unlink()
-        keep = [r for r in _read_lines(run_dir / METRICS) if r.get("event") == "task"]
-        (run_dir / METRICS).write_text("".join(json.dumps(r) + "\n" for r in keep))
+        write_bytes_atomic(metrics, "".join(json.dumps(r) + "\n" for r in keep).encode())
         return False, 0
     from asvnav.training.checkpoint import load_checkpoint
 
@@ -186,7 +220,8 @@ def _record_task(job: SeedJob, step: int, resume: bool) -> int:
     path = Path(job.run_dir) / METRICS
     row = number_attempt(_read_lines(path), task_line(
         job.sweep_id, job.executor, step=step, resume_from=step if resume else None))
-    with open(path, "a") as fh:
+    # never through a symlink, never blocking on a FIFO
+    with os.fdopen(open_run_file(path, os.O_WRONLY | os.O_APPEND), "a") as fh:
         fh.write(json.dumps(row) + "\n")
     return int(row["attempt"])
 
@@ -221,12 +256,12 @@ class _Tail:
                 continue
             if not isinstance(row, dict):
                 continue
-            if isinstance(row.get("step"), int):
-                self.info["step"] = row["step"]
-            if "eval/success_rate" in row:
-                self.info["eval"] = row["eval/success_rate"]
+            if (step := json_step(row.get("step"))) is not None:
+                self.info["step"] = step
+            if "eval/success_rate" in row:  # a damaged value: no value, not a crash
+                self.info["eval"] = json_finite(row["eval/success_rate"])
             if "charts/steps_per_s" in row:
-                self.info["sps"] = row["charts/steps_per_s"]
+                self.info["sps"] = json_finite(row["charts/steps_per_s"])
         return dict(self.info)
 
 
@@ -261,8 +296,7 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
     cfg = C.from_dict(job.config)
     # the driver marks the directory before sending the job: if this worker does not see
     # the mark, it shares no file system with the driver and must send the files back
-    marker = run_dir / MARKER
-    shared = marker.is_file() and marker.read_text().strip() == job.sweep_id
+    shared = _marked(run_dir, job.sweep_id)
     resume, step = _prepare(job, cfg)
     attempt = _record_task(job, step, resume)
     stop = threading.Event()
@@ -292,20 +326,40 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
     return res
 
 
+def _mark(run_dir: Path, sweep_id: str) -> None:
+    """Mark a run directory as this sweep invocation's, before its task is sent (the file
+    is replaced: never written through a symlink, never a FIFO opened)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(run_dir / MARKER, (sweep_id + "\n").encode())
+
+
+def _marked(run_dir: Path, sweep_id: str) -> bool:
+    """True if this worker sees the driver's mark (`_mark`): a shared file system. A mark
+    that is not a small regular file is no mark."""
+    try:
+        return read_regular_file(run_dir / MARKER, 256).decode(errors="replace").strip() \
+            == sweep_id
+    except FileRefused:
+        return False
+
+
 def _gather(job: SeedJob, res: dict[str, Any]) -> None:
-    """Write the files a task sent back into the driver's run directory."""
+    """Write the files a task sent back into the driver's run directory (each replaced
+    atomically, never written through a symlink; a checkpoints/ that is not a directory
+    of its own is a UserError)."""
     files = res.pop("files", None)
-    if not files:
+    if not isinstance(files, dict) or not files:
         return
     run_dir = Path(job.run_dir)
     for rel, data in files.items():
         if rel not in GATHERED or not isinstance(data, bytes):
             continue
         dst = run_dir / rel
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(dst.name + ".tmp")
-        tmp.write_bytes(data)
-        tmp.replace(dst)
+        if dst.parent != run_dir and not check_kind(
+                dst.parent, stat.S_ISDIR, "a run's checkpoints must be a directory of its own "
+                "(never followed)", "not a directory"):
+            dst.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(dst, data)
 
 
 # =====================================================================================
@@ -316,7 +370,7 @@ def _gather(job: SeedJob, res: dict[str, Any]) -> None:
 def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
     """(last step on record, finished) of a run directory, from its metrics.jsonl."""
     rows = _read_lines(run_dir / METRICS)
-    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    step = max((s for r in rows if (s := json_step(r.get("step"))) is not None), default=0)
     done = any(r.get("event") == "done" for r in rows) and (run_dir / LATEST).is_file()
     return step, done and step >= total_steps
 
@@ -324,10 +378,13 @@ def seed_state(run_dir: Path, total_steps: int) -> tuple[int, bool]:
 def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1,
              progress: bool = True, note: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """Run the seed jobs; returns their summaries in job order. Finished seeds are not run
-    again (their summary comes from their metrics)."""
+    again (their summary comes from their metrics). Every run directory that holds a run
+    is checked first: one of another configuration is a UserError before anything runs."""
     sweep_id = uuid.uuid4().hex[:12]
     results: list[dict[str, Any] | None] = [None] * len(jobs)
     todo: list[int] = []
+    for job in jobs:
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
     for k, job in enumerate(jobs):
         job.sweep_id = sweep_id
         job.progress = progress
@@ -355,34 +412,136 @@ def run_jobs(jobs: list[SeedJob], ray_address: str | None = None, procs: int = 1
     return [r for r in results if r is not None]
 
 
-def _run_local(jobs: list[SeedJob], procs: int, progress: bool) -> list[dict[str, Any]]:
-    """In this process (the trainer's own progress bar), or in `procs` processes: then
-    this process shows the same bars as a Ray sweep, from the runs' metrics.jsonl."""
+def _run_local(jobs: list[SeedJob], procs: int, progress: bool,
+               fn: Callable[[SeedJob], dict[str, Any]] = run_seed) -> list[dict[str, Any]]:
+    """fn (run_seed) of each job in this process (the trainer's own progress bar), or in
+    `procs` processes (`run_in_processes`): then this process shows the same bars as a Ray
+    sweep, from the runs' metrics.jsonl."""
     for job in jobs:
         job.executor = "local"
         Path(job.run_dir).mkdir(parents=True, exist_ok=True)
     if procs <= 1 or len(jobs) <= 1:
-        return [run_seed(job) for job in jobs]
-    import multiprocessing as mp
-
+        return [fn(job) for job in jobs]
     view = _Progress(jobs, enabled=progress)
     tails = {j.label: _Tail(Path(j.run_dir) / METRICS, int(j.config["total_steps"]))
              for j in jobs}
-    results: list[dict[str, Any] | None] = [None] * len(jobs)
     try:
-        with mp.get_context("spawn").Pool(min(procs, len(jobs))) as pool:
-            pending = {k: pool.apply_async(run_seed, (dataclasses.replace(j, progress=False),))
-                       for k, j in enumerate(jobs)}
-            while pending:
-                next(iter(pending.values())).wait(1.0)
-                for k in [k for k, r in pending.items() if r.ready()]:
-                    results[k] = pending.pop(k).get()  # the seed's own error, if any
-                    view.finished(jobs[k], results[k])  # type: ignore[arg-type]
-                view.update({label: info for label, tail in tails.items()
-                             if (info := tail.poll()) is not None})
+        return run_in_processes(
+            fn, [dataclasses.replace(j, progress=False) for j in jobs], procs,
+            [j.label for j in jobs], on_done=lambda k, res: view.finished(jobs[k], res),
+            poll=lambda: view.update({label: info for label, tail in tails.items()
+                                      if (info := tail.poll()) is not None}),
+            hint="finished seeds are kept; run the same command again to resume the rest "
+            "from their checkpoints")
     finally:
         view.close()
-    return [r for r in results if r is not None]
+
+
+def run_in_processes(fn: Callable[[Any], Any], jobs: Sequence[Any], procs: int,
+                     labels: Sequence[str],
+                     on_done: Callable[[int, Any], None] | None = None,
+                     poll: Callable[[], None] | None = None, hint: str = "") -> list[Any]:
+    """[fn(job) for job in jobs], each job in a spawned process of its own, at most `procs`
+    at a time; on_done(k, result) as job k finishes, poll() about every second.
+
+    A job's own exception is raised here; a process that ends without sending its result
+    (killed, out of memory, os._exit) is a UserError naming its job (`labels`), then
+    `hint`. Either way the other processes are ended first."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    results: list[Any] = [None] * len(jobs)
+    todo = list(range(len(jobs)))[::-1]
+    running: dict[int, tuple[Any, Any]] = {}  # job -> (process, its result's pipe)
+    try:
+        while todo or running:
+            while todo and len(running) < procs:
+                k = todo.pop()
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_in_process, args=(fn, jobs[k], send), daemon=True,
+                                   name=f"asvnav {labels[k]}")
+                proc.start()
+                send.close()  # the child holds the only write end: EOF when it ends
+                running[k] = (proc, recv)
+            ready = wait([conn for _, conn in running.values()], timeout=1.0)
+            for k in [k for k, (_, conn) in running.items() if conn in ready]:
+                proc, conn = running[k]  # stays listed until it has ended (see finally)
+                try:
+                    status, value = conn.recv()
+                except EOFError:
+                    proc.join(10)
+                    raise UserError(f"{labels[k]}: its worker process died "
+                                    f"({_exit_text(proc.exitcode)}) before it finished"
+                                    f"{'; ' + hint if hint else ''}") from None
+                except Exception as exc:  # noqa: BLE001 (a result that cannot be rebuilt)
+                    raise UserError(f"{labels[k]}: its worker process sent a result that "
+                                    f"cannot be read ({type(exc).__name__})") from None
+                _end(proc, 30)  # it has sent its result: it returns at once
+                conn.close()
+                del running[k]
+                if status != "ok":
+                    raise value
+                results[k] = value
+                if on_done is not None:
+                    on_done(k, value)
+            if poll is not None:
+                poll()
+    finally:
+        for proc, _ in running.values():
+            proc.terminate()
+        for proc, conn in running.values():
+            _end(proc, 10)
+            conn.close()
+    return results
+
+
+def _end(proc: Any, timeout: float) -> None:
+    """Wait up to `timeout` s for process `proc` to end, then SIGTERM it, then SIGKILL it."""
+    proc.join(timeout)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(5)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+
+
+def _in_process(fn: Callable[[Any], Any], job: Any, conn: Any) -> None:
+    """A `run_in_processes` process: send ("ok", fn(job)) or ("error", its exception; with
+    the traceback as a note unless it is a UserError) back."""
+    try:
+        out: tuple[str, Any] = ("ok", fn(job))
+    except BaseException as exc:  # noqa: BLE001 (sent to the driver, raised there)
+        if not isinstance(exc, UserError):
+            import traceback
+
+            exc.add_note("in the worker process:\n" + "".join(
+                traceback.format_exception(exc)).rstrip())
+        out = ("error", exc)
+    try:
+        conn.send(out)
+    except Exception as exc:  # noqa: BLE001 (a result or exception that cannot be pickled)
+        what = "the result" if out[0] == "ok" else f"its {type(out[1]).__name__}"
+        conn.send(("error", RuntimeError(f"the worker process cannot send {what} to the "
+                                         f"driver ({type(exc).__name__}: {exc})")))
+    conn.close()
+
+
+def _exit_text(code: int | None) -> str:
+    """How a process ended, from its exit code."""
+    import signal
+
+    if code is None:
+        return "still running"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"killed by {name}" + (", perhaps for lack of memory"
+                                      if -code == signal.SIGKILL else "")
+    return f"exit code {code}"
 
 
 class _Board:
@@ -400,7 +559,7 @@ class _Board:
 
 def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
              note: Callable[[str], None]) -> list[dict[str, Any]]:
-    from asvnav.cluster import HeadLostError, _task_error, connect, head_actor, head_lost
+    from asvnav.cluster import HeadLostError, connect, head_actor, head_lost, task_failure
 
     with connect(address) as info:
         import ray
@@ -411,10 +570,9 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
         pending: dict[Any, int] = {}
         for k, job in enumerate(jobs):
             job.executor, job.board = "ray", board
-            Path(job.run_dir).mkdir(parents=True, exist_ok=True)
-            (Path(job.run_dir) / MARKER).write_text(job.sweep_id + "\n")
+            _mark(Path(job.run_dir), job.sweep_id)
             threads = int(job.config.get("threads", 1))
-            ref = remote.options(num_cpus=threads, max_retries=3,
+            ref = remote.options(num_cpus=threads, max_retries=RAY_RETRIES,
                                  retry_exceptions=False, name=f"train {job.label}").remote(job)
             pending[ref] = k
         results: list[dict[str, Any] | None] = [None] * len(jobs)
@@ -424,7 +582,15 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
                 for ref in ready:
                     k = pending.pop(ref)
-                    res = ray.get(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 (sorted out by task_failure)
+                        err = task_failure(exc, jobs[k].label, RAY_RETRIES, hint=(
+                            "finished seeds are kept; run the same command again to resume "
+                            "the rest from their checkpoints"))
+                        if err is exc:
+                            raise
+                        raise err from None
                     _gather(jobs[k], res)
                     results[k] = res
                     view.finished(jobs[k], res)
@@ -443,10 +609,7 @@ def _run_ray(jobs: list[SeedJob], address: str, progress: bool,
                     f"seeds unfinished ({type(exc).__name__}): finished seeds are kept; run "
                     "the same command again to resume the rest from their checkpoints"
                 ) from None
-            err = _task_error(exc)
-            if err is exc:
-                raise
-            raise err from None
+            raise
         finally:
             view.close()
     return [r for r in results if r is not None]
@@ -473,21 +636,26 @@ class _Progress:
         self.done = 0
 
     def update(self, state: dict[str, dict[str, Any]]) -> None:
+        """Show the progress of seeds (label -> step, eval), as the board or the runs'
+        metrics report it: a value of the wrong type is not shown (never an error)."""
+        if not isinstance(state, dict):
+            state = {}
         for label, info in state.items():
-            bar = self.bars.get(label)
-            if bar is None:
+            bar = self.bars.get(label) if isinstance(label, str) else None
+            if bar is None or not isinstance(info, dict):
                 continue
             if label not in self.seen:  # the seed's task started: its rate counts from now
                 self.seen[label] = 1
                 bar.reset(total=self.stop_at[label])
-            step = min(int(info.get("step") or 0), self.stop_at[label])
+            got = json_step(info.get("step"))
+            step = min(bar.n if got is None else got, self.stop_at[label])
             delta = step - bar.n
             if delta:  # a retry that resumed from an earlier checkpoint goes back too
                 bar.update(delta)
                 self.overall.update(delta)
             post = {}
-            if info.get("eval") is not None:
-                post["eval"] = f"{info['eval']:.2f}"
+            if (rate := json_finite(info.get("eval"))) is not None:
+                post["eval"] = f"{rate:.2f}"
             bar.set_postfix(post, refresh=False)
         self.overall.set_postfix({"done": f"{self.done}/{len(self.bars)}"}, refresh=False)
         for bar in (*self.bars.values(), self.overall):
@@ -495,16 +663,17 @@ class _Progress:
 
     def finished(self, job: SeedJob, res: dict[str, Any]) -> None:
         self.done += 1
-        sr = res.get("eval_success_rate")
-        msg = (f"{job.label}: step {res['step']:,}, "
+        sr = json_finite(res.get("eval_success_rate"))
+        step = json_step(res.get("step"))
+        msg = (f"{job.label}: step {'?' if step is None else format(step, ',')}, "
                f"{'finished' if res.get('finished') else 'stopped'}, last eval success "
                f"{'-' if sr is None else format(sr, '.3f')}"
-               f"{', after a retry' if res.get('attempt', 1) > 1 else ''}")
+               f"{', after a retry' if (json_step(res.get('attempt')) or 1) > 1 else ''}")
         if self.enabled:
             self.overall.write(msg)
         else:
             print(msg, flush=True)
-        self.update({job.label: {"step": res["step"], "eval": sr}})
+        self.update({job.label: {"step": step, "eval": sr}})
 
     def close(self) -> None:
         for bar in (*self.bars.values(), self.overall):
@@ -597,6 +766,7 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
     if not isinstance(listed, list) or not all(isinstance(c, dict) for c in listed):
         raise UserError(f"{source}: configs must be an array of tables ([[configs]])")
     entries: list[tuple[str, dict[str, Any], list[int] | None]] = []
+    n = 0
     if grid:
         for key, values in grid.items():
             if not isinstance(values, list) or not values:
@@ -606,6 +776,15 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         if n > MAX_CONFIGS:
             raise UserError(f"{source}: the grid has {n} configurations (at most "
                             f"{MAX_CONFIGS})")
+    if n + len(listed) > MAX_CONFIGS:  # counted before anything is expanded
+        raise UserError(f"{source}: more than {MAX_CONFIGS} configurations")
+    # the seed runs are counted as each entry's seeds are read, and the file is refused as
+    # soon as they pass the limit: never more than two entries' worth of seeds in memory
+    runs = n * len(seeds or [])
+    too_many = f"{source}: more than {MAX_SEEDS} seed runs (configurations times seeds)"
+    if runs > MAX_SEEDS:
+        raise UserError(too_many)
+    if grid:
         for combo in itertools.product(*grid.values()):
             point = dict(zip(grid, combo, strict=True))
             label = ",".join(f"{k}={_fmt_value(v)}" for k, v in point.items())
@@ -614,6 +793,9 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         entry = dict(entry)
         own_seeds = (_seeds_value(entry.pop("seeds"), f"{source}: configs[{i}].seeds")
                      if "seeds" in entry else None)
+        runs += len(own_seeds if own_seeds is not None else seeds or [])
+        if runs > MAX_SEEDS:
+            raise UserError(too_many)
         label = entry.pop("name", None)
         if label is None:
             label = ",".join(f"{k}={_fmt_value(v)}" for k, v in entry.items()) or f"config{i}"
@@ -627,6 +809,9 @@ def parse_sweep(text: str, source: str = "sweep", default_name: str = "sweep") -
         if not isinstance(label, str) or not _NAME_RE.match(label):
             raise UserError(f"{source}: configuration name {label!r} is not file-name-safe "
                             "(letters, digits and ._=,+- only, at most 128)")
+        if label.lower() in OUT_FILES:
+            raise UserError(f"{source}: configuration name {label!r} is taken by the sweep's "
+                            f"own output ({', '.join(OUT_FILES)})")
         if label in sweep.configs:
             raise UserError(f"{source}: two configurations are named {label!r}")
         merged = {**base, **values}
@@ -673,35 +858,52 @@ def _safe_stem(path: Path) -> str:
 
 
 def summary_from_metrics(run_dir: Path) -> dict[str, Any]:
-    """A run's result from its metrics.jsonl: steps, last and best evaluation, retries."""
+    """A run's result from its metrics.jsonl: steps, last and best evaluation, retries.
+
+    Every value is read as hostile: one that is not a finite number (a step: an int in
+    0..paths.MAX_STEP) counts as missing and is counted in `ignored` (the last
+    evaluation's success rate is then None, not an earlier one's)."""
     rows = _read_lines(run_dir / METRICS)
     evals = [r for r in rows if "eval/success_rate" in r]
     tasks = [r for r in rows if r.get("event") == "task"]
     last = evals[-1] if evals else {}
-    step = max((r["step"] for r in rows if isinstance(r.get("step"), int)), default=0)
+    steps = [json_step(r["step"]) for r in rows if "step" in r]
+    rates = [json_finite(r["eval/success_rate"]) for r in evals]
+    returns = [json_finite(r["eval/mean_return"]) for r in evals if "eval/mean_return" in r]
     return {
-        "run_dir": str(run_dir), "step": step,
+        "run_dir": str(run_dir),
+        "step": max((s for s in steps if s is not None), default=0),
         "finished": any(r.get("event") == "done" for r in rows),
-        "eval_success_rate": last.get("eval/success_rate"),
-        "eval_mean_return": last.get("eval/mean_return"),
-        "best_success_rate": max((r["eval/success_rate"] for r in evals), default=None),
-        "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry")),
+        "eval_success_rate": json_finite(last.get("eval/success_rate")),
+        "eval_mean_return": json_finite(last.get("eval/mean_return")),
+        "best_success_rate": max((v for v in rates if v is not None), default=None),
+        "tasks": len(tasks), "retries": sum(1 for r in tasks if r.get("retry") is True),
+        "ignored": sum(v is None for v in (*steps, *rates, *returns)),
     }
 
 
-def _spread(values: list[float]) -> dict[str, float | int | None]:
-    vals = [v for v in values if isinstance(v, int | float) and math.isfinite(v)]
+def _spread(values: list[Any]) -> dict[str, float | int | None]:
+    """n, mean, sample sd, min and max of the finite numbers among `values` (sd None if
+    it is past float64)."""
+    vals = [v for v in values if json_finite(v) is not None]  # ints stay ints
     if not vals:
         return {"n": 0, "mean": None, "sd": None, "min": None, "max": None}
     n = len(vals)
-    mean = sum(vals) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else 0.0
+    scale = max(abs(v) for v in vals) or 1.0  # scaled: no overflow for values near 1e308
+    mean = sum(v / scale for v in vals) / n * scale
+    sd: float | None = 0.0
+    if n > 1:
+        sd = math.sqrt(sum(((v - mean) / scale) ** 2 for v in vals) / (n - 1)) * scale
+        sd = sd if math.isfinite(sd) else None
     return {"n": n, "mean": mean, "sd": sd, "min": min(vals), "max": max(vals)}
 
 
 def results_table(sweep: Sweep) -> dict[str, Any]:
-    """Per configuration: its seeds' results and the mean/sd over seeds."""
+    """Per configuration: its seeds' results and the mean/sd over seeds. A run directory
+    holding another configuration's run is a UserError (`check_run_config`)."""
     out: dict[str, Any] = {}
+    for job in sweep.jobs():
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
     for name in sweep.configs:
         runs = [summary_from_metrics(sweep.out / name / f"seed-{s}") for s in sweep.seeds[name]]
         out[name] = {
@@ -723,7 +925,7 @@ def format_markdown(sweep: Sweep, table: dict[str, Any]) -> str:
     def ms(s: dict[str, Any], spec: str = ".3f") -> str:
         if s["mean"] is None:
             return "-"
-        return f"{format(s['mean'], spec)} ± {format(s['sd'], spec)}"
+        return f"{format(s['mean'], spec)} ± {'-' if s['sd'] is None else format(s['sd'], spec)}"
 
     lines = [f"# sweep {sweep.name}", "",
              "Mean ± standard deviation over seeds, from the last evaluation of each run "
@@ -742,11 +944,14 @@ def format_markdown(sweep: Sweep, table: dict[str, Any]) -> str:
 def write_results(sweep: Sweep, plots: bool = True,
                   note: Callable[[str], None] = print) -> dict[str, Any]:
     """Write OUT/results.json, OUT/results.md and OUT/curves/<configuration>.png."""
-    from asvnav.paths import write_bytes_atomic
-
     table = results_table(sweep)
-    write_bytes_atomic(sweep.out / "results.json",
-                       json.dumps({"sweep": sweep.name, "configs": table}, indent=1).encode())
+    for row in table.values():
+        for run in row["runs"]:
+            if run["ignored"]:
+                note(f"{Path(run['run_dir']) / METRICS}: {run['ignored']} value(s) that are "
+                     "not finite numbers (or not steps) ignored")
+    write_bytes_atomic(sweep.out / "results.json", json.dumps(
+        {"sweep": sweep.name, "configs": table}, indent=1, allow_nan=False).encode())
     md = format_markdown(sweep, table)
     write_bytes_atomic(sweep.out / "results.md", md.encode())
     if plots:
@@ -768,6 +973,58 @@ def write_results(sweep: Sweep, plots: bool = True,
 # =====================================================================================
 # `asvnav sweep`
 # =====================================================================================
+
+
+#: The largest OUT/sweep.json read back (10,000 configurations: about 20 MB).
+MAX_RECORD_BYTES = 64 << 20
+
+
+def sweep_record(sweep: Sweep) -> dict[str, Any]:
+    """What OUT/sweep.json holds: the resolved sweep (name, configurations, seeds)."""
+    return {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds}
+
+
+def _same_sweep(record: dict[str, Any], sweep: Sweep) -> bool:
+    """True if a sweep.json `record` is of `sweep`: the same name and configurations, with
+    the same learning settings (runtime settings such as threads, and the seeds, may
+    differ: a seed added, or a resume on another machine, is the same sweep)."""
+    configs = record.get("configs")
+    if record.get("name") != sweep.name or not isinstance(configs, dict) \
+            or set(configs) != set(sweep.configs):
+        return False
+    try:
+        return all(isinstance(configs[k], dict)
+                   and C.learning_dict(configs[k]) == C.learning_dict(v)
+                   for k, v in json.loads(json.dumps(sweep.configs)).items())
+    except (TypeError, ValueError):
+        return False
+
+
+def check_out(sweep: Sweep, overwrite: bool) -> None:
+    """Refuse (UserError) to write this sweep's sweep.json and table over another sweep's.
+
+    OUT may hold nothing of a sweep yet, or this same sweep (`_same_sweep`: a rerun resumes
+    and skips, and --report-only redraws). A sweep.json of another
+    sweep (or a damaged one), or results.json or results.md without a sweep.json, is
+    replaced only with `overwrite` (--overwrite). The run directories are never replaced:
+    one that holds another configuration's run is refused whatever (`check_run_config`)."""
+    if overwrite:
+        return
+    path = sweep.out / "sweep.json"
+    if os.path.lexists(path):
+        try:
+            same = _same_sweep(read_json_object(path, MAX_RECORD_BYTES), sweep)
+            why = "another sweep"
+        except UserError as exc:
+            same, why = False, f"no readable sweep ({printable(exc, 200)})"
+        if not same:
+            raise UserError(f"{path}: holds {why}, not this one: refusing to overwrite its "
+                            "results (use --overwrite, or another --out)")
+        return
+    for name in ("results.json", "results.md"):
+        if os.path.lexists(sweep.out / name):
+            raise UserError(f"{sweep.out / name} exists, with no sweep.json: refusing to "
+                            "overwrite it (use --overwrite, or another --out)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -793,6 +1050,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report-only", action="store_true",
                    help="do not train: rewrite the table and the curves from the run "
                    "directories")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace OUT's sweep.json, results.json and results.md when they are "
+                   "another sweep's (without it, that is refused before anything runs; the "
+                   "same sweep again resumes without it, and run directories are never "
+                   "replaced)")
     p.add_argument("--no-plots", action="store_true", help="no learning-curve PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_sweep)
@@ -808,13 +1070,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UserError(f"--until must be >= 1, got {args.until}")
     if sweep.out.exists() and not sweep.out.is_dir():
         raise UserError(f"{sweep.out}: exists and is not a directory")
-    sweep.out.mkdir(parents=True, exist_ok=True)
-    from asvnav.paths import write_bytes_atomic
-
-    write_bytes_atomic(sweep.out / "sweep.json", json.dumps(
-        {"name": sweep.name, "configs": sweep.configs, "seeds": sweep.seeds},
-        indent=1).encode())
+    # every check before anything is written: OUT holds no results or this sweep's, and
+    # no run directory holds another configuration's run
+    check_out(sweep, args.overwrite)
     jobs = sweep.jobs(args.until)
+    for job in jobs:
+        check_run_config(Path(job.run_dir), C.from_dict(job.config))
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(sweep.out / "sweep.json", json.dumps(sweep_record(sweep),
+                                                            indent=1).encode())
     n_cfg = len(sweep.configs)
     print(f"sweep {sweep.name}: {n_cfg} configuration{'s' * (n_cfg != 1)}, {len(jobs)} "
           f"seed runs -> {sweep.out}")

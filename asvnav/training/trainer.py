@@ -32,7 +32,6 @@ metrics.jsonl).
 from __future__ import annotations
 
 import copy
-import errno
 import json
 import logging
 import math
@@ -53,6 +52,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from asvnav.errors import UserError, printable
+from asvnav.paths import check_kind as _check_kind
+from asvnav.paths import open_run_file as _open_run_file
 from asvnav.paths import read_json_lines, write_bytes_atomic
 from asvnav.policies.shield import ShieldedPolicy
 from asvnav.sim.batch import BatchSim
@@ -915,57 +916,17 @@ def _check_checkpoints_dir(path: Path) -> None:
     """A run's checkpoints/ is missing (it is created) or a directory of its own: a
     symlink (checkpoints written through it would land elsewhere) or any other kind of
     file is a UserError, before anything is trained."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        return
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise UserError(f"{path}: is a symlink; a run's checkpoints must be a directory of "
-                        "its own (never followed)")
-    if not stat.S_ISDIR(st.st_mode):
-        raise UserError(f"{path}: not a directory")
-
-
-def _open_run_file(path: Path, mode: int) -> int:
-    """A descriptor of the regular file `path` in a run directory, created if missing (never
-    truncated): opened with O_NOFOLLOW and O_NONBLOCK, its type checked on the descriptor.
-    A symlink, FIFO, device or directory is a UserError."""
-    flags = (mode | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
-             | getattr(os, "O_CLOEXEC", 0))
-    try:
-        fd = os.open(path, flags, 0o666)
-    except OSError as exc:
-        why = ("is a symlink (never followed)" if exc.errno == errno.ELOOP
-               else exc.strerror or type(exc).__name__)
-        raise UserError(f"{path}: cannot open: {why}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise UserError(f"{path}: not a regular file (a FIFO, device or socket is never "
-                            "used)")
-        os.set_blocking(fd, True)
-    except BaseException:
-        os.close(fd)
-        raise
-    return fd
+    _check_kind(path, stat.S_ISDIR, "a run's checkpoints must be a directory of its own "
+                "(never followed)", "not a directory")
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop metrics lines written after `step` (they will be written again). The file is
     replaced atomically; a metrics file that is a symlink or not a regular file is a
     UserError (nothing is written through a link)."""
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
+    if not _check_kind(path, stat.S_ISREG, "a run's metrics file must be a regular file",
+                       "not a regular file"):
         return
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise UserError(f"{path}: is a symlink; a run's metrics file must be a regular file")
-    if not stat.S_ISREG(st.st_mode):
-        raise UserError(f"{path}: not a regular file")
     keep = []
     for line, row in read_json_lines(path):  # a line that is not a JSON object goes
         at = row.get("step", 0)
