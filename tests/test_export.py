@@ -820,6 +820,56 @@ def test_fuzz_reference_weights_give_only_export_errors(
     shutil.rmtree(d)
 
 
+def _tensor_called_as_a_function(real: bytes) -> bytes:
+    """`real` (a torch zip file) with an empty tuple and REDUCE added after its first
+    tensor's REDUCE (`_rebuild_tensor_v2(*args)`): the unpickler is asked to call a
+    tensor, and its allow-list check compares the tensor with the allowed globals."""
+    import io
+    import pickletools
+    import zipfile
+
+    def with_call(data: bytes) -> bytes:
+        ops = [(op.name, arg, pos) for op, arg, pos in pickletools.genops(data)]
+        start = next(i for i, (name, arg, _) in enumerate(ops)
+                     if name == "GLOBAL" and str(arg).endswith("_rebuild_tensor_v2"))
+        last = None
+        for name, _, pos in ops[start:]:
+            if name == "REDUCE" and last == "TUPLE":
+                return data[: pos + 1] + b")R" + data[pos + 1:]
+            if name not in ("BINPUT", "LONG_BINPUT", "PUT", "MEMOIZE"):
+                last = name
+        raise AssertionError("no tensor rebuilt in the file")
+
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(real)) as zin, \
+            zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            zout.writestr(info.filename,
+                          with_call(data) if info.filename.endswith("data.pkl") else data)
+    return out.getvalue()
+
+
+def test_a_weights_file_that_calls_a_tensor_is_one_error_and_no_warning(
+        tmp_path: Path) -> None:
+    """Found by the fuzz test above, once in a loaded run: a few changed bytes made torch's
+    unpickler compare a tensor with its allowed globals, and torch printed a UserWarning
+    about `__torch_function__` (quoting its own source) before the refusal."""
+    import warnings
+
+    from asvnav.export.reference import load_reference
+
+    d = tmp_path / "IQN"
+    shutil.copytree(REF / "IQN", d)
+    raw = _tensor_called_as_a_function((d / "network_params.pth").read_bytes())
+    (d / "network_params.pth").write_bytes(raw)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(ExportError):
+            load_reference(d)
+    assert [str(w.message) for w in seen] == []
+
+
 def test_cli_import_reference_checks_a_forward_file(
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """`import-reference --check-forward F --json`: the forward figures are in the report

@@ -7,6 +7,7 @@ scouting) with real certificates made by `asvnav fleet keys`, and real `asvnav v
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -707,10 +708,67 @@ def test_a_vessel_host_needs_no_cryptography(tmp_path, fleet_dir):
 
 
 def test_fleet_file_must_be_a_small_regular_file(tmp_path):
-    os.mkfifo(tmp_path / keys.FLEET_FILE)
-    with pytest.raises(UserError, match="not a regular file"):
-        keys.load_fleet(tmp_path)
-    (tmp_path / keys.FLEET_FILE).unlink()
     (tmp_path / keys.FLEET_FILE).write_bytes(b" " * (keys.PEM_MAX_BYTES + 1))
-    with pytest.raises(UserError, match="larger than"):
+    with pytest.raises(UserError, match="file too large"):
         keys.load_fleet(tmp_path)
+
+
+def _fds_open_on(path: Path) -> list[str]:
+    """This process's descriptors open on `path` (other threads' sockets don't count)."""
+    found = []
+    for fd in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):
+            if os.readlink(f"/proc/self/fd/{fd}") == str(path):
+                found.append(fd)
+    return found
+
+
+@pytest.mark.parametrize("make", ["fifo", "dir", "socket", "loop", "parent_file"])
+def test_fleet_and_ca_files_of_the_wrong_kind_are_one_line_errors(tmp_path, make):
+    """A FIFO, a directory, a socket or a link loop where the fleet file or the CA's files
+    should be, or a file where a folder should be, is a UserError naming the file, and no
+    descriptor is left open (a directory was a raw IsADirectoryError that leaked one)."""
+
+    fleet, _ = keys.init_fleet(tmp_path / "fleet", vessels=2)
+    targets = [tmp_path / "fleet" / keys.FLEET_FILE, fleet.ca_cert, fleet.ca_key]
+    for target in targets:
+        saved = target.read_bytes()
+        target.unlink()
+        where = target
+        if make == "fifo":
+            os.mkfifo(target)
+        elif make == "dir":
+            target.mkdir()
+        elif make == "socket":
+            sock = socket.socket(socket.AF_UNIX)
+            sock.bind(str(target))
+        elif make == "loop":
+            target.symlink_to(target.name)
+        else:
+            target.write_bytes(saved)
+            where = target / target.name
+        for _ in range(3):
+            with pytest.raises(UserError) as err:
+                if target.name == keys.FLEET_FILE:
+                    keys.load_fleet(where.parent)
+                else:
+                    keys._read_small(where, "CA file")
+            assert str(where) in str(err.value) and "\n" not in str(err.value)
+        assert _fds_open_on(target) == []
+        if make == "socket":
+            sock.close()
+        if target.is_dir() and not target.is_symlink():
+            target.rmdir()
+        else:
+            target.unlink()
+        target.write_bytes(saved)
+    assert keys.load_fleet(tmp_path / "fleet").vessels == 2
+
+
+@pytest.mark.parametrize("value", ["true", "1.0", "\"1\"", "null"])
+def test_fleet_file_format_must_be_the_integer_1(tmp_path, value):
+    (tmp_path / keys.FLEET_FILE).write_text(f'{{"format": {value}, "vessels": 4}}')
+    with pytest.raises(UserError, match="not an asvnav fleet file"):
+        keys.load_fleet(tmp_path)
+    (tmp_path / keys.FLEET_FILE).write_text('{"format": 1, "vessels": 4}')
+    assert keys.load_fleet(tmp_path).vessels == 4

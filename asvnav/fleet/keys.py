@@ -28,13 +28,13 @@ import ipaddress
 import json
 import os
 import re
-import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from asvnav.errors import UserError, printable
+from asvnav.paths import FileMissing, FileRefused, read_regular_file
 
 ROLES = ("vessel", "bridge", "operator")
 #: Certificate common names: the identities the access control matches.
@@ -190,32 +190,29 @@ def _write_new(path: Path, data: bytes, mode: int, overwrite: bool) -> None:
         raise
 
 
-def _read_small(path: Path, what: str) -> bytes:
-    """Read a small regular file; its type and size are checked on the open file before
-    anything is read (a FIFO does not block the open: O_NONBLOCK)."""
+def _read_small(path: Path, what: str, hint: str = "") -> bytes:
+    """Read a small regular file (at most PEM_MAX_BYTES); UserError names `what` and `path`
+    for anything else: missing, a directory, a FIFO (never blocks), a socket, a link loop,
+    no permission, too large. Checked on the open descriptor (`paths.read_regular_file`)."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except FileNotFoundError:
-        raise UserError(f"{what} not found: {path}") from None
-    with os.fdopen(fd, "rb") as fh:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise UserError(f"{what} is not a regular file: {path}")
-        if st.st_size > PEM_MAX_BYTES:
-            raise UserError(f"{what} {path} is larger than {PEM_MAX_BYTES} bytes")
-        return fh.read(PEM_MAX_BYTES + 1)
+        return read_regular_file(path, PEM_MAX_BYTES)
+    except FileMissing:
+        raise UserError(f"{what} not found: {path}{hint}") from None
+    except FileRefused as exc:
+        raise UserError(f"{what} {path}: {exc}") from None
 
 
 def load_fleet(root: str | os.PathLike[str]) -> Fleet:
     """The fleet of folder `root` (made by `init`); UserError if it is not one."""
     path = Path(root)
-    raw = _read_small(path / FLEET_FILE, "fleet file (run `asvnav fleet keys init` first)")
+    raw = _read_small(path / FLEET_FILE, "fleet file", " (run `asvnav fleet keys init` first)")
     try:
         body = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError):
         raise UserError(f"{path / FLEET_FILE} is not valid JSON") from None
     vessels = body.get("vessels") if isinstance(body, dict) else None
-    if (not isinstance(body, dict) or body.get("format") != FLEET_FORMAT
+    if (not isinstance(body, dict) or type(body.get("format")) is not int
+            or body["format"] != FLEET_FORMAT
             or isinstance(vessels, bool) or not isinstance(vessels, int)
             or not 1 <= vessels <= MAX_VESSELS):
         raise UserError(f"{path / FLEET_FILE} is not an asvnav fleet file (format "

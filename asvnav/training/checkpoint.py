@@ -185,11 +185,15 @@ def state_dict_mismatch(exc: BaseException) -> str:
 
 
 def torch_load(path: str | Path, **kwargs: Any) -> Any:
-    """`torch.load(path, **kwargs)` without torch's warning about a file's unusual pickle
-    protocol: a damaged or hostile file is refused with one error line, not a warning
-    that quotes torch's own source first."""
+    """`torch.load(path, **kwargs)` without the warnings torch's unpickler gives on a
+    damaged or hostile file (an unusual pickle protocol; a tensor called as a function,
+    which makes its check compare it with the allowed globals and warn about a deprecated
+    `__torch_function__`): such a file is refused with one error line, not a warning that
+    quotes torch's own source first."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Detected pickle protocol",
+                                category=UserWarning)
+        warnings.filterwarnings("ignore", message="Defining your `__torch_function__`",
                                 category=UserWarning)
         return torch.load(path, **kwargs)
 
