@@ -19,6 +19,7 @@ from collections import Counter
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -670,3 +671,48 @@ def test_a_huge_status_reply_is_logged_as_its_size():
     assert meta["status"] == {"dropped": f"a status reply of {len(json.dumps(huge))} "
                                          "characters"}
     assert meta["pid"] is None and meta["model_id"] == "985687eabbe12277"
+
+
+class _Payload:
+    """A sample's payload that says how long it is and counts its copies."""
+
+    def __init__(self, data: bytes, claimed: int | None = None) -> None:
+        self.data, self.claimed, self.copies = data, claimed, 0
+
+    def __len__(self) -> int:
+        return len(self.data) if self.claimed is None else self.claimed
+
+    def to_bytes(self) -> bytes:
+        self.copies += 1
+        return self.data
+
+
+def test_junk_vessel_ids_and_huge_payloads_cost_the_bridge_no_cache_and_no_copy():
+    """The bridge's action callback, on a real session: keys of vessels outside the run
+    (ids 4..99 of a 4-vessel run) are refused and never enter the parsed-key cache (they
+    filled it, so the real vessels' keys were parsed in full on every step), and a payload
+    of the wrong size is refused as malformed without being copied."""
+    from asvnav.sim_bridge.zenoh_vessels import ZenohVessels
+
+    run = f"junk{int(time.time() * 1000) % 10**9}"
+    session = zenoh.open(build_config(mode="peer", multicast_scouting=False))
+    try:
+        vessels = ZenohVessels(session, run, 4)
+        for v in range(4, 100):
+            data = P.encode_action(run, v, vessels.episode, 0, 0, "apf", t_obs_sent_ns=1,
+                                   t_obs_recv_ns=2, decision_latency_s=0.001,
+                                   epoch=vessels.epoch)
+            vessels._on_action(SimpleNamespace(  # type: ignore[arg-type]
+                key_expr=P.action_key(run, v), payload=_Payload(data)))
+        assert vessels._action_keys == {}
+        assert sum(vessels.refused_total.values()) == 96
+        real = P.action_key(run, 2)
+        for claimed in (P.ACTION_SIZE - 1, P.ACTION_SIZE + 1, 1 << 30):
+            payload = _Payload(b"\0" * 16, claimed)
+            vessels._on_action(SimpleNamespace(  # type: ignore[arg-type]
+                key_expr=real, payload=payload))
+            assert payload.copies == 0
+        assert vessels.refused_total["malformed"] == 3
+        assert set(vessels._action_keys.values()) == {2}
+    finally:
+        session.close()

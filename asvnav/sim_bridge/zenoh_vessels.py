@@ -233,7 +233,9 @@ class ZenohVessels:
         t_recv = time.time_ns()
         try:
             key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
+            # a payload of the wrong size is refused as malformed without being copied
+            payload = (sample.payload.to_bytes() if len(sample.payload) == P.ACTION_SIZE
+                       else b"")
         except Exception:  # a sample zenoh cannot hand over: nothing to check
             key, payload = "", b""
         known = self._action_keys.get(key)  # the key parsed before as this run's action key
@@ -242,8 +244,10 @@ class ZenohVessels:
                 info = P.parse_key(key)
             except P.ProtocolError:
                 info = None
+            # only this run's vessels: junk ids would fill the cache for the real ones
             if info is not None and info.kind == "action" and info.run == self.run and \
-                    info.vessel is not None and len(self._action_keys) < 4 * self.n + 8:
+                    info.vessel is not None and 0 <= info.vessel < self.n and \
+                    len(self._action_keys) < 4 * self.n + 8:
                 known = self._action_keys[key] = info.vessel
         with self._cond:
             if known is not None:
