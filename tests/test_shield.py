@@ -266,8 +266,8 @@ def test_the_safety_commands_help_states_the_layers_defaults():
 def test_values_the_protocol_accepts_never_break_the_layer():
     """Every observation value at float32's limits (what `decode_obs` lets through), in a
     vessel's memory and in its newest sample: the default layer neither crashes nor reads
-    outside its grid, its single and batched decisions agree, and a sample that makes the
-    prediction meaningless (NaN) never counts as safe."""
+    outside its grid, its single and batched decisions agree, and a huge current is
+    clipped: its paths are finite and the same as for any other current above the clip."""
     from asvnav.protocol import FLOAT32_MAX
 
     o = np.zeros(39)
@@ -288,12 +288,20 @@ def test_values_the_protocol_accepts_never_break_the_layer():
                 b = int(batched.act_keyed(q[None], np.array([key]))[0])
                 assert a == b and 0 <= a < 9
                 assert one.last_none_safe.tolist() == batched.last_none_safe.tolist()
-    # a current of 3e38 m/s: the predicted paths are NaN, so no action is safe
-    sh = ShieldedPolicy(None)
-    q = o.copy()
-    q[3] = 3e38
-    sh.filter(q[None], np.array([[0, 0, 0]]), np.array([8]), np.eye(9)[[8]])
-    assert sh.last_none_safe.tolist() == [True]
+    # a measured current of 3e38 m/s, the obstacle out of the margin's way: the paths move
+    # with at most MAX_CURRENT, so they are finite, and with the current held (constant)
+    # they are those of a 4 m/s current (unclipped, they end 5e4 m or 1e9 m away)
+    far = o.copy()
+    far[4:7] = (15.0, 0.0, 1.0)
+    seen = []
+    for c in (4.0, 1e6, 3e38, FLOAT32_MAX):
+        q = far.copy()
+        q[3] = c
+        _, held = ShieldedPolicy(make_policy("apf"), current="constant").act_with_info(q[None])
+        _, dflt = make_policy("apf+shield").act_with_info(q[None], np.array([[1, 0, 0]]))
+        assert np.isfinite(dflt["shield_clearance"]).all()
+        seen.append(held["shield_clearance"].round(9).tolist())
+    assert seen[0] == seen[1] == seen[2] == seen[3]
 
 
 _PARITY = """
