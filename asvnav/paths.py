@@ -212,7 +212,8 @@ def read_json_object(path: str | os.PathLike[str], max_bytes: int = 1 << 20) -> 
     """A JSON object file of bounded size (a config.json); UserError naming the path if it
     is missing, not a regular file, too large, not JSON or not an object."""
     try:
-        data = json.loads(read_regular_file(path, max_bytes))
+        # strict UTF-8 (json.loads of bytes would also take UTF-16 and UTF-32)
+        data = json.loads(read_regular_file(path, max_bytes).decode("utf-8-sig"))
     except FileRefused as exc:
         raise UserError(f"{path}: {exc}") from None
     except (ValueError, RecursionError) as exc:  # not JSON, not UTF-8, nested too deep

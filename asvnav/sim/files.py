@@ -116,7 +116,9 @@ def read_json(path: str | os.PathLike[str]) -> Any:
     elif len(raw) > MAX_JSON_BYTES:
         raise ScenarioError(f"{p}: refused: more than {MAX_JSON_BYTES:,} bytes of JSON")
     try:
-        data = json.loads(raw, parse_constant=_reject_constant)
+        # strict UTF-8 (a leading BOM allowed): json.loads of bytes would also take
+        # UTF-16 and UTF-32
+        data = json.loads(raw.decode("utf-8-sig"), parse_constant=_reject_constant)
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{p}: not valid JSON: not UTF-8 text ({exc.reason} at byte "
                             f"{exc.start})") from None

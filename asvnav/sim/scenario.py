@@ -485,6 +485,33 @@ def _short(value: Any) -> str:
     return printable(text, 40)
 
 
+_NUMBER_TYPES = frozenset({int, float})
+
+
+def _first_non_number(x: Any, depth: int, bools: bool
+                      ) -> tuple[tuple[int, ...], Any] | None:
+    """(index path, leaf) of the first leaf of `x` that is not an int or a float (nor a bool,
+    unless `bools`), where `x` is a number or lists nested `depth` deep; None if there is
+    none. Lists nested deeper are left to the shape check."""
+    if isinstance(x, list):
+        if depth < 0:
+            return None
+        for i, y in enumerate(x):
+            if type(y) in _NUMBER_TYPES:  # the common case, at list speed
+                continue
+            bad = _first_non_number(y, depth - 1, bools)
+            if bad is not None:
+                return (i, *bad[0]), bad[1]
+        return None
+    if isinstance(x, np.ndarray):
+        return None if x.dtype.kind in "iuf" + "b" * bools else ((), x)
+    if isinstance(x, bool | np.bool_):
+        return None if bools else ((), x)
+    if isinstance(x, int | float | np.integer | np.floating):
+        return None
+    return (), x
+
+
 class _Reader:
     """Fetches fields from a nested dict, with errors that name the source and the field."""
 
@@ -500,10 +527,19 @@ class _Reader:
             raise ScenarioError(f"{self.source}: missing field {f'{path}.{key}'.lstrip('.')!r}")
         return d[key]
 
-    def array(self, value: Any, path: str, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
+    def array(self, value: Any, path: str, shape_tail: tuple[int, ...] = (),
+              bools: bool = False) -> np.ndarray:
+        """The numbers of `value` (a list, of lists for a `shape_tail`), float64
+        [n, *shape_tail]; ints and floats only (bools too if `bools`), all finite."""
         if isinstance(value, list) and len(value) > _MAX_LIST:
             raise ScenarioError(f"{self.source}: field {path!r}: {len(value):,} entries; the "
                                 f"limit is {_MAX_LIST:,}")
+        bad = _first_non_number(value, len(shape_tail), bools)
+        if bad is not None:  # numpy would turn "20" and true into numbers
+            index, leaf = bad
+            raise ScenarioError(f"{self.source}: field "
+                                f"{path + ''.join(f'[{i}]' for i in index)!r}: expected a "
+                                f"number, got {type(leaf).__name__}")
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError, OverflowError):
@@ -570,7 +606,8 @@ def from_reference_dict(d: Any, source: str = "scenario") -> Scenario:
         seed=rd.get(env, "seed", "env", None),
     )
     core_pos = rd.array(rd.get(cores, "positions", "env.cores"), "env.cores.positions", (2,))
-    clockwise = rd.array(rd.get(cores, "clockwise", "env.cores"), "env.cores.clockwise")
+    clockwise = rd.array(rd.get(cores, "clockwise", "env.cores"), "env.cores.clockwise",
+                         bools=True)
     if not np.all((clockwise == 0) | (clockwise == 1)):
         raise ScenarioError(f"{source}: field 'env.cores.clockwise': expected 0/1 or "
                             "true/false entries")
