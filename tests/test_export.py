@@ -854,20 +854,29 @@ def test_a_weights_file_that_calls_a_tensor_is_one_error_and_no_warning(
         tmp_path: Path) -> None:
     """Found by the fuzz test above, once in a loaded run: a few changed bytes made torch's
     unpickler compare a tensor with its allowed globals, and torch printed a UserWarning
-    about `__torch_function__` (quoting its own source) before the refusal."""
-    import warnings
-
-    from asvnav.export.reference import load_reference
-
+    about `__torch_function__` (quoting its own source) before the refusal. torch warns
+    once per process, so the load runs in a fresh interpreter."""
     d = tmp_path / "IQN"
     shutil.copytree(REF / "IQN", d)
     raw = _tensor_called_as_a_function((d / "network_params.pth").read_bytes())
     (d / "network_params.pth").write_bytes(raw)
-    with warnings.catch_warnings(record=True) as seen:
-        warnings.simplefilter("always")
-        with pytest.raises(ExportError):
-            load_reference(d)
-    assert [str(w.message) for w in seen] == []
+    code = f"""
+import json, sys, warnings
+from asvnav.export.onnx_export import ExportError
+from asvnav.export.reference import load_reference
+with warnings.catch_warnings(record=True) as seen:
+    warnings.simplefilter("always")
+    try:
+        load_reference({str(d)!r})
+    except ExportError as exc:
+        print(json.dumps({{"error": str(exc), "warnings": [str(w.message) for w in seen]}}))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert "not a readable PyTorch state_dict" in out["error"]
+    assert out["warnings"] == [], out["warnings"]
 
 
 def test_cli_import_reference_checks_a_forward_file(

@@ -199,6 +199,22 @@ def test_reference_format_fields_are_checked(ref: dict, where: tuple, value, why
     _refused(d, why)
 
 
+def test_scenario_dicts_built_in_python_may_use_tuples_and_numpy(ref: dict) -> None:
+    """The number check walks tuples as lists, and takes numpy arrays and scalars: a dict
+    built in Python loads as its JSON twin does."""
+    d = copy.deepcopy(ref)
+    d["env"]["v_range"] = tuple(d["env"]["v_range"])
+    d["robots"]["start"] = [tuple(p) for p in d["robots"]["start"]]
+    d["robots"]["goal"] = np.asarray(d["robots"]["goal"])
+    d["robots"]["init_theta"] = [np.float64(t) for t in d["robots"]["init_theta"]]
+    d["env"]["cores"]["clockwise"] = [np.bool_(c) for c in d["env"]["cores"]["clockwise"]]
+    a, b = scenario_from_dict(d), scenario_from_dict(ref)
+    assert np.array_equal(a.start, b.start) and np.array_equal(a.goal, b.goal)
+    assert np.array_equal(a.core_clockwise, b.core_clockwise)
+    d["robots"]["start"][0] = ("43", 43.0)
+    _refused(d, "robots\\.start\\[0\\]\\[0\\]': expected a number, got str")
+
+
 def test_size_limits(own: dict, ref: dict) -> None:
     d = copy.deepcopy(own)
     d["vessels"] = d["vessels"][:1] * (MAX_VESSELS + 1)

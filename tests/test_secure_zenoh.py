@@ -293,6 +293,24 @@ def test_issue_names_the_hosts_and_bounds_the_validity(tmp_path, capsys):
     forced.verify_directly_issued_by(ca)
 
 
+@pytest.mark.parametrize("listen", ["tls/0.0.0.0:7447", "tls/[::]:7447", "tls/[::0]:7447",
+                                    "tls/[0:0:0:0:0:0:0:0]:7447"])
+def test_a_wildcard_listen_address_is_not_a_name_of_the_certificate(tmp_path, listen):
+    """A listener on every interface has no address a peer connects to: the certificate
+    names only the given hosts and loopback, whatever spelling the wildcard has ([::0] and
+    the long form went into it)."""
+    import ipaddress
+
+    assert main(["fleet", "keys", "init", str(tmp_path), "--vessels", "2"]) == 0
+    assert main(["fleet", "keys", "issue", str(tmp_path), "--role", "bridge", "--host",
+                 "10.0.0.5", "--listen", listen]) == 0
+    cert = x509.load_pem_x509_certificate((tmp_path / "bridge" / "cert.pem").read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    ips = set(san.get_values_for_type(x509.IPAddress))
+    assert ipaddress.ip_address("10.0.0.5") in ips
+    assert not any(ip.is_unspecified for ip in ips), ips
+
+
 def test_init_keeps_the_ca_and_changes_the_vessel_count(tmp_path):
     keys.init_fleet(tmp_path, vessels=2)
     ca = (tmp_path / "ca" / "ca.pem").read_bytes()
@@ -729,6 +747,18 @@ def test_fleet_and_ca_files_of_the_wrong_kind_are_one_line_errors(tmp_path, make
     should be, or a file where a folder should be, is a UserError naming the file, and no
     descriptor is left open (a directory was a raw IsADirectoryError that leaked one)."""
 
+    import shutil
+    import tempfile
+
+    # a short folder: a Unix socket's path is limited to 107 bytes, and --basetemp may be long
+    root = Path(tempfile.mkdtemp(prefix="fk", dir="/tmp"))
+    try:
+        _wrong_kinds(root, make)
+    finally:
+        shutil.rmtree(root)
+
+
+def _wrong_kinds(tmp_path: Path, make: str) -> None:
     fleet, _ = keys.init_fleet(tmp_path / "fleet", vessels=2)
     targets = [tmp_path / "fleet" / keys.FLEET_FILE, fleet.ca_cert, fleet.ca_key]
     for target in targets:
@@ -741,7 +771,11 @@ def test_fleet_and_ca_files_of_the_wrong_kind_are_one_line_errors(tmp_path, make
             target.mkdir()
         elif make == "socket":
             sock = socket.socket(socket.AF_UNIX)
-            sock.bind(str(target))
+            try:
+                sock.bind(str(target))
+            except BaseException:
+                sock.close()
+                raise
         elif make == "loop":
             target.symlink_to(target.name)
         else:

@@ -190,6 +190,15 @@ def _write_new(path: Path, data: bytes, mode: int, overwrite: bool) -> None:
         raise
 
 
+def _is_wildcard(host: str) -> bool:
+    """True for an address that means "every interface" (0.0.0.0, ::, [::0], ...): no peer
+    connects to it, so it is no name for a certificate."""
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_unspecified
+    except ValueError:
+        return False
+
+
 def _read_small(path: Path, what: str, hint: str = "") -> bytes:
     """Read a small regular file (at most PEM_MAX_BYTES); UserError names `what` and `path`
     for anything else: missing, a directory, a FIFO (never blocks), a socket, a link loop,
@@ -420,7 +429,7 @@ def issue(root: str | os.PathLike[str], role: str, node_id: str | int | None = N
     all_hosts = list(hosts)
     for e in listen:  # a listener must be reachable under the name it listens on
         host = endpoint_host(e)
-        if host is not None and host not in ("0.0.0.0", "::"):
+        if host is not None and not _is_wildcard(host):
             all_hosts.append(host)
 
     ca_cert, ca_key = _load_ca(fleet)

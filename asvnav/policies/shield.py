@@ -1076,7 +1076,8 @@ class ShieldedPolicy:
 
     def act_with_info(self, obs: np.ndarray, keys: np.ndarray | None = None
                       ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Like `act_keyed` (or `act`), plus the base policy's info and: shield_safe bool
+        """Like `act_keyed` (or `act`), plus (for a base without Q-values, APF or RVO) the
+        base policy's info and: shield_safe bool
         [B, 9] (which first actions are safe), shield_clearance [B, 9] (predicted clearance
         of each first action, m: with the first follow-up found to keep the margin, else
         the best follow-up; 1e9 when nothing is in reach),

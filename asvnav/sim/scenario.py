@@ -491,9 +491,9 @@ _NUMBER_TYPES = frozenset({int, float})
 def _first_non_number(x: Any, depth: int, bools: bool
                       ) -> tuple[tuple[int, ...], Any] | None:
     """(index path, leaf) of the first leaf of `x` that is not an int or a float (nor a bool,
-    unless `bools`), where `x` is a number or lists nested `depth` deep; None if there is
-    none. Lists nested deeper are left to the shape check."""
-    if isinstance(x, list):
+    unless `bools`), where `x` is a number or lists (or tuples) nested `depth` deep; None if
+    there is none. Lists nested deeper are left to the shape check."""
+    if isinstance(x, list | tuple):
         if depth < 0:
             return None
         for i, y in enumerate(x):
@@ -529,9 +529,9 @@ class _Reader:
 
     def array(self, value: Any, path: str, shape_tail: tuple[int, ...] = (),
               bools: bool = False) -> np.ndarray:
-        """The numbers of `value` (a list, of lists for a `shape_tail`), float64
+        """The numbers of `value` (a list or tuple, of them for a `shape_tail`), float64
         [n, *shape_tail]; ints and floats only (bools too if `bools`), all finite."""
-        if isinstance(value, list) and len(value) > _MAX_LIST:
+        if isinstance(value, list | tuple) and len(value) > _MAX_LIST:
             raise ScenarioError(f"{self.source}: field {path!r}: {len(value):,} entries; the "
                                 f"limit is {_MAX_LIST:,}")
         bad = _first_non_number(value, len(shape_tail), bools)
