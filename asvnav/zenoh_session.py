@@ -25,6 +25,7 @@ import logging
 import os
 import re
 import stat
+import threading
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -279,14 +280,20 @@ def _is_client(config: zenoh.Config) -> bool:
         return False
 
 
-def open_session(config: zenoh.Config, connect_timeout: float | None = None) -> zenoh.Session:
+class SessionStopped(Exception):
+    """`open_session`'s `stop` was set before a session opened (a signal, a shutdown)."""
+
+
+def open_session(config: zenoh.Config, connect_timeout: float | None = None,
+                 stop: threading.Event | None = None) -> zenoh.Session:
     """zenoh.open(config), with a failure (cannot listen, cannot connect, ...) raised as a
     UserError whose one line says what went wrong.
 
     In client mode a session that cannot reach a router yet is tried again, with a log
     line, until `connect_timeout` seconds have passed (None: DEFAULT_CONNECT_TIMEOUT; 0:
     one try), so that vessels may start before their router. Other failures (a bad
-    endpoint, an address already in use) are raised at once.
+    endpoint, an address already in use) are raised at once. Once `stop` is set, no
+    further try is made: SessionStopped is raised.
     """
     import zenoh
 
@@ -297,6 +304,8 @@ def open_session(config: zenoh.Config, connect_timeout: float | None = None) -> 
     t0 = time.monotonic()
     wait, tries, next_note = 0.2, 0, 0.0
     while True:
+        if stop is not None and stop.is_set():
+            raise SessionStopped()
         tries += 1
         try:
             session = zenoh.open(config)
@@ -313,7 +322,10 @@ def open_session(config: zenoh.Config, connect_timeout: float | None = None) -> 
                 log.warning("cannot reach the Zenoh router yet (%s); trying again for up to "
                             "%.0f s more (--connect-timeout)", message, left)
                 next_note = now + 10.0
-            time.sleep(min(wait, left))  # a retry back-off, not a synchronisation
+            if stop is not None:
+                stop.wait(min(wait, left))  # a retry back-off, cut short by a stop
+            else:
+                time.sleep(min(wait, left))  # a retry back-off, not a synchronisation
             wait = min(2.0, wait * 1.5)
             continue
         if tries > 1:

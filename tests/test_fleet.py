@@ -429,6 +429,33 @@ def test_client_without_router_retries_then_gives_up_clearly():
     assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_router_is_not_there_stops_the_vessel_cleanly(tmp_path, sig):
+    """docs/runtime.md: SIGINT and SIGTERM stop the vessel cleanly, exit code 0. A vessel
+    still trying to reach its router (up to --connect-timeout, 300 s) was killed outright
+    by SIGTERM (-15) and interrupted by SIGINT (130): its handlers came after the session."""
+    import signal
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    err = tmp_path / "vessel.err"
+    with err.open("w") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "asvnav", "vessel", "--id", "0", "--run", "noroute",
+             "--policy", "apf", "--zenoh-mode", "client", "--connect", ep,
+             "--no-multicast-scouting", "--connect-timeout", "300"],
+            stdout=subprocess.DEVNULL, stderr=fh)
+    try:
+        wait_for(lambda: "cannot reach the Zenoh router yet" in err.read_text(), 120,
+                 "the vessel's first retry")
+        proc.send_signal(getattr(signal, sig))
+        assert proc.wait(timeout=60) == 0, err.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "stopped before it reached the router" in err.read_text()
+
+
 #: Terminal escapes and line breaks a forged vessel or bridge may send (a title change, a
 #: screen clear, colour, a fake next line).
 HOSTILE_TEXT = "\x1b]0;owned\x07\x1b[2J\x1b[31mred\nvessel 0: accepted\r"

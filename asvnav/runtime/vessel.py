@@ -1001,47 +1001,57 @@ def main(
         vessel_id = P.validate_vessel_id(vessel_id)
     except P.ProtocolError as exc:
         raise UserError(str(exc)) from None
-    params = policy_params(policy_name, model, risk)
-    params.update(extra_params or {})
-    try:
-        policy = make_policy(policy_name, **params)
-    except (ValueError, OSError) as exc:  # ModelError is a ValueError
-        raise UserError(f"cannot create policy {policy_name}: {exc}") from None
     stop = stop or threading.Event()
-    from asvnav.zenoh_session import open_session
+    runtime: VesselRuntime | None = None
 
-    session = open_session(config, connect_timeout)
-    try:
-        runtime = VesselRuntime(
-            session, run, vessel_id, policy_name, policy, params, watch_interval, models_dir,
-            fast_path=fast_path, profile_stages=profile_stages,
-        )
-    except BaseException:
-        session.close()
-        raise
-
+    # from the start: a signal while the model loads or while the router is not there
+    # yet stops the vessel as cleanly as one while it runs
     def on_signal(signum: int, frame: FrameType | None) -> None:
         log.info("vessel %d: signal %d, shutting down", vessel_id, signum)
         stop.set()
-        runtime.wake()
+        if runtime is not None:
+            runtime.wake()
 
     previous: dict[signal.Signals, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
     try:
-        runtime.start()
-        # everything alive now (modules, onnxruntime, the model) lives as long as the
-        # process: out of the collector's sight, a full collection scans what the process
-        # allocates from now on, not ~100,000 objects (about 100 ms on a loaded machine,
-        # in whatever decision it lands)
-        gc.freeze()
-        if on_ready is not None:
-            on_ready(runtime)
-        runtime.run(stop)
+        params = policy_params(policy_name, model, risk)
+        params.update(extra_params or {})
+        try:
+            policy = make_policy(policy_name, **params)
+        except (ValueError, OSError) as exc:  # ModelError is a ValueError
+            raise UserError(f"cannot create policy {policy_name}: {exc}") from None
+        from asvnav.zenoh_session import SessionStopped, open_session
+
+        try:
+            session = open_session(config, connect_timeout, stop=stop)
+        except SessionStopped:
+            log.info("vessel %d: stopped before it reached the router", vessel_id)
+            return 0
+        try:
+            runtime = VesselRuntime(
+                session, run, vessel_id, policy_name, policy, params, watch_interval,
+                models_dir, fast_path=fast_path, profile_stages=profile_stages,
+            )
+        except BaseException:
+            session.close()
+            raise
+        try:
+            runtime.start()
+            # everything alive now (modules, onnxruntime, the model) lives as long as the
+            # process: out of the collector's sight, a full collection scans what the
+            # process allocates from now on, not ~100,000 objects (about 100 ms on a
+            # loaded machine, in whatever decision it lands)
+            gc.freeze()
+            if on_ready is not None:
+                on_ready(runtime)
+            runtime.run(stop)
+        finally:
+            runtime.close()
+            session.close()
     finally:
-        runtime.close()
-        session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
