@@ -731,6 +731,14 @@ def encode_reload_request(path: str | None = None) -> bytes:
     return encode_json({} if path is None else {"path": str(path)})
 
 
+def check_reset_request(buf: bytes | bytearray | memoryview | None) -> None:
+    """Check a ``control/reset`` query's payload: empty, or a JSON message (``{"v":1}``) of
+    at most CONTROL_MAX_BYTES; raises ProtocolError otherwise."""
+    if buf is None or len(buf) == 0:
+        return
+    decode_json(buf, max_bytes=CONTROL_MAX_BYTES)
+
+
 def decode_reload_request(buf: bytes | bytearray | memoryview | str | None) -> str | None:
     """Model path asked for by a ``control/reload`` query (None: reload the current file).
 

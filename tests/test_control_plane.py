@@ -90,10 +90,13 @@ def test_control_queries_that_used_to_kill_the_vessel_get_ok_false(sim, vessels,
     # other control commands with junk payloads
     for cmd in ("reset", "selfdestruct", "status-x"):
         reply = raw_query(sim, P.control_key(run, 0, cmd), b"\x00" * 1000)
-        assert reply["ok"] is (cmd == "reset")
+        assert reply["ok"] is False, cmd  # reset took any payload; it takes none or {"v":1}
+    for ok in (None, b'{"v":1}'):
+        assert raw_query(sim, P.control_key(run, 0, "reset"), ok)["ok"] is True
+    step.decide()
     status = sim.status(run, 0)
     assert status["decisions"] == step.step and status["model_id"] == model_id_of(models["iqn_a"])
-    assert status["rejected"] == len(payloads)  # each refused reload, once
+    assert status["rejected"] == len(payloads) + 1  # each refused reload, the junk reset
     assert len(json.dumps(status)) < 20_000  # nothing big kept
     # still a working reload after all that
     (mdir / "b.onnx").write_bytes(models["iqn_b"])

@@ -806,6 +806,11 @@ class VesselRuntime:
                     self._requests.put(_Reload(path, query))  # served by the main thread
                 return
             if info.command == "reset":
+                payload = query.payload
+                if payload is not None and len(payload) > P.CONTROL_MAX_BYTES:
+                    raise P.ProtocolError(f"control payload longer than {P.CONTROL_MAX_BYTES} "
+                                          "bytes")
+                P.check_reset_request(None if payload is None else payload.to_bytes())
                 with self.lock:
                     self._order.reset()
                 log.info("vessel %d: step tracking reset", self.vessel_id)
