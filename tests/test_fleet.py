@@ -174,6 +174,15 @@ def test_status_names_the_missing_and_fails(fleet_env):
     r = asvnav("fleet", "status", "--run", "nobody-" + uuid.uuid4().hex[:6], "--wait", "1",
                *fleet_env["zargs"])
     assert r.returncode == 1 and "no vessel of run" in r.stdout
+    # a reload that finds no vessel fails the same way (it was exit 2, as a usage error)
+    nobody = "nobody-" + uuid.uuid4().hex[:6]
+    r = asvnav("fleet", "reload", "--run", nobody, "--id", "all", "--model", "m.onnx",
+               "--wait", "1", *fleet_env["zargs"])
+    assert r.returncode == 1 and "no vessel of run" in r.stdout, r.stderr
+    r = asvnav("fleet", "reload", "--run", nobody, "--id", "all", "--model", "m.onnx",
+               "--wait", "1", "--json", *fleet_env["zargs"])
+    assert r.returncode == 1 and json.loads(r.stdout) == {
+        "run": nobody, "model": "m.onnx", "ok": False, "vessels": []}
     # no bridge steps this run: every vessel answers, none with a decision
     r = asvnav("fleet", "status", "--run", fleet_env["run"], "--expect", str(N_APF + 1),
                "--min-decisions", "1", "--wait", "1.5", *fleet_env["zargs"])

@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "reload", help="switch vessels to another model (control/reload)",
         description="Ask vessels to load, validate and swap in the model FILE (the path as "
         "the vessel's host sees it). Prints per vessel whether it was accepted or why it was "
-        "refused; a refusing vessel keeps its old model. Exit code 1 unless all accepted.",
+        "refused; a refusing vessel keeps its old model. Exit code 1 unless all accepted "
+        "(also when none was found).",
         epilog=_ZENOH_NOTE + "\nexample:\n  asvnav fleet reload --run trial1 --id all "
         "--model /srv/models/iqn-v2.onnx --connect tcp/127.0.0.1:7447",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -263,10 +264,9 @@ def _reload(args: argparse.Namespace) -> int:
         try:
             if ids is None:
                 ids = sorted(fleet.discover_all(time.monotonic() + wait))
-                if not ids:
-                    raise UserError(f"no vessel of run {args.run!r} found within "
-                                    f"{wait:g} s (no liveliness token seen)")
-            answers = fleet.reload(ids, args.model, time.monotonic() + wait, timeout)
+            # none found is a failed reload (exit 1), as in `fleet status`
+            answers = (fleet.reload(ids, args.model, time.monotonic() + wait, timeout)
+                       if ids else {})
         finally:
             fleet.close()
     finally:
@@ -280,7 +280,7 @@ def _reload(args: argparse.Namespace) -> int:
                         "model_id": body.get("model_id"), "swapped": body.get("swapped"),
                         "error": None if accepted else (a.error or body.get("error")
                                                         or "refused without a reason")})
-    ok = all(r["accepted"] for r in results)
+    ok = bool(results) and all(r["accepted"] for r in results)
     if args.json:
         print(json.dumps({"run": args.run, "model": args.model, "ok": ok,
                           "vessels": results}))
@@ -293,6 +293,9 @@ def _reload(args: argparse.Namespace) -> int:
             else:
                 kept = f" (kept model {printable(r['model_id'], 80)})" if r["model_id"] else ""
                 print(f"vessel {r['vessel']}: refused: {printable(r['error'], 300)}{kept}")
+        if not results:
+            print(f"no vessel of run {args.run!r} found within {wait:g} s "
+                  "(no liveliness token seen)")
     return 0 if ok else 1
 
 
