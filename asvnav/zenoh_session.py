@@ -322,10 +322,15 @@ def open_session(config: zenoh.Config, connect_timeout: float | None = None,
                 log.warning("cannot reach the Zenoh router yet (%s); trying again for up to "
                             "%.0f s more (--connect-timeout)", message, left)
                 next_note = now + 10.0
-            if stop is not None:
-                stop.wait(min(wait, left))  # a retry back-off, cut short by a stop
-            else:
-                time.sleep(min(wait, left))  # a retry back-off, not a synchronisation
+            # a retry back-off, not a synchronisation; cut short by a stop, which is polled:
+            # a signal handler sets it in this thread, and Event.wait holds the event's
+            # lock for a few bytecodes, so a set() landing there would deadlock
+            end = time.monotonic() + min(wait, left)
+            while not (stop is not None and stop.is_set()):
+                rest = end - time.monotonic()
+                if rest <= 0:
+                    break
+                time.sleep(min(rest, 0.05))
             wait = min(2.0, wait * 1.5)
             continue
         if tries > 1:
