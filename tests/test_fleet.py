@@ -174,6 +174,15 @@ def test_status_names_the_missing_and_fails(fleet_env):
     r = asvnav("fleet", "status", "--run", "nobody-" + uuid.uuid4().hex[:6], "--wait", "1",
                *fleet_env["zargs"])
     assert r.returncode == 1 and "no vessel of run" in r.stdout
+    # a reload that finds no vessel fails the same way (it was exit 2, as a usage error)
+    nobody = "nobody-" + uuid.uuid4().hex[:6]
+    r = asvnav("fleet", "reload", "--run", nobody, "--id", "all", "--model", "m.onnx",
+               "--wait", "1", *fleet_env["zargs"])
+    assert r.returncode == 1 and "no vessel of run" in r.stdout, r.stderr
+    r = asvnav("fleet", "reload", "--run", nobody, "--id", "all", "--model", "m.onnx",
+               "--wait", "1", "--json", *fleet_env["zargs"])
+    assert r.returncode == 1 and json.loads(r.stdout) == {
+        "run": nobody, "model": "m.onnx", "ok": False, "vessels": []}
     # no bridge steps this run: every vessel answers, none with a decision
     r = asvnav("fleet", "status", "--run", fleet_env["run"], "--expect", str(N_APF + 1),
                "--min-decisions", "1", "--wait", "1.5", *fleet_env["zargs"])
@@ -427,6 +436,33 @@ def test_client_without_router_retries_then_gives_up_clearly():
     r = asvnav("fleet", "status", "--run", "x", "--zenoh-mode", "client", "--connect", ep,
                "--no-multicast-scouting", "--connect-timeout", "0")
     assert r.returncode == 2 and "gave up" not in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_router_is_not_there_stops_the_vessel_cleanly(tmp_path, sig):
+    """docs/runtime.md: SIGINT and SIGTERM stop the vessel cleanly, exit code 0. A vessel
+    still trying to reach its router (up to --connect-timeout, 300 s) was killed outright
+    by SIGTERM (-15) and interrupted by SIGINT (130): its handlers came after the session."""
+    import signal
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    err = tmp_path / "vessel.err"
+    with err.open("w") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "asvnav", "vessel", "--id", "0", "--run", "noroute",
+             "--policy", "apf", "--zenoh-mode", "client", "--connect", ep,
+             "--no-multicast-scouting", "--connect-timeout", "300"],
+            stdout=subprocess.DEVNULL, stderr=fh)
+    try:
+        wait_for(lambda: "cannot reach the Zenoh router yet" in err.read_text(), 120,
+                 "the vessel's first retry")
+        proc.send_signal(getattr(signal, sig))
+        assert proc.wait(timeout=60) == 0, err.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert "stopped before it reached the router" in err.read_text()
 
 
 #: Terminal escapes and line breaks a forged vessel or bridge may send (a title change, a

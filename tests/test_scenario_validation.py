@@ -180,7 +180,12 @@ def test_scenario_fields_are_checked(own: dict, where: tuple, value, why: str) -
     (("robots", "dt", 1), 1e300, "robots.dt\\[1\\]"),
     (("robots", "N", 0), 2.5, "robots.N"),
     (("robots", "r", 2), -5.0, "robots.r\\[2\\]"),
-    (("robots", "goal_dis", 0), None, "robots\\.goal_dis\\[0\\]': non-finite value"),
+    (("robots", "goal_dis", 0), None, "robots\\.goal_dis\\[0\\]': expected a number, got NoneType"),
+    (("robots", "goal_dis", 1), "20", "robots\\.goal_dis\\[1\\]': expected a number, got str"),
+    (("env", "v_range"), [True, 10], "env\\.v_range\\[0\\]': expected a number, got bool"),
+    (("robots", "start", 1), ["43", 43.0], "robots\\.start\\[1\\]\\[0\\]': expected a number"),
+    (("env", "cores", "Gamma"), ["20"], "env\\.cores\\.Gamma\\[0\\]': expected a number"),
+    (("env", "cores", "clockwise"), ["1"], "env\\.cores\\.clockwise\\[0\\]': expected a number"),
     (("robots", "start", 0), [1e308, 1.0], "start"),
     (("env", "width"), 10**400, "env.width"),
     (("env", "seed"), 2.5, "env.seed"),
@@ -192,6 +197,22 @@ def test_reference_format_fields_are_checked(ref: dict, where: tuple, value, why
         target = target[k]
     target[where[-1]] = value
     _refused(d, why)
+
+
+def test_scenario_dicts_built_in_python_may_use_tuples_and_numpy(ref: dict) -> None:
+    """The number check walks tuples as lists, and takes numpy arrays and scalars: a dict
+    built in Python loads as its JSON twin does."""
+    d = copy.deepcopy(ref)
+    d["env"]["v_range"] = tuple(d["env"]["v_range"])
+    d["robots"]["start"] = [tuple(p) for p in d["robots"]["start"]]
+    d["robots"]["goal"] = np.asarray(d["robots"]["goal"])
+    d["robots"]["init_theta"] = [np.float64(t) for t in d["robots"]["init_theta"]]
+    d["env"]["cores"]["clockwise"] = [np.bool_(c) for c in d["env"]["cores"]["clockwise"]]
+    a, b = scenario_from_dict(d), scenario_from_dict(ref)
+    assert np.array_equal(a.start, b.start) and np.array_equal(a.goal, b.goal)
+    assert np.array_equal(a.core_clockwise, b.core_clockwise)
+    d["robots"]["start"][0] = ("43", 43.0)
+    _refused(d, "robots\\.start\\[0\\]\\[0\\]': expected a number, got str")
 
 
 def test_size_limits(own: dict, ref: dict) -> None:
@@ -295,6 +316,8 @@ def test_a_gzip_bomb_is_not_inflated(tmp_path: Path) -> None:
     ("trunc.json.gz", gzip.compress(b"[1, 2, 3]" * 100)[:-12], "corrupt gzip"),
     ("tail.json.gz", gzip.compress(b"[1]") + b"junk", "corrupt gzip"),
     ("latin.json", b'{"name": "\xff\xfe"}', "not UTF-8"),
+    ("utf16.json", "[1, 2]".encode("utf-16"), "not UTF-8"),  # json.loads(bytes) took both
+    ("utf32.json", '{"a": 1}'.encode("utf-32-le"), "not valid JSON"),
     ("nan.json", b"[NaN]", "NaN is not a number"),
     ("inf.json", b"[-Infinity]", "Infinity is not a number"),
     ("empty.json", b"", "not valid JSON"),

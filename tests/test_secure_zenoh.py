@@ -7,6 +7,7 @@ scouting) with real certificates made by `asvnav fleet keys`, and real `asvnav v
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -290,6 +291,24 @@ def test_issue_names_the_hosts_and_bounds_the_validity(tmp_path, capsys):
     assert (tmp_path / "bridge" / "key.pem").read_bytes() != key_before
     assert forced.serial_number != cert.serial_number
     forced.verify_directly_issued_by(ca)
+
+
+@pytest.mark.parametrize("listen", ["tls/0.0.0.0:7447", "tls/[::]:7447", "tls/[::0]:7447",
+                                    "tls/[0:0:0:0:0:0:0:0]:7447"])
+def test_a_wildcard_listen_address_is_not_a_name_of_the_certificate(tmp_path, listen):
+    """A listener on every interface has no address a peer connects to: the certificate
+    names only the given hosts and loopback, whatever spelling the wildcard has ([::0] and
+    the long form went into it)."""
+    import ipaddress
+
+    assert main(["fleet", "keys", "init", str(tmp_path), "--vessels", "2"]) == 0
+    assert main(["fleet", "keys", "issue", str(tmp_path), "--role", "bridge", "--host",
+                 "10.0.0.5", "--listen", listen]) == 0
+    cert = x509.load_pem_x509_certificate((tmp_path / "bridge" / "cert.pem").read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    ips = set(san.get_values_for_type(x509.IPAddress))
+    assert ipaddress.ip_address("10.0.0.5") in ips
+    assert not any(ip.is_unspecified for ip in ips), ips
 
 
 def test_init_keeps_the_ca_and_changes_the_vessel_count(tmp_path):
@@ -707,10 +726,83 @@ def test_a_vessel_host_needs_no_cryptography(tmp_path, fleet_dir):
 
 
 def test_fleet_file_must_be_a_small_regular_file(tmp_path):
-    os.mkfifo(tmp_path / keys.FLEET_FILE)
-    with pytest.raises(UserError, match="not a regular file"):
-        keys.load_fleet(tmp_path)
-    (tmp_path / keys.FLEET_FILE).unlink()
     (tmp_path / keys.FLEET_FILE).write_bytes(b" " * (keys.PEM_MAX_BYTES + 1))
-    with pytest.raises(UserError, match="larger than"):
+    with pytest.raises(UserError, match="file too large"):
         keys.load_fleet(tmp_path)
+
+
+def _fds_open_on(path: Path) -> list[str]:
+    """This process's descriptors open on `path` (other threads' sockets don't count)."""
+    found = []
+    for fd in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):
+            if os.readlink(f"/proc/self/fd/{fd}") == str(path):
+                found.append(fd)
+    return found
+
+
+@pytest.mark.parametrize("make", ["fifo", "dir", "socket", "loop", "parent_file"])
+def test_fleet_and_ca_files_of_the_wrong_kind_are_one_line_errors(tmp_path, make):
+    """A FIFO, a directory, a socket or a link loop where the fleet file or the CA's files
+    should be, or a file where a folder should be, is a UserError naming the file, and no
+    descriptor is left open (a directory was a raw IsADirectoryError that leaked one)."""
+
+    import shutil
+    import tempfile
+
+    # a short folder: a Unix socket's path is limited to 107 bytes, and --basetemp may be long
+    root = Path(tempfile.mkdtemp(prefix="fk", dir="/tmp"))
+    try:
+        _wrong_kinds(root, make)
+    finally:
+        shutil.rmtree(root)
+
+
+def _wrong_kinds(tmp_path: Path, make: str) -> None:
+    fleet, _ = keys.init_fleet(tmp_path / "fleet", vessels=2)
+    targets = [tmp_path / "fleet" / keys.FLEET_FILE, fleet.ca_cert, fleet.ca_key]
+    for target in targets:
+        saved = target.read_bytes()
+        target.unlink()
+        where = target
+        if make == "fifo":
+            os.mkfifo(target)
+        elif make == "dir":
+            target.mkdir()
+        elif make == "socket":
+            sock = socket.socket(socket.AF_UNIX)
+            try:
+                sock.bind(str(target))
+            except BaseException:
+                sock.close()
+                raise
+        elif make == "loop":
+            target.symlink_to(target.name)
+        else:
+            target.write_bytes(saved)
+            where = target / target.name
+        for _ in range(3):
+            with pytest.raises(UserError) as err:
+                if target.name == keys.FLEET_FILE:
+                    keys.load_fleet(where.parent)
+                else:
+                    keys._read_small(where, "CA file")
+            assert str(where) in str(err.value) and "\n" not in str(err.value)
+        assert _fds_open_on(target) == []
+        if make == "socket":
+            sock.close()
+        if target.is_dir() and not target.is_symlink():
+            target.rmdir()
+        else:
+            target.unlink()
+        target.write_bytes(saved)
+    assert keys.load_fleet(tmp_path / "fleet").vessels == 2
+
+
+@pytest.mark.parametrize("value", ["true", "1.0", "\"1\"", "null"])
+def test_fleet_file_format_must_be_the_integer_1(tmp_path, value):
+    (tmp_path / keys.FLEET_FILE).write_text(f'{{"format": {value}, "vessels": 4}}')
+    with pytest.raises(UserError, match="not an asvnav fleet file"):
+        keys.load_fleet(tmp_path)
+    (tmp_path / keys.FLEET_FILE).write_text('{"format": 1, "vessels": 4}')
+    assert keys.load_fleet(tmp_path).vessels == 4
